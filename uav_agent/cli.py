@@ -1,0 +1,4 @@
+"""Placeholder: the uav command group (fly)."""
+import typer
+
+app = typer.Typer(no_args_is_help=True)
