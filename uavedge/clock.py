@@ -1,0 +1,90 @@
+"""Clocks and the NTP-style time-sync filter (sans-IO).
+
+The paper's l_d = t'_i - t_i (Eq. 9) compares the edge's clock (t_i) with the UAV's (t'_i). The UAV asks the
+edge for the time over the same UDP channel: it sends t1 (its clock), the edge stamps t2 on receipt and t3 on
+reply, the UAV stamps t4 on receipt. Then (RFC 5905, section 8)::
+
+    offset = ((t2 - t1) + (t3 - t4)) / 2      (edge clock minus UAV clock)
+    rtt    = (t4 - t1) - (t3 - t2)
+
+The error of one sample is at most rtt / 2, and it is smallest when both legs are fast, so the filter keeps
+the sample of minimum RTT within a sliding window (the NTP clock filter's idea). There is no RTT cap, unlike
+PX4's timesync, which drops every sample above 10 ms: over a congested 5G uplink, RTTs of hundreds of ms
+are the normal case and the minimum of a window is still the best estimate available.
+"""
+
+from __future__ import annotations
+
+import time
+from collections import deque
+from dataclasses import dataclass
+
+
+class AgentClock:
+    """The agent's wall clock, optionally skewed by ``offset`` seconds (``--clock-offset``) to prove that
+    nothing depends on the two clocks agreeing."""
+
+    def __init__(self, offset: float = 0.0) -> None:
+        self.offset = float(offset)
+
+    def now(self) -> float:
+        return time.time() + self.offset
+
+
+@dataclass(frozen=True)
+class SyncSample:
+    t_local: float  # t4, when the sample was taken (local clock)
+    offset: float   # edge - local, seconds
+    rtt: float      # seconds
+
+
+class TimeSyncFilter:
+    """Keeps the minimum-RTT sample among the last ``window`` samples no older than ``max_age`` seconds."""
+
+    def __init__(self, window: int = 64, max_age: float = 120.0) -> None:
+        if window < 1:
+            raise ValueError("window must be >= 1")
+        self.window = window
+        self.max_age = max_age
+        self._samples: deque[SyncSample] = deque(maxlen=window)
+        self.n_samples = 0
+        self.n_rejected = 0
+
+    def add(self, t1: float, t2: float, t3: float, t4: float) -> SyncSample | None:
+        """Feed one exchange; returns the sample, or ``None`` if it is impossible (negative RTT)."""
+        rtt = (t4 - t1) - (t3 - t2)
+        if rtt < 0 or t4 < t1:
+            self.n_rejected += 1
+            return None
+        sample = SyncSample(t4, ((t2 - t1) + (t3 - t4)) / 2.0, rtt)
+        self._samples.append(sample)
+        self.n_samples += 1
+        return sample
+
+    def best(self, now: float | None = None) -> SyncSample | None:
+        """The minimum-RTT sample (prefer fresh ones: samples older than ``max_age`` are ignored if any
+        younger one exists)."""
+        if not self._samples:
+            return None
+        pool = list(self._samples)
+        if now is not None:
+            young = [s for s in pool if now - s.t_local <= self.max_age]
+            pool = young or pool
+        return min(pool, key=lambda s: s.rtt)
+
+    @property
+    def has_estimate(self) -> bool:
+        return bool(self._samples)
+
+    def offset(self, now: float | None = None) -> float | None:
+        b = self.best(now)
+        return None if b is None else b.offset
+
+    def to_local(self, t_edge: float, now: float | None = None) -> float | None:
+        """An edge-clock time on the local clock (``None`` before the first sample)."""
+        off = self.offset(now)
+        return None if off is None else t_edge - off
+
+    def to_edge(self, t_local: float, now: float | None = None) -> float | None:
+        off = self.offset(now)
+        return None if off is None else t_local + off

@@ -1,0 +1,86 @@
+"""Every constant of the paper and of the vehicle, defined once.
+
+Names follow the paper (Damigos, Seisa et al., "A Resilient Framework for 5G-Edge-Connected UAVs based on
+Switching Edge-MPC and Onboard-PID Control"); equation numbers are the paper's.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+# ---------------------------------------------------------------------------------------------
+# The paper's switch constants (Section II-B, Section III)
+# ---------------------------------------------------------------------------------------------
+E_TH_M = 0.15          # e_th: error threshold of the error switch, 0.15 m (Sec. III, Fig. 7)
+S_TH_DB = 6.0          # s_th: SINR threshold of the SINR switch, 6 dB (Sec. III, Fig. 3)
+WINDOW_SAMPLES = 50    # sliding window of the error estimate e, 50 samples (Sec. III)
+P_HOME = (0.0, 4.0, 0.8)  # p_home = [0, 4, 0.8], the circle's centre (Fig. 4 caption)
+
+# ---------------------------------------------------------------------------------------------
+# Controller timing (Sec. II-A.1 and the LTU group's NMPC code for this model)
+# ---------------------------------------------------------------------------------------------
+MPC_DT_S = 0.05        # 20 Hz: f_exec of the paper's Eq. 9; the LTU NMPC runs at 20 Hz
+MPC_HORIZON = 40       # N = 40 (LTU NMPC code for this model): a 2 s look-ahead
+
+
+@dataclass(frozen=True)
+class VehicleParams:
+    """Eq. 1 parameters for a Crazyflie 2.x class vehicle.
+
+    Sources: the LTU Robotics group's NMPC for this exact model (tau = 0.5 s, K = 1, A = (0.1, 0.1, 0.2)),
+    and Bitcraze's Crazyflie 2.1 data (27 g with battery, about 60 gf total motor thrust).
+    """
+
+    g: float = 9.81                      # m/s^2, standard gravity
+    tau_phi: float = 0.5                 # s, roll response time constant (LTU NMPC)
+    tau_theta: float = 0.5               # s, pitch response time constant (LTU NMPC)
+    k_phi: float = 1.0                   # roll gain of the first-order attitude model (LTU NMPC)
+    k_theta: float = 1.0                 # pitch gain (LTU NMPC)
+    a_x: float = 0.1                     # 1/s, linear damping in x (LTU NMPC)
+    a_y: float = 0.1                     # 1/s, linear damping in y (LTU NMPC)
+    a_z: float = 0.2                     # 1/s, linear damping in z (LTU NMPC)
+    # Mass-normalised thrust bounds. 60 gf of motor thrust on a ~30 g vehicle gives a thrust-to-weight
+    # ratio near 2, so T_max = 1.9 g leaves headroom; T_min > 0 keeps the motors spinning (no free fall).
+    t_min: float = 0.3 * 9.81            # m/s^2
+    t_max: float = 1.9 * 9.81            # m/s^2
+    # Roll/pitch reference bounds: the LTU code uses between pi/12 and pi/4; pi/12 (15 deg) is the
+    # conservative end, ample for a 0.5 m/s circle (needs about 1.5 deg) and for 0.5 m recoveries.
+    angle_max: float = math.pi / 12      # rad
+
+    @property
+    def u_min(self) -> tuple[float, float, float]:
+        return (self.t_min, -self.angle_max, -self.angle_max)
+
+    @property
+    def u_max(self) -> tuple[float, float, float]:
+        return (self.t_max, self.angle_max, self.angle_max)
+
+    @property
+    def u_hover(self) -> tuple[float, float, float]:
+        """The input that holds a hover: T = g, level attitude."""
+        return (self.g, 0.0, 0.0)
+
+
+CRAZYFLIE = VehicleParams()
+
+NX = 8  # x = [p(3), v(3), phi, theta]
+NU = 3  # u = [T, phi_ref, theta_ref]
+STATE_NAMES = ("px", "py", "pz", "vx", "vy", "vz", "phi", "theta")
+INPUT_NAMES = ("thrust", "roll", "pitch")
+
+
+@dataclass(frozen=True)
+class MpcWeights:
+    """Eq. 2 weights (diagonals): Q_x (8x8), Q_u (3x3), Q_du (3x3).
+
+    Values of the LTU NMPC for this model: position errors dominate, velocities are damped, attitude is
+    kept small; the input cost pulls T to g and angles to level, and Q_du smooths the command.
+    """
+
+    q_x: tuple[float, ...] = (20.0, 20.0, 30.0, 3.0, 3.0, 4.0, 1.0, 1.0)
+    q_u: tuple[float, ...] = (1.0, 10.0, 10.0)
+    q_du: tuple[float, ...] = (2.0, 40.0, 40.0)
+
+
+DEFAULT_WEIGHTS = MpcWeights()
