@@ -1,0 +1,18 @@
+# Sourced by scripts/demo and scripts/test: make (or reuse) the project venv and install the project into it.
+# UAVEDGE_VENV overrides the venv location; EXTRAS selects the pip extras to install.
+set -euo pipefail
+ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+VENV="${UAVEDGE_VENV:-$ROOT/.venv}"
+PY="${PYTHON:-python3}"
+if [ ! -x "$VENV/bin/python" ]; then
+  echo ">> creating venv $VENV" >&2
+  "$PY" -m venv "$VENV"
+fi
+stamp="$VENV/.uavedge-installed-$(cat "$ROOT/pyproject.toml" | sha256sum | cut -c1-16)-${EXTRAS}"
+if [ ! -f "$stamp" ]; then
+  echo ">> installing uavedge[$EXTRAS] into $VENV (first run: a few minutes)" >&2
+  "$VENV/bin/python" -m pip install -q --upgrade pip >&2
+  "$VENV/bin/python" -m pip install -q -e "$ROOT[$EXTRAS]" >&2
+  touch "$stamp"
+fi
+export PATH="$VENV/bin:$PATH"
