@@ -1,0 +1,314 @@
+"""The userspace UDP relay: the loopback backend of a profile, same semantics as tc netem.
+
+UAV -> relay ``listen`` -> (uplink engine) -> per-UAV upstream socket -> ``edge``;
+edge -> that upstream socket -> (downlink engine) -> relay ``listen`` socket -> the UAV's source address.
+
+Each UAV source address gets its own upstream socket and its own pair of engines (each UAV has its own
+radio link, so its own bulk traffic congests its own uplink). Payloads are opaque bytes. The asyncio layer
+only moves datagrams and fires timers; every decision is the sans-IO :class:`ImpairmentEngine`'s.
+
+Time: the profile's origin is ``start_at`` (unix time) or the launch time; mission ``t = time.time() -
+origin``; before the origin (and after ``duration_s``) the ``[default]`` state applies. Engines run on the
+event loop's monotonic clock. The profile's SINR goes to ``kpi_to`` every ``FEED_PERIOD_S`` (0.25 s) in the
+modem KPI feed format (:mod:`uavedge.modem_feed`).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import random
+import socket
+import sys
+import time
+from dataclasses import dataclass, field
+
+from netem_profiles.engine import ImpairmentEngine
+from netem_profiles.profile import PhaseState, Profile, load_profile
+from uavedge.modem_feed import FEED_PERIOD_S, encode
+from uavedge.netaddr import parse_hostport
+
+MAX_UAVS = 256
+MAX_DATAGRAM = 65535
+
+
+@dataclass
+class RelayStats:
+    datagrams_rx: int = 0
+    forwarded: int = 0
+    dropped_loss: int = 0
+    dropped_limit: int = 0
+    dropped_corrupt: int = 0
+    duplicated: int = 0
+    reordered: int = 0
+    send_errors: int = 0
+    rejected_sources: int = 0
+    stray: int = 0
+    kpi_sent: int = 0
+    uavs: int = 0
+    per_direction: dict = field(default_factory=lambda: {"uplink": {}, "downlink": {}})
+
+    def as_dict(self) -> dict:
+        d = {"event": "stats", **{k: v for k, v in self.__dict__.items() if k != "per_direction"}}
+        d["uplink"] = self.per_direction["uplink"]
+        d["downlink"] = self.per_direction["downlink"]
+        return d
+
+
+def _addr(value, field_name: str) -> tuple[str, int]:
+    if isinstance(value, str):
+        return parse_hostport(value, field=field_name)
+    host, port = value
+    return str(host), int(port)
+
+
+class _ListenProto(asyncio.DatagramProtocol):
+    def __init__(self, relay: "Relay") -> None:
+        self.relay = relay
+
+    def datagram_received(self, data: bytes, addr) -> None:
+        self.relay.from_uav(data, addr)
+
+    def error_received(self, exc: Exception) -> None:  # e.g. ICMP port unreachable from a gone UAV
+        self.relay.stats.send_errors += 1
+
+
+class _UpstreamProto(asyncio.DatagramProtocol):
+    def __init__(self, relay: "Relay", uav: "_Uav") -> None:
+        self.relay, self.uav = relay, uav
+
+    def datagram_received(self, data: bytes, addr) -> None:
+        self.relay.from_edge(self.uav, data, addr)
+
+    def error_received(self, exc: Exception) -> None:  # edge not (yet) listening: a datagram is lost
+        self.relay.stats.send_errors += 1
+
+
+@dataclass
+class _Uav:
+    addr: tuple
+    up: ImpairmentEngine
+    down: ImpairmentEngine
+    transport: asyncio.DatagramTransport | None = None
+    pending: list = field(default_factory=list)  # uplink datagrams that arrived before the socket opened
+
+
+class Relay:
+    """The asyncio shell around the engines (one instance per ``run_relay``)."""
+
+    def __init__(self, profile: Profile, edge: tuple[str, int], *, seed: int | None, origin: float) -> None:
+        self.profile = profile
+        self.edge = edge
+        self.seed = seed if seed is not None else random.SystemRandom().randrange(2**32)
+        self.origin = origin
+        self.stats = RelayStats()
+        self.uavs: dict[tuple, _Uav] = {}
+        self.loop = asyncio.get_running_loop()
+        self.listen_transport: asyncio.DatagramTransport | None = None
+        self._tasks: set[asyncio.Task] = set()
+        self._state: PhaseState | None = None
+
+    # -------------------------------------------------------------- profile time
+    def mission_time(self) -> float:
+        return time.time() - self.origin
+
+    def state(self) -> PhaseState:
+        return self.profile.at(self.mission_time())
+
+    def _sync(self, uav: _Uav, st: PhaseState, now: float) -> None:
+        uav.up.set_spec(st.uplink, now)
+        uav.up.set_bulk(st.uplink_bulk_kbit, now)
+        uav.down.set_spec(st.downlink, now)
+
+    def apply_state(self) -> None:
+        """Push the current state to every engine (called at phase boundaries and on each datagram)."""
+        st = self.state()
+        now = self.loop.time()
+        for uav in self.uavs.values():
+            self._sync(uav, st, now)
+
+    # -------------------------------------------------------------- datagrams
+    def _uav(self, addr) -> _Uav | None:
+        uav = self.uavs.get(addr)
+        if uav is not None:
+            return uav
+        if len(self.uavs) >= MAX_UAVS:
+            self.stats.rejected_sources += 1
+            return None
+        k = len(self.uavs)
+        st = self.state()
+        now = self.loop.time()
+        uav = _Uav(addr, ImpairmentEngine(st.uplink, seed=f"{self.seed}/{k}/uplink"),
+                   ImpairmentEngine(st.downlink, seed=f"{self.seed}/{k}/downlink"))
+        uav.up.set_bulk(st.uplink_bulk_kbit, now)
+        self.uavs[addr] = uav
+        self.stats.uavs = len(self.uavs)
+        task = self.loop.create_task(self._open_upstream(uav))
+        self._tasks.add(task)
+        task.add_done_callback(self._tasks.discard)
+        return uav
+
+    async def _open_upstream(self, uav: _Uav) -> None:
+        family = socket.AF_INET6 if ":" in self.edge[0] else socket.AF_INET
+        try:
+            transport, _ = await self.loop.create_datagram_endpoint(
+                lambda: _UpstreamProto(self, uav), remote_addr=self.edge, family=family)
+        except OSError as exc:
+            print(json.dumps({"event": "upstream_error", "uav": list(uav.addr[:2]), "error": str(exc)}),
+                  file=sys.stderr)
+            self.stats.send_errors += len(uav.pending)
+            uav.pending.clear()
+            return
+        uav.transport = transport
+        for data in uav.pending:
+            self._send_up(uav, data)
+        uav.pending.clear()
+
+    def _account(self, direction: str, engine: ImpairmentEngine, v) -> None:
+        s = self.stats
+        if not v.departures:
+            if v.reason == "loss":
+                s.dropped_loss += 1
+            elif v.reason == "limit":
+                s.dropped_limit += 1
+            elif v.reason == "corrupt":
+                s.dropped_corrupt += 1
+        s.forwarded += len(v.departures)
+        if len(v.departures) > 1:
+            s.duplicated += len(v.departures) - 1
+        if v.reordered:
+            s.reordered += 1
+        s.per_direction[direction] = engine.stats.as_dict()
+
+    def _schedule(self, departures: list[float], send, data: bytes) -> None:
+        now = self.loop.time()
+        for dep in departures:
+            if dep <= now:
+                send(data)
+            else:
+                self.loop.call_at(dep, send, data)
+
+    def from_uav(self, data: bytes, addr) -> None:
+        self.stats.datagrams_rx += 1
+        uav = self._uav(addr)
+        if uav is None:
+            return
+        now = self.loop.time()
+        self._sync(uav, self.state(), now)
+        v = uav.up.submit(now, len(data))
+        self._account("uplink", uav.up, v)
+        self._schedule(v.departures, lambda d, u=uav: self._send_up(u, d), data)
+
+    def _send_up(self, uav: _Uav, data: bytes) -> None:
+        if uav.transport is None:
+            if len(uav.pending) < 1000:
+                uav.pending.append(data)
+            return
+        if uav.transport.is_closing():  # shutting down: drop what is still scheduled
+            return
+        try:
+            uav.transport.sendto(data)
+        except OSError:
+            self.stats.send_errors += 1
+
+    def from_edge(self, uav: _Uav, data: bytes, addr) -> None:
+        self.stats.datagrams_rx += 1
+        now = self.loop.time()
+        self._sync(uav, self.state(), now)
+        v = uav.down.submit(now, len(data))
+        self._account("downlink", uav.down, v)
+        self._schedule(v.departures, lambda d, u=uav: self._send_down(u, d), data)
+
+    def _send_down(self, uav: _Uav, data: bytes) -> None:
+        if self.listen_transport is None or self.listen_transport.is_closing():
+            return
+        try:
+            self.listen_transport.sendto(data, uav.addr)
+        except OSError:
+            self.stats.send_errors += 1
+
+    def close(self) -> None:
+        for uav in self.uavs.values():
+            if uav.transport is not None:
+                uav.transport.close()
+        if self.listen_transport is not None:
+            self.listen_transport.close()
+
+
+async def _kpi_loop(relay: Relay, kpi_to: tuple[str, int], stop: asyncio.Event) -> None:
+    loop = asyncio.get_running_loop()
+    family = socket.AF_INET6 if ":" in kpi_to[0] else socket.AF_INET
+    transport, _ = await loop.create_datagram_endpoint(asyncio.DatagramProtocol, remote_addr=kpi_to, family=family)
+    try:
+        next_t = loop.time()
+        while not stop.is_set():
+            try:
+                transport.sendto(encode(relay.state().sinr_db, time.time(), "relay"))
+                relay.stats.kpi_sent += 1
+            except OSError:
+                relay.stats.send_errors += 1
+            next_t += FEED_PERIOD_S
+            try:
+                await asyncio.wait_for(stop.wait(), timeout=max(0.0, next_t - loop.time()))
+            except TimeoutError:
+                pass
+    finally:
+        transport.close()
+
+
+async def _boundary_loop(relay: Relay, stop: asyncio.Event) -> None:
+    """Apply each phase at its start time exactly (bulk on/off, rate changes) even with no traffic."""
+    for t in relay.profile.change_times():
+        wait = t - relay.mission_time()
+        if wait > 0:
+            try:
+                await asyncio.wait_for(stop.wait(), timeout=wait)
+                return
+            except TimeoutError:
+                pass
+        relay.apply_state()
+
+
+async def run_relay(profile: Profile | str, listen, edge, kpi_to=None, seed: int | None = None,
+                    start_at: float | None = None, stop_event: asyncio.Event | None = None,
+                    *, on_ready=None, quiet: bool = False) -> dict:
+    """Run the relay until ``stop_event`` is set (or the task is cancelled); returns the stats dict.
+
+    ``listen``/``edge``/``kpi_to`` are ``"HOST:PORT"`` strings or ``(host, port)`` tuples. Once the listen
+    socket is bound a JSON line ``{"event": "listening", "listen": "HOST:PORT", ...}`` goes to stderr and
+    ``on_ready(bound_addr)`` (extra, optional) is called, so port 0 can be used. On exit one JSON line ``{"event": "stats", ...}`` goes to
+    stderr (unless ``quiet``) and the same dict is returned.
+    """
+    prof = load_profile(profile) if not isinstance(profile, Profile) else profile
+    listen_addr = _addr(listen, "--listen")
+    edge_addr = _addr(edge, "--edge")
+    kpi_addr = _addr(kpi_to, "--kpi-to") if kpi_to is not None else None
+    stop = stop_event or asyncio.Event()
+    origin = float(start_at) if start_at is not None else time.time()
+    relay = Relay(prof, edge_addr, seed=seed, origin=origin)
+    loop = asyncio.get_running_loop()
+    family = socket.AF_INET6 if ":" in listen_addr[0] else socket.AF_INET
+    transport, _ = await loop.create_datagram_endpoint(lambda: _ListenProto(relay), local_addr=listen_addr,
+                                                       family=family)
+    relay.listen_transport = transport
+    bound = transport.get_extra_info("sockname")
+    if not quiet:
+        print(json.dumps({"event": "listening", "listen": f"{bound[0]}:{bound[1]}", "edge":
+                          f"{edge_addr[0]}:{edge_addr[1]}", "profile": prof.name, "seed": relay.seed,
+                          "origin": origin}), file=sys.stderr, flush=True)
+    if on_ready is not None:
+        on_ready(bound[:2])
+    try:
+        async with asyncio.TaskGroup() as tg:
+            tg.create_task(_boundary_loop(relay, stop))
+            if kpi_addr is not None:
+                tg.create_task(_kpi_loop(relay, kpi_addr, stop))
+            await stop.wait()
+    finally:
+        relay.close()
+        stats = relay.stats.as_dict()
+        stats["profile"] = prof.name
+        stats["seed"] = relay.seed
+        if not quiet:
+            print(json.dumps(stats), file=sys.stderr, flush=True)
+    return stats
