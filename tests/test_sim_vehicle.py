@@ -1,0 +1,67 @@
+"""The simulated vehicle (Eq. 1 via the shared model, RK4 >= 200 Hz), wind and odometry."""
+
+import numpy as np
+import pytest
+
+from uavedge.model import hover_state, integrate
+from uavedge.params import CRAZYFLIE
+from uav_agent.sim import Odometry, Vehicle, Wind
+
+
+def test_hover_input_holds_position():
+    v = Vehicle(hover_state((0, 4, 0.8)))
+    for _ in range(100):
+        v.step(CRAZYFLIE.u_hover, 0.02)
+    assert np.allclose(v.x[:3], (0, 4, 0.8), atol=1e-9)
+
+
+def test_step_matches_shared_model_integrate():
+    x0 = hover_state((0, 0, 1))
+    u = np.array([10.5, 0.05, -0.03])
+    v = Vehicle(x0, physics_hz=400)
+    v.step(u, 0.5)
+    assert np.allclose(v.x, integrate(x0, u, 0.5, max_step=1 / 400), atol=1e-9)
+
+
+def test_input_is_saturated_before_the_llc():
+    v = Vehicle()
+    v.step([100.0, 2.0, -2.0], 0.01)
+    assert v.u[0] == CRAZYFLIE.t_max and v.u[1] == CRAZYFLIE.angle_max and v.u[2] == -CRAZYFLIE.angle_max
+
+
+def test_physics_rate_below_200_hz_refused():
+    with pytest.raises(ValueError):
+        Vehicle(physics_hz=100)
+
+
+def test_steady_wind_pushes_downwind():
+    v = Vehicle(hover_state((0, 0, 1)), wind=Wind(mean=(2.0, 0.0, 0.0)))
+    for _ in range(50):
+        v.step(CRAZYFLIE.u_hover, 0.02)
+    assert v.x[3] > 0.15 and v.x[0] > 0.05
+    assert abs(v.x[1]) < 1e-9
+
+
+def test_gusts_are_seeded():
+    runs = []
+    for _ in range(2):
+        v = Vehicle(hover_state(), wind=Wind(gust_std=1.0), seed=7)
+        for _ in range(20):
+            v.step(CRAZYFLIE.u_hover, 0.02)
+        runs.append(v.x.copy())
+    assert np.allclose(runs[0], runs[1]) and np.abs(runs[0][3:5]).max() > 0
+
+
+def test_odometry_noise_is_vicon_like():
+    odo = Odometry(rate_hz=100, seed=1)
+    x = hover_state((1, 2, 3))
+    m = np.array([odo.measure(x) for _ in range(2000)])
+    assert odo.period == pytest.approx(0.01)
+    assert np.std(m[:, 0]) == pytest.approx(0.002, rel=0.15)
+    assert np.std(m[:, 3]) == pytest.approx(0.005, rel=0.15)
+    assert np.allclose(Odometry(50, 0, 0, 0).measure(x), x)
+
+
+def test_odometry_rate_validated():
+    with pytest.raises(ValueError, match="--sensor-rate"):
+        Odometry(rate_hz=0)

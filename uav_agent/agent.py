@@ -1,0 +1,357 @@
+"""The UAV agent core, sans-IO: the vehicle, the KPI monitor, the switch, the PID and the planner, tied
+together. The asyncio shell (:mod:`uav_agent.client`) and the virtual-time harness (:mod:`uav_agent.harness`)
+drive the same :class:`AgentCore`:
+
+* ``on_datagram(data, now)``: an edge datagram (welcome, command, time_sync reply, bye);
+* ``on_sinr(datagram, now)``: a modem feed datagram;
+* ``step(now) -> (datagrams to send, telemetry row or None)``: advances the vehicle to ``now``, sends what is
+  due (hello until welcomed, state at the sensor rate, time-sync requests), and at each control tick runs the
+  switch and applies an input.
+
+What is applied in ``edge`` mode: a fresh command, over its own period (plus half a period of jitter); then, if the command carried
+the MPC's ``plan``, the plan's next inputs while the command's state is younger than the stale bound; then
+the hot-standby PID. A command is never re-applied just because nothing newer came. Every change of the
+input's source goes through a slew-rate limiter (bumpless transfer both ways).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from uavedge import modem_feed, wire
+from uavedge.clock import TimeSyncFilter
+from uavedge.missions import Circle, Mission
+from uavedge.params import CRAZYFLIE, MPC_DT_S, VehicleParams
+from uavedge.stats import Stats
+
+from uav_agent.kpi import FRESH, STALE_BOUND_S, KpiMonitor, KpiSample
+from uav_agent.pid import PositionPid
+from uav_agent.planner import FallbackPlanner
+from uav_agent.sim import Odometry, Vehicle, Wind
+from uav_agent.sinr import SILENT_TIMEOUT_S, SinrMonitor
+from uav_agent.switch import EDGE, ONBOARD, KpiView, default_fallback, make_policy
+
+COUNTERS = ("commands_rx", "commands_applied", "commands_stale", "commands_out_of_order", "commands_duplicate",
+            "commands_failed", "commands_wrong_echo", "commands_old_epoch", "commands_superseded",
+            "switches_to_onboard", "switches_to_edge", "edge_engagements", "edge_sessions", "hellos_tx",
+            "welcomes_rx", "states_tx", "time_sync_tx", "time_sync_rx", "byes_rx", "sinr_rx", "sinr_empty",
+            "sinr_malformed", "ticks", "ticks_edge", "ticks_onboard", "ticks_plan", "ticks_pid_fill")
+
+HOLD_PERIODS = 1.5  # a command covers its own period plus half a period of arrival jitter
+SLEW = (40.0, 3.0, 3.0)  # bumpless-transfer rate limits: thrust m/s^2 per s, roll and pitch rad/s
+
+
+@dataclass
+class AgentConfig:
+    uav_id: str = "uav1"
+    mission: Mission = field(default_factory=Circle)
+    policy: str = "resilient"
+    policy_opts: dict[str, Any] = field(default_factory=dict)
+    fallback: str | None = None          # None: default_fallback(policy)
+    duration: float = 60.0               # mission seconds, then stop
+    start_at: float | None = None        # mission t = 0 at this time on the agent's clock (None: at start)
+    clock_offset: float = 0.0            # the agent's clock = unix time + clock_offset
+    sensor_rate: float = 50.0
+    control_rate: float = 50.0
+    latency: str = "loop"
+    kpi_speed: str = "max"               # v of Eq. 8-9: measured | reference | max (see _kpi_speed)
+    stale_bound: float = STALE_BOUND_S
+    t_exec: float = MPC_DT_S
+    sinr_enabled: bool = False
+    sinr_timeout: float = SILENT_TIMEOUT_S
+    hello_period: float = 1.0
+    time_sync_period: float = 0.1        # 10 Hz: time sync and the link's liveness evidence
+    reopen_after: float = 1.0            # no command for this long: the session is presumed lost, say hello
+    rate_hz: float | None = None         # command rate asked for in hello
+    wind: Wind | None = None
+    pos_noise: float = 0.002
+    vel_noise: float = 0.005
+    att_noise: float = 0.0002
+    seed: int | None = None
+    vehicle: VehicleParams = CRAZYFLIE
+    physics_hz: float = 400.0
+
+
+@dataclass
+class _Cmd:
+    u: np.ndarray
+    plan: list | None
+    t_arrival: float
+    t_capture: float
+    cmd_seq: int
+    applied: bool = False
+
+
+class AgentCore:
+    def __init__(self, cfg: AgentConfig, key: bytes, now: float, epoch: int | None = None) -> None:
+        self.cfg = cfg
+        self.sealer = wire.Sealer(key, cfg.uav_id, epoch)
+        self.opener = wire.Opener(key, wire.EDGE_TO_UAV)
+        self.stats = Stats("uav", COUNTERS)
+        self.kpi = KpiMonitor(cfg.t_exec, latency=cfg.latency, stale_bound=cfg.stale_bound)
+        self.sync = TimeSyncFilter()
+        self.sinr = SinrMonitor(cfg.sinr_enabled, cfg.sinr_timeout, start=now)
+        self.policy = make_policy(cfg.policy, **cfg.policy_opts)
+        self.planner = FallbackPlanner(cfg.mission, cfg.fallback or default_fallback(cfg.policy))
+        self.pid = PositionPid(p=cfg.vehicle)
+        self.t0 = now if cfg.start_at is None else cfg.start_at
+        x0 = np.zeros(8)
+        x0[:3] = cfg.mission.reference(0.0).p
+        self.vehicle = Vehicle(x0, cfg.vehicle, cfg.wind, physics_hz=cfg.physics_hz, seed=cfg.seed)
+        self.odom = Odometry(cfg.sensor_rate, cfg.pos_noise, cfg.vel_noise, cfg.att_noise,
+                             seed=None if cfg.seed is None else cfg.seed + 1)
+        self.x_meas = self.odom.measure(self.vehicle.x)
+        self.t_sim = now
+        self.u = np.array(cfg.vehicle.u_hover)
+        self.mode, self.reason = ONBOARD, "no_session"
+        self.offset: float | None = None  # time-sync estimate, edge clock - agent clock
+        self.edge_epoch: int | None = None
+        self.session_open = False
+        self.cmd: _Cmd | None = None
+        self.source = "pid"
+        self._slewing = False
+        self._next_state = now
+        self._next_control = now
+        self._next_sync = now
+        self._next_hello = now
+        self._fresh_rx = False
+        self._last_link_ok: float | None = None
+        self._tick_sample: KpiSample | None = None
+        self._tick_verdict: str | None = None
+        self.last_row: dict[str, Any] | None = None
+        self.rows = 0
+
+    # -- time --------------------------------------------------------------------------------------
+    def mission_time(self, now: float) -> float:
+        return now - self.t0
+
+    def done(self, now: float) -> bool:
+        return self.mission_time(now) >= self.cfg.duration
+
+    # -- inbound -----------------------------------------------------------------------------------
+    def on_datagram(self, data: bytes, now: float) -> None:
+        """One datagram from the edge (never raises; rejects are counted)."""
+        self.stats.inc("datagrams_rx")
+        try:
+            msg = self.opener.open(data)
+        except wire.Rejected as exc:
+            self.stats.inc(f"rejected_{exc.reason}")
+            return
+        self.stats.inc("accepted")
+        if msg.type == wire.COMMAND:
+            self._on_command(msg, now)
+        elif msg.type == wire.TIME_SYNC:
+            b = msg.body
+            if "t2" in b and "t3" in b:
+                self.stats.inc("time_sync_rx")
+                if self.sync.add(b["t1"], b["t2"], b["t3"], now) is not None:
+                    self.offset = self.sync.offset(now)
+                    if now - b["t1"] <= self.cfg.stale_bound:
+                        self._last_link_ok = now  # a fast round trip: link and edge alive
+        elif msg.type == wire.WELCOME:
+            if msg.body["echo"] != self.sealer.epoch:
+                self.stats.inc("commands_wrong_echo")
+                return
+            self.stats.inc("welcomes_rx")
+            self._adopt_edge(msg.epoch)
+            self.session_open = True
+            rate = msg.body.get("rate_hz")
+            if rate and rate > 0:
+                self.kpi.t_exec = 1.0 / rate
+        elif msg.type == wire.BYE:
+            self.stats.inc("byes_rx")
+            if msg.epoch == self.edge_epoch:
+                self.session_open = False
+                self._next_hello = now
+
+    def _adopt_edge(self, epoch: int) -> bool:
+        """Track the edge incarnation; a newer epoch is a new session (k starts over). False if older."""
+        if self.edge_epoch == epoch:
+            return True
+        if self.edge_epoch is not None and epoch < self.edge_epoch:
+            return False
+        self.edge_epoch = epoch
+        self.kpi.reset_session()
+        self.cmd = None
+        self.stats.inc("edge_sessions")
+        return True
+
+    def _on_command(self, msg: wire.Message, now: float) -> None:
+        self.stats.inc("commands_rx")
+        b = msg.body
+        if b["echo"] != self.sealer.epoch:
+            self.stats.inc("commands_wrong_echo")
+            return
+        if not self._adopt_edge(msg.epoch):
+            self.stats.inc("commands_old_epoch")
+            return
+        self.session_open = True
+        speed = self._kpi_speed(now)
+        verdict, sample = self.kpi.on_command(now, b, speed, self.offset)
+        if verdict != FRESH:
+            self.stats.inc(f"commands_{verdict}")
+        self._tick_verdict = verdict
+        if sample is not None:
+            self._tick_sample = sample
+        if verdict == FRESH:
+            if self.cmd is not None and not self.cmd.applied:
+                self.stats.inc("commands_superseded")
+            self.cmd = _Cmd(np.array(b["u"]), b.get("plan"), now, b["t_capture"], b["cmd_seq"])
+            self._fresh_rx = True
+
+    def _kpi_speed(self, now: float) -> float:
+        """v of Eq. 8-9. ``measured``: |v| from odometry (the paper). ``reference``: the mission's speed
+        now, i.e. the speed the edge would fly. ``max`` (default): the larger, so the estimate equals the
+        paper's while the edge flies the mission, but does not collapse to 0 while the onboard PID hovers at
+        p_home (which would send the UAV back to a still-congested edge and chatter)."""
+        measured = float(np.linalg.norm(self.x_meas[3:6]))
+        if self.cfg.kpi_speed == "measured":
+            return measured
+        ref = float(np.linalg.norm(self.cfg.mission.reference(self.mission_time(now)).v))
+        return ref if self.cfg.kpi_speed == "reference" else max(measured, ref)
+
+    def on_sinr(self, datagram: bytes, now: float) -> None:
+        try:
+            value = modem_feed.decode(datagram)
+        except ValueError:
+            self.stats.inc("sinr_malformed")
+            return
+        self.stats.inc("sinr_rx")
+        if value is None:
+            self.stats.inc("sinr_empty")
+        self.sinr.on_report(value, now)
+
+    # -- outbound + control --------------------------------------------------------------------------
+    def step(self, now: float) -> tuple[list[bytes], dict[str, Any] | None]:
+        """Advance to ``now``: physics, due datagrams, and the control tick if due."""
+        out: list[bytes] = []
+        dt = now - self.t_sim
+        if dt > 0:
+            self.vehicle.step(self.u, dt)
+            self.t_sim = now
+        t = self.mission_time(now)
+        if now >= self._next_state:
+            self._next_state = max(self._next_state + self.odom.period, now - self.odom.period)
+            self.x_meas = self.odom.measure(self.vehicle.x)
+            body = {"x": [float(v) for v in self.x_meas], "t_capture": now, "t_mission": t}
+            off = self.offset
+            if off is not None:
+                body["offset"] = off
+            out.append(self.sealer.seal(wire.STATE, body, now))
+            self.stats.inc("states_tx")
+        if self.kpi.since_valid(now) > self.cfg.reopen_after and self.session_open:
+            self.session_open = False  # presumed lost: keep trying to reopen it
+        if not self.session_open and now >= self._next_hello:
+            self._next_hello = now + self.cfg.hello_period
+            body = {"mission": self.cfg.mission.spec()}
+            if self.cfg.rate_hz:
+                body["rate_hz"] = self.cfg.rate_hz
+            out.append(self.sealer.seal(wire.HELLO, body, now))
+            self.stats.inc("hellos_tx")
+        if now >= self._next_sync:
+            self._next_sync = now + self.cfg.time_sync_period
+            out.append(self.sealer.seal(wire.TIME_SYNC, {"t1": now}, now))
+            self.stats.inc("time_sync_tx")
+        row = None
+        if now >= self._next_control:
+            period = 1.0 / self.cfg.control_rate
+            self._next_control = max(self._next_control + period, now - period)
+            row = self._control(now, t, period)
+        return out, row
+
+    def kpi_view(self, now: float) -> KpiView:
+        k = self.kpi
+        return KpiView(now=now, e_window=k.e_window, e_short=k.e_short, e_pending=k.e_pending(now),
+                       since_fresh=k.since_fresh(now), since_valid=k.since_valid(now), info_age=k.info_age(now),
+                       sinr_db=self.sinr.current(now), sinr_status=self.sinr.status(now), fresh_rx=self._fresh_rx,
+                       since_link_ok=math.inf if self._last_link_ok is None else now - self._last_link_ok)
+
+    def _control(self, now: float, t: float, period: float) -> dict[str, Any]:
+        view = self.kpi_view(now)
+        decision = self.policy.update(now, view)
+        self._fresh_rx = False
+        if decision.mode != self.mode:
+            if decision.mode == ONBOARD:
+                self.stats.inc("switches_to_onboard")
+                self.planner.engage(t, self.vehicle.x[:3])
+            else:
+                self.planner.release()
+                self.stats.inc("edge_engagements" if decision.reason == "engaged" else "switches_to_edge")
+        self.mode, self.reason = decision.mode, decision.reason
+        target = self.planner.reference(t) if self.mode == ONBOARD else self.cfg.mission.reference(t)
+        u_pid = self.pid.update(period, self.x_meas, target)  # hot standby: runs every tick
+        u_target, source = u_pid, "pid"
+        if self.mode == EDGE:
+            u_target, source = self._edge_input(now, u_pid)
+        family_changed = (source in ("pid", "pid_fill")) != (self.source in ("pid", "pid_fill"))
+        if family_changed:
+            self._slewing = True
+        if self._slewing:
+            step = np.array(SLEW) * period
+            u_new = self.u + np.clip(u_target - self.u, -step, step)
+            if np.all(np.abs(u_target - u_new) < 1e-9):
+                self._slewing = False
+        else:
+            u_new = u_target
+        p = self.cfg.vehicle
+        self.u = np.clip(u_new, p.u_min, p.u_max)
+        self.source = source
+        self.stats.inc("ticks")
+        self.stats.inc("ticks_edge" if self.mode == EDGE else "ticks_onboard")
+        if source == "plan":
+            self.stats.inc("ticks_plan")
+        elif source == "pid_fill":
+            self.stats.inc("ticks_pid_fill")
+        return self._row(now, t, view, target, source)
+
+    def _edge_input(self, now: float, u_pid: np.ndarray) -> tuple[np.ndarray, str]:
+        c = self.cmd
+        if c is None:
+            return u_pid, "pid_fill"
+        age = now - c.t_arrival
+        if not c.applied:
+            c.applied = True
+            self.stats.inc("commands_applied")
+            return c.u, "mpc"
+        if age < HOLD_PERIODS * self.kpi.t_exec:
+            return c.u, "mpc"  # still within its own period (+ jitter margin; the tick is faster than commands)
+        if c.plan and now - c.t_capture <= self.cfg.stale_bound:
+            j = int(age / self.kpi.t_exec)
+            if j < len(c.plan):
+                return np.array(c.plan[j], dtype=float), "plan"
+        return u_pid, "pid_fill"
+
+    def _row(self, now: float, t: float, view: KpiView, target, source: str) -> dict[str, Any]:
+        x = self.vehicle.x
+        ref = self.cfg.mission.reference(t)
+        s = self._tick_sample
+        row = {
+            "t": t, "unix_t": now - self.cfg.clock_offset,
+            "px": x[0], "py": x[1], "pz": x[2], "ref_x": ref.p[0], "ref_y": ref.p[1], "ref_z": ref.p[2],
+            "vx": x[3], "vy": x[4], "vz": x[5], "mode": self.mode, "reason": self.reason,
+            "thrust": self.u[0], "roll": self.u[1], "pitch": self.u[2],
+            "e_window": view.e_window, "sinr_db": view.sinr_db,
+            "error_m": float(np.linalg.norm(x[:3] - ref.p)),
+            "target_x": target.p[0], "target_y": target.p[1], "target_z": target.p[2],
+            "u_source": source, "verdict": self._tick_verdict, "e_short": view.e_short,
+            "e_pending": view.e_pending, "offset": self.offset, "since_fresh": view.since_fresh,
+        }
+        row.update(l_c=None, l_d=None, l_loop=None, k=None, e_c=None, e_d=None, e=None, cmd_seq=None)
+        if s is not None:
+            row.update(l_c=s.l_c, l_d=s.l_d, l_loop=s.l_loop, k=s.k, e_c=s.e_c, e_d=s.e_d, e=s.e,
+                       cmd_seq=s.cmd_seq)
+        self._tick_sample = None
+        self._tick_verdict = None
+        self.last_row = row
+        self.rows += 1
+        return row
+
+    def bye(self, now: float) -> bytes:
+        return self.sealer.seal(wire.BYE, {}, now)
+
+    def summary(self) -> dict[str, Any]:
+        return {"policy": self.cfg.policy, "uav_id": self.cfg.uav_id, "epoch": self.sealer.epoch}

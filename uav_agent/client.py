@@ -1,0 +1,177 @@
+"""The asyncio shell around :class:`AgentCore`: one UDP socket to the edge, an optional modem KPI feed socket
+on 127.0.0.1, a fixed-rate ticker, the telemetry CSV, clean stop on SIGTERM/SIGINT. It only moves datagrams
+and fires timers; every decision is the core's.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import dataclasses
+import logging
+import math
+import signal
+import socket
+from dataclasses import dataclass
+from typing import Any, Callable, TextIO
+
+
+from uavedge.clock import AgentClock
+
+from uav_agent.agent import AgentConfig, AgentCore
+from uav_agent.telemetry import CsvLog
+
+log = logging.getLogger("uav_agent")
+
+
+class _Datagrams(asyncio.DatagramProtocol):
+    def __init__(self, handler: Callable[[bytes], None]) -> None:
+        self.handler = handler
+
+    def datagram_received(self, data: bytes, addr: Any) -> None:
+        try:
+            self.handler(data)
+        except Exception:  # never let one datagram stop the agent
+            log.exception("datagram handler failed")
+
+    def error_received(self, exc: Exception) -> None:  # ICMP port unreachable while the edge is down
+        log.debug("socket error: %s", exc)
+
+
+@dataclass
+class RunResult:
+    core: AgentCore
+    rows: int
+    stopped_by_signal: bool
+    rmse_m: float | None
+    max_error_m: float | None
+
+
+class _Tracker:
+    """Tracking error after the mission's lead-in, for the stats line."""
+
+    def __init__(self, lead_in: float) -> None:
+        self.lead_in = lead_in
+        self.sq = 0.0
+        self.n = 0
+        self.max = 0.0
+
+    def add(self, row: dict[str, Any]) -> None:
+        if row["t"] >= self.lead_in:
+            e = row["error_m"]
+            self.sq += e * e
+            self.n += 1
+            self.max = max(self.max, e)
+
+    def rmse(self) -> float | None:
+        return math.sqrt(self.sq / self.n) if self.n else None
+
+
+async def _resolve(host: str, port: int, stop: asyncio.Event) -> tuple[Any, int] | None:
+    loop = asyncio.get_running_loop()
+    while not stop.is_set():
+        try:
+            infos = await loop.getaddrinfo(host, port, type=socket.SOCK_DGRAM)
+            fam, _, _, _, addr = infos[0]
+            return addr, fam
+        except OSError as exc:
+            log.warning("cannot resolve edge %s:%d (%s); retrying", host, port, exc)
+            try:
+                await asyncio.wait_for(stop.wait(), 1.0)
+            except TimeoutError:
+                pass
+    return None
+
+
+async def run_agent(cfg: AgentConfig, key: bytes, edge: tuple[str, int], *, bind: tuple[str, int] | None = None,
+                    kpi_port: int | None = None, log_stream: TextIO | None = None,
+                    ready: Callable[[dict[str, Any]], None] | None = None,
+                    stop: asyncio.Event | None = None, install_signals: bool = True) -> RunResult:
+    """Fly one mission against the edge at ``edge``; returns when the mission's duration has elapsed or on
+    SIGTERM/SIGINT (or when ``stop`` is set)."""
+    loop = asyncio.get_running_loop()
+    stop = stop or asyncio.Event()
+    by_signal = False
+
+    def on_signal() -> None:
+        nonlocal by_signal
+        by_signal = True
+        stop.set()
+
+    if install_signals:
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            try:
+                loop.add_signal_handler(sig, on_signal)
+            except (NotImplementedError, RuntimeError):
+                pass
+    clock = AgentClock(cfg.clock_offset)
+    if cfg.start_at is not None:  # unix time -> the agent's clock
+        cfg = dataclasses.replace(cfg, start_at=cfg.start_at + cfg.clock_offset)
+    resolved = await _resolve(edge[0], edge[1], stop)
+    core = AgentCore(cfg, key, clock.now())
+    tracker = _Tracker(cfg.mission.lead_in_s)
+    csv = CsvLog(log_stream) if log_stream is not None else None
+    if resolved is None:
+        return RunResult(core, 0, by_signal, None, None)
+    edge_addr, family = resolved
+    if bind is None:
+        bind = ("::", 0) if family == socket.AF_INET6 else ("0.0.0.0", 0)
+    transport, _ = await loop.create_datagram_endpoint(
+        lambda: _Datagrams(lambda d: core.on_datagram(d, clock.now())), local_addr=bind)
+    feed_transport = None
+    try:
+        if kpi_port is not None:
+            feed_transport, _ = await loop.create_datagram_endpoint(
+                lambda: _Datagrams(lambda d: core.on_sinr(d, clock.now())), local_addr=("127.0.0.1", kpi_port))
+        local = transport.get_extra_info("sockname")
+        info = {"event": "ready", "service": "uav", "bind": f"{local[0]}:{local[1]}",
+                "edge": f"{edge[0]}:{edge[1]}", "epoch": core.sealer.epoch, "policy": cfg.policy}
+        if feed_transport is not None:
+            fl = feed_transport.get_extra_info("sockname")
+            info["kpi"] = f"{fl[0]}:{fl[1]}"
+        if ready:
+            ready(info)
+
+        def send(d: bytes) -> None:
+            try:
+                transport.sendto(d, edge_addr)
+            except OSError as exc:
+                log.debug("send failed: %s", exc)
+
+        period = 1.0 / max(cfg.sensor_rate, cfg.control_rate)
+        next_t = loop.time()
+        n_rows = 0
+        while not stop.is_set():
+            now = clock.now()
+            if core.done(now):
+                break
+            out, row = core.step(now)
+            for d in out:
+                send(d)
+            if row is not None and row["t"] >= 0:
+                tracker.add(row)
+                n_rows += 1
+                if csv is not None:
+                    csv.write(row)
+                    if n_rows % 50 == 0:
+                        csv.flush()
+            next_t += period
+            delay = next_t - loop.time()
+            if delay < -0.5:  # fell far behind (suspended?): do not burst to catch up
+                next_t = loop.time()
+                delay = 0.0
+            if delay > 0:
+                try:
+                    await asyncio.wait_for(stop.wait(), delay)
+                except TimeoutError:
+                    pass
+            else:
+                await asyncio.sleep(0)
+        send(core.bye(clock.now()))
+    finally:
+        if csv is not None:
+            csv.flush()
+        transport.close()
+        if feed_transport is not None:
+            feed_transport.close()
+    return RunResult(core, csv.rows if csv else n_rows, by_signal, tracker.rmse(),
+                     tracker.max if tracker.n else None)

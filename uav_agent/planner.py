@@ -1,0 +1,49 @@
+"""Fallback planner: what the onboard PID flies once the switch has gone onboard (Sec. II-A.3, Fig. 4).
+
+* ``continue``: keep flying the mission reference (the paper: the PID acts "to continue the UAV mission").
+* ``home``: go to p_home = [0, 4, 0.8] (the circle's centre) and hover, what the paper's experiment did
+  (Fig. 4). The way there is a rest-to-rest quintic from where the switch happened, so the PID's target
+  never jumps.
+* ``hold``: hover where the switch happened.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from uavedge.missions import Hover, Mission, Reference, Waypoints
+from uavedge.params import P_HOME
+
+TARGETS = ("continue", "home", "hold")
+
+
+class FallbackPlanner:
+    def __init__(self, mission: Mission, target: str = "continue", home=P_HOME, speed: float = 0.5) -> None:
+        if target not in TARGETS:
+            raise ValueError(f"--fallback: choose one of {', '.join(TARGETS)}")
+        self.mission = mission
+        self.target = target
+        self.home = tuple(float(c) for c in home)
+        self.speed = speed
+        self._plan: Mission | None = None
+        self._t0 = 0.0
+
+    def engage(self, t: float, position) -> None:
+        """The switch went onboard at mission time ``t`` with the UAV at ``position``."""
+        pos = tuple(float(c) for c in np.asarray(position)[:3])
+        self._t0 = t
+        if self.target == "home":
+            self._plan = Waypoints(points=(pos, self.home), speed=self.speed)
+        elif self.target == "hold":
+            self._plan = Hover(point=pos)
+        else:
+            self._plan = None
+
+    def release(self) -> None:
+        self._plan = None
+
+    def reference(self, t: float) -> Reference:
+        """The onboard target at mission time ``t`` (the mission's while not engaged)."""
+        if self._plan is None:
+            return self.mission.reference(t)
+        return self._plan.reference(t - self._t0)

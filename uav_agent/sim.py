@@ -1,0 +1,108 @@
+"""The simulated vehicle: Eq. 1 integrated with RK4 at >= 200 Hz, plus wind and a Vicon-like odometry source.
+
+The first-order attitude response of Eq. 1 (tau, K) stands in for the low-level controller (LLC); inputs are
+saturated to the vehicle's bounds (Eq. 7's u_th) before they reach it. No CasADi on this side: the dynamics
+are :func:`uavedge.model.dynamics` with numpy ops.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from uavedge.model import dynamics, hover_state, rk4_step, saturate
+from uavedge.params import CRAZYFLIE, NX, VehicleParams
+
+PHYSICS_HZ = 400.0  # physics substeps per second (>= 200 Hz)
+
+
+@dataclass(frozen=True)
+class Wind:
+    """A steady wind ``mean`` (m/s, world frame) plus Ornstein-Uhlenbeck gusts of std ``gust_std`` (m/s)
+    and correlation time ``gust_tau`` (s). It enters Eq. 1's linear drag: -A (v - w) = -A v + A w."""
+
+    mean: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    gust_std: float = 0.0
+    gust_tau: float = 2.0
+
+
+class Vehicle:
+    """Eq. 1 plant. ``step(u, dt)`` holds the (saturated) input over ``dt`` in RK4 substeps."""
+
+    def __init__(self, x0=None, p: VehicleParams = CRAZYFLIE, wind: Wind | None = None,
+                 physics_hz: float = PHYSICS_HZ, seed: int | None = None) -> None:
+        if physics_hz < 200:
+            raise ValueError("physics_hz must be >= 200")
+        self.p = p
+        self.x = hover_state() if x0 is None else np.array(x0, dtype=float)
+        if self.x.shape != (NX,):
+            raise ValueError(f"x0 must have {NX} elements")
+        self.wind = wind
+        self.max_step = 1.0 / physics_hz
+        self.rng = np.random.default_rng(seed)
+        self._gust = np.zeros(3)
+        self.u = np.array(p.u_hover, dtype=float)
+        self.t = 0.0
+
+    def _wind_accel(self, h: float) -> np.ndarray | None:
+        w = self.wind
+        if w is None or (w.gust_std == 0 and not any(w.mean)):
+            return None
+        if w.gust_std > 0:  # exact OU discretisation
+            a = math.exp(-h / w.gust_tau)
+            self._gust = a * self._gust + w.gust_std * math.sqrt(1 - a * a) * self.rng.standard_normal(3)
+        vw = np.asarray(w.mean, dtype=float) + self._gust
+        return np.array([self.p.a_x, self.p.a_y, self.p.a_z]) * vw
+
+    def step(self, u, dt: float) -> np.ndarray:
+        """Advance ``dt`` seconds with ``u`` = [T, phi_ref, theta_ref] held; returns the new true state."""
+        self.u = saturate(u, self.p)
+        if dt <= 0:
+            return self.x
+        n = max(1, int(math.ceil(dt / self.max_step - 1e-9)))
+        h = dt / n
+        for _ in range(n):
+            d = self._wind_accel(h)
+            if d is None:
+                self.x = rk4_step(self.x, self.u, h, self.p)
+            else:
+                self.x = _rk4_disturbed(self.x, self.u, h, self.p, d)
+            self.t += h
+        return self.x
+
+
+def _rk4_disturbed(x, u, h, p, d_acc) -> np.ndarray:
+    """RK4 of Eq. 1 (the shared :func:`dynamics`) plus a constant acceleration disturbance on v."""
+    d = np.zeros(NX)
+    d[3:6] = d_acc
+
+    def f(y):
+        return dynamics(y, u, p) + d
+    k1 = f(x)
+    k2 = f(x + h / 2 * k1)
+    k3 = f(x + h / 2 * k2)
+    k4 = f(x + h * k3)
+    return x + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+
+
+class Odometry:
+    """A Vicon-like source: the full state x with Gaussian noise (default 2 mm, 5 mm/s, 0.2 mrad).
+
+    ``rate_hz`` is the sensor rate (50-100 Hz); :meth:`due` says when the next sample is due.
+    """
+
+    def __init__(self, rate_hz: float = 50.0, pos_std: float = 0.002, vel_std: float = 0.005,
+                 att_std: float = 0.0002, seed: int | None = None) -> None:
+        if not 1.0 <= rate_hz <= 1000.0:
+            raise ValueError("--sensor-rate: must be between 1 and 1000 Hz")
+        self.rate_hz = rate_hz
+        self.period = 1.0 / rate_hz
+        self.std = np.array([pos_std] * 3 + [vel_std] * 3 + [att_std] * 2)
+        self.rng = np.random.default_rng(seed)
+
+    def measure(self, x: np.ndarray) -> np.ndarray:
+        if not self.std.any():
+            return np.array(x, dtype=float)
+        return np.asarray(x, dtype=float) + self.std * self.rng.standard_normal(NX)

@@ -1,0 +1,255 @@
+"""Switch policies (Sec. II-B.3), pure and stepped through time: ``update(now, kpis) -> Decision``.
+
+Each policy sees a :class:`KpiView` at every control tick and returns the mode (``edge`` or ``onboard``)
+with a reason. Reasons: ``no_session`` (no command yet), ``engaged`` (first edge control), ``ok``,
+``sinr`` (SINR below threshold), ``sinr_silent`` (modem feed silent), ``error`` (estimated error above e_th),
+``deadline`` (no fresh command within the deadline), ``timeout``, ``latency``, ``dwell`` (KPIs good, waiting
+out the return dwell), ``recovered`` (back to the edge), ``policy`` (fixed-mode baselines).
+
+* :class:`PaperSwitch`: exactly the paper's two-level switch: the error switch (sliding-window mean of e over
+  50 samples > e_th = 0.15 m goes onboard, below goes back) in series with the SINR switch (s < s_th = 6 dB
+  forces onboard). The window only moves when commands arrive, so a dead link freezes it: during a blackout
+  `paper` stays on the edge (the agent then fills the silence with the hot-standby PID, as it never re-applies
+  a command), and the single late sample when the link returns (l_c ~ blackout length) adds only 1/50 of
+  its e to the mean, so a 3 s blackout at 0.5 m/s does not trip it at all (~0.06 m < 0.15 m).
+* :class:`ResilientSwitch` (default): the paper's switch made safe: immediate SINR trip; a hard deadline on
+  fresh commands (3 command periods; 8 while a fast time-sync round trip after the newest command proves
+  the link alive, so a busy edge skipping ticks is bridged by its plan / the PID instead of tripping); the
+  dead-link error v (now - t'_last) fed at every tick; a fast trip on the mean of the last 10 samples
+  besides the 50-sample window; return only after the KPIs stay below lower thresholds (e < 0.10 m,
+  SINR >= 9 dB) for a dwell time (1 s) that doubles (up to 16 s) whenever a trip follows a return within
+  3 s (the flap window), and relaxes again after 6 s of good edge control.
+* Baselines: :class:`TimeoutSwitch` (PX4's offboard loss, COM_OF_LOSS_T = 1.0 s, back on the first fresh
+  command), :class:`RttSwitch` (threshold on the measured loop age), :class:`FixedSwitch` (``edge-only``,
+  ``onboard-only``).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from uavedge.params import E_TH_M, MPC_DT_S, S_TH_DB
+
+from uav_agent import sinr as sinr_mod
+
+EDGE, ONBOARD = "edge", "onboard"
+POLICIES = ("resilient", "paper", "timeout", "rtt", "edge-only", "onboard-only")
+
+
+@dataclass(frozen=True)
+class KpiView:
+    """What a policy sees at one tick (all times on the UAV clock, seconds)."""
+
+    now: float
+    e_window: float | None = None       # Eq. 10 sliding-window mean (50 samples)
+    e_short: float | None = None        # mean of the last 10 samples
+    e_pending: float = 0.0              # dead-link error v (now - t'_last valid)
+    since_fresh: float = math.inf       # time since the newest fresh (applicable) command arrived
+    since_valid: float = math.inf       # time since the newest valid (fresh or stale) command arrived
+    info_age: float = math.inf          # now - t_capture of the newest valid command (loop age, growing)
+    sinr_db: float | None = None
+    sinr_status: str = sinr_mod.UNKNOWN  # unknown | ok | low | silent (low is judged against s_th)
+    fresh_rx: bool = False              # a fresh command arrived since the previous tick
+    since_link_ok: float = math.inf     # time since a fast time-sync round trip (the edge and link are alive)
+
+
+@dataclass(frozen=True)
+class Decision:
+    mode: str
+    reason: str
+
+
+def _sinr_bad(k: KpiView, threshold: float) -> str | None:
+    """``sinr``/``sinr_silent`` if the SINR switch must open against ``threshold``, else None."""
+    if k.sinr_status == sinr_mod.SILENT:
+        return "sinr_silent"
+    if k.sinr_db is not None and k.sinr_status != sinr_mod.UNKNOWN and k.sinr_db < threshold:
+        return "sinr"
+    return None
+
+
+class Policy:
+    name = "policy"
+
+    def __init__(self) -> None:
+        self.mode = ONBOARD
+        self.engaged = False  # has the edge ever been in control
+
+    def update(self, now: float, k: KpiView) -> Decision:
+        raise NotImplementedError
+
+    def _go(self, mode: str, reason: str) -> Decision:
+        if mode == EDGE and not self.engaged:
+            self.engaged = True
+            reason = "engaged"
+        self.mode = mode
+        return Decision(mode, reason)
+
+
+class PaperSwitch(Policy):
+    """The paper's two-level switch (Sec. II-B.3): error switch in series with the SINR switch."""
+
+    name = "paper"
+
+    def __init__(self, e_th: float = E_TH_M, s_th: float = S_TH_DB) -> None:
+        super().__init__()
+        self.e_th, self.s_th = e_th, s_th
+
+    def update(self, now: float, k: KpiView) -> Decision:
+        bad = _sinr_bad(k, self.s_th)
+        if bad:
+            return self._go(ONBOARD, bad)
+        if not self.engaged and k.since_fresh == math.inf:
+            return self._go(ONBOARD, "no_session")
+        if k.e_window is not None and k.e_window > self.e_th:
+            return self._go(ONBOARD, "error")
+        return self._go(EDGE, "recovered" if self.mode == ONBOARD and self.engaged else "ok")
+
+
+class ResilientSwitch(Policy):
+    name = "resilient"
+
+    def __init__(self, e_th: float = E_TH_M, e_return: float = 0.10, s_th: float = S_TH_DB,
+                 s_return: float = 9.0, deadline: float = 3 * MPC_DT_S, dwell: float = 1.0,
+                 max_dwell: float = 16.0, flap_window: float = 3.0,
+                 compute_deadline: float = 8 * MPC_DT_S) -> None:
+        super().__init__()
+        if not (0 < e_return <= e_th) or s_return < s_th or deadline <= 0 or dwell < 0:
+            raise ValueError("resilient: need 0 < e_return <= e_th, s_return >= s_th, deadline > 0, dwell >= 0")
+        self.e_th, self.e_return, self.s_th, self.s_return = e_th, e_return, s_th, s_return
+        self.deadline, self.base_dwell, self.max_dwell, self.flap_window = deadline, dwell, max_dwell, flap_window
+        self.compute_deadline = max(compute_deadline, deadline)
+        self.dwell = dwell
+        self.good_since: float | None = None
+        self.last_return: float | None = None
+        self.last_trip: float | None = None
+
+    def _deadline(self, k: KpiView) -> float:
+        """The hard deadline on fresh commands: 3 command periods while nothing shows that the link is up.
+        If a fast time-sync round trip completed *after* the newest fresh command (and recently), the link
+        and the edge process are alive and only a solve is late (a loaded edge skips ticks): the MPC's plan
+        and the hot-standby PID bridge the gap, and the longer ``compute_deadline`` applies. A dead link
+        shows no such sign, nor does a congested one (its round trips are slow)."""
+        alive = k.since_link_ok < k.since_fresh and k.since_link_ok <= self.deadline
+        return self.compute_deadline if alive else self.deadline
+
+    def _trip(self, k: KpiView) -> str | None:
+        bad = _sinr_bad(k, self.s_th)
+        if bad:
+            return bad
+        if k.since_fresh > self._deadline(k):
+            return "deadline"
+        if k.e_pending > self.e_th:
+            return "error"
+        for e in (k.e_short, k.e_window):
+            if e is not None and e > self.e_th:
+                return "error"
+        return None
+
+    def _good(self, k: KpiView) -> str | None:
+        """None if every KPI is below its return threshold, else the reason it is not."""
+        bad = _sinr_bad(k, self.s_return)
+        if bad:
+            return bad
+        if k.since_fresh > self.deadline:
+            return "deadline" if self.engaged else "no_session"
+        for e in (k.e_short, k.e_window):
+            if e is not None and e >= self.e_return:
+                return "error"
+        return None
+
+    def update(self, now: float, k: KpiView) -> Decision:
+        if self.mode == EDGE:
+            if self.last_return is not None and now - self.last_return > 2 * self.flap_window:
+                self.dwell = self.base_dwell  # a long good spell: trust the link again
+            reason = self._trip(k)
+            if reason is None:
+                return self._go(EDGE, "ok")
+            if self.last_return is not None and now - self.last_return < self.flap_window:
+                self.dwell = min(max(self.dwell, 0.5) * 2.0, self.max_dwell)  # back off: it keeps failing
+            self.last_trip, self.good_since = now, None
+            return self._go(ONBOARD, reason)
+        not_good = self._good(k)
+        if not_good is not None:
+            self.good_since = None
+            return self._go(ONBOARD, not_good)
+        if not self.engaged:
+            return self._go(EDGE, "engaged")
+        if self.good_since is None:
+            self.good_since = now
+        if now - self.good_since >= self.dwell:
+            self.last_return, self.good_since = now, None
+            return self._go(EDGE, "recovered")
+        return self._go(ONBOARD, "dwell")
+
+
+class TimeoutSwitch(Policy):
+    """PX4 offboard-loss style: onboard after ``timeout`` s without a command (COM_OF_LOSS_T, default 1.0 s),
+    back on the first fresh command. Commands count when received (PX4 stamps setpoints on receipt)."""
+
+    name = "timeout"
+
+    def __init__(self, timeout: float = 1.0) -> None:
+        super().__init__()
+        self.timeout = timeout
+
+    def update(self, now: float, k: KpiView) -> Decision:
+        if not self.engaged and k.since_fresh == math.inf:
+            return self._go(ONBOARD, "no_session")
+        if self.mode == EDGE:
+            if k.since_valid > self.timeout:
+                return self._go(ONBOARD, "timeout")
+            return self._go(EDGE, "ok")
+        if k.fresh_rx or not self.engaged:
+            return self._go(EDGE, "recovered")
+        return self._go(ONBOARD, "timeout")
+
+
+class RttSwitch(Policy):
+    """Threshold on the measured loop latency (the classic RTT-based switch): onboard while the age of the
+    newest information exceeds ``threshold``, back once it is below."""
+
+    name = "rtt"
+
+    def __init__(self, threshold: float = 0.25) -> None:
+        super().__init__()
+        self.threshold = threshold
+
+    def update(self, now: float, k: KpiView) -> Decision:
+        if not self.engaged and k.since_fresh == math.inf:
+            return self._go(ONBOARD, "no_session")
+        if k.info_age > self.threshold:
+            return self._go(ONBOARD, "latency")
+        return self._go(EDGE, "recovered" if self.mode == ONBOARD else "ok")
+
+
+class FixedSwitch(Policy):
+    def __init__(self, mode: str) -> None:
+        super().__init__()
+        self.name = "edge-only" if mode == EDGE else "onboard-only"
+        self.mode = mode
+        self.engaged = mode == EDGE
+
+    def update(self, now: float, k: KpiView) -> Decision:
+        return Decision(self.mode, "policy")
+
+
+def make_policy(name: str, **opts) -> Policy:
+    """A policy by name (``--policy``); ``opts`` override its defaults (unknown ones are ignored)."""
+    import inspect
+    classes = {"resilient": ResilientSwitch, "paper": PaperSwitch, "timeout": TimeoutSwitch, "rtt": RttSwitch}
+    if name in classes:
+        cls = classes[name]
+        allowed = inspect.signature(cls.__init__).parameters
+        return cls(**{k: v for k, v in opts.items() if k in allowed and v is not None})
+    if name == "edge-only":
+        return FixedSwitch(EDGE)
+    if name == "onboard-only":
+        return FixedSwitch(ONBOARD)
+    raise ValueError(f"--policy: unknown policy {name!r}; choose one of {', '.join(POLICIES)}")
+
+
+def default_fallback(policy: str) -> str:
+    """``home`` for the paper policy (reproduces Fig. 4), ``continue`` otherwise."""
+    return "home" if policy == "paper" else "continue"
