@@ -1,0 +1,138 @@
+"""Delay-compensating state estimator of the edge (paper Sec. II-A.2, Eq. 3-6). Sans-IO: times are passed in.
+
+A state captured on the UAV at t_j (UAV clock) arrives at the edge at t'_j (edge clock) after the uplink
+delay (Eq. 3)::
+
+    l_u = t'_j - (t_j + offset)          offset = edge clock - UAV clock (the UAV's time-sync estimate)
+
+so the received state is the state of l_u seconds ago, p_hat(t) = p(t - l_u), v_hat(t) = v(t - l_u). The
+estimator predicts it forward to "now" (Eq. 4): v_hat(t + l_u) = v_hat(t) + integral of v_dot over the delay,
+and likewise for p, phi and theta. Two ways to evaluate that integral:
+
+* ``"model"`` (default): integrate Eq. 1 (RK4) over [t_j, t'_j] with the commands the edge sent during that
+  interval (each held from its send time until the next one); this is Eq. 4 evaluated exactly for the model.
+* ``"taylor"``: the paper's first-order form, Eq. 5-6: v_hat(t + l_u) = v + v_dot l_u, p_hat = p + v l_u, and
+  phi, theta "in a similar manner": phi_hat = phi + phi_dot l_u, with v_dot, phi_dot from Eq. 1 at the
+  received state and the last command sent.
+
+Option (``lookahead_s``, default 0 = the paper's): also predict through the expected compute and downlink
+delay, so the command fits the moment it will be applied.
+"""
+
+from __future__ import annotations
+
+import bisect
+from dataclasses import dataclass
+
+import numpy as np
+
+from uavedge.model import dynamics, integrate
+from uavedge.params import CRAZYFLIE, VehicleParams
+
+METHODS = ("model", "taylor")
+
+
+@dataclass(frozen=True)
+class Estimate:
+    x: np.ndarray      # estimated state at t_edge (edge clock)
+    l_u: float         # uplink delay used (s), after clamping
+    l_u_raw: float | None  # measured uplink delay (None: no clock offset known yet)
+    horizon_s: float   # how far the state was predicted (l_u + lookahead)
+    t_mission: float   # mission time of the estimate
+
+
+class Estimator:
+    """Eq. 3-6 with a short history of the commands sent (their edge-clock send times).
+
+    ``max_delay_s`` clamps l_u (a clock-sync glitch or a very stale state must not extrapolate for
+    seconds); a negative l_u (sync error larger than the delay) is treated as 0.
+    """
+
+    def __init__(self, params: VehicleParams = CRAZYFLIE, method: str = "model", lookahead_s: float = 0.0,
+                 max_delay_s: float = 1.0, history_s: float = 5.0, max_step: float = 0.01) -> None:
+        if method not in METHODS:
+            raise ValueError(f"--estimator: unknown method {method!r}; choose one of {', '.join(METHODS)}")
+        if lookahead_s < 0:
+            raise ValueError("--lookahead: must be >= 0")
+        self.p = params
+        self.method = method
+        self.lookahead_s = float(lookahead_s)
+        self.max_delay_s = float(max_delay_s)
+        self.history_s = float(history_s)
+        self.max_step = max_step
+        self._times: list[float] = []   # send times (edge clock), ascending
+        self._inputs: list[np.ndarray] = []
+
+    # -- command history --------------------------------------------------------------------------
+    def record_command(self, t_edge: float, u) -> None:
+        """A command carrying input ``u`` was sent at ``t_edge`` (edge clock)."""
+        u = np.asarray(u, float).copy()
+        if self._times and t_edge < self._times[-1]:
+            t_edge = self._times[-1]  # keep the history ordered (the edge clock is not monotonic)
+        self._times.append(float(t_edge))
+        self._inputs.append(u)
+        cutoff = t_edge - self.history_s
+        drop = bisect.bisect_left(self._times, cutoff) - 1  # keep the one in effect at the cutoff
+        if drop > 0:
+            del self._times[:drop]
+            del self._inputs[:drop]
+
+    def input_at(self, t_edge: float) -> np.ndarray:
+        """The command in effect at ``t_edge``: the last one sent at or before it (u_hover before any)."""
+        i = bisect.bisect_right(self._times, t_edge) - 1
+        return self._inputs[i].copy() if i >= 0 else np.array(self.p.u_hover)
+
+    @property
+    def last_input(self) -> np.ndarray:
+        return self._inputs[-1].copy() if self._inputs else np.array(self.p.u_hover)
+
+    def segments(self, t0: float, t1: float) -> list[tuple[float, np.ndarray]]:
+        """[(duration, u)] covering [t0, t1] with the commands in effect (split at their send times)."""
+        out: list[tuple[float, np.ndarray]] = []
+        if t1 <= t0:
+            return out
+        t, u = t0, self.input_at(t0)
+        i = bisect.bisect_right(self._times, t0)
+        while i < len(self._times) and self._times[i] < t1:
+            out.append((self._times[i] - t, u))
+            t, u = self._times[i], self._inputs[i]
+            i += 1
+        out.append((t1 - t, u))
+        return [(d, u) for d, u in out if d > 0]
+
+    # -- Eq. 3-6 --------------------------------------------------------------------------------
+    @staticmethod
+    def uplink_delay(t_capture: float, offset: float | None, t_arrival: float) -> float | None:
+        """Eq. 3: l_u = t'_j - t_j, with t_j (UAV clock) mapped into the edge clock by ``offset``."""
+        if offset is None:
+            return None
+        return t_arrival - (t_capture + offset)
+
+    def predict(self, x, t_from: float, t_to: float) -> np.ndarray:
+        """The state ``x`` measured at ``t_from`` predicted to ``t_to`` (edge clock), Eq. 4-6."""
+        x = np.asarray(x, float).copy()
+        horizon = t_to - t_from
+        if horizon <= 0:
+            return x
+        if self.method == "taylor":
+            xdot = dynamics(x, self.input_at(t_from), self.p)
+            out = x.copy()
+            out[0:3] = x[0:3] + x[3:6] * horizon          # Eq. 6: p_hat = p + v l_u
+            out[3:6] = x[3:6] + xdot[3:6] * horizon       # Eq. 5: v_hat = v + v_dot l_u
+            out[6:8] = x[6:8] + xdot[6:8] * horizon       # phi, theta "in a similar manner"
+            return out
+        for duration, u in self.segments(t_from, t_to):   # Eq. 4, integral of the model
+            x = integrate(x, u, duration, self.max_step, self.p)
+        return x
+
+    def estimate(self, x, t_capture: float, t_mission: float, offset: float | None, now: float) -> Estimate:
+        """Delay-compensate a state captured at ``t_capture`` (UAV clock) for use at ``now`` (edge clock).
+
+        Without a clock offset (no time-sync sample yet on the UAV) l_u is unknown and taken as 0.
+        """
+        raw = self.uplink_delay(t_capture, offset, now)
+        l_u = 0.0 if raw is None else min(max(raw, 0.0), self.max_delay_s)
+        horizon = l_u + self.lookahead_s
+        t_meas = now - l_u  # the capture time on the edge clock (clamped)
+        x_hat = self.predict(x, t_meas, t_meas + horizon)
+        return Estimate(x_hat, l_u, raw, horizon, t_mission + horizon)

@@ -1,0 +1,54 @@
+"""The benchmarks' own logic (figures are printed by `uavedge bench`, not asserted here)."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from edge_service.bench import _missed_slots, format_edge, format_mpc
+
+UAVEDGE = str(Path(sys.executable).with_name("uavedge"))
+
+
+def test_missed_slots_counts_gaps():
+    p = 0.05
+    times = [0.05 * k for k in range(1, 21)]  # one command per slot over 1 s
+    assert _missed_slots(times, 0.0, 1.0, p) == (0, 20)
+    holes = [t for i, t in enumerate(times) if i not in (5, 6, 12)]
+    assert _missed_slots(holes, 0.0, 1.0, p) == (3, 20)
+    jitter = [t + (0.01 if i % 2 else -0.01) for i, t in enumerate(times)]
+    assert _missed_slots(jitter, 0.0, 1.0, p)[0] == 0  # +-10 ms jitter is not a miss (gaps < 1.5 periods)
+
+
+def test_no_commands_misses_every_slot():
+    missed, expected = _missed_slots([], 0.0, 1.0, 0.05)
+    assert expected == 20 and missed == 19  # the window edges bound one 20-slot gap
+
+
+def test_bench_mpc_json_shape():
+    pytest.importorskip("casadi")
+    r = subprocess.run([UAVEDGE, "bench", "mpc", "--horizon", "10", "--seconds", "7", "--json"],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    out = json.loads(r.stdout)
+    assert out["fast"] == "rti" and out["reference"] == "ipopt"
+    for name in ("rti", "ipopt"):
+        s = out["solvers"][name]
+        assert {"median_ms", "p99_ms", "max_ms", "rmse_m"} <= set(s)
+        assert s["failed"] == 0
+    assert "p99_speedup" in out and "rti" in format_mpc(out)
+
+
+def test_format_edge_table():
+    run = {"uavs": 3, "commands_per_s": 60.0, "missed_deadline_share": 0.0, "solve_ms_p50": 1.0,
+           "solve_ms_p99": 2.0, "latency_ms_p50": 3.0, "latency_ms_p99": 4.0, "meets_target": True,
+           "solver": "rti", "horizon": 40, "load_avg": [0.1, 0.1, 0.1], "cpus": 2}
+    text = format_edge({"max_uavs": 3, "target": "missed deadlines < 1%", "runs": [run]})
+    assert "largest M" in text and "yes" in text
+
+
+def test_bench_flags_are_validated():
+    r = subprocess.run([UAVEDGE, "bench", "edge", "--uavs", "0"], capture_output=True, text=True, timeout=60)
+    assert r.returncode != 0 and "--uavs" in r.stderr

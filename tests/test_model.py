@@ -1,0 +1,78 @@
+"""Eq. 1 through both ops namespaces (numpy and CasADi) and the RK4 integrator."""
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings, strategies as st
+
+from uavedge.model import NUMPY_OPS, dynamics, hover_state, integrate, rk4_step, saturate
+from uavedge.params import CRAZYFLIE, NU, NX
+
+ca = pytest.importorskip("casadi")
+from edge_service.mpc import CASADI_OPS  # noqa: E402
+
+finite = st.floats(-3, 3, allow_nan=False, allow_infinity=False)
+angles = st.floats(-0.6, 0.6, allow_nan=False, allow_infinity=False)
+states = st.tuples(finite, finite, finite, finite, finite, finite, angles, angles)
+inputs = st.tuples(st.floats(0, 20, allow_nan=False), angles, angles)
+
+_xs, _us = ca.SX.sym("x", NX), ca.SX.sym("u", NU)
+F_CA = ca.Function("f", [_xs, _us], [dynamics(_xs, _us, CRAZYFLIE, CASADI_OPS)])
+RK4_CA = ca.Function("rk4", [_xs, _us], [rk4_step(_xs, _us, 0.05, CRAZYFLIE, CASADI_OPS)])
+
+
+@settings(max_examples=200, deadline=None)
+@given(states, inputs)
+def test_dynamics_numpy_matches_casadi(x, u):
+    a = dynamics(np.array(x), np.array(u), CRAZYFLIE, NUMPY_OPS)
+    b = np.asarray(F_CA(x, u)).ravel()
+    np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-12)
+
+
+@settings(max_examples=100, deadline=None)
+@given(states, inputs)
+def test_rk4_numpy_matches_casadi(x, u):
+    a = rk4_step(np.array(x), np.array(u), 0.05, CRAZYFLIE, NUMPY_OPS)
+    b = np.asarray(RK4_CA(x, u)).ravel()
+    np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-12)
+
+
+def test_hover_is_an_equilibrium():
+    x = hover_state((0.0, 4.0, 0.8))
+    np.testing.assert_allclose(dynamics(x, np.array(CRAZYFLIE.u_hover)), np.zeros(NX), atol=1e-15)
+    np.testing.assert_allclose(integrate(x, CRAZYFLIE.u_hover, 2.0), x, atol=1e-12)
+
+
+def test_thrust_vector_directions():
+    # pitch theta > 0 accelerates +x, roll phi > 0 accelerates -y (R_{x,y} as in the LTU model)
+    T, ang = CRAZYFLIE.g, 0.1
+    xd = dynamics(np.array([0, 0, 0, 0, 0, 0, 0.0, ang]), np.array([T, 0, ang]))
+    assert xd[3] == pytest.approx(T * math.sin(ang)) and xd[7] == pytest.approx(0.0)
+    yd = dynamics(np.array([0, 0, 0, 0, 0, 0, ang, 0.0]), np.array([T, ang, 0]))
+    assert yd[4] == pytest.approx(-T * math.sin(ang))
+
+
+def test_integrate_matches_analytic_damping():
+    # level attitude, T = g: v(t) = v0 exp(-A t), p(t) = v0 (1 - exp(-A t)) / A
+    x = hover_state()
+    x[3:6] = (1.0, -0.5, 0.2)
+    t = 1.3
+    out = integrate(x, CRAZYFLIE.u_hover, t)
+    A = np.array([CRAZYFLIE.a_x, CRAZYFLIE.a_y, CRAZYFLIE.a_z])
+    np.testing.assert_allclose(out[3:6], x[3:6] * np.exp(-A * t), rtol=1e-9)
+    np.testing.assert_allclose(out[0:3], x[3:6] * (1 - np.exp(-A * t)) / A, rtol=1e-9)
+
+
+def test_rk4_converges_with_order_four():
+    x = np.array([0, 0, 0, 0.3, -0.2, 0.1, 0.2, -0.1])
+    u = np.array([11.0, -0.2, 0.25])
+    ref = integrate(x, u, 1.0, max_step=1e-4)
+    e1 = np.abs(integrate(x, u, 1.0, max_step=0.1) - ref).max()
+    e2 = np.abs(integrate(x, u, 1.0, max_step=0.05) - ref).max()
+    assert e2 < e1 / 10  # 2^4 = 16 in theory
+
+
+def test_saturate_clips_to_bounds():
+    u = saturate(np.array([100.0, -1.0, 1.0]))
+    np.testing.assert_allclose(u, [CRAZYFLIE.t_max, -CRAZYFLIE.angle_max, CRAZYFLIE.angle_max])

@@ -1,0 +1,122 @@
+"""NMPC (Eq. 2): closed loop without a network, both solver paths, statuses and warm start."""
+
+import numpy as np
+import pytest
+
+pytest.importorskip("casadi")
+
+from edge_service.mpc import (Controller, Refs, closed_loop, feedforward_input, horizon_refs,  # noqa: E402
+                              tracking_rmse)
+from uavedge.missions import Circle, Hover, by_name  # noqa: E402
+from uavedge.model import dynamics  # noqa: E402
+from uavedge.params import CRAZYFLIE, MPC_HORIZON, P_HOME  # noqa: E402
+from uavedge.wire import STATUS_FAILED, STATUS_OK, STATUS_OVERRUN  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def rti():
+    return Controller("rti")
+
+
+def test_feedforward_reproduces_the_reference_acceleration():
+    a, v = np.array([0.25, -0.1, 0.05]), np.array([0.3, 0.4, 0.0])
+    u = feedforward_input(a, v)
+    x = np.zeros(8)
+    x[3:6], x[6], x[7] = v, u[1], u[2]  # steady attitude = reference (K = 1)
+    np.testing.assert_allclose(dynamics(x, u)[3:6], a, atol=1e-12)
+
+
+def test_feedforward_of_rest_is_hover():
+    np.testing.assert_allclose(feedforward_input(np.zeros(3), np.zeros(3)), CRAZYFLIE.u_hover, atol=1e-15)
+
+
+def test_horizon_refs_shape_and_times():
+    m = Circle()
+    refs = horizon_refs(m, 10.0, MPC_HORIZON, 0.05)
+    assert refs.x_d.shape == (MPC_HORIZON, 8) and refs.u_d.shape == (MPC_HORIZON, 3)
+    np.testing.assert_allclose(refs.x_d[0, :3], m.reference(10.05).p)
+    np.testing.assert_allclose(refs.x_d[-1, 3:6], m.reference(10.0 + MPC_HORIZON * 0.05).v)
+
+
+def test_hover_closed_loop_recovers_from_an_offset(rti):
+    rti.reset()
+    m = Hover()
+    x0 = np.array([P_HOME[0] + 0.5, P_HOME[1] - 0.3, P_HOME[2] + 0.2, 0, 0, 0, 0, 0])
+    run = closed_loop(rti, m, 8.0, x0=x0)
+    err = np.linalg.norm(run["x"][:, :3] - run["ref"], axis=1)
+    assert err[0] == pytest.approx(np.linalg.norm([0.5, 0.3, 0.2]))
+    assert err[-1] < 0.01
+    assert tracking_rmse(run, after=5.0) < 0.02
+    assert set(run["status"]) <= {STATUS_OK, STATUS_OVERRUN}
+
+
+def test_rti_tracks_the_circle(rti):
+    """Measured here: RMSE after the lead-in about 0.4 mm (model = plant, no delay)."""
+    rti.reset()
+    run = closed_loop(rti, by_name("circle"), 20.0)
+    rmse = tracking_rmse(run, after=Circle().lead_in_s)
+    assert rmse < 0.03
+    # it really moved around the circle
+    assert np.ptp(run["x"][:, 0]) > 1.8 and np.ptp(run["x"][:, 1]) > 1.8
+    assert STATUS_FAILED not in run["status"]
+
+
+def test_inputs_respect_bounds(rti):
+    rti.reset()
+    x0 = np.array([P_HOME[0] + 3.0, P_HOME[1], P_HOME[2] - 0.5, 0, 0, 0, 0, 0])  # far: saturates
+    sol = rti.solve(x0, CRAZYFLIE.u_hover, horizon_refs(Hover(), 0.0))
+    assert sol.status != STATUS_FAILED
+    lo, hi = np.array(CRAZYFLIE.u_min), np.array(CRAZYFLIE.u_max)
+    assert np.all(sol.plan >= lo - 1e-6) and np.all(sol.plan <= hi + 1e-6)
+    assert sol.u[2] == pytest.approx(-CRAZYFLIE.angle_max, abs=1e-3)  # pitch towards -x, at the limit
+    assert sol.u[0] > CRAZYFLIE.g  # climbs
+
+
+def test_ipopt_matches_rti_on_the_circle():
+    ip = Controller("ipopt")
+    run = closed_loop(ip, by_name("circle"), 8.0)
+    fast = Controller("rti")
+    run2 = closed_loop(fast, by_name("circle"), 8.0)
+    np.testing.assert_allclose(run["x"][:, :3], run2["x"][:, :3], atol=5e-3)
+
+
+def test_warm_start_and_reset(rti):
+    rti.reset()
+    assert not rti.warm
+    m = Hover()
+    x0 = np.array([*P_HOME, 0, 0, 0, 0, 0])
+    cold = rti.solve(x0, CRAZYFLIE.u_hover, horizon_refs(m, 0.0))
+    assert rti.warm and cold.iterations >= 1
+    warm = rti.solve(x0, CRAZYFLIE.u_hover, horizon_refs(m, 0.05))
+    assert warm.iterations == 1
+    np.testing.assert_allclose(warm.u, CRAZYFLIE.u_hover, atol=1e-6)
+
+
+def test_failed_solve_is_reported_and_resets(rti):
+    rti.solve(np.array([*P_HOME, 0, 0, 0, 0, 0]), CRAZYFLIE.u_hover, horizon_refs(Hover(), 0.0))
+    bad = np.full(8, np.nan)
+    sol = rti.solve(bad, CRAZYFLIE.u_hover, horizon_refs(Hover(), 0.0))
+    assert sol.status == STATUS_FAILED and not sol.ok
+    assert not rti.warm
+
+
+def test_overrun_status_when_slower_than_the_period():
+    c = Controller("rti", horizon=10, period_s=1e-9)
+    sol = c.solve(np.array([*P_HOME, 0, 0, 0, 0, 0]), CRAZYFLIE.u_hover, horizon_refs(Hover(), 0.0, 10))
+    assert sol.status == STATUS_OVERRUN and sol.ok
+
+
+def test_horizon_is_configurable():
+    c = Controller("rti", horizon=12)
+    sol = c.solve(np.array([*P_HOME, 0, 0, 0, 0, 0]), CRAZYFLIE.u_hover, horizon_refs(Hover(), 0.0, 12))
+    assert sol.plan.shape == (12, 3)
+
+
+def test_unknown_solver_rejected():
+    with pytest.raises(ValueError, match="--solver"):
+        Controller("nope")
+
+
+def test_refs_type():
+    r = Refs(np.zeros((3, 8)), np.zeros((3, 3)))
+    assert r.x_d.shape == (3, 8)

@@ -1,0 +1,198 @@
+"""Wire protocol: round trips, tampering, replay, garbage (property-based)."""
+
+import math
+
+import msgpack
+import pytest
+from hypothesis import given, settings, strategies as st
+
+from uavedge import wire
+from uavedge.wire import (EDGE_TO_UAV, MAX_DATAGRAM, REJECT_REASONS, TAG_BYTES, UAV_TO_EDGE, Opener, Rejected,
+                          Sealer)
+
+KEY = bytes(range(32))
+OTHER = bytes(32)
+
+BODIES = {
+    "hello": {"mission": {"kind": "circle"}, "rate_hz": 20.0},
+    "state": {"x": [0.0, 4.0, 0.8, 0, 0, 0, 0, 0], "t_capture": 12.5, "t_mission": 1.0, "offset": -0.25},
+    "time_sync": {"t1": 1.0},
+    "bye": {},
+    "welcome": {"echo": 77, "rate_hz": 20.0, "solver": "rti"},
+    "command": {"u": [9.81, 0.0, 0.0], "cmd_seq": 1, "t_gen": 3.0, "state_seq": 5, "t_capture": 2.9, "echo": 77,
+                "solve_ms": 1.2, "status": "ok", "plan": [[9.81, 0.0, 0.0]] * 40, "t_mission": 0.5},
+}
+
+
+def roundtrip(mtype, body, accept):
+    s = Sealer(KEY, "uav-1", epoch=1000)
+    m = Opener(KEY, accept).open(s.seal(mtype, body, 5.0))
+    return m
+
+
+@pytest.mark.parametrize("mtype", ["hello", "state", "time_sync", "bye"])
+def test_uplink_round_trip(mtype):
+    m = roundtrip(mtype, BODIES[mtype], UAV_TO_EDGE)
+    assert (m.type, m.uav_id, m.epoch, m.seq, m.ts) == (mtype, "uav-1", 1000, 1, 5.0)
+    assert m.body == BODIES[mtype]
+
+
+@pytest.mark.parametrize("mtype", ["welcome", "command", "time_sync", "bye"])
+def test_downlink_round_trip(mtype):
+    assert roundtrip(mtype, BODIES[mtype], EDGE_TO_UAV).body == BODIES[mtype]
+
+
+def test_edge_sealer_sets_uav_id_per_message():
+    s = Sealer(KEY, "edge")
+    m = Opener(KEY, EDGE_TO_UAV).open(s.seal("command", BODIES["command"], 1.0, uav_id="uav-9"))
+    assert m.uav_id == "uav-9"
+
+
+def test_wrong_direction_is_a_type_reject():
+    data = Sealer(KEY, "u").seal("command", BODIES["command"], 1.0)
+    with pytest.raises(Rejected) as e:
+        Opener(KEY, UAV_TO_EDGE).open(data)
+    assert e.value.reason == "type"
+
+
+def test_wrong_key_is_an_auth_reject():
+    data = Sealer(OTHER, "u").seal("state", BODIES["state"], 1.0)
+    with pytest.raises(Rejected) as e:
+        Opener(KEY, UAV_TO_EDGE).open(data)
+    assert e.value.reason == "auth"
+
+
+def test_replay_rejected_and_reordering_allowed():
+    s, o = Sealer(KEY, "u", epoch=5), Opener(KEY, UAV_TO_EDGE)
+    d1, d2, d3 = (s.seal("state", BODIES["state"], float(i)) for i in range(3))
+    o.open(d1)
+    o.open(d3)
+    o.open(d2)  # late but unseen: fine
+    for d in (d1, d2, d3):
+        with pytest.raises(Rejected) as e:
+            o.open(d)
+        assert e.value.reason == "replay"
+
+
+def test_far_too_old_sequence_rejected():
+    s, o = Sealer(KEY, "u", epoch=5), Opener(KEY, UAV_TO_EDGE)
+    old = s.seal("bye", {}, 0.0)
+    for _ in range(wire.REPLAY_WINDOW + 1):
+        last = s.seal("bye", {}, 0.0)
+    o.open(last)
+    with pytest.raises(Rejected) as e:
+        o.open(old)
+    assert e.value.reason == "replay"
+
+
+def test_epochs_must_grow():
+    o = Opener(KEY, UAV_TO_EDGE)
+    old = Sealer(KEY, "u", epoch=10).seal("bye", {}, 0.0)
+    o.open(Sealer(KEY, "u", epoch=20).seal("bye", {}, 0.0))
+    with pytest.raises(Rejected) as e:
+        o.open(old)
+    assert e.value.reason == "replay"
+    o.open(Sealer(KEY, "u", epoch=30).seal("bye", {}, 0.0))  # a restart is accepted
+    o.open(Sealer(KEY, "other", epoch=1).seal("bye", {}, 0.0))  # per uav_id
+
+
+def test_new_epoch_is_increasing():
+    a = wire.new_epoch()
+    b = wire.new_epoch()
+    assert b >> 16 >= a >> 16
+
+
+def test_version_and_magic():
+    data = bytearray(Sealer(KEY, "u").seal("bye", {}, 0.0))
+    data[2] = 9
+    with pytest.raises(Rejected) as e:
+        Opener(KEY, UAV_TO_EDGE).open(bytes(data))
+    assert e.value.reason == "version"
+    with pytest.raises(Rejected) as e:
+        Opener(KEY, UAV_TO_EDGE).open(b"XX" + bytes(data[2:]))
+    assert e.value.reason == "malformed"
+
+
+def test_oversized_rejected():
+    with pytest.raises(Rejected) as e:
+        Opener(KEY, UAV_TO_EDGE).open(b"UE\x01" + bytes(MAX_DATAGRAM))
+    assert e.value.reason == "oversized"
+    with pytest.raises(ValueError):
+        Sealer(KEY, "u").seal("command", {**BODIES["command"], "plan": [[1.0, 2.0, 3.0]] * 400}, 0.0)
+
+
+def _signed(payload_obj) -> bytes:
+    import hashlib
+    import hmac
+    head = b"UE\x01" + msgpack.packb(payload_obj, use_bin_type=True)
+    return head + hmac.new(KEY, head, hashlib.sha256).digest()[:TAG_BYTES]
+
+
+@pytest.mark.parametrize("body", [
+    {"x": [0.0] * 7, "t_capture": 1.0, "t_mission": 0.0},
+    {"x": [0.0] * 8, "t_capture": float("nan"), "t_mission": 0.0},
+    {"x": [0.0] * 8, "t_capture": True, "t_mission": 0.0},
+    {"x": ["a"] * 8, "t_capture": 1.0, "t_mission": 0.0},
+    {"x": [0.0] * 8, "t_mission": 0.0},
+    [1, 2, 3],
+])
+def test_signed_but_invalid_state_is_malformed(body):
+    with pytest.raises(Rejected) as e:
+        Opener(KEY, UAV_TO_EDGE).open(_signed(["state", "u", 1, 1, 0.0, body]))
+    assert e.value.reason == "malformed"
+
+
+@pytest.mark.parametrize("header", [
+    ["state", "", 1, 1, 0.0], ["state", "u" * 65, 1, 1, 0.0], ["state", "u", -1, 1, 0.0],
+    ["state", "u", 1, 1.5, 0.0], ["state", "u", 1, 1, "t"], ["state", 7, 1, 1, 0.0],
+])
+def test_signed_bad_header_is_malformed(header):
+    with pytest.raises(Rejected) as e:
+        Opener(KEY, UAV_TO_EDGE).open(_signed([*header, BODIES["state"]]))
+    assert e.value.reason == "malformed"
+
+
+def test_invalid_datagram_does_not_burn_its_sequence_number():
+    o = Opener(KEY, UAV_TO_EDGE)
+    with pytest.raises(Rejected):
+        o.open(_signed(["state", "u", 1, 1, 0.0, {"x": [0.0]}]))
+    assert o.open(_signed(["state", "u", 1, 1, 0.0, BODIES["state"]])).seq == 1
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.binary(max_size=600))
+def test_garbage_is_rejected_with_a_known_reason(data):
+    with pytest.raises(Rejected) as e:
+        Opener(KEY, UAV_TO_EDGE).open(data)
+    assert e.value.reason in REJECT_REASONS
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.integers(0, 10_000), st.integers(0, 7))
+def test_any_bit_flip_is_rejected(pos, bit):
+    data = bytearray(Sealer(KEY, "u", epoch=3).seal("state", BODIES["state"], 1.0))
+    pos %= len(data)
+    data[pos] ^= 1 << bit
+    with pytest.raises(Rejected) as e:
+        Opener(KEY, UAV_TO_EDGE).open(bytes(data))
+    assert e.value.reason in ("auth", "malformed", "version")
+
+
+json_like = st.recursive(
+    st.none() | st.booleans() | st.integers(-2**63, 2**64 - 1) | st.floats() | st.text(max_size=8) | st.binary(max_size=8),
+    lambda c: st.lists(c, max_size=5) | st.dictionaries(st.text(max_size=6), c, max_size=5), max_leaves=20)
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.sampled_from(sorted(wire.TYPES) + ["nope", ""]), json_like, json_like, json_like)
+def test_signed_random_structures_never_crash(mtype, epoch, seq, body):
+    """Correctly signed but arbitrary content: accepted only if it fits the schema, else a known reject."""
+    try:
+        m = Opener(KEY, UAV_TO_EDGE).open(_signed([mtype, "u", epoch, seq, 0.0, body]))
+    except Rejected as e:
+        assert e.reason in REJECT_REASONS
+    else:
+        assert m.type in UAV_TO_EDGE and isinstance(m.body, dict)
+        for v in m.body.values():
+            if isinstance(v, float):
+                assert math.isfinite(v)
