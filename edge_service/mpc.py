@@ -92,10 +92,8 @@ def horizon_refs(mission: Mission, t_m: float, horizon: int = MPC_HORIZON, dt: f
     x_d = [p_ref, v_ref, phi_ff, theta_ff] with the feed-forward attitude (the steady attitude of u_d),
     u_d = :func:`feedforward_inputs` of a_ref.
     """
-    refs = [mission.reference(t_m + (j + 1) * dt) for j in range(horizon)]
-    pos = np.array([r.p for r in refs])
-    vel = np.array([r.v for r in refs])
-    u_d = feedforward_inputs(np.array([r.a for r in refs]), vel, p)
+    pos, vel, acc = mission.references(t_m + dt * np.arange(1, horizon + 1))
+    u_d = feedforward_inputs(acc, vel, p)
     x_d = np.column_stack([pos, vel, p.k_phi * u_d[:, 1], p.k_theta * u_d[:, 2]])
     return Refs(x_d, u_d)
 

@@ -142,8 +142,7 @@ class SessionTable:
 
     def open(self, msg: Message, addr: Any, now: float) -> Session:
         """A new session for a hello (replacing any older one); raises ValueError on a bad mission spec."""
-        mission = from_spec(msg.body["mission"])
-        _check_finite(mission)
+        mission = from_spec(msg.body["mission"])  # validates the untrusted spec (finite, in range)
         rate = msg.body.get("rate_hz") or self.rate_hz
         rate = min(max(float(rate), MIN_RATE_HZ), MAX_RATE_HZ)
         old = self.sessions.get(msg.uav_id)
@@ -162,14 +161,6 @@ class SessionTable:
 
     def expired(self, now: float, idle_timeout_s: float) -> list[str]:
         return [k for k, s in self.sessions.items() if s.expired(now, idle_timeout_s)]
-
-
-def _check_finite(mission: Mission) -> None:
-    """A received spec may carry NaN or huge numbers that ``from_spec`` lets through; refuse those."""
-    for t in (0.0, 1.0, 10.0, 100.0):
-        ref = mission.reference(t)
-        if not all(np.all(np.isfinite(v)) and np.all(np.abs(v) < 1e4) for v in (ref.p, ref.v, ref.a)):
-            raise ValueError("mission: spec gives non-finite or out-of-range references")
 
 
 def cold_start_state(mission: Mission) -> np.ndarray:

@@ -80,3 +80,27 @@ def test_bad_specs_name_the_field(spec, field):
 def test_unknown_mission_name_names_the_flag():
     with pytest.raises(ValueError, match="--mission"):
         missions.by_name("loop")
+
+
+@pytest.mark.parametrize("name", missions.MISSIONS)
+def test_vectorised_references_equal_the_scalar_ones(name):
+    m = missions.by_name(name)
+    times = np.concatenate([[-1.0, 0.0], np.linspace(0.01, 40.0, 333), [m.lead_in_s]])
+    p, v, a = m.references(times)
+    for i, t in enumerate(times):
+        r = m.reference(float(t))
+        assert np.allclose(p[i], r.p, atol=1e-12) and np.allclose(v[i], r.v, atol=1e-12)
+        assert np.allclose(a[i], r.a, atol=1e-12), (name, t)
+
+
+@pytest.mark.parametrize("spec, field", [
+    ({"kind": "circle", "radius": float("nan")}, "radius"),
+    ({"kind": "circle", "speed": float("inf")}, "speed"),
+    ({"kind": "circle", "center": [0, 1e300, 0]}, "center"),
+    ({"kind": "circle", "lead_in_s": True}, "lead_in_s"),
+    ({"kind": "hover", "point": [0, float("nan"), 1]}, "point"),
+    ({"kind": "waypoints", "speed": 0}, "speed"),
+])
+def test_non_finite_or_out_of_range_specs_are_refused(spec, field):
+    with pytest.raises(ValueError, match=field):
+        missions.from_spec(spec)

@@ -41,8 +41,15 @@ class Mission:
     def spec(self) -> dict[str, Any]:
         raise NotImplementedError
 
+    def references(self, times) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """p, v, a at many times at once, each of shape (len(times), 3). Subclasses vectorise this; the
+        edge calls it for every horizon (N = 40 points) at every tick."""
+        refs = [self.reference(float(t)) for t in times]
+        return (np.array([r.p for r in refs]).reshape(-1, 3), np.array([r.v for r in refs]).reshape(-1, 3),
+                np.array([r.a for r in refs]).reshape(-1, 3))
+
     def positions(self, times) -> np.ndarray:
-        return np.array([self.reference(float(t)).p for t in times])
+        return self.references(times)[0]
 
 
 @dataclass(frozen=True)
@@ -54,6 +61,10 @@ class Hover(Mission):
 
     def reference(self, t: float) -> Reference:
         return Reference(np.array(self.point, dtype=float), np.zeros(3), np.zeros(3))
+
+    def references(self, times) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        n = len(times)
+        return np.tile(np.array(self.point, float), (n, 1)), np.zeros((n, 3)), np.zeros((n, 3))
 
     def spec(self) -> dict[str, Any]:
         return {"kind": "hover", "point": list(self.point)}
@@ -108,6 +119,26 @@ class Circle(Mission):
         a = (r_dd - r * th_d * th_d) * e_r + (r * th_dd + 2 * r_d * th_d) * e_t
         return Reference(p, v, a)
 
+    def references(self, times) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The same formulas as :meth:`reference`, over an array of times (one numpy pass)."""
+        t = np.asarray(times, dtype=float)
+        T, R, omega = self.lead_in_s, self.radius, self.speed / self.radius
+        s_ = np.clip(t / T, 0.0, 1.0)
+        inside = (t > 0) & (t < T)
+        sv = s_**3 * (10 - 15 * s_ + 6 * s_ * s_)
+        ds = np.where(inside, 30 * s_ * s_ * (1 - s_) ** 2, 0.0)
+        dds = np.where(inside, 60 * s_ * (1 - s_) * (1 - 2 * s_), 0.0)
+        r, r_d, r_dd = R * sv, R * ds / T, R * dds / (T * T)
+        th = np.where(t >= T, omega * (T / 2 + (t - T)), omega * T * (s_**6 - 3 * s_**5 + 2.5 * s_**4))
+        th_d, th_dd = omega * sv, omega * ds / T
+        c, sn = np.cos(th), np.sin(th)
+        zeros = np.zeros_like(t)
+        e_r, e_t = np.column_stack([c, sn, zeros]), np.column_stack([-sn, c, zeros])
+        p = np.array(self.center, float) + r[:, None] * e_r
+        v = r_d[:, None] * e_r + (r * th_d)[:, None] * e_t
+        a = (r_dd - r * th_d * th_d)[:, None] * e_r + (r * th_dd + 2 * r_d * th_d)[:, None] * e_t
+        return p, v, a
+
     def spec(self) -> dict[str, Any]:
         return {"kind": "circle", "center": list(self.center), "radius": self.radius, "speed": self.speed,
                 "lead_in_s": self.lead_in_s}
@@ -159,13 +190,27 @@ class Waypoints(Mission):
 MISSIONS = ("hover", "circle", "waypoints")
 
 
+MAX_COORD_M = 1e4   # a mission spans at most 10 km from the origin
+MAX_SPEED_MS = 50.0
+
+
+def _number(value: Any, field_name: str, lo: float, hi: float) -> float:
+    """A finite number in [lo, hi]; a received spec may carry anything (NaN, 1e308, strings)."""
+    if isinstance(value, bool):
+        raise ValueError(f"mission: {field_name} must be a number")
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"mission: {field_name} must be a number") from None
+    if not math.isfinite(v) or not lo <= v <= hi:
+        raise ValueError(f"mission: {field_name} must be a finite number in [{lo:g}, {hi:g}]")
+    return v
+
+
 def _point(value: Any, field_name: str) -> tuple[float, float, float]:
     if not isinstance(value, (list, tuple)) or len(value) != 3:
         raise ValueError(f"mission: {field_name} must be a list of 3 numbers")
-    try:
-        return tuple(float(v) for v in value)  # type: ignore[return-value]
-    except (TypeError, ValueError):
-        raise ValueError(f"mission: {field_name} must be a list of 3 numbers") from None
+    return tuple(_number(v, field_name, -MAX_COORD_M, MAX_COORD_M) for v in value)  # type: ignore[return-value]
 
 
 def from_spec(spec: Any) -> Mission:
@@ -178,14 +223,15 @@ def from_spec(spec: Any) -> Mission:
             return Hover(point=_point(spec.get("point", P_HOME), "point"))
         if kind == "circle":
             return Circle(center=_point(spec.get("center", P_HOME), "center"),
-                          radius=float(spec.get("radius", 1.0)), speed=float(spec.get("speed", 0.5)),
-                          lead_in_s=float(spec.get("lead_in_s", 6.0)))
+                          radius=_number(spec.get("radius", 1.0), "radius", 1e-3, MAX_COORD_M),
+                          speed=_number(spec.get("speed", 0.5), "speed", 1e-3, MAX_SPEED_MS),
+                          lead_in_s=_number(spec.get("lead_in_s", 6.0), "lead_in_s", 1e-2, 3600.0))
         if kind == "waypoints":
             pts = spec.get("points", [list(p) for p in Waypoints.points])
             if not isinstance(pts, (list, tuple)) or not 1 <= len(pts) <= 256:
                 raise ValueError("mission: points must be a list of 1 to 256 points")
             return Waypoints(points=tuple(_point(p, f"points[{i}]") for i, p in enumerate(pts)),
-                             speed=float(spec.get("speed", 0.5)))
+                             speed=_number(spec.get("speed", 0.5), "speed", 1e-3, MAX_SPEED_MS))
     except (TypeError,) as exc:
         raise ValueError(f"mission: {exc}") from None
     raise ValueError(f"mission: unknown kind {kind!r}; choose one of {', '.join(MISSIONS)}")
