@@ -1,0 +1,197 @@
+"""Plots of a run, as the paper's figures (matplotlib, Agg backend, imported lazily).
+
+- Fig. 3 ``fig3_xyz.png``: x, y, z against the reference, with the switching signal (onboard = 1).
+- Fig. 4 ``fig4_top.png``: the top view (x-y), reference and flown path, onboard segments marked.
+- Fig. 5 ``fig5_ec_lc.png``: e_c with l_c (Eq. 8).
+- Fig. 6 ``fig6_ed_ld.png``: e_d with l_d (Eq. 9).
+- Fig. 7 ``fig7_error.png``: raw e (Eq. 10), its sliding-window average and e_th.
+- ``sinr.png``: the SINR the UAV saw against s_th.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from uavedge.params import E_TH_M, S_TH_DB
+from uavedge.summary import ONBOARD, Telemetry, read_telemetry
+
+PLOTS = ("fig3_xyz.png", "fig4_top.png", "fig5_ec_lc.png", "fig6_ed_ld.png", "fig7_error.png", "sinr.png")
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg", force=True)
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _xy(tel: Telemetry, name: str, scale: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+    """(t, value) of the rows where ``name`` is known: the KPI columns are only filled on the ticks where a
+    command arrived, and a line through NaN gaps would not be drawn at all."""
+    t, y = tel["t"], tel[name]
+    ok = np.isfinite(y) & np.isfinite(t)
+    return t[ok], y[ok] * scale
+
+
+def _onboard_spans(t: np.ndarray, mode: np.ndarray) -> list[tuple[float, float]]:
+    spans, start = [], None
+    for ti, m in zip(t, mode):
+        if m == ONBOARD and start is None:
+            start = ti
+        elif m != ONBOARD and start is not None:
+            spans.append((start, ti))
+            start = None
+    if start is not None and len(t):
+        spans.append((start, t[-1]))
+    return spans
+
+
+def _shade(ax, spans) -> None:
+    for i, (a, b) in enumerate(spans):
+        ax.axvspan(a, b, color="tab:red", alpha=0.12, lw=0, label="onboard" if i == 0 else None)
+
+
+def _title(meta: dict[str, Any], what: str) -> str:
+    bits = [meta.get(k) for k in ("profile", "policy") if meta.get(k)]
+    return f"{what} ({', '.join(bits)})" if bits else what
+
+
+def fig3_xyz(tel: Telemetry, path: Path, meta: dict[str, Any]) -> Path:
+    plt = _plt()
+    t, mode = tel["t"], tel["mode"]
+    fig, axes = plt.subplots(4, 1, sharex=True, figsize=(9, 8), gridspec_kw={"height_ratios": [3, 3, 3, 1]})
+    spans = _onboard_spans(t, mode)
+    for ax, c, rc in zip(axes, ("px", "py", "pz"), ("ref_x", "ref_y", "ref_z")):
+        _shade(ax, spans)
+        ax.plot(*_xy(tel, rc), "k--", lw=1, label="reference")
+        ax.plot(*_xy(tel, c), "tab:blue", lw=1.2, label="actual")
+        ax.set_ylabel(f"{c[1]} (m)")
+        ax.grid(alpha=0.3)
+    axes[0].legend(loc="upper right", fontsize=8)
+    axes[3].step(t, (mode == ONBOARD).astype(float), "tab:red", where="post")
+    axes[3].set_ylim(-0.1, 1.1)
+    axes[3].set_yticks([0, 1], ["edge", "onboard"])
+    axes[3].set_xlabel("t (s)")
+    axes[0].set_title(_title(meta, "Fig. 3: trajectory in 3 axes and switching signal"))
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def fig4_top(tel: Telemetry, path: Path, meta: dict[str, Any]) -> Path:
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(6, 6))
+    ax.plot(tel["ref_x"], tel["ref_y"], "k--", lw=1, label="reference")
+    ax.plot(tel["px"], tel["py"], "tab:blue", lw=1, label="actual")
+    on = tel["mode"] == ONBOARD
+    if on.any():
+        ax.plot(tel["px"][on], tel["py"][on], ".", color="tab:red", ms=2, label="onboard")
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    ax.set_title(_title(meta, "Fig. 4: top view"))
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def _err_lat(tel: Telemetry, path: Path, meta: dict[str, Any], e: str, lat: str, title: str) -> Path:
+    plt = _plt()
+    t = tel["t"]
+    fig, ax = plt.subplots(figsize=(9, 4))
+    ax.plot(*_xy(tel, e), "tab:blue", lw=1, label=f"{e} (m)")
+    ax.set_xlabel("t (s)")
+    ax.set_ylabel(f"{e} (m)", color="tab:blue")
+    ax2 = ax.twinx()
+    ax2.plot(*_xy(tel, lat, 1e3), "tab:orange", lw=1, alpha=0.8, label=f"{lat} (ms)")
+    ax2.set_ylabel(f"{lat} (ms)", color="tab:orange")
+    if lat == "l_d" and tel.has("l_loop"):  # the agent's e_d may use the loop age (uav fly --latency loop)
+        ax2.plot(*_xy(tel, "l_loop", 1e3), color="tab:purple", lw=0.8, alpha=0.6, label="l_loop (ms)")
+        ax2.legend(fontsize=8, loc="upper right")
+    _shade(ax, _onboard_spans(t, tel["mode"]))
+    ax.grid(alpha=0.3)
+    ax.set_title(_title(meta, title))
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def fig7_error(tel: Telemetry, path: Path, meta: dict[str, Any]) -> Path:
+    plt = _plt()
+    t = tel["t"]
+    fig, ax = plt.subplots(figsize=(9, 4))
+    ax.plot(*_xy(tel, "e"), color="0.6", lw=0.8, label="e (raw, Eq. 10)")
+    ax.plot(*_xy(tel, "e_window"), "k", lw=1.5, label="e (sliding window)")
+    ax.axhline(E_TH_M, color="tab:red", lw=1.2, label=f"e_th = {E_TH_M} m")
+    _shade(ax, _onboard_spans(t, tel["mode"]))
+    ax.set_xlabel("t (s)")
+    ax.set_ylabel("estimated error (m)")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8, loc="upper right")
+    ax.set_title(_title(meta, "Fig. 7: estimated error"))
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def sinr_plot(tel: Telemetry, path: Path, meta: dict[str, Any]) -> Path:
+    plt = _plt()
+    t = tel["t"]
+    fig, ax = plt.subplots(figsize=(9, 3.5))
+    ax.plot(*_xy(tel, "sinr_db"), "tab:green", lw=1.2, label="SINR (dB)")
+    ax.axhline(S_TH_DB, color="tab:red", lw=1.2, label=f"s_th = {S_TH_DB:g} dB")
+    _shade(ax, _onboard_spans(t, tel["mode"]))
+    ax.set_xlabel("t (s)")
+    ax.set_ylabel("SINR (dB)")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8, loc="lower right")
+    ax.set_title(_title(meta, "SINR and s_th"))
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def make_plots(tel: Telemetry, out_dir: str | Path, meta: dict[str, Any] | None = None) -> list[Path]:
+    """Write every plot of :data:`PLOTS` into ``out_dir`` (created); returns the paths."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    meta = meta or {}
+    tel = tel.select(tel["t"] >= 0.0)
+    return [
+        fig3_xyz(tel, out / PLOTS[0], meta),
+        fig4_top(tel, out / PLOTS[1], meta),
+        _err_lat(tel, out / PLOTS[2], meta, "e_c", "l_c", "Fig. 5: e_c with l_c (Eq. 8)"),
+        _err_lat(tel, out / PLOTS[3], meta, "e_d", "l_d", "Fig. 6: e_d with l_d (Eq. 9)"),
+        fig7_error(tel, out / PLOTS[4], meta),
+        sinr_plot(tel, out / PLOTS[5], meta),
+    ]
+
+
+def report_run(run_dir: str | Path) -> list[Path]:
+    """Regenerate ``run_dir/plots/`` from ``run_dir/telemetry.csv`` (labels from summary.json if present)."""
+    import json
+
+    run = Path(run_dir)
+    tel_path = run / "telemetry.csv"
+    if not tel_path.is_file():
+        raise FileNotFoundError(f"{tel_path} not found: is {run} a run folder (from `uavedge scenario run`)?")
+    meta: dict[str, Any] = {}
+    summary = run / "summary.json"
+    if summary.is_file():
+        try:
+            meta = json.loads(summary.read_text())
+        except ValueError:
+            meta = {}
+    return make_plots(read_telemetry(tel_path), run / "plots", meta)

@@ -1,0 +1,307 @@
+"""Telemetry CSV -> ``summary.json`` (sans-IO: every function takes data, the file helpers are thin).
+
+The telemetry is the UAV agent's log, one row per control tick (columns listed in :data:`TELEMETRY_COLUMNS`,
+empty cell = unknown). The summary measures what the paper's experiments show:
+
+- tracking: |p - p_ref(t)| against the mission reference, after the mission's lead-in;
+- the switching signal of Fig. 3: every change of ``mode`` (edge <-> onboard) with its reason;
+- the delay from each impairment onset (SINR below s_th, a degrading link phase) to the switch to onboard;
+- the downlink latency l_d of Eq. 9 and the windowed error estimate e of Eq. 10 against e_th.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Iterable
+
+import numpy as np
+
+from uavedge import missions
+from uavedge.params import E_TH_M, S_TH_DB
+
+# The telemetry contract (see the project brief); extra columns after these are allowed.
+TELEMETRY_COLUMNS = ("t", "unix_t", "px", "py", "pz", "ref_x", "ref_y", "ref_z", "vx", "vy", "vz", "mode",
+                     "reason", "thrust", "roll", "pitch", "l_c", "l_d", "l_loop", "k", "e_c", "e_d", "e",
+                     "e_window", "sinr_db", "error_m", "target_x", "target_y", "target_z")
+TEXT_COLUMNS = ("mode", "reason")
+ONBOARD, EDGE = "onboard", "edge"
+
+
+@dataclass
+class Telemetry:
+    """Columns of a telemetry log: floats (NaN where unknown) and the text columns ``mode``/``reason``."""
+
+    cols: dict[str, np.ndarray]
+
+    def __len__(self) -> int:
+        return len(self.cols.get("t", ()))
+
+    def __getitem__(self, name: str) -> np.ndarray:
+        if name in self.cols:
+            return self.cols[name]
+        if name in TEXT_COLUMNS:
+            return np.array([""] * len(self), dtype=object)
+        return np.full(len(self), np.nan)
+
+    def has(self, name: str) -> bool:
+        """True if the column exists and holds at least one known value."""
+        col = self.cols.get(name)
+        if col is None or len(col) == 0:
+            return False
+        if name in TEXT_COLUMNS:
+            return any(bool(v) for v in col)
+        return bool(np.isfinite(col).any())
+
+    def select(self, mask: np.ndarray) -> Telemetry:
+        return Telemetry({k: v[mask] for k, v in self.cols.items()})
+
+
+def _num(cell: str) -> float:
+    cell = cell.strip()
+    if not cell:
+        return math.nan
+    try:
+        return float(cell)
+    except ValueError:
+        return math.nan
+
+
+def parse_telemetry(text: str) -> Telemetry:
+    """Parse a telemetry CSV (header line first). Unparseable numbers become NaN; short rows are padded."""
+    reader = csv.reader(io.StringIO(text))
+    try:
+        header = [h.strip() for h in next(reader)]
+    except StopIteration:
+        return Telemetry({name: np.array([], dtype=object if name in TEXT_COLUMNS else float)
+                          for name in TELEMETRY_COLUMNS})
+    rows = [r for r in reader if r and any(c.strip() for c in r)]
+    cols: dict[str, np.ndarray] = {}
+    for j, name in enumerate(header):
+        cells = [r[j] if j < len(r) else "" for r in rows]
+        if name in TEXT_COLUMNS:
+            cols[name] = np.array([c.strip() for c in cells], dtype=object)
+        else:
+            cols[name] = np.array([_num(c) for c in cells], dtype=float)
+    tel = Telemetry(cols)
+    if "t" in cols:  # drop rows without a mission time, keep time order
+        keep = np.isfinite(cols["t"])
+        tel = tel.select(keep)
+    return tel
+
+
+def read_telemetry(path: str | Path) -> Telemetry:
+    return parse_telemetry(Path(path).read_text(errors="replace"))
+
+
+# ------------------------------------------------------------------------------------------------
+# Metrics
+# ------------------------------------------------------------------------------------------------
+
+def tracking_error(tel: Telemetry, mission: missions.Mission | None) -> np.ndarray:
+    """|p - p_ref(t)| per row: against ``mission.reference(t)`` if given, else the logged ref_x/y/z."""
+    p = np.column_stack([tel["px"], tel["py"], tel["pz"]])
+    if mission is not None:
+        ref = np.array([mission.reference(float(t)).p for t in tel["t"]]) if len(tel) else np.zeros((0, 3))
+    else:
+        ref = np.column_stack([tel["ref_x"], tel["ref_y"], tel["ref_z"]])
+    return np.linalg.norm(p - ref, axis=1) if len(tel) else np.zeros(0)
+
+
+def _finite(x: np.ndarray) -> np.ndarray:
+    x = np.asarray(x, dtype=float)
+    return x[np.isfinite(x)]
+
+
+def _pct(x: np.ndarray, q: float, scale: float = 1.0) -> float | None:
+    x = _finite(x)
+    return round(float(np.percentile(x, q)) * scale, 6) if len(x) else None
+
+
+def tracking_metrics(t: np.ndarray, err: np.ndarray, lead_in_s: float) -> dict[str, Any]:
+    """RMSE, 95th percentile and max of the tracking error over rows with t >= lead_in_s."""
+    sel = _finite(np.asarray(err)[np.asarray(t) >= lead_in_s])
+    if not len(sel):
+        return {"rmse_m": None, "p95_error_m": None, "max_error_m": None, "lead_in_s": lead_in_s, "samples": 0}
+    return {"rmse_m": round(float(np.sqrt(np.mean(sel**2))), 6), "p95_error_m": _pct(sel, 95),
+            "max_error_m": round(float(sel.max()), 6), "lead_in_s": lead_in_s, "samples": int(len(sel))}
+
+
+def extract_switches(t: np.ndarray, mode: Iterable[str], reason: Iterable[str]) -> list[dict[str, Any]]:
+    """The switching signal as events: each row whose mode differs from the previous known mode."""
+    out: list[dict[str, Any]] = []
+    prev = None
+    for ti, m, r in zip(t, mode, reason):
+        if not m:
+            continue
+        if prev is not None and m != prev:
+            out.append({"t": round(float(ti), 4), "to": m, "reason": r or ""})
+        prev = m
+    return out
+
+
+def time_in_mode(t: np.ndarray, mode: np.ndarray, which: str = ONBOARD, t_end: float | None = None) -> float:
+    """Seconds spent in ``which``: each row holds its mode until the next row (the last until ``t_end``)."""
+    if len(t) == 0:
+        return 0.0
+    nxt = np.append(np.asarray(t[1:], float), t_end if t_end is not None else t[-1])
+    dt = np.clip(nxt - np.asarray(t, float), 0.0, None)
+    return round(float(dt[np.asarray(mode) == which].sum()), 4)
+
+
+def windows_below(t: np.ndarray, values: np.ndarray, threshold: float) -> list[tuple[float, float]]:
+    """Intervals [start, end) where ``values < threshold`` (NaN counts as not below)."""
+    out: list[tuple[float, float]] = []
+    start = None
+    for ti, v in zip(t, values):
+        below = bool(np.isfinite(v) and v < threshold)
+        if below and start is None:
+            start = float(ti)
+        elif not below and start is not None:
+            out.append((start, float(ti)))
+            start = None
+    if start is not None:
+        out.append((start, float(t[-1])))
+    return out
+
+
+def mode_at(t: np.ndarray, mode: np.ndarray, when: float) -> str:
+    """The mode in force at time ``when`` (the last row at or before it; the first row's before the log)."""
+    idx = int(np.searchsorted(np.asarray(t, float), when, side="right")) - 1
+    return str(mode[max(idx, 0)]) if len(mode) else ""
+
+
+def onset_delays(onsets: list[dict[str, Any]], switches: list[dict[str, Any]], t: np.ndarray,
+                 mode: np.ndarray, grace_s: float = 3.0) -> list[dict[str, Any]]:
+    """For each impairment ``{"t_start", "t_end", "kind"}``: the first switch to onboard in
+    [t_start, t_end + grace_s] and its delay after t_start. ``delay_s`` is 0 if the UAV was already onboard
+    at the onset and None if it never switched."""
+    out = []
+    for on in onsets:
+        t0, t1 = float(on["t_start"]), float(on.get("t_end", on["t_start"]))
+        row = {"kind": on.get("kind", ""), "t_start": round(t0, 4), "t_end": round(t1, 4),
+               "switch_t": None, "delay_s": None, "reason": None}
+        if mode_at(t, mode, t0) == ONBOARD:
+            row.update(delay_s=0.0, reason="already onboard")
+        else:
+            for sw in switches:
+                if sw["to"] == ONBOARD and t0 <= sw["t"] <= t1 + grace_s:
+                    row.update(switch_t=sw["t"], delay_s=round(sw["t"] - t0, 4), reason=sw["reason"])
+                    break
+        out.append(row)
+    return out
+
+
+def last_stats(log_text: str) -> dict[str, Any] | None:
+    """The last ``{"event": "stats", ...}`` JSON line of a service's stderr log."""
+    found = None
+    for line in log_text.splitlines():
+        line = line.strip()
+        if not (line.startswith("{") and '"stats"' in line):
+            continue
+        try:
+            obj = json.loads(line)
+        except ValueError:
+            continue
+        if isinstance(obj, dict) and obj.get("event") == "stats":
+            found = obj
+    return found
+
+
+def _mission(name: str | None) -> missions.Mission | None:
+    if not name:
+        return None
+    try:
+        return missions.by_name(name)
+    except ValueError:
+        return None
+
+
+def _t_end(t: np.ndarray, duration_s: float | None) -> float | None:
+    """Where the last row's mode ends: one tick after it, but not beyond the mission's duration."""
+    if len(t) < 2:
+        return duration_s
+    end = float(t[-1] + np.median(np.diff(t)))
+    return min(end, duration_s) if duration_s is not None else end
+
+
+def summarize(tel: Telemetry, *, profile: str = "", policy: str = "", mission: str = "circle",
+              duration_s: float | None = None, seed: int | None = None,
+              impairments: list[dict[str, Any]] | None = None,
+              counters: dict[str, Any] | None = None, exits: dict[str, Any] | None = None,
+              ok: bool | None = None, errors: list[str] | None = None) -> dict[str, Any]:
+    """The run's ``summary.json`` content.
+
+    ``impairments`` are the profile's degrading windows (``{"t_start", "t_end", "kind"}``); if None, the
+    SINR dips below s_th seen in the telemetry's ``sinr_db`` column are used.
+    """
+    if duration_s is not None:
+        tel = tel.select((tel["t"] >= 0.0) & (tel["t"] <= duration_s + 1e-9))
+    else:
+        tel = tel.select(tel["t"] >= 0.0)
+    t, mode, reason = tel["t"], tel["mode"], tel["reason"]
+    m = _mission(mission)
+    err = tracking_error(tel, m)
+    lead_in = m.lead_in_s if m is not None else 0.0
+    switches = extract_switches(t, mode, reason)
+    if impairments is None:
+        impairments = [{"t_start": a, "t_end": b, "kind": "sinr"}
+                       for a, b in windows_below(t, tel["sinr_db"], S_TH_DB)]
+    counters = counters or {}
+    edge_stats = counters.get("edge") or {}
+    ew = tel["e_window"]
+    cross = [float(ti) for ti, v in zip(t, ew) if np.isfinite(v) and v >= E_TH_M]
+    summary: dict[str, Any] = {
+        "profile": profile, "policy": policy, "mission": mission,
+        "duration_s": duration_s if duration_s is not None else (round(float(t[-1]), 3) if len(t) else 0.0),
+        "seed": seed,
+        "rows": len(tel),
+        "tracking": tracking_metrics(t, err, lead_in),
+        "switches": switches,
+        "switches_to_onboard": sum(1 for s in switches if s["to"] == ONBOARD),
+        "switches_to_edge": sum(1 for s in switches if s["to"] == EDGE),
+        "initial_mode": str(mode[0]) if len(mode) else None,
+        "time_onboard_s": time_in_mode(t, mode, ONBOARD, _t_end(t, duration_s)),
+        "impairments": onset_delays(impairments, switches, t, mode),
+        "mpc": {"solve_p50_ms": edge_stats.get("solve_p50_ms", edge_stats.get("solve_ms_median")),
+                "solve_p99_ms": edge_stats.get("solve_p99_ms", edge_stats.get("solve_ms_p99")),
+                "solve_max_ms": edge_stats.get("solve_max_ms", edge_stats.get("solve_ms_max"))},
+        "latency": {"l_d_p50_ms": _pct(tel["l_d"], 50, 1e3), "l_d_p99_ms": _pct(tel["l_d"], 99, 1e3),
+                    "l_c_p50_ms": _pct(tel["l_c"], 50, 1e3), "l_c_p99_ms": _pct(tel["l_c"], 99, 1e3)},
+        "error_estimate": {"e_window_max_m": _pct(ew, 100), "e_th_m": E_TH_M,
+                           "first_cross_t": round(cross[0], 4) if cross else None},
+        "sinr": {"min_db": _pct(tel["sinr_db"], 0), "s_th_db": S_TH_DB},
+        "counters": counters,
+        "exits": exits or {},
+        "ok": bool(ok) if ok is not None else True,
+        "errors": errors or [],
+    }
+    return summary
+
+
+def write_summary(summary: dict[str, Any], path: str | Path) -> Path:
+    p = Path(path)
+    p.write_text(json.dumps(summary, indent=2, sort_keys=False) + "\n")
+    return p
+
+
+def format_telemetry(rows: Iterable[dict[str, Any]], extra: tuple[str, ...] = ()) -> str:
+    """Rows (dicts) -> telemetry CSV text in the contract's column order (None/NaN -> empty cell)."""
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    names = TELEMETRY_COLUMNS + tuple(extra)
+    w.writerow(names)
+    for r in rows:
+        cells = []
+        for n in names:
+            v = r.get(n)
+            if v is None or (isinstance(v, float) and not math.isfinite(v)):
+                cells.append("")
+            else:
+                cells.append(v)
+        w.writerow(cells)
+    return buf.getvalue()
