@@ -119,7 +119,7 @@ def test_failed_solve_not_applied_and_counts_for_k():
 
 
 def test_plan_bridges_missing_commands_until_stale_bound():
-    core, edge, _ = engaged_core("edge-only")  # no switch: see what edge mode applies on its own
+    core, edge, _ = engaged_core("paper")  # no new KPI sample, so paper stays in edge mode: see what it applies
     plan = [[9.81, 0.0, 0.01 * j] for j in range(20)]
     core.on_datagram(edge.command(1.0, u=plan[0], plan=plan, t_capture=0.98), 1.0)
     rows = step_until(core, 1.4)
@@ -128,6 +128,23 @@ def test_plan_bridges_missing_commands_until_stale_bound():
     plan_rows = [r for r in rows if r["u_source"] == "plan"]
     assert all(r["t"] - (1.0 - core.t0) <= core.cfg.stale_bound + 0.03 for r in plan_rows)
     assert src[-1] == "pid_fill"
+
+
+def test_edge_only_has_no_onboard_controller():
+    """edge-only: plays the whole plan however old, applies late commands, then a level hover input."""
+    core, edge, _ = engaged_core("edge-only")
+    plan = [[9.81, 0.0, 0.01 * j] for j in range(10)]
+    core.on_datagram(edge.command(1.0, u=plan[0], plan=plan, t_capture=0.98), 1.0)
+    rows = step_until(core, 1.8)
+    src = [r["u_source"] for r in rows]
+    assert "pid_fill" not in src and "pid" not in src
+    plan_rows = [r for r in rows if r["u_source"] == "plan"]
+    assert max(r["t"] for r in plan_rows) - (1.0 - core.t0) > core.cfg.stale_bound  # beyond the stale bound
+    assert src[-1] == "hover" and rows[-1]["thrust"] == pytest.approx(core.cfg.vehicle.g)
+    applied = core.stats["commands_applied"]
+    core.on_datagram(edge.command(1.8, u=(10.0, 0.0, 0.0), t_capture=1.0), 1.8)  # 0.8 s old: stale
+    step_until(core, 1.85)
+    assert core.stats["commands_applied"] == applied + 1
 
 
 def test_bumpless_transfer_rate_limited_and_integrator_continuous():

@@ -28,7 +28,7 @@ from uavedge.missions import Circle, Mission
 from uavedge.params import CRAZYFLIE, MPC_DT_S, VehicleParams
 from uavedge.stats import Stats
 
-from uav_agent.kpi import FRESH, STALE_BOUND_S, KpiMonitor, KpiSample
+from uav_agent.kpi import FRESH, STALE, STALE_BOUND_S, KpiMonitor, KpiSample
 from uav_agent.pid import PositionPid
 from uav_agent.planner import FallbackPlanner
 from uav_agent.sim import Odometry, Vehicle, Wind
@@ -72,7 +72,8 @@ class AgentConfig:
     vel_noise: float = 0.005
     att_noise: float = 0.0002
     seed: int | None = None
-    vehicle: VehicleParams = CRAZYFLIE
+    vehicle: VehicleParams = CRAZYFLIE   # what the onboard PID and the input bounds assume (the model)
+    plant: VehicleParams | None = None   # the simulated vehicle's true parameters (None: exactly the model)
     physics_hz: float = 400.0
 
 
@@ -101,7 +102,7 @@ class AgentCore:
         self.t0 = now if cfg.start_at is None else cfg.start_at
         x0 = np.zeros(8)
         x0[:3] = cfg.mission.reference(0.0).p
-        self.vehicle = Vehicle(x0, cfg.vehicle, cfg.wind, physics_hz=cfg.physics_hz, seed=cfg.seed)
+        self.vehicle = Vehicle(x0, cfg.plant or cfg.vehicle, cfg.wind, physics_hz=cfg.physics_hz, seed=cfg.seed)
         self.odom = Odometry(cfg.sensor_rate, cfg.pos_noise, cfg.vel_noise, cfg.att_noise,
                              seed=None if cfg.seed is None else cfg.seed + 1)
         self.x_meas = self.odom.measure(self.vehicle.x)
@@ -197,7 +198,9 @@ class AgentCore:
         self._tick_verdict = verdict
         if sample is not None:
             self._tick_sample = sample
-        if verdict == FRESH:
+        # edge-only is the system without an onboard controller: nothing else can fly, so it applies
+        # late (stale) commands too, as an offboard-only UAV would.
+        if verdict == FRESH or (verdict == STALE and not self.has_onboard):
             if self.cmd is not None and not self.cmd.applied:
                 self.stats.inc("commands_superseded")
             self.cmd = _Cmd(np.array(b["u"]), b.get("plan"), now, b["t_capture"], b["cmd_seq"])
@@ -308,8 +311,15 @@ class AgentCore:
             self.stats.inc("ticks_pid_fill")
         return self._row(now, t, view, target, source)
 
+    @property
+    def has_onboard(self) -> bool:
+        """False for the ``edge-only`` baseline: no onboard controller, not even to fill gaps."""
+        return self.cfg.policy != "edge-only"
+
     def _edge_input(self, now: float, u_pid: np.ndarray) -> tuple[np.ndarray, str]:
         c = self.cmd
+        if not self.has_onboard:
+            return self._edge_only_input(now)
         if c is None:
             return u_pid, "pid_fill"
         age = now - c.t_arrival
@@ -324,6 +334,26 @@ class AgentCore:
             if j < len(c.plan):
                 return np.array(c.plan[j], dtype=float), "plan"
         return u_pid, "pid_fill"
+
+    def _edge_only_input(self, now: float) -> tuple[np.ndarray, str]:
+        """``edge-only``: the newest command (fresh or late), then its plan as the edge meant it, however old;
+        where nothing covers the moment, a level hover input (the LLC's neutral setpoint, never a re-applied
+        command)."""
+        c = self.cmd
+        hover = np.array(self.cfg.vehicle.u_hover, dtype=float)
+        if c is None:
+            return hover, "hover"
+        age = now - c.t_arrival
+        if not c.applied:
+            c.applied = True
+            self.stats.inc("commands_applied")
+            return c.u, "mpc"
+        if age < HOLD_PERIODS * self.kpi.t_exec:
+            return c.u, "mpc"
+        j = int(age / self.kpi.t_exec)
+        if c.plan and j < len(c.plan):
+            return np.array(c.plan[j], dtype=float), "plan"
+        return hover, "hover"
 
     def _row(self, now: float, t: float, view: KpiView, target, source: str) -> dict[str, Any]:
         x = self.vehicle.x

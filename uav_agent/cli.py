@@ -98,6 +98,9 @@ def fly(
     rate_hz: Optional[float] = typer.Option(None, "--rate", help="Command rate to ask the edge for (Hz)."),
     wind: Optional[str] = typer.Option(None, "--wind", help="Steady wind X,Y,Z in m/s (default: none)."),
     gust: float = typer.Option(0.0, "--gust", help="Wind gust standard deviation, m/s."),
+    plant_mismatch: float = typer.Option(0.0, "--plant-mismatch",
+                                         help="Make the simulated vehicle differ from the model: attitude time "
+                                              "constants x(1+F), drag x(1+2F). 0 = exactly the model."),
     noise: bool = typer.Option(True, "--noise/--no-noise", help="Vicon-like odometry noise (2 mm, 5 mm/s)."),
     log_level: str = typer.Option("WARNING", "--log-level", help="Logging level (stderr)."),
 ) -> None:
@@ -106,7 +109,8 @@ def fly(
     from uav_agent.agent import AgentConfig
     from uav_agent.kpi import LATENCIES
     from uav_agent.planner import TARGETS
-    from uav_agent.sim import Wind
+    from uav_agent.sim import Wind, mismatched
+    from uavedge.params import CRAZYFLIE
     from uav_agent.switch import POLICIES
 
     setup_logging(log_level)
@@ -133,6 +137,8 @@ def fly(
     _positive(stale_bound, "--stale-bound")
     _positive(sinr_timeout, "--sinr-timeout")
     _positive(gust, "--gust", allow_zero=True)
+    if not 0 <= plant_mismatch <= 1:
+        raise typer.BadParameter(f"must be between 0 and 1, got {plant_mismatch}", param_hint="--plant-mismatch")
     for name, val in (("--deadline", deadline), ("--timeout", timeout), ("--rtt-threshold", rtt_threshold),
                       ("--rate", rate_hz)):
         if val is not None:
@@ -159,6 +165,7 @@ def fly(
                       sinr_enabled=kpi_port is not None, sinr_timeout=sinr_timeout, rate_hz=rate_hz,
                       wind=wind_obj, pos_noise=0.002 if noise else 0.0, vel_noise=0.005 if noise else 0.0,
                       att_noise=0.0002 if noise else 0.0,
+                      plant=mismatched(CRAZYFLIE, plant_mismatch) if plant_mismatch else None,
                       seed=seed)
     if rate_hz:
         cfg.t_exec = 1.0 / rate_hz

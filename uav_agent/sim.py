@@ -18,6 +18,18 @@ from uavedge.params import CRAZYFLIE, NX, VehicleParams
 PHYSICS_HZ = 400.0  # physics substeps per second (>= 200 Hz)
 
 
+def mismatched(p: VehicleParams, f: float) -> VehicleParams:
+    """A plant that is not exactly the model, as every real vehicle: attitude time constants (the LLC's
+    response) slower by a factor (1 + f) and linear drag larger by (1 + 2 f). ``f = 0`` is the model itself.
+    With delays, such a mismatch is what makes the edge's delay-compensating prediction (Eq. 4-6) drift, and
+    so what makes latency cost tracking accuracy, as on the paper's real Crazyflie."""
+    if not 0 <= f <= 1:
+        raise ValueError("plant mismatch must be in [0, 1]")
+    from dataclasses import replace
+    return replace(p, tau_phi=p.tau_phi * (1 + f), tau_theta=p.tau_theta * (1 + f), a_x=p.a_x * (1 + 2 * f),
+                   a_y=p.a_y * (1 + 2 * f), a_z=p.a_z * (1 + 2 * f))
+
+
 @dataclass(frozen=True)
 class Wind:
     """A steady wind ``mean`` (m/s, world frame) plus Ornstein-Uhlenbeck gusts of std ``gust_std`` (m/s)
