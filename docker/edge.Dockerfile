@@ -1,0 +1,26 @@
+# The edge service image: NMPC on CasADi (uavedge[edge]).
+#
+# Built by scripts/build-images (offline: --build-arg PIP_NO_INDEX=1, every package from wheelhouse/), or by
+# `docker compose build` from the checkout after scripts/build-images has filled wheelhouse/.
+# BASE: any Debian-based image with Python 3.11 and its venv module (an official python:3.11-slim, or the
+# uavedge-base:bookworm that scripts/build-images makes with debootstrap where nothing can be pulled).
+ARG BASE=python:3.11-slim
+
+FROM ${BASE} AS build
+LABEL org.uavedge.image=edge-build
+# Set to 1 for an offline build: pip then reads only the wheelhouse.
+ARG PIP_NO_INDEX
+ENV PIP_DISABLE_PIP_VERSION_CHECK=1 PIP_NO_CACHE_DIR=1 PIP_FIND_LINKS=/wheels
+COPY wheelhouse/ /wheels/
+RUN python3 -m venv /opt/uavedge \
+ && /opt/uavedge/bin/pip install "uavedge[edge]" \
+ && /opt/uavedge/bin/python -c "import casadi, edge_service, uavedge" \
+ && rm -rf /opt/uavedge/lib/python3.11/site-packages/pip /opt/uavedge/lib/python3.11/site-packages/pip-* \
+           /opt/uavedge/lib/python3.11/site-packages/setuptools* /opt/uavedge/bin/pip*
+
+FROM ${BASE}
+LABEL org.uavedge.image=edge
+COPY --from=build /opt/uavedge /opt/uavedge
+COPY docker/*.sh docker/*.py /opt/uavedge/docker/
+ENV PATH=/opt/uavedge/bin:$PATH PYTHONUNBUFFERED=1 PYTHONDONTWRITEBYTECODE=1
+CMD ["uavedge", "edge", "serve", "--help"]
