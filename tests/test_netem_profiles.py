@@ -299,7 +299,7 @@ def test_cli_list():
 
 def test_cli_show_text_and_json():
     r = runner.invoke(app, ["show", "paper-latency"])
-    assert r.exit_code == 0 and "rate 2mbit limit 150" in r.output and "18.50" in r.output
+    assert r.exit_code == 0 and "rate 2mbit limit 250" in r.output and "18.50" in r.output
     r = runner.invoke(app, ["show", "blackout", "--json"])
     doc = json.loads(r.output)
     assert [s["start_s"] for s in doc["segments"]] == [0, 10, 13]
