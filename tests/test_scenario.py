@@ -295,3 +295,14 @@ async def test_run_interrupted_in_flight_stops_every_child(tmp_path, fake_cli):
     assert s["interrupted"] is True and s["ok"] is False
     assert all(e is not None and e["code"] == 0 for e in s["exits"].values()), s["exits"]
     assert set(s["counters"]) == {"edge", "relay", "uav"}  # each wrote its stats line on SIGTERM
+
+
+def test_plant_flags_come_before_the_users_agent_flags(tmp_path):
+    from uavedge.scenario import PLANTS, RunConfig, uav_argv
+
+    real = uav_argv(RunConfig(profile="nominal", agent_args=("--gust", "0")), "127.0.0.1:1", 2, 0.0, 1.0,
+                    tmp_path / "t.csv", tmp_path / "k")
+    assert real[-6:] == [*PLANTS["realistic"], "--gust", "0"]  # the user's --gust comes last, so it wins
+    ideal = uav_argv(RunConfig(profile="nominal", plant="ideal"), "127.0.0.1:1", 2, 0.0, 1.0,
+                     tmp_path / "t.csv", tmp_path / "k")
+    assert "--plant-mismatch" not in ideal and "--gust" not in ideal

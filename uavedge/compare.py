@@ -121,7 +121,7 @@ def combinations(profiles: list[str], policies: list[str], scenarios: list[str] 
 
 def run_compare(combos: list[tuple[str, str]], seeds: int, out_dir: str | Path, *,
                 duration_s: float | None = None, mission: str = "circle", solver: str | None = None,
-                progress: bool = True, on_result=None, agent_args: tuple[str, ...] = (),
+                progress: bool = True, on_result=None, plant: str = "realistic", agent_args: tuple[str, ...] = (),
                 edge_args: tuple[str, ...] = ()) -> list[dict[str, Any]]:
     """Run every (profile, policy) for seeds 1..N one after another, rewriting the tables after each run."""
     from uavedge.scenario import RunConfig, run_sync
@@ -132,7 +132,7 @@ def run_compare(combos: list[tuple[str, str]], seeds: int, out_dir: str | Path, 
         for seed in range(1, seeds + 1):
             run_dir = out / f"{Path(prof).stem}-{pol}-s{seed}"
             cfg = RunConfig(profile=prof, policy=pol, mission=mission, duration_s=duration_s, seed=seed,
-                            out_dir=run_dir, solver=solver, agent_args=tuple(agent_args),
+                            out_dir=run_dir, solver=solver, plant=plant, agent_args=tuple(agent_args),
                             edge_args=tuple(edge_args))
             summary = run_sync(cfg, progress=progress)
             rows.append(row_from_summary(summary))

@@ -174,6 +174,18 @@ def load_profile(name: str):
 # Command lines (pure)
 # ------------------------------------------------------------------------------------------------
 
+# The simulated vehicle. The MPC's model is Eq. 1 with the Crazyflie parameters; a real vehicle never matches its
+# model exactly, and the paper flew a real one. ``realistic`` (the default of every scenario) makes the plant's
+# attitude response 20 % slower and its drag 40 % larger than the model (uav fly --plant-mismatch 0.2) and adds
+# 0.3 m/s wind gusts. ``ideal`` flies the model itself: then the edge's delay compensation is exact and even
+# 1 s of uplink latency costs almost no tracking accuracy, which no real UAV shows.
+PLANTS: dict[str, tuple[str, ...]] = {
+    "realistic": ("--plant-mismatch", "0.2", "--gust", "0.3"),
+    "ideal": (),
+}
+DEFAULT_PLANT = "realistic"
+
+
 @dataclass
 class RunConfig:
     profile: str
@@ -190,8 +202,11 @@ class RunConfig:
     plots: bool = True
     python: str = field(default_factory=lambda: sys.executable)
     cli: tuple[str, ...] | None = None  # the command prefix; default ``python -m uavedge.cli`` (tests fake it)
-    agent_args: tuple[str, ...] = ()  # extra `uav fly` flags, e.g. ("--gust", "0.3")
+    plant: str = DEFAULT_PLANT       # the simulated vehicle, see PLANTS
+    agent_args: tuple[str, ...] = ()  # extra `uav fly` flags, e.g. ("--gust", "0.3"); they override the plant's
     edge_args: tuple[str, ...] = ()   # extra `edge serve` flags
+
+
 
 
 def default_out_dir(profile: str, policy: str, root: str | Path = "runs") -> Path:
@@ -228,7 +243,7 @@ def uav_argv(cfg: RunConfig, edge: str, kpi_port: int, t0: float, duration: floa
                         "--log", str(log), "--seed", str(cfg.seed), "--start-at", f"{t0:.6f}"]
     if cfg.fallback:
         argv += ["--fallback", cfg.fallback]
-    return argv + list(cfg.agent_args)
+    return argv + list(PLANTS[cfg.plant]) + list(cfg.agent_args)
 
 
 def free_udp_port() -> int:
@@ -589,6 +604,7 @@ def finish_run(run_dir: Path, cfg: RunConfig, profile: Any, duration: float, chi
                         exits=exits, ok=ok, errors=errors)
     summary["run_dir"] = str(run_dir)
     summary["fallback"] = cfg.fallback
+    summary["plant"] = cfg.plant
     summary["agent_args"] = list(cfg.agent_args)
     summary["edge_args"] = list(cfg.edge_args)
     summary["interrupted"] = interrupted

@@ -34,7 +34,17 @@ def _check_common(mission: str, duration: Optional[float]) -> None:
         raise typer.Exit(2)
 
 
+def _check_plant(plant: str) -> str:
+    from uavedge.scenario import PLANTS
+
+    if plant not in PLANTS:
+        typer.echo(f"error: --plant: unknown plant {plant!r}; choose one of {', '.join(PLANTS)}", err=True)
+        raise typer.Exit(2)
+    return plant
+
+
 def _extra_args(wind: Optional[str], gust: Optional[float], agent_arg: List[str]) -> tuple[str, ...]:
+    """Agent flags that come after the plant's own (so --gust overrides the plant's gusts)."""
     out: list[str] = []
     if wind is not None:
         out += ["--wind", wind]
@@ -48,6 +58,8 @@ def _extra_args(wind: Optional[str], gust: Optional[float], agent_arg: List[str]
     return tuple(out)
 
 
+_PLANT = typer.Option("realistic", "--plant", help="The simulated vehicle: 'realistic' (not exactly the MPC's "
+                      "model: attitude 20% slower, drag 40% larger, 0.3 m/s gusts) or 'ideal' (the model itself).")
 _WIND = typer.Option(None, "--wind", help="Steady wind X,Y,Z m/s for the simulated vehicle (uav fly --wind).")
 _GUST = typer.Option(None, "--gust", help="Wind gust standard deviation, m/s (uav fly --gust).")
 _AGENT_ARG = typer.Option([], "--agent-arg", help="Extra `uav fly` flags, quoted (e.g. '--dwell 2'); repeatable.")
@@ -69,6 +81,7 @@ def run_command(
     start_delay: float = typer.Option(5.0, "--start-delay", help="Seconds from the edge's ready line to the "
                                       "mission start T0 (time for the agent to connect)."),
     no_plots: bool = typer.Option(False, "--no-plots", help="Skip the plots (regenerate with `uavedge report`)."),
+    plant: str = _PLANT,
     wind: Optional[str] = _WIND,
     gust: Optional[float] = _GUST,
     agent_arg: List[str] = _AGENT_ARG,
@@ -89,7 +102,7 @@ def run_command(
         raise typer.Exit(2)
     cfg = RunConfig(profile=profile, policy=policy, mission=mission, duration_s=duration, seed=seed, out_dir=out,
                     solver=solver, fallback=fallback, start_delay_s=start_delay, plots=not no_plots,
-                    agent_args=_extra_args(wind, gust, agent_arg),
+                    plant=_check_plant(plant), agent_args=_extra_args(wind, gust, agent_arg),
                     edge_args=tuple(w for a in edge_arg for w in a.split()))
     summary = run_sync(cfg, progress=not quiet)
     typer.echo(summary_table(summary))
@@ -131,6 +144,7 @@ def compare_command(
     out: Optional[Path] = typer.Option(None, "--out", help="Folder for the runs and the tables "
                                        "(default runs/<time>-compare/)."),
     solver: Optional[str] = typer.Option(None, "--solver", help="The edge's NMPC solver."),
+    plant: str = _PLANT,
     wind: Optional[str] = _WIND,
     gust: Optional[float] = _GUST,
     agent_arg: List[str] = _AGENT_ARG,
@@ -169,7 +183,7 @@ def compare_command(
     out_dir = out or Path("runs") / f"{time.strftime('%Y%m%d-%H%M%S')}-compare"
     rows = run_compare(combinations(list(profile), list(policy), names), seeds, out_dir, duration_s=duration,
                        mission=mission, solver=solver, progress=not quiet,
-                       agent_args=_extra_args(wind, gust, agent_arg),
+                       plant=_check_plant(plant), agent_args=_extra_args(wind, gust, agent_arg),
                        edge_args=tuple(w for a in edge_arg for w in a.split()),
                        on_result=lambda s: typer.echo(summary_table(s) + "\n"))
     typer.echo(to_markdown(rows))
