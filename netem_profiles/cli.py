@@ -12,7 +12,7 @@ from typing import Optional
 import typer
 
 from netem_profiles.profile import Profile, ProfileError, list_profiles, load_profile
-from uavedge.netaddr import parse_hostport
+from uavedge.netaddr import hostport_flag
 
 app = typer.Typer(
     no_args_is_help=True,
@@ -31,15 +31,6 @@ def _profile(value: str) -> Profile:
     except ProfileError as exc:  # printed unwrapped: the message names file, phase and field
         typer.echo(f"error: bad profile: {exc}", err=True)
         raise typer.Exit(2) from None
-
-
-def _hostport(value: Optional[str], flag: str):
-    if value is None:
-        return None
-    try:
-        return parse_hostport(value, field=flag)
-    except ValueError as exc:
-        raise typer.BadParameter(str(exc), param_hint=flag) from None
 
 
 @app.command("list")
@@ -114,9 +105,9 @@ def relay_command(
     from netem_profiles.relay import run_relay
 
     prof = _profile(profile)
-    listen_a = _hostport(listen, "--listen")
-    edge_a = _hostport(edge, "--edge")
-    kpi_a = _hostport(kpi_to, "--kpi-to")
+    listen_a = hostport_flag(listen, "--listen")
+    edge_a = hostport_flag(edge, "--edge")
+    kpi_a = hostport_flag(kpi_to, "--kpi-to")
     try:
         _run_with_signals(lambda stop: run_relay(prof, listen_a, edge_a, kpi_to=kpi_a, seed=seed,
                                                  start_at=start_at, stop_event=stop))
@@ -150,8 +141,8 @@ def apply_command(
     if dry_run:
         typer.echo(dry_run_text(prof, dev, link), nl=False)
         return
-    kpi_a = _hostport(kpi_to, "--kpi-to")
-    bulk_a = _hostport(bulk_to, "--bulk-to")
+    kpi_a = hostport_flag(kpi_to, "--kpi-to")
+    bulk_a = hostport_flag(bulk_to, "--bulk-to")
     failures = _run_with_signals(lambda stop: run_apply(prof, dev, link, tc=tc, start_at=start_at, kpi_to=kpi_a,
                                                         bulk_to=bulk_a, stop_event=stop))
     raise typer.Exit(1 if failures else 0)

@@ -317,11 +317,19 @@ class AgentCore:
         return self.cfg.policy != "edge-only"
 
     def _edge_input(self, now: float, u_pid: np.ndarray) -> tuple[np.ndarray, str]:
+        """The newest command over its own period, then its plan, then a gap filler; never a re-applied command.
+
+        With an onboard controller, the plan is played while the command's state is younger than the stale
+        bound and the hot-standby PID fills the gap ("pid_fill"). ``edge-only`` has no onboard controller: it
+        plays the whole plan, however old, as the edge meant it, then gives the LLC its neutral setpoint, a
+        level hover input ("hover")."""
         c = self.cmd
-        if not self.has_onboard:
-            return self._edge_only_input(now)
+        if self.has_onboard:
+            fill, fill_source, plan_age_limit = u_pid, "pid_fill", self.cfg.stale_bound
+        else:
+            fill, fill_source, plan_age_limit = np.array(self.cfg.vehicle.u_hover, dtype=float), "hover", math.inf
         if c is None:
-            return u_pid, "pid_fill"
+            return fill, fill_source
         age = now - c.t_arrival
         if not c.applied:
             c.applied = True
@@ -329,31 +337,11 @@ class AgentCore:
             return c.u, "mpc"
         if age < HOLD_PERIODS * self.kpi.t_exec:
             return c.u, "mpc"  # still within its own period (+ jitter margin; the tick is faster than commands)
-        if c.plan and now - c.t_capture <= self.cfg.stale_bound:
+        if c.plan and now - c.t_capture <= plan_age_limit:
             j = int(age / self.kpi.t_exec)
             if j < len(c.plan):
                 return np.array(c.plan[j], dtype=float), "plan"
-        return u_pid, "pid_fill"
-
-    def _edge_only_input(self, now: float) -> tuple[np.ndarray, str]:
-        """``edge-only``: the newest command (fresh or late), then its plan as the edge meant it, however old;
-        where nothing covers the moment, a level hover input (the LLC's neutral setpoint, never a re-applied
-        command)."""
-        c = self.cmd
-        hover = np.array(self.cfg.vehicle.u_hover, dtype=float)
-        if c is None:
-            return hover, "hover"
-        age = now - c.t_arrival
-        if not c.applied:
-            c.applied = True
-            self.stats.inc("commands_applied")
-            return c.u, "mpc"
-        if age < HOLD_PERIODS * self.kpi.t_exec:
-            return c.u, "mpc"
-        j = int(age / self.kpi.t_exec)
-        if c.plan and j < len(c.plan):
-            return np.array(c.plan[j], dtype=float), "plan"
-        return hover, "hover"
+        return fill, fill_source
 
     def _row(self, now: float, t: float, view: KpiView, target, source: str) -> dict[str, Any]:
         x = self.vehicle.x

@@ -13,20 +13,11 @@ import typer
 
 from uavedge.keys import KeyError_, load_key
 from uavedge.missions import MISSIONS, by_name
-from uavedge.netaddr import parse_hostport
+from uavedge.netaddr import hostport_flag
 from uavedge.stats import setup_logging
 
 app = typer.Typer(no_args_is_help=True, add_completion=False, pretty_exceptions_enable=False,
                   help="The UAV agent: simulated vehicle, onboard PID, KPI monitor and the two-level switch.")
-
-
-def _hostport(value: Optional[str], flag: str):
-    if value is None:
-        return None
-    try:
-        return parse_hostport(value, field=flag)
-    except ValueError as exc:
-        raise typer.BadParameter(str(exc), param_hint=flag) from None
 
 
 def _vec3(value: str, flag: str) -> tuple[float, float, float]:
@@ -114,8 +105,8 @@ def fly(
     from uav_agent.switch import POLICIES
 
     setup_logging(log_level)
-    edge_addr = _hostport(edge, "--edge")
-    bind_addr = _hostport(bind, "--bind")
+    edge_addr = hostport_flag(edge, "--edge")
+    bind_addr = hostport_flag(bind, "--bind")
     if kpi_port is not None and not 0 <= kpi_port <= 65535:
         raise typer.BadParameter(f"port {kpi_port} out of range 0-65535", param_hint="--kpi-port")
     try:

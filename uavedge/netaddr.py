@@ -20,3 +20,15 @@ def parse_hostport(text: str, *, field: str = "address") -> tuple[str, int]:
     if not 0 <= port <= 65535:
         raise ValueError(f"{field}: port {port} out of range 0-65535")
     return host, port
+
+
+def hostport_flag(value: str | None, flag: str) -> tuple[str, int] | None:
+    """A HOST:PORT command-line flag (None stays None); a bad value is a usage error naming ``flag``."""
+    import typer
+
+    if value is None:
+        return None
+    try:
+        return parse_hostport(value, field=flag)
+    except ValueError as exc:
+        raise typer.BadParameter(str(exc), param_hint=flag) from None
