@@ -9,6 +9,9 @@ source "$(dirname "$(readlink -f "$0")")/lib.sh"
 : "${SEED:=1}" "${START_DELAY:=5}"
 extra=()   # FALLBACK unset: the agent's default for the policy (home for paper, continue otherwise)
 if [ -n "${FALLBACK:-}" ]; then extra+=(--fallback "$FALLBACK"); fi
+# The simulated vehicle, as `uavedge scenario run --plant` (default realistic: not exactly the MPC's model).
+read -r -a plant_flags <<<"$(python3 -c 'import sys; from uavedge.scenario import PLANTS; print(" ".join(PLANTS[sys.argv[1]]))' "${PLANT:-realistic}")"
+extra+=("${plant_flags[@]}")
 if [ -z "${DURATION:-}" ]; then   # default: the whole profile
     DURATION=$(python3 -c 'import sys, netem_profiles as n; print(n.load_profile(sys.argv[1]).duration_s)' "$PROFILE")
 fi
