@@ -644,6 +644,9 @@ def summary_table(summary: dict[str, Any]) -> str:
         rows.append(("target" if c["passed"] else "MISSED", f"{c['name']}: {c['detail']}"))
     if summary.get("run_dir"):
         rows.append(("folder", summary["run_dir"]))
+        plots = Path(summary["run_dir"]) / "plots"
+        if plots.is_dir() and any(plots.glob("*.png")):
+            rows.append(("plots", f"{plots}/ (Fig. 3-7 and SINR; redraw with `uavedge report {summary['run_dir']}`)"))
     width = max(len(k) for k, _ in rows)
     return "\n".join(f"{k:<{width}}  {v}" for k, v in rows)
 
