@@ -126,41 +126,36 @@ def _err_lat(tel: Telemetry, path: Path, meta: dict[str, Any], e: str, lat: str,
     return path
 
 
-def fig7_error(tel: Telemetry, path: Path, meta: dict[str, Any]) -> Path:
+def _threshold_plot(tel: Telemetry, path: Path, meta: dict[str, Any], series, threshold: tuple[float, str],
+                    ylabel: str, title: str, height: float, legend_loc: str) -> Path:
+    """Time series against a switching threshold, with the onboard spans shaded (Fig. 7, SINR)."""
     plt = _plt()
-    t = tel["t"]
-    fig, ax = plt.subplots(figsize=(9, 4))
-    ax.plot(*_xy(tel, "e"), color="0.6", lw=0.8, label="e (raw, Eq. 10)")
-    ax.plot(*_xy(tel, "e_window"), "k", lw=1.5, label="e (sliding window)")
-    ax.axhline(E_TH_M, color="tab:red", lw=1.2, label=f"e_th = {E_TH_M} m")
-    _shade(ax, _onboard_spans(t, tel["mode"]))
+    fig, ax = plt.subplots(figsize=(9, height))
+    for name, style, lw, label in series:
+        ax.plot(*_xy(tel, name), style, lw=lw, label=label)
+    ax.axhline(threshold[0], color="tab:red", lw=1.2, label=threshold[1])
+    _shade(ax, _onboard_spans(tel["t"], tel["mode"]))
     ax.set_xlabel("t (s)")
-    ax.set_ylabel("estimated error (m)")
+    ax.set_ylabel(ylabel)
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=8, loc="upper right")
-    ax.set_title(_title(meta, "Fig. 7: estimated error"))
+    ax.legend(fontsize=8, loc=legend_loc)
+    ax.set_title(_title(meta, title))
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
+
+
+def fig7_error(tel: Telemetry, path: Path, meta: dict[str, Any]) -> Path:
+    return _threshold_plot(tel, path, meta, [("e", "0.6", 0.8, "e (raw, Eq. 10)"),
+                                             ("e_window", "k", 1.5, "e (sliding window)")],
+                           (E_TH_M, f"e_th = {E_TH_M} m"), "estimated error (m)", "Fig. 7: estimated error",
+                           4.0, "upper right")
 
 
 def sinr_plot(tel: Telemetry, path: Path, meta: dict[str, Any]) -> Path:
-    plt = _plt()
-    t = tel["t"]
-    fig, ax = plt.subplots(figsize=(9, 3.5))
-    ax.plot(*_xy(tel, "sinr_db"), "tab:green", lw=1.2, label="SINR (dB)")
-    ax.axhline(S_TH_DB, color="tab:red", lw=1.2, label=f"s_th = {S_TH_DB:g} dB")
-    _shade(ax, _onboard_spans(t, tel["mode"]))
-    ax.set_xlabel("t (s)")
-    ax.set_ylabel("SINR (dB)")
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=8, loc="lower right")
-    ax.set_title(_title(meta, "SINR and s_th"))
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _threshold_plot(tel, path, meta, [("sinr_db", "tab:green", 1.2, "SINR (dB)")],
+                           (S_TH_DB, f"s_th = {S_TH_DB:g} dB"), "SINR (dB)", "SINR and s_th", 3.5, "lower right")
 
 
 def make_plots(tel: Telemetry, out_dir: str | Path, meta: dict[str, Any] | None = None) -> list[Path]:
