@@ -64,17 +64,36 @@ def test_impossible_samples_rejected():
 def test_old_samples_give_way_to_fresh_ones():
     f = TimeSyncFilter(max_age=10.0)
     f.add(*exchange(0.0, 1.0, 0.001, 0.0, 0.001))   # very good, but old
-    f.add(*exchange(100.0, 1.5, 0.2, 0.0, 0.2))     # worse, fresh
-    assert f.offset(now=100.5) == pytest.approx(1.5)
-    assert f.offset() == pytest.approx(1.0)         # without now: min RTT overall
+    f.add(*exchange(5.0, 1.5, 0.2, 0.0, 0.2))       # worse, fresh
+    assert f.offset() == pytest.approx(1.0)         # both inside the window: min RTT
+    assert f.offset(now=12.0) == pytest.approx(1.5)  # at 12 s the good one is older than max_age
+    f.add(*exchange(100.0, 2.0, 0.3, 0.0, 0.3))
+    assert f.offset() == pytest.approx(2.0)         # the window moved past both
+    assert f.offset(now=500.0) == pytest.approx(2.0)  # all stale: the newest is the best there is
 
 
-def test_window_bounds_memory():
-    f = TimeSyncFilter(window=4)
-    f.add(*exchange(0.0, 9.0, 0.001, 0.0, 0.001))
-    for i in range(1, 5):
-        f.add(*exchange(i, 1.0, 0.1, 0.0, 0.1))
-    assert f.offset() == pytest.approx(1.0)  # the best sample slid out of the window
+def test_window_keeps_the_pre_congestion_sample_through_a_long_congestion():
+    """20 s of a saturated uplink (1.4 s up, 60 ms down, 10 exchanges a second) after a good minute: the
+    filter keeps the fast pre-congestion sample, so the offset stays right instead of drifting by half the
+    asymmetry (0.67 s)."""
+    f = TimeSyncFilter()
+    true_offset = -42.0
+    for i in range(100):
+        f.add(*exchange(i * 0.1, true_offset, 0.004, 0.0005, 0.004))
+    for i in range(200):
+        f.add(*exchange(10.0 + i * 0.1, true_offset, 1.4, 0.0005, 0.06))
+    assert f.offset(now=30.0) == pytest.approx(true_offset, abs=0.005)
+
+
+def test_candidates_stay_few_and_capped():
+    rng = random.Random(3)
+    f = TimeSyncFilter(window=8, max_age=1e9)
+    for i in range(10_000):
+        f.add(*exchange(float(i), 0.0, rng.uniform(0.001, 0.5), 0.0, rng.uniform(0.001, 0.5)))
+    assert len(f._cands) <= 8
+    ts = [c.t_local for c in f._cands]
+    rtts = [c.rtt for c in f._cands]
+    assert ts == sorted(ts) and rtts == sorted(rtts)
     with pytest.raises(ValueError):
         TimeSyncFilter(window=0)
 

@@ -250,3 +250,19 @@ def test_uav_side_never_imports_casadi_or_the_edge():
             "assert not bad, bad")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert r.returncode == 0, r.stderr
+
+
+def test_a_new_edge_incarnation_starts_the_clock_offset_over():
+    """An edge restarted on another host has another clock: the old offset must not carry over."""
+    core = make()
+    old = Edge(core, epoch=1000 << 16)
+    sync = lambda e, t, off: e.s.seal(wire.TIME_SYNC, {"t1": t - 0.01, "t2": t - 0.005 + off, "t3": t - 0.005 + off},
+                                      t, uav_id=core.cfg.uav_id)
+    core.on_datagram(old.welcome(0.01), 0.01)
+    core.on_datagram(sync(old, 0.1, 5.0), 0.1)
+    assert core.offset == pytest.approx(5.0)
+    new = Edge(core, epoch=2000 << 16)
+    core.on_datagram(sync(new, 0.2, -3.0), 0.2)  # the new edge's first reply, much slower would not matter
+    assert core.offset == pytest.approx(-3.0)
+    core.on_datagram(sync(old, 0.3, 5.0), 0.3)   # a late reply from the old incarnation is ignored
+    assert core.offset == pytest.approx(-3.0)

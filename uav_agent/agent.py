@@ -147,7 +147,7 @@ class AgentCore:
             self._on_command(msg, now)
         elif msg.type == wire.TIME_SYNC:
             b = msg.body
-            if "t2" in b and "t3" in b:
+            if "t2" in b and "t3" in b and self._adopt_edge(msg.epoch):
                 self.stats.inc("time_sync_rx")
                 if self.sync.add(b["t1"], b["t2"], b["t3"], now) is not None:
                     self.offset = self.sync.offset(now)
@@ -178,6 +178,8 @@ class AgentCore:
         self.edge_epoch = epoch
         self.kpi.reset_session()
         self.cmd = None
+        self.sync = TimeSyncFilter()  # a new edge may run on another host: its clock offset starts over
+        self.offset = None
         self.stats.inc("edge_sessions")
         return True
 

@@ -8,7 +8,7 @@ reply, the UAV stamps t4 on receipt. Then (RFC 5905, section 8)::
     rtt    = (t4 - t1) - (t3 - t2)
 
 The error of one sample is at most rtt / 2, and it is smallest when both legs are fast, so the filter keeps
-the sample of minimum RTT within a sliding window (the NTP clock filter's idea). There is no RTT cap, unlike
+the sample of minimum RTT within a sliding time window (the NTP clock filter's idea). There is no RTT cap, unlike
 PX4's timesync, which drops every sample above 10 ms: over a congested 5G uplink, RTTs of hundreds of ms
 are the normal case and the minimum of a window is still the best estimate available.
 """
@@ -39,14 +39,23 @@ class SyncSample:
 
 
 class TimeSyncFilter:
-    """Keeps the minimum-RTT sample among the last ``window`` samples no older than ``max_age`` seconds."""
+    """The minimum-RTT sample among those of the last ``max_age`` seconds (sliding-window minimum).
 
-    def __init__(self, window: int = 64, max_age: float = 120.0) -> None:
+    Clocks drift by parts per million, so one good sample stays good for a minute or more; a long window is
+    what keeps the estimate right through a long congestion, when every new exchange is slow and asymmetric
+    (a saturated uplink, a fast downlink: a sample's bias is half the asymmetry, hundreds of ms here).
+    A monotonic deque keeps only the candidates (each the fastest sample of some suffix of the window), so
+    :meth:`add` and :meth:`best` are O(1) amortised; ``window`` caps how many candidates are kept.
+    """
+
+    def __init__(self, window: int = 4096, max_age: float = 60.0) -> None:
         if window < 1:
             raise ValueError("window must be >= 1")
+        if max_age <= 0:
+            raise ValueError("max_age must be > 0")
         self.window = window
         self.max_age = max_age
-        self._samples: deque[SyncSample] = deque(maxlen=window)
+        self._cands: deque[SyncSample] = deque()  # increasing t_local and increasing rtt
         self.n_samples = 0
         self.n_rejected = 0
 
@@ -57,24 +66,30 @@ class TimeSyncFilter:
             self.n_rejected += 1
             return None
         sample = SyncSample(t4, ((t2 - t1) + (t3 - t4)) / 2.0, rtt)
-        self._samples.append(sample)
+        c = self._cands
+        while c and c[-1].rtt >= rtt:
+            c.pop()
+        c.append(sample)
+        while c[0].t_local < t4 - self.max_age or len(c) > self.window:
+            c.popleft()
         self.n_samples += 1
         return sample
 
     def best(self, now: float | None = None) -> SyncSample | None:
-        """The minimum-RTT sample (prefer fresh ones: samples older than ``max_age`` are ignored if any
-        younger one exists)."""
-        if not self._samples:
+        """The minimum-RTT sample of the window; with ``now``, of the samples no older than ``max_age`` at
+        ``now`` if any (else the newest one: stale, but the best there is)."""
+        if not self._cands:
             return None
-        pool = list(self._samples)
-        if now is not None:
-            young = [s for s in pool if now - s.t_local <= self.max_age]
-            pool = young or pool
-        return min(pool, key=lambda s: s.rtt)
+        if now is None:
+            return self._cands[0]
+        for s in self._cands:
+            if now - s.t_local <= self.max_age:
+                return s
+        return self._cands[-1]
 
     @property
     def has_estimate(self) -> bool:
-        return bool(self._samples)
+        return bool(self._cands)
 
     def offset(self, now: float | None = None) -> float | None:
         b = self.best(now)
