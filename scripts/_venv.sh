@@ -11,8 +11,12 @@ fi
 stamp="$VENV/.uavedge-installed-$(cat "$ROOT/pyproject.toml" | sha256sum | cut -c1-16)-${EXTRAS}"
 if [ ! -f "$stamp" ]; then
   echo ">> installing uavedge[$EXTRAS] into $VENV (first run: a few minutes)" >&2
-  "$VENV/bin/python" -m pip install -q --upgrade pip >&2
-  "$VENV/bin/python" -m pip install -q -e "$ROOT[$EXTRAS]" >&2
+  log="$VENV/install.log"
+  if ! { "$VENV/bin/python" -m pip install -q --upgrade pip && "$VENV/bin/python" -m pip install -q -e "$ROOT[$EXTRAS]"; } >"$log" 2>&1; then
+    tail -n 40 "$log" >&2
+    echo ">> install failed; the whole log is $log" >&2
+    exit 1
+  fi
   touch "$stamp"
 fi
 export PATH="$VENV/bin:$PATH"
