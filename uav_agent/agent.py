@@ -31,7 +31,7 @@ from uavedge.stats import Stats
 from uav_agent.kpi import FRESH, STALE, STALE_BOUND_S, KpiMonitor, KpiSample
 from uav_agent.pid import PositionPid
 from uav_agent.planner import FallbackPlanner
-from uav_agent.sim import Odometry, Vehicle, Wind
+from uav_agent.sim import VICON_ATT_STD, VICON_POS_STD, VICON_VEL_STD, Odometry, Vehicle, Wind
 from uav_agent.sinr import SILENT_TIMEOUT_S, SinrMonitor
 from uav_agent.switch import EDGE, ONBOARD, KpiView, default_fallback, make_policy
 
@@ -68,9 +68,9 @@ class AgentConfig:
     reopen_after: float = 1.0            # no command for this long: the session is presumed lost, say hello
     rate_hz: float | None = None         # command rate asked for in hello
     wind: Wind | None = None
-    pos_noise: float = 0.002
-    vel_noise: float = 0.005
-    att_noise: float = 0.0002
+    pos_noise: float = VICON_POS_STD
+    vel_noise: float = VICON_VEL_STD
+    att_noise: float = VICON_ATT_STD
     seed: int | None = None
     vehicle: VehicleParams = CRAZYFLIE   # what the onboard PID and the input bounds assume (the model)
     plant: VehicleParams | None = None   # the simulated vehicle's true parameters (None: exactly the model)
@@ -287,7 +287,8 @@ class AgentCore:
                 self.planner.release()
                 self.stats.inc("edge_engagements" if decision.reason == "engaged" else "switches_to_edge")
         self.mode, self.reason = decision.mode, decision.reason
-        target = self.planner.reference(t) if self.mode == ONBOARD else self.cfg.mission.reference(t)
+        ref = self.cfg.mission.reference(t)  # computed once per tick: the PID's target on the edge, and the log's
+        target = self.planner.reference(t) if self.mode == ONBOARD else ref
         u_pid = self.pid.update(period, self.x_meas, target)  # hot standby: runs every tick
         u_target, source = u_pid, "pid"
         if self.mode == EDGE:
@@ -311,7 +312,7 @@ class AgentCore:
             self.stats.inc("ticks_plan")
         elif source == "pid_fill":
             self.stats.inc("ticks_pid_fill")
-        return self._row(now, t, view, target, source)
+        return self._row(now, t, view, ref, target, source)
 
     @property
     def has_onboard(self) -> bool:
@@ -345,9 +346,8 @@ class AgentCore:
                 return np.array(c.plan[j], dtype=float), "plan"
         return fill, fill_source
 
-    def _row(self, now: float, t: float, view: KpiView, target, source: str) -> dict[str, Any]:
+    def _row(self, now: float, t: float, view: KpiView, ref, target, source: str) -> dict[str, Any]:
         x = self.vehicle.x
-        ref = self.cfg.mission.reference(t)
         s = self._tick_sample
         row = {
             "t": t, "unix_t": now - self.cfg.clock_offset,

@@ -16,6 +16,10 @@ from uavedge.missions import MISSIONS, by_name
 from uavedge.netaddr import hostport_flag
 from uavedge.stats import setup_logging
 
+from uav_agent.kpi import STALE_BOUND_S
+from uav_agent.sim import VICON_ATT_STD, VICON_POS_STD, VICON_VEL_STD
+from uav_agent.sinr import SILENT_TIMEOUT_S
+
 app = typer.Typer(no_args_is_help=True, add_completion=False, pretty_exceptions_enable=False,
                   help="The UAV agent: simulated vehicle, onboard PID, KPI monitor and the two-level switch.")
 
@@ -74,7 +78,7 @@ def fly(
                                      "offset)."),
     kpi_speed: str = typer.Option("max", "--kpi-speed",
                                   help="v in Eq. 8-9: measured, reference (mission speed) or max (default)."),
-    stale_bound: float = typer.Option(0.15, "--stale-bound",
+    stale_bound: float = typer.Option(STALE_BOUND_S, "--stale-bound",
                                       help="Commands whose state is older than this (s) are never applied."),
     deadline: Optional[float] = typer.Option(None, "--deadline",
                                              help="resilient: onboard after this long (s) without a fresh "
@@ -84,7 +88,7 @@ def fly(
     timeout: Optional[float] = typer.Option(None, "--timeout", help="timeout policy: COM_OF_LOSS_T (s, default 1)."),
     rtt_threshold: Optional[float] = typer.Option(None, "--rtt-threshold",
                                                   help="rtt policy: latency threshold (s, default 0.25)."),
-    sinr_timeout: float = typer.Option(1.5, "--sinr-timeout",
+    sinr_timeout: float = typer.Option(SILENT_TIMEOUT_S, "--sinr-timeout",
                                        help="A KPI feed without a SINR value for this long (s) is bad signal."),
     rate_hz: Optional[float] = typer.Option(None, "--rate", help="Command rate to ask the edge for (Hz)."),
     wind: Optional[str] = typer.Option(None, "--wind", help="Steady wind X,Y,Z in m/s (default: none)."),
@@ -154,8 +158,9 @@ def fly(
                       duration=duration, start_at=start_at, clock_offset=clock_offset, sensor_rate=sensor_rate,
                       control_rate=control_rate, latency=latency, kpi_speed=kpi_speed, stale_bound=stale_bound,
                       sinr_enabled=kpi_port is not None, sinr_timeout=sinr_timeout, rate_hz=rate_hz,
-                      wind=wind_obj, pos_noise=0.002 if noise else 0.0, vel_noise=0.005 if noise else 0.0,
-                      att_noise=0.0002 if noise else 0.0,
+                      wind=wind_obj, pos_noise=VICON_POS_STD if noise else 0.0,
+                      vel_noise=VICON_VEL_STD if noise else 0.0,
+                      att_noise=VICON_ATT_STD if noise else 0.0,
                       plant=mismatched(CRAZYFLIE, plant_mismatch) if plant_mismatch else None,
                       seed=seed)
     if rate_hz:

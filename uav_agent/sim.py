@@ -99,14 +99,18 @@ def _rk4_disturbed(x, u, h, p, d_acc) -> np.ndarray:
     return x + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
 
 
+# Vicon-like odometry noise (1 sigma): 2 mm position, 5 mm/s velocity, 0.2 mrad attitude.
+VICON_POS_STD, VICON_VEL_STD, VICON_ATT_STD = 0.002, 0.005, 0.0002
+
+
 class Odometry:
     """A Vicon-like source: the full state x with Gaussian noise (default 2 mm, 5 mm/s, 0.2 mrad).
 
     ``rate_hz`` is the sensor rate (50-100 Hz); :meth:`due` says when the next sample is due.
     """
 
-    def __init__(self, rate_hz: float = 50.0, pos_std: float = 0.002, vel_std: float = 0.005,
-                 att_std: float = 0.0002, seed: int | None = None) -> None:
+    def __init__(self, rate_hz: float = 50.0, pos_std: float = VICON_POS_STD, vel_std: float = VICON_VEL_STD,
+                 att_std: float = VICON_ATT_STD, seed: int | None = None) -> None:
         if not 1.0 <= rate_hz <= 1000.0:
             raise ValueError("--sensor-rate: must be between 1 and 1000 Hz")
         self.rate_hz = rate_hz
