@@ -23,7 +23,7 @@ import sys
 import time
 from dataclasses import dataclass, field
 
-from netem_profiles.engine import ImpairmentEngine
+from netem_profiles.engine import EngineStats, ImpairmentEngine
 from netem_profiles.profile import PhaseState, Profile, load_profile
 from uavedge.modem_feed import FEED_PERIOD_S, encode
 from uavedge.netaddr import parse_hostport
@@ -46,12 +46,17 @@ class RelayStats:
     stray: int = 0
     kpi_sent: int = 0
     uavs: int = 0
-    per_direction: dict = field(default_factory=lambda: {"uplink": {}, "downlink": {}})
 
-    def as_dict(self) -> dict:
-        d = {"event": "stats", **{k: v for k, v in self.__dict__.items() if k != "per_direction"}}
-        d["uplink"] = self.per_direction["uplink"]
-        d["downlink"] = self.per_direction["downlink"]
+    def as_dict(self, engines: dict[str, list[EngineStats]] | None = None) -> dict:
+        """The stats line; ``engines`` adds each direction's engine counters, summed over the UAVs
+        (``max_held``: the largest of them)."""
+        d = {"event": "stats", **self.__dict__}
+        for direction, stats in (engines or {}).items():
+            total: dict[str, int] = {}
+            for st in stats:
+                for k, v in st.as_dict().items():
+                    total[k] = max(total.get(k, 0), v) if k == "max_held" else total.get(k, 0) + v
+            d[direction] = total
         return d
 
 
@@ -164,7 +169,7 @@ class Relay:
             self._send_up(uav, data)
         uav.pending.clear()
 
-    def _account(self, direction: str, engine: ImpairmentEngine, v) -> None:
+    def _account(self, v) -> None:
         s = self.stats
         if not v.departures:
             if v.reason == "loss":
@@ -178,7 +183,6 @@ class Relay:
             s.duplicated += len(v.departures) - 1
         if v.reordered:
             s.reordered += 1
-        s.per_direction[direction] = engine.stats.as_dict()
 
     def _schedule(self, departures: list[float], send, data: bytes) -> None:
         now = self.loop.time()
@@ -196,7 +200,7 @@ class Relay:
         now = self.loop.time()
         self._sync(uav, self.state(), now)
         v = uav.up.submit(now, len(data))
-        self._account("uplink", uav.up, v)
+        self._account(v)
         self._schedule(v.departures, lambda d, u=uav: self._send_up(u, d), data)
 
     def _send_up(self, uav: _Uav, data: bytes) -> None:
@@ -216,7 +220,7 @@ class Relay:
         now = self.loop.time()
         self._sync(uav, self.state(), now)
         v = uav.down.submit(now, len(data))
-        self._account("downlink", uav.down, v)
+        self._account(v)
         self._schedule(v.departures, lambda d, u=uav: self._send_down(u, d), data)
 
     def _send_down(self, uav: _Uav, data: bytes) -> None:
@@ -306,7 +310,8 @@ async def run_relay(profile: Profile | str, listen, edge, kpi_to=None, seed: int
             await stop.wait()
     finally:
         relay.close()
-        stats = relay.stats.as_dict()
+        stats = relay.stats.as_dict({"uplink": [u.up.stats for u in relay.uavs.values()],
+                                     "downlink": [u.down.stats for u in relay.uavs.values()]})
         stats["profile"] = prof.name
         stats["seed"] = relay.seed
         if not quiet:
