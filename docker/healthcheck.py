@@ -32,7 +32,7 @@ def probe(addr: tuple[str, int], key: bytes, timeout: float) -> bool:
             sock.settimeout(left)
             try:
                 data, _ = sock.recvfrom(wire.MAX_DATAGRAM)
-            except (TimeoutError, socket.timeout):
+            except TimeoutError:
                 return False
             try:
                 msg = opener.open(data)

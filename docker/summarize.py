@@ -70,19 +70,31 @@ def main(argv: list[str] | None = None) -> int:
         errors.append("no telemetry rows")
         ok = False
     profile = load_profile(args.profile)
-    summary = summarize(tel, profile=args.profile, policy=args.policy, mission=args.mission,
-                        duration_s=args.duration, seed=args.seed,
-                        impairments=profile_impairments(profile, args.duration), counters=counters,
-                        exits=exits, ok=ok, errors=errors)
+    summary = summarize(
+        tel,
+        profile=args.profile,
+        policy=args.policy,
+        mission=args.mission,
+        duration_s=args.duration,
+        seed=args.seed,
+        impairments=profile_impairments(profile, args.duration),
+        counters=counters,
+        exits=exits,
+        ok=ok,
+        errors=errors,
+    )
     summary["run_dir"] = str(args.run_dir)
     summary["runner"] = "docker compose"
     summary["interrupted"] = args.interrupted
     summary["checks"] = [c.as_dict() for c in check_targets(summary)]
     write_summary(summary, args.run_dir / "summary.json")
     failed = [c["name"] for c in summary["checks"] if not c["passed"]]
-    print(f"summary: {args.run_dir / 'summary.json'}: ok={summary['ok']}, "
-          f"rmse {summary['tracking'].get('rmse_m')} m, {len(summary['switches'])} switches"
-          + (f"; failed checks: {', '.join(failed)}" if failed else "; all checks passed"), file=sys.stderr)
+    print(
+        f"summary: {args.run_dir / 'summary.json'}: ok={summary['ok']}, "
+        f"rmse {summary['tracking'].get('rmse_m')} m, {len(summary['switches'])} switches"
+        + (f"; failed checks: {', '.join(failed)}" if failed else "; all checks passed"),
+        file=sys.stderr,
+    )
     return 0 if summary["ok"] else 1
 
 

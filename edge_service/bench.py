@@ -17,6 +17,8 @@ solve_ms) and the state-to-command latency.
 from __future__ import annotations
 
 import asyncio
+import contextlib
+import itertools
 import json
 import os
 import subprocess
@@ -40,16 +42,27 @@ def bench_mpc(solvers: list[str], horizon: int, seconds: float) -> dict:
     from uavedge.missions import by_name
 
     mission = by_name("circle")
-    out: dict = {"solvers": {}, "fast": FAST, "reference": REFERENCE, "horizon": horizon, "seconds": seconds,
-                 "mission": "circle", "cpus": os.cpu_count(), "load_avg": list(os.getloadavg())}
+    out: dict = {
+        "solvers": {},
+        "fast": FAST,
+        "reference": REFERENCE,
+        "horizon": horizon,
+        "seconds": seconds,
+        "mission": "circle",
+        "cpus": os.cpu_count(),
+        "load_avg": list(os.getloadavg()),
+    }
     for name in solvers:
         c = Controller(name, horizon=horizon)
         run = closed_loop(c, mission, seconds)
         t = run["solve_ms"][1:]
         out["solvers"][name] = {
-            "median_ms": round(float(np.median(t)), 3), "p99_ms": round(float(np.percentile(t, 99)), 3),
-            "max_ms": round(float(t.max()), 3), "rmse_m": round(tracking_rmse(run, mission.lead_in_s), 6),
-            "cold_ms": round(float(run["solve_ms"][0]), 3), "solves": int(len(t)),
+            "median_ms": round(float(np.median(t)), 3),
+            "p99_ms": round(float(np.percentile(t, 99)), 3),
+            "max_ms": round(float(t.max()), 3),
+            "rmse_m": round(tracking_rmse(run, mission.lead_in_s), 6),
+            "cold_ms": round(float(run["solve_ms"][0]), 3),
+            "solves": len(t),
             "failed": int(sum(s == "failed" for s in run["status"])),
             "overrun": int(sum(s == "overrun" for s in run["status"])),
         }
@@ -62,16 +75,22 @@ def bench_mpc(solvers: list[str], horizon: int, seconds: float) -> dict:
 
 
 def format_mpc(r: dict) -> str:
-    lines = [f"closed-loop circle, N = {r['horizon']}, {r['seconds']:.0f} s, load avg {r['load_avg'][0]:.2f} "
-             f"on {r['cpus']} CPUs (times exclude the cold start)",
-             f"{'solver':<8} {'median ms':>10} {'p99 ms':>8} {'max ms':>8} {'cold ms':>8} {'RMSE m':>10} "
-             f"{'overrun':>8} {'failed':>7}"]
+    lines = [
+        f"closed-loop circle, N = {r['horizon']}, {r['seconds']:.0f} s, load avg {r['load_avg'][0]:.2f} "
+        f"on {r['cpus']} CPUs (times exclude the cold start)",
+        f"{'solver':<8} {'median ms':>10} {'p99 ms':>8} {'max ms':>8} {'cold ms':>8} {'RMSE m':>10} "
+        f"{'overrun':>8} {'failed':>7}",
+    ]
     for name, s in r["solvers"].items():
-        lines.append(f"{name:<8} {s['median_ms']:>10.3f} {s['p99_ms']:>8.3f} {s['max_ms']:>8.3f} "
-                     f"{s['cold_ms']:>8.2f} {s['rmse_m']:>10.6f} {s['overrun']:>8d} {s['failed']:>7d}")
+        lines.append(
+            f"{name:<8} {s['median_ms']:>10.3f} {s['p99_ms']:>8.3f} {s['max_ms']:>8.3f} "
+            f"{s['cold_ms']:>8.2f} {s['rmse_m']:>10.6f} {s['overrun']:>8d} {s['failed']:>7d}"
+        )
     if "p99_speedup" in r:
-        lines.append(f"p99 speed-up {r['fast']} vs {r['reference']}: {r['p99_speedup']}x; "
-                     f"RMSE difference {100 * r['rmse_rel_diff']:.2f}%")
+        lines.append(
+            f"p99 speed-up {r['fast']} vs {r['reference']}: {r['p99_speedup']}x; "
+            f"RMSE difference {100 * r['rmse_rel_diff']:.2f}%"
+        )
     return "\n".join(lines)
 
 
@@ -80,8 +99,9 @@ def format_mpc(r: dict) -> str:
 # --------------------------------------------------------------------------------------------------
 class _Uav(asyncio.DatagramProtocol):
     def __init__(self, key: bytes, uav_id: str, mission) -> None:
-        from uavedge.wire import EDGE_TO_UAV, Opener, Sealer
         from uavedge.params import CRAZYFLIE
+        from uavedge.wire import EDGE_TO_UAV, Opener, Sealer
+
         self.sealer, self.opener = Sealer(key, uav_id), Opener(key, EDGE_TO_UAV)
         self.mission = mission
         self.x = np.zeros(8)
@@ -98,6 +118,7 @@ class _Uav(asyncio.DatagramProtocol):
 
     def datagram_received(self, data: bytes, addr) -> None:
         from uavedge.wire import Rejected
+
         t = time.time()
         try:
             m = self.opener.open(data)
@@ -122,11 +143,11 @@ class _Uav(asyncio.DatagramProtocol):
 
 def _missed_slots(times: list[float], t0: float, t1: float, period: float) -> tuple[int, int]:
     """(missed, expected) 50 ms slots in [t0, t1] given the arrival times of usable commands."""
-    expected = int(round((t1 - t0) / period))
+    expected = round((t1 - t0) / period)
     pts = [t0] + [t for t in times if t0 <= t <= t1] + [t1]
     missed = 0
-    for a, b in zip(pts[:-1], pts[1:]):
-        missed += max(0, int(round((b - a) / period)) - 1)
+    for a, b in itertools.pairwise(pts):
+        missed += max(0, round((b - a) / period) - 1)
     return min(missed, expected), expected
 
 
@@ -138,17 +159,16 @@ async def _drive(port: int, key: bytes, uavs: int, seconds: float, warmup: float
     mission = by_name("circle")
     clients: list[_Uav] = []
     for i in range(uavs):
-        _, c = await loop.create_datagram_endpoint(lambda i=i: _Uav(key, f"bench-{i:03d}", mission),
-                                                   remote_addr=("127.0.0.1", port))
+        _, c = await loop.create_datagram_endpoint(
+            lambda i=i: _Uav(key, f"bench-{i:03d}", mission), remote_addr=("127.0.0.1", port)
+        )
         clients.append(c)
 
     async def hello_until_welcome(c: _Uav) -> None:
         while not c.welcomed.is_set():
             c.send("hello", {"mission": mission.spec()})
-            try:
+            with contextlib.suppress(TimeoutError):
                 await asyncio.wait_for(c.welcomed.wait(), 1.0)
-            except asyncio.TimeoutError:
-                pass
 
     await asyncio.wait_for(asyncio.gather(*(hello_until_welcome(c) for c in clients)), 60.0)
     t_start = time.time()
@@ -184,8 +204,12 @@ async def _drive(port: int, key: bytes, uavs: int, seconds: float, warmup: float
         rtt += c.sync_rtt
         c.transport.close()
     return {
-        "uavs": uavs, "seconds": seconds, "commands_per_s": round(n_cmds / seconds, 1),
-        "missed_deadline_share": round(missed / max(expected, 1), 5), "missed": missed, "expected": expected,
+        "uavs": uavs,
+        "seconds": seconds,
+        "commands_per_s": round(n_cmds / seconds, 1),
+        "missed_deadline_share": round(missed / max(expected, 1), 5),
+        "missed": missed,
+        "expected": expected,
         "overrun_or_failed": n_bad,
         "solve_ms_p50": round(float(np.median(solve)), 3) if solve else None,
         "solve_ms_p99": round(float(np.percentile(solve, 99)), 3) if solve else None,
@@ -204,8 +228,20 @@ def bench_edge(uavs: int, seconds: float, solver: str = "rti", horizon: int = 40
         key_file = write_key(Path(tmp) / "bench.key")
         key = load_key(key_file)
         exe = str(Path(sys.executable).with_name("uavedge"))
-        cmd = [exe, "edge", "serve", "--bind", "127.0.0.1:0", "--key-file", str(key_file), "--solver", solver,
-               "--horizon", str(horizon), "--no-plan"]
+        cmd = [
+            exe,
+            "edge",
+            "serve",
+            "--bind",
+            "127.0.0.1:0",
+            "--key-file",
+            str(key_file),
+            "--solver",
+            solver,
+            "--horizon",
+            str(horizon),
+            "--no-plan",
+        ]
         proc = subprocess.Popen(cmd, stderr=subprocess.PIPE, text=True)
         try:
             port = None
@@ -224,6 +260,7 @@ def bench_edge(uavs: int, seconds: float, solver: str = "rti", horizon: int = 40
                 raise RuntimeError("the edge did not report ready")
             try:
                 import uvloop
+
                 result = uvloop.run(_drive(port, key, uavs, seconds, warmup))
             except ImportError:  # pragma: no cover
                 result = asyncio.run(_drive(port, key, uavs, seconds, warmup))
@@ -242,13 +279,29 @@ def bench_edge(uavs: int, seconds: float, solver: str = "rti", horizon: int = 40
                 continue
             if obj.get("event") == "stats":
                 stats = obj
-        result.update(solver=solver, horizon=horizon, load_avg=list(os.getloadavg()), cpus=os.cpu_count(),
-                      meets_target=result["missed_deadline_share"] < DEADLINE_TARGET)
+        result.update(
+            solver=solver,
+            horizon=horizon,
+            load_avg=list(os.getloadavg()),
+            cpus=os.cpu_count(),
+            meets_target=result["missed_deadline_share"] < DEADLINE_TARGET,
+        )
         if stats:
-            result["edge"] = {k: stats.get(k) for k in ("ticks", "ticks_skipped_busy", "commands_tx",
-                                                        "solves_overrun", "solves_failed", "solve_ms_p99", "cpu_s",
-                                                        "cpu_ms_per_command",
-                                                        "rejected_replay", "rejected_malformed")}
+            result["edge"] = {
+                k: stats.get(k)
+                for k in (
+                    "ticks",
+                    "ticks_skipped_busy",
+                    "commands_tx",
+                    "solves_overrun",
+                    "solves_failed",
+                    "solve_ms_p99",
+                    "cpu_s",
+                    "cpu_ms_per_command",
+                    "rejected_replay",
+                    "rejected_malformed",
+                )
+            }
         return result
 
 
@@ -284,27 +337,38 @@ def find_max_uavs(seconds: float, solver: str, horizon: int, max_uavs: int) -> d
             else:
                 hi = mid
         best = lo
-    return {"max_uavs": best, "target": f"missed deadlines < {100 * DEADLINE_TARGET:.0f}%",
-            "runs": [runs[k] for k in sorted(runs)]}
+    return {
+        "max_uavs": best,
+        "target": f"missed deadlines < {100 * DEADLINE_TARGET:.0f}%",
+        "runs": [runs[k] for k in sorted(runs)],
+    }
 
 
 def format_edge(r: dict) -> str:
-    runs = r["runs"] if "runs" in r else [r]
-    lines = [f"{'UAVs':>5} {'cmd/s':>8} {'missed':>8} {'solve p50':>10} {'solve p99':>10} {'lat p50':>8} "
-             f"{'lat p99':>8} {'sync RTT p99':>13} {'ok':>4}"]
+    runs = r.get("runs", [r])
+    lines = [
+        f"{'UAVs':>5} {'cmd/s':>8} {'missed':>8} {'solve p50':>10} {'solve p99':>10} {'lat p50':>8} "
+        f"{'lat p99':>8} {'sync RTT p99':>13} {'ok':>4}"
+    ]
     for x in runs:
-        lines.append(f"{x['uavs']:>5d} {x['commands_per_s']:>8.1f} {100 * x['missed_deadline_share']:>7.2f}% "
-                     f"{x['solve_ms_p50'] or 0:>10.3f} {x['solve_ms_p99'] or 0:>10.3f} "
-                     f"{x['latency_ms_p50'] or 0:>8.2f} {x['latency_ms_p99'] or 0:>8.2f} "
-                     f"{x.get('time_sync_rtt_ms_p99') or 0:>13.3f} {'yes' if x['meets_target'] else 'no':>4}")
+        lines.append(
+            f"{x['uavs']:>5d} {x['commands_per_s']:>8.1f} {100 * x['missed_deadline_share']:>7.2f}% "
+            f"{x['solve_ms_p50'] or 0:>10.3f} {x['solve_ms_p99'] or 0:>10.3f} "
+            f"{x['latency_ms_p50'] or 0:>8.2f} {x['latency_ms_p99'] or 0:>8.2f} "
+            f"{x.get('time_sync_rtt_ms_p99') or 0:>13.3f} {'yes' if x['meets_target'] else 'no':>4}"
+        )
     for x in runs:
         cpu = (x.get("edge") or {}).get("cpu_ms_per_command")
         if cpu:
-            lines.append(f"M = {x['uavs']}: edge CPU {cpu:.2f} ms per command -> about "
-                         f"{int(x['cpus'] * 1e3 * MPC_DT_S / cpu)} UAVs at 20 Hz if the edge had all {x['cpus']} "
-                         f"CPUs to itself")
+            lines.append(
+                f"M = {x['uavs']}: edge CPU {cpu:.2f} ms per command -> about "
+                f"{int(x['cpus'] * 1e3 * MPC_DT_S / cpu)} UAVs at 20 Hz if the edge had all {x['cpus']} "
+                f"CPUs to itself"
+            )
     if "max_uavs" in r:
         lines.append(f"largest M with {r['target']}: {r['max_uavs']}")
-    lines.append(f"(solver {runs[0]['solver']}, N = {runs[0]['horizon']}, load avg {runs[-1]['load_avg'][0]:.2f} "
-                 f"on {runs[-1]['cpus']} CPUs; deadline = a 50 ms slot without a usable command; times in ms)")
+    lines.append(
+        f"(solver {runs[0]['solver']}, N = {runs[0]['horizon']}, load avg {runs[-1]['load_avg'][0]:.2f} "
+        f"on {runs[-1]['cpus']} CPUs; deadline = a 50 ms slot without a usable command; times in ms)"
+    )
     return "\n".join(lines)

@@ -8,19 +8,24 @@ from __future__ import annotations
 
 import json
 import sys
-from typing import Optional
 
 import typer
 
 from uavedge.params import MPC_DT_S, MPC_HORIZON
 
-app = typer.Typer(no_args_is_help=True, add_completion=False,
-                  help="The edge service: NMPC (Eq. 2) + delay-compensating estimator (Eq. 3-6) over UDP.")
-bench_app = typer.Typer(no_args_is_help=True, add_completion=False,
-                        help="Benchmarks that print their figures (and JSON with --json).")
+app = typer.Typer(
+    no_args_is_help=True,
+    add_completion=False,
+    help="The edge service: NMPC (Eq. 2) + delay-compensating estimator (Eq. 3-6) over UDP.",
+)
+bench_app = typer.Typer(
+    no_args_is_help=True, add_completion=False, help="Benchmarks that print their figures (and JSON with --json)."
+)
 
-SOLVER_HELP = ("NMPC solver: 'rti' (real-time path: one Gauss-Newton SQP iteration per sample, QP by HPIPM) "
-               "or 'ipopt' (reference: full NLP solve).")
+SOLVER_HELP = (
+    "NMPC solver: 'rti' (real-time path: one Gauss-Newton SQP iteration per sample, QP by HPIPM) "
+    "or 'ipopt' (reference: full NLP solve)."
+)
 
 
 def _fail(flag_msg: str) -> None:
@@ -31,17 +36,28 @@ def _fail(flag_msg: str) -> None:
 @app.command("serve")
 def serve_command(
     bind: str = typer.Option("127.0.0.1:9000", "--bind", help="UDP HOST:PORT to listen on (port 0: ephemeral)."),
-    key_file: Optional[str] = typer.Option(None, "--key-file", help="Shared key file (or set UAVEDGE_KEY)."),
+    key_file: str | None = typer.Option(None, "--key-file", help="Shared key file (or set UAVEDGE_KEY)."),
     solver: str = typer.Option("rti", "--solver", help=SOLVER_HELP),
     horizon: int = typer.Option(MPC_HORIZON, "--horizon", help="Prediction horizon N (steps of 50 ms)."),
-    rate: float = typer.Option(1.0 / MPC_DT_S, "--rate", help="Control rate per session, Hz (a UAV's hello "
-                               "may ask for another, clamped to 1-100 Hz)."),
+    rate: float = typer.Option(
+        1.0 / MPC_DT_S,
+        "--rate",
+        help="Control rate per session, Hz (a UAV's hello may ask for another, clamped to 1-100 Hz).",
+    ),
     idle_timeout: float = typer.Option(10.0, "--idle-timeout", help="Close a session silent for this many s."),
     workers: int = typer.Option(0, "--workers", help="Solver threads (0: one per CPU)."),
-    estimator: str = typer.Option("model", "--estimator", help="Delay compensation (Eq. 4-6): 'model' "
-                                  "(integrate Eq. 1 with the commands sent) or 'taylor' (the paper's Eq. 5-6)."),
-    lookahead: float = typer.Option(0.0, "--lookahead", help="Also predict this many seconds beyond the uplink "
-                                    "delay (expected compute + downlink); 0 = the paper's Eq. 3-6."),
+    estimator: str = typer.Option(
+        "model",
+        "--estimator",
+        help="Delay compensation (Eq. 4-6): 'model' "
+        "(integrate Eq. 1 with the commands sent) or 'taylor' (the paper's Eq. 5-6).",
+    ),
+    lookahead: float = typer.Option(
+        0.0,
+        "--lookahead",
+        help="Also predict this many seconds beyond the uplink "
+        "delay (expected compute + downlink); 0 = the paper's Eq. 3-6.",
+    ),
     no_plan: bool = typer.Option(False, "--no-plan", help="Do not send the planned input sequence."),
     log_level: str = typer.Option("WARNING", "--log-level", help="Logging level (stderr)."),
 ) -> None:
@@ -82,19 +98,40 @@ def serve_command(
 
     from edge_service.server import EdgeConfig, serve
 
-    cfg = EdgeConfig(host=host, port=port, solver=solver, horizon=horizon, rate_hz=rate,
-                     idle_timeout_s=idle_timeout, workers=workers, estimator=estimator, lookahead_s=lookahead,
-                     send_plan=not no_plan)
+    cfg = EdgeConfig(
+        host=host,
+        port=port,
+        solver=solver,
+        horizon=horizon,
+        rate_hz=rate,
+        idle_timeout_s=idle_timeout,
+        workers=workers,
+        estimator=estimator,
+        lookahead_s=lookahead,
+        send_plan=not no_plan,
+    )
 
     def ready(bound) -> None:
         h, p = bound
         shown = f"[{h}]:{p}" if ":" in h else f"{h}:{p}"
-        sys.stderr.write(json.dumps({"event": "ready", "service": "edge", "bind": shown, "solver": solver,
-                                     "horizon": horizon, "rate_hz": rate}) + "\n")
+        sys.stderr.write(
+            json.dumps(
+                {
+                    "event": "ready",
+                    "service": "edge",
+                    "bind": shown,
+                    "solver": solver,
+                    "horizon": horizon,
+                    "rate_hz": rate,
+                }
+            )
+            + "\n"
+        )
         sys.stderr.flush()
 
     try:
         import uvloop
+
         runner = uvloop.run
     except ImportError:  # pragma: no cover - uvloop is a dependency on Linux
         runner = asyncio.run

@@ -34,11 +34,11 @@ METHODS = ("model", "taylor")
 
 @dataclass(frozen=True)
 class Estimate:
-    x: np.ndarray      # estimated state at t_edge (edge clock)
-    l_u: float         # uplink delay used (s), after clamping
+    x: np.ndarray  # estimated state at t_edge (edge clock)
+    l_u: float  # uplink delay used (s), after clamping
     l_u_raw: float | None  # measured uplink delay (None: no clock offset known yet)
-    horizon_s: float   # how far the state was predicted (l_u + lookahead)
-    t_mission: float   # mission time of the estimate
+    horizon_s: float  # how far the state was predicted (l_u + lookahead)
+    t_mission: float  # mission time of the estimate
 
 
 class Estimator:
@@ -48,8 +48,15 @@ class Estimator:
     seconds); a negative l_u (sync error larger than the delay) is treated as 0.
     """
 
-    def __init__(self, params: VehicleParams = CRAZYFLIE, method: str = "model", lookahead_s: float = 0.0,
-                 max_delay_s: float = 1.0, history_s: float = 5.0, max_step: float = 0.01) -> None:
+    def __init__(
+        self,
+        params: VehicleParams = CRAZYFLIE,
+        method: str = "model",
+        lookahead_s: float = 0.0,
+        max_delay_s: float = 1.0,
+        history_s: float = 5.0,
+        max_step: float = 0.01,
+    ) -> None:
         if method not in METHODS:
             raise ValueError(f"--estimator: unknown method {method!r}; choose one of {', '.join(METHODS)}")
         if lookahead_s < 0:
@@ -60,7 +67,7 @@ class Estimator:
         self.max_delay_s = float(max_delay_s)
         self.history_s = float(history_s)
         self.max_step = max_step
-        self._times: list[float] = []   # send times (edge clock), ascending
+        self._times: list[float] = []  # send times (edge clock), ascending
         self._inputs: list[np.ndarray] = []
 
     # -- command history --------------------------------------------------------------------------
@@ -117,11 +124,11 @@ class Estimator:
         if self.method == "taylor":
             xdot = dynamics(x, self.input_at(t_from), self.p)
             out = x.copy()
-            out[0:3] = x[0:3] + x[3:6] * horizon          # Eq. 6: p_hat = p + v l_u
-            out[3:6] = x[3:6] + xdot[3:6] * horizon       # Eq. 5: v_hat = v + v_dot l_u
-            out[6:8] = x[6:8] + xdot[6:8] * horizon       # phi, theta "in a similar manner"
+            out[0:3] = x[0:3] + x[3:6] * horizon  # Eq. 6: p_hat = p + v l_u
+            out[3:6] = x[3:6] + xdot[3:6] * horizon  # Eq. 5: v_hat = v + v_dot l_u
+            out[6:8] = x[6:8] + xdot[6:8] * horizon  # phi, theta "in a similar manner"
             return out
-        for duration, u in self.segments(t_from, t_to):   # Eq. 4, integral of the model
+        for duration, u in self.segments(t_from, t_to):  # Eq. 4, integral of the model
             x = integrate(x, u, duration, self.max_step, self.p)
         return x
 

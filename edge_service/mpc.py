@@ -23,7 +23,6 @@ This module imports CasADi; only the edge service imports it (lazily, from ``ser
 
 from __future__ import annotations
 
-import math
 import time
 from dataclasses import dataclass
 from types import SimpleNamespace
@@ -33,8 +32,7 @@ import numpy as np
 
 from uavedge.missions import Mission
 from uavedge.model import integrate, rk4_step
-from uavedge.params import (CRAZYFLIE, DEFAULT_WEIGHTS, MPC_DT_S, MPC_HORIZON, NU, NX, MpcWeights,
-                            VehicleParams)
+from uavedge.params import CRAZYFLIE, DEFAULT_WEIGHTS, MPC_DT_S, MPC_HORIZON, NU, NX, MpcWeights, VehicleParams
 from uavedge.wire import STATUS_FAILED, STATUS_OK, STATUS_OVERRUN
 
 CASADI_OPS = SimpleNamespace(sin=ca.sin, cos=ca.cos, vertcat=ca.vertcat)
@@ -53,9 +51,9 @@ class Refs:
 
 @dataclass(frozen=True)
 class Solution:
-    u: np.ndarray            # the first input u_0 (what the command carries)
-    plan: np.ndarray         # u_0..u_{N-1} (N x 3)
-    status: str              # ok | overrun | failed (uavedge.wire.STATUSES)
+    u: np.ndarray  # the first input u_0 (what the command carries)
+    plan: np.ndarray  # u_0..u_{N-1} (N x 3)
+    status: str  # ok | overrun | failed (uavedge.wire.STATUSES)
     solve_ms: float
     iterations: int = 1
 
@@ -85,8 +83,9 @@ def feedforward_input(a_ref, v_ref, p: VehicleParams = CRAZYFLIE) -> np.ndarray:
     return feedforward_inputs(np.reshape(a_ref, (1, 3)), np.reshape(v_ref, (1, 3)), p)[0]
 
 
-def horizon_refs(mission: Mission, t_m: float, horizon: int = MPC_HORIZON, dt: float = MPC_DT_S,
-                 p: VehicleParams = CRAZYFLIE) -> Refs:
+def horizon_refs(
+    mission: Mission, t_m: float, horizon: int = MPC_HORIZON, dt: float = MPC_DT_S, p: VehicleParams = CRAZYFLIE
+) -> Refs:
     """Eq. 2 references for an estimated state at mission time ``t_m``: x_d,j and u_d,j at t_m + j dt.
 
     x_d = [p_ref, v_ref, phi_ff, theta_ff] with the feed-forward attitude (the steady attitude of u_d),
@@ -111,7 +110,7 @@ class _Ocp:
         w = ca.SX.sym("w", self.nw)
         par = ca.SX.sym("p", N * (NX + NU))  # [x_d (N x 8) row-major, u_d (N x 3) row-major]
         x_d = ca.reshape(par[: N * NX], NX, N)
-        u_d = ca.reshape(par[N * NX:], NU, N)
+        u_d = ca.reshape(par[N * NX :], NU, N)
         qx, qu, qdu = (ca.DM(weights.q_x), ca.DM(weights.q_u), ca.DM(weights.q_du))
         xs = ca.SX.sym("x", NX)
         us = ca.SX.sym("u", NU)
@@ -133,14 +132,14 @@ class _Ocp:
         self.lbw = np.full(self.nw, -np.inf)
         self.ubw = np.full(self.nw, np.inf)
         for k in range(N):
-            self.lbw[self.iu[k]:self.iu[k] + NU] = lbu
-            self.ubw[self.iu[k]:self.iu[k] + NU] = ubu
+            self.lbw[self.iu[k] : self.iu[k] + NU] = lbu
+            self.ubw[self.iu[k] : self.iu[k] + NU] = ubu
 
     def _xa(self, w, k):
-        return w[self.ix[k]:self.ix[k] + NA]
+        return w[self.ix[k] : self.ix[k] + NA]
 
     def _u(self, w, k):
-        return w[self.iu[k]:self.iu[k] + NU]
+        return w[self.iu[k] : self.iu[k] + NU]
 
     def bounds(self, xa0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         lbw, ubw = self.lbw.copy(), self.ubw.copy()
@@ -153,28 +152,28 @@ class _Ocp:
         w = np.zeros(self.nw)
         xa = np.array(xa0, float)
         for k in range(self.N):
-            w[self.ix[k]:self.ix[k] + NA] = xa
+            w[self.ix[k] : self.ix[k] + NA] = xa
             u = refs.u_d[k]
-            w[self.iu[k]:self.iu[k] + NU] = u
+            w[self.iu[k] : self.iu[k] + NU] = u
             xa = np.concatenate([np.asarray(self.f_rk4(xa[:NX], u)).ravel(), u])
-        w[self.ix[self.N]:] = xa
+        w[self.ix[self.N] :] = xa
         return w
 
     def shift(self, w: np.ndarray) -> np.ndarray:
         """Warm start: drop stage 0, repeat the last stage (the standard MPC shift)."""
         s = NA + NU
         out = np.empty_like(w)
-        out[: -s] = w[s:]
-        last_u = w[self.iu[self.N - 1]:self.iu[self.N - 1] + NU]
-        xa_n = w[self.ix[self.N]:]
-        out[self.iu[self.N - 1]:self.iu[self.N - 1] + NU] = last_u
+        out[:-s] = w[s:]
+        last_u = w[self.iu[self.N - 1] : self.iu[self.N - 1] + NU]
+        xa_n = w[self.ix[self.N] :]
+        out[self.iu[self.N - 1] : self.iu[self.N - 1] + NU] = last_u
         xa_next = np.concatenate([np.asarray(self.f_rk4(xa_n[:NX], last_u)).ravel(), last_u])
-        out[self.ix[self.N - 1]:self.ix[self.N - 1] + NA] = xa_n
-        out[self.ix[self.N]:] = xa_next
+        out[self.ix[self.N - 1] : self.ix[self.N - 1] + NA] = xa_n
+        out[self.ix[self.N] :] = xa_next
         return out
 
     def plan(self, w: np.ndarray) -> np.ndarray:
-        return np.array([w[i:i + NU] for i in self.iu])
+        return np.array([w[i : i + NU] for i in self.iu])
 
 
 class Controller:
@@ -184,9 +183,16 @@ class Controller:
     took longer than ``period_s`` and ``failed`` if the solver produced no usable input.
     """
 
-    def __init__(self, solver: str = FAST, horizon: int = MPC_HORIZON, dt: float = MPC_DT_S,
-                 weights: MpcWeights = DEFAULT_WEIGHTS, params: VehicleParams = CRAZYFLIE,
-                 period_s: float | None = None, cold_iterations: int = 20) -> None:
+    def __init__(
+        self,
+        solver: str = FAST,
+        horizon: int = MPC_HORIZON,
+        dt: float = MPC_DT_S,
+        weights: MpcWeights = DEFAULT_WEIGHTS,
+        params: VehicleParams = CRAZYFLIE,
+        period_s: float | None = None,
+        cold_iterations: int = 20,
+    ) -> None:
         if solver not in SOLVERS:
             raise ValueError(f"--solver: unknown solver {solver!r}; choose one of {', '.join(SOLVERS)}")
         if horizon < 2:
@@ -216,16 +222,28 @@ class Controller:
         # ruins the interior point's conditioning (no convergence in 100 iterations); 1e3 (m, m/s, rad) is
         # far outside any reachable state. "speed_abs" + primal warm start from the shifted solution: about
         # 3 interior-point iterations per sample instead of 10-13.
-        opts = {"error_on_fail": False, "print_problem": False, "print_time": False, "inf": 1e3,
-                "hpipm": {"iter_max": 50, "mode": "speed_abs", "warm_start": 1}}
+        opts = {
+            "error_on_fail": False,
+            "print_problem": False,
+            "print_time": False,
+            "inf": 1e3,
+            "hpipm": {"iter_max": 50, "mode": "speed_abs", "warm_start": 1},
+        }
         self._qp = ca.conic("qp", "hpipm", {"h": H.sparsity(), "a": A.sparsity()}, opts)
 
     def _build_ipopt(self) -> None:
         o = self.ocp
         nlp = {"x": o.w, "p": o.par, "f": o.cost, "g": o.g}
-        opts = {"ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes", "error_on_fail": False,
-                "ipopt.max_iter": 200, "ipopt.tol": 1e-8, "ipopt.warm_start_init_point": "yes",
-                "ipopt.mu_init": 1e-3}
+        opts = {
+            "ipopt.print_level": 0,
+            "print_time": False,
+            "ipopt.sb": "yes",
+            "error_on_fail": False,
+            "ipopt.max_iter": 200,
+            "ipopt.tol": 1e-8,
+            "ipopt.warm_start_init_point": "yes",
+            "ipopt.mu_init": 1e-3,
+        }
         self._nlp = ca.nlpsol("nlp", "ipopt", nlp, opts)
         self._ng = o.g.shape[0]
 
@@ -256,7 +274,7 @@ class Controller:
                 w, ok, iters = self._rti(w, par, lbw, ubw, self.cold_iterations if cold else 1)
             else:
                 w, ok, iters = self._ipopt(w, par, lbw, ubw, cold)
-        except Exception:  # noqa: BLE001 - a solver crash must not take the service down
+        except Exception:
             w, ok, iters = None, False, 0
         solve_ms = (time.perf_counter() - t0) * 1e3
         if not ok or w is None or not np.all(np.isfinite(w)):
@@ -284,7 +302,7 @@ class Controller:
         return w, ok, iterations
 
     def _ipopt(self, w, par, lbw, ubw, cold: bool):
-        args = dict(x0=w, p=par, lbx=lbw, ubx=ubw, lbg=0.0, ubg=0.0)
+        args = {"x0": w, "p": par, "lbx": lbw, "ubx": ubw, "lbg": 0.0, "ubg": 0.0}
         if not cold and self._lam_g is not None:
             args.update(lam_g0=self._lam_g, lam_x0=self._lam_x)
         sol = self._nlp(**args)
@@ -295,8 +313,7 @@ class Controller:
         return np.asarray(sol["x"]).ravel(), ok, int(st.get("iter_count", 0))
 
 
-def closed_loop(controller: Controller, mission: Mission, duration: float, x0=None,
-                sim_step: float = 0.005) -> dict:
+def closed_loop(controller: Controller, mission: Mission, duration: float, x0=None, sim_step: float = 0.005) -> dict:
     """Simulate the loop without a network (model: uavedge.model.integrate), one solve per dt.
 
     Returns times, positions, references, solve times and statuses; used by the tests and ``bench mpc``.
@@ -304,7 +321,7 @@ def closed_loop(controller: Controller, mission: Mission, duration: float, x0=No
     p = controller.params
     x = np.array(x0 if x0 is not None else [*mission.reference(0.0).p, 0, 0, 0, 0, 0], float)
     u_prev = np.array(p.u_hover)
-    n = int(round(duration / controller.dt))
+    n = round(duration / controller.dt)
     ts, xs, refs_p, solve_ms, statuses = [], [], [], [], []
     for i in range(n):
         t = i * controller.dt
@@ -317,16 +334,33 @@ def closed_loop(controller: Controller, mission: Mission, duration: float, x0=No
         statuses.append(sol.status)
         x = integrate(x, u, controller.dt, sim_step, p)
         u_prev = u
-    return {"t": np.array(ts), "x": np.array(xs), "ref": np.array(refs_p), "solve_ms": np.array(solve_ms),
-            "status": statuses}
+    return {
+        "t": np.array(ts),
+        "x": np.array(xs),
+        "ref": np.array(refs_p),
+        "solve_ms": np.array(solve_ms),
+        "status": statuses,
+    }
 
 
 def tracking_rmse(run: dict, after: float = 0.0) -> float:
     """RMSE of |p - p_ref| (m) over the samples with t >= ``after``."""
     m = run["t"] >= after
     err = np.linalg.norm(run["x"][m, :3] - run["ref"][m], axis=1)
-    return float(np.sqrt(np.mean(err ** 2)))
+    return float(np.sqrt(np.mean(err**2)))
 
 
-__all__ = ["Controller", "Solution", "Refs", "SOLVERS", "FAST", "REFERENCE", "horizon_refs",
-           "feedforward_input", "feedforward_inputs", "closed_loop", "tracking_rmse", "CASADI_OPS"]
+__all__ = [
+    "CASADI_OPS",
+    "FAST",
+    "REFERENCE",
+    "SOLVERS",
+    "Controller",
+    "Refs",
+    "Solution",
+    "closed_loop",
+    "feedforward_input",
+    "feedforward_inputs",
+    "horizon_refs",
+    "tracking_rmse",
+]

@@ -14,6 +14,7 @@ delays the others beyond sharing the pool.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import logging
 import os
 import signal
@@ -22,13 +23,14 @@ import sys
 import threading
 import time
 from collections import deque
+from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 
-from edge_service.session import IGNORE, OPEN, REPEAT, REPLACE, Session, SessionTable, TickJob, cold_start_state
+from edge_service.session import IGNORE, REPEAT, REPLACE, Session, SessionTable, TickJob, cold_start_state
 from uavedge.params import CRAZYFLIE, MPC_DT_S, MPC_HORIZON
 from uavedge.stats import RateLimitedLog, Stats
 from uavedge.wire import BYE, COMMAND, HELLO, STATE, TIME_SYNC, UAV_TO_EDGE, WELCOME, Opener, Rejected, Sealer
@@ -36,10 +38,31 @@ from uavedge.wire import BYE, COMMAND, HELLO, STATE, TIME_SYNC, UAV_TO_EDGE, WEL
 log = logging.getLogger("uavedge.edge")
 
 EXTRA_COUNTERS = (
-    "hello_rx", "hello_repeat", "hello_ignored", "hello_bad_mission", "sessions_opened", "sessions_replaced",
-    "sessions_closed", "sessions_expired", "states_rx", "states_kept", "states_stale", "states_no_session",
-    "time_sync_replies", "bye_rx", "bye_tx", "ticks", "ticks_skipped_busy", "ticks_no_state", "commands_tx",
-    "solves_ok", "solves_overrun", "solves_failed", "solver_errors", "send_errors", "no_l_u",
+    "hello_rx",
+    "hello_repeat",
+    "hello_ignored",
+    "hello_bad_mission",
+    "sessions_opened",
+    "sessions_replaced",
+    "sessions_closed",
+    "sessions_expired",
+    "states_rx",
+    "states_kept",
+    "states_stale",
+    "states_no_session",
+    "time_sync_replies",
+    "bye_rx",
+    "bye_tx",
+    "ticks",
+    "ticks_skipped_busy",
+    "ticks_no_state",
+    "commands_tx",
+    "solves_ok",
+    "solves_overrun",
+    "solves_failed",
+    "solver_errors",
+    "send_errors",
+    "no_l_u",
 )
 
 
@@ -51,7 +74,7 @@ class EdgeConfig:
     horizon: int = MPC_HORIZON
     rate_hz: float = 1.0 / MPC_DT_S
     idle_timeout_s: float = 10.0
-    workers: int = 0                  # 0: one per CPU
+    workers: int = 0  # 0: one per CPU
     estimator: str = "model"
     lookahead_s: float = 0.0
     max_state_age_s: float = 1.0
@@ -63,6 +86,7 @@ _BUILD_LOCK = threading.Lock()
 
 def _default_controller_factory(cfg: EdgeConfig, period_s: float):
     from edge_service.mpc import Controller  # lazy: CasADi
+
     return Controller(cfg.solver, horizon=cfg.horizon, dt=MPC_DT_S, period_s=period_s)
 
 
@@ -77,6 +101,7 @@ def _build(factory, cfg: EdgeConfig, period_s: float):
 def _solve(controller, mission, job: TickJob, horizon: int):
     """Runs in a worker thread: horizon references (Eq. 2) then the solve."""
     from edge_service.mpc import horizon_refs
+
     refs = horizon_refs(mission, job.t_mission, horizon, MPC_DT_S, controller.params)
     return controller.solve(job.x0, job.u_prev, refs)
 
@@ -84,8 +109,13 @@ def _solve(controller, mission, job: TickJob, horizon: int):
 class EdgeServer(asyncio.DatagramProtocol):
     """``await server.start()`` then ``await server.run(stop_event)``; the stats are in ``server.stats``."""
 
-    def __init__(self, key: bytes, cfg: EdgeConfig, clock: Callable[[], float] = time.time,
-                 controller_factory: Callable[[EdgeConfig, float], Any] | None = None) -> None:
+    def __init__(
+        self,
+        key: bytes,
+        cfg: EdgeConfig,
+        clock: Callable[[], float] = time.time,
+        controller_factory: Callable[[EdgeConfig, float], Any] | None = None,
+    ) -> None:
         self.cfg = cfg
         self.clock = clock
         self.opener = Opener(key, UAV_TO_EDGE)
@@ -97,8 +127,7 @@ class EdgeServer(asyncio.DatagramProtocol):
         self.rlog = RateLimitedLog(log)
         self.transport: asyncio.DatagramTransport | None = None
         self.bound: tuple[str, int] | None = None
-        self._pool = ThreadPoolExecutor(max_workers=cfg.workers or os.cpu_count() or 2,
-                                        thread_name_prefix="mpc")
+        self._pool = ThreadPoolExecutor(max_workers=cfg.workers or os.cpu_count() or 2, thread_name_prefix="mpc")
         self._tasks: dict[str, asyncio.Task] = {}
         self._cpu0 = time.process_time()
         self._cpu_first: tuple[float, int] | None = None  # (CPU time, commands) at the last session's welcome
@@ -110,12 +139,11 @@ class EdgeServer(asyncio.DatagramProtocol):
         self._loop = asyncio.get_running_loop()
         family = socket.AF_INET6 if ":" in self.cfg.host else socket.AF_INET
         self.transport, _ = await self._loop.create_datagram_endpoint(
-            lambda: self, local_addr=(self.cfg.host, self.cfg.port), family=family)
+            lambda: self, local_addr=(self.cfg.host, self.cfg.port), family=family
+        )
         sock = self.transport.get_extra_info("socket")
-        try:
+        with contextlib.suppress(OSError):
             sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
-        except OSError:
-            pass
         self.bound = sock.getsockname()[:2]
         return self.bound
 
@@ -145,21 +173,27 @@ class EdgeServer(asyncio.DatagramProtocol):
     def stats_extra(self) -> dict[str, Any]:
         arr = np.array(self.solve_ms) if self.solve_ms else None
         cpu = time.process_time() - self._cpu0
-        out: dict[str, Any] = {"sessions": len(self.table), "solver": self.cfg.solver, "horizon": self.cfg.horizon,
-                               "cpu_s": round(cpu, 3)}
+        out: dict[str, Any] = {
+            "sessions": len(self.table),
+            "solver": self.cfg.solver,
+            "horizon": self.cfg.horizon,
+            "cpu_s": round(cpu, 3),
+        }
         if self._cpu_first is not None and self.stats["commands_tx"] > self._cpu_first[1]:
             # process CPU time (all threads: decoding, estimator, references, solves) per command sent, since the
             # newest session was welcomed (so controller builds and cold starts are left out)
             n = self.stats["commands_tx"] - self._cpu_first[1]
             out["cpu_ms_per_command"] = round(1e3 * (time.process_time() - self._cpu_first[0]) / n, 3)
         if arr is not None:
-            out.update(solve_ms_median=round(float(np.median(arr)), 3),
-                       solve_ms_p99=round(float(np.percentile(arr, 99)), 3),
-                       solve_ms_max=round(float(arr.max()), 3))
+            out.update(
+                solve_ms_median=round(float(np.median(arr)), 3),
+                solve_ms_p99=round(float(np.percentile(arr, 99)), 3),
+                solve_ms_max=round(float(arr.max()), 3),
+            )
         return out
 
     # -- datagrams ------------------------------------------------------------------------------
-    def datagram_received(self, data: bytes, addr: Any) -> None:  # noqa: C901 - one dispatch
+    def datagram_received(self, data: bytes, addr: Any) -> None:
         t_rx = self.clock()
         self.stats.inc("datagrams_rx")
         try:
@@ -168,7 +202,7 @@ class EdgeServer(asyncio.DatagramProtocol):
             self.stats.inc(f"rejected_{rej.reason}")
             self.rlog.warning(f"reject-{rej.reason}", "dropped datagram from %s: %s", addr, rej)
             return
-        except Exception as exc:  # noqa: BLE001 - never crash on input
+        except Exception as exc:
             self.stats.inc("rejected_malformed")
             self.rlog.warning("reject-internal", "dropped datagram from %s: %r", addr, exc)
             return
@@ -182,7 +216,7 @@ class EdgeServer(asyncio.DatagramProtocol):
                 self._on_hello(msg, addr, t_rx)
             elif msg.type == BYE:
                 self._on_bye(msg, t_rx)
-        except Exception:  # noqa: BLE001 - a bug in one handler must not stop the service
+        except Exception:
             log.exception("handler error for %s from %s", msg.type, addr)
 
     def error_received(self, exc: Exception) -> None:
@@ -275,14 +309,16 @@ class EdgeServer(asyncio.DatagramProtocol):
         try:
             s.controller = await loop.run_in_executor(self._pool, _build, self.factory, self.cfg, s.period_s)
             from edge_service.mpc import horizon_refs
+
             x0 = cold_start_state(s.mission)
             refs = horizon_refs(s.mission, 0.0, self.cfg.horizon, MPC_DT_S)
             sol = await loop.run_in_executor(self._pool, s.controller.solve, x0, CRAZYFLIE.u_hover, refs)
-            log.info("session %s opened (%s, cold start %.1f ms, %s)", s.uav_id, s.mission.kind, sol.solve_ms,
-                     sol.status)
+            log.info(
+                "session %s opened (%s, cold start %.1f ms, %s)", s.uav_id, s.mission.kind, sol.solve_ms, sol.status
+            )
         except asyncio.CancelledError:
             raise
-        except Exception:  # noqa: BLE001
+        except Exception:
             log.exception("session %s: controller setup failed", s.uav_id)
             self.stats.inc("solver_errors")
             self.table.close(s.uav_id)
@@ -338,8 +374,12 @@ class EdgeServer(asyncio.DatagramProtocol):
             self.stats.inc("commands_tx")
 
 
-async def serve(key: bytes, cfg: EdgeConfig, ready: Callable[[tuple[str, int]], None] | None = None,
-                stop: asyncio.Event | None = None) -> EdgeServer:
+async def serve(
+    key: bytes,
+    cfg: EdgeConfig,
+    ready: Callable[[tuple[str, int]], None] | None = None,
+    stop: asyncio.Event | None = None,
+) -> EdgeServer:
     """Run an edge server until SIGTERM/SIGINT (or ``stop``); returns the server (its stats are final)."""
     stop = stop or asyncio.Event()
     loop = asyncio.get_running_loop()

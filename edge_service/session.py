@@ -31,11 +31,11 @@ class TickJob:
 
     x0: np.ndarray
     u_prev: np.ndarray
-    t_mission: float          # mission time of the estimated state
+    t_mission: float  # mission time of the estimated state
     state_seq: int
     t_capture: float
     estimate: Estimate
-    t_start: float            # edge clock when the tick fired
+    t_start: float  # edge clock when the tick fired
 
 
 @dataclass
@@ -46,13 +46,13 @@ class Session:
     addr: Any
     rate_hz: float
     estimator: Estimator
-    controller: Any = None            # edge_service.mpc.Controller (kept untyped: no CasADi import here)
+    controller: Any = None  # edge_service.mpc.Controller (kept untyped: no CasADi import here)
     created: float = 0.0
     last_seen: float = 0.0
-    ready: bool = False               # cold start done, welcome sent
-    busy: bool = False                # a solve is running
-    state: Message | None = None      # newest state received
-    state_rx: float = 0.0             # its arrival time (edge clock)
+    ready: bool = False  # cold start done, welcome sent
+    busy: bool = False  # a solve is running
+    state: Message | None = None  # newest state received
+    state_rx: float = 0.0  # its arrival time (edge clock)
     state_addr: Any = None
     cmd_seq: int = 0
     closed: bool = False
@@ -85,8 +85,7 @@ class Session:
         b = self.state.body
         est = self.estimator.estimate(np.array(b["x"]), b["t_capture"], b["t_mission"], b.get("offset"), now)
         self.busy = True
-        return TickJob(est.x, self.estimator.last_input, est.t_mission, self.state.seq, b["t_capture"], est,
-                       now)
+        return TickJob(est.x, self.estimator.last_input, est.t_mission, self.state.seq, b["t_capture"], est, now)
 
     def command_body(self, job: TickJob, solution: Any, now: float, send_plan: bool = True) -> dict:
         """The command answering ``job`` (``solution``: an mpc.Solution); records it for the estimator."""
@@ -96,9 +95,17 @@ class Session:
         if solution.status != STATUS_FAILED:
             # the UAV never applies failed commands, so only the others are "the last command sent"
             self.estimator.record_command(now, solution.u)
-        body = {"u": u, "cmd_seq": self.cmd_seq, "t_gen": now, "state_seq": job.state_seq,
-                "t_capture": job.t_capture, "echo": self.epoch, "solve_ms": float(solution.solve_ms),
-                "status": solution.status, "t_mission": job.t_mission}
+        body = {
+            "u": u,
+            "cmd_seq": self.cmd_seq,
+            "t_gen": now,
+            "state_seq": job.state_seq,
+            "t_capture": job.t_capture,
+            "echo": self.epoch,
+            "solve_ms": float(solution.solve_ms),
+            "status": solution.status,
+            "t_mission": job.t_mission,
+        }
         if send_plan:
             body["plan"] = [[float(v) for v in row] for row in solution.plan]
         return body
@@ -116,8 +123,13 @@ class Session:
 class SessionTable:
     """The sessions by uav_id, and the hello decision (sans-IO)."""
 
-    def __init__(self, rate_hz: float = 1.0 / MPC_DT_S, params: VehicleParams = CRAZYFLIE,
-                 estimator_method: str = "model", lookahead_s: float = 0.0) -> None:
+    def __init__(
+        self,
+        rate_hz: float = 1.0 / MPC_DT_S,
+        params: VehicleParams = CRAZYFLIE,
+        estimator_method: str = "model",
+        lookahead_s: float = 0.0,
+    ) -> None:
         self.rate_hz = rate_hz
         self.params = params
         self.estimator_method = estimator_method
@@ -148,8 +160,16 @@ class SessionTable:
         old = self.sessions.get(msg.uav_id)
         if old is not None:
             old.closed = True
-        s = Session(msg.uav_id, msg.epoch, mission, addr, rate,
-                    Estimator(self.params, self.estimator_method, self.lookahead_s), created=now, last_seen=now)
+        s = Session(
+            msg.uav_id,
+            msg.epoch,
+            mission,
+            addr,
+            rate,
+            Estimator(self.params, self.estimator_method, self.lookahead_s),
+            created=now,
+            last_seen=now,
+        )
         self.sessions[msg.uav_id] = s
         return s
 
@@ -170,5 +190,14 @@ def cold_start_state(mission: Mission) -> np.ndarray:
     return x
 
 
-__all__ = ["Session", "SessionTable", "TickJob", "OPEN", "REPLACE", "REPEAT", "IGNORE", "cold_start_state",
-           "MPC_HORIZON"]
+__all__ = [
+    "IGNORE",
+    "MPC_HORIZON",
+    "OPEN",
+    "REPEAT",
+    "REPLACE",
+    "Session",
+    "SessionTable",
+    "TickJob",
+    "cold_start_state",
+]

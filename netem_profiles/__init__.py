@@ -18,9 +18,21 @@ async def run_relay(profile, listen, edge, kpi_to=None, seed=None, start_at=None
     """See :func:`netem_profiles.relay.run_relay` (imported lazily: it pulls in asyncio sockets)."""
     from netem_profiles.relay import run_relay as _run
 
-    return await _run(profile, listen, edge, kpi_to=kpi_to, seed=seed, start_at=start_at, stop_event=stop_event,
-                      **kw)
+    return await _run(profile, listen, edge, kpi_to=kpi_to, seed=seed, start_at=start_at, stop_event=stop_event, **kw)
 
 
-__all__ = ["ImpairmentEngine", "NetemSpec", "PhaseState", "Profile", "ProfileError", "Segment", "SpecError",
-           "Verdict", "list_profiles", "load_profile", "parse_netem", "render_args", "run_relay"]
+__all__ = [
+    "ImpairmentEngine",
+    "NetemSpec",
+    "PhaseState",
+    "Profile",
+    "ProfileError",
+    "Segment",
+    "SpecError",
+    "Verdict",
+    "list_profiles",
+    "load_profile",
+    "parse_netem",
+    "render_args",
+    "run_relay",
+]

@@ -3,11 +3,11 @@
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import json
 import signal
 import sys
 from pathlib import Path
-from typing import Optional
 
 import typer
 
@@ -19,7 +19,7 @@ app = typer.Typer(
     add_completion=False,
     pretty_exceptions_enable=False,
     help="Network impairment profiles (TOML, in netem's own syntax) and their two backends: the userspace UDP "
-         "relay for loopback runs and tc netem for docker compose.",
+    "relay for loopback runs and tc netem for docker compose.",
 )
 
 PROFILE_HELP = "A shipped profile name (see `uavedge netem list`) or a path to a profile .toml file."
@@ -53,11 +53,24 @@ def show_command(
     prof = _profile(profile)
     segs = prof.timeline()
     if as_json:
-        out = {"name": prof.name, "description": prof.description, "duration_s": prof.duration_s,
-               "source": prof.source, "segments": [
-                   {"start_s": s.start_s, "end_s": s.end_s, "label": s.state.label, "sinr_db": s.state.sinr_db,
-                    "uplink_bulk_kbit": s.state.uplink_bulk_kbit, "uplink": " ".join(render_args(s.state.uplink)),
-                    "downlink": " ".join(render_args(s.state.downlink))} for s in segs]}
+        out = {
+            "name": prof.name,
+            "description": prof.description,
+            "duration_s": prof.duration_s,
+            "source": prof.source,
+            "segments": [
+                {
+                    "start_s": s.start_s,
+                    "end_s": s.end_s,
+                    "label": s.state.label,
+                    "sinr_db": s.state.sinr_db,
+                    "uplink_bulk_kbit": s.state.uplink_bulk_kbit,
+                    "uplink": " ".join(render_args(s.state.uplink)),
+                    "downlink": " ".join(render_args(s.state.downlink)),
+                }
+                for s in segs
+            ],
+        }
         typer.echo(json.dumps(out, indent=2))
         return
     typer.echo(f"{prof.name}: {prof.description}")
@@ -75,10 +88,8 @@ def _run_with_signals(coro_factory) -> object:
         stop = asyncio.Event()
         loop = asyncio.get_running_loop()
         for sig in (signal.SIGTERM, signal.SIGINT):
-            try:
+            with contextlib.suppress(NotImplementedError, RuntimeError):
                 loop.add_signal_handler(sig, stop.set)
-            except (NotImplementedError, RuntimeError):
-                pass
         return await coro_factory(stop)
 
     return asyncio.run(main())
@@ -88,16 +99,29 @@ def _run_with_signals(coro_factory) -> object:
 def relay_command(
     profile: str = typer.Option(..., "--profile", help=PROFILE_HELP),
     listen: str = typer.Option(..., "--listen", help="HOST:PORT the UAV agents send to (the relay's UAV side)."),
-    edge: str = typer.Option(..., "--edge", help="HOST:PORT of the edge service; each UAV source gets its own "
-                                                 "upstream socket, and the edge's replies to it go back to that UAV."),
-    kpi_to: Optional[str] = typer.Option(None, "--kpi-to", help="HOST:PORT to publish the profile's SINR to, every "
-                                                                "0.25 s, in the modem KPI feed format (the agent's "
-                                                                "KPI port). Default: no feed."),
-    seed: Optional[int] = typer.Option(None, "--seed", help="Seed of the impairment engines (reproducible runs). "
-                                                            "Default: random, printed at start."),
-    start_at: Optional[float] = typer.Option(None, "--start-at", help="Unix time of the profile's origin (phase "
-                                                                      "start_s is relative to it); before it the "
-                                                                      "profile's default state applies. Default: launch."),
+    edge: str = typer.Option(
+        ...,
+        "--edge",
+        help="HOST:PORT of the edge service; each UAV source gets its own "
+        "upstream socket, and the edge's replies to it go back to that UAV.",
+    ),
+    kpi_to: str | None = typer.Option(
+        None,
+        "--kpi-to",
+        help="HOST:PORT to publish the profile's SINR to, every "
+        "0.25 s, in the modem KPI feed format (the agent's "
+        "KPI port). Default: no feed.",
+    ),
+    seed: int | None = typer.Option(
+        None, "--seed", help="Seed of the impairment engines (reproducible runs). Default: random, printed at start."
+    ),
+    start_at: float | None = typer.Option(
+        None,
+        "--start-at",
+        help="Unix time of the profile's origin (phase "
+        "start_s is relative to it); before it the "
+        "profile's default state applies. Default: launch.",
+    ),
 ) -> None:
     """Userspace UDP relay applying PROFILE: UAV-to-edge datagrams get the uplink impairments, edge-to-UAV the
     downlink ones (netem semantics). Payload-agnostic. Stops cleanly on SIGTERM/SIGINT and prints a JSON
@@ -109,8 +133,9 @@ def relay_command(
     edge_a = hostport_flag(edge, "--edge")
     kpi_a = hostport_flag(kpi_to, "--kpi-to")
     try:
-        _run_with_signals(lambda stop: run_relay(prof, listen_a, edge_a, kpi_to=kpi_a, seed=seed,
-                                                 start_at=start_at, stop_event=stop))
+        _run_with_signals(
+            lambda stop: run_relay(prof, listen_a, edge_a, kpi_to=kpi_a, seed=seed, start_at=start_at, stop_event=stop)
+        )
     except OSError as exc:
         typer.echo(f"relay: cannot bind --listen {listen}: {exc}", err=True)
         raise typer.Exit(2) from None
@@ -120,15 +145,26 @@ def relay_command(
 def apply_command(
     profile: str = typer.Option(..., "--profile", help=PROFILE_HELP),
     dev: str = typer.Option(..., "--dev", help="Network interface to put the netem qdisc on (e.g. eth0)."),
-    link: str = typer.Option(..., "--link", help="Which side of the profile this interface carries: uplink "
-                                                 "(UAV-to-edge egress) or downlink (edge-to-UAV egress)."),
+    link: str = typer.Option(
+        ...,
+        "--link",
+        help="Which side of the profile this interface carries: uplink "
+        "(UAV-to-edge egress) or downlink (edge-to-UAV egress).",
+    ),
     dry_run: bool = typer.Option(False, "--dry-run", help="Print the tc commands with their times; run nothing."),
-    kpi_to: Optional[str] = typer.Option(None, "--kpi-to", help="HOST:PORT to publish the SINR feed to (sidecar in "
-                                                                "the UAV's network namespace). Default: none."),
-    bulk_to: Optional[str] = typer.Option(None, "--bulk-to", help="HOST:PORT discard target for the UAV's bulk "
-                                                                  "uplink traffic (really sent at uplink_bulk_kbit; "
-                                                                  "uplink only). Default: no bulk."),
-    start_at: Optional[float] = typer.Option(None, "--start-at", help="Unix time of the profile origin. Default: now."),
+    kpi_to: str | None = typer.Option(
+        None,
+        "--kpi-to",
+        help="HOST:PORT to publish the SINR feed to (sidecar in the UAV's network namespace). Default: none.",
+    ),
+    bulk_to: str | None = typer.Option(
+        None,
+        "--bulk-to",
+        help="HOST:PORT discard target for the UAV's bulk "
+        "uplink traffic (really sent at uplink_bulk_kbit; "
+        "uplink only). Default: no bulk.",
+    ),
+    start_at: float | None = typer.Option(None, "--start-at", help="Unix time of the profile origin. Default: now."),
     tc: str = typer.Option("tc", "--tc", help="The tc binary."),
 ) -> None:
     """Apply PROFILE with Linux tc netem: each phase as `tc qdisc replace dev IFACE root netem ...` (restating
@@ -143,23 +179,29 @@ def apply_command(
         return
     kpi_a = hostport_flag(kpi_to, "--kpi-to")
     bulk_a = hostport_flag(bulk_to, "--bulk-to")
-    failures = _run_with_signals(lambda stop: run_apply(prof, dev, link, tc=tc, start_at=start_at, kpi_to=kpi_a,
-                                                        bulk_to=bulk_a, stop_event=stop))
+    failures = _run_with_signals(
+        lambda stop: run_apply(prof, dev, link, tc=tc, start_at=start_at, kpi_to=kpi_a, bulk_to=bulk_a, stop_event=stop)
+    )
     raise typer.Exit(1 if failures else 0)
 
 
 @app.command("import-trace")
 def import_trace_command(
-    csv_path: Path = typer.Argument(..., help="A 5G measurement log in the uccmisl 5G data set format (columns "
-                                              "Timestamp, SNR, PINGAVG, PINGLOSS, DL_bitrate, UL_bitrate; '-' = "
-                                              "missing)."),
+    csv_path: Path = typer.Argument(
+        ...,
+        help="A 5G measurement log in the uccmisl 5G data set format (columns "
+        "Timestamp, SNR, PINGAVG, PINGLOSS, DL_bitrate, UL_bitrate; '-' = "
+        "missing).",
+    ),
     out: Path = typer.Option(..., "--out", help="The profile .toml to write; its trace CSV is written next to it."),
-    name: Optional[str] = typer.Option(None, "--name", help="Profile name (default: the --out file's stem)."),
+    name: str | None = typer.Option(None, "--name", help="Profile name (default: the --out file's stem)."),
     start: float = typer.Option(0.0, "--start", help="Skip the first START seconds of the log."),
-    duration: Optional[float] = typer.Option(None, "--duration", help="Keep at most DURATION seconds."),
-    rate_from_bitrate: bool = typer.Option(False, "--rate-from-bitrate", help="Turn DL/UL_bitrate into netem rate "
-                                                                             "limits (they are used throughput, "
-                                                                             "not capacity: off by default)."),
+    duration: float | None = typer.Option(None, "--duration", help="Keep at most DURATION seconds."),
+    rate_from_bitrate: bool = typer.Option(
+        False,
+        "--rate-from-bitrate",
+        help="Turn DL/UL_bitrate into netem rate limits (they are used throughput, not capacity: off by default).",
+    ),
 ) -> None:
     """Turn a public 5G measurement log into a trace-driven profile (TOML + CSV)."""
     from netem_profiles.trace import TraceError, import_uccmisl
@@ -167,8 +209,9 @@ def import_trace_command(
     if not csv_path.is_file():
         raise typer.BadParameter(f"{csv_path}: no such file", param_hint="CSV")
     try:
-        toml_p, csv_p = import_uccmisl(csv_path, out, name=name, start_s=start, duration_s=duration,
-                                       rate_from_bitrate=rate_from_bitrate)
+        toml_p, csv_p = import_uccmisl(
+            csv_path, out, name=name, start_s=start, duration_s=duration, rate_from_bitrate=rate_from_bitrate
+        )
         prof = load_profile(toml_p)
     except (TraceError, ProfileError) as exc:
         typer.echo(f"import-trace: {exc}", err=True)

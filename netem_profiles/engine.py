@@ -35,7 +35,7 @@ from __future__ import annotations
 import heapq
 import math
 import random
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from statistics import NormalDist
 
 from netem_profiles.spec import NetemSpec
@@ -71,7 +71,7 @@ TABLES = {"normal": normal_table, "pareto": pareto_table, "paretonormal": pareto
 class _CRandom:
     """netem's ``struct crndstate`` and ``get_crandom``."""
 
-    __slots__ = ("rho", "last")
+    __slots__ = ("last", "rho")
 
     def __init__(self, rho: float, rng: random.Random) -> None:
         self.rho = rho
@@ -124,8 +124,9 @@ class _Crs:
 class ImpairmentEngine:
     """One direction of one link (netem qdisc instance). Sans-IO: every method takes ``now``."""
 
-    def __init__(self, spec: NetemSpec, seed: int | str | None = None, *, bulk_kbit: float = 0.0,
-                 bulk_packet_bytes: int = 1400) -> None:
+    def __init__(
+        self, spec: NetemSpec, seed: int | str | None = None, *, bulk_kbit: float = 0.0, bulk_packet_bytes: int = 1400
+    ) -> None:
         self.rng = random.Random(seed)
         self.stats = EngineStats()
         self.bulk_packet_bytes = bulk_packet_bytes
@@ -142,9 +143,13 @@ class ImpairmentEngine:
 
     # ------------------------------------------------------------------ configuration
     def _make_crs(self, s: NetemSpec) -> _Crs:
-        return _Crs(_CRandom(s.delay_corr, self.rng), _CRandom(s.loss_corr, self.rng),
-                    _CRandom(s.duplicate_corr, self.rng), _CRandom(s.reorder_corr, self.rng),
-                    _CRandom(s.corrupt_corr, self.rng))
+        return _Crs(
+            _CRandom(s.delay_corr, self.rng),
+            _CRandom(s.loss_corr, self.rng),
+            _CRandom(s.duplicate_corr, self.rng),
+            _CRandom(s.reorder_corr, self.rng),
+            _CRandom(s.corrupt_corr, self.rng),
+        )
 
     def set_spec(self, spec: NetemSpec, now: float) -> None:
         """Change parameters at ``now`` (``tc qdisc change``): held packets keep their departure times."""
@@ -154,7 +159,12 @@ class ImpairmentEngine:
         old = self.spec
         self.spec = spec
         if (old.delay_corr, old.loss_corr, old.duplicate_corr, old.reorder_corr, old.corrupt_corr) != (
-                spec.delay_corr, spec.loss_corr, spec.duplicate_corr, spec.reorder_corr, spec.corrupt_corr):
+            spec.delay_corr,
+            spec.loss_corr,
+            spec.duplicate_corr,
+            spec.reorder_corr,
+            spec.corrupt_corr,
+        ):
             self._crs = self._make_crs(spec)
         if (old.loss_model, old.loss_params) != (spec.loss_model, spec.loss_params):
             self._clg_state = TX_IN_GAP

@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import bisect
 import csv
+import itertools
 import math
 import tomllib
 from dataclasses import dataclass
@@ -103,9 +104,18 @@ def _state_fields(table: dict, where: str) -> dict:
 class Profile:
     """A loaded, validated profile. ``at(t)`` gives the :class:`PhaseState` at mission time ``t``."""
 
-    def __init__(self, *, name: str, description: str, duration_s: float, default: PhaseState,
-                 phases: list[tuple[float, float, PhaseState]], radio: Radio | None, source: str,
-                 trace: str | None = None) -> None:
+    def __init__(
+        self,
+        *,
+        name: str,
+        description: str,
+        duration_s: float,
+        default: PhaseState,
+        phases: list[tuple[float, float, PhaseState]],
+        radio: Radio | None,
+        source: str,
+        trace: str | None = None,
+    ) -> None:
         self.name = name
         self.description = description
         self.duration_s = duration_s
@@ -142,7 +152,7 @@ class Profile:
         """Consecutive segments covering [0, duration_s], each with its state."""
         ts = self.change_times()
         segs: list[Segment] = []
-        for a, b in zip(ts, ts[1:]):
+        for a, b in itertools.pairwise(ts):
             if b > a:
                 st = self.at(a)
                 if segs and segs[-1].state is st:
@@ -215,8 +225,9 @@ def parse_profile(data: dict, source: str, base_dir: Path | None = None) -> Prof
     """Validate a profile given as a TOML-decoded dict (``source`` names it in messages)."""
     unknown = set(data) - TOP_FIELDS
     if unknown:
-        raise ProfileError(f"{source}: field {sorted(unknown)[0]!r}: unknown top-level field "
-                           f"(known: {', '.join(sorted(TOP_FIELDS))})")
+        raise ProfileError(
+            f"{source}: field {sorted(unknown)[0]!r}: unknown top-level field (known: {', '.join(sorted(TOP_FIELDS))})"
+        )
     for key in ("name", "description"):
         if not isinstance(data.get(key), str) or not data[key].strip():
             raise ProfileError(f"{source}: field {key!r}: required, a non-empty string")
@@ -265,8 +276,9 @@ def parse_profile(data: dict, source: str, base_dir: Path | None = None) -> Prof
                 raise ProfileError(f"{here}: expected a table")
             unknown = set(ph) - PHASE_FIELDS
             if unknown:
-                raise ProfileError(f"{here}: field {sorted(unknown)[0]!r}: unknown "
-                                   f"(known: {', '.join(sorted(PHASE_FIELDS))})")
+                raise ProfileError(
+                    f"{here}: field {sorted(unknown)[0]!r}: unknown (known: {', '.join(sorted(PHASE_FIELDS))})"
+                )
             for key in ("start_s", "end_s"):
                 if key not in ph:
                     raise ProfileError(f"{here}: field {key!r}: required")
@@ -278,10 +290,11 @@ def parse_profile(data: dict, source: str, base_dir: Path | None = None) -> Prof
                 raise ProfileError(f"{here}: field 'end_s': {end:g} is after duration_s ({duration:g})")
             raw_phases.append((start, end, here, ph))
         raw_phases.sort(key=lambda p: p[0])
-        for (s0, e0, h0, _), (s1, _e1, h1, _) in zip(raw_phases, raw_phases[1:]):
+        for (_s0, e0, h0, _), (s1, _e1, h1, _) in itertools.pairwise(raw_phases):
             if s1 < e0:
-                raise ProfileError(f"{h1}: field 'start_s': {s1:g} overlaps {h0.split(': ', 1)[1]} "
-                                   f"(which ends at {e0:g})")
+                raise ProfileError(
+                    f"{h1}: field 'start_s': {s1:g} overlaps {h0.split(': ', 1)[1]} (which ends at {e0:g})"
+                )
     resolved = []
     for start, end, here, table in raw_phases:
         fields = _state_fields(table, here)
@@ -289,8 +302,16 @@ def parse_profile(data: dict, source: str, base_dir: Path | None = None) -> Prof
         if trace is not None:
             label = f"trace {label}"
         resolved.append((start, end, _resolve(base, fields, radio, label)))
-    return Profile(name=data["name"], description=" ".join(data["description"].split()), duration_s=duration,
-                   default=default, phases=resolved, radio=radio, source=source, trace=trace)
+    return Profile(
+        name=data["name"],
+        description=" ".join(data["description"].split()),
+        duration_s=duration,
+        default=default,
+        phases=resolved,
+        radio=radio,
+        source=source,
+        trace=trace,
+    )
 
 
 def _find(name_or_path: str | Path) -> Path:

@@ -24,8 +24,23 @@ from dataclasses import dataclass
 
 from netem_profiles.spec import NetemSpec
 
-CQI_EFFICIENCY = (0.1523, 0.2344, 0.3770, 0.6016, 0.8770, 1.1758, 1.4766, 1.9141, 2.4063, 2.7305, 3.3223,
-                  3.9023, 4.5234, 5.1152, 5.5547)
+CQI_EFFICIENCY = (
+    0.1523,
+    0.2344,
+    0.3770,
+    0.6016,
+    0.8770,
+    1.1758,
+    1.4766,
+    1.9141,
+    2.4063,
+    2.7305,
+    3.3223,
+    3.9023,
+    4.5234,
+    5.1152,
+    5.5547,
+)
 CQI_SINR_THRESHOLDS_DB = (-6.7, -4.7, -2.3, 0.2, 2.4, 4.3, 5.9, 8.1, 10.3, 11.7, 14.1, 16.3, 18.7, 21.0, 22.7)
 
 RADIO_FIELDS = {"bandwidth_mhz", "share", "overhead", "outage_sinr_db", "links", "cqi_sinr_thresholds_db"}
@@ -67,8 +82,9 @@ def parse_radio(table: dict, where: str) -> Radio:
 
     unknown = set(table) - RADIO_FIELDS
     if unknown:
-        raise ProfileError(f"{where}: [radio]: unknown field {sorted(unknown)[0]!r} "
-                           f"(known: {', '.join(sorted(RADIO_FIELDS))})")
+        raise ProfileError(
+            f"{where}: [radio]: unknown field {sorted(unknown)[0]!r} (known: {', '.join(sorted(RADIO_FIELDS))})"
+        )
     kw: dict = {}
     for key in ("bandwidth_mhz", "share", "overhead", "outage_sinr_db"):
         if key in table:
@@ -89,8 +105,12 @@ def parse_radio(table: dict, where: str) -> Radio:
         kw["links"] = tuple(links)
     if "cqi_sinr_thresholds_db" in table:
         th = table["cqi_sinr_thresholds_db"]
-        if (not isinstance(th, list) or len(th) != 15 or any(isinstance(x, bool) or not isinstance(x, (int, float))
-                                                             for x in th) or list(th) != sorted(th)):
+        if (
+            not isinstance(th, list)
+            or len(th) != 15
+            or any(isinstance(x, bool) or not isinstance(x, (int, float)) for x in th)
+            or list(th) != sorted(th)
+        ):
             raise ProfileError(f"{where}: [radio]: field 'cqi_sinr_thresholds_db': expected 15 increasing numbers")
         kw["cqi_sinr_thresholds_db"] = tuple(float(x) for x in th)
         kw.setdefault("outage_sinr_db", float(th[0]))

@@ -16,6 +16,7 @@ modem KPI feed format (:mod:`uavedge.modem_feed`).
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import json
 import random
 import socket
@@ -68,7 +69,7 @@ def _addr(value, field_name: str) -> tuple[str, int]:
 
 
 class _ListenProto(asyncio.DatagramProtocol):
-    def __init__(self, relay: "Relay") -> None:
+    def __init__(self, relay: Relay) -> None:
         self.relay = relay
 
     def datagram_received(self, data: bytes, addr) -> None:
@@ -79,7 +80,7 @@ class _ListenProto(asyncio.DatagramProtocol):
 
 
 class _UpstreamProto(asyncio.DatagramProtocol):
-    def __init__(self, relay: "Relay", uav: "_Uav") -> None:
+    def __init__(self, relay: Relay, uav: _Uav) -> None:
         self.relay, self.uav = relay, uav
 
     def datagram_received(self, data: bytes, addr) -> None:
@@ -143,8 +144,11 @@ class Relay:
         k = len(self.uavs)
         st = self.state()
         now = self.loop.time()
-        uav = _Uav(addr, ImpairmentEngine(st.uplink, seed=f"{self.seed}/{k}/uplink"),
-                   ImpairmentEngine(st.downlink, seed=f"{self.seed}/{k}/downlink"))
+        uav = _Uav(
+            addr,
+            ImpairmentEngine(st.uplink, seed=f"{self.seed}/{k}/uplink"),
+            ImpairmentEngine(st.downlink, seed=f"{self.seed}/{k}/downlink"),
+        )
         uav.up.set_bulk(st.uplink_bulk_kbit, now)
         self.uavs[addr] = uav
         self.stats.uavs = len(self.uavs)
@@ -157,10 +161,12 @@ class Relay:
         family = socket.AF_INET6 if ":" in self.edge[0] else socket.AF_INET
         try:
             transport, _ = await self.loop.create_datagram_endpoint(
-                lambda: _UpstreamProto(self, uav), remote_addr=self.edge, family=family)
+                lambda: _UpstreamProto(self, uav), remote_addr=self.edge, family=family
+            )
         except OSError as exc:
-            print(json.dumps({"event": "upstream_error", "uav": list(uav.addr[:2]), "error": str(exc)}),
-                  file=sys.stderr)
+            print(
+                json.dumps({"event": "upstream_error", "uav": list(uav.addr[:2]), "error": str(exc)}), file=sys.stderr
+            )
             self.stats.send_errors += len(uav.pending)
             uav.pending.clear()
             return
@@ -252,10 +258,8 @@ async def _kpi_loop(relay: Relay, kpi_to: tuple[str, int], stop: asyncio.Event) 
             except OSError:
                 relay.stats.send_errors += 1
             next_t += FEED_PERIOD_S
-            try:
+            with contextlib.suppress(TimeoutError):
                 await asyncio.wait_for(stop.wait(), timeout=max(0.0, next_t - loop.time()))
-            except TimeoutError:
-                pass
     finally:
         transport.close()
 
@@ -273,14 +277,24 @@ async def _boundary_loop(relay: Relay, stop: asyncio.Event) -> None:
         relay.apply_state()
 
 
-async def run_relay(profile: Profile | str, listen, edge, kpi_to=None, seed: int | None = None,
-                    start_at: float | None = None, stop_event: asyncio.Event | None = None,
-                    *, on_ready=None, quiet: bool = False) -> dict:
+async def run_relay(
+    profile: Profile | str,
+    listen,
+    edge,
+    kpi_to=None,
+    seed: int | None = None,
+    start_at: float | None = None,
+    stop_event: asyncio.Event | None = None,
+    *,
+    on_ready=None,
+    quiet: bool = False,
+) -> dict:
     """Run the relay until ``stop_event`` is set (or the task is cancelled); returns the stats dict.
 
     ``listen``/``edge``/``kpi_to`` are ``"HOST:PORT"`` strings or ``(host, port)`` tuples. Once the listen
     socket is bound a JSON line ``{"event": "listening", "listen": "HOST:PORT", ...}`` goes to stderr and
-    ``on_ready(bound_addr)`` (extra, optional) is called, so port 0 can be used. On exit one JSON line ``{"event": "stats", ...}`` goes to
+    ``on_ready(bound_addr)`` (extra, optional) is called, so port 0 can be used. On exit one JSON line
+    ``{"event": "stats", ...}`` goes to
     stderr (unless ``quiet``) and the same dict is returned.
     """
     prof = load_profile(profile) if not isinstance(profile, Profile) else profile
@@ -292,14 +306,26 @@ async def run_relay(profile: Profile | str, listen, edge, kpi_to=None, seed: int
     relay = Relay(prof, edge_addr, seed=seed, origin=origin)
     loop = asyncio.get_running_loop()
     family = socket.AF_INET6 if ":" in listen_addr[0] else socket.AF_INET
-    transport, _ = await loop.create_datagram_endpoint(lambda: _ListenProto(relay), local_addr=listen_addr,
-                                                       family=family)
+    transport, _ = await loop.create_datagram_endpoint(
+        lambda: _ListenProto(relay), local_addr=listen_addr, family=family
+    )
     relay.listen_transport = transport
     bound = transport.get_extra_info("sockname")
     if not quiet:
-        print(json.dumps({"event": "listening", "listen": f"{bound[0]}:{bound[1]}", "edge":
-                          f"{edge_addr[0]}:{edge_addr[1]}", "profile": prof.name, "seed": relay.seed,
-                          "origin": origin}), file=sys.stderr, flush=True)
+        print(
+            json.dumps(
+                {
+                    "event": "listening",
+                    "listen": f"{bound[0]}:{bound[1]}",
+                    "edge": f"{edge_addr[0]}:{edge_addr[1]}",
+                    "profile": prof.name,
+                    "seed": relay.seed,
+                    "origin": origin,
+                }
+            ),
+            file=sys.stderr,
+            flush=True,
+        )
     if on_ready is not None:
         on_ready(bound[:2])
     try:
@@ -310,8 +336,12 @@ async def run_relay(profile: Profile | str, listen, edge, kpi_to=None, seed: int
             await stop.wait()
     finally:
         relay.close()
-        stats = relay.stats.as_dict({"uplink": [u.up.stats for u in relay.uavs.values()],
-                                     "downlink": [u.down.stats for u in relay.uavs.values()]})
+        stats = relay.stats.as_dict(
+            {
+                "uplink": [u.up.stats for u in relay.uavs.values()],
+                "downlink": [u.down.stats for u in relay.uavs.values()],
+            }
+        )
         stats["profile"] = prof.name
         stats["seed"] = relay.seed
         if not quiet:

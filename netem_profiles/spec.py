@@ -31,17 +31,41 @@ DISTRIBUTIONS = ("uniform", "normal", "pareto", "paretonormal")
 DEFAULT_LIMIT = 1000
 
 _TIME_UNITS = {
-    "s": 1.0, "sec": 1.0, "secs": 1.0,
-    "ms": 1e-3, "msec": 1e-3, "msecs": 1e-3,
-    "us": 1e-6, "usec": 1e-6, "usecs": 1e-6, "": 1e-6,
-    "ns": 1e-9, "nsec": 1e-9, "nsecs": 1e-9,
+    "s": 1.0,
+    "sec": 1.0,
+    "secs": 1.0,
+    "ms": 1e-3,
+    "msec": 1e-3,
+    "msecs": 1e-3,
+    "us": 1e-6,
+    "usec": 1e-6,
+    "usecs": 1e-6,
+    "": 1e-6,
+    "ns": 1e-9,
+    "nsec": 1e-9,
+    "nsecs": 1e-9,
 }
 # tc(8) "RATES": bit suffixes are bits/s, bps suffixes are bytes/s. Values here are bits/s per unit.
 _RATE_UNITS = {
-    "": 1.0, "bit": 1.0, "kbit": 1e3, "mbit": 1e6, "gbit": 1e9, "tbit": 1e12,
-    "kibit": 1024.0, "mibit": 1024.0**2, "gibit": 1024.0**3, "tibit": 1024.0**4,
-    "bps": 8.0, "kbps": 8e3, "mbps": 8e6, "gbps": 8e9, "tbps": 8e12,
-    "kibps": 8 * 1024.0, "mibps": 8 * 1024.0**2, "gibps": 8 * 1024.0**3, "tibps": 8 * 1024.0**4,
+    "": 1.0,
+    "bit": 1.0,
+    "kbit": 1e3,
+    "mbit": 1e6,
+    "gbit": 1e9,
+    "tbit": 1e12,
+    "kibit": 1024.0,
+    "mibit": 1024.0**2,
+    "gibit": 1024.0**3,
+    "tibit": 1024.0**4,
+    "bps": 8.0,
+    "kbps": 8e3,
+    "mbps": 8e6,
+    "gbps": 8e9,
+    "tbps": 8e12,
+    "kibps": 8 * 1024.0,
+    "mibps": 8 * 1024.0**2,
+    "gibps": 8 * 1024.0**3,
+    "tibps": 8 * 1024.0**4,
 }
 _NUM = re.compile(r"^([+-]?(?:\d+\.?\d*|\.\d+)(?:[eE][+-]?\d+)?)([a-zA-Z%]*)$")
 
@@ -210,8 +234,11 @@ def parse_netem(text: str) -> NetemSpec:
             kw["ecn"] = True
         elif word == "rate":
             kw["rate_bps"] = parse_rate(nxt("rate"), "rate")
-            for name, key in (("packet overhead", "packet_overhead"), ("cell size", "cell_size"),
-                              ("cell overhead", "cell_overhead")):
+            for name, key in (
+                ("packet overhead", "packet_overhead"),
+                ("cell size", "cell_size"),
+                ("cell overhead", "cell_overhead"),
+            ):
                 if not (i + 1 < len(toks) and re.match(r"^[+-]?\d+$", toks[i + 1])):
                     break
                 kw[key] = _int(nxt(f"rate {name}"), f"rate {name}", minimum=-(2**31) if "overhead" in key else 0)
@@ -226,8 +253,10 @@ def parse_netem(text: str) -> NetemSpec:
     named = kw.pop("_dist_named", None)
     spec = NetemSpec(text=" ".join(toks), **kw)
     if named is not None and named != "uniform" and (spec.delay_s == 0 or spec.jitter_s == 0):
-        raise SpecError("distribution: needs a delay with a jitter (as iproute2: 'distribution specified but "
-                        "no latency and jitter values')")
+        raise SpecError(
+            "distribution: needs a delay with a jitter (as iproute2: 'distribution specified but "
+            "no latency and jitter values')"
+        )
     if spec.reorder > 0 and spec.delay_s == 0:
         raise SpecError("reorder: needs a delay (iproute2: 'reordering not possible without specifying some delay')")
     if spec.reorder > 0 and spec.gap == 0:

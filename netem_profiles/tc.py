@@ -15,6 +15,7 @@ target given by ``--bulk-to``) so that the kernel's rate-limited queue fills as 
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import json
 import shlex
 import socket
@@ -50,8 +51,11 @@ def render_timeline(profile: Profile, dev: str, link: str, tc: str = "tc") -> li
         spec = getattr(seg.state, link)
         if prev_dist and not spec.distribution:
             steps.append(TcStep(seg.start_s, (tc, "qdisc", "del", "dev", dev, "root"), seg.state.label, True))
-        steps.append(TcStep(seg.start_s, (tc, "qdisc", "replace", "dev", dev, "root", "netem", *render_args(spec)),
-                            seg.state.label))
+        steps.append(
+            TcStep(
+                seg.start_s, (tc, "qdisc", "replace", "dev", dev, "root", "netem", *render_args(spec)), seg.state.label
+            )
+        )
         prev_dist = spec.distribution
     steps.append(TcStep(profile.duration_s, (tc, "qdisc", "del", "dev", dev, "root"), "end", True))
     return steps
@@ -65,9 +69,10 @@ def dry_run_text(profile: Profile, dev: str, link: str) -> str:
 
 
 async def _run_cmd(step: TcStep) -> dict:
-    proc = await asyncio.create_subprocess_exec(*step.argv, stdout=asyncio.subprocess.PIPE,
-                                                stderr=asyncio.subprocess.PIPE)
-    out, err = await proc.communicate()
+    proc = await asyncio.create_subprocess_exec(
+        *step.argv, stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.PIPE
+    )
+    _out, err = await proc.communicate()
     return {"rc": proc.returncode, "stderr": err.decode(errors="replace").strip()}
 
 
@@ -89,10 +94,8 @@ async def _kpi(profile: Profile, origin: float, addr: tuple[str, int], stop: asy
     tr, _ = await loop.create_datagram_endpoint(asyncio.DatagramProtocol, remote_addr=addr, family=fam)
     try:
         while True:
-            try:
+            with contextlib.suppress(OSError):
                 tr.sendto(encode(profile.at(time.time() - origin).sinr_db, time.time(), "netem-apply"))
-            except OSError:
-                pass
             if not await _wait_until(time.time(), FEED_PERIOD_S, stop):
                 return
     finally:
@@ -114,10 +117,8 @@ async def _bulk(profile: Profile, origin: float, addr: tuple[str, int], stop: as
             if kbit > 0:  # send what the rate allows so far (10 ms pacing: event-loop timers are coarse)
                 target = int((loop.time() - t0) * kbit * 1000 / (8 * BULK_PACKET_BYTES)) + 1
                 while sent < target:
-                    try:
+                    with contextlib.suppress(OSError):
                         tr.sendto(payload)
-                    except OSError:
-                        pass
                     sent += 1
             if not await _wait_until(time.time(), 0.01 if kbit > 0 else 0.05, stop):
                 return
@@ -125,9 +126,17 @@ async def _bulk(profile: Profile, origin: float, addr: tuple[str, int], stop: as
         tr.close()
 
 
-async def run_apply(profile: Profile, dev: str, link: str, *, tc: str = "tc", start_at: float | None = None,
-                    kpi_to: tuple[str, int] | None = None, bulk_to: tuple[str, int] | None = None,
-                    stop_event: asyncio.Event | None = None) -> int:
+async def run_apply(
+    profile: Profile,
+    dev: str,
+    link: str,
+    *,
+    tc: str = "tc",
+    start_at: float | None = None,
+    kpi_to: tuple[str, int] | None = None,
+    bulk_to: tuple[str, int] | None = None,
+    stop_event: asyncio.Event | None = None,
+) -> int:
     """Run the timeline for real; returns the number of failed tc commands. Clears the qdisc on exit."""
     stop = stop_event or asyncio.Event()
     origin = float(start_at) if start_at is not None else time.time()
@@ -146,9 +155,20 @@ async def run_apply(profile: Profile, dev: str, link: str, *, tc: str = "tc", st
                 res = await _run_cmd(step)
                 ok = res["rc"] == 0 or step.may_fail
                 failures += 0 if ok else 1
-                print(json.dumps({"event": "tc", "t": round(time.time() - origin, 3), "cmd": step.shell(),
-                                  "rc": res["rc"], "stderr": res["stderr"], "label": step.label}),
-                      file=sys.stderr, flush=True)
+                print(
+                    json.dumps(
+                        {
+                            "event": "tc",
+                            "t": round(time.time() - origin, 3),
+                            "cmd": step.shell(),
+                            "rc": res["rc"],
+                            "stderr": res["stderr"],
+                            "label": step.label,
+                        }
+                    ),
+                    file=sys.stderr,
+                    flush=True,
+                )
         finally:
             stop.set()
     clear = await _run_cmd(TcStep(0, (tc, "qdisc", "del", "dev", dev, "root"), "clear", True))

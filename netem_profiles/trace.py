@@ -58,16 +58,22 @@ def read_uccmisl(text: str, source: str = "trace") -> list[dict]:
         try:
             ts = datetime.strptime((row["Timestamp"] or "").strip(), "%Y.%m.%d_%H.%M.%S")
         except ValueError:
-            raise TraceError(f"{source}: row {n}: field 'Timestamp': expected YYYY.MM.DD_HH.MM.SS, "
-                             f"got {row['Timestamp']!r}") from None
+            raise TraceError(
+                f"{source}: row {n}: field 'Timestamp': expected YYYY.MM.DD_HH.MM.SS, got {row['Timestamp']!r}"
+            ) from None
         if t0 is None:
             t0 = ts
         t = int((ts - t0).total_seconds())
         if t < 0:
             raise TraceError(f"{source}: row {n}: field 'Timestamp': goes back in time")
         slot = per_sec.setdefault(t, {})
-        for key, col in (("sinr_db", "SNR"), ("rtt_ms", "PINGAVG"), ("loss_pct", "PINGLOSS"),
-                         ("dl_kbit", "DL_bitrate"), ("ul_kbit", "UL_bitrate")):
+        for key, col in (
+            ("sinr_db", "SNR"),
+            ("rtt_ms", "PINGAVG"),
+            ("loss_pct", "PINGLOSS"),
+            ("dl_kbit", "DL_bitrate"),
+            ("ul_kbit", "UL_bitrate"),
+        ):
             v = _val(row.get(col))
             if v is not None:
                 slot[key] = v
@@ -95,9 +101,16 @@ def _link(rtt_ms: float | None, loss_pct: float | None, rate_kbit: float | None)
     return " ".join(parts) or "delay 0ms"
 
 
-def import_uccmisl(csv_path: str | Path, out_toml: str | Path, *, name: str | None = None,
-                   start_s: float = 0.0, duration_s: float | None = None, rate_from_bitrate: bool = False,
-                   min_rate_kbit: float = 64.0) -> tuple[Path, Path]:
+def import_uccmisl(
+    csv_path: str | Path,
+    out_toml: str | Path,
+    *,
+    name: str | None = None,
+    start_s: float = 0.0,
+    duration_s: float | None = None,
+    rate_from_bitrate: bool = False,
+    min_rate_kbit: float = 64.0,
+) -> tuple[Path, Path]:
     """Write ``out_toml`` and its trace CSV next to it; returns both paths."""
     csv_path, out_toml = Path(csv_path), Path(out_toml)
     samples = read_uccmisl(csv_path.read_text(encoding="utf-8", errors="replace"), str(csv_path))
@@ -112,8 +125,11 @@ def import_uccmisl(csv_path: str | Path, out_toml: str | Path, *, name: str | No
     for s in samples:
         ul = max(s["ul_kbit"] or 0.0, min_rate_kbit) if rate_from_bitrate else None
         dl = max(s["dl_kbit"] or 0.0, min_rate_kbit) if rate_from_bitrate else None
-        row = {"uplink": _link(s["rtt_ms"], s["loss_pct"], ul), "downlink": _link(s["rtt_ms"], s["loss_pct"], dl),
-               "sinr_db": "" if s["sinr_db"] is None else f"{s['sinr_db']:g}"}
+        row = {
+            "uplink": _link(s["rtt_ms"], s["loss_pct"], ul),
+            "downlink": _link(s["rtt_ms"], s["loss_pct"], dl),
+            "sinr_db": "" if s["sinr_db"] is None else f"{s['sinr_db']:g}",
+        }
         if row != prev:
             rows.append({"t_s": f"{s['t_s']:g}", **row})
             prev = row
@@ -136,5 +152,6 @@ def import_uccmisl(csv_path: str | Path, out_toml: str | Path, *, name: str | No
         f'uplink = "{first["uplink"]}"\n'
         f'downlink = "{first["downlink"]}"\n'
         f"{sinr_line}",
-        encoding="utf-8")
+        encoding="utf-8",
+    )
     return out_toml, out_csv

@@ -63,12 +63,12 @@ def test_impossible_samples_rejected():
 
 def test_old_samples_give_way_to_fresh_ones():
     f = TimeSyncFilter(max_age=10.0)
-    f.add(*exchange(0.0, 1.0, 0.001, 0.0, 0.001))   # very good, but old
-    f.add(*exchange(5.0, 1.5, 0.2, 0.0, 0.2))       # worse, fresh
-    assert f.offset() == pytest.approx(1.0)         # both inside the window: min RTT
+    f.add(*exchange(0.0, 1.0, 0.001, 0.0, 0.001))  # very good, but old
+    f.add(*exchange(5.0, 1.5, 0.2, 0.0, 0.2))  # worse, fresh
+    assert f.offset() == pytest.approx(1.0)  # both inside the window: min RTT
     assert f.offset(now=12.0) == pytest.approx(1.5)  # at 12 s the good one is older than max_age
     f.add(*exchange(100.0, 2.0, 0.3, 0.0, 0.3))
-    assert f.offset() == pytest.approx(2.0)         # the window moved past both
+    assert f.offset() == pytest.approx(2.0)  # the window moved past both
     assert f.offset(now=500.0) == pytest.approx(2.0)  # all stale: the newest is the best there is
 
 
@@ -101,4 +101,5 @@ def test_candidates_stay_few_and_capped():
 def test_agent_clock_offset():
     c = AgentClock(-100.0)
     import time
+
     assert c.now() == pytest.approx(time.time() - 100.0, abs=1.0)

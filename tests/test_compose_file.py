@@ -80,18 +80,27 @@ MODES = {
 # schema and structure
 # ------------------------------------------------------------------------------------------------
 
+
 @pytest.mark.parametrize("path", COMPOSE_FILES, ids=lambda p: p.name)
 def test_validates_against_the_compose_spec(path):
-    res = subprocess.run([sys.executable, "-m", "check_jsonschema", "--builtin-schema", "vendor.compose-spec",
-                          str(path)], capture_output=True, text=True, timeout=60)
+    res = subprocess.run(
+        [sys.executable, "-m", "check_jsonschema", "--builtin-schema", "vendor.compose-spec", str(path)],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert res.returncode == 0, res.stdout + res.stderr
 
 
 def test_schema_check_can_fail(tmp_path):
     bad = tmp_path / "bad.yml"
     bad.write_text("services:\n  x:\n    image: a\n    network_mode: [not, a, string]\n    bogus_key: 1\n")
-    res = subprocess.run([sys.executable, "-m", "check_jsonschema", "--builtin-schema", "vendor.compose-spec",
-                          str(bad)], capture_output=True, text=True, timeout=60)
+    res = subprocess.run(
+        [sys.executable, "-m", "check_jsonschema", "--builtin-schema", "vendor.compose-spec", str(bad)],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert res.returncode != 0
 
 
@@ -183,6 +192,7 @@ def test_every_helper_the_compose_files_name_is_in_docker():
 # every uavedge command the containers run exists, with its flags
 # ------------------------------------------------------------------------------------------------
 
+
 def _wrapper_invocations(script: Path) -> list[list[str]]:
     """The ``uavedge ...`` command lines in a wrapper (continuation lines joined), as tokens."""
     text = script.read_text().replace("\\\n", " ")
@@ -208,7 +218,7 @@ def _compose_invocations() -> list[list[str]]:
             if cmd[0] == "uavedge":
                 cmds.append(list(cmd))
             elif cmd[0].startswith(IN_IMAGE):
-                cmds.extend(_wrapper_invocations(DOCKER / cmd[0][len(IN_IMAGE):]))
+                cmds.extend(_wrapper_invocations(DOCKER / cmd[0][len(IN_IMAGE) :]))
     return cmds
 
 
@@ -224,8 +234,13 @@ def _subcommand_and_flags(tokens: list[str]) -> tuple[list[str], list[str]]:
 
 @functools.cache
 def _help(sub: tuple[str, ...]) -> tuple[int, str]:
-    res = subprocess.run([sys.executable, "-m", "uavedge.cli", *sub, "--help"], capture_output=True, text=True,
-                         timeout=120, env={**os.environ, "COLUMNS": "300", "NO_COLOR": "1", "TERM": "dumb"})
+    res = subprocess.run(
+        [sys.executable, "-m", "uavedge.cli", *sub, "--help"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        env={**os.environ, "COLUMNS": "300", "NO_COLOR": "1", "TERM": "dumb"},
+    )
     return res.returncode, res.stdout + res.stderr
 
 
@@ -249,22 +264,29 @@ def test_every_command_exists_with_its_flags(tokens):
 # the helpers themselves
 # ------------------------------------------------------------------------------------------------
 
+
 def _fake_tc(tmp_path: Path, stderr: str, rc: int) -> dict:
     bin_dir = tmp_path / "bin"
     bin_dir.mkdir()
     tc = bin_dir / "tc"
     tc.write_text(f"#!/bin/sh\necho {shlex.quote(stderr)} >&2\nexit {rc}\n")
     tc.chmod(0o755)
-    env = {**os.environ, "PATH": f"{bin_dir}:{os.environ['PATH']}", "SHARED": str(tmp_path / "shared"),
-           "RUNS_DIR": str(tmp_path / "runs"), "PROFILE": "nominal"}
+    env = {
+        **os.environ,
+        "PATH": f"{bin_dir}:{os.environ['PATH']}",
+        "SHARED": str(tmp_path / "shared"),
+        "RUNS_DIR": str(tmp_path / "runs"),
+        "PROFILE": "nominal",
+    }
     env.pop("RUN", None)
     return env
 
 
 def test_tc_sidecar_without_sch_netem_names_the_relay_mode(tmp_path):
     env = _fake_tc(tmp_path, "Error: Specified qdisc kind is unknown.", 2)
-    res = subprocess.run(["bash", str(DOCKER / "netem-sidecar.sh"), "uplink"], env=env, capture_output=True,
-                         text=True, timeout=30)
+    res = subprocess.run(
+        ["bash", str(DOCKER / "netem-sidecar.sh"), "uplink"], env=env, capture_output=True, text=True, timeout=30
+    )
     assert res.returncode == 3
     assert "sch_netem" in res.stderr and "relay mode" in res.stderr and "compose.relay.yml" in res.stderr
     # ... and leaves its exit code and message where summarize.py reports them
@@ -274,8 +296,9 @@ def test_tc_sidecar_without_sch_netem_names_the_relay_mode(tmp_path):
 
 def test_tc_sidecar_without_net_admin_says_so(tmp_path):
     env = _fake_tc(tmp_path, "RTNETLINK answers: Operation not permitted", 2)
-    res = subprocess.run(["bash", str(DOCKER / "netem-sidecar.sh"), "downlink"], env=env, capture_output=True,
-                         text=True, timeout=30)
+    res = subprocess.run(
+        ["bash", str(DOCKER / "netem-sidecar.sh"), "downlink"], env=env, capture_output=True, text=True, timeout=30
+    )
     assert res.returncode == 4 and "NET_ADMIN" in res.stderr
 
 
@@ -303,15 +326,22 @@ async def _fake_edge(key: bytes, answer: bool):
 
 
 async def _probe(port: int, key_file: Path, timeout: float = 2.0) -> tuple[int, str]:
-    proc = await asyncio.create_subprocess_exec(sys.executable, str(DOCKER / "healthcheck.py"), f"127.0.0.1:{port}",
-                                                str(key_file), "--timeout", str(timeout),
-                                                stderr=asyncio.subprocess.PIPE)
+    proc = await asyncio.create_subprocess_exec(
+        sys.executable,
+        str(DOCKER / "healthcheck.py"),
+        f"127.0.0.1:{port}",
+        str(key_file),
+        "--timeout",
+        str(timeout),
+        stderr=asyncio.subprocess.PIPE,
+    )
     _, err = await asyncio.wait_for(proc.communicate(), 30)
     return proc.returncode, err.decode()
 
 
-@pytest.mark.parametrize("answer, key_matches, healthy", [(True, True, True), (False, True, False),
-                                                          (True, False, False)])
+@pytest.mark.parametrize(
+    "answer, key_matches, healthy", [(True, True, True), (False, True, False), (True, False, False)]
+)
 async def test_edge_healthcheck(tmp_path, answer, key_matches, healthy):
     key_file = write_key(tmp_path / "k.key")
     edge_key = bytes.fromhex(key_file.read_text().strip())
@@ -331,15 +361,43 @@ def test_summarize_writes_the_summary(tmp_path):
     exits = tmp_path / "exit"
     run.mkdir()
     exits.mkdir()
-    rows = [{"t": round(0.02 * i, 3), "px": 0.0, "py": 0.0, "pz": 1.0, "ref_x": 0.0, "ref_y": 0.0, "ref_z": 1.0,
-             "mode": "edge", "reason": "", "error_m": 0.0} for i in range(200)]
+    rows = [
+        {
+            "t": round(0.02 * i, 3),
+            "px": 0.0,
+            "py": 0.0,
+            "pz": 1.0,
+            "ref_x": 0.0,
+            "ref_y": 0.0,
+            "ref_z": 1.0,
+            "mode": "edge",
+            "reason": "",
+            "error_m": 0.0,
+        }
+        for i in range(200)
+    ]
     (run / "telemetry.csv").write_text(format_telemetry(rows))
     (run / "uav.log").write_text('{"event": "stats", "service": "uav", "commands_rx": 5}\n')
     (run / "edge.log").write_text("starting\n")
     (exits / "uav").write_text("0\n")
     (exits / "edge").write_text("0\n")
-    cmd = [sys.executable, str(DOCKER / "summarize.py"), str(run), "--profile", "nominal", "--policy", "resilient",
-           "--mission", "hover", "--duration", "3.9", "--seed", "1", "--exits", str(exits)]
+    cmd = [
+        sys.executable,
+        str(DOCKER / "summarize.py"),
+        str(run),
+        "--profile",
+        "nominal",
+        "--policy",
+        "resilient",
+        "--mission",
+        "hover",
+        "--duration",
+        "3.9",
+        "--seed",
+        "1",
+        "--exits",
+        str(exits),
+    ]
     res = subprocess.run(cmd, capture_output=True, text=True, timeout=60)
     assert res.returncode == 0, res.stderr
     s = json.loads((run / "summary.json").read_text())
@@ -359,8 +417,10 @@ def test_compose_itself_accepts_each_mode(mode):
 
     if shutil.which("docker-compose"):
         cmd = ["docker-compose"]
-    elif shutil.which("docker") and subprocess.run(["docker", "compose", "version"], capture_output=True,
-                                                   timeout=30).returncode == 0:
+    elif (
+        shutil.which("docker")
+        and subprocess.run(["docker", "compose", "version"], capture_output=True, timeout=30).returncode == 0
+    ):
         cmd = ["docker", "compose"]
     else:
         pytest.skip("no docker compose / docker-compose installed")

@@ -23,8 +23,8 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 TAG = "compose-test"
 FILES = ["docker-compose.yml", "docker/compose.relay.yml", "docker/compose.host-net.yml"]
-DURATION_S = 12          # 6 s lead-in spiral + 6 s on the circle
-NOMINAL_RMSE_M = 0.05    # the nominal bound (uavedge.scenario.check_targets)
+DURATION_S = 12  # 6 s lead-in spiral + 6 s on the circle
+NOMINAL_RMSE_M = 0.05  # the nominal bound (uavedge.scenario.check_targets)
 UP_TIMEOUT_S = 300
 
 pytestmark = pytest.mark.compose
@@ -91,12 +91,12 @@ def test_compose_up_relay_mode_nominal(tmp_path, capsys):
     t0 = time.monotonic()
     with capsys.disabled():
         print(file=sys.stderr)
-        res = subprocess.run([str(ROOT / "scripts" / "build-images"), "--offline", "--tag", TAG], cwd=ROOT,
-                             timeout=1200)
+        res = subprocess.run(
+            [str(ROOT / "scripts" / "build-images"), "--offline", "--tag", TAG], cwd=ROOT, timeout=1200
+        )
     _step(capsys, "scripts/build-images", t0)
     assert res.returncode == 0, "scripts/build-images failed (its output is above)"
-    probe = _run(["docker", "run", "--rm", "--network", "none", f"uavedge-uav:{TAG}", "python3", "-c",
-                  "import casadi"])
+    probe = _run(["docker", "run", "--rm", "--network", "none", f"uavedge-uav:{TAG}", "python3", "-c", "import casadi"])
     assert probe.returncode != 0 and "casadi" in probe.stderr, "the UAV image must not have CasADi"
 
     # 2. docker compose up, relay mode, host networking on free loopback ports
@@ -104,10 +104,19 @@ def test_compose_up_relay_mode_nominal(tmp_path, capsys):
     runs.mkdir()
     project = f"uavedge-test-{os.getpid()}"
     edge_port, relay_port, kpi_port = _free_udp_ports(3)
-    env = {**os.environ, "PROFILE": "nominal", "DURATION": str(DURATION_S), "RUN": "nominal",
-           "UAVEDGE_RUNS": str(runs), "UAVEDGE_TAG": TAG, "UAVEDGE_EDGE_PORT": str(edge_port),
-           "UAVEDGE_RELAY_PORT": str(relay_port), "UAVEDGE_KPI_PORT": str(kpi_port), "START_DELAY": "4",
-           "COMPOSE_PROJECT_NAME": project}
+    env = {
+        **os.environ,
+        "PROFILE": "nominal",
+        "DURATION": str(DURATION_S),
+        "RUN": "nominal",
+        "UAVEDGE_RUNS": str(runs),
+        "UAVEDGE_TAG": TAG,
+        "UAVEDGE_EDGE_PORT": str(edge_port),
+        "UAVEDGE_RELAY_PORT": str(relay_port),
+        "UAVEDGE_KPI_PORT": str(kpi_port),
+        "START_DELAY": "4",
+        "COMPOSE_PROJECT_NAME": project,
+    }
     for k in ("COMPOSE_FILE", "COMPOSE_PROFILES", "POLICY", "FALLBACK", "MISSION", "EDGE_ARGS", "SEED"):
         env.pop(k, None)
     base = [*compose, "-p", project, *[a for f in FILES for a in ("-f", str(ROOT / f))]]
@@ -115,8 +124,14 @@ def test_compose_up_relay_mode_nominal(tmp_path, capsys):
     t0 = time.monotonic()
     try:
         try:
-            up = subprocess.run([*base, "up", "--no-build", "--no-color"], cwd=ROOT, env=env, capture_output=True,
-                                text=True, timeout=UP_TIMEOUT_S)
+            up = subprocess.run(
+                [*base, "up", "--no-build", "--no-color"],
+                cwd=ROOT,
+                env=env,
+                capture_output=True,
+                text=True,
+                timeout=UP_TIMEOUT_S,
+            )
             up_log = up.stdout + up.stderr
         except subprocess.TimeoutExpired as exc:
             out = exc.stdout or b""
@@ -132,8 +147,9 @@ def test_compose_up_relay_mode_nominal(tmp_path, capsys):
         summary_p = run_dir / "summary.json"
         assert summary_p.is_file(), f"no summary.json in {run_dir}:\n{up_log[-4000:]}"
         s = json.loads(summary_p.read_text())
-        detail = json.dumps({k: s.get(k) for k in ("ok", "errors", "tracking", "switches", "exits", "checks")},
-                            indent=1)
+        detail = json.dumps(
+            {k: s.get(k) for k in ("ok", "errors", "tracking", "switches", "exits", "checks")}, indent=1
+        )
         assert s["ok"] is True, detail
         assert s["switches"] == [] and s["switches_to_onboard"] == 0, detail
         assert s["tracking"]["rmse_m"] is not None and s["tracking"]["rmse_m"] <= NOMINAL_RMSE_M, detail

@@ -23,8 +23,9 @@ pytestmark = pytest.mark.slow
 @functools.cache
 def _missing_command() -> str | None:
     for cmd in (["edge", "serve"], ["netem", "relay"], ["uav", "fly"]):
-        res = subprocess.run([sys.executable, "-m", "uavedge.cli", *cmd, "--help"], capture_output=True,
-                             text=True, timeout=120)
+        res = subprocess.run(
+            [sys.executable, "-m", "uavedge.cli", *cmd, "--help"], capture_output=True, text=True, timeout=120
+        )
         if res.returncode != 0:
             return f"`uavedge {' '.join(cmd)}` is not available yet (--help exited {res.returncode})"
     return None
@@ -38,8 +39,15 @@ def need_commands():
 
 
 async def _fly(tmp_path, profile, policy, duration):
-    cfg = RunConfig(profile=profile, policy=policy, mission="circle", duration_s=duration, seed=1,
-                    out_dir=tmp_path / f"{profile}-{policy}", plots=False)
+    cfg = RunConfig(
+        profile=profile,
+        policy=policy,
+        mission="circle",
+        duration_s=duration,
+        seed=1,
+        out_dir=tmp_path / f"{profile}-{policy}",
+        plots=False,
+    )
     summary = await asyncio.wait_for(run_scenario(cfg, progress=False), duration + 150)
     on_disk = json.loads((tmp_path / f"{profile}-{policy}" / "summary.json").read_text())
     assert on_disk["switches"] == summary["switches"]

@@ -29,8 +29,12 @@ def test_no_commands_misses_every_slot():
 
 def test_bench_mpc_json_shape():
     pytest.importorskip("casadi")
-    r = subprocess.run([UAVEDGE, "bench", "mpc", "--horizon", "10", "--seconds", "7", "--json"],
-                       capture_output=True, text=True, timeout=120)
+    r = subprocess.run(
+        [UAVEDGE, "bench", "mpc", "--horizon", "10", "--seconds", "7", "--json"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert r.returncode == 0, r.stderr
     out = json.loads(r.stdout)
     assert out["fast"] == "rti" and out["reference"] == "ipopt"
@@ -42,9 +46,20 @@ def test_bench_mpc_json_shape():
 
 
 def test_format_edge_table():
-    run = {"uavs": 3, "commands_per_s": 60.0, "missed_deadline_share": 0.0, "solve_ms_p50": 1.0,
-           "solve_ms_p99": 2.0, "latency_ms_p50": 3.0, "latency_ms_p99": 4.0, "meets_target": True,
-           "solver": "rti", "horizon": 40, "load_avg": [0.1, 0.1, 0.1], "cpus": 2}
+    run = {
+        "uavs": 3,
+        "commands_per_s": 60.0,
+        "missed_deadline_share": 0.0,
+        "solve_ms_p50": 1.0,
+        "solve_ms_p99": 2.0,
+        "latency_ms_p50": 3.0,
+        "latency_ms_p99": 4.0,
+        "meets_target": True,
+        "solver": "rti",
+        "horizon": 40,
+        "load_avg": [0.1, 0.1, 0.1],
+        "cpus": 2,
+    }
     text = format_edge({"max_uavs": 3, "target": "missed deadlines < 1%", "runs": [run]})
     assert "largest M" in text and "yes" in text
 

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 
-from uavedge.keys import write_key, load_key
+from uavedge.keys import load_key, write_key
 from uavedge.missions import by_name
 from uavedge.wire import EDGE_TO_UAV, Opener, Sealer
 
@@ -43,8 +43,18 @@ async def test_serve_subprocess_answers_and_stops_on_sigterm(tmp_path):
     key_file = write_key(tmp_path / "k.key")
     key = load_key(key_file)
     proc = await asyncio.create_subprocess_exec(
-        UAVEDGE, "edge", "serve", "--bind", "127.0.0.1:0", "--key-file", str(key_file), "--horizon", "20",
-        stderr=asyncio.subprocess.PIPE, env=_env())
+        UAVEDGE,
+        "edge",
+        "serve",
+        "--bind",
+        "127.0.0.1:0",
+        "--key-file",
+        str(key_file),
+        "--horizon",
+        "20",
+        stderr=asyncio.subprocess.PIPE,
+        env=_env(),
+    )
     try:
         ready = await asyncio.wait_for(_read_json_line(proc.stderr, "ready"), TIMEOUT)
         host, port = ready["bind"].rsplit(":", 1)
@@ -77,22 +87,31 @@ async def test_serve_subprocess_answers_and_stops_on_sigterm(tmp_path):
 
 
 def test_serve_refuses_to_start_without_a_key():
-    r = subprocess.run([UAVEDGE, "edge", "serve", "--bind", "127.0.0.1:0"], capture_output=True, text=True,
-                       env=_env(), timeout=TIMEOUT)
+    r = subprocess.run(
+        [UAVEDGE, "edge", "serve", "--bind", "127.0.0.1:0"], capture_output=True, text=True, env=_env(), timeout=TIMEOUT
+    )
     assert r.returncode != 0
     assert "uavedge keygen" in r.stderr
 
 
-@pytest.mark.parametrize("args, flag", [
-    (["--bind", "nonsense"], "--bind"),
-    (["--solver", "magic"], "--solver"),
-    (["--horizon", "1"], "--horizon"),
-    (["--rate", "0"], "--rate"),
-])
+@pytest.mark.parametrize(
+    "args, flag",
+    [
+        (["--bind", "nonsense"], "--bind"),
+        (["--solver", "magic"], "--solver"),
+        (["--horizon", "1"], "--horizon"),
+        (["--rate", "0"], "--rate"),
+    ],
+)
 def test_bad_flags_are_named(tmp_path, args, flag):
     key_file = write_key(tmp_path / "k.key")
-    r = subprocess.run([UAVEDGE, "edge", "serve", "--key-file", str(key_file), *args], capture_output=True,
-                       text=True, env=_env(), timeout=TIMEOUT)
+    r = subprocess.run(
+        [UAVEDGE, "edge", "serve", "--key-file", str(key_file), *args],
+        capture_output=True,
+        text=True,
+        env=_env(),
+        timeout=TIMEOUT,
+    )
     assert r.returncode != 0 and flag in r.stderr
 
 

@@ -10,12 +10,12 @@ import pytest
 
 pytest.importorskip("casadi")
 
-from edge_service.mpc import Controller, horizon_refs  # noqa: E402
-from edge_service.session import SessionTable  # noqa: E402
-from uavedge.missions import Circle  # noqa: E402
-from uavedge.model import integrate  # noqa: E402
-from uavedge.params import CRAZYFLIE  # noqa: E402
-from uavedge.wire import Message  # noqa: E402
+from edge_service.mpc import Controller, horizon_refs
+from edge_service.session import SessionTable
+from uavedge.missions import Circle
+from uavedge.model import integrate
+from uavedge.params import CRAZYFLIE
+from uavedge.wire import Message
 
 DT = 0.05
 
@@ -29,9 +29,9 @@ def fly(delay_s: float, compensate: bool, seconds: float = 16.0, method: str = "
     x = np.array([*mission.reference(0.0).p, 0, 0, 0, 0, 0], float)
     u = np.array(CRAZYFLIE.u_hover)
     t0 = 1000.0  # edge and UAV clocks agree (offset 0) in this test
-    sent = []    # (arrival time, message)
+    sent = []  # (arrival time, message)
     errs = []
-    n_delay = int(round(delay_s / DT))
+    n_delay = round(delay_s / DT)
     for k in range(int(seconds / DT)):
         now = t0 + k * DT
         body = {"x": list(x), "t_capture": now, "t_mission": k * DT}
@@ -55,8 +55,10 @@ def fly(delay_s: float, compensate: bool, seconds: float = 16.0, method: str = "
 @pytest.fixture(scope="module")
 def rmse():
     """RMSE after the lead-in, 200 ms uplink delay, 12 s flights."""
-    return {name: fly(0.2, comp, 12.0, method) for name, comp, method in
-            (("model", True, "model"), ("taylor", True, "taylor"), ("none", False, "model"))}
+    return {
+        name: fly(0.2, comp, 12.0, method)
+        for name, comp, method in (("model", True, "model"), ("taylor", True, "taylor"), ("none", False, "model"))
+    }
 
 
 def test_compensation_reduces_the_error_under_uplink_delay(rmse):

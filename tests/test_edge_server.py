@@ -7,7 +7,8 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
-from hypothesis import given, settings, strategies as st
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from edge_service.server import EdgeConfig, EdgeServer
 from uavedge.missions import by_name
@@ -54,6 +55,7 @@ class Client(asyncio.DatagramProtocol):
                 m = await self.inbox.get()
                 if m.type == mtype and (where is None or where(m)):
                     return m
+
         return await asyncio.wait_for(_get(), timeout)
 
 
@@ -69,7 +71,7 @@ class Running:
         self.stop = asyncio.Event()
 
     async def __aenter__(self):
-        host, self.port = await self.server.start()
+        _host, self.port = await self.server.start()
         self.task = asyncio.create_task(self.server.run(self.stop))
         return self
 
@@ -143,6 +145,7 @@ async def test_time_sync_and_other_sessions_served_while_a_solve_runs():
             made.append(BlockingController(release, started))
             return made[0]
         from edge_service.mpc import Controller
+
         return Controller("rti", horizon=cfg.horizon)
 
     async with Running(factory=factory) as r:
@@ -164,7 +167,7 @@ async def test_time_sync_and_other_sessions_served_while_a_solve_runs():
             try:
                 await fast.expect("command", timeout=0.02)
                 break
-            except asyncio.TimeoutError:
+            except TimeoutError:
                 pass
         else:
             pytest.fail("no command for the fast session while the slow one was solving")
@@ -248,8 +251,7 @@ def test_fuzzed_datagrams_are_counted_never_crash(datagrams):
 @given(st.integers(0, 10_000), st.integers(0, 7))
 def test_tampered_datagrams_rejected_and_counted(pos, bit):
     srv = EdgeServer(KEY, EdgeConfig(), controller_factory=lambda c, p: None)
-    data = bytearray(Sealer(KEY, "u", epoch=1).seal("state", {"x": [0.0] * 8, "t_capture": 1.0,
-                                                              "t_mission": 0.0}, 0.0))
+    data = bytearray(Sealer(KEY, "u", epoch=1).seal("state", {"x": [0.0] * 8, "t_capture": 1.0, "t_mission": 0.0}, 0.0))
     data[pos % len(data)] ^= 1 << bit
     srv.datagram_received(bytes(data), ("127.0.0.1", 9))
     assert srv.stats["accepted"] == 0

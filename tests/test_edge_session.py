@@ -21,8 +21,7 @@ def hello(epoch, mission=None, rate=None, uav="uav-1"):
 
 
 def state(epoch, seq, x=None, t_capture=10.0, t_mission=1.0, offset=0.0, uav="uav-1"):
-    body = {"x": list(x if x is not None else [*P_HOME, 0, 0, 0, 0, 0]), "t_capture": t_capture,
-            "t_mission": t_mission}
+    body = {"x": list(x if x is not None else [*P_HOME, 0, 0, 0, 0, 0]), "t_capture": t_capture, "t_mission": t_mission}
     if offset is not None:
         body["offset"] = offset
     return Message("state", uav, epoch, seq, t_capture, body)
@@ -63,9 +62,9 @@ def test_state_ordering_keeps_the_newest():
     t = SessionTable()
     s = t.open(hello(5), None, 0.0)
     assert s.on_state(state(5, 10), "a", 1.0)
-    assert not s.on_state(state(5, 9), "b", 1.1)      # reordered: older
-    assert not s.on_state(state(5, 10), "b", 1.1)     # duplicate
-    assert not s.on_state(state(4, 11), "b", 1.1)     # another epoch
+    assert not s.on_state(state(5, 9), "b", 1.1)  # reordered: older
+    assert not s.on_state(state(5, 10), "b", 1.1)  # duplicate
+    assert not s.on_state(state(4, 11), "b", 1.1)  # another epoch
     assert s.on_state(state(5, 12), "c", 1.2)
     assert s.state.seq == 12 and s.state_addr == "c" and s.last_seen == pytest.approx(1.2)
 
@@ -74,7 +73,7 @@ def test_tick_needs_ready_and_a_recent_state():
     t = SessionTable()
     s = t.open(hello(5), None, 0.0)
     s.on_state(state(5, 1), "a", 1.0)
-    assert s.plan_tick(1.01) is None                  # not ready (cold start not done)
+    assert s.plan_tick(1.01) is None  # not ready (cold start not done)
     s.ready = True
     assert s.plan_tick(2.5, max_state_age_s=1.0) is None  # too old
     assert s.counters["no_state"] == 2
@@ -138,11 +137,14 @@ def test_cold_start_state_is_the_mission_start():
     np.testing.assert_allclose(cold_start_state(Circle())[:3], P_HOME)
 
 
-@pytest.mark.parametrize("spec", [
-    {"kind": "circle", "radius": float("nan")},
-    {"kind": "hover", "point": [0, float("inf"), 0]},
-    {"kind": "circle", "radius": 1e300},
-])
+@pytest.mark.parametrize(
+    "spec",
+    [
+        {"kind": "circle", "radius": float("nan")},
+        {"kind": "hover", "point": [0, float("inf"), 0]},
+        {"kind": "circle", "radius": 1e300},
+    ],
+)
 def test_non_finite_missions_refused(spec):
     with pytest.raises(ValueError, match="mission"):
         SessionTable().open(hello(1, spec), None, 0.0)

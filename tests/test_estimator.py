@@ -23,8 +23,8 @@ def test_taylor_is_the_papers_first_order_form():
     x = np.array([0.0, 0.0, 1.0, 1.0, 0.0, 0.0, 0.0, 0.0])
     e = est.estimate(x, t_capture=10.0, t_mission=3.0, offset=0.0, now=10.2)
     assert e.l_u == pytest.approx(0.2)
-    np.testing.assert_allclose(e.x[:3], [0.2, 0.0, 1.0])                   # p + v l_u
-    np.testing.assert_allclose(e.x[3:6], [1.0 - 0.1 * 0.2, 0.0, 0.0])      # v + v_dot l_u
+    np.testing.assert_allclose(e.x[:3], [0.2, 0.0, 1.0])  # p + v l_u
+    np.testing.assert_allclose(e.x[3:6], [1.0 - 0.1 * 0.2, 0.0, 0.0])  # v + v_dot l_u
     assert e.t_mission == pytest.approx(3.2)
 
 
@@ -81,7 +81,7 @@ def test_no_offset_means_no_compensation():
 def test_delay_is_clamped():
     est = Estimator(max_delay_s=0.5)
     x = np.zeros(8)
-    assert est.estimate(x, 10.0, 0.0, 0.0, 9.9).l_u == 0.0           # negative (sync error) -> 0
+    assert est.estimate(x, 10.0, 0.0, 0.0, 9.9).l_u == 0.0  # negative (sync error) -> 0
     e = est.estimate(x, 10.0, 0.0, 0.0, 15.0)
     assert e.l_u == 0.5 and e.l_u_raw == pytest.approx(5.0)
 

@@ -42,11 +42,14 @@ def test_key_from_environment(tmp_path, monkeypatch):
     assert keys.load_key(None) == keys.load_key(p)
 
 
-@pytest.mark.parametrize("text, expected", [
-    ("127.0.0.1:9000", ("127.0.0.1", 9000)),
-    ("localhost:0", ("localhost", 0)),
-    ("[::1]:53", ("::1", 53)),
-])
+@pytest.mark.parametrize(
+    "text, expected",
+    [
+        ("127.0.0.1:9000", ("127.0.0.1", 9000)),
+        ("localhost:0", ("localhost", 0)),
+        ("[::1]:53", ("::1", 53)),
+    ],
+)
 def test_parse_hostport(text, expected):
     assert parse_hostport(text) == expected
 
@@ -60,8 +63,14 @@ def test_parse_hostport_rejects_naming_the_flag(text):
 def test_modem_feed_round_trip_and_missing_values():
     assert modem_feed.decode(modem_feed.encode(12.5, 1.0)) == 12.5
     assert modem_feed.decode(modem_feed.encode(None, 1.0)) is None
-    for raw in [b'{"sinr_db": "-"}', b'{"sinr_db": "n/a"}', b'{"t": 1}', b'{"sinr_db": true}',
-                b'{"sinr_db": NaN}', b'{"sinr_db": [1]}']:
+    for raw in [
+        b'{"sinr_db": "-"}',
+        b'{"sinr_db": "n/a"}',
+        b'{"t": 1}',
+        b'{"sinr_db": true}',
+        b'{"sinr_db": NaN}',
+        b'{"sinr_db": [1]}',
+    ]:
         assert modem_feed.decode(raw) is None, raw
     assert modem_feed.decode(b'{"sinr_db": "7.5"}') == 7.5
 

@@ -8,8 +8,16 @@ from uav_agent.kpi import DUPLICATE, FAILED, FRESH, OUT_OF_ORDER, STALE, KpiMoni
 
 
 def cmd(seq, t_gen, t_capture, status="ok"):
-    return {"u": [9.81, 0, 0], "cmd_seq": seq, "t_gen": t_gen, "state_seq": seq, "t_capture": t_capture,
-            "echo": 1, "solve_ms": 1.0, "status": status}
+    return {
+        "u": [9.81, 0, 0],
+        "cmd_seq": seq,
+        "t_gen": t_gen,
+        "state_seq": seq,
+        "t_capture": t_capture,
+        "echo": 1,
+        "solve_ms": 1.0,
+        "status": status,
+    }
 
 
 # The edge clock runs 100 s ahead of the UAV's: t_edge = t_uav + 100 (offset = +100).
@@ -63,7 +71,7 @@ def test_downlink_latency_sees_offset_and_falls_back_without_sync():
 def test_out_of_order_duplicate_failed_count_as_dropped():
     m = KpiMonitor(t_exec=0.05)
     m.on_command(1.00, cmd(1, 0, 0.98), 1.0)
-    m.on_command(1.05, cmd(3, 0, 1.03), 1.0)                 # 2 is late
+    m.on_command(1.05, cmd(3, 0, 1.03), 1.0)  # 2 is late
     v, s = m.on_command(1.06, cmd(2, 0, 0.99), 1.0)
     assert (v, s) == (OUT_OF_ORDER, None)
     v, s = m.on_command(1.07, cmd(3, 0, 1.03), 1.0)
@@ -78,7 +86,7 @@ def test_out_of_order_duplicate_failed_count_as_dropped():
 def test_stale_command_still_feeds_the_window():
     m = KpiMonitor(t_exec=0.05, stale_bound=0.2)
     m.on_command(1.0, cmd(1, 0, 0.95), 0.5)
-    v, s = m.on_command(1.05, cmd(2, 0, 0.80), 0.5)       # state 250 ms old
+    v, s = m.on_command(1.05, cmd(2, 0, 0.80), 0.5)  # state 250 ms old
     assert v == STALE and s is not None and s.l_loop == pytest.approx(0.25)
     assert s.e == pytest.approx(0.5 * (0.05 + 0.25) / 2)
     assert m.n_samples == 1
@@ -114,7 +122,7 @@ def test_pending_error_grows_while_silent():
     m = KpiMonitor()
     assert m.e_pending(5.0) == 0.0 and math.isinf(m.since_fresh(5.0))
     m.on_command(1.0, cmd(1, 0, 0.99), 0.5)
-    assert m.e_pending(1.0) == 0.0   # no previous valid command yet
+    assert m.e_pending(1.0) == 0.0  # no previous valid command yet
     m.on_command(1.05, cmd(2, 0, 1.04), 0.8)
     assert m.e_pending(1.05 + 0.5) == pytest.approx(0.8 * 0.5)
 

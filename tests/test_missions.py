@@ -50,7 +50,7 @@ def test_lead_in_is_smooth():
 def test_waypoints_pass_through_points_and_end_at_last():
     w = missions.by_name("waypoints")
     t = 0.0
-    for t0, dur, a, b in w._legs:
+    for t0, dur, a, _b in w._legs:
         assert np.allclose(w.reference(t0).p, a)
         t = t0 + dur
     assert np.allclose(w.reference(t + 5).p, w.points[-1])
@@ -63,15 +63,18 @@ def test_spec_round_trip():
         assert missions.from_spec(m.spec()) == m
 
 
-@pytest.mark.parametrize("spec, field", [
-    ({"kind": "spiral"}, "kind"),
-    ({"kind": "circle", "radius": -1}, "radius"),
-    ({"kind": "circle", "center": [1, 2]}, "center"),
-    ({"kind": "hover", "point": "here"}, "point"),
-    ({"kind": "waypoints", "points": []}, "points"),
-    ({"kind": "waypoints", "points": [[0, 0, 1], [1, "x", 1]]}, "points[1]"),
-    ("circle", "map"),
-])
+@pytest.mark.parametrize(
+    "spec, field",
+    [
+        ({"kind": "spiral"}, "kind"),
+        ({"kind": "circle", "radius": -1}, "radius"),
+        ({"kind": "circle", "center": [1, 2]}, "center"),
+        ({"kind": "hover", "point": "here"}, "point"),
+        ({"kind": "waypoints", "points": []}, "points"),
+        ({"kind": "waypoints", "points": [[0, 0, 1], [1, "x", 1]]}, "points[1]"),
+        ("circle", "map"),
+    ],
+)
 def test_bad_specs_name_the_field(spec, field):
     with pytest.raises(ValueError, match=field.replace("[", r"\[").replace("]", r"\]")):
         missions.from_spec(spec)
@@ -93,14 +96,17 @@ def test_vectorised_references_equal_the_scalar_ones(name):
         assert np.allclose(a[i], r.a, atol=1e-12), (name, t)
 
 
-@pytest.mark.parametrize("spec, field", [
-    ({"kind": "circle", "radius": float("nan")}, "radius"),
-    ({"kind": "circle", "speed": float("inf")}, "speed"),
-    ({"kind": "circle", "center": [0, 1e300, 0]}, "center"),
-    ({"kind": "circle", "lead_in_s": True}, "lead_in_s"),
-    ({"kind": "hover", "point": [0, float("nan"), 1]}, "point"),
-    ({"kind": "waypoints", "speed": 0}, "speed"),
-])
+@pytest.mark.parametrize(
+    "spec, field",
+    [
+        ({"kind": "circle", "radius": float("nan")}, "radius"),
+        ({"kind": "circle", "speed": float("inf")}, "speed"),
+        ({"kind": "circle", "center": [0, 1e300, 0]}, "center"),
+        ({"kind": "circle", "lead_in_s": True}, "lead_in_s"),
+        ({"kind": "hover", "point": [0, float("nan"), 1]}, "point"),
+        ({"kind": "waypoints", "speed": 0}, "speed"),
+    ],
+)
 def test_non_finite_or_out_of_range_specs_are_refused(spec, field):
     with pytest.raises(ValueError, match=field):
         missions.from_spec(spec)

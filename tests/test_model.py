@@ -4,7 +4,8 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import given, settings, strategies as st
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from uavedge.model import NUMPY_OPS, dynamics, hover_state, integrate, rk4_step, saturate
 from uavedge.params import CRAZYFLIE, NU, NX

@@ -5,12 +5,18 @@ import pytest
 
 pytest.importorskip("casadi")
 
-from edge_service.mpc import (Controller, Refs, closed_loop, feedforward_input, horizon_refs,  # noqa: E402
-                              tracking_rmse)
-from uavedge.missions import Circle, Hover, by_name  # noqa: E402
-from uavedge.model import dynamics  # noqa: E402
-from uavedge.params import CRAZYFLIE, MPC_HORIZON, P_HOME  # noqa: E402
-from uavedge.wire import STATUS_FAILED, STATUS_OK, STATUS_OVERRUN  # noqa: E402
+from edge_service.mpc import (
+    Controller,
+    Refs,
+    closed_loop,
+    feedforward_input,
+    horizon_refs,
+    tracking_rmse,
+)
+from uavedge.missions import Circle, Hover, by_name
+from uavedge.model import dynamics
+from uavedge.params import CRAZYFLIE, MPC_HORIZON, P_HOME
+from uavedge.wire import STATUS_FAILED, STATUS_OK, STATUS_OVERRUN
 
 
 @pytest.fixture(scope="module")

@@ -7,6 +7,7 @@ implementation fails while the fixed seed keeps the test deterministic.
 
 from __future__ import annotations
 
+import itertools
 import math
 from statistics import NormalDist, fmean, pstdev
 
@@ -106,7 +107,7 @@ def test_delay_correlation_is_netems_ar1():
 def test_delay_jitter_reorders_naturally_and_departures_are_by_time():
     _, v = run("delay 50ms 20ms", 10_000, interval=0.001)
     deps = [x.departures[0] for x in v]
-    assert sum(1 for a, b in zip(deps, deps[1:]) if b < a) > 1000  # later packets overtake: as netem's tfifo
+    assert sum(1 for a, b in itertools.pairwise(deps) if b < a) > 1000  # later packets overtake: as netem's tfifo
 
 
 # ---------------------------------------------------------------------- loss models
@@ -232,7 +233,7 @@ def test_reorder_default_gap_and_overtaking():
     assert abs(frac - 0.10) < 4 * math.sqrt(0.09 / N)
     deps = [x.departures[0] for x in v]
     order = sorted(range(N), key=lambda k: deps[k])
-    out_of_order = sum(1 for a, b in zip(order, order[1:]) if b < a)
+    out_of_order = sum(1 for a, b in itertools.pairwise(order) if b < a)
     assert out_of_order > 0.5 * frac * N  # each reordered packet overtakes those still delayed
 
 
@@ -240,7 +241,7 @@ def test_reorder_default_gap_and_overtaking():
 def test_rate_spacing_and_queueing_delay():
     # 1000 B every 4 ms into 1 Mbit/s (8 ms per packet): departures exactly 8 ms apart, packet k waits
     # (k+1)*8 - 4k ms: departure = max(arrival + delay, last) + size/rate
-    eng, v = run("rate 1mbit limit 100000", 10_000, interval=0.004, size=1000)
+    _eng, v = run("rate 1mbit limit 100000", 10_000, interval=0.004, size=1000)
     deps = np.array([x.departures[0] for x in v])
     assert np.allclose(np.diff(deps), 0.008)
     k = np.arange(10_000)

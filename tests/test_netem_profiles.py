@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import json
 import math
 import shutil
@@ -18,8 +19,16 @@ from netem_profiles.spec import SpecError, render_args
 from netem_profiles.trace import TraceError, import_uccmisl, read_uccmisl
 
 DATA = Path(__file__).parent / "data"
-SHIPPED = ["blackout", "bursty-loss", "jitter-reorder", "nominal", "paper-latency", "paper-sinr", "sinr-fade",
-           "trace-drive"]
+SHIPPED = [
+    "blackout",
+    "bursty-loss",
+    "jitter-reorder",
+    "nominal",
+    "paper-latency",
+    "paper-sinr",
+    "sinr-fade",
+    "trace-drive",
+]
 runner = CliRunner()
 
 
@@ -30,48 +39,59 @@ def test_parse_full_example():
     assert (s.loss_model, s.loss, s.rate_bps, s.limit) == ("random", 0.02, 2e6, 100)
 
 
-@pytest.mark.parametrize("text,attr,value", [
-    ("delay 100", "delay_s", 100e-6),  # tc: a bare time is microseconds
-    ("delay 1.5s", "delay_s", 1.5),
-    ("rate 100kbit", "rate_bps", 1e5),
-    ("rate 1mibit", "rate_bps", 1024.0**2),
-    ("rate 1mbps", "rate_bps", 8e6),  # bps = bytes per second in tc
-    ("loss random 3% 10%", "loss_corr", 0.10),
-    ("loss 3", "loss", 0.03),
-    ("delay 10ms reorder 25%", "gap", 1),  # iproute2 sets gap 1 when reorder is given alone
-    ("loss state 5%", "loss_params", (0.05, 0.95, 0.0, 1.0, 0.0)),
-    ("loss gemodel 1%", "loss_params", (0.01, 0.99, 1.0, 0.0)),
-    ("loss gemodel 1% 30%", "loss_params", (0.01, 0.30, 1.0, 0.0)),
-    ("rate 1mbit 20 48 5", "cell_overhead", 5),
-])
+@pytest.mark.parametrize(
+    "text,attr,value",
+    [
+        ("delay 100", "delay_s", 100e-6),  # tc: a bare time is microseconds
+        ("delay 1.5s", "delay_s", 1.5),
+        ("rate 100kbit", "rate_bps", 1e5),
+        ("rate 1mibit", "rate_bps", 1024.0**2),
+        ("rate 1mbps", "rate_bps", 8e6),  # bps = bytes per second in tc
+        ("loss random 3% 10%", "loss_corr", 0.10),
+        ("loss 3", "loss", 0.03),
+        ("delay 10ms reorder 25%", "gap", 1),  # iproute2 sets gap 1 when reorder is given alone
+        ("loss state 5%", "loss_params", (0.05, 0.95, 0.0, 1.0, 0.0)),
+        ("loss gemodel 1%", "loss_params", (0.01, 0.99, 1.0, 0.0)),
+        ("loss gemodel 1% 30%", "loss_params", (0.01, 0.30, 1.0, 0.0)),
+        ("rate 1mbit 20 48 5", "cell_overhead", 5),
+    ],
+)
 def test_parse_units_and_defaults(text, attr, value):
     assert getattr(parse_netem(text), attr) == pytest.approx(value)
 
 
-@pytest.mark.parametrize("text,words", [
-    ("delay", "delay: missing"),
-    ("delay 10parsecs", "unknown time unit"),
-    ("loss 120%", "outside 0-100%"),
-    ("loss maybe", "loss"),
-    ("frobnicate 3", "unknown netem keyword 'frobnicate'"),
-    ("reorder 10%", "needs a delay"),
-    ("delay 10ms distribution normal", "needs a delay with a jitter"),
-    ("delay 10ms 1ms distribution zipf", "unknown 'zipf'"),
-    ("rate 2furlongs", "unknown rate unit"),
-    ("limit 0", "limit"),
-    ("slot 10ms", "slot: not supported"),
-    ("delay 1ms delay 2ms", "given twice"),
-])
+@pytest.mark.parametrize(
+    "text,words",
+    [
+        ("delay", "delay: missing"),
+        ("delay 10parsecs", "unknown time unit"),
+        ("loss 120%", "outside 0-100%"),
+        ("loss maybe", "loss"),
+        ("frobnicate 3", "unknown netem keyword 'frobnicate'"),
+        ("reorder 10%", "needs a delay"),
+        ("delay 10ms distribution normal", "needs a delay with a jitter"),
+        ("delay 10ms 1ms distribution zipf", "unknown 'zipf'"),
+        ("rate 2furlongs", "unknown rate unit"),
+        ("limit 0", "limit"),
+        ("slot 10ms", "slot: not supported"),
+        ("delay 1ms delay 2ms", "given twice"),
+    ],
+)
 def test_parse_errors(text, words):
     with pytest.raises(SpecError, match=words.replace("(", r"\(").replace("+", r"\+")):
         parse_netem(text)
 
 
-@pytest.mark.parametrize("text", [
-    "delay 4ms 1ms", "delay 20ms 15ms 25% distribution pareto reorder 5% 50% gap 3 duplicate 1%",
-    "delay 4ms loss gemodel 2% 20% 100% 0% rate 2mbit 20 48 5 limit 150", "loss state 1% 2% 3% 4% 5%",
-    "delay 100us corrupt 1% 5% loss 1% ecn",
-])
+@pytest.mark.parametrize(
+    "text",
+    [
+        "delay 4ms 1ms",
+        "delay 20ms 15ms 25% distribution pareto reorder 5% 50% gap 3 duplicate 1%",
+        "delay 4ms loss gemodel 2% 20% 100% 0% rate 2mbit 20 48 5 limit 150",
+        "loss state 1% 2% 3% 4% 5%",
+        "delay 100us corrupt 1% 5% loss 1% ecn",
+    ],
+)
 def test_render_round_trips(text):
     s = parse_netem(text)
     assert parse_netem(" ".join(render_args(s))) == s
@@ -106,7 +126,7 @@ def test_paper_sinr_three_bursts_below_6db_latency_unchanged():
     assert p.duration_s == 60
     ts = [k * 0.05 for k in range(1200)]
     low = [t for t in ts if p.at(t).sinr_db < 6]
-    runs = 1 + sum(1 for a, b in zip(low, low[1:]) if b - a > 0.051)
+    runs = 1 + sum(1 for a, b in itertools.pairwise(low) if b - a > 0.051)
     assert runs == 3 and all(10 <= t < 14 or 24 <= t < 28 or 38 <= t < 42 for t in low)
     assert {p.at(t).uplink for t in ts} == {p.default.uplink}
     assert {p.at(t).downlink for t in ts} == {p.default.downlink}
@@ -151,14 +171,16 @@ def test_timeline_segments_cover_duration():
         p = load_profile(name)
         segs = p.timeline()
         assert segs[0].start_s == 0 and segs[-1].end_s == p.duration_s
-        assert all(a.end_s == b.start_s for a, b in zip(segs, segs[1:]))
+        assert all(a.end_s == b.start_s for a, b in itertools.pairwise(segs))
 
 
 def test_phase_inherits_unset_fields(tmp_path):
     f = tmp_path / "inh.toml"
-    f.write_text('name="inh"\ndescription="inheritance test"\nduration_s=10\n[default]\nuplink="delay 5ms"\n'
-                 'downlink="delay 6ms"\nsinr_db=20\nuplink_bulk_kbit=100\n'
-                 '[[phase]]\nstart_s=2\nend_s=4\nsinr_db=1\n')
+    f.write_text(
+        'name="inh"\ndescription="inheritance test"\nduration_s=10\n[default]\nuplink="delay 5ms"\n'
+        'downlink="delay 6ms"\nsinr_db=20\nuplink_bulk_kbit=100\n'
+        "[[phase]]\nstart_s=2\nend_s=4\nsinr_db=1\n"
+    )
     st = load_profile(f).at(3)
     assert st.sinr_db == 1 and st.uplink.delay_s == 0.005 and st.downlink.delay_s == 0.006
     assert st.uplink_bulk_kbit == 100
@@ -168,21 +190,31 @@ def test_phase_inherits_unset_fields(tmp_path):
 GOOD_HEAD = 'name = "bad"\ndescription = "a bad profile"\nduration_s = 30\n[default]\nuplink = "delay 4ms"\n'
 
 
-@pytest.mark.parametrize("body,where,fieldname", [
-    ('[[phase]]\nstart_s = 1\nend_s = 2\n[[phase]]\nname = "b"\nstart_s = 3\nend_s = 4\nuplink = "delay 4ms loss 200%"\n',
-     "phase 2 ('b')", "'uplink'"),
-    ('[[phase]]\nstart_s = 1\nend_s = 2\n[[phase]]\nstart_s = 3\nend_s = 4\ndownlink = "delay 4ms wobble"\n',
-     "phase 2", "'downlink'"),
-    ('[[phase]]\nstart_s = 1\nend_s = 2\nsinr = 3\n', "phase 1", "'sinr'"),
-    ('[[phase]]\nstart_s = 1\nend_s = 2\nsinr_db = "low"\n', "phase 1", "'sinr_db'"),
-    ('[[phase]]\nstart_s = 5\nend_s = 2\n', "phase 1", "'end_s'"),
-    ('[[phase]]\nstart_s = 5\nend_s = 40\n', "phase 1", "'end_s'"),
-    ('[[phase]]\nend_s = 4\n', "phase 1", "'start_s'"),
-    ('[[phase]]\nstart_s = 1\nend_s = 5\n[[phase]]\nstart_s = 4\nend_s = 6\n', "phase 2", "'start_s'"),
-    ('[[phase]]\nstart_s = 1\nend_s = 2\nuplink_bulk_kbit = -5\n', "phase 1", "'uplink_bulk_kbit'"),
-    ('[radio]\nbandwidth_mhz = "wide"\n', "[radio]", "'bandwidth_mhz'"),
-    ('[radio]\ncolour = 3\n', "[radio]", "'colour'"),
-])
+@pytest.mark.parametrize(
+    "body,where,fieldname",
+    [
+        (
+            '[[phase]]\nstart_s = 1\nend_s = 2\n[[phase]]\nname = "b"\nstart_s = 3\nend_s = 4\n'
+            'uplink = "delay 4ms loss 200%"\n',
+            "phase 2 ('b')",
+            "'uplink'",
+        ),
+        (
+            '[[phase]]\nstart_s = 1\nend_s = 2\n[[phase]]\nstart_s = 3\nend_s = 4\ndownlink = "delay 4ms wobble"\n',
+            "phase 2",
+            "'downlink'",
+        ),
+        ("[[phase]]\nstart_s = 1\nend_s = 2\nsinr = 3\n", "phase 1", "'sinr'"),
+        ('[[phase]]\nstart_s = 1\nend_s = 2\nsinr_db = "low"\n', "phase 1", "'sinr_db'"),
+        ("[[phase]]\nstart_s = 5\nend_s = 2\n", "phase 1", "'end_s'"),
+        ("[[phase]]\nstart_s = 5\nend_s = 40\n", "phase 1", "'end_s'"),
+        ("[[phase]]\nend_s = 4\n", "phase 1", "'start_s'"),
+        ("[[phase]]\nstart_s = 1\nend_s = 5\n[[phase]]\nstart_s = 4\nend_s = 6\n", "phase 2", "'start_s'"),
+        ("[[phase]]\nstart_s = 1\nend_s = 2\nuplink_bulk_kbit = -5\n", "phase 1", "'uplink_bulk_kbit'"),
+        ('[radio]\nbandwidth_mhz = "wide"\n', "[radio]", "'bandwidth_mhz'"),
+        ("[radio]\ncolour = 3\n", "[radio]", "'colour'"),
+    ],
+)
 def test_bad_profiles_name_file_phase_and_field(tmp_path, body, where, fieldname):
     f = tmp_path / "broken.toml"
     f.write_text(GOOD_HEAD + body)
@@ -192,15 +224,18 @@ def test_bad_profiles_name_file_phase_and_field(tmp_path, body, where, fieldname
     assert str(f) in msg and where in msg and fieldname in msg, msg
 
 
-@pytest.mark.parametrize("text,fieldname", [
-    ('description = "x"\nduration_s = 3\n', "'name'"),
-    ('name = "x"\ndescription = "x"\n', "'duration_s'"),
-    ('name = "x"\ndescription = "x"\nduration_s = -1\n', "'duration_s'"),
-    ('name = "x"\ndescription = "x"\nduration_s = 3\nphases = []\n', "'phases'"),
-    ('name = "x"\ndescription = "x"\nduration_s = 3\n[default]\nuplink = 5\n', "'uplink'"),
-    ('name = "x"\ndescription = "x"\nduration_s = 3\n[default]\nup = "delay 1ms"\n', "'up'"),
-    ('name = "x" = 3\n', "not valid TOML"),
-])
+@pytest.mark.parametrize(
+    "text,fieldname",
+    [
+        ('description = "x"\nduration_s = 3\n', "'name'"),
+        ('name = "x"\ndescription = "x"\n', "'duration_s'"),
+        ('name = "x"\ndescription = "x"\nduration_s = -1\n', "'duration_s'"),
+        ('name = "x"\ndescription = "x"\nduration_s = 3\nphases = []\n', "'phases'"),
+        ('name = "x"\ndescription = "x"\nduration_s = 3\n[default]\nuplink = 5\n', "'uplink'"),
+        ('name = "x"\ndescription = "x"\nduration_s = 3\n[default]\nup = "delay 1ms"\n', "'up'"),
+        ('name = "x" = 3\n', "not valid TOML"),
+    ],
+)
 def test_bad_top_level(tmp_path, text, fieldname):
     f = tmp_path / "top.toml"
     f.write_text(text)
@@ -232,8 +267,10 @@ def test_radio_cqi_table():
 # ---------------------------------------------------------------------- trace replay and import
 def test_trace_replay_profile(tmp_path):
     (tmp_path / "t.csv").write_text("t_s,uplink,sinr_db\n0,delay 5ms,20\n2,delay 50ms loss 10%,3\n5,,10\n")
-    (tmp_path / "t.toml").write_text('name="t"\ndescription="trace test"\nduration_s=8\ntrace="t.csv"\n'
-                                     '[default]\nuplink="delay 4ms"\ndownlink="delay 4ms"\nsinr_db=20\n')
+    (tmp_path / "t.toml").write_text(
+        'name="t"\ndescription="trace test"\nduration_s=8\ntrace="t.csv"\n'
+        '[default]\nuplink="delay 4ms"\ndownlink="delay 4ms"\nsinr_db=20\n'
+    )
     p = load_profile(tmp_path / "t.toml")
     assert p.at(1).uplink.delay_s == 0.005
     assert p.at(3).uplink.loss == pytest.approx(0.10) and p.at(3).sinr_db == 3
@@ -257,8 +294,7 @@ def test_read_uccmisl_handles_missing_and_duplicates():
 
 
 def test_import_trace_and_shipped_example_match(tmp_path):
-    toml_p, csv_p = import_uccmisl(DATA / "netem_uccmisl_small.csv", tmp_path / "trace-drive.toml",
-                                   name="trace-drive")
+    toml_p, csv_p = import_uccmisl(DATA / "netem_uccmisl_small.csv", tmp_path / "trace-drive.toml", name="trace-drive")
     shipped = netem_profiles.profile.profiles_dir()
     assert csv_p.read_text() == (shipped / "trace-drive.csv").read_text()
     assert toml_p.read_text() == (shipped / "trace-drive.toml").read_text()
@@ -317,18 +353,51 @@ def test_cli_show_path_and_bad(tmp_path):
 
 def test_cli_import_trace(tmp_path):
     out = tmp_path / "imp.toml"
-    r = runner.invoke(app, ["import-trace", str(DATA / "netem_uccmisl_small.csv"), "--out", str(out),
-                            "--duration", "30"])
+    r = runner.invoke(
+        app, ["import-trace", str(DATA / "netem_uccmisl_small.csv"), "--out", str(out), "--duration", "30"]
+    )
     assert r.exit_code == 0, r.output
     assert load_profile(out).duration_s == 30 and math.isclose(load_profile(out).at(0).sinr_db, 18)
 
 
 # ---------------------------------------------------------------------- fuzz: bad input is a SpecError, never a crash
-from hypothesis import given, settings, strategies as hs  # noqa: E402
+from hypothesis import given, settings  # noqa: E402
+from hypothesis import strategies as hs  # noqa: E402
 
-_WORDS = ["delay", "10ms", "1ms", "25%", "distribution", "normal", "pareto", "loss", "random", "state", "gemodel",
-          "5%", "100%", "duplicate", "reorder", "gap", "3", "corrupt", "rate", "1mbit", "20", "limit", "0", "ecn",
-          "-1", "1e9", "%", "ms", "x", "slot", "150%", "nan"]
+_WORDS = [
+    "delay",
+    "10ms",
+    "1ms",
+    "25%",
+    "distribution",
+    "normal",
+    "pareto",
+    "loss",
+    "random",
+    "state",
+    "gemodel",
+    "5%",
+    "100%",
+    "duplicate",
+    "reorder",
+    "gap",
+    "3",
+    "corrupt",
+    "rate",
+    "1mbit",
+    "20",
+    "limit",
+    "0",
+    "ecn",
+    "-1",
+    "1e9",
+    "%",
+    "ms",
+    "x",
+    "slot",
+    "150%",
+    "nan",
+]
 
 
 @settings(max_examples=300, deadline=None)

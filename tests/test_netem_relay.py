@@ -8,6 +8,8 @@ it then waits for exactly the expected arrivals (with a timeout, no sleeps) and 
 from __future__ import annotations
 
 import asyncio
+import contextlib
+import itertools
 import json
 import os
 import signal
@@ -15,7 +17,6 @@ import socket
 import struct
 import sys
 import time
-from pathlib import Path
 from statistics import fmean
 
 import pytest
@@ -80,8 +81,9 @@ async def endpoint(proto, **kw):
 async def start_relay(profile, edge_addr, **kw):
     bound = asyncio.get_running_loop().create_future()
     stop = asyncio.Event()
-    task = asyncio.create_task(run_relay(profile, ("127.0.0.1", 0), edge_addr, stop_event=stop, quiet=True,
-                                         on_ready=bound.set_result, **kw))
+    task = asyncio.create_task(
+        run_relay(profile, ("127.0.0.1", 0), edge_addr, stop_event=stop, quiet=True, on_ready=bound.set_result, **kw)
+    )
     addr = await asyncio.wait_for(bound, 5)
     return task, stop, addr
 
@@ -104,8 +106,9 @@ async def test_loopback_delay_and_loss_match_profile(profile):
     expected_down = sum(bool(down.submit(0.0, size).departures) for _ in range(expected_up))
 
     edge_tr, edge = await endpoint(Collector(expected_up, echo=True), local_addr=("127.0.0.1", 0))
-    task, stop, relay_addr = await start_relay(profile, edge_tr.get_extra_info("sockname"), seed=seed,
-                                               start_at=time.time() - 100)  # mission time 100 s: "impaired"
+    task, stop, relay_addr = await start_relay(
+        profile, edge_tr.get_extra_info("sockname"), seed=seed, start_at=time.time() - 100
+    )  # mission time 100 s: "impaired"
     uav_tr, uav = await endpoint(Collector(expected_down), remote_addr=relay_addr)
     loop = asyncio.get_running_loop()
     try:
@@ -139,9 +142,13 @@ async def test_loopback_delay_and_loss_match_profile(profile):
 async def test_before_origin_uses_default_and_kpi_feed(profile):
     kpi_tr, kpi = await endpoint(Collector(6), local_addr=("127.0.0.1", 0))
     edge_tr, edge = await endpoint(Collector(20), local_addr=("127.0.0.1", 0))
-    task, stop, relay_addr = await start_relay(profile, edge_tr.get_extra_info("sockname"), seed=1,
-                                               kpi_to=kpi_tr.get_extra_info("sockname"),
-                                               start_at=time.time() + 3600)  # origin in the future: [default]
+    task, stop, relay_addr = await start_relay(
+        profile,
+        edge_tr.get_extra_info("sockname"),
+        seed=1,
+        kpi_to=kpi_tr.get_extra_info("sockname"),
+        start_at=time.time() + 3600,
+    )  # origin in the future: [default]
     uav_tr, _ = await endpoint(Collector(), remote_addr=relay_addr)
     loop = asyncio.get_running_loop()
     try:
@@ -158,7 +165,7 @@ async def test_before_origin_uses_default_and_kpi_feed(profile):
     assert len(d) == 20 and all(0.005 <= x < 0.015 for x in d)  # default: 5 ms, no loss
     assert [decode(x) for x, _, _ in kpi.got] == [20.0] * len(kpi.got)
     times = [t for _, t, _ in kpi.got]
-    gaps = [b - a for a, b in zip(times, times[1:])]
+    gaps = [b - a for a, b in itertools.pairwise(times)]
     assert 0.2 < fmean(gaps) < 0.3  # about 4 per second
 
 
@@ -202,10 +209,8 @@ async def test_edge_down_does_not_crash_relay(profile):
         marker = b"after-the-outage"
         while not edge.done.is_set():  # datagrams sent while the edge was down may be lost: retry the marker
             uav_tr.sendto(marker)
-            try:
+            with contextlib.suppress(TimeoutError):
                 await asyncio.wait_for(edge.done.wait(), 0.1)
-            except TimeoutError:
-                pass
         assert edge.got[-1][0] in (marker, *(b"x" * k for k in range(50)))
     finally:
         stop.set()
@@ -223,8 +228,20 @@ async def test_cli_relay_process_sigterm_prints_stats(profile, tmp_path):
     s.close()
     eh, ep = edge_tr.get_extra_info("sockname")
     proc = await asyncio.create_subprocess_exec(
-        sys.executable, "-m", "netem_profiles.cli", "relay", "--profile", profile.source, "--listen",
-        f"127.0.0.1:{port}", "--edge", f"{eh}:{ep}", "--seed", "7", stderr=asyncio.subprocess.PIPE)
+        sys.executable,
+        "-m",
+        "netem_profiles.cli",
+        "relay",
+        "--profile",
+        profile.source,
+        "--listen",
+        f"127.0.0.1:{port}",
+        "--edge",
+        f"{eh}:{ep}",
+        "--seed",
+        "7",
+        stderr=asyncio.subprocess.PIPE,
+    )
     try:
         line = json.loads(await asyncio.wait_for(proc.stderr.readline(), 20))
         assert line["event"] == "listening" and line["seed"] == 7
@@ -252,8 +269,9 @@ def test_cli_relay_rejects_bad_flags(profile):
 
     r = CliRunner().invoke(app, ["relay", "--profile", profile.source, "--listen", "nowhere", "--edge", "h:1"])
     assert r.exit_code != 0 and "--listen" in r.output
-    r = CliRunner().invoke(app, ["relay", "--profile", "missing-profile", "--listen", "127.0.0.1:0",
-                                 "--edge", "127.0.0.1:9"])
+    r = CliRunner().invoke(
+        app, ["relay", "--profile", "missing-profile", "--listen", "127.0.0.1:0", "--edge", "127.0.0.1:9"]
+    )
     assert r.exit_code != 0 and "missing-profile" in r.output
 
 
@@ -262,8 +280,10 @@ async def test_loopback_bulk_traffic_queues_control_packets(tmp_path):
     # up to 20 x 1400 B = 224 ms of bulk (less when some of the 20 are small control datagrams: limit counts
     # packets), so control datagrams wait 100-224 ms and many meet a full queue (limit drops)
     f = tmp_path / "bulk.toml"
-    f.write_text('name="bulk"\ndescription="bulk over real UDP"\nduration_s=1000\n[default]\n'
-                 'uplink="delay 4ms rate 1mbit limit 20"\ndownlink="delay 4ms"\nuplink_bulk_kbit=2000\n')
+    f.write_text(
+        'name="bulk"\ndescription="bulk over real UDP"\nduration_s=1000\n[default]\n'
+        'uplink="delay 4ms rate 1mbit limit 20"\ndownlink="delay 4ms"\nuplink_bulk_kbit=2000\n'
+    )
     prof = load_profile(f)
     edge_tr, edge = await endpoint(Collector(None), local_addr=("127.0.0.1", 0))
     task, stop, relay_addr = await start_relay(prof, edge_tr.get_extra_info("sockname"), seed=3)
@@ -276,6 +296,7 @@ async def test_loopback_bulk_traffic_queues_control_packets(tmp_path):
         # the queue is FIFO (constant delay + rate): once a marker comes out, every earlier survivor has.
         # A marker may meet a full queue, so resend it until one arrives (bounded by the timeout).
         edge.until = lambda got: any(x[:6] == b"marker" for x, _, _ in got)
+
         async def markers():
             while True:
                 uav_tr.sendto(b"marker")
@@ -284,6 +305,7 @@ async def test_loopback_bulk_traffic_queues_control_packets(tmp_path):
                     return
                 except TimeoutError:
                     pass
+
         await asyncio.wait_for(markers(), 10)
     finally:
         stop.set()

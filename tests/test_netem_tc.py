@@ -7,7 +7,6 @@ Regenerate the golden file after an intended change with ``UPDATE_GOLDEN=1 pytes
 from __future__ import annotations
 
 import asyncio
-import json
 import os
 import shutil
 import socket
@@ -52,7 +51,7 @@ def test_every_phase_restates_the_full_parameter_set():
         for link in ("uplink", "downlink"):
             for step in render_timeline(load_profile(name), "eth0", link):
                 if "replace" in step.argv:
-                    args = step.argv[step.argv.index("netem") + 1:]
+                    args = step.argv[step.argv.index("netem") + 1 :]
                     for word in ("delay", "loss", "duplicate", "reorder", "corrupt", "rate", "limit"):
                         assert word in args, (name, step.shell())
                     assert parse_netem(" ".join(args)) == getattr(load_profile(name).at(step.t_s), link)
@@ -73,8 +72,10 @@ def test_apply_rejects_bad_link():
 
 # ---------------------------------------------------------------------- the real tc, in a namespace
 EXTRA_SPECS = [
-    "delay 10ms loss state 1% 2% 3% 4% 5%", "delay 10ms 2ms distribution paretonormal rate 1mbit 20 48 5",
-    "delay 1ms loss 1% 10% ecn corrupt 1% 50% duplicate 2% 5%", "delay 100us 50us 10% reorder 1% gap 2",
+    "delay 10ms loss state 1% 2% 3% 4% 5%",
+    "delay 10ms 2ms distribution paretonormal rate 1mbit 20 48 5",
+    "delay 1ms loss 1% 10% ecn corrupt 1% 50% duplicate 2% 5%",
+    "delay 100us 50us 10% reorder 1% gap 2",
 ]
 KERNEL_MISSING = ("Specified qdisc kind is unknown", "Unknown qdisc", "qdisc kind is unknown")
 PARSE_ERRORS = ("What is", "Illegal", "Usage:", "expected", "invalid", "No distribution data", "Unknown")
@@ -124,20 +125,28 @@ def test_real_tc_accepts_every_rendered_command(netns):
     bad = {" ".join(c): r for c, r in results.items() if r.startswith("parse-error")}
     assert not bad, bad
     if set(results.values()) == {"no-netem"}:
-        pytest.skip(f"all {len(cmds)} rendered commands parse; this kernel has no sch_netem, so they were not "
-                    "applied (parsing is complete before the kernel is asked)")
+        pytest.skip(
+            f"all {len(cmds)} rendered commands parse; this kernel has no sch_netem, so they were not "
+            "applied (parsing is complete before the kernel is asked)"
+        )
     run_tc(netns, ["qdisc", "del", "dev", "lo", "root"])
 
 
 @pytest.mark.root
 def test_real_tc_check_can_fail(netns):
     # the classifier must tell a parse error from a missing kernel module, or the test above proves nothing
-    assert classify(run_tc(netns, ["qdisc", "replace", "dev", "lo", "root", "netem", "delay", "10ms", "bogus"])
-                    ).startswith("parse-error")
-    assert classify(run_tc(netns, ["qdisc", "replace", "dev", "lo", "root", "netem", "delay", "1ms", "1ms",
-                                   "distribution", "uniform"])).startswith("parse-error")
+    assert classify(
+        run_tc(netns, ["qdisc", "replace", "dev", "lo", "root", "netem", "delay", "10ms", "bogus"])
+    ).startswith("parse-error")
+    assert classify(
+        run_tc(
+            netns, ["qdisc", "replace", "dev", "lo", "root", "netem", "delay", "1ms", "1ms", "distribution", "uniform"]
+        )
+    ).startswith("parse-error")
     assert classify(run_tc(netns, ["qdisc", "replace", "dev", "lo", "root", "netem", "delay", "10ms"])) in (
-        "ok", "no-netem")
+        "ok",
+        "no-netem",
+    )
 
 
 # ---------------------------------------------------------------------- the timeline runner
@@ -147,9 +156,11 @@ async def test_run_apply_runs_the_timeline_and_publishes_sinr(tmp_path):
     fake_tc.write_text(f'#!/bin/sh\necho "$(date +%s.%N) $*" >> {log}\n')
     fake_tc.chmod(0o755)
     prof = tmp_path / "short.toml"
-    prof.write_text('name="short"\ndescription="runner test"\nduration_s=1.0\n[default]\nuplink="delay 4ms"\n'
-                    'downlink="delay 4ms"\nsinr_db=20\n[[phase]]\nstart_s=0.2\nend_s=0.7\n'
-                    'uplink="delay 50ms loss 10%"\nsinr_db=1\nuplink_bulk_kbit=800\n')
+    prof.write_text(
+        'name="short"\ndescription="runner test"\nduration_s=1.0\n[default]\nuplink="delay 4ms"\n'
+        'downlink="delay 4ms"\nsinr_db=20\n[[phase]]\nstart_s=0.2\nend_s=0.7\n'
+        'uplink="delay 50ms loss 10%"\nsinr_db=1\nuplink_bulk_kbit=800\n'
+    )
     loop = asyncio.get_running_loop()
 
     class Sink(asyncio.DatagramProtocol):
@@ -163,9 +174,18 @@ async def test_run_apply_runs_the_timeline_and_publishes_sinr(tmp_path):
     bulk_tr, bulk = await loop.create_datagram_endpoint(Sink, local_addr=("127.0.0.1", 0), family=socket.AF_INET)
     origin = time.time()
     try:
-        failures = await asyncio.wait_for(run_apply(load_profile(prof), "eth9", "uplink", tc=str(fake_tc),
-                                                    start_at=origin, kpi_to=kpi_tr.get_extra_info("sockname"),
-                                                    bulk_to=bulk_tr.get_extra_info("sockname")), 10)
+        failures = await asyncio.wait_for(
+            run_apply(
+                load_profile(prof),
+                "eth9",
+                "uplink",
+                tc=str(fake_tc),
+                start_at=origin,
+                kpi_to=kpi_tr.get_extra_info("sockname"),
+                bulk_to=bulk_tr.get_extra_info("sockname"),
+            ),
+            10,
+        )
     finally:
         kpi_tr.close()
         bulk_tr.close()

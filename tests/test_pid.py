@@ -7,11 +7,11 @@ Stated bounds (measured with the default gains, no noise): after a 0.5 m step th
 import numpy as np
 import pytest
 
+from uav_agent.pid import PidGains, PositionPid
+from uav_agent.sim import Vehicle
 from uavedge.missions import Circle, Hover, Reference
 from uavedge.model import hover_state
 from uavedge.params import CRAZYFLIE, P_HOME
-from uav_agent.pid import PidGains, PositionPid
-from uav_agent.sim import Vehicle
 
 DT = 0.02
 
@@ -40,15 +40,15 @@ def test_recovers_from_half_metre_offset_without_overshoot(axis, sign):
     offset = np.zeros(3)
     offset[axis] = 0.5 * sign
     xs, _, _ = fly(Hover(), hover_state(np.array(P_HOME) + offset), 10)
-    along = (xs[:, axis] - P_HOME[axis]) * sign   # starts at +0.5, overshoot means < 0
+    along = (xs[:, axis] - P_HOME[axis]) * sign  # starts at +0.5, overshoot means < 0
     assert -along.min() <= 0.05, f"overshoot {-along.min():.3f} m"
     err = np.linalg.norm(xs[:, :3] - P_HOME, axis=1)
-    assert err[int(4 / DT):].max() < 0.05
+    assert err[int(4 / DT) :].max() < 0.05
     assert err[-1] < 0.02
 
 
 def test_output_saturated_as_eq7():
-    xs, us, _ = fly(Hover(), hover_state(np.array(P_HOME) + [3.0, -3.0, -2.0]), 2)
+    _xs, us, _ = fly(Hover(), hover_state(np.array(P_HOME) + [3.0, -3.0, -2.0]), 2)
     lo, hi = np.array(CRAZYFLIE.u_min), np.array(CRAZYFLIE.u_max)
     assert (us >= lo - 1e-12).all() and (us <= hi + 1e-12).all()
     assert np.isclose(us[:, 1:], hi[1]).any()  # the angles did hit u_th

@@ -4,13 +4,12 @@ from __future__ import annotations
 
 import json
 
+from test_summary import synth_rows
 from typer.testing import CliRunner
 
 from uavedge.cli import app
 from uavedge.report import PLOTS, report_run
 from uavedge.summary import format_telemetry
-
-from test_summary import synth_rows
 
 
 def _run_dir(tmp_path, rows=None):

@@ -14,19 +14,32 @@ from typer.testing import CliRunner
 
 from uavedge.cli import app
 from uavedge.compare import row_from_summary, to_csv, to_markdown, write_tables
-from uavedge.scenario import (SCENARIOS, ProgressTracker, RunConfig, check_targets, load_profile,
-                              profile_impairments, relay_argv, run_scenario, summary_table, uav_argv)
+from uavedge.scenario import (
+    SCENARIOS,
+    ProgressTracker,
+    RunConfig,
+    check_targets,
+    load_profile,
+    profile_impairments,
+    relay_argv,
+    run_scenario,
+    summary_table,
+    uav_argv,
+)
 from uavedge.summary import format_telemetry
-
 
 # ------------------------------------------------------------------------------------------------
 # pure parts
 # ------------------------------------------------------------------------------------------------
 
+
 def test_profile_impairments_of_the_shipped_profiles():
     sinr = profile_impairments(load_profile("paper-sinr"), 60.0)
-    assert [(w["t_start"], w["t_end"], w["kind"]) for w in sinr] == [(10, 14, "sinr"), (24, 28, "sinr"),
-                                                                       (38, 42, "sinr")]
+    assert [(w["t_start"], w["t_end"], w["kind"]) for w in sinr] == [
+        (10, 14, "sinr"),
+        (24, 28, "sinr"),
+        (38, 42, "sinr"),
+    ]
     assert len(profile_impairments(load_profile("paper-sinr"), 30.0)) == 2  # a shortened run sees two dips
     lat = profile_impairments(load_profile("paper-latency"), 60.0)
     assert [(w["t_start"], w["t_end"], w["kind"]) for w in lat] == [(18.5, 38.5, "link")]
@@ -36,9 +49,19 @@ def test_profile_impairments_of_the_shipped_profiles():
 
 
 def _summary(**kw):
-    base = {"profile": "nominal", "policy": "resilient", "ok": True, "duration_s": 60.0, "errors": [],
-            "tracking": {"rmse_m": 0.03, "max_error_m": 0.08}, "switches": [], "switches_to_onboard": 0,
-            "switches_to_edge": 0, "impairments": [], "error_estimate": {"first_cross_t": None}}
+    base = {
+        "profile": "nominal",
+        "policy": "resilient",
+        "ok": True,
+        "duration_s": 60.0,
+        "errors": [],
+        "tracking": {"rmse_m": 0.03, "max_error_m": 0.08},
+        "switches": [],
+        "switches_to_onboard": 0,
+        "switches_to_edge": 0,
+        "impairments": [],
+        "error_estimate": {"first_cross_t": None},
+    }
     base.update(kw)
     return base
 
@@ -67,22 +90,37 @@ def test_targets_paper_sinr():
 def test_targets_paper_latency_and_blackout():
     imp = [{"kind": "link", "t_start": 18.5, "t_end": 38.5, "delay_s": 2.0}]
     sw = [{"t": 20.5, "to": "onboard", "reason": "error"}, {"t": 40.0, "to": "edge", "reason": "recovered"}]
-    s = _summary(profile="paper-latency", policy="paper", impairments=imp, switches=sw, switches_to_onboard=1,
-                 switches_to_edge=1, error_estimate={"first_cross_t": 20.4})
+    s = _summary(
+        profile="paper-latency",
+        policy="paper",
+        impairments=imp,
+        switches=sw,
+        switches_to_onboard=1,
+        switches_to_edge=1,
+        error_estimate={"first_cross_t": 20.4},
+    )
     assert all(_passed(s).values())
     s["policy"] = "resilient"
     assert not _passed(s)["onboard within 1 s of the congestion"]
-    b = _summary(profile="blackout", impairments=[{"kind": "sinr", "t_start": 10, "t_end": 13, "delay_s": 0.1}],
-                 tracking={"max_error_m": 0.4})
+    b = _summary(
+        profile="blackout",
+        impairments=[{"kind": "sinr", "t_start": 10, "t_end": 13, "delay_s": 0.1}],
+        tracking={"max_error_m": 0.4},
+    )
     assert all(_passed(b).values())
     b["tracking"] = {"max_error_m": 0.6}
     assert not _passed(b)["max error <= 0.5 m"]
 
 
 def test_progress_tracker_follows_a_growing_file():
-    text = format_telemetry([{"t": -0.5, "mode": "onboard"}, {"t": 0.0, "mode": "edge", "error_m": 0.01},
-                             {"t": 0.05, "mode": "onboard", "error_m": 0.2, "sinr_db": 2.0},
-                             {"t": 0.10, "mode": "edge", "error_m": 0.02}])
+    text = format_telemetry(
+        [
+            {"t": -0.5, "mode": "onboard"},
+            {"t": 0.0, "mode": "edge", "error_m": 0.01},
+            {"t": 0.05, "mode": "onboard", "error_m": 0.2, "sinr_db": 2.0},
+            {"t": 0.10, "mode": "edge", "error_m": 0.02},
+        ]
+    )
     tr = ProgressTracker(10.0)
     assert "waiting" in tr.line()
     cut = len(text) - 7  # a partial last line must wait for the rest
@@ -107,9 +145,14 @@ def test_relay_and_agent_share_one_origin(tmp_path):
 def test_compare_tables(tmp_path):
     rows = []
     for pol, mx in (("resilient", 0.2), ("edge-only", 0.9)):
-        s = _summary(profile="paper-latency", policy=pol, seed=1, tracking={"max_error_m": mx, "rmse_m": 0.1},
-                     impairments=[{"kind": "link", "t_start": 18.5, "t_end": 38.5, "delay_s": 0.4}],
-                     time_onboard_s=20.0)
+        s = _summary(
+            profile="paper-latency",
+            policy=pol,
+            seed=1,
+            tracking={"max_error_m": mx, "rmse_m": 0.1},
+            impairments=[{"kind": "link", "t_start": 18.5, "t_end": 38.5, "delay_s": 0.4}],
+            time_onboard_s=20.0,
+        )
         s["checks"] = [c.as_dict() for c in check_targets(s)]
         rows.append(row_from_summary(s))
     md, cs = write_tables(rows, tmp_path)
@@ -151,7 +194,7 @@ def test_scenario_list_and_bad_flags():
 # orchestration, with a fake `uavedge` that plays the three services
 # ------------------------------------------------------------------------------------------------
 
-FAKE = textwrap.dedent('''
+FAKE = textwrap.dedent("""
     import json, os, signal, sys, time
     args = sys.argv[1:]
     name = {"edge": "edge", "netem": "relay", "uav": "uav"}[args[0]]
@@ -190,7 +233,7 @@ FAKE = textwrap.dedent('''
             m = "onboard" if 1.0 <= t < 1.5 else "edge"
             fh.write(f"{t:.2f},{t0 + t},0.0,4.0,0.81,0.0,4.0,0.8,{m},test,0.004,20\\n")
     stats()
-''')
+""")
 
 
 @pytest.fixture()
@@ -201,8 +244,18 @@ def fake_cli(tmp_path):
 
 
 def _cfg(tmp_path, fake_cli, **kw):
-    base = dict(profile="nominal", policy="resilient", mission="hover", duration_s=3.0, out_dir=tmp_path / "run",
-                start_delay_s=0.2, ready_timeout_s=20.0, stop_timeout_s=2.0, plots=False, cli=fake_cli)
+    base = {
+        "profile": "nominal",
+        "policy": "resilient",
+        "mission": "hover",
+        "duration_s": 3.0,
+        "out_dir": tmp_path / "run",
+        "start_delay_s": 0.2,
+        "ready_timeout_s": 20.0,
+        "stop_timeout_s": 2.0,
+        "plots": False,
+        "cli": fake_cli,
+    }
     base.update(kw)
     return RunConfig(**base)
 
@@ -274,8 +327,12 @@ def test_compare_combinations_and_flags():
 
     assert combinations(["a", "b"], ["x", "y"]) == [("a", "x"), ("a", "y"), ("b", "x"), ("b", "y")]
     combos = combinations(["paper-sinr"], ["paper"], ["paper-sinr", "blackout"])
-    assert combos == [("paper-sinr", "paper"), ("paper-sinr", "resilient"), ("blackout", "resilient"),
-                      ("blackout", "timeout")]
+    assert combos == [
+        ("paper-sinr", "paper"),
+        ("paper-sinr", "resilient"),
+        ("blackout", "resilient"),
+        ("blackout", "timeout"),
+    ]
     res = CliRunner().invoke(app, ["scenario", "compare", "--scenario", "nope"])
     assert res.exit_code == 2 and "--scenario" in res.output
     res = CliRunner().invoke(app, ["scenario", "compare", "--profile", "nominal"])
@@ -300,9 +357,17 @@ async def test_run_interrupted_in_flight_stops_every_child(tmp_path, fake_cli):
 def test_plant_flags_come_before_the_users_agent_flags(tmp_path):
     from uavedge.scenario import PLANTS, RunConfig, uav_argv
 
-    real = uav_argv(RunConfig(profile="nominal", agent_args=("--gust", "0")), "127.0.0.1:1", 2, 0.0, 1.0,
-                    tmp_path / "t.csv", tmp_path / "k")
+    real = uav_argv(
+        RunConfig(profile="nominal", agent_args=("--gust", "0")),
+        "127.0.0.1:1",
+        2,
+        0.0,
+        1.0,
+        tmp_path / "t.csv",
+        tmp_path / "k",
+    )
     assert real[-6:] == [*PLANTS["realistic"], "--gust", "0"]  # the user's --gust comes last, so it wins
-    ideal = uav_argv(RunConfig(profile="nominal", plant="ideal"), "127.0.0.1:1", 2, 0.0, 1.0,
-                     tmp_path / "t.csv", tmp_path / "k")
+    ideal = uav_argv(
+        RunConfig(profile="nominal", plant="ideal"), "127.0.0.1:1", 2, 0.0, 1.0, tmp_path / "t.csv", tmp_path / "k"
+    )
     assert "--plant-mismatch" not in ideal and "--gust" not in ideal

@@ -38,7 +38,7 @@ def test_blackout_resilient_fast_timeout_slow_paper_never():
     tmo = sim("timeout", H.blackout(10, 13), 20)
     assert tmo.switch_times("onboard")[0] > on[0] + 0.7
     paper = sim("paper", H.blackout(10, 13), 20)
-    assert paper.switch_times("onboard") == []   # see PaperSwitch: the frozen window never trips
+    assert paper.switch_times("onboard") == []  # see PaperSwitch: the frozen window never trips
 
 
 @pytest.mark.parametrize("policy", ["resilient", "paper"])
@@ -78,7 +78,7 @@ def test_edge_restart_new_session_and_clock_offsets():
     assert len(r.switch_times("onboard")) == 1 and len(r.switch_times("edge")) == 1
     assert r.stats["commands_out_of_order"] == 0 and r.stats["rejected_replay"] == 0
     t, err = r.column("t"), r.column("error_m")
-    assert err[t > 6].max() < 0.1   # the hot-standby PID continued the mission
+    assert err[t > 6].max() < 0.1  # the hot-standby PID continued the mission
 
 
 def test_failed_solves_are_skipped_not_applied():

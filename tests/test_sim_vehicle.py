@@ -3,9 +3,9 @@
 import numpy as np
 import pytest
 
+from uav_agent.sim import Odometry, Vehicle, Wind
 from uavedge.model import hover_state, integrate
 from uavedge.params import CRAZYFLIE
-from uav_agent.sim import Odometry, Vehicle, Wind
 
 
 def test_hover_input_holds_position():

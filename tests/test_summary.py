@@ -10,19 +10,35 @@ import pytest
 
 from uavedge import missions
 from uavedge.params import E_TH_M, S_TH_DB
-from uavedge.summary import (extract_switches, format_telemetry, last_stats, onset_delays, parse_telemetry,
-                             summarize, time_in_mode, tracking_metrics, windows_below)
+from uavedge.summary import (
+    extract_switches,
+    format_telemetry,
+    last_stats,
+    onset_delays,
+    parse_telemetry,
+    summarize,
+    time_in_mode,
+    tracking_metrics,
+    windows_below,
+)
 
 DT = 0.05
 
 
-def synth_rows(duration=30.0, dips=((12.0, 14.0),), switch_delay=0.2, back_delay=0.3, offset=0.02,
-               onboard_offset=0.1, lead_in_offset=0.0):
+def synth_rows(
+    duration=30.0,
+    dips=((12.0, 14.0),),
+    switch_delay=0.2,
+    back_delay=0.3,
+    offset=0.02,
+    onboard_offset=0.1,
+    lead_in_offset=0.0,
+):
     """A circle flown with a constant radial ``offset`` (``onboard_offset`` while onboard); SINR 2 dB in each
     dip, onboard from dip start + switch_delay to dip end + back_delay."""
     mission = missions.by_name("circle")
     rows = []
-    n = int(round(duration / DT)) + 1
+    n = round(duration / DT) + 1
     for i in range(n):
         t = i * DT
         ref = mission.reference(t).p
@@ -37,12 +53,39 @@ def synth_rows(duration=30.0, dips=((12.0, 14.0),), switch_delay=0.2, back_delay
         if t < mission.lead_in_s:
             d += lead_in_offset
         p = ref + np.array([0.0, 0.0, d])
-        rows.append({"t": round(t, 4), "unix_t": 1e9 + t, "px": p[0], "py": p[1], "pz": p[2],
-                     "ref_x": ref[0], "ref_y": ref[1], "ref_z": ref[2], "vx": 0.0, "vy": 0.5, "vz": 0.0,
-                     "mode": mode, "reason": reason, "thrust": 9.81, "roll": 0.0, "pitch": 0.0,
-                     "l_c": 0.05, "l_d": 0.010 if mode == "edge" else None, "l_loop": 0.02, "k": 0,
-                     "e_c": 0.025, "e_d": 0.005, "e": 0.015, "e_window": 0.2 if mode == "onboard" else 0.015,
-                     "sinr_db": sinr, "error_m": d, "target_x": ref[0], "target_y": ref[1], "target_z": ref[2]})
+        rows.append(
+            {
+                "t": round(t, 4),
+                "unix_t": 1e9 + t,
+                "px": p[0],
+                "py": p[1],
+                "pz": p[2],
+                "ref_x": ref[0],
+                "ref_y": ref[1],
+                "ref_z": ref[2],
+                "vx": 0.0,
+                "vy": 0.5,
+                "vz": 0.0,
+                "mode": mode,
+                "reason": reason,
+                "thrust": 9.81,
+                "roll": 0.0,
+                "pitch": 0.0,
+                "l_c": 0.05,
+                "l_d": 0.010 if mode == "edge" else None,
+                "l_loop": 0.02,
+                "k": 0,
+                "e_c": 0.025,
+                "e_d": 0.005,
+                "e": 0.015,
+                "e_window": 0.2 if mode == "onboard" else 0.015,
+                "sinr_db": sinr,
+                "error_m": d,
+                "target_x": ref[0],
+                "target_y": ref[1],
+                "target_z": ref[2],
+            }
+        )
     return rows
 
 
@@ -66,8 +109,10 @@ def test_extract_switches():
     t = np.array([0.0, 0.1, 0.2, 0.3, 0.4, 0.5])
     mode = np.array(["edge", "edge", "onboard", "", "onboard", "edge"], dtype=object)
     reason = np.array(["", "", "sinr", "", "", "recovered"], dtype=object)
-    assert extract_switches(t, mode, reason) == [{"t": 0.2, "to": "onboard", "reason": "sinr"},
-                                                  {"t": 0.5, "to": "edge", "reason": "recovered"}]
+    assert extract_switches(t, mode, reason) == [
+        {"t": 0.2, "to": "onboard", "reason": "sinr"},
+        {"t": 0.5, "to": "edge", "reason": "recovered"},
+    ]
     assert extract_switches(t, np.array(["edge"] * 6, dtype=object), reason) == []
 
 
@@ -84,9 +129,16 @@ def test_onset_delays():
     t = np.arange(0, 20.0001, 0.05)
     mode = np.where((t >= 10.2) & (t < 14.0), "onboard", "edge")
     sw = extract_switches(t, mode, np.array(["x"] * len(t), dtype=object))
-    rows = onset_delays([{"t_start": 10.0, "t_end": 13.0, "kind": "link"},
-                         {"t_start": 12.0, "t_end": 13.0, "kind": "sinr"},
-                         {"t_start": 16.0, "t_end": 17.0, "kind": "sinr"}], sw, t, mode)
+    rows = onset_delays(
+        [
+            {"t_start": 10.0, "t_end": 13.0, "kind": "link"},
+            {"t_start": 12.0, "t_end": 13.0, "kind": "sinr"},
+            {"t_start": 16.0, "t_end": 17.0, "kind": "sinr"},
+        ],
+        sw,
+        t,
+        mode,
+    )
     assert rows[0]["delay_s"] == pytest.approx(0.2, abs=1e-6) and rows[0]["switch_t"] == pytest.approx(10.2)
     assert rows[1]["delay_s"] == 0.0 and rows[1]["reason"] == "already onboard"
     assert rows[2]["delay_s"] is None
@@ -104,8 +156,15 @@ def test_tracking_after_lead_in():
 def test_summarize_synthetic_run():
     rows = synth_rows(duration=30.0, dips=((10.0, 12.0), (20.0, 22.0)), lead_in_offset=3.0)
     tel = parse_telemetry(format_telemetry(rows))
-    s = summarize(tel, profile="paper-sinr", policy="resilient", mission="circle", duration_s=30.0, seed=1,
-                  counters={"edge": {"event": "stats", "solve_p50_ms": 4.0, "solve_p99_ms": 9.0}})
+    s = summarize(
+        tel,
+        profile="paper-sinr",
+        policy="resilient",
+        mission="circle",
+        duration_s=30.0,
+        seed=1,
+        counters={"edge": {"event": "stats", "solve_p50_ms": 4.0, "solve_p99_ms": 9.0}},
+    )
     json.dumps(s)  # serialisable
     assert s["switches_to_onboard"] == 2 and s["switches_to_edge"] == 2
     assert [sw["to"] for sw in s["switches"]] == ["onboard", "edge", "onboard", "edge"]
@@ -115,8 +174,10 @@ def test_summarize_synthetic_run():
     assert s["tracking"]["max_error_m"] == pytest.approx(0.1, abs=1e-6)
     assert 0.02 < s["tracking"]["rmse_m"] < 0.1
     # the SINR dips come from the telemetry when no profile windows are given
-    assert [(d["t_start"], d["delay_s"]) for d in s["impairments"]] == [(10.0, pytest.approx(0.2)),
-                                                                        (20.0, pytest.approx(0.2))]
+    assert [(d["t_start"], d["delay_s"]) for d in s["impairments"]] == [
+        (10.0, pytest.approx(0.2)),
+        (20.0, pytest.approx(0.2)),
+    ]
     assert s["mpc"] == {"solve_p50_ms": 4.0, "solve_p99_ms": 9.0, "solve_max_ms": None}
     assert s["latency"]["l_d_p50_ms"] == pytest.approx(10.0)
     assert s["error_estimate"]["first_cross_t"] == pytest.approx(10.2) and E_TH_M == 0.15
@@ -142,7 +203,15 @@ def test_summarize_drops_rows_outside_mission():
 
 
 def test_last_stats():
-    log = "\n".join(["starting", '{"event": "ready", "bind": "127.0.0.1:1"}', '{"event": "stats", "n": 1}',
-                     '{"event": "stats", "n": 2', '{"event": "stats", "n": 3}', "bye"])
+    log = "\n".join(
+        [
+            "starting",
+            '{"event": "ready", "bind": "127.0.0.1:1"}',
+            '{"event": "stats", "n": 1}',
+            '{"event": "stats", "n": 2',
+            '{"event": "stats", "n": 3}',
+            "bye",
+        ]
+    )
     assert last_stats(log) == {"event": "stats", "n": 3}
     assert last_stats("nothing here\n{not json") is None

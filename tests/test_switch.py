@@ -4,14 +4,25 @@ A tiny KPI model produces a KpiView every 20 ms control tick from a "link" descr
 every 50 ms with a given loop latency and speed, or nothing (blackout), plus the SINR.
 """
 
+import itertools
 
 import pytest
 
-from uavedge.params import E_TH_M
 from uav_agent.kpi import KpiMonitor
 from uav_agent.sinr import SinrMonitor
-from uav_agent.switch import (EDGE, ONBOARD, KpiView, PaperSwitch, ResilientSwitch, RttSwitch, TimeoutSwitch,
-                              FixedSwitch, default_fallback, make_policy)
+from uav_agent.switch import (
+    EDGE,
+    ONBOARD,
+    FixedSwitch,
+    KpiView,
+    PaperSwitch,
+    ResilientSwitch,
+    RttSwitch,
+    TimeoutSwitch,
+    default_fallback,
+    make_policy,
+)
+from uavedge.params import E_TH_M
 
 TICK, CMD = 0.02, 0.05
 
@@ -39,22 +50,40 @@ class FakeLink:
         for item in sorted(p for p in self.pending if p[0] <= now):
             self.pending.remove(item)
             arr, seq, t_gen = item
-            body = {"u": [0, 0, 0], "cmd_seq": seq, "t_gen": t_gen, "state_seq": seq,
-                    "t_capture": t_gen - 0.01, "echo": 1, "solve_ms": 1, "status": "ok"}
+            body = {
+                "u": [0, 0, 0],
+                "cmd_seq": seq,
+                "t_gen": t_gen,
+                "state_seq": seq,
+                "t_capture": t_gen - 0.01,
+                "echo": 1,
+                "solve_ms": 1,
+                "status": "ok",
+            }
             v, _ = self.kpi.on_command(arr, body, self.speed)
             fresh |= v == "fresh"
         while self.next_feed <= now:
             self.sinr_mon.on_report(self.sinr(self.next_feed), self.next_feed)
             self.next_feed += 0.25
         k = self.kpi
-        return KpiView(now, k.e_window, k.e_short, k.e_pending(now), k.since_fresh(now), k.since_valid(now),
-                       k.info_age(now), self.sinr_mon.current(now), self.sinr_mon.status(now), fresh)
+        return KpiView(
+            now,
+            k.e_window,
+            k.e_short,
+            k.e_pending(now),
+            k.since_fresh(now),
+            k.since_valid(now),
+            k.info_age(now),
+            self.sinr_mon.current(now),
+            self.sinr_mon.status(now),
+            fresh,
+        )
 
 
 def run(policy, link, seconds):
     """[(t, mode, reason)] at every tick."""
     out = []
-    for i in range(int(round(seconds / TICK))):
+    for i in range(round(seconds / TICK)):
         t = i * TICK
         d = policy.update(t, link.view(t))
         out.append((t, d.mode, d.reason))
@@ -62,7 +91,7 @@ def run(policy, link, seconds):
 
 
 def switches(trace, to=ONBOARD):
-    return [t for (t0, m0, _), (t, m, r) in zip(trace, trace[1:]) if m != m0 and m == to and r != "engaged"]
+    return [t for (t0, m0, _), (t, m, r) in itertools.pairwise(trace) if m != m0 and m == to and r != "engaged"]
 
 
 def mode_at(trace, t):
@@ -91,10 +120,10 @@ def test_latency_surge_trips_paper_on_error_window():
     tr = run(PaperSwitch(), FakeLink(latency=latency_surge), 35)
     on = switches(tr)
     assert len(on) == 1 and 10 < on[0] < 15
-    assert dict((t, r) for t, _, r in tr)[on[0]] == "error"
+    assert {t: r for t, _, r in tr}[on[0]] == "error"
     back = switches(tr, EDGE)
     assert len(back) == 1 and back[0] > 25
-    assert dict((t, r) for t, _, r in tr)[back[0]] == "recovered"
+    assert {t: r for t, _, r in tr}[back[0]] == "recovered"
 
 
 def test_latency_surge_trips_resilient_fast_and_returns_after_dwell():
@@ -113,7 +142,7 @@ def test_blackout_trips_resilient_within_deadline():
     tr = run(ResilientSwitch(), FakeLink(latency=blackout), 20)
     on = switches(tr)
     assert len(on) == 1 and 10.0 < on[0] <= 10.0 + 0.03 + 3 * CMD + TICK + 1e-6
-    assert dict((t, r) for t, _, r in tr)[on[0]] == "deadline"
+    assert {t: r for t, _, r in tr}[on[0]] == "deadline"
     back = switches(tr, EDGE)
     assert len(back) == 1 and 13.0 + 1.0 <= back[0] < 15.5
 
@@ -148,9 +177,9 @@ def test_sinr_dips_trip_immediately(name):
     on, back = switches(tr), switches(tr, EDGE)
     assert len(on) == 3 and len(back) == 3
     for (a, b), t_on, t_back in zip(dips, on, back):
-        assert a <= t_on <= a + 0.3          # the next feed report + one tick
+        assert a <= t_on <= a + 0.3  # the next feed report + one tick
         assert b <= t_back <= b + (1.5 if name == "resilient" else 0.3)
-        assert dict((t, r) for t, _, r in tr)[t_on] == "sinr"
+        assert {t: r for t, _, r in tr}[t_on] == "sinr"
 
 
 def flapping_latency(t):
@@ -172,7 +201,7 @@ def test_flapping_kpis_make_paper_chatter_and_resilient_hold():
     assert n_res <= 2
     # at most one switch to onboard per dwell: successive trips are >= dwell apart
     on = switches(res)
-    assert all(b - a >= res_policy.base_dwell for a, b in zip(on, on[1:]))
+    assert all(b - a >= res_policy.base_dwell for a, b in itertools.pairwise(on))
 
 
 def flapping_blackouts(t):
@@ -201,7 +230,7 @@ def test_missing_sinr_handled():
         tr = run(make_policy(name), FakeLink(sinr=lambda t: None if t >= 5 else 20.0), 10)
         on = switches(tr)
         assert len(on) == 1 and 6.2 <= on[0] <= 7.0
-        assert dict((t, r) for t, _, r in tr)[on[0]] == "sinr_silent"
+        assert {t: r for t, _, r in tr}[on[0]] == "sinr_silent"
 
 
 def test_resilient_sinr_return_is_hysteretic():
@@ -217,12 +246,12 @@ def test_rtt_baseline_trips_on_latency():
     tr = run(RttSwitch(threshold=0.25), FakeLink(latency=latency_surge), 30)
     on = switches(tr)
     assert on and 10.5 < on[0] < 11.5
-    assert dict((t, r) for t, _, r in tr)[on[0]] == "latency"
+    assert {t: r for t, _, r in tr}[on[0]] == "latency"
 
 
 def test_fixed_policies_and_factory():
     assert FixedSwitch(EDGE).update(0, KpiView(0)).mode == EDGE
-    assert make_policy("onboard-only").update(0, KpiView(0)) .mode == ONBOARD
+    assert make_policy("onboard-only").update(0, KpiView(0)).mode == ONBOARD
     assert make_policy("resilient", deadline=0.5, threshold=3).deadline == 0.5
     with pytest.raises(ValueError, match="--policy"):
         make_policy("bogus")
@@ -233,14 +262,14 @@ def test_fixed_policies_and_factory():
 
 def test_resilient_deadline_extended_only_by_liveness_after_the_last_command():
     p = ResilientSwitch()
-    base = dict(e_window=0.02, e_short=0.02, sinr_status="unknown")
+    base = {"e_window": 0.02, "e_short": 0.02, "sinr_status": "unknown"}
     p.update(0.0, KpiView(0.0, since_fresh=0.0, **base))
     assert p.mode == EDGE
     # commands late by 0.3 s, but a fast time-sync reply came 0.05 s ago (after the last command): busy edge
     d = p.update(0.3, KpiView(0.3, since_fresh=0.3, since_link_ok=0.05, **base))
     assert d.mode == EDGE
     d = p.update(0.45, KpiView(0.45, since_fresh=0.45, since_link_ok=0.05, **base))
-    assert (d.mode, d.reason) == (ONBOARD, "deadline")          # compute deadline (8 periods) exceeded
+    assert (d.mode, d.reason) == (ONBOARD, "deadline")  # compute deadline (8 periods) exceeded
     # a dead link: the last reply came before the last command -> the strict 3-period deadline
     p = ResilientSwitch()
     p.update(0.0, KpiView(0.0, since_fresh=0.0, **base))

@@ -5,9 +5,9 @@ import io
 import numpy as np
 import pytest
 
-from uavedge import wire
 from uav_agent.agent import SLEW, AgentConfig, AgentCore
 from uav_agent.telemetry import ALL_COLUMNS, COLUMNS, CsvLog, read_csv
+from uavedge import wire
 
 KEY = b"k" * 32
 
@@ -21,14 +21,25 @@ class Edge:
         self.seq = 0
 
     def welcome(self, now, echo=None, rate_hz=20.0):
-        return self.s.seal(wire.WELCOME, {"echo": self.core.sealer.epoch if echo is None else echo,
-                                          "rate_hz": rate_hz}, now, uav_id=self.core.cfg.uav_id)
+        return self.s.seal(
+            wire.WELCOME,
+            {"echo": self.core.sealer.epoch if echo is None else echo, "rate_hz": rate_hz},
+            now,
+            uav_id=self.core.cfg.uav_id,
+        )
 
     def command(self, now, u=(9.81, 0.0, 0.0), t_capture=None, echo=None, seq=None, status="ok", plan=None):
         self.seq = self.seq + 1 if seq is None else seq
-        body = {"u": list(u), "cmd_seq": self.seq, "t_gen": now + 1000.0, "state_seq": 1,
-                "t_capture": now - 0.02 if t_capture is None else t_capture,
-                "echo": self.core.sealer.epoch if echo is None else echo, "solve_ms": 2.0, "status": status}
+        body = {
+            "u": list(u),
+            "cmd_seq": self.seq,
+            "t_gen": now + 1000.0,
+            "state_seq": 1,
+            "t_capture": now - 0.02 if t_capture is None else t_capture,
+            "echo": self.core.sealer.epoch if echo is None else echo,
+            "solve_ms": 2.0,
+            "status": status,
+        }
         if plan is not None:
             body["plan"] = plan
         return self.s.seal(wire.COMMAND, body, now, uav_id=self.core.cfg.uav_id)
@@ -44,7 +55,7 @@ def step_until(core, t_end, feed=None, dt=0.02):
     rows, t = [], core.t_sim
     while t < t_end - 1e-9:
         t = round(t + dt, 6)
-        for d in (feed(t) if feed else []):
+        for d in feed(t) if feed else []:
             core.on_datagram(d, t)
         _, row = core.step(t)
         if row is not None:
@@ -64,16 +75,17 @@ def engaged_core(policy="resilient"):
             nxt[0] += 0.05
             return [edge.command(t)]
         return []
+
     rows = step_until(core, 1.0, feed)
     return core, edge, rows
 
 
 def test_commands_applied_once_then_never_reapplied():
-    core, edge, rows = engaged_core()
+    core, _edge, rows = engaged_core()
     assert rows[-1]["mode"] == "edge" and core.stats["commands_applied"] >= 18
     later = step_until(core, 1.2)
     sources = [r["u_source"] for r in later]
-    assert sources[0] == "mpc" and "pid_fill" in sources   # after 1.5 periods the command is over
+    assert sources[0] == "mpc" and "pid_fill" in sources  # after 1.5 periods the command is over
     assert core.stats["commands_applied"] == core.stats["commands_rx"]
 
 
@@ -84,7 +96,7 @@ def test_wrong_echo_replay_forgery_and_garbage_rejected():
     assert core.stats["commands_wrong_echo"] == 1
     d = edge.command(1.01)
     core.on_datagram(d, 1.01)
-    core.on_datagram(d, 1.02)                                  # replayed datagram
+    core.on_datagram(d, 1.02)  # replayed datagram
     assert core.stats["rejected_replay"] == 1
     forged = wire.Sealer(b"x" * 32, "edge").seal(wire.COMMAND, {}, 1.0)
     core.on_datagram(forged, 1.03)
@@ -99,7 +111,7 @@ def test_wrong_echo_replay_forgery_and_garbage_rejected():
 
 def test_stale_command_not_applied_but_feeds_kpis():
     core, edge, _ = engaged_core()
-    core.on_datagram(edge.command(1.0, u=(15.0, 0.2, 0.2), t_capture=0.5), 1.0)   # state 0.5 s old
+    core.on_datagram(edge.command(1.0, u=(15.0, 0.2, 0.2), t_capture=0.5), 1.0)  # state 0.5 s old
     rows = step_until(core, 1.04)
     assert core.stats["commands_stale"] == 1
     assert rows[0]["verdict"] == "stale" and rows[0]["l_loop"] == pytest.approx(0.5)
@@ -175,13 +187,14 @@ def test_hello_repeats_until_welcome_and_reopens_after_silence():
                 m = wire.Opener(KEY, wire.UAV_TO_EDGE).open(d)
                 if m.type == wire.HELLO:
                     hellos.append(t)
+
     count(2.5)
     assert len(hellos) == 3 and hellos[1] - hellos[0] == pytest.approx(1.0, abs=0.03)
     core.on_datagram(edge.welcome(2.5), 2.5)
     core.on_datagram(edge.command(2.5), 2.5)
     count(3.4)
     assert len(hellos) == 3
-    count(5.0)   # no commands for > reopen_after (1 s): the session is presumed lost
+    count(5.0)  # no commands for > reopen_after (1 s): the session is presumed lost
     assert len(hellos) >= 4
 
 
@@ -189,8 +202,8 @@ def test_restarted_edge_new_epoch_resets_k_and_old_epoch_rejected():
     core, edge, _ = engaged_core()
     old = Edge(core, epoch=edge.s.epoch - 5)
     core.on_datagram(old.command(1.0), 1.0)
-    assert core.stats["rejected_replay"] == 1       # an older incarnation cannot come back
-    new = Edge(core, epoch=edge.s.epoch + 1)        # restarted edge: cmd_seq starts at 1 again
+    assert core.stats["rejected_replay"] == 1  # an older incarnation cannot come back
+    new = Edge(core, epoch=edge.s.epoch + 1)  # restarted edge: cmd_seq starts at 1 again
     core.on_datagram(new.welcome(1.2), 1.2)
     core.on_datagram(new.command(1.25), 1.25)
     core.on_datagram(new.command(1.30), 1.30)
@@ -230,7 +243,9 @@ def test_clock_offset_is_invisible_to_kpis():
     """The agent's clock skewed by an hour: loop latency identical, unix_t is still true unix time."""
     results = []
     for off in (0.0, 3600.0):
-        core = AgentCore(AgentConfig(clock_offset=off, pos_noise=0, vel_noise=0, att_noise=0, physics_hz=200), KEY, now=off)
+        core = AgentCore(
+            AgentConfig(clock_offset=off, pos_noise=0, vel_noise=0, att_noise=0, physics_hz=200), KEY, now=off
+        )
         edge = Edge(core)
         core.on_datagram(edge.welcome(off), off)
         for i in range(1, 6):
@@ -245,9 +260,12 @@ def test_clock_offset_is_invisible_to_kpis():
 def test_uav_side_never_imports_casadi_or_the_edge():
     import subprocess
     import sys
-    code = ("import sys, uav_agent.cli, uav_agent.client, uav_agent.harness, uav_agent.agent; "
-            "bad = [m for m in sys.modules if m.split('.')[0] in ('casadi', 'edge_service')]; "
-            "assert not bad, bad")
+
+    code = (
+        "import sys, uav_agent.cli, uav_agent.client, uav_agent.harness, uav_agent.agent; "
+        "bad = [m for m in sys.modules if m.split('.')[0] in ('casadi', 'edge_service')]; "
+        "assert not bad, bad"
+    )
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert r.returncode == 0, r.stderr
 
@@ -256,13 +274,14 @@ def test_a_new_edge_incarnation_starts_the_clock_offset_over():
     """An edge restarted on another host has another clock: the old offset must not carry over."""
     core = make()
     old = Edge(core, epoch=1000 << 16)
-    sync = lambda e, t, off: e.s.seal(wire.TIME_SYNC, {"t1": t - 0.01, "t2": t - 0.005 + off, "t3": t - 0.005 + off},
-                                      t, uav_id=core.cfg.uav_id)
+    sync = lambda e, t, off: e.s.seal(
+        wire.TIME_SYNC, {"t1": t - 0.01, "t2": t - 0.005 + off, "t3": t - 0.005 + off}, t, uav_id=core.cfg.uav_id
+    )
     core.on_datagram(old.welcome(0.01), 0.01)
     core.on_datagram(sync(old, 0.1, 5.0), 0.1)
     assert core.offset == pytest.approx(5.0)
     new = Edge(core, epoch=2000 << 16)
     core.on_datagram(sync(new, 0.2, -3.0), 0.2)  # the new edge's first reply, much slower would not matter
     assert core.offset == pytest.approx(-3.0)
-    core.on_datagram(sync(old, 0.3, 5.0), 0.3)   # a late reply from the old incarnation is ignored
+    core.on_datagram(sync(old, 0.3, 5.0), 0.3)  # a late reply from the old incarnation is ignored
     assert core.offset == pytest.approx(-3.0)

@@ -3,7 +3,6 @@ real wire protocol) and, when it can serve, the real edge service."""
 
 import asyncio
 import json
-import os
 import signal
 import subprocess
 import sys
@@ -11,13 +10,13 @@ from pathlib import Path
 
 import pytest
 
-from uavedge import modem_feed
-from uavedge.keys import write_key
-from uavedge.missions import Hover
 from uav_agent.agent import AgentConfig
 from uav_agent.client import run_agent
 from uav_agent.harness import FakeEdge
 from uav_agent.telemetry import COLUMNS, read_csv
+from uavedge import modem_feed
+from uavedge.keys import write_key
+from uavedge.missions import Hover
 
 UAVEDGE = str(Path(sys.executable).with_name("uavedge"))
 KEY = b"u" * 32
@@ -44,8 +43,9 @@ class FakeEdgeServer:
 
     async def start(self):
         loop = asyncio.get_running_loop()
-        self.transport, _ = await loop.create_datagram_endpoint(lambda: _Proto(self),
-                                                                local_addr=("127.0.0.1", self.port))
+        self.transport, _ = await loop.create_datagram_endpoint(
+            lambda: _Proto(self), local_addr=("127.0.0.1", self.port)
+        )
         self.port = self.transport.get_extra_info("sockname")[1]
         self.task = asyncio.create_task(self._tick())
         return self
@@ -78,14 +78,16 @@ async def test_agent_flies_against_fake_edge(tmp_path):
     log = tmp_path / "t.csv"
     cfg = AgentConfig(mission=Hover(), duration=2.0, seed=1)
     with open(log, "w", newline="") as fh:
-        res = await asyncio.wait_for(run_agent(cfg, KEY, ("127.0.0.1", edge.port), bind=("127.0.0.1", 0),
-                                               log_stream=fh, install_signals=False), 20)
+        res = await asyncio.wait_for(
+            run_agent(cfg, KEY, ("127.0.0.1", edge.port), bind=("127.0.0.1", 0), log_stream=fh, install_signals=False),
+            20,
+        )
     await edge.stop()
     st = res.core.stats
     assert st["welcomes_rx"] == 1 and st["commands_applied"] > 10 and st["time_sync_rx"] > 2
     assert st["switches_to_onboard"] == 0 and res.core.mode == "edge"
     rows = read_csv(log)
-    assert list(rows[0].keys())[:len(COLUMNS)] == list(COLUMNS)
+    assert list(rows[0].keys())[: len(COLUMNS)] == list(COLUMNS)
     assert len(rows) >= 50 and rows[-1]["mode"] == "edge"
     assert res.max_error_m is None or res.max_error_m < 0.05
     assert any(m.type == "bye" for m in edge.edge.received)
@@ -98,13 +100,14 @@ async def test_agent_survives_edge_restart():
     port = edge.port
     cfg = AgentConfig(mission=Hover(), duration=5.0, seed=1)
     stop = asyncio.Event()
-    agent = asyncio.create_task(run_agent(cfg, KEY, ("127.0.0.1", port), bind=("127.0.0.1", 0),
-                                          install_signals=False, stop=stop))
+    agent = asyncio.create_task(
+        run_agent(cfg, KEY, ("127.0.0.1", port), bind=("127.0.0.1", 0), install_signals=False, stop=stop)
+    )
     await asyncio.wait_for(edge.first_state.wait(), 5)
-    await asyncio.sleep(1.0)   # fly on the edge for a second (real time is the point here)
-    await edge.stop()          # the edge crashes ...
+    await asyncio.sleep(1.0)  # fly on the edge for a second (real time is the point here)
+    await edge.stop()  # the edge crashes ...
     await asyncio.sleep(1.5)
-    edge2 = await FakeEdgeServer(port=port).start()   # ... and comes back as a new process (new epoch)
+    edge2 = await FakeEdgeServer(port=port).start()  # ... and comes back as a new process (new epoch)
     res = await asyncio.wait_for(agent, 20)
     await edge2.stop()
     st = res.core.stats
@@ -136,12 +139,31 @@ async def _read_json_line(stream, want, timeout=20.0):
 async def test_cli_fly_sinr_feed_and_sigterm(tmp_path):
     kf = _key_file(tmp_path)
     from uavedge.keys import load_key
+
     edge = await FakeEdgeServer(key=load_key(kf)).start()
     log = tmp_path / "fly.csv"
     proc = await asyncio.create_subprocess_exec(
-        UAVEDGE, "uav", "fly", "--edge", f"127.0.0.1:{edge.port}", "--key-file", str(kf), "--bind",
-        "127.0.0.1:0", "--kpi-port", "0", "--mission", "hover", "--duration", "30", "--log", str(log),
-        "--clock-offset", "-3600", stderr=subprocess.PIPE)
+        UAVEDGE,
+        "uav",
+        "fly",
+        "--edge",
+        f"127.0.0.1:{edge.port}",
+        "--key-file",
+        str(kf),
+        "--bind",
+        "127.0.0.1:0",
+        "--kpi-port",
+        "0",
+        "--mission",
+        "hover",
+        "--duration",
+        "30",
+        "--log",
+        str(log),
+        "--clock-offset",
+        "-3600",
+        stderr=subprocess.PIPE,
+    )
     try:
         ready = await _read_json_line(proc.stderr, "ready")
         kpi_port = int(ready["kpi"].rsplit(":", 1)[1])
@@ -156,10 +178,11 @@ async def test_cli_fly_sinr_feed_and_sigterm(tmp_path):
             while True:
                 tr.sendto(modem_feed.encode(sinr[0], 0.0))
                 await asyncio.sleep(0.25)
+
         feed = asyncio.create_task(feeder())
         await asyncio.wait_for(edge.first_state.wait(), 10)
         await asyncio.sleep(1.0)
-        sinr[0] = 2.0    # the SINR dips below s_th = 6 dB
+        sinr[0] = 2.0  # the SINR dips below s_th = 6 dB
         await asyncio.sleep(1.0)
         feed.cancel()
         tr.close()
@@ -172,29 +195,35 @@ async def test_cli_fly_sinr_feed_and_sigterm(tmp_path):
         await edge.stop()
     assert stats["service"] == "uav" and stats["signal"] is True
     assert stats["sinr_rx"] >= 6 and stats["sinr_malformed"] == 1 and stats["sinr_empty"] == 2
-    assert stats["switches_to_onboard"] >= 1          # SINR 2 dB < s_th
+    assert stats["switches_to_onboard"] >= 1  # SINR 2 dB < s_th
     for c in ("commands_rx", "commands_applied", "commands_stale", "switches_to_edge"):
         assert c in stats
     rows = read_csv(log)
     assert rows and "sinr" in {r["reason"] for r in rows}
     # unix_t is true unix time although the agent's clock is an hour behind
     import time
+
     assert abs(float(rows[-1]["unix_t"]) - time.time()) < 60
 
 
 def test_cli_rejects_bad_flags(tmp_path, monkeypatch):
     from typer.testing import CliRunner
+
     from uavedge.cli import app
+
     kf = _key_file(tmp_path)
     runner = CliRunner()
-    for args, flag in ((["--edge", "nope"], "--edge"), (["--edge", "1.2.3.4:1", "--policy", "x"], "--policy"),
-                       (["--edge", "1.2.3.4:1", "--fallback", "x"], "--fallback"),
-                       (["--edge", "1.2.3.4:1", "--duration", "-1"], "--duration"),
-                       (["--edge", "1.2.3.4:1", "--mission", "loop"], "--mission"),
-                       (["--edge", "1.2.3.4:1", "--sensor-rate", "0"], "--sensor-rate"),
-                       (["--edge", "1.2.3.4:1", "--latency", "rtt"], "--latency"),
-                       (["--edge", "1.2.3.4:1", "--kpi-port", "70000"], "--kpi-port"),
-                       (["--edge", "1.2.3.4:1", "--wind", "1,2"], "--wind")):
+    for args, flag in (
+        (["--edge", "nope"], "--edge"),
+        (["--edge", "1.2.3.4:1", "--policy", "x"], "--policy"),
+        (["--edge", "1.2.3.4:1", "--fallback", "x"], "--fallback"),
+        (["--edge", "1.2.3.4:1", "--duration", "-1"], "--duration"),
+        (["--edge", "1.2.3.4:1", "--mission", "loop"], "--mission"),
+        (["--edge", "1.2.3.4:1", "--sensor-rate", "0"], "--sensor-rate"),
+        (["--edge", "1.2.3.4:1", "--latency", "rtt"], "--latency"),
+        (["--edge", "1.2.3.4:1", "--kpi-port", "70000"], "--kpi-port"),
+        (["--edge", "1.2.3.4:1", "--wind", "1,2"], "--wind"),
+    ):
         r = runner.invoke(app, ["uav", "fly", *args, "--key-file", str(kf)])
         assert r.exit_code == 2 and flag in r.output, (args, r.output)
     monkeypatch.delenv("UAVEDGE_KEY", raising=False)
@@ -212,15 +241,32 @@ async def test_closed_loop_against_real_edge(tmp_path):
     if not _edge_can_serve():
         pytest.skip("edge_service cannot serve yet (`uavedge edge serve` missing)")
     kf = _key_file(tmp_path)
-    edge = await asyncio.create_subprocess_exec(UAVEDGE, "edge", "serve", "--bind", "127.0.0.1:0", "--key-file",
-                                                str(kf), stderr=subprocess.PIPE)
+    edge = await asyncio.create_subprocess_exec(
+        UAVEDGE, "edge", "serve", "--bind", "127.0.0.1:0", "--key-file", str(kf), stderr=subprocess.PIPE
+    )
     try:
         ready = await _read_json_line(edge.stderr, "ready", timeout=60)
         log = tmp_path / "cl.csv"
         agent = await asyncio.create_subprocess_exec(
-            UAVEDGE, "uav", "fly", "--edge", ready["bind"], "--key-file", str(kf), "--mission", "circle",
-            "--duration", "12", "--log", str(log), "--clock-offset", "250", "--seed", "3",
-            stderr=subprocess.PIPE)
+            UAVEDGE,
+            "uav",
+            "fly",
+            "--edge",
+            ready["bind"],
+            "--key-file",
+            str(kf),
+            "--mission",
+            "circle",
+            "--duration",
+            "12",
+            "--log",
+            str(log),
+            "--clock-offset",
+            "250",
+            "--seed",
+            "3",
+            stderr=subprocess.PIPE,
+        )
         stats = await _read_json_line(agent.stderr, "stats", timeout=90)
         assert await asyncio.wait_for(agent.wait(), 10) == 0
     finally:

@@ -4,11 +4,11 @@ import math
 
 import msgpack
 import pytest
-from hypothesis import given, settings, strategies as st
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from uavedge import wire
-from uavedge.wire import (EDGE_TO_UAV, MAX_DATAGRAM, REJECT_REASONS, TAG_BYTES, UAV_TO_EDGE, Opener, Rejected,
-                          Sealer)
+from uavedge.wire import EDGE_TO_UAV, MAX_DATAGRAM, REJECT_REASONS, TAG_BYTES, UAV_TO_EDGE, Opener, Rejected, Sealer
 
 KEY = bytes(range(32))
 OTHER = bytes(32)
@@ -19,8 +19,18 @@ BODIES = {
     "time_sync": {"t1": 1.0},
     "bye": {},
     "welcome": {"echo": 77, "rate_hz": 20.0, "solver": "rti"},
-    "command": {"u": [9.81, 0.0, 0.0], "cmd_seq": 1, "t_gen": 3.0, "state_seq": 5, "t_capture": 2.9, "echo": 77,
-                "solve_ms": 1.2, "status": "ok", "plan": [[9.81, 0.0, 0.0]] * 40, "t_mission": 0.5},
+    "command": {
+        "u": [9.81, 0.0, 0.0],
+        "cmd_seq": 1,
+        "t_gen": 3.0,
+        "state_seq": 5,
+        "t_capture": 2.9,
+        "echo": 77,
+        "solve_ms": 1.2,
+        "status": "ok",
+        "plan": [[9.81, 0.0, 0.0]] * 40,
+        "t_mission": 0.5,
+    },
 }
 
 
@@ -124,28 +134,39 @@ def test_oversized_rejected():
 def _signed(payload_obj) -> bytes:
     import hashlib
     import hmac
+
     head = b"UE\x01" + msgpack.packb(payload_obj, use_bin_type=True)
     return head + hmac.new(KEY, head, hashlib.sha256).digest()[:TAG_BYTES]
 
 
-@pytest.mark.parametrize("body", [
-    {"x": [0.0] * 7, "t_capture": 1.0, "t_mission": 0.0},
-    {"x": [0.0] * 8, "t_capture": float("nan"), "t_mission": 0.0},
-    {"x": [0.0] * 8, "t_capture": True, "t_mission": 0.0},
-    {"x": ["a"] * 8, "t_capture": 1.0, "t_mission": 0.0},
-    {"x": [0.0] * 8, "t_mission": 0.0},
-    [1, 2, 3],
-])
+@pytest.mark.parametrize(
+    "body",
+    [
+        {"x": [0.0] * 7, "t_capture": 1.0, "t_mission": 0.0},
+        {"x": [0.0] * 8, "t_capture": float("nan"), "t_mission": 0.0},
+        {"x": [0.0] * 8, "t_capture": True, "t_mission": 0.0},
+        {"x": ["a"] * 8, "t_capture": 1.0, "t_mission": 0.0},
+        {"x": [0.0] * 8, "t_mission": 0.0},
+        [1, 2, 3],
+    ],
+)
 def test_signed_but_invalid_state_is_malformed(body):
     with pytest.raises(Rejected) as e:
         Opener(KEY, UAV_TO_EDGE).open(_signed(["state", "u", 1, 1, 0.0, body]))
     assert e.value.reason == "malformed"
 
 
-@pytest.mark.parametrize("header", [
-    ["state", "", 1, 1, 0.0], ["state", "u" * 65, 1, 1, 0.0], ["state", "u", -1, 1, 0.0],
-    ["state", "u", 1, 1.5, 0.0], ["state", "u", 1, 1, "t"], ["state", 7, 1, 1, 0.0],
-])
+@pytest.mark.parametrize(
+    "header",
+    [
+        ["state", "", 1, 1, 0.0],
+        ["state", "u" * 65, 1, 1, 0.0],
+        ["state", "u", -1, 1, 0.0],
+        ["state", "u", 1, 1.5, 0.0],
+        ["state", "u", 1, 1, "t"],
+        ["state", 7, 1, 1, 0.0],
+    ],
+)
 def test_signed_bad_header_is_malformed(header):
     with pytest.raises(Rejected) as e:
         Opener(KEY, UAV_TO_EDGE).open(_signed([*header, BODIES["state"]]))
@@ -179,8 +200,15 @@ def test_any_bit_flip_is_rejected(pos, bit):
 
 
 json_like = st.recursive(
-    st.none() | st.booleans() | st.integers(-2**63, 2**64 - 1) | st.floats() | st.text(max_size=8) | st.binary(max_size=8),
-    lambda c: st.lists(c, max_size=5) | st.dictionaries(st.text(max_size=6), c, max_size=5), max_leaves=20)
+    st.none()
+    | st.booleans()
+    | st.integers(-(2**63), 2**64 - 1)
+    | st.floats()
+    | st.text(max_size=8)
+    | st.binary(max_size=8),
+    lambda c: st.lists(c, max_size=5) | st.dictionaries(st.text(max_size=6), c, max_size=5),
+    max_leaves=20,
+)
 
 
 @settings(max_examples=300, deadline=None)

@@ -8,7 +8,8 @@ drive the same :class:`AgentCore`:
   due (hello until welcomed, state at the sensor rate, time-sync requests), and at each control tick runs the
   switch and applies an input.
 
-What is applied in ``edge`` mode: a fresh command, over its own period (plus half a period of jitter); then, if the command carried
+What is applied in ``edge`` mode: a fresh command, over its own period (plus half a period of jitter); then, if
+the command carried
 the MPC's ``plan``, the plan's next inputs while the command's state is younger than the stale bound; then
 the hot-standby PID. A command is never re-applied just because nothing newer came. Every change of the
 input's source goes through a slew-rate limiter (bumpless transfer both ways).
@@ -22,24 +23,47 @@ from typing import Any
 
 import numpy as np
 
-from uavedge import modem_feed, wire
-from uavedge.clock import TimeSyncFilter
-from uavedge.missions import Circle, Mission
-from uavedge.params import CRAZYFLIE, MPC_DT_S, VehicleParams
-from uavedge.stats import Stats
-
 from uav_agent.kpi import FRESH, STALE, STALE_BOUND_S, KpiMonitor, KpiSample
 from uav_agent.pid import PositionPid
 from uav_agent.planner import FallbackPlanner
 from uav_agent.sim import VICON_ATT_STD, VICON_POS_STD, VICON_VEL_STD, Odometry, Vehicle, Wind
 from uav_agent.sinr import SILENT_TIMEOUT_S, SinrMonitor
 from uav_agent.switch import EDGE, ONBOARD, KpiView, default_fallback, make_policy
+from uavedge import modem_feed, wire
+from uavedge.clock import TimeSyncFilter
+from uavedge.missions import Circle, Mission
+from uavedge.params import CRAZYFLIE, MPC_DT_S, VehicleParams
+from uavedge.stats import Stats
 
-COUNTERS = ("commands_rx", "commands_applied", "commands_stale", "commands_out_of_order", "commands_duplicate",
-            "commands_failed", "commands_wrong_echo", "commands_old_epoch", "commands_superseded",
-            "switches_to_onboard", "switches_to_edge", "edge_engagements", "edge_sessions", "hellos_tx",
-            "welcomes_rx", "states_tx", "time_sync_tx", "time_sync_rx", "byes_rx", "sinr_rx", "sinr_empty",
-            "sinr_malformed", "ticks", "ticks_edge", "ticks_onboard", "ticks_plan", "ticks_pid_fill")
+COUNTERS = (
+    "commands_rx",
+    "commands_applied",
+    "commands_stale",
+    "commands_out_of_order",
+    "commands_duplicate",
+    "commands_failed",
+    "commands_wrong_echo",
+    "commands_old_epoch",
+    "commands_superseded",
+    "switches_to_onboard",
+    "switches_to_edge",
+    "edge_engagements",
+    "edge_sessions",
+    "hellos_tx",
+    "welcomes_rx",
+    "states_tx",
+    "time_sync_tx",
+    "time_sync_rx",
+    "byes_rx",
+    "sinr_rx",
+    "sinr_empty",
+    "sinr_malformed",
+    "ticks",
+    "ticks_edge",
+    "ticks_onboard",
+    "ticks_plan",
+    "ticks_pid_fill",
+)
 
 HOLD_PERIODS = 1.5  # a command covers its own period plus half a period of arrival jitter
 SLEW = (40.0, 3.0, 3.0)  # bumpless-transfer rate limits: thrust m/s^2 per s, roll and pitch rad/s
@@ -51,29 +75,29 @@ class AgentConfig:
     mission: Mission = field(default_factory=Circle)
     policy: str = "resilient"
     policy_opts: dict[str, Any] = field(default_factory=dict)
-    fallback: str | None = None          # None: default_fallback(policy)
-    duration: float = 60.0               # mission seconds, then stop
-    start_at: float | None = None        # mission t = 0 at this time on the agent's clock (None: at start)
-    clock_offset: float = 0.0            # the agent's clock = unix time + clock_offset
+    fallback: str | None = None  # None: default_fallback(policy)
+    duration: float = 60.0  # mission seconds, then stop
+    start_at: float | None = None  # mission t = 0 at this time on the agent's clock (None: at start)
+    clock_offset: float = 0.0  # the agent's clock = unix time + clock_offset
     sensor_rate: float = 50.0
     control_rate: float = 50.0
     latency: str = "loop"
-    kpi_speed: str = "max"               # v of Eq. 8-9: measured | reference | max (see _kpi_speed)
+    kpi_speed: str = "max"  # v of Eq. 8-9: measured | reference | max (see _kpi_speed)
     stale_bound: float = STALE_BOUND_S
     t_exec: float = MPC_DT_S
     sinr_enabled: bool = False
     sinr_timeout: float = SILENT_TIMEOUT_S
     hello_period: float = 1.0
-    time_sync_period: float = 0.1        # 10 Hz: time sync and the link's liveness evidence
-    reopen_after: float = 1.0            # no command for this long: the session is presumed lost, say hello
-    rate_hz: float | None = None         # command rate asked for in hello
+    time_sync_period: float = 0.1  # 10 Hz: time sync and the link's liveness evidence
+    reopen_after: float = 1.0  # no command for this long: the session is presumed lost, say hello
+    rate_hz: float | None = None  # command rate asked for in hello
     wind: Wind | None = None
     pos_noise: float = VICON_POS_STD
     vel_noise: float = VICON_VEL_STD
     att_noise: float = VICON_ATT_STD
     seed: int | None = None
-    vehicle: VehicleParams = CRAZYFLIE   # what the onboard PID and the input bounds assume (the model)
-    plant: VehicleParams | None = None   # the simulated vehicle's true parameters (None: exactly the model)
+    vehicle: VehicleParams = CRAZYFLIE  # what the onboard PID and the input bounds assume (the model)
+    plant: VehicleParams | None = None  # the simulated vehicle's true parameters (None: exactly the model)
     physics_hz: float = 400.0
 
 
@@ -103,8 +127,13 @@ class AgentCore:
         x0 = np.zeros(8)
         x0[:3] = cfg.mission.reference(0.0).p
         self.vehicle = Vehicle(x0, cfg.plant or cfg.vehicle, cfg.wind, physics_hz=cfg.physics_hz, seed=cfg.seed)
-        self.odom = Odometry(cfg.sensor_rate, cfg.pos_noise, cfg.vel_noise, cfg.att_noise,
-                             seed=None if cfg.seed is None else cfg.seed + 1)
+        self.odom = Odometry(
+            cfg.sensor_rate,
+            cfg.pos_noise,
+            cfg.vel_noise,
+            cfg.att_noise,
+            seed=None if cfg.seed is None else cfg.seed + 1,
+        )
         self.x_meas = self.odom.measure(self.vehicle.x)
         self.t_sim = now
         self.u = np.array(cfg.vehicle.u_hover)
@@ -270,10 +299,19 @@ class AgentCore:
 
     def kpi_view(self, now: float) -> KpiView:
         k = self.kpi
-        return KpiView(now=now, e_window=k.e_window, e_short=k.e_short, e_pending=k.e_pending(now),
-                       since_fresh=k.since_fresh(now), since_valid=k.since_valid(now), info_age=k.info_age(now),
-                       sinr_db=self.sinr.current(now), sinr_status=self.sinr.status(now), fresh_rx=self._fresh_rx,
-                       since_link_ok=math.inf if self._last_link_ok is None else now - self._last_link_ok)
+        return KpiView(
+            now=now,
+            e_window=k.e_window,
+            e_short=k.e_short,
+            e_pending=k.e_pending(now),
+            since_fresh=k.since_fresh(now),
+            since_valid=k.since_valid(now),
+            info_age=k.info_age(now),
+            sinr_db=self.sinr.current(now),
+            sinr_status=self.sinr.status(now),
+            fresh_rx=self._fresh_rx,
+            since_link_ok=math.inf if self._last_link_ok is None else now - self._last_link_ok,
+        )
 
     def _control(self, now: float, t: float, period: float) -> dict[str, Any]:
         view = self.kpi_view(now)
@@ -350,20 +388,38 @@ class AgentCore:
         x = self.vehicle.x
         s = self._tick_sample
         row = {
-            "t": t, "unix_t": now - self.cfg.clock_offset,
-            "px": x[0], "py": x[1], "pz": x[2], "ref_x": ref.p[0], "ref_y": ref.p[1], "ref_z": ref.p[2],
-            "vx": x[3], "vy": x[4], "vz": x[5], "mode": self.mode, "reason": self.reason,
-            "thrust": self.u[0], "roll": self.u[1], "pitch": self.u[2],
-            "e_window": view.e_window, "sinr_db": view.sinr_db,
+            "t": t,
+            "unix_t": now - self.cfg.clock_offset,
+            "px": x[0],
+            "py": x[1],
+            "pz": x[2],
+            "ref_x": ref.p[0],
+            "ref_y": ref.p[1],
+            "ref_z": ref.p[2],
+            "vx": x[3],
+            "vy": x[4],
+            "vz": x[5],
+            "mode": self.mode,
+            "reason": self.reason,
+            "thrust": self.u[0],
+            "roll": self.u[1],
+            "pitch": self.u[2],
+            "e_window": view.e_window,
+            "sinr_db": view.sinr_db,
             "error_m": float(np.linalg.norm(x[:3] - ref.p)),
-            "target_x": target.p[0], "target_y": target.p[1], "target_z": target.p[2],
-            "u_source": source, "verdict": self._tick_verdict, "e_short": view.e_short,
-            "e_pending": view.e_pending, "offset": self.offset, "since_fresh": view.since_fresh,
+            "target_x": target.p[0],
+            "target_y": target.p[1],
+            "target_z": target.p[2],
+            "u_source": source,
+            "verdict": self._tick_verdict,
+            "e_short": view.e_short,
+            "e_pending": view.e_pending,
+            "offset": self.offset,
+            "since_fresh": view.since_fresh,
         }
         row.update(l_c=None, l_d=None, l_loop=None, k=None, e_c=None, e_d=None, e=None, cmd_seq=None)
         if s is not None:
-            row.update(l_c=s.l_c, l_d=s.l_d, l_loop=s.l_loop, k=s.k, e_c=s.e_c, e_d=s.e_d, e=s.e,
-                       cmd_seq=s.cmd_seq)
+            row.update(l_c=s.l_c, l_d=s.l_d, l_loop=s.l_loop, k=s.k, e_c=s.e_c, e_d=s.e_d, e=s.e, cmd_seq=s.cmd_seq)
         self._tick_sample = None
         self._tick_verdict = None
         self.last_row = row

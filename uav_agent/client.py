@@ -6,19 +6,19 @@ and fires timers; every decision is the core's.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import dataclasses
 import logging
 import math
 import signal
 import socket
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, Callable, TextIO
-
-
-from uavedge.clock import AgentClock
+from typing import Any, TextIO
 
 from uav_agent.agent import AgentConfig, AgentCore
 from uav_agent.telemetry import CsvLog
+from uavedge.clock import AgentClock
 
 log = logging.getLogger("uav_agent")
 
@@ -75,17 +75,23 @@ async def _resolve(host: str, port: int, stop: asyncio.Event) -> tuple[Any, int]
             return addr, fam
         except OSError as exc:
             log.warning("cannot resolve edge %s:%d (%s); retrying", host, port, exc)
-            try:
+            with contextlib.suppress(TimeoutError):
                 await asyncio.wait_for(stop.wait(), 1.0)
-            except TimeoutError:
-                pass
     return None
 
 
-async def run_agent(cfg: AgentConfig, key: bytes, edge: tuple[str, int], *, bind: tuple[str, int] | None = None,
-                    kpi_port: int | None = None, log_stream: TextIO | None = None,
-                    ready: Callable[[dict[str, Any]], None] | None = None,
-                    stop: asyncio.Event | None = None, install_signals: bool = True) -> RunResult:
+async def run_agent(
+    cfg: AgentConfig,
+    key: bytes,
+    edge: tuple[str, int],
+    *,
+    bind: tuple[str, int] | None = None,
+    kpi_port: int | None = None,
+    log_stream: TextIO | None = None,
+    ready: Callable[[dict[str, Any]], None] | None = None,
+    stop: asyncio.Event | None = None,
+    install_signals: bool = True,
+) -> RunResult:
     """Fly one mission against the edge at ``edge``; returns when the mission's duration has elapsed or on
     SIGTERM/SIGINT (or when ``stop`` is set)."""
     loop = asyncio.get_running_loop()
@@ -99,10 +105,8 @@ async def run_agent(cfg: AgentConfig, key: bytes, edge: tuple[str, int], *, bind
 
     if install_signals:
         for sig in (signal.SIGTERM, signal.SIGINT):
-            try:
+            with contextlib.suppress(NotImplementedError, RuntimeError):
                 loop.add_signal_handler(sig, on_signal)
-            except (NotImplementedError, RuntimeError):
-                pass
     clock = AgentClock(cfg.clock_offset)
     if cfg.start_at is not None:  # unix time -> the agent's clock
         cfg = dataclasses.replace(cfg, start_at=cfg.start_at + cfg.clock_offset)
@@ -116,15 +120,23 @@ async def run_agent(cfg: AgentConfig, key: bytes, edge: tuple[str, int], *, bind
     if bind is None:
         bind = ("::", 0) if family == socket.AF_INET6 else ("0.0.0.0", 0)
     transport, _ = await loop.create_datagram_endpoint(
-        lambda: _Datagrams(lambda d: core.on_datagram(d, clock.now())), local_addr=bind)
+        lambda: _Datagrams(lambda d: core.on_datagram(d, clock.now())), local_addr=bind
+    )
     feed_transport = None
     try:
         if kpi_port is not None:
             feed_transport, _ = await loop.create_datagram_endpoint(
-                lambda: _Datagrams(lambda d: core.on_sinr(d, clock.now())), local_addr=("127.0.0.1", kpi_port))
+                lambda: _Datagrams(lambda d: core.on_sinr(d, clock.now())), local_addr=("127.0.0.1", kpi_port)
+            )
         local = transport.get_extra_info("sockname")
-        info = {"event": "ready", "service": "uav", "bind": f"{local[0]}:{local[1]}",
-                "edge": f"{edge[0]}:{edge[1]}", "epoch": core.sealer.epoch, "policy": cfg.policy}
+        info = {
+            "event": "ready",
+            "service": "uav",
+            "bind": f"{local[0]}:{local[1]}",
+            "edge": f"{edge[0]}:{edge[1]}",
+            "epoch": core.sealer.epoch,
+            "policy": cfg.policy,
+        }
         if feed_transport is not None:
             fl = feed_transport.get_extra_info("sockname")
             info["kpi"] = f"{fl[0]}:{fl[1]}"
@@ -160,10 +172,8 @@ async def run_agent(cfg: AgentConfig, key: bytes, edge: tuple[str, int], *, bind
                 next_t = loop.time()
                 delay = 0.0
             if delay > 0:
-                try:
+                with contextlib.suppress(TimeoutError):
                     await asyncio.wait_for(stop.wait(), delay)
-                except TimeoutError:
-                    pass
             else:
                 await asyncio.sleep(0)
         send(core.bye(clock.now()))
@@ -173,5 +183,4 @@ async def run_agent(cfg: AgentConfig, key: bytes, edge: tuple[str, int], *, bind
         transport.close()
         if feed_transport is not None:
             feed_transport.close()
-    return RunResult(core, csv.rows if csv else n_rows, by_signal, tracker.rmse(),
-                     tracker.max if tracker.n else None)
+    return RunResult(core, csv.rows if csv else n_rows, by_signal, tracker.rmse(), tracker.max if tracker.n else None)

@@ -17,12 +17,11 @@ from typing import Any
 
 import numpy as np
 
+from uav_agent.agent import AgentConfig, AgentCore
+from uav_agent.pid import PidGains, PositionPid
 from uavedge import missions, modem_feed, wire
 from uavedge.missions import Reference
 from uavedge.params import MPC_DT_S
-
-from uav_agent.agent import AgentConfig, AgentCore
-from uav_agent.pid import PidGains, PositionPid
 
 
 @dataclass(frozen=True)
@@ -83,8 +82,9 @@ def sinr_dips(dips=((10.0, 14.0), (24.0, 28.0), (38.0, 42.0)), low: float = 2.0)
 
 def congestion(start: float = 18.5, end: float = 38.5) -> VirtualLink:
     """Like the paper-latency profile: uplink queue builds 0.2 s/s to 0.84 s, some loss; downlink degrades."""
-    return VirtualLink(phases=[Phase(start, end, up_ramp=0.2, up_loss=0.03, down_delay=0.06,
-                                     down_jitter=0.04, down_loss=0.05)])
+    return VirtualLink(
+        phases=[Phase(start, end, up_ramp=0.2, up_loss=0.03, down_delay=0.06, down_jitter=0.04, down_loss=0.05)]
+    )
 
 
 def flapping(start: float = 10.0, end: float = 40.0, on: float = 0.6, off: float = 0.6) -> VirtualLink:
@@ -104,8 +104,9 @@ class FakeEdge:
     makes every n-th solve report ``failed``; ``plan`` adds a constant plan of ``plan`` inputs.
     """
 
-    def __init__(self, key: bytes, rate_hz: float = 1.0 / MPC_DT_S, epoch: int | None = None,
-                 fail_every: int = 0, plan: int = 0) -> None:
+    def __init__(
+        self, key: bytes, rate_hz: float = 1.0 / MPC_DT_S, epoch: int | None = None, fail_every: int = 0, plan: int = 0
+    ) -> None:
         self.opener = wire.Opener(key, wire.UAV_TO_EDGE)
         self.sealer = wire.Sealer(key, "edge", epoch)
         self.rate_hz = rate_hz
@@ -133,11 +134,18 @@ class FakeEdge:
                     self.cmd_seq, self.state = 0, None
                 self.uav_id, self.uav_epoch = msg.uav_id, msg.epoch
                 self.mission = missions.from_spec(msg.body["mission"])
-                return [self.sealer.seal(wire.WELCOME, {"echo": msg.epoch, "rate_hz": self.rate_hz,
-                                                        "solver": "fake-pd"}, now, uav_id=msg.uav_id)]
+                return [
+                    self.sealer.seal(
+                        wire.WELCOME,
+                        {"echo": msg.epoch, "rate_hz": self.rate_hz, "solver": "fake-pd"},
+                        now,
+                        uav_id=msg.uav_id,
+                    )
+                ]
         elif msg.type == wire.TIME_SYNC:
-            return [self.sealer.seal(wire.TIME_SYNC, {"t1": msg.body["t1"], "t2": now, "t3": now}, now,
-                                     uav_id=msg.uav_id)]
+            return [
+                self.sealer.seal(wire.TIME_SYNC, {"t1": msg.body["t1"], "t2": now, "t3": now}, now, uav_id=msg.uav_id)
+            ]
         elif msg.type == wire.STATE and msg.epoch == self.uav_epoch:
             if self.state is None or msg.seq > self.state.seq:
                 self.state = msg
@@ -160,9 +168,17 @@ class FakeEdge:
         u = self.pd.update(1.0 / self.rate_hz, x, ref)
         self.cmd_seq += 1
         status = "failed" if self.fail_every and self.cmd_seq % self.fail_every == 0 else "ok"
-        body = {"u": [float(v) for v in u], "cmd_seq": self.cmd_seq, "t_gen": now, "state_seq": st.seq,
-                "t_capture": st.body["t_capture"], "echo": self.uav_epoch, "solve_ms": 1.0, "status": status,
-                "t_mission": st.body["t_mission"]}
+        body = {
+            "u": [float(v) for v in u],
+            "cmd_seq": self.cmd_seq,
+            "t_gen": now,
+            "state_seq": st.seq,
+            "t_capture": st.body["t_capture"],
+            "echo": self.uav_epoch,
+            "solve_ms": 1.0,
+            "status": status,
+            "t_mission": st.body["t_mission"],
+        }
         if self.plan:
             body["plan"] = [list(body["u"])] * self.plan
         return self.sealer.seal(wire.COMMAND, body, now, uav_id=st.uav_id)
@@ -186,11 +202,21 @@ class SimResult:
         return np.array([np.nan if r.get(name) is None else r[name] for r in self.rows], dtype=float)
 
 
-def simulate(cfg: AgentConfig, link: VirtualLink | None = None, *, key: bytes = b"k" * 32,
-             agent_offset: float = 0.0, edge_offset: float = 1000.0, edge_rate: float = 20.0,
-             solve_s: float = 0.005, warmup: float = 1.0, seed: int = 0, edge: FakeEdge | None = None,
-             edge_down: tuple[float, float] | None = None,
-             edge_stalls: tuple[tuple[float, float], ...] = ()) -> SimResult:
+def simulate(
+    cfg: AgentConfig,
+    link: VirtualLink | None = None,
+    *,
+    key: bytes = b"k" * 32,
+    agent_offset: float = 0.0,
+    edge_offset: float = 1000.0,
+    edge_rate: float = 20.0,
+    solve_s: float = 0.005,
+    warmup: float = 1.0,
+    seed: int = 0,
+    edge: FakeEdge | None = None,
+    edge_down: tuple[float, float] | None = None,
+    edge_stalls: tuple[tuple[float, float], ...] = (),
+) -> SimResult:
     """Run one mission in virtual time. Mission t = 0 is at virtual ``warmup`` (the agent hovers before);
     ``link`` phases are in mission time. ``edge_down = (a, b)``: the edge is dead from a to b and comes back
     as a fresh process (new epoch). ``edge_stalls``: windows of mission time in which the edge is alive (it

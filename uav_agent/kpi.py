@@ -38,7 +38,7 @@ FRESH, STALE, OUT_OF_ORDER, DUPLICATE, FAILED = "fresh", "stale", "out_of_order"
 VERDICTS = (FRESH, STALE, OUT_OF_ORDER, DUPLICATE, FAILED)
 LATENCIES = ("loop", "downlink")
 STALE_BOUND_S = 0.15  # hard bound on a command's loop age (3 command periods; nominal loop p99 ~60 ms)
-SHORT_WINDOW = 10     # the resilient switch's fast trip window (0.5 s of commands)
+SHORT_WINDOW = 10  # the resilient switch's fast trip window (0.5 s of commands)
 
 
 @dataclass(frozen=True)
@@ -50,7 +50,7 @@ class KpiSample:
     verdict: str
     k: int
     l_c: float | None
-    l_d: float | None       # Eq. 9 with the time-sync offset; None before the first sync sample
+    l_d: float | None  # Eq. 9 with the time-sync offset; None before the first sync sample
     l_loop: float
     v: float | None
     e_c: float | None
@@ -60,8 +60,14 @@ class KpiSample:
 
 
 class KpiMonitor:
-    def __init__(self, t_exec: float = MPC_DT_S, window: int = WINDOW_SAMPLES, latency: str = "loop",
-                 stale_bound: float = STALE_BOUND_S, short_window: int = SHORT_WINDOW) -> None:
+    def __init__(
+        self,
+        t_exec: float = MPC_DT_S,
+        window: int = WINDOW_SAMPLES,
+        latency: str = "loop",
+        stale_bound: float = STALE_BOUND_S,
+        short_window: int = SHORT_WINDOW,
+    ) -> None:
         if latency not in LATENCIES:
             raise ValueError(f"--latency: choose one of {', '.join(LATENCIES)}")
         if t_exec <= 0 or window < 1 or stale_bound <= 0:
@@ -72,16 +78,16 @@ class KpiMonitor:
         self._e: deque[float] = deque(maxlen=window)
         self._e_short: deque[float] = deque(maxlen=short_window)
         self.last: KpiSample | None = None
-        self.last_fresh_t: float | None = None   # arrival of the newest fresh command
-        self.last_valid_t: float | None = None   # t'_{i-(k+1)}: arrival of the newest valid command
+        self.last_fresh_t: float | None = None  # arrival of the newest fresh command
+        self.last_valid_t: float | None = None  # t'_{i-(k+1)}: arrival of the newest valid command
         self.last_t_capture: float | None = None  # echoed capture time of the newest valid command
-        self.counts = {v: 0 for v in VERDICTS}
+        self.counts = dict.fromkeys(VERDICTS, 0)
         self.reset_session()
 
     def reset_session(self) -> None:
         """A new edge epoch: sequence tracking starts over (k is never computed across edges). The error
         window is kept: it describes the link, not the edge process."""
-        self._top_seq = 0          # highest cmd_seq seen (any verdict) in this edge session
+        self._top_seq = 0  # highest cmd_seq seen (any verdict) in this edge session
         self._valid_seq: int | None = None
         self._valid_speed: float | None = None
         self.last_valid_t = None
@@ -95,8 +101,9 @@ class KpiMonitor:
             return FAILED
         return STALE if now - body["t_capture"] > self.stale_bound else FRESH
 
-    def on_command(self, now: float, body: dict[str, Any], speed: float,
-                   offset: float | None = None) -> tuple[str, KpiSample | None]:
+    def on_command(
+        self, now: float, body: dict[str, Any], speed: float, offset: float | None = None
+    ) -> tuple[str, KpiSample | None]:
         """Judge one (authenticated, schema-checked) command body received at ``now`` (UAV clock).
 
         ``speed`` is |v| now (it becomes v(t_{i-(k+1)}) for the next command); ``offset`` is the time-sync
@@ -123,7 +130,7 @@ class KpiMonitor:
         if l_c is not None:
             l_err = l_d if (self.latency == "downlink" and l_d is not None) else l_loop + self.t_exec * k
             e_c, e_d = v * l_c, v * l_err
-            e = (e_c + e_d) / 2.0   # Eq. 10
+            e = (e_c + e_d) / 2.0  # Eq. 10
             self._e.append(e)
             self._e_short.append(e)
         self._valid_seq, self._valid_speed, self.last_valid_t = seq, float(speed), now

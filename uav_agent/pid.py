@@ -84,6 +84,5 @@ class PositionPid:
         # is saturated, so the integral cannot wind up while the output is pinned at u_th
         axis_sat = np.array([sat[2], sat[1], sat[0]])
         if dt > 0:
-            self.integral = np.clip(self.integral + np.where(axis_sat, 0.0, self.ki * e * dt),
-                                    -self.i_max, self.i_max)
+            self.integral = np.clip(self.integral + np.where(axis_sat, 0.0, self.ki * e * dt), -self.i_max, self.i_max)
         return u

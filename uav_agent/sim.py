@@ -26,8 +26,15 @@ def mismatched(p: VehicleParams, f: float) -> VehicleParams:
     if not 0 <= f <= 1:
         raise ValueError("plant mismatch must be in [0, 1]")
     from dataclasses import replace
-    return replace(p, tau_phi=p.tau_phi * (1 + f), tau_theta=p.tau_theta * (1 + f), a_x=p.a_x * (1 + 2 * f),
-                   a_y=p.a_y * (1 + 2 * f), a_z=p.a_z * (1 + 2 * f))
+
+    return replace(
+        p,
+        tau_phi=p.tau_phi * (1 + f),
+        tau_theta=p.tau_theta * (1 + f),
+        a_x=p.a_x * (1 + 2 * f),
+        a_y=p.a_y * (1 + 2 * f),
+        a_z=p.a_z * (1 + 2 * f),
+    )
 
 
 @dataclass(frozen=True)
@@ -43,8 +50,14 @@ class Wind:
 class Vehicle:
     """Eq. 1 plant. ``step(u, dt)`` holds the (saturated) input over ``dt`` in RK4 substeps."""
 
-    def __init__(self, x0=None, p: VehicleParams = CRAZYFLIE, wind: Wind | None = None,
-                 physics_hz: float = PHYSICS_HZ, seed: int | None = None) -> None:
+    def __init__(
+        self,
+        x0=None,
+        p: VehicleParams = CRAZYFLIE,
+        wind: Wind | None = None,
+        physics_hz: float = PHYSICS_HZ,
+        seed: int | None = None,
+    ) -> None:
         if physics_hz < 200:
             raise ValueError("physics_hz must be >= 200")
         self.p = p
@@ -73,7 +86,7 @@ class Vehicle:
         self.u = saturate(u, self.p)
         if dt <= 0:
             return self.x
-        n = max(1, int(math.ceil(dt / self.max_step - 1e-9)))
+        n = max(1, math.ceil(dt / self.max_step - 1e-9))
         h = dt / n
         for _ in range(n):
             d = self._wind_accel(h)
@@ -92,6 +105,7 @@ def _rk4_disturbed(x, u, h, p, d_acc) -> np.ndarray:
 
     def f(y):
         return dynamics(y, u, p) + d
+
     k1 = f(x)
     k2 = f(x + h / 2 * k1)
     k3 = f(x + h / 2 * k2)
@@ -109,8 +123,14 @@ class Odometry:
     ``rate_hz`` is the sensor rate (50-100 Hz); :meth:`due` says when the next sample is due.
     """
 
-    def __init__(self, rate_hz: float = 50.0, pos_std: float = VICON_POS_STD, vel_std: float = VICON_VEL_STD,
-                 att_std: float = VICON_ATT_STD, seed: int | None = None) -> None:
+    def __init__(
+        self,
+        rate_hz: float = 50.0,
+        pos_std: float = VICON_POS_STD,
+        vel_std: float = VICON_VEL_STD,
+        att_std: float = VICON_ATT_STD,
+        seed: int | None = None,
+    ) -> None:
         if not 1.0 <= rate_hz <= 1000.0:
             raise ValueError("--sensor-rate: must be between 1 and 1000 Hz")
         self.rate_hz = rate_hz

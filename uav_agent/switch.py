@@ -29,9 +29,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from uavedge.params import E_TH_M, MPC_DT_S, S_TH_DB
-
 from uav_agent import sinr as sinr_mod
+from uavedge.params import E_TH_M, MPC_DT_S, S_TH_DB
 
 EDGE, ONBOARD = "edge", "onboard"
 POLICIES = ("resilient", "paper", "timeout", "rtt", "edge-only", "onboard-only")
@@ -42,16 +41,16 @@ class KpiView:
     """What a policy sees at one tick (all times on the UAV clock, seconds)."""
 
     now: float
-    e_window: float | None = None       # Eq. 10 sliding-window mean (50 samples)
-    e_short: float | None = None        # mean of the last 10 samples
-    e_pending: float = 0.0              # dead-link error v (now - t'_last valid)
-    since_fresh: float = math.inf       # time since the newest fresh (applicable) command arrived
-    since_valid: float = math.inf       # time since the newest valid (fresh or stale) command arrived
-    info_age: float = math.inf          # now - t_capture of the newest valid command (loop age, growing)
+    e_window: float | None = None  # Eq. 10 sliding-window mean (50 samples)
+    e_short: float | None = None  # mean of the last 10 samples
+    e_pending: float = 0.0  # dead-link error v (now - t'_last valid)
+    since_fresh: float = math.inf  # time since the newest fresh (applicable) command arrived
+    since_valid: float = math.inf  # time since the newest valid (fresh or stale) command arrived
+    info_age: float = math.inf  # now - t_capture of the newest valid command (loop age, growing)
     sinr_db: float | None = None
     sinr_status: str = sinr_mod.UNKNOWN  # unknown | ok | low | silent (low is judged against s_th)
-    fresh_rx: bool = False              # a fresh command arrived since the previous tick
-    since_link_ok: float = math.inf     # time since a fast time-sync round trip (the edge and link are alive)
+    fresh_rx: bool = False  # a fresh command arrived since the previous tick
+    since_link_ok: float = math.inf  # time since a fast time-sync round trip (the edge and link are alive)
 
 
 @dataclass(frozen=True)
@@ -110,10 +109,18 @@ class PaperSwitch(Policy):
 class ResilientSwitch(Policy):
     name = "resilient"
 
-    def __init__(self, e_th: float = E_TH_M, e_return: float = 0.10, s_th: float = S_TH_DB,
-                 s_return: float = 9.0, deadline: float = 3 * MPC_DT_S, dwell: float = 1.0,
-                 max_dwell: float = 16.0, flap_window: float = 3.0,
-                 compute_deadline: float = 8 * MPC_DT_S) -> None:
+    def __init__(
+        self,
+        e_th: float = E_TH_M,
+        e_return: float = 0.10,
+        s_th: float = S_TH_DB,
+        s_return: float = 9.0,
+        deadline: float = 3 * MPC_DT_S,
+        dwell: float = 1.0,
+        max_dwell: float = 16.0,
+        flap_window: float = 3.0,
+        compute_deadline: float = 8 * MPC_DT_S,
+    ) -> None:
         super().__init__()
         if not (0 < e_return <= e_th) or s_return < s_th or deadline <= 0 or dwell < 0:
             raise ValueError("resilient: need 0 < e_return <= e_th, s_return >= s_th, deadline > 0, dwell >= 0")
@@ -238,6 +245,7 @@ class FixedSwitch(Policy):
 def make_policy(name: str, **opts) -> Policy:
     """A policy by name (``--policy``); ``opts`` override its defaults (unknown ones are ignored)."""
     import inspect
+
     classes = {"resilient": ResilientSwitch, "paper": PaperSwitch, "timeout": TimeoutSwitch, "rtt": RttSwitch}
     if name in classes:
         cls = classes[name]

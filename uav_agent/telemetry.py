@@ -6,9 +6,37 @@ import csv
 import math
 from typing import Any, TextIO
 
-COLUMNS = ("t", "unix_t", "px", "py", "pz", "ref_x", "ref_y", "ref_z", "vx", "vy", "vz", "mode", "reason",
-           "thrust", "roll", "pitch", "l_c", "l_d", "l_loop", "k", "e_c", "e_d", "e", "e_window", "sinr_db",
-           "error_m", "target_x", "target_y", "target_z")
+COLUMNS = (
+    "t",
+    "unix_t",
+    "px",
+    "py",
+    "pz",
+    "ref_x",
+    "ref_y",
+    "ref_z",
+    "vx",
+    "vy",
+    "vz",
+    "mode",
+    "reason",
+    "thrust",
+    "roll",
+    "pitch",
+    "l_c",
+    "l_d",
+    "l_loop",
+    "k",
+    "e_c",
+    "e_d",
+    "e",
+    "e_window",
+    "sinr_db",
+    "error_m",
+    "target_x",
+    "target_y",
+    "target_z",
+)
 EXTRA_COLUMNS = ("u_source", "verdict", "cmd_seq", "e_short", "e_pending", "offset", "since_fresh")
 ALL_COLUMNS = COLUMNS + EXTRA_COLUMNS
 

@@ -9,11 +9,13 @@ from __future__ import annotations
 
 import typer
 
-from edge_service.cli import app as edge_app, bench_app
+from edge_service.cli import app as edge_app
+from edge_service.cli import bench_app
 from netem_profiles.cli import app as netem_app
 from uav_agent.cli import app as uav_app
 from uavedge.keys import keygen_command
-from uavedge.scenario_cli import app as scenario_app, report_command
+from uavedge.scenario_cli import app as scenario_app
+from uavedge.scenario_cli import report_command
 
 app = typer.Typer(
     name="uavedge",

@@ -34,8 +34,8 @@ class AgentClock:
 @dataclass(frozen=True)
 class SyncSample:
     t_local: float  # t4, when the sample was taken (local clock)
-    offset: float   # edge - local, seconds
-    rtt: float      # seconds
+    offset: float  # edge - local, seconds
+    rtt: float  # seconds
 
 
 class TimeSyncFilter:

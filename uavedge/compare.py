@@ -10,12 +10,28 @@ from __future__ import annotations
 import csv
 import io
 import math
+from collections.abc import Iterable
 from pathlib import Path
-from typing import Any, Iterable
+from typing import Any
 
-COLUMNS = ("profile", "policy", "seed", "ok", "duration_s", "max_error_m", "rmse_m", "p95_error_m",
-           "time_onboard_s", "switches_to_onboard", "switches_to_edge", "onset_delay_s", "onset_delays_s",
-           "l_d_p99_ms", "targets", "run_dir")
+COLUMNS = (
+    "profile",
+    "policy",
+    "seed",
+    "ok",
+    "duration_s",
+    "max_error_m",
+    "rmse_m",
+    "p95_error_m",
+    "time_onboard_s",
+    "switches_to_onboard",
+    "switches_to_edge",
+    "onset_delay_s",
+    "onset_delays_s",
+    "l_d_p99_ms",
+    "targets",
+    "run_dir",
+)
 
 
 def row_from_summary(s: dict[str, Any]) -> dict[str, Any]:
@@ -24,10 +40,17 @@ def row_from_summary(s: dict[str, Any]) -> dict[str, Any]:
     checks = s.get("checks", [])
     missed = [c["name"] for c in checks if not c["passed"]]
     return {
-        "profile": s.get("profile"), "policy": s.get("policy"), "seed": s.get("seed"), "ok": bool(s.get("ok")),
-        "duration_s": s.get("duration_s"), "max_error_m": tr.get("max_error_m"), "rmse_m": tr.get("rmse_m"),
-        "p95_error_m": tr.get("p95_error_m"), "time_onboard_s": s.get("time_onboard_s"),
-        "switches_to_onboard": s.get("switches_to_onboard"), "switches_to_edge": s.get("switches_to_edge"),
+        "profile": s.get("profile"),
+        "policy": s.get("policy"),
+        "seed": s.get("seed"),
+        "ok": bool(s.get("ok")),
+        "duration_s": s.get("duration_s"),
+        "max_error_m": tr.get("max_error_m"),
+        "rmse_m": tr.get("rmse_m"),
+        "p95_error_m": tr.get("p95_error_m"),
+        "time_onboard_s": s.get("time_onboard_s"),
+        "switches_to_onboard": s.get("switches_to_onboard"),
+        "switches_to_edge": s.get("switches_to_edge"),
         "onset_delay_s": delays[0] if delays else None,
         "onset_delays_s": ";".join("never" if d is None else f"{d:.2f}" for d in delays),
         "l_d_p99_ms": s.get("latency", {}).get("l_d_p99_ms"),
@@ -56,19 +79,32 @@ def to_csv(rows: Iterable[dict[str, Any]]) -> str:
     return buf.getvalue()
 
 
-MD_COLUMNS = (("profile", "profile"), ("policy", "policy"), ("seed", "seed"), ("ok", "ok"),
-              ("max_error_m", "max err (m)"), ("rmse_m", "RMS err (m)"), ("time_onboard_s", "onboard (s)"),
-              ("switches_to_onboard", "to onboard"), ("switches_to_edge", "to edge"),
-              ("onset_delays_s", "onset -> switch (s)"), ("targets", "targets"))
+MD_COLUMNS = (
+    ("profile", "profile"),
+    ("policy", "policy"),
+    ("seed", "seed"),
+    ("ok", "ok"),
+    ("max_error_m", "max err (m)"),
+    ("rmse_m", "RMS err (m)"),
+    ("time_onboard_s", "onboard (s)"),
+    ("switches_to_onboard", "to onboard"),
+    ("switches_to_edge", "to edge"),
+    ("onset_delays_s", "onset -> switch (s)"),
+    ("targets", "targets"),
+)
 
 
 def ratios(rows: list[dict[str, Any]], baseline: str = "edge-only") -> list[str]:
     """Per profile: the baseline policy's mean max error divided by each other policy's."""
     out = []
     for prof in sorted({r["profile"] for r in rows}):
-        def mean_max(policy: str) -> float | None:
-            v = [r["max_error_m"] for r in rows if r["profile"] == prof and r["policy"] == policy
-                 and r["max_error_m"] is not None]
+
+        def mean_max(policy: str, prof: str = prof) -> float | None:
+            v = [
+                r["max_error_m"]
+                for r in rows
+                if r["profile"] == prof and r["policy"] == policy and r["max_error_m"] is not None
+            ]
             return sum(v) / len(v) if v else None
 
         base = mean_max(baseline)
@@ -77,21 +113,26 @@ def ratios(rows: list[dict[str, Any]], baseline: str = "edge-only") -> list[str]
         for pol in sorted({r["policy"] for r in rows if r["profile"] == prof} - {baseline}):
             other = mean_max(pol)
             if other:
-                out.append(f"{prof}: max error {baseline} {base:.3f} m / {pol} {other:.3f} m = "
-                           f"{base / other:.2f} (target for resilient: >= 2)")
+                out.append(
+                    f"{prof}: max error {baseline} {base:.3f} m / {pol} {other:.3f} m = "
+                    f"{base / other:.2f} (target for resilient: >= 2)"
+                )
     return out
 
 
 def to_markdown(rows: list[dict[str, Any]]) -> str:
-    lines = ["| " + " | ".join(h for _, h in MD_COLUMNS) + " |",
-             "|" + "|".join("---" for _ in MD_COLUMNS) + "|"]
+    lines = ["| " + " | ".join(h for _, h in MD_COLUMNS) + " |", "|" + "|".join("---" for _ in MD_COLUMNS) + "|"]
     for r in rows:
         lines.append("| " + " | ".join(_fmt(r.get(k)).replace("|", "/") for k, _ in MD_COLUMNS) + " |")
     extra = ratios(rows)
     if extra:
         lines += ["", *("- " + e for e in extra)]
-    missed = [f"- {r['profile']} / {r['policy']} / seed {r['seed']}: {c['name']}: {c['detail']}"
-              for r in rows for c in r.get("checks") or [] if not c["passed"]]
+    missed = [
+        f"- {r['profile']} / {r['policy']} / seed {r['seed']}: {c['name']}: {c['detail']}"
+        for r in rows
+        for c in r.get("checks") or []
+        if not c["passed"]
+    ]
     if missed:
         lines += ["", "Targets missed:", "", *missed]
     return "\n".join(lines) + "\n"
@@ -119,10 +160,20 @@ def combinations(profiles: list[str], policies: list[str], scenarios: list[str] 
     return [c for c in out if not (c in seen or seen.add(c))]
 
 
-def run_compare(combos: list[tuple[str, str]], seeds: int, out_dir: str | Path, *,
-                duration_s: float | None = None, mission: str = "circle", solver: str | None = None,
-                progress: bool = True, on_result=None, plant: str = "realistic", agent_args: tuple[str, ...] = (),
-                edge_args: tuple[str, ...] = ()) -> list[dict[str, Any]]:
+def run_compare(
+    combos: list[tuple[str, str]],
+    seeds: int,
+    out_dir: str | Path,
+    *,
+    duration_s: float | None = None,
+    mission: str = "circle",
+    solver: str | None = None,
+    progress: bool = True,
+    on_result=None,
+    plant: str = "realistic",
+    agent_args: tuple[str, ...] = (),
+    edge_args: tuple[str, ...] = (),
+) -> list[dict[str, Any]]:
     """Run every (profile, policy) for seeds 1..N one after another, rewriting the tables after each run."""
     from uavedge.scenario import RunConfig, run_sync
 
@@ -131,9 +182,18 @@ def run_compare(combos: list[tuple[str, str]], seeds: int, out_dir: str | Path, 
     for prof, pol in combos:
         for seed in range(1, seeds + 1):
             run_dir = out / f"{Path(prof).stem}-{pol}-s{seed}"
-            cfg = RunConfig(profile=prof, policy=pol, mission=mission, duration_s=duration_s, seed=seed,
-                            out_dir=run_dir, solver=solver, plant=plant, agent_args=tuple(agent_args),
-                            edge_args=tuple(edge_args))
+            cfg = RunConfig(
+                profile=prof,
+                policy=pol,
+                mission=mission,
+                duration_s=duration_s,
+                seed=seed,
+                out_dir=run_dir,
+                solver=solver,
+                plant=plant,
+                agent_args=tuple(agent_args),
+                edge_args=tuple(edge_args),
+            )
             summary = run_sync(cfg, progress=progress)
             rows.append(row_from_summary(summary))
             write_tables(rows, out)

@@ -71,5 +71,5 @@ def keygen_command(
         p = write_key(path, overwrite=force)
     except FileExistsError as exc:
         typer.echo(f"error: {exc}", err=True)
-        raise typer.Exit(1)
+        raise typer.Exit(1) from None
     typer.echo(f"wrote {p} (mode 0600)")

@@ -7,7 +7,7 @@ the edge's horizon references and the onboard PID's targets come from one defini
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -45,8 +45,11 @@ class Mission:
         """p, v, a at many times at once, each of shape (len(times), 3). Subclasses vectorise this; the
         edge calls it for every horizon (N = 40 points) at every tick."""
         refs = [self.reference(float(t)) for t in times]
-        return (np.array([r.p for r in refs]).reshape(-1, 3), np.array([r.v for r in refs]).reshape(-1, 3),
-                np.array([r.a for r in refs]).reshape(-1, 3))
+        return (
+            np.array([r.p for r in refs]).reshape(-1, 3),
+            np.array([r.v for r in refs]).reshape(-1, 3),
+            np.array([r.a for r in refs]).reshape(-1, 3),
+        )
 
     def positions(self, times) -> np.ndarray:
         return self.references(times)[0]
@@ -140,8 +143,13 @@ class Circle(Mission):
         return p, v, a
 
     def spec(self) -> dict[str, Any]:
-        return {"kind": "circle", "center": list(self.center), "radius": self.radius, "speed": self.speed,
-                "lead_in_s": self.lead_in_s}
+        return {
+            "kind": "circle",
+            "center": list(self.center),
+            "radius": self.radius,
+            "speed": self.speed,
+            "lead_in_s": self.lead_in_s,
+        }
 
 
 @dataclass(frozen=True)
@@ -190,7 +198,7 @@ class Waypoints(Mission):
 MISSIONS = ("hover", "circle", "waypoints")
 
 
-MAX_COORD_M = 1e4   # a mission spans at most 10 km from the origin
+MAX_COORD_M = 1e4  # a mission spans at most 10 km from the origin
 MAX_SPEED_MS = 50.0
 
 
@@ -222,17 +230,21 @@ def from_spec(spec: Any) -> Mission:
         if kind == "hover":
             return Hover(point=_point(spec.get("point", P_HOME), "point"))
         if kind == "circle":
-            return Circle(center=_point(spec.get("center", P_HOME), "center"),
-                          radius=_number(spec.get("radius", 1.0), "radius", 1e-3, MAX_COORD_M),
-                          speed=_number(spec.get("speed", 0.5), "speed", 1e-3, MAX_SPEED_MS),
-                          lead_in_s=_number(spec.get("lead_in_s", 6.0), "lead_in_s", 1e-2, 3600.0))
+            return Circle(
+                center=_point(spec.get("center", P_HOME), "center"),
+                radius=_number(spec.get("radius", 1.0), "radius", 1e-3, MAX_COORD_M),
+                speed=_number(spec.get("speed", 0.5), "speed", 1e-3, MAX_SPEED_MS),
+                lead_in_s=_number(spec.get("lead_in_s", 6.0), "lead_in_s", 1e-2, 3600.0),
+            )
         if kind == "waypoints":
             pts = spec.get("points", [list(p) for p in Waypoints.points])
             if not isinstance(pts, (list, tuple)) or not 1 <= len(pts) <= 256:
                 raise ValueError("mission: points must be a list of 1 to 256 points")
-            return Waypoints(points=tuple(_point(p, f"points[{i}]") for i, p in enumerate(pts)),
-                             speed=_number(spec.get("speed", 0.5), "speed", 1e-3, MAX_SPEED_MS))
-    except (TypeError,) as exc:
+            return Waypoints(
+                points=tuple(_point(p, f"points[{i}]") for i, p in enumerate(pts)),
+                speed=_number(spec.get("speed", 0.5), "speed", 1e-3, MAX_SPEED_MS),
+            )
+    except TypeError as exc:
         raise ValueError(f"mission: {exc}") from None
     raise ValueError(f"mission: unknown kind {kind!r}; choose one of {', '.join(MISSIONS)}")
 

@@ -47,8 +47,9 @@ def rk4_step(x: Any, u: Any, dt: float, p: VehicleParams = CRAZYFLIE, ops: Any =
     return x + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
 
 
-def integrate(x: np.ndarray, u: np.ndarray, duration: float, max_step: float = 0.005,
-              p: VehicleParams = CRAZYFLIE) -> np.ndarray:
+def integrate(
+    x: np.ndarray, u: np.ndarray, duration: float, max_step: float = 0.005, p: VehicleParams = CRAZYFLIE
+) -> np.ndarray:
     """x after ``duration`` seconds with ``u`` held, in RK4 steps of at most ``max_step`` (numpy)."""
     x = np.asarray(x, dtype=float)
     if duration <= 0:
@@ -72,4 +73,4 @@ def hover_state(position=(0.0, 0.0, 0.0)) -> np.ndarray:
     return x
 
 
-__all__ = ["NX", "NU", "NUMPY_OPS", "dynamics", "rk4_step", "integrate", "saturate", "hover_state"]
+__all__ = ["NU", "NUMPY_OPS", "NX", "dynamics", "hover_state", "integrate", "rk4_step", "saturate"]

@@ -7,21 +7,21 @@ Switching Edge-MPC and Onboard-PID Control"); equation numbers are the paper's.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 # ---------------------------------------------------------------------------------------------
 # The paper's switch constants (Section II-B, Section III)
 # ---------------------------------------------------------------------------------------------
-E_TH_M = 0.15          # e_th: error threshold of the error switch, 0.15 m (Sec. III, Fig. 7)
-S_TH_DB = 6.0          # s_th: SINR threshold of the SINR switch, 6 dB (Sec. III, Fig. 3)
-WINDOW_SAMPLES = 50    # sliding window of the error estimate e, 50 samples (Sec. III)
+E_TH_M = 0.15  # e_th: error threshold of the error switch, 0.15 m (Sec. III, Fig. 7)
+S_TH_DB = 6.0  # s_th: SINR threshold of the SINR switch, 6 dB (Sec. III, Fig. 3)
+WINDOW_SAMPLES = 50  # sliding window of the error estimate e, 50 samples (Sec. III)
 P_HOME = (0.0, 4.0, 0.8)  # p_home = [0, 4, 0.8], the circle's centre (Fig. 4 caption)
 
 # ---------------------------------------------------------------------------------------------
 # Controller timing (Sec. II-A.1 and the LTU group's NMPC code for this model)
 # ---------------------------------------------------------------------------------------------
-MPC_DT_S = 0.05        # 20 Hz: f_exec of the paper's Eq. 9; the LTU NMPC runs at 20 Hz
-MPC_HORIZON = 40       # N = 40 (LTU NMPC code for this model): a 2 s look-ahead
+MPC_DT_S = 0.05  # 20 Hz: f_exec of the paper's Eq. 9; the LTU NMPC runs at 20 Hz
+MPC_HORIZON = 40  # N = 40 (LTU NMPC code for this model): a 2 s look-ahead
 
 
 @dataclass(frozen=True)
@@ -32,21 +32,21 @@ class VehicleParams:
     and Bitcraze's Crazyflie 2.1 data (27 g with battery, about 60 gf total motor thrust).
     """
 
-    g: float = 9.81                      # m/s^2, standard gravity
-    tau_phi: float = 0.5                 # s, roll response time constant (LTU NMPC)
-    tau_theta: float = 0.5               # s, pitch response time constant (LTU NMPC)
-    k_phi: float = 1.0                   # roll gain of the first-order attitude model (LTU NMPC)
-    k_theta: float = 1.0                 # pitch gain (LTU NMPC)
-    a_x: float = 0.1                     # 1/s, linear damping in x (LTU NMPC)
-    a_y: float = 0.1                     # 1/s, linear damping in y (LTU NMPC)
-    a_z: float = 0.2                     # 1/s, linear damping in z (LTU NMPC)
+    g: float = 9.81  # m/s^2, standard gravity
+    tau_phi: float = 0.5  # s, roll response time constant (LTU NMPC)
+    tau_theta: float = 0.5  # s, pitch response time constant (LTU NMPC)
+    k_phi: float = 1.0  # roll gain of the first-order attitude model (LTU NMPC)
+    k_theta: float = 1.0  # pitch gain (LTU NMPC)
+    a_x: float = 0.1  # 1/s, linear damping in x (LTU NMPC)
+    a_y: float = 0.1  # 1/s, linear damping in y (LTU NMPC)
+    a_z: float = 0.2  # 1/s, linear damping in z (LTU NMPC)
     # Mass-normalised thrust bounds. 60 gf of motor thrust on a ~30 g vehicle gives a thrust-to-weight
     # ratio near 2, so T_max = 1.9 g leaves headroom; T_min > 0 keeps the motors spinning (no free fall).
-    t_min: float = 0.3 * 9.81            # m/s^2
-    t_max: float = 1.9 * 9.81            # m/s^2
+    t_min: float = 0.3 * 9.81  # m/s^2
+    t_max: float = 1.9 * 9.81  # m/s^2
     # Roll/pitch reference bounds: the LTU code uses between pi/12 and pi/4; pi/12 (15 deg) is the
     # conservative end, ample for a 0.5 m/s circle (needs about 1.5 deg) and for 0.5 m recoveries.
-    angle_max: float = math.pi / 12      # rad
+    angle_max: float = math.pi / 12  # rad
 
     @property
     def u_min(self) -> tuple[float, float, float]:

@@ -126,8 +126,17 @@ def _err_lat(tel: Telemetry, path: Path, meta: dict[str, Any], e: str, lat: str,
     return path
 
 
-def _threshold_plot(tel: Telemetry, path: Path, meta: dict[str, Any], series, threshold: tuple[float, str],
-                    ylabel: str, title: str, height: float, legend_loc: str) -> Path:
+def _threshold_plot(
+    tel: Telemetry,
+    path: Path,
+    meta: dict[str, Any],
+    series,
+    threshold: tuple[float, str],
+    ylabel: str,
+    title: str,
+    height: float,
+    legend_loc: str,
+) -> Path:
     """Time series against a switching threshold, with the onboard spans shaded (Fig. 7, SINR)."""
     plt = _plt()
     fig, ax = plt.subplots(figsize=(9, height))
@@ -147,15 +156,31 @@ def _threshold_plot(tel: Telemetry, path: Path, meta: dict[str, Any], series, th
 
 
 def fig7_error(tel: Telemetry, path: Path, meta: dict[str, Any]) -> Path:
-    return _threshold_plot(tel, path, meta, [("e", "0.6", 0.8, "e (raw, Eq. 10)"),
-                                             ("e_window", "k", 1.5, "e (sliding window)")],
-                           (E_TH_M, f"e_th = {E_TH_M} m"), "estimated error (m)", "Fig. 7: estimated error",
-                           4.0, "upper right")
+    return _threshold_plot(
+        tel,
+        path,
+        meta,
+        [("e", "0.6", 0.8, "e (raw, Eq. 10)"), ("e_window", "k", 1.5, "e (sliding window)")],
+        (E_TH_M, f"e_th = {E_TH_M} m"),
+        "estimated error (m)",
+        "Fig. 7: estimated error",
+        4.0,
+        "upper right",
+    )
 
 
 def sinr_plot(tel: Telemetry, path: Path, meta: dict[str, Any]) -> Path:
-    return _threshold_plot(tel, path, meta, [("sinr_db", "tab:green", 1.2, "SINR (dB)")],
-                           (S_TH_DB, f"s_th = {S_TH_DB:g} dB"), "SINR (dB)", "SINR and s_th", 3.5, "lower right")
+    return _threshold_plot(
+        tel,
+        path,
+        meta,
+        [("sinr_db", "tab:green", 1.2, "SINR (dB)")],
+        (S_TH_DB, f"s_th = {S_TH_DB:g} dB"),
+        "SINR (dB)",
+        "SINR and s_th",
+        3.5,
+        "lower right",
+    )
 
 
 def make_plots(tel: Telemetry, out_dir: str | Path, meta: dict[str, Any] | None = None) -> list[Path]:

@@ -41,6 +41,7 @@ CHILDREN = ("edge", "relay", "uav")
 # The named scenarios: the paper's experiments and ours
 # ------------------------------------------------------------------------------------------------
 
+
 @dataclass(frozen=True)
 class Scenario:
     """A named experiment: a profile (its duration is the run's), the policies to fly, what it must show."""
@@ -51,22 +52,49 @@ class Scenario:
     shows: str
 
 
-SCENARIOS: dict[str, Scenario] = {s.name: s for s in (
-    Scenario("nominal", "nominal", ("resilient",), "no switch; tracking RMSE <= 0.05 m after the lead-in"),
-    Scenario("paper-sinr", "paper-sinr", ("paper", "resilient"),
-             "Fig. 3/4: exactly 3 switches to onboard and 3 back, each within 0.5 s of SINR < 6 dB"),
-    Scenario("paper-latency", "paper-latency", ("paper", "resilient", "edge-only"),
-             "Fig. 5-7: onboard after the 18.5 s congestion (<= 3 s paper, <= 1 s resilient), back after it "
-             "clears, windowed e crosses 0.15 m; edge-only's max error >= 2x resilient's"),
-    Scenario("blackout", "blackout", ("resilient", "timeout"),
-             "resilient onboard within 0.2 s of the loss, max error <= 0.5 m; timeout (1.0 s) slower"),
-    Scenario("bursty-loss", "bursty-loss", ("resilient", "edge-only"),
-             "Gilbert-Elliott loss bursts 10-50 s: bounded error, few switches"),
-    Scenario("jitter-reorder", "jitter-reorder", ("resilient", "edge-only"),
-             "Pareto jitter and reordering 10-50 s: old commands never applied, bounded error"),
-    Scenario("sinr-fade", "sinr-fade", ("resilient", "paper"),
-             "a slow fade through s_th into outage and back: onboard before the outage, back after"),
-)}
+SCENARIOS: dict[str, Scenario] = {
+    s.name: s
+    for s in (
+        Scenario("nominal", "nominal", ("resilient",), "no switch; tracking RMSE <= 0.05 m after the lead-in"),
+        Scenario(
+            "paper-sinr",
+            "paper-sinr",
+            ("paper", "resilient"),
+            "Fig. 3/4: exactly 3 switches to onboard and 3 back, each within 0.5 s of SINR < 6 dB",
+        ),
+        Scenario(
+            "paper-latency",
+            "paper-latency",
+            ("paper", "resilient", "edge-only"),
+            "Fig. 5-7: onboard after the 18.5 s congestion (<= 3 s paper, <= 1 s resilient), back after it "
+            "clears, windowed e crosses 0.15 m; edge-only's max error >= 2x resilient's",
+        ),
+        Scenario(
+            "blackout",
+            "blackout",
+            ("resilient", "timeout"),
+            "resilient onboard within 0.2 s of the loss, max error <= 0.5 m; timeout (1.0 s) slower",
+        ),
+        Scenario(
+            "bursty-loss",
+            "bursty-loss",
+            ("resilient", "edge-only"),
+            "Gilbert-Elliott loss bursts 10-50 s: bounded error, few switches",
+        ),
+        Scenario(
+            "jitter-reorder",
+            "jitter-reorder",
+            ("resilient", "edge-only"),
+            "Pareto jitter and reordering 10-50 s: old commands never applied, bounded error",
+        ),
+        Scenario(
+            "sinr-fade",
+            "sinr-fade",
+            ("resilient", "paper"),
+            "a slow fade through s_th into outage and back: onboard before the outage, back after",
+        ),
+    )
+}
 
 
 PAPER_EXPERIMENTS = ("nominal", "paper-sinr", "paper-latency", "blackout")
@@ -95,39 +123,67 @@ def check_targets(summary: dict[str, Any]) -> list[Check]:
     tr = summary.get("tracking", {})
     sw = summary.get("switches", [])
     n_on, n_edge = summary.get("switches_to_onboard", 0), summary.get("switches_to_edge", 0)
-    out = [Check("ok", bool(summary.get("ok")), "every process exited cleanly" if summary.get("ok")
-                 else "; ".join(summary.get("errors", [])) or "a process failed")]
+    out = [
+        Check(
+            "ok",
+            bool(summary.get("ok")),
+            "every process exited cleanly"
+            if summary.get("ok")
+            else "; ".join(summary.get("errors", [])) or "a process failed",
+        )
+    ]
     if prof == "nominal" and pol != "onboard-only":
         rmse = tr.get("rmse_m")
         out.append(Check("no switch", len(sw) == 0, f"{len(sw)} switches"))
         out.append(Check("rmse <= 0.05 m", rmse is not None and rmse <= 0.05, f"rmse {rmse} m"))
     if prof == "paper-sinr" and pol in ("paper", "resilient"):
         dips = [d for d in summary.get("impairments", []) if d["kind"] == "sinr"]
-        out.append(Check(f"{len(dips)} switches to onboard and back", n_on == len(dips) and n_edge == len(dips),
-                         f"{n_on} to onboard, {n_edge} to edge"))
+        out.append(
+            Check(
+                f"{len(dips)} switches to onboard and back",
+                n_on == len(dips) and n_edge == len(dips),
+                f"{n_on} to onboard, {n_edge} to edge",
+            )
+        )
         ds = _delays(summary, "sinr")
-        out.append(Check("each switch within 0.5 s of SINR < 6 dB",
-                         bool(ds) and all(d is not None and d <= 0.5 for d in ds), f"delays {ds} s"))
+        out.append(
+            Check(
+                "each switch within 0.5 s of SINR < 6 dB",
+                bool(ds) and all(d is not None and d <= 0.5 for d in ds),
+                f"delays {ds} s",
+            )
+        )
     if prof == "paper-latency" and pol in ("paper", "resilient"):
         limit = 3.0 if pol == "paper" else 1.0
         ds = _delays(summary)
         first = ds[0] if ds else None
         imp = summary.get("impairments", [])
         t_end = imp[0]["t_end"] if imp else None
-        out.append(Check(f"onboard within {limit:g} s of the congestion", first is not None and first <= limit,
-                         f"delay {first} s"))
+        out.append(
+            Check(
+                f"onboard within {limit:g} s of the congestion",
+                first is not None and first <= limit,
+                f"delay {first} s",
+            )
+        )
         back = [s for s in sw if s["to"] != ONBOARD and t_end is not None and s["t"] >= t_end]
         if t_end is not None and t_end < summary.get("duration_s", 0):
-            out.append(Check("back to edge after it clears", bool(back),
-                             f"first at {back[0]['t']} s" if back else "never"))
+            out.append(
+                Check("back to edge after it clears", bool(back), f"first at {back[0]['t']} s" if back else "never")
+            )
         out.append(Check("no other switches", n_on <= 1 and n_edge <= 1, f"{n_on} to onboard, {n_edge} to edge"))
         cross = summary.get("error_estimate", {}).get("first_cross_t")
         out.append(Check(f"windowed e crosses {E_TH_M} m", cross is not None, f"first at {cross} s"))
     if prof == "blackout" and pol == "resilient":
         ds = _delays(summary)
         mx = tr.get("max_error_m")
-        out.append(Check("onboard within 0.2 s of the loss", bool(ds) and ds[0] is not None and ds[0] <= 0.2,
-                         f"delay {ds[0] if ds else None} s"))
+        out.append(
+            Check(
+                "onboard within 0.2 s of the loss",
+                bool(ds) and ds[0] is not None and ds[0] <= 0.2,
+                f"delay {ds[0] if ds else None} s",
+            )
+        )
         out.append(Check("max error <= 0.5 m", mx is not None and mx <= 0.5, f"max error {mx} m"))
     return out
 
@@ -135,6 +191,7 @@ def check_targets(summary: dict[str, Any]) -> list[Check]:
 # ------------------------------------------------------------------------------------------------
 # Profiles -> impairment windows
 # ------------------------------------------------------------------------------------------------
+
 
 def profile_impairments(profile: Any, duration_s: float) -> list[dict[str, Any]]:
     """The degrading windows of a profile inside [0, duration_s]: ``{"t_start", "t_end", "kind", "label"}``.
@@ -151,8 +208,11 @@ def profile_impairments(profile: Any, duration_s: float) -> list[dict[str, Any]]
             break
         if st.sinr_db is not None and st.sinr_db < S_TH_DB:
             kind = "sinr"
-        elif (st.uplink != default.uplink or st.downlink != default.downlink
-              or st.uplink_bulk_kbit > default.uplink_bulk_kbit):
+        elif (
+            st.uplink != default.uplink
+            or st.downlink != default.downlink
+            or st.uplink_bulk_kbit > default.uplink_bulk_kbit
+        ):
             kind = "link"
         else:
             continue
@@ -202,11 +262,9 @@ class RunConfig:
     plots: bool = True
     python: str = field(default_factory=lambda: sys.executable)
     cli: tuple[str, ...] | None = None  # the command prefix; default ``python -m uavedge.cli`` (tests fake it)
-    plant: str = DEFAULT_PLANT       # the simulated vehicle, see PLANTS
+    plant: str = DEFAULT_PLANT  # the simulated vehicle, see PLANTS
     agent_args: tuple[str, ...] = ()  # extra `uav fly` flags, e.g. ("--gust", "0.3"); they override the plant's
-    edge_args: tuple[str, ...] = ()   # extra `edge serve` flags
-
-
+    edge_args: tuple[str, ...] = ()  # extra `edge serve` flags
 
 
 def default_out_dir(profile: str, policy: str, root: str | Path = "runs") -> Path:
@@ -231,16 +289,49 @@ def edge_argv(cfg: RunConfig, bind: str, key: Path) -> list[str]:
 
 
 def relay_argv(cfg: RunConfig, listen: str, edge: str, kpi_to: str, t0: float) -> list[str]:
-    return _cli(cfg) + ["netem", "relay", "--profile", cfg.profile, "--listen", listen, "--edge", edge,
-                        "--kpi-to", kpi_to, "--seed", str(cfg.seed), "--start-at", f"{t0:.6f}"]
+    return _cli(cfg) + [
+        "netem",
+        "relay",
+        "--profile",
+        cfg.profile,
+        "--listen",
+        listen,
+        "--edge",
+        edge,
+        "--kpi-to",
+        kpi_to,
+        "--seed",
+        str(cfg.seed),
+        "--start-at",
+        f"{t0:.6f}",
+    ]
 
 
-def uav_argv(cfg: RunConfig, edge: str, kpi_port: int, t0: float, duration: float, log: Path,
-             key: Path) -> list[str]:
-    argv = _cli(cfg) + ["uav", "fly", "--edge", edge, "--bind", "127.0.0.1:0", "--key-file", str(key),
-                        "--kpi-port", str(kpi_port),
-                        "--mission", cfg.mission, "--policy", cfg.policy, "--duration", f"{duration:g}",
-                        "--log", str(log), "--seed", str(cfg.seed), "--start-at", f"{t0:.6f}"]
+def uav_argv(cfg: RunConfig, edge: str, kpi_port: int, t0: float, duration: float, log: Path, key: Path) -> list[str]:
+    argv = _cli(cfg) + [
+        "uav",
+        "fly",
+        "--edge",
+        edge,
+        "--bind",
+        "127.0.0.1:0",
+        "--key-file",
+        str(key),
+        "--kpi-port",
+        str(kpi_port),
+        "--mission",
+        cfg.mission,
+        "--policy",
+        cfg.policy,
+        "--duration",
+        f"{duration:g}",
+        "--log",
+        str(log),
+        "--seed",
+        str(cfg.seed),
+        "--start-at",
+        f"{t0:.6f}",
+    ]
     if cfg.fallback:
         argv += ["--fallback", cfg.fallback]
     return argv + list(PLANTS[cfg.plant]) + list(cfg.agent_args)
@@ -256,6 +347,7 @@ def free_udp_port() -> int:
 # ------------------------------------------------------------------------------------------------
 # Progress (sans-IO: feed it the bytes the telemetry file grew by)
 # ------------------------------------------------------------------------------------------------
+
 
 class ProgressTracker:
     """Follows a growing telemetry CSV: the last row, the mode and the number of switches so far."""
@@ -305,14 +397,17 @@ class ProgressTracker:
         except (KeyError, ValueError, ZeroDivisionError):
             frac = 0.0
         bar = "#" * int(frac * 20) + "." * (20 - int(frac * 20))
-        return (f"[{bar}] {num('t', '5.1f')}/{self.duration_s:g} s  mode {r.get('mode', '-') or '-':<7} "
-                f"err {num('error_m', '.3f')} m  e {num('e_window', '.3f')} m  sinr {num('sinr_db', '.0f')} dB"
-                f"  switches {self.switches}")
+        return (
+            f"[{bar}] {num('t', '5.1f')}/{self.duration_s:g} s  mode {r.get('mode', '-') or '-':<7} "
+            f"err {num('error_m', '.3f')} m  e {num('e_window', '.3f')} m  sinr {num('sinr_db', '.0f')} dB"
+            f"  switches {self.switches}"
+        )
 
 
 # ------------------------------------------------------------------------------------------------
 # The asyncio shell
 # ------------------------------------------------------------------------------------------------
+
 
 class Child:
     """One child process: its merged stdout/stderr copied line by line to ``log_path``, JSON events parsed."""
@@ -331,8 +426,13 @@ class Child:
     async def start(self) -> None:
         env = dict(os.environ, PYTHONUNBUFFERED="1")
         self.proc = await asyncio.create_subprocess_exec(
-            *self.argv, stdin=asyncio.subprocess.DEVNULL, stdout=asyncio.subprocess.PIPE,
-            stderr=asyncio.subprocess.STDOUT, env=env, start_new_session=True)
+            *self.argv,
+            stdin=asyncio.subprocess.DEVNULL,
+            stdout=asyncio.subprocess.PIPE,
+            stderr=asyncio.subprocess.STDOUT,
+            env=env,
+            start_new_session=True,
+        )
         self._pump = asyncio.create_task(self._copy(), name=f"pump-{self.name}")
 
     async def _copy(self) -> None:
@@ -390,7 +490,7 @@ class Child:
                 self.proc.send_signal(signal.SIGTERM)
             try:
                 await asyncio.wait_for(self.proc.wait(), timeout)
-            except asyncio.TimeoutError:
+            except TimeoutError:
                 self.killed = True
                 with contextlib.suppress(ProcessLookupError):
                     self.proc.kill()
@@ -416,8 +516,11 @@ async def _wait_ready(child: Child, timeout: float, stop_event: asyncio.Event) -
     """Until ``child`` prints its ready line (True), exits (ChildFailed), ``stop_event`` is set (Interrupted)
     or ``timeout`` passes (False)."""
     assert child.proc is not None
-    tasks = {asyncio.create_task(child.ready.wait()), asyncio.create_task(child.proc.wait()),
-             asyncio.create_task(stop_event.wait())}
+    tasks = {
+        asyncio.create_task(child.ready.wait()),
+        asyncio.create_task(child.proc.wait()),
+        asyncio.create_task(stop_event.wait()),
+    }
     try:
         await asyncio.wait(tasks, timeout=timeout, return_when=asyncio.FIRST_COMPLETED)
     finally:
@@ -429,8 +532,9 @@ async def _wait_ready(child: Child, timeout: float, stop_event: asyncio.Event) -
         return True
     if child.proc.returncode is not None:
         await child.wait()
-        raise ChildFailed(f"{child.name} exited with code {child.proc.returncode} before it was ready: "
-                          f"{child.log_tail()}")
+        raise ChildFailed(
+            f"{child.name} exited with code {child.proc.returncode} before it was ready: {child.log_tail()}"
+        )
     return False
 
 
@@ -468,8 +572,9 @@ class _Display:
             self.stream.flush()
 
 
-async def run_scenario(cfg: RunConfig, *, progress: bool = True, stop_event: asyncio.Event | None = None,
-                       on_event=None) -> dict[str, Any]:
+async def run_scenario(
+    cfg: RunConfig, *, progress: bool = True, stop_event: asyncio.Event | None = None, on_event=None
+) -> dict[str, Any]:
     """Run one scenario through the three real processes; returns (and writes) the summary.
 
     Setting ``stop_event`` stops the run (as Ctrl-C does); ``on_event(child, event)`` sees every JSON line.
@@ -504,8 +609,10 @@ async def run_scenario(cfg: RunConfig, *, progress: bool = True, stop_event: asy
         kpi_port = free_udp_port()
         edge = children["edge"] = Child("edge", edge_argv(cfg, edge_addr, key), run_dir / "edge.log", on_event)
         await edge.start()
-        display.note(f"run {run_dir}: {cfg.profile} / {cfg.policy} / {cfg.mission}, {duration:g} s, "
-                     f"seed {cfg.seed}; starting the edge on {edge_addr}")
+        display.note(
+            f"run {run_dir}: {cfg.profile} / {cfg.policy} / {cfg.mission}, {duration:g} s, "
+            f"seed {cfg.seed}; starting the edge on {edge_addr}"
+        )
         if not await _wait_ready(edge, cfg.ready_timeout_s, stop_event):
             errors.append(f"edge printed no ready line within {cfg.ready_timeout_s:g} s; going on")
         bind = edge.ready_info.get("bind")
@@ -513,14 +620,18 @@ async def run_scenario(cfg: RunConfig, *, progress: bool = True, stop_event: asy
             edge_addr = bind.replace("0.0.0.0:", "127.0.0.1:")
         t0 = time.time() + cfg.start_delay_s
         relay = children["relay"] = Child(
-            "relay", relay_argv(cfg, relay_addr, edge_addr, f"127.0.0.1:{kpi_port}", t0), run_dir / "relay.log", on_event)
+            "relay",
+            relay_argv(cfg, relay_addr, edge_addr, f"127.0.0.1:{kpi_port}", t0),
+            run_dir / "relay.log",
+            on_event,
+        )
         await relay.start()
         await _wait_ready(relay, max(0.5, t0 - time.time() - 2.0), stop_event)  # the agent's hello retries
         uav = children["uav"] = Child(
-            "uav", uav_argv(cfg, relay_addr, kpi_port, t0, duration, tel_path, key), run_dir / "uav.log", on_event)
+            "uav", uav_argv(cfg, relay_addr, kpi_port, t0, duration, tel_path, key), run_dir / "uav.log", on_event
+        )
         await uav.start()
-        display.note(f"relay on {relay_addr}, agent flying from T0 = {t0:.3f} "
-                     f"(in {t0 - time.time():.1f} s)")
+        display.note(f"relay on {relay_addr}, agent flying from T0 = {t0:.3f} (in {t0 - time.time():.1f} s)")
         await _supervise(children, stop_event, tracker, tel_path, display, t0 + duration + 30.0, errors)
     except ChildFailed as exc:
         errors.append(str(exc))
@@ -540,8 +651,15 @@ async def run_scenario(cfg: RunConfig, *, progress: bool = True, stop_event: asy
     return finish_run(run_dir, cfg, profile, duration, children, errors, display, interrupted=stop_event.is_set())
 
 
-async def _supervise(children: dict[str, Child], stop_event: asyncio.Event, tracker: ProgressTracker,
-                     tel_path: Path, display: _Display, deadline: float, errors: list[str]) -> None:
+async def _supervise(
+    children: dict[str, Child],
+    stop_event: asyncio.Event,
+    tracker: ProgressTracker,
+    tel_path: Path,
+    display: _Display,
+    deadline: float,
+    errors: list[str],
+) -> None:
     """Until the agent exits: show progress, notice a child that dies, a hung agent or Ctrl-C."""
     waits = {asyncio.create_task(c.proc.wait(), name=n): n for n, c in children.items()}  # type: ignore[union-attr]
     stopper = asyncio.create_task(stop_event.wait())
@@ -549,12 +667,11 @@ async def _supervise(children: dict[str, Child], stop_event: asyncio.Event, trac
     try:
         while True:
             done, _ = await asyncio.wait(set(waits) | {stopper}, timeout=0.5, return_when=asyncio.FIRST_COMPLETED)
-            with contextlib.suppress(OSError):
-                with open(tel_path, "rb") as fh:
-                    fh.seek(offset)
-                    chunk = fh.read()
-                    offset += len(chunk)
-                    tracker.feed(chunk.decode(errors="replace"))
+            with contextlib.suppress(OSError), open(tel_path, "rb") as fh:
+                fh.seek(offset)
+                chunk = fh.read()
+                offset += len(chunk)
+                tracker.feed(chunk.decode(errors="replace"))
             display.show(tracker.line(), time.monotonic())
             if stopper in done:
                 return
@@ -576,8 +693,16 @@ async def _supervise(children: dict[str, Child], stop_event: asyncio.Event, trac
             task.cancel()
 
 
-def finish_run(run_dir: Path, cfg: RunConfig, profile: Any, duration: float, children: dict[str, Child],
-               errors: list[str], display: _Display | None = None, interrupted: bool = False) -> dict[str, Any]:
+def finish_run(
+    run_dir: Path,
+    cfg: RunConfig,
+    profile: Any,
+    duration: float,
+    children: dict[str, Child],
+    errors: list[str],
+    display: _Display | None = None,
+    interrupted: bool = False,
+) -> dict[str, Any]:
     """Write summary.json (and plots) from what the run left behind."""
     exits: dict[str, Any] = {}
     counters: dict[str, Any] = {}
@@ -593,15 +718,25 @@ def finish_run(run_dir: Path, cfg: RunConfig, profile: Any, duration: float, chi
             errors.append(f"{name} did not stop within {cfg.stop_timeout_s:g} s of SIGTERM; killed")
         elif c.returncode not in (0, None) and not any(e.startswith(name) for e in errors):
             errors.append(f"{name} exited with code {c.returncode}: {c.log_tail()}")
-    ok = (not errors and all(e is not None and e["code"] == 0 and not e["killed"] for e in exits.values()))
+    ok = not errors and all(e is not None and e["code"] == 0 and not e["killed"] for e in exits.values())
     tel_path = run_dir / "telemetry.csv"
     tel = read_telemetry(tel_path) if tel_path.is_file() else parse_telemetry("")
     if not len(tel):
         errors.append("no telemetry rows")
         ok = False
-    summary = summarize(tel, profile=cfg.profile, policy=cfg.policy, mission=cfg.mission, duration_s=duration,
-                        seed=cfg.seed, impairments=profile_impairments(profile, duration), counters=counters,
-                        exits=exits, ok=ok, errors=errors)
+    summary = summarize(
+        tel,
+        profile=cfg.profile,
+        policy=cfg.policy,
+        mission=cfg.mission,
+        duration_s=duration,
+        seed=cfg.seed,
+        impairments=profile_impairments(profile, duration),
+        counters=counters,
+        exits=exits,
+        ok=ok,
+        errors=errors,
+    )
     summary["run_dir"] = str(run_dir)
     summary["fallback"] = cfg.fallback
     summary["plant"] = cfg.plant
@@ -614,7 +749,7 @@ def finish_run(run_dir: Path, cfg: RunConfig, profile: Any, duration: float, chi
             from uavedge.report import make_plots
 
             make_plots(tel, run_dir / "plots", summary)
-        except Exception as exc:  # noqa: BLE001 - a plot failure must not lose the summary
+        except Exception as exc:
             summary["errors"].append(f"plots: {type(exc).__name__}: {exc}")
     write_summary(summary, run_dir / "summary.json")
     return summary
@@ -629,13 +764,22 @@ def summary_table(summary: dict[str, Any]) -> str:
 
     delays = [d["delay_s"] for d in summary.get("impairments", [])]
     rows = [
-        ("run", f"{summary.get('profile')} / {summary.get('policy')} / {summary.get('mission')}, "
-                f"{f(summary.get('duration_s'), 'g')} s, seed {summary.get('seed')}"),
+        (
+            "run",
+            f"{summary.get('profile')} / {summary.get('policy')} / {summary.get('mission')}, "
+            f"{f(summary.get('duration_s'), 'g')} s, seed {summary.get('seed')}",
+        ),
         ("ok", "yes" if summary.get("ok") else "NO: " + "; ".join(summary.get("errors", []))),
-        ("tracking", f"rmse {f(tr.get('rmse_m'))} m, p95 {f(tr.get('p95_error_m'))} m, "
-                     f"max {f(tr.get('max_error_m'))} m (after {f(tr.get('lead_in_s'), 'g')} s lead-in)"),
-        ("switches", f"{summary.get('switches_to_onboard', 0)} to onboard, {summary.get('switches_to_edge', 0)} "
-                     f"to edge; {f(summary.get('time_onboard_s'), '.2f')} s onboard"),
+        (
+            "tracking",
+            f"rmse {f(tr.get('rmse_m'))} m, p95 {f(tr.get('p95_error_m'))} m, "
+            f"max {f(tr.get('max_error_m'))} m (after {f(tr.get('lead_in_s'), 'g')} s lead-in)",
+        ),
+        (
+            "switches",
+            f"{summary.get('switches_to_onboard', 0)} to onboard, {summary.get('switches_to_edge', 0)} "
+            f"to edge; {f(summary.get('time_onboard_s'), '.2f')} s onboard",
+        ),
         ("onset -> switch", ", ".join(f(d, ".2f") + " s" for d in delays) if delays else "no impairment"),
         ("l_d", f"p50 {f(lat.get('l_d_p50_ms'), '.1f')} ms, p99 {f(lat.get('l_d_p99_ms'), '.1f')} ms"),
         ("mpc solve", f"p50 {f(mpc.get('solve_p50_ms'), '.1f')} ms, p99 {f(mpc.get('solve_p99_ms'), '.1f')} ms"),

@@ -9,8 +9,16 @@ import time
 from collections import Counter
 from typing import Any, TextIO
 
-BASE_COUNTERS = ("datagrams_rx", "accepted", "rejected_malformed", "rejected_oversized", "rejected_auth",
-                 "rejected_replay", "rejected_version", "rejected_type")
+BASE_COUNTERS = (
+    "datagrams_rx",
+    "accepted",
+    "rejected_malformed",
+    "rejected_oversized",
+    "rejected_auth",
+    "rejected_replay",
+    "rejected_version",
+    "rejected_type",
+)
 
 
 class Stats:
@@ -18,7 +26,7 @@ class Stats:
 
     def __init__(self, service: str, extra: tuple[str, ...] = ()) -> None:
         self.service = service
-        self.counters: Counter[str] = Counter({name: 0 for name in BASE_COUNTERS + extra})
+        self.counters: Counter[str] = Counter(dict.fromkeys(BASE_COUNTERS + extra, 0))
 
     def inc(self, name: str, n: int = 1) -> None:
         self.counters[name] += n
@@ -58,5 +66,8 @@ class RateLimitedLog:
 
 def setup_logging(level: str = "INFO") -> None:
     """Twelve-factor: logs go to stderr, one line each."""
-    logging.basicConfig(stream=sys.stderr, level=getattr(logging, level.upper(), logging.INFO),
-                        format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    logging.basicConfig(
+        stream=sys.stderr,
+        level=getattr(logging, level.upper(), logging.INFO),
+        format="%(asctime)s %(name)s %(levelname)s %(message)s",
+    )

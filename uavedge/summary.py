@@ -15,9 +15,10 @@ import csv
 import io
 import json
 import math
+from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterable
+from typing import Any
 
 import numpy as np
 
@@ -25,9 +26,37 @@ from uavedge import missions
 from uavedge.params import E_TH_M, S_TH_DB
 
 # The telemetry contract (see the project brief); extra columns after these are allowed.
-TELEMETRY_COLUMNS = ("t", "unix_t", "px", "py", "pz", "ref_x", "ref_y", "ref_z", "vx", "vy", "vz", "mode",
-                     "reason", "thrust", "roll", "pitch", "l_c", "l_d", "l_loop", "k", "e_c", "e_d", "e",
-                     "e_window", "sinr_db", "error_m", "target_x", "target_y", "target_z")
+TELEMETRY_COLUMNS = (
+    "t",
+    "unix_t",
+    "px",
+    "py",
+    "pz",
+    "ref_x",
+    "ref_y",
+    "ref_z",
+    "vx",
+    "vy",
+    "vz",
+    "mode",
+    "reason",
+    "thrust",
+    "roll",
+    "pitch",
+    "l_c",
+    "l_d",
+    "l_loop",
+    "k",
+    "e_c",
+    "e_d",
+    "e",
+    "e_window",
+    "sinr_db",
+    "error_m",
+    "target_x",
+    "target_y",
+    "target_z",
+)
 TEXT_COLUMNS = ("mode", "reason")
 ONBOARD, EDGE = "onboard", "edge"
 
@@ -77,8 +106,9 @@ def parse_telemetry(text: str) -> Telemetry:
     try:
         header = [h.strip() for h in next(reader)]
     except StopIteration:
-        return Telemetry({name: np.array([], dtype=object if name in TEXT_COLUMNS else float)
-                          for name in TELEMETRY_COLUMNS})
+        return Telemetry(
+            {name: np.array([], dtype=object if name in TEXT_COLUMNS else float) for name in TELEMETRY_COLUMNS}
+        )
     rows = [r for r in reader if r and any(c.strip() for c in r)]
     cols: dict[str, np.ndarray] = {}
     for j, name in enumerate(header):
@@ -101,6 +131,7 @@ def read_telemetry(path: str | Path) -> Telemetry:
 # ------------------------------------------------------------------------------------------------
 # Metrics
 # ------------------------------------------------------------------------------------------------
+
 
 def tracking_error(tel: Telemetry, mission: missions.Mission | None) -> np.ndarray:
     """|p - p_ref(t)| per row: against ``mission.reference(t)`` if given, else the logged ref_x/y/z."""
@@ -127,8 +158,13 @@ def tracking_metrics(t: np.ndarray, err: np.ndarray, lead_in_s: float) -> dict[s
     sel = _finite(np.asarray(err)[np.asarray(t) >= lead_in_s])
     if not len(sel):
         return {"rmse_m": None, "p95_error_m": None, "max_error_m": None, "lead_in_s": lead_in_s, "samples": 0}
-    return {"rmse_m": round(float(np.sqrt(np.mean(sel**2))), 6), "p95_error_m": _pct(sel, 95),
-            "max_error_m": round(float(sel.max()), 6), "lead_in_s": lead_in_s, "samples": int(len(sel))}
+    return {
+        "rmse_m": round(float(np.sqrt(np.mean(sel**2))), 6),
+        "p95_error_m": _pct(sel, 95),
+        "max_error_m": round(float(sel.max()), 6),
+        "lead_in_s": lead_in_s,
+        "samples": len(sel),
+    }
 
 
 def extract_switches(t: np.ndarray, mode: Iterable[str], reason: Iterable[str]) -> list[dict[str, Any]]:
@@ -175,16 +211,23 @@ def mode_at(t: np.ndarray, mode: np.ndarray, when: float) -> str:
     return str(mode[max(idx, 0)]) if len(mode) else ""
 
 
-def onset_delays(onsets: list[dict[str, Any]], switches: list[dict[str, Any]], t: np.ndarray,
-                 mode: np.ndarray, grace_s: float = 3.0) -> list[dict[str, Any]]:
+def onset_delays(
+    onsets: list[dict[str, Any]], switches: list[dict[str, Any]], t: np.ndarray, mode: np.ndarray, grace_s: float = 3.0
+) -> list[dict[str, Any]]:
     """For each impairment ``{"t_start", "t_end", "kind"}``: the first switch to onboard in
     [t_start, t_end + grace_s] and its delay after t_start. ``delay_s`` is 0 if the UAV was already onboard
     at the onset and None if it never switched."""
     out = []
     for on in onsets:
         t0, t1 = float(on["t_start"]), float(on.get("t_end", on["t_start"]))
-        row = {"kind": on.get("kind", ""), "t_start": round(t0, 4), "t_end": round(t1, 4),
-               "switch_t": None, "delay_s": None, "reason": None}
+        row = {
+            "kind": on.get("kind", ""),
+            "t_start": round(t0, 4),
+            "t_end": round(t1, 4),
+            "switch_t": None,
+            "delay_s": None,
+            "reason": None,
+        }
         if mode_at(t, mode, t0) == ONBOARD:
             row.update(delay_s=0.0, reason="already onboard")
         else:
@@ -229,11 +272,20 @@ def _t_end(t: np.ndarray, duration_s: float | None) -> float | None:
     return min(end, duration_s) if duration_s is not None else end
 
 
-def summarize(tel: Telemetry, *, profile: str = "", policy: str = "", mission: str = "circle",
-              duration_s: float | None = None, seed: int | None = None,
-              impairments: list[dict[str, Any]] | None = None,
-              counters: dict[str, Any] | None = None, exits: dict[str, Any] | None = None,
-              ok: bool | None = None, errors: list[str] | None = None) -> dict[str, Any]:
+def summarize(
+    tel: Telemetry,
+    *,
+    profile: str = "",
+    policy: str = "",
+    mission: str = "circle",
+    duration_s: float | None = None,
+    seed: int | None = None,
+    impairments: list[dict[str, Any]] | None = None,
+    counters: dict[str, Any] | None = None,
+    exits: dict[str, Any] | None = None,
+    ok: bool | None = None,
+    errors: list[str] | None = None,
+) -> dict[str, Any]:
     """The run's ``summary.json`` content.
 
     ``impairments`` are the profile's degrading windows (``{"t_start", "t_end", "kind"}``); if None, the
@@ -249,14 +301,15 @@ def summarize(tel: Telemetry, *, profile: str = "", policy: str = "", mission: s
     lead_in = m.lead_in_s if m is not None else 0.0
     switches = extract_switches(t, mode, reason)
     if impairments is None:
-        impairments = [{"t_start": a, "t_end": b, "kind": "sinr"}
-                       for a, b in windows_below(t, tel["sinr_db"], S_TH_DB)]
+        impairments = [{"t_start": a, "t_end": b, "kind": "sinr"} for a, b in windows_below(t, tel["sinr_db"], S_TH_DB)]
     counters = counters or {}
     edge_stats = counters.get("edge") or {}
     ew = tel["e_window"]
     cross = [float(ti) for ti, v in zip(t, ew) if np.isfinite(v) and v >= E_TH_M]
     summary: dict[str, Any] = {
-        "profile": profile, "policy": policy, "mission": mission,
+        "profile": profile,
+        "policy": policy,
+        "mission": mission,
         "duration_s": duration_s if duration_s is not None else (round(float(t[-1]), 3) if len(t) else 0.0),
         "seed": seed,
         "rows": len(tel),
@@ -267,13 +320,22 @@ def summarize(tel: Telemetry, *, profile: str = "", policy: str = "", mission: s
         "initial_mode": str(mode[0]) if len(mode) else None,
         "time_onboard_s": time_in_mode(t, mode, ONBOARD, _t_end(t, duration_s)),
         "impairments": onset_delays(impairments, switches, t, mode),
-        "mpc": {"solve_p50_ms": edge_stats.get("solve_p50_ms", edge_stats.get("solve_ms_median")),
-                "solve_p99_ms": edge_stats.get("solve_p99_ms", edge_stats.get("solve_ms_p99")),
-                "solve_max_ms": edge_stats.get("solve_max_ms", edge_stats.get("solve_ms_max"))},
-        "latency": {"l_d_p50_ms": _pct(tel["l_d"], 50, 1e3), "l_d_p99_ms": _pct(tel["l_d"], 99, 1e3),
-                    "l_c_p50_ms": _pct(tel["l_c"], 50, 1e3), "l_c_p99_ms": _pct(tel["l_c"], 99, 1e3)},
-        "error_estimate": {"e_window_max_m": _pct(ew, 100), "e_th_m": E_TH_M,
-                           "first_cross_t": round(cross[0], 4) if cross else None},
+        "mpc": {
+            "solve_p50_ms": edge_stats.get("solve_p50_ms", edge_stats.get("solve_ms_median")),
+            "solve_p99_ms": edge_stats.get("solve_p99_ms", edge_stats.get("solve_ms_p99")),
+            "solve_max_ms": edge_stats.get("solve_max_ms", edge_stats.get("solve_ms_max")),
+        },
+        "latency": {
+            "l_d_p50_ms": _pct(tel["l_d"], 50, 1e3),
+            "l_d_p99_ms": _pct(tel["l_d"], 99, 1e3),
+            "l_c_p50_ms": _pct(tel["l_c"], 50, 1e3),
+            "l_c_p99_ms": _pct(tel["l_c"], 99, 1e3),
+        },
+        "error_estimate": {
+            "e_window_max_m": _pct(ew, 100),
+            "e_th_m": E_TH_M,
+            "first_cross_t": round(cross[0], 4) if cross else None,
+        },
         "sinr": {"min_db": _pct(tel["sinr_db"], 0), "s_th_db": S_TH_DB},
         "counters": counters,
         "exits": exits or {},

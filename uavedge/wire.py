@@ -38,8 +38,8 @@ VERSION = 1
 TAG_BYTES = 16
 HEADER_BYTES = len(MAGIC) + 1
 MAX_DATAGRAM = 8192
-REPLAY_WINDOW = 1024          # sequence numbers remembered per (uav_id, epoch)
-EPOCHS_PER_PEER = 4           # older incarnations' windows kept (late datagrams of a restarted peer)
+REPLAY_WINDOW = 1024  # sequence numbers remembered per (uav_id, epoch)
+EPOCHS_PER_PEER = 4  # older incarnations' windows kept (late datagrams of a restarted peer)
 MAX_UAV_ID_LEN = 64
 
 # Message types and the direction each travels.
@@ -79,6 +79,7 @@ class Message:
 # Schemas: field -> checker. A checker returns the cleaned value or raises ValueError.
 # --------------------------------------------------------------------------------------------------
 
+
 def _num(v: Any) -> float:
     if isinstance(v, bool) or not isinstance(v, (int, float)):
         raise ValueError("not a number")
@@ -99,6 +100,7 @@ def _vec(n: int):
         if not isinstance(v, (list, tuple)) or len(v) != n:
             raise ValueError(f"not a list of {n} numbers")
         return [_num(x) for x in v]
+
     return check
 
 
@@ -134,8 +136,16 @@ SCHEMAS: dict[str, tuple[dict[str, Any], dict[str, Any]]] = {
     # own clock for the uplink delay l_u (Eq. 3); absent until the first time-sync sample.
     STATE: ({"x": _vec(8), "t_capture": _num, "t_mission": _num}, {"offset": _num}),
     COMMAND: (
-        {"u": _vec(3), "cmd_seq": _int, "t_gen": _num, "state_seq": _int, "t_capture": _num, "echo": _int,
-         "solve_ms": _num, "status": _status},
+        {
+            "u": _vec(3),
+            "cmd_seq": _int,
+            "t_gen": _num,
+            "state_seq": _int,
+            "t_capture": _num,
+            "echo": _int,
+            "solve_ms": _num,
+            "status": _status,
+        },
         {"plan": _plan, "t_mission": _num},
     ),
     TIME_SYNC: ({"t1": _num}, {"t2": _num, "t3": _num}),
@@ -189,8 +199,9 @@ class Sealer:
         if mtype not in TYPES:
             raise ValueError(f"unknown message type {mtype!r}")
         self.seq += 1
-        payload = msgpack.packb([mtype, uav_id or self.uav_id, self.epoch, self.seq, float(ts), body],
-                                use_bin_type=True)
+        payload = msgpack.packb(
+            [mtype, uav_id or self.uav_id, self.epoch, self.seq, float(ts), body], use_bin_type=True
+        )
         head = MAGIC + bytes([VERSION]) + payload
         data = head + hmac.new(self._key, head, hashlib.sha256).digest()[:TAG_BYTES]
         if len(data) > MAX_DATAGRAM:
@@ -201,7 +212,7 @@ class Sealer:
 class _ReplayWindow:
     """Sliding anti-replay window over sequence numbers (RFC 4303 style bitmap)."""
 
-    __slots__ = ("top", "bits")
+    __slots__ = ("bits", "top")
 
     def __init__(self) -> None:
         self.top = 0
