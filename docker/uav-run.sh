@@ -10,8 +10,7 @@ source "$(dirname "$(readlink -f "$0")")/lib.sh"
 extra=()   # FALLBACK unset: the agent's default for the policy (home for paper, continue otherwise)
 if [ -n "${FALLBACK:-}" ]; then extra+=(--fallback "$FALLBACK"); fi
 # The simulated vehicle, as `uavedge scenario run --plant` (default realistic: not exactly the MPC's model).
-read -r -a plant_flags <<<"$(python3 -c 'import sys; from uavedge.scenario import PLANTS; print(" ".join(PLANTS[sys.argv[1]]))' "${PLANT:-realistic}")"
-extra+=("${plant_flags[@]}")
+extra+=(--plant "${PLANT:-realistic}")
 if [ -z "${DURATION:-}" ]; then   # default: the whole profile
     DURATION=$(python3 -c 'import sys, netem_profiles as n; print(n.load_profile(sys.argv[1]).duration_s)' "$PROFILE")
 fi
@@ -36,7 +35,7 @@ for _ in $(seq 1 50); do   # at most 10 s: inside the stop grace period
 done
 flags=()   # stopped early (docker compose stop, Ctrl-C): say so in the summary
 if [ -n "${INTERRUPTED:-}" ]; then flags+=(--interrupted); fi
-python3 "$(dirname "$(readlink -f "$0")")/summarize.py" "$RUN_DIR" --profile "$PROFILE" --policy "$POLICY" \
+uavedge scenario summarize "$RUN_DIR" --profile "$PROFILE" --policy "$POLICY" \
     --mission "$MISSION" --duration "$DURATION" --seed "$SEED" --exits "$SHARED/exit" "${flags[@]}" \
     || { [ "$rc" != 0 ] || rc=1; }
 exit "$rc"

@@ -23,78 +23,28 @@ This module imports CasADi; only the edge service imports it (lazily, from ``ser
 
 from __future__ import annotations
 
-import time
-from dataclasses import dataclass
 from types import SimpleNamespace
 
 import casadi as ca
 import numpy as np
 
-from uavedge.missions import Mission
-from uavedge.model import integrate, rk4_step
+from edge_service.control import (
+    FAST,
+    REFERENCE,
+    SOLVERS,
+    Refs,
+    Solution,
+    feedforward_input,
+    feedforward_inputs,
+    horizon_refs,
+    hover_solution,
+)
+from uavedge.arrays import ArrayLike, Vec
+from uavedge.model import rk4_step
 from uavedge.params import CRAZYFLIE, DEFAULT_WEIGHTS, MPC_DT_S, MPC_HORIZON, NU, NX, MpcWeights, VehicleParams
-from uavedge.wire import STATUS_FAILED, STATUS_OK, STATUS_OVERRUN
 
 CASADI_OPS = SimpleNamespace(sin=ca.sin, cos=ca.cos, vertcat=ca.vertcat)
-SOLVERS = ("rti", "ipopt")
-FAST, REFERENCE = "rti", "ipopt"
 NA = NX + NU  # augmented state x_aug = [x; u_prev]
-
-
-@dataclass(frozen=True)
-class Refs:
-    """Horizon references of Eq. 2: ``x_d`` (N x 8) for x_1..x_N and ``u_d`` (N x 3) for u_0..u_{N-1}."""
-
-    x_d: np.ndarray
-    u_d: np.ndarray
-
-
-@dataclass(frozen=True)
-class Solution:
-    u: np.ndarray  # the first input u_0 (what the command carries)
-    plan: np.ndarray  # u_0..u_{N-1} (N x 3)
-    status: str  # ok | overrun | failed (uavedge.wire.STATUSES)
-    solve_ms: float
-    iterations: int = 1
-
-    @property
-    def ok(self) -> bool:
-        return self.status != STATUS_FAILED
-
-
-def feedforward_inputs(a_ref, v_ref, p: VehicleParams = CRAZYFLIE) -> np.ndarray:
-    """u_d for each row of ``a_ref``, ``v_ref`` (K x 3): the thrust and attitude that produce a_ref at v_ref in
-    Eq. 1 in steady attitude (K = 1).
-
-    The thrust vector must be f = a_ref + A v_ref + [0, 0, g]; with a_x = T cos(phi) sin(theta),
-    a_y = -T sin(phi), a_z = T cos(phi) cos(theta): T = |f|, phi = asin(-f_y / T), theta = atan2(f_x, f_z).
-    """
-    f = np.atleast_2d(np.asarray(a_ref, float)) + np.array([p.a_x, p.a_y, p.a_z]) * np.atleast_2d(v_ref)
-    f[:, 2] += p.g
-    thrust = np.maximum(np.linalg.norm(f, axis=1), 1e-6)
-    phi = np.arcsin(np.clip(-f[:, 1] / thrust, -1.0, 1.0))
-    theta = np.arctan2(f[:, 0], f[:, 2])
-    u = np.column_stack([thrust, phi / p.k_phi, theta / p.k_theta])
-    return np.clip(u, p.u_min, p.u_max)
-
-
-def feedforward_input(a_ref, v_ref, p: VehicleParams = CRAZYFLIE) -> np.ndarray:
-    """:func:`feedforward_inputs` for one reference point."""
-    return feedforward_inputs(np.reshape(a_ref, (1, 3)), np.reshape(v_ref, (1, 3)), p)[0]
-
-
-def horizon_refs(
-    mission: Mission, t_m: float, horizon: int = MPC_HORIZON, dt: float = MPC_DT_S, p: VehicleParams = CRAZYFLIE
-) -> Refs:
-    """Eq. 2 references for an estimated state at mission time ``t_m``: x_d,j and u_d,j at t_m + j dt.
-
-    x_d = [p_ref, v_ref, phi_ff, theta_ff] with the feed-forward attitude (the steady attitude of u_d),
-    u_d = :func:`feedforward_inputs` of a_ref.
-    """
-    pos, vel, acc = mission.references(t_m + dt * np.arange(1, horizon + 1))
-    u_d = feedforward_inputs(acc, vel, p)
-    x_d = np.column_stack([pos, vel, p.k_phi * u_d[:, 1], p.k_theta * u_d[:, 2]])
-    return Refs(x_d, u_d)
 
 
 class _Ocp:
@@ -179,8 +129,8 @@ class _Ocp:
 class Controller:
     """One NMPC instance (Eq. 2) with its own warm start; not thread-safe (one session owns one).
 
-    ``solve(x0, u_prev, refs, now=None)`` returns a :class:`Solution`; ``status`` is ``overrun`` if the solve
-    took longer than ``period_s`` and ``failed`` if the solver produced no usable input.
+    ``solve(x0, u_prev, refs)`` returns a :class:`~edge_service.control.Solution`; ``ok`` is False if the
+    solver produced no usable input (the caller then sends a ``failed`` command, never applied).
     """
 
     def __init__(
@@ -190,7 +140,6 @@ class Controller:
         dt: float = MPC_DT_S,
         weights: MpcWeights = DEFAULT_WEIGHTS,
         params: VehicleParams = CRAZYFLIE,
-        period_s: float | None = None,
         cold_iterations: int = 20,
     ) -> None:
         if solver not in SOLVERS:
@@ -198,7 +147,6 @@ class Controller:
         if horizon < 2:
             raise ValueError("--horizon: must be >= 2")
         self.solver, self.horizon, self.dt, self.params = solver, horizon, dt, params
-        self.period_s = dt if period_s is None else period_s
         self.cold_iterations = cold_iterations
         self.ocp = _Ocp(horizon, dt, weights, params)
         self._w: np.ndarray | None = None
@@ -256,35 +204,32 @@ class Controller:
     def warm(self) -> bool:
         return self._w is not None
 
-    def solve(self, x0, u_prev, refs: Refs, now: float | None = None) -> Solution:
+    def solve(self, x0: ArrayLike, u_prev: ArrayLike, refs: Refs) -> Solution:
         """Solve Eq. 2 from the estimated state ``x0`` with the last command sent ``u_prev``.
 
         The first call (or the first after :meth:`reset` or a failure) is a cold start; later calls warm
-        start from the shifted previous solution. ``now`` is unused (solve time is measured here).
+        start from the shifted previous solution. A solve never reads a clock: its caller times it.
         """
-        t0 = time.perf_counter()
         xa0 = np.concatenate([np.asarray(x0, float).ravel(), np.asarray(u_prev, float).ravel()])
         par = np.concatenate([np.asarray(refs.x_d, float).ravel(), np.asarray(refs.u_d, float).ravel()])
         cold = self._w is None
-        w = self.ocp.initial_guess(xa0, refs) if cold else self.ocp.shift(self._w)
+        w = self.ocp.initial_guess(xa0, refs) if self._w is None else self.ocp.shift(self._w)
         w[:NA] = xa0
         lbw, ubw = self.ocp.bounds(xa0)
+        w_out: Vec | None
         try:
             if self.solver == "rti":
-                w, ok, iters = self._rti(w, par, lbw, ubw, self.cold_iterations if cold else 1)
+                w_out, ok, iters = self._rti(w, par, lbw, ubw, self.cold_iterations if cold else 1)
             else:
-                w, ok, iters = self._ipopt(w, par, lbw, ubw, cold)
-        except Exception:
-            w, ok, iters = None, False, 0
-        solve_ms = (time.perf_counter() - t0) * 1e3
-        if not ok or w is None or not np.all(np.isfinite(w)):
+                w_out, ok, iters = self._ipopt(w, par, lbw, ubw, cold)
+        except Exception:  # a solver crash must not take the service down
+            w_out, ok, iters = None, False, 0
+        if not ok or w_out is None or not np.all(np.isfinite(w_out)):
             self.reset()
-            hover = np.array(self.params.u_hover)
-            return Solution(hover, np.tile(hover, (self.horizon, 1)), STATUS_FAILED, solve_ms, iters)
-        self._w = w
-        plan = np.clip(self.ocp.plan(w), self.params.u_min, self.params.u_max)
-        status = STATUS_OVERRUN if solve_ms > self.period_s * 1e3 else STATUS_OK
-        return Solution(plan[0].copy(), plan, status, solve_ms, iters)
+            return hover_solution(self.params, self.horizon)
+        self._w = w_out
+        plan = np.clip(self.ocp.plan(w_out), self.params.u_min, self.params.u_max)
+        return Solution(plan[0].copy(), plan, ok=True, iterations=iters)
 
     def _rti(self, w, par, lbw, ubw, iterations: int):
         ok = True
@@ -313,43 +258,6 @@ class Controller:
         return np.asarray(sol["x"]).ravel(), ok, int(st.get("iter_count", 0))
 
 
-def closed_loop(controller: Controller, mission: Mission, duration: float, x0=None, sim_step: float = 0.005) -> dict:
-    """Simulate the loop without a network (model: uavedge.model.integrate), one solve per dt.
-
-    Returns times, positions, references, solve times and statuses; used by the tests and ``bench mpc``.
-    """
-    p = controller.params
-    x = np.array(x0 if x0 is not None else [*mission.reference(0.0).p, 0, 0, 0, 0, 0], float)
-    u_prev = np.array(p.u_hover)
-    n = round(duration / controller.dt)
-    ts, xs, refs_p, solve_ms, statuses = [], [], [], [], []
-    for i in range(n):
-        t = i * controller.dt
-        sol = controller.solve(x, u_prev, horizon_refs(mission, t, controller.horizon, controller.dt, p))
-        u = sol.u if sol.ok else u_prev
-        ts.append(t)
-        xs.append(x.copy())
-        refs_p.append(mission.reference(t).p)
-        solve_ms.append(sol.solve_ms)
-        statuses.append(sol.status)
-        x = integrate(x, u, controller.dt, sim_step, p)
-        u_prev = u
-    return {
-        "t": np.array(ts),
-        "x": np.array(xs),
-        "ref": np.array(refs_p),
-        "solve_ms": np.array(solve_ms),
-        "status": statuses,
-    }
-
-
-def tracking_rmse(run: dict, after: float = 0.0) -> float:
-    """RMSE of |p - p_ref| (m) over the samples with t >= ``after``."""
-    m = run["t"] >= after
-    err = np.linalg.norm(run["x"][m, :3] - run["ref"][m], axis=1)
-    return float(np.sqrt(np.mean(err**2)))
-
-
 __all__ = [
     "CASADI_OPS",
     "FAST",
@@ -358,9 +266,7 @@ __all__ = [
     "Controller",
     "Refs",
     "Solution",
-    "closed_loop",
     "feedforward_input",
     "feedforward_inputs",
     "horizon_refs",
-    "tracking_rmse",
 ]

@@ -1,8 +1,8 @@
 """Per-UAV sessions of the edge (sans-IO): hello / state / tick / expiry decisions, no sockets, no clocks.
 
 One session per ``uav_id``; it holds that UAV's mission, estimator (Eq. 3-6), controller (Eq. 2, its own warm
-start), the newest state and the reply address. The asyncio shell (:mod:`edge_service.server`) feeds it
-messages with the time of arrival and runs the solves it asks for.
+start), the newest state and the reply address. :class:`edge_service.core.EdgeCore` feeds it messages with
+the time of arrival and turns its tick decisions into solve jobs.
 
 Hello handling: a hello whose epoch is newer than the session's replaces the session (the UAV restarted); one
 with the same epoch is a repeat (the UAV resends hello every second until welcomed) and is answered with
@@ -12,58 +12,101 @@ another welcome; an older epoch is ignored.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any
+from enum import StrEnum
 
-import numpy as np
-
+from edge_service.control import Controller, Solution, horizon_refs
 from edge_service.estimator import Estimate, Estimator
+from uavedge.arrays import Addr, Vec
 from uavedge.missions import Mission, from_spec
-from uavedge.params import CRAZYFLIE, MPC_DT_S, MPC_HORIZON, VehicleParams
-from uavedge.wire import STATUS_FAILED, Message
+from uavedge.model import hover_state
+from uavedge.params import CRAZYFLIE, MPC_DT_S, VehicleParams
+from uavedge.wire import Message
 
-OPEN, REPLACE, REPEAT, IGNORE = "open", "replace", "repeat", "ignore"
 MIN_RATE_HZ, MAX_RATE_HZ = 1.0, 100.0
 
 
-@dataclass
-class TickJob:
-    """What one tick asks the controller to solve (built by :meth:`Session.plan_tick`)."""
+class Hello(StrEnum):
+    """What a hello does to the session table."""
 
-    x0: np.ndarray
-    u_prev: np.ndarray
+    OPEN = "open"  # no session for this uav_id: open one
+    REPLACE = "replace"  # a newer epoch: the UAV restarted, replace its session
+    REPEAT = "repeat"  # the same epoch: answer with another welcome
+    IGNORE = "ignore"  # an older epoch: a late or replayed hello of a gone incarnation
+
+
+OPEN, REPLACE, REPEAT, IGNORE = Hello.OPEN, Hello.REPLACE, Hello.REPEAT, Hello.IGNORE
+
+
+class SkipReason(StrEnum):
+    """Why a session's tick produced no solve."""
+
+    NOT_READY = "not_ready"  # the cold start has not finished
+    BUSY = "busy"  # the previous solve still runs: skip the tick, never queue
+    NO_STATE = "no_state"  # no state received in this session yet
+    STATE_TOO_OLD = "state_too_old"  # the newest state is older than the edge's bound
+
+
+@dataclass(frozen=True)
+class TickSkipped:
+    uav_id: str
+    reason: SkipReason
+
+
+@dataclass(frozen=True)
+class SolveJob:
+    """One tick's solve: what :meth:`run` computes in a worker (the horizon references, then the solve)."""
+
+    session: Session
+    x0: Vec
+    u_prev: Vec
     t_mission: float  # mission time of the estimated state
     state_seq: int
     t_capture: float
     estimate: Estimate
     t_start: float  # edge clock when the tick fired
 
+    def run(self) -> Solution:
+        """Pure computation, safe in a worker thread: Eq. 2 references at the estimate's mission time, then
+        the session's controller. Time it from the caller."""
+        s = self.session
+        assert s.controller is not None
+        c = s.controller
+        refs = horizon_refs(s.mission, self.t_mission, c.horizon, MPC_DT_S, c.params)
+        return c.solve(self.x0, self.u_prev, refs)
 
-@dataclass
+
+@dataclass(eq=False)
 class Session:
     uav_id: str
     epoch: int
     mission: Mission
-    addr: Any
+    addr: Addr
     rate_hz: float
     estimator: Estimator
-    controller: Any = None  # edge_service.mpc.Controller (kept untyped: no CasADi import here)
+    controller: Controller | None = None
     created: float = 0.0
     last_seen: float = 0.0
     ready: bool = False  # cold start done, welcome sent
     busy: bool = False  # a solve is running
     state: Message | None = None  # newest state received
     state_rx: float = 0.0  # its arrival time (edge clock)
-    state_addr: Any = None
+    state_addr: Addr = None
     cmd_seq: int = 0
     closed: bool = False
-    counters: dict[str, int] = field(default_factory=lambda: {"ticks": 0, "skipped_busy": 0, "no_state": 0})
+    next_tick: float = 0.0
+    counters: dict[str, int] = field(default_factory=lambda: {"ticks": 0, **{r.value: 0 for r in SkipReason}})
 
     @property
     def period_s(self) -> float:
         return 1.0 / self.rate_hz
 
+    @property
+    def reply_addr(self) -> Addr:
+        """Where commands go: the source of the newest state (the UAV may have moved), else of its hello."""
+        return self.state_addr if self.state_addr is not None else self.addr
+
     # ------------------------------------------------------------------------------------------
-    def on_state(self, msg: Message, addr: Any, now: float) -> bool:
+    def on_state(self, msg: Message, addr: Addr, now: float) -> bool:
         """Keep ``msg`` if it is newer (higher seq) than the state held; returns whether it was kept."""
         self.last_seen = now
         if msg.epoch != self.epoch:
@@ -73,37 +116,45 @@ class Session:
         self.state, self.state_rx, self.state_addr = msg, now, addr
         return True
 
-    def plan_tick(self, now: float, max_state_age_s: float = 1.0) -> TickJob | None:
-        """A tick: the solve to run now, or ``None`` (busy: skip, do not queue; or no recent state)."""
+    def plan_tick(self, now: float, max_state_age_s: float = 1.0) -> SolveJob | TickSkipped:
+        """A tick: the solve to run now, or why there is none (busy: skip, do not queue; no recent state)."""
         self.counters["ticks"] += 1
-        if self.busy:
-            self.counters["skipped_busy"] += 1
-            return None
-        if not self.ready or self.state is None or now - self.state_rx > max_state_age_s:
-            self.counters["no_state"] += 1
-            return None
+        reason: SkipReason | None = None
+        if not self.ready:
+            reason = SkipReason.NOT_READY
+        elif self.busy:
+            reason = SkipReason.BUSY
+        elif self.state is None:
+            reason = SkipReason.NO_STATE
+        elif now - self.state_rx > max_state_age_s:
+            reason = SkipReason.STATE_TOO_OLD
+        if reason is not None or self.state is None:
+            reason = reason or SkipReason.NO_STATE
+            self.counters[reason.value] += 1
+            return TickSkipped(self.uav_id, reason)
         b = self.state.body
-        est = self.estimator.estimate(np.array(b["x"]), b["t_capture"], b["t_mission"], b.get("offset"), now)
+        est = self.estimator.estimate(b["x"], b["t_capture"], b["t_mission"], b.get("offset"), now)
         self.busy = True
-        return TickJob(est.x, self.estimator.last_input, est.t_mission, self.state.seq, b["t_capture"], est, now)
+        return SolveJob(self, est.x, self.estimator.last_input, est.t_mission, self.state.seq, b["t_capture"], est, now)
 
-    def command_body(self, job: TickJob, solution: Any, now: float, send_plan: bool = True) -> dict:
-        """The command answering ``job`` (``solution``: an mpc.Solution); records it for the estimator."""
+    def command_body(
+        self, job: SolveJob, solution: Solution, status: str, solve_ms: float, now: float, send_plan: bool = True
+    ) -> dict[str, object]:
+        """The command answering ``job``; records it for the estimator (failed solves are never applied by the
+        UAV, so only the others count as "the last command sent")."""
         self.busy = False
         self.cmd_seq += 1
-        u = [float(v) for v in solution.u]
-        if solution.status != STATUS_FAILED:
-            # the UAV never applies failed commands, so only the others are "the last command sent"
+        if solution.ok:
             self.estimator.record_command(now, solution.u)
-        body = {
-            "u": u,
+        body: dict[str, object] = {
+            "u": [float(v) for v in solution.u],
             "cmd_seq": self.cmd_seq,
             "t_gen": now,
             "state_seq": job.state_seq,
             "t_capture": job.t_capture,
             "echo": self.epoch,
-            "solve_ms": float(solution.solve_ms),
-            "status": solution.status,
+            "solve_ms": float(solve_ms),
+            "status": status,
             "t_mission": job.t_mission,
         }
         if send_plan:
@@ -113,7 +164,7 @@ class Session:
     def solve_aborted(self) -> None:
         self.busy = False
 
-    def welcome_body(self, solver: str) -> dict:
+    def welcome_body(self, solver: str) -> dict[str, object]:
         return {"echo": self.epoch, "rate_hz": self.rate_hz, "solver": solver}
 
     def expired(self, now: float, idle_timeout_s: float) -> bool:
@@ -142,17 +193,17 @@ class SessionTable:
     def get(self, uav_id: str) -> Session | None:
         return self.sessions.get(uav_id)
 
-    def classify_hello(self, msg: Message) -> str:
+    def classify_hello(self, msg: Message) -> Hello:
         s = self.sessions.get(msg.uav_id)
         if s is None:
-            return OPEN
+            return Hello.OPEN
         if msg.epoch > s.epoch:
-            return REPLACE
+            return Hello.REPLACE
         if msg.epoch == s.epoch:
-            return REPEAT
-        return IGNORE
+            return Hello.REPEAT
+        return Hello.IGNORE
 
-    def open(self, msg: Message, addr: Any, now: float) -> Session:
+    def open(self, msg: Message, addr: Addr, now: float) -> Session:
         """A new session for a hello (replacing any older one); raises ValueError on a bad mission spec."""
         mission = from_spec(msg.body["mission"])  # validates the untrusted spec (finite, in range)
         rate = msg.body.get("rate_hz") or self.rate_hz
@@ -183,21 +234,21 @@ class SessionTable:
         return [k for k, s in self.sessions.items() if s.expired(now, idle_timeout_s)]
 
 
-def cold_start_state(mission: Mission) -> np.ndarray:
+def cold_start_state(mission: Mission) -> Vec:
     """The state a cold start solves from: hovering at the mission's start point."""
-    x = np.zeros(8)
-    x[:3] = mission.reference(0.0).p
-    return x
+    return hover_state(mission.reference(0.0).p)
 
 
 __all__ = [
     "IGNORE",
-    "MPC_HORIZON",
     "OPEN",
     "REPEAT",
     "REPLACE",
+    "Hello",
     "Session",
     "SessionTable",
-    "TickJob",
+    "SkipReason",
+    "SolveJob",
+    "TickSkipped",
     "cold_start_state",
 ]

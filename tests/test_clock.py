@@ -4,7 +4,8 @@ import random
 
 import pytest
 
-from uavedge.clock import AgentClock, TimeSyncFilter
+from uav_agent.client import AgentClock
+from uavedge.clock import TimeSyncFilter
 
 
 def exchange(t1, offset, up, proc, down):

@@ -8,7 +8,7 @@
 - every ``uavedge ...`` command the compose files run (directly or through the docker/*.sh wrappers)
   exists in the CLI with every flag it is given, checked by running it with ``--help``;
 - the helpers work: the tc sidecar names the relay mode where the kernel lacks sch_netem, the edge
-  healthcheck answers only a live, keyed edge, and summarize.py writes summary.json.
+  healthcheck answers only a live, keyed edge, and `uavedge scenario summarize` writes summary.json.
 """
 
 from __future__ import annotations
@@ -28,9 +28,9 @@ from pathlib import Path
 import pytest
 import yaml
 
+from experiments.summary import format_telemetry
 from uavedge import wire
 from uavedge.keys import write_key
-from uavedge.summary import format_telemetry
 
 ROOT = Path(__file__).resolve().parents[1]
 DOCKER = ROOT / "docker"
@@ -196,7 +196,7 @@ def test_every_helper_the_compose_files_name_is_in_docker():
 def _wrapper_invocations(script: Path) -> list[list[str]]:
     """The ``uavedge ...`` command lines in a wrapper (continuation lines joined), as tokens."""
     text = script.read_text().replace("\\\n", " ")
-    # Optional flags collected in an array (extra+=(--flag "$X")) belong to the script's command too.
+    # Optional flags collected in an array (extra+=(--flag "$X")) belong to the command that expands it.
     optional = re.findall(r"extra\+=\((--[a-z-]+)", text)
     out = []
     for line in text.splitlines():
@@ -204,7 +204,7 @@ def _wrapper_invocations(script: Path) -> list[list[str]]:
         m = re.search(r"(?:^|\s|exec\s+)(uavedge\s.*)$", line)
         if m and not line.startswith("#"):
             cmd = re.split(r"\s(?:\|\||&&|\||2>|>|<)", m.group(1))[0]
-            out.append(shlex.split(cmd.replace('"', "")) + optional)
+            out.append(shlex.split(cmd.replace('"', "")) + (optional if "extra[@]" in cmd else []))
     return out
 
 
@@ -235,7 +235,7 @@ def _subcommand_and_flags(tokens: list[str]) -> tuple[list[str], list[str]]:
 @functools.cache
 def _help(sub: tuple[str, ...]) -> tuple[int, str]:
     res = subprocess.run(
-        [sys.executable, "-m", "uavedge.cli", *sub, "--help"],
+        [sys.executable, "-m", "experiments.cli", *sub, "--help"],
         capture_output=True,
         text=True,
         timeout=120,
@@ -246,7 +246,14 @@ def _help(sub: tuple[str, ...]) -> tuple[int, str]:
 
 def test_the_wrappers_run_the_expected_commands():
     subs = {tuple(_subcommand_and_flags(c)[0]) for c in _compose_invocations()}
-    assert subs == {("keygen",), ("edge", "serve"), ("uav", "fly"), ("netem", "apply"), ("netem", "relay")}
+    assert subs == {
+        ("keygen",),
+        ("edge", "serve"),
+        ("uav", "fly"),
+        ("netem", "apply"),
+        ("netem", "relay"),
+        ("scenario", "summarize"),
+    }
 
 
 @pytest.mark.parametrize("tokens", _compose_invocations(), ids=lambda t: " ".join(t[:3]))
@@ -289,7 +296,7 @@ def test_tc_sidecar_without_sch_netem_names_the_relay_mode(tmp_path):
     )
     assert res.returncode == 3
     assert "sch_netem" in res.stderr and "relay mode" in res.stderr and "compose.relay.yml" in res.stderr
-    # ... and leaves its exit code and message where summarize.py reports them
+    # ... and leaves its exit code and message where `uavedge scenario summarize` reports them
     assert (tmp_path / "shared" / "exit" / "netem-uplink").read_text().strip() == "3"
     assert "relay mode" in (tmp_path / "runs" / "compose-nominal" / "netem-uplink.log").read_text()
 
@@ -383,7 +390,10 @@ def test_summarize_writes_the_summary(tmp_path):
     (exits / "edge").write_text("0\n")
     cmd = [
         sys.executable,
-        str(DOCKER / "summarize.py"),
+        "-m",
+        "experiments",
+        "scenario",
+        "summarize",
         str(run),
         "--profile",
         "nominal",

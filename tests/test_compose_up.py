@@ -24,7 +24,7 @@ ROOT = Path(__file__).resolve().parents[1]
 TAG = "compose-test"
 FILES = ["docker-compose.yml", "docker/compose.relay.yml", "docker/compose.host-net.yml"]
 DURATION_S = 12  # 6 s lead-in spiral + 6 s on the circle
-NOMINAL_RMSE_M = 0.05  # the nominal bound (uavedge.scenario.check_targets)
+NOMINAL_RMSE_M = 0.05  # the nominal bound (experiments.catalog.NOMINAL_RMSE_M)
 UP_TIMEOUT_S = 300
 
 pytestmark = pytest.mark.compose

@@ -1,6 +1,6 @@
 """End to end: short real runs through the real edge, relay and agent processes over loopback UDP.
 
-Each test flies a shortened scenario with :func:`uavedge.scenario.run_scenario` (the same code as
+Each test flies a shortened scenario with :func:`experiments.runner.run_scenario` (the same code as
 `uavedge scenario run`) and asserts on its summary.json. Skipped, with the reason, only if one of the three
 commands is not there yet.
 """
@@ -15,7 +15,7 @@ import sys
 
 import pytest
 
-from uavedge.scenario import RunConfig, run_scenario
+from experiments.runner import RunConfig, run_scenario
 
 pytestmark = pytest.mark.slow
 
@@ -24,7 +24,7 @@ pytestmark = pytest.mark.slow
 def _missing_command() -> str | None:
     for cmd in (["edge", "serve"], ["netem", "relay"], ["uav", "fly"]):
         res = subprocess.run(
-            [sys.executable, "-m", "uavedge.cli", *cmd, "--help"], capture_output=True, text=True, timeout=120
+            [sys.executable, "-m", "experiments.cli", *cmd, "--help"], capture_output=True, text=True, timeout=120
         )
         if res.returncode != 0:
             return f"`uavedge {' '.join(cmd)}` is not available yet (--help exited {res.returncode})"

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from edge_service.bench import _missed_slots, format_edge, format_mpc
+from experiments.bench import _missed_slots, format_edge, format_mpc
 
 UAVEDGE = str(Path(sys.executable).with_name("uavedge"))
 

@@ -10,8 +10,8 @@ import pytest
 
 pytest.importorskip("casadi")
 
-from edge_service.mpc import Controller, horizon_refs
-from edge_service.session import SessionTable
+from edge_service.mpc import Controller
+from edge_service.session import SessionTable, SolveJob
 from uavedge.missions import Circle
 from uavedge.model import integrate
 from uavedge.params import CRAZYFLIE
@@ -41,9 +41,9 @@ def fly(delay_s: float, compensate: bool, seconds: float = 16.0, method: str = "
         while sent and sent[0][0] <= now + 1e-9:
             s.on_state(sent.pop(0)[1], "addr", now)
         job = s.plan_tick(now)
-        if job is not None:
-            sol = s.controller.solve(job.x0, job.u_prev, horizon_refs(mission, job.t_mission))
-            s.command_body(job, sol, now)
+        if isinstance(job, SolveJob):
+            sol = job.run()
+            s.command_body(job, sol, "ok", 1.0, now)
             if sol.ok:
                 u = sol.u
         if k * DT >= mission.lead_in_s:

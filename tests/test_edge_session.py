@@ -1,11 +1,20 @@
 """Sans-IO session decisions: hello classification, state ordering, ticks, commands, expiry."""
 
-from types import SimpleNamespace
-
 import numpy as np
 import pytest
 
-from edge_service.session import IGNORE, OPEN, REPEAT, REPLACE, SessionTable, cold_start_state
+from edge_service.control import Solution
+from edge_service.session import (
+    IGNORE,
+    OPEN,
+    REPEAT,
+    REPLACE,
+    SessionTable,
+    SkipReason,
+    SolveJob,
+    TickSkipped,
+    cold_start_state,
+)
 from uavedge.missions import Circle, Hover
 from uavedge.params import CRAZYFLIE, P_HOME
 from uavedge.wire import EDGE_TO_UAV, STATUS_FAILED, STATUS_OK, Message, Opener, Sealer
@@ -27,8 +36,8 @@ def state(epoch, seq, x=None, t_capture=10.0, t_mission=1.0, offset=0.0, uav="ua
     return Message("state", uav, epoch, seq, t_capture, body)
 
 
-def sol(u=(9.81, 0.0, 0.0), status=STATUS_OK):
-    return SimpleNamespace(u=np.array(u), plan=np.tile(u, (40, 1)), status=status, solve_ms=1.5)
+def sol(u=(9.81, 0.0, 0.0), ok=True):
+    return Solution(np.array(u), np.tile(u, (40, 1)), ok)
 
 
 def test_hello_classification():
@@ -72,13 +81,16 @@ def test_state_ordering_keeps_the_newest():
 def test_tick_needs_ready_and_a_recent_state():
     t = SessionTable()
     s = t.open(hello(5), None, 0.0)
-    s.on_state(state(5, 1), "a", 1.0)
-    assert s.plan_tick(1.01) is None  # not ready (cold start not done)
     s.ready = True
-    assert s.plan_tick(2.5, max_state_age_s=1.0) is None  # too old
-    assert s.counters["no_state"] == 2
+    assert s.plan_tick(0.5) == TickSkipped("uav-1", SkipReason.NO_STATE)
+    s.ready = False
+    s.on_state(state(5, 1), "a", 1.0)
+    assert s.plan_tick(1.01) == TickSkipped("uav-1", SkipReason.NOT_READY)  # the cold start is not done
+    s.ready = True
+    assert s.plan_tick(2.5, max_state_age_s=1.0) == TickSkipped("uav-1", SkipReason.STATE_TOO_OLD)
+    assert s.counters["no_state"] == 1 and s.counters["not_ready"] == 1 and s.counters["state_too_old"] == 1
     job = s.plan_tick(1.05)
-    assert job is not None and s.busy
+    assert isinstance(job, SolveJob) and s.busy
 
 
 def test_busy_session_skips_the_tick():
@@ -87,9 +99,9 @@ def test_busy_session_skips_the_tick():
     s.ready = True
     s.on_state(state(5, 1), "a", 1.0)
     job = s.plan_tick(1.0)
-    assert s.plan_tick(1.05) is None and s.counters["skipped_busy"] == 1
-    s.command_body(job, sol(), 1.06)
-    assert not s.busy and s.plan_tick(1.1) is not None
+    assert s.plan_tick(1.05) == TickSkipped("uav-1", SkipReason.BUSY) and s.counters["busy"] == 1
+    s.command_body(job, sol(), STATUS_OK, 1.0, 1.06)
+    assert not s.busy and isinstance(s.plan_tick(1.1), SolveJob)
 
 
 def test_tick_delay_compensates_with_the_state_offset():
@@ -111,14 +123,14 @@ def test_command_body_fits_the_wire_schema_and_counts():
     s.ready = True
     s.on_state(state(77, 3, t_capture=9.0), "a", 9.02)
     job = s.plan_tick(9.02)
-    body = s.command_body(job, sol((10.0, 0.01, -0.02)), 9.025)
+    body = s.command_body(job, sol((10.0, 0.01, -0.02)), STATUS_OK, 1.5, 9.025)
     m = Opener(KEY, EDGE_TO_UAV).open(Sealer(KEY, "edge").seal("command", body, 9.025, uav_id="uav-1"))
     assert m.body["cmd_seq"] == 1 and m.body["echo"] == 77 and m.body["state_seq"] == 3
     assert m.body["t_capture"] == 9.0 and m.body["t_gen"] == 9.025 and m.body["status"] == STATUS_OK
     assert len(m.body["plan"]) == 40
     np.testing.assert_allclose(s.estimator.last_input, [10.0, 0.01, -0.02])
     job2 = s.plan_tick(9.07)
-    body2 = s.command_body(job2, sol((1.0, 0.1, 0.1), STATUS_FAILED), 9.08, send_plan=False)
+    body2 = s.command_body(job2, sol((1.0, 0.1, 0.1), ok=False), STATUS_FAILED, 1.5, 9.08, send_plan=False)
     assert body2["cmd_seq"] == 2 and "plan" not in body2 and body2["status"] == STATUS_FAILED
     np.testing.assert_allclose(s.estimator.last_input, [10.0, 0.01, -0.02])  # failed: never applied
 

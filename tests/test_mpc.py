@@ -5,18 +5,12 @@ import pytest
 
 pytest.importorskip("casadi")
 
-from edge_service.mpc import (
-    Controller,
-    Refs,
-    closed_loop,
-    feedforward_input,
-    horizon_refs,
-    tracking_rmse,
-)
+from edge_service.control import Refs, feedforward_input, horizon_refs
+from edge_service.mpc import Controller
+from experiments.bench import closed_loop, tracking_rmse
 from uavedge.missions import Circle, Hover, by_name
 from uavedge.model import dynamics
 from uavedge.params import CRAZYFLIE, MPC_HORIZON, P_HOME
-from uavedge.wire import STATUS_FAILED, STATUS_OK, STATUS_OVERRUN
 
 
 @pytest.fixture(scope="module")
@@ -53,7 +47,7 @@ def test_hover_closed_loop_recovers_from_an_offset(rti):
     assert err[0] == pytest.approx(np.linalg.norm([0.5, 0.3, 0.2]))
     assert err[-1] < 0.01
     assert tracking_rmse(run, after=5.0) < 0.02
-    assert set(run["status"]) <= {STATUS_OK, STATUS_OVERRUN}
+    assert run["ok"].all()
 
 
 def test_rti_tracks_the_circle(rti):
@@ -64,14 +58,14 @@ def test_rti_tracks_the_circle(rti):
     assert rmse < 0.03
     # it really moved around the circle
     assert np.ptp(run["x"][:, 0]) > 1.8 and np.ptp(run["x"][:, 1]) > 1.8
-    assert STATUS_FAILED not in run["status"]
+    assert run["ok"].all()
 
 
 def test_inputs_respect_bounds(rti):
     rti.reset()
     x0 = np.array([P_HOME[0] + 3.0, P_HOME[1], P_HOME[2] - 0.5, 0, 0, 0, 0, 0])  # far: saturates
     sol = rti.solve(x0, CRAZYFLIE.u_hover, horizon_refs(Hover(), 0.0))
-    assert sol.status != STATUS_FAILED
+    assert sol.ok
     lo, hi = np.array(CRAZYFLIE.u_min), np.array(CRAZYFLIE.u_max)
     assert np.all(sol.plan >= lo - 1e-6) and np.all(sol.plan <= hi + 1e-6)
     assert sol.u[2] == pytest.approx(-CRAZYFLIE.angle_max, abs=1e-3)  # pitch towards -x, at the limit
@@ -102,14 +96,9 @@ def test_failed_solve_is_reported_and_resets(rti):
     rti.solve(np.array([*P_HOME, 0, 0, 0, 0, 0]), CRAZYFLIE.u_hover, horizon_refs(Hover(), 0.0))
     bad = np.full(8, np.nan)
     sol = rti.solve(bad, CRAZYFLIE.u_hover, horizon_refs(Hover(), 0.0))
-    assert sol.status == STATUS_FAILED and not sol.ok
+    assert not sol.ok
     assert not rti.warm
-
-
-def test_overrun_status_when_slower_than_the_period():
-    c = Controller("rti", horizon=10, period_s=1e-9)
-    sol = c.solve(np.array([*P_HOME, 0, 0, 0, 0, 0]), CRAZYFLIE.u_hover, horizon_refs(Hover(), 0.0, 10))
-    assert sol.status == STATUS_OVERRUN and sol.ok
+    np.testing.assert_allclose(sol.u, CRAZYFLIE.u_hover)  # a failed solve answers a level hover (never applied)
 
 
 def test_horizon_is_configurable():

@@ -7,9 +7,9 @@ import json
 from test_summary import synth_rows
 from typer.testing import CliRunner
 
-from uavedge.cli import app
-from uavedge.report import PLOTS, report_run
-from uavedge.summary import format_telemetry
+from experiments.cli import app
+from experiments.report import PLOTS, report_run
+from experiments.summary import format_telemetry
 
 
 def _run_dir(tmp_path, rows=None):

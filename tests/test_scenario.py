@@ -12,21 +12,13 @@ import textwrap
 import pytest
 from typer.testing import CliRunner
 
-from uavedge.cli import app
-from uavedge.compare import row_from_summary, to_csv, to_markdown, write_tables
-from uavedge.scenario import (
-    SCENARIOS,
-    ProgressTracker,
-    RunConfig,
-    check_targets,
-    load_profile,
-    profile_impairments,
-    relay_argv,
-    run_scenario,
-    summary_table,
-    uav_argv,
-)
-from uavedge.summary import format_telemetry
+from experiments.catalog import SCENARIOS, check_targets
+from experiments.cli import app
+from experiments.compare import row_from_summary, to_csv, to_markdown, write_tables
+from experiments.impairments import load_profile, profile_impairments
+from experiments.progress import ProgressTracker
+from experiments.runner import RunConfig, relay_argv, run_scenario, summary_table, uav_argv
+from experiments.summary import format_telemetry
 
 # ------------------------------------------------------------------------------------------------
 # pure parts
@@ -323,7 +315,7 @@ async def test_run_interrupted_stops_every_child(tmp_path, fake_cli):
 
 
 def test_compare_combinations_and_flags():
-    from uavedge.compare import combinations
+    from experiments.compare import combinations
 
     assert combinations(["a", "b"], ["x", "y"]) == [("a", "x"), ("a", "y"), ("b", "x"), ("b", "y")]
     combos = combinations(["paper-sinr"], ["paper"], ["paper-sinr", "blackout"])
@@ -355,7 +347,7 @@ async def test_run_interrupted_in_flight_stops_every_child(tmp_path, fake_cli):
 
 
 def test_plant_flags_come_before_the_users_agent_flags(tmp_path):
-    from uavedge.scenario import PLANTS, RunConfig, uav_argv
+    from experiments.runner import RunConfig, uav_argv
 
     real = uav_argv(
         RunConfig(profile="nominal", agent_args=("--gust", "0")),
@@ -366,8 +358,8 @@ def test_plant_flags_come_before_the_users_agent_flags(tmp_path):
         tmp_path / "t.csv",
         tmp_path / "k",
     )
-    assert real[-6:] == [*PLANTS["realistic"], "--gust", "0"]  # the user's --gust comes last, so it wins
+    assert real[-4:] == ["--plant", "realistic", "--gust", "0"]  # the user's --gust comes last, so it wins
     ideal = uav_argv(
         RunConfig(profile="nominal", plant="ideal"), "127.0.0.1:1", 2, 0.0, 1.0, tmp_path / "t.csv", tmp_path / "k"
     )
-    assert "--plant-mismatch" not in ideal and "--gust" not in ideal
+    assert ideal[-2:] == ["--plant", "ideal"] and "--gust" not in ideal

@@ -1,11 +1,27 @@
-"""Whole missions in virtual time (sans-IO agent + impaired link + PD fake edge, no sockets, no CasADi):
-each policy against the situations the scenarios judge."""
+"""Whole missions in virtual time (the real agent core and the real edge core with the real NMPC, over a
+seeded link model, no sockets): each policy against the situations the scenarios judge."""
 
 import numpy as np
 import pytest
 
-from uav_agent import harness as H
+pytest.importorskip("casadi")
+
+from edge_service.control import Solution, hover_solution
+from experiments import lab as H
 from uav_agent.agent import AgentConfig
+
+
+class Flaky:
+    """The real NMPC, but every n-th solve fails (a solver that sometimes finds no solution)."""
+
+    def __init__(self, inner, every):
+        self.inner, self.every, self.n = inner, every, 0
+        self.params, self.horizon = inner.params, inner.horizon
+
+    def solve(self, x0, u_prev, refs) -> Solution:
+        self.n += 1
+        sol = self.inner.solve(x0, u_prev, refs)
+        return hover_solution(self.params, self.horizon) if self.n % self.every == 0 else sol
 
 
 def sim(policy, link, duration=30.0, **kw):
@@ -83,7 +99,8 @@ def test_edge_restart_new_session_and_clock_offsets():
 
 def test_failed_solves_are_skipped_not_applied():
     cfg = AgentConfig(duration=10, physics_hz=200, seed=1)
-    r = H.simulate(cfg, H.nominal(), edge=H.FakeEdge(b"k" * 32, fail_every=4))
+    mpc = H.mpc_factory()
+    r = H.simulate(cfg, H.nominal(), controller=lambda period: Flaky(mpc(period), 4))
     assert r.stats["commands_failed"] > 20
     assert r.switch_times("onboard") == []
     ks = r.column("k")
@@ -98,5 +115,5 @@ def test_busy_edge_skipping_ticks_is_bridged_not_a_switch():
     r = sim("resilient", H.nominal(), 16, edge_stalls=stalls)
     assert r.switch_times("onboard") == []
     assert r.stats["ticks_pid_fill"] > 0
-    dead = H.VirtualLink(phases=[H.Phase(a, b, up_loss=1.0, down_loss=1.0) for a, b in stalls])
+    dead = H.PhaseLink(phases=[H.Phase(a, b, up_loss=1.0, down_loss=1.0) for a, b in stalls])
     assert len(sim("resilient", dead, 16).switch_times("onboard")) == 3

@@ -29,9 +29,10 @@ def test_input_is_saturated_before_the_llc():
     assert v.u[0] == CRAZYFLIE.t_max and v.u[1] == CRAZYFLIE.angle_max and v.u[2] == -CRAZYFLIE.angle_max
 
 
-def test_physics_rate_below_200_hz_refused():
-    with pytest.raises(ValueError):
-        Vehicle(physics_hz=100)
+@pytest.mark.parametrize("hz", [0.0, -5.0, float("nan")])
+def test_a_physics_rate_that_is_not_positive_is_refused(hz):
+    with pytest.raises(ValueError, match="physics_hz"):
+        Vehicle(physics_hz=hz)
 
 
 def test_steady_wind_pushes_downwind():

@@ -8,9 +8,7 @@ import math
 import numpy as np
 import pytest
 
-from uavedge import missions
-from uavedge.params import E_TH_M, S_TH_DB
-from uavedge.summary import (
+from experiments.summary import (
     extract_switches,
     format_telemetry,
     last_stats,
@@ -21,6 +19,8 @@ from uavedge.summary import (
     tracking_metrics,
     windows_below,
 )
+from uavedge import missions
+from uavedge.params import E_TH_M, S_TH_DB
 
 DT = 0.05
 

@@ -262,7 +262,7 @@ def test_uav_side_never_imports_casadi_or_the_edge():
     import sys
 
     code = (
-        "import sys, uav_agent.cli, uav_agent.client, uav_agent.harness, uav_agent.agent; "
+        "import sys, uav_agent.cli, uav_agent.client, uav_agent.agent; "
         "bad = [m for m in sys.modules if m.split('.')[0] in ('casadi', 'edge_service')]; "
         "assert not bad, bad"
     )

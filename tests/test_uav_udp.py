@@ -1,18 +1,22 @@
-"""The agent's UDP shell over real loopback sockets, against a fake edge (a sans-IO PD stand-in speaking the
-real wire protocol) and, when it can serve, the real edge service."""
+"""The agent's UDP shell over real loopback sockets, against the real edge service: in this process (its
+asyncio shell and core, with the real NMPC) and, in the slow test, as a separate `uavedge edge serve` process.
+Nothing here sleeps to shape a scenario: each step waits for the condition it needs, with a timeout."""
 
 import asyncio
 import json
 import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
 
+pytest.importorskip("casadi")
+
+from edge_service.server import EdgeConfig, EdgeServer
 from uav_agent.agent import AgentConfig
 from uav_agent.client import run_agent
-from uav_agent.harness import FakeEdge
 from uav_agent.telemetry import COLUMNS, read_csv
 from uavedge import modem_feed
 from uavedge.keys import write_key
@@ -22,66 +26,47 @@ UAVEDGE = str(Path(sys.executable).with_name("uavedge"))
 KEY = b"u" * 32
 
 
-class _Proto(asyncio.DatagramProtocol):
-    def __init__(self, server):
-        self.server = server
+async def until(cond, timeout, what):
+    """Wait until ``cond()`` holds (checked every 10 ms), or fail after ``timeout`` s saying ``what``."""
+    deadline = time.monotonic() + timeout
+    while not cond():
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out after {timeout} s waiting for {what}")
+        await asyncio.sleep(0.01)
 
-    def datagram_received(self, data, addr):
-        self.server.on_datagram(data, addr)
 
-
-class FakeEdgeServer:
-    """FakeEdge behind a UDP socket on 127.0.0.1, ticking at 20 Hz to the newest state's address."""
+class Edge:
+    """The real edge service (shell + core + NMPC) in this process, on 127.0.0.1."""
 
     def __init__(self, key=KEY, port=0):
-        self.key, self.port = key, port
-        self.edge = FakeEdge(key)
-        self.addr = None
-        self.transport = None
+        self.server = EdgeServer(key, EdgeConfig(port=port))
+        self.stop_event = asyncio.Event()
         self.task = None
-        self.first_state = asyncio.Event()
 
     async def start(self):
-        loop = asyncio.get_running_loop()
-        self.transport, _ = await loop.create_datagram_endpoint(
-            lambda: _Proto(self), local_addr=("127.0.0.1", self.port)
-        )
-        self.port = self.transport.get_extra_info("sockname")[1]
-        self.task = asyncio.create_task(self._tick())
+        self.port = (await self.server.start())[1]
+        self.task = asyncio.create_task(self.server.run(self.stop_event))
         return self
 
-    def on_datagram(self, data, addr):
-        loop = asyncio.get_running_loop()
-        before = self.edge.state
-        for reply in self.edge.on_datagram(data, loop.time()):
-            self.transport.sendto(reply, addr)
-        if self.edge.state is not before:
-            self.addr = addr
-            self.first_state.set()
-
-    async def _tick(self):
-        loop = asyncio.get_running_loop()
-        while True:
-            await asyncio.sleep(0.05)
-            d = self.edge.tick(loop.time())
-            if d is not None and self.addr is not None:
-                self.transport.sendto(d, self.addr)
+    @property
+    def stats(self):
+        return self.server.stats
 
     async def stop(self):
-        self.task.cancel()
-        self.transport.close()
-        await asyncio.sleep(0)
+        self.stop_event.set()
+        await asyncio.wait_for(self.task, 10)
 
 
-async def test_agent_flies_against_fake_edge(tmp_path):
-    edge = await FakeEdgeServer().start()
+async def test_agent_flies_against_the_edge(tmp_path):
+    edge = await Edge().start()
     log = tmp_path / "t.csv"
     cfg = AgentConfig(mission=Hover(), duration=2.0, seed=1)
     with open(log, "w", newline="") as fh:
         res = await asyncio.wait_for(
             run_agent(cfg, KEY, ("127.0.0.1", edge.port), bind=("127.0.0.1", 0), log_stream=fh, install_signals=False),
-            20,
+            30,
         )
+    await until(lambda: edge.stats["bye_rx"] == 1, 5, "the agent's bye")
     await edge.stop()
     st = res.core.stats
     assert st["welcomes_rx"] == 1 and st["commands_applied"] > 10 and st["time_sync_rx"] > 2
@@ -90,25 +75,27 @@ async def test_agent_flies_against_fake_edge(tmp_path):
     assert list(rows[0].keys())[: len(COLUMNS)] == list(COLUMNS)
     assert len(rows) >= 50 and rows[-1]["mode"] == "edge"
     assert res.max_error_m is None or res.max_error_m < 0.05
-    assert any(m.type == "bye" for m in edge.edge.received)
-    # the edge clock (loop.time) and the agent's (unix time) differ by decades: the offset is estimated
-    assert abs(res.core.offset) > 1e6
+    assert edge.stats["sessions_closed"] == 1  # the bye closed the session
 
 
 async def test_agent_survives_edge_restart():
-    edge = await FakeEdgeServer().start()
+    edge = await Edge().start()
     port = edge.port
-    cfg = AgentConfig(mission=Hover(), duration=5.0, seed=1)
+    cfg = AgentConfig(mission=Hover(), duration=30.0, seed=1)
     stop = asyncio.Event()
+    cores = []
     agent = asyncio.create_task(
-        run_agent(cfg, KEY, ("127.0.0.1", port), bind=("127.0.0.1", 0), install_signals=False, stop=stop)
+        run_agent(
+            cfg, KEY, ("127.0.0.1", port), bind=("127.0.0.1", 0), install_signals=False, stop=stop, on_core=cores.append
+        )
     )
-    await asyncio.wait_for(edge.first_state.wait(), 5)
-    await asyncio.sleep(1.0)  # fly on the edge for a second (real time is the point here)
-    await edge.stop()  # the edge crashes ...
-    await asyncio.sleep(1.5)
-    edge2 = await FakeEdgeServer(port=port).start()  # ... and comes back as a new process (new epoch)
-    res = await asyncio.wait_for(agent, 20)
+    await until(lambda: cores and cores[0].stats["commands_applied"] >= 20, 15, "20 commands applied")
+    await edge.stop()  # the edge goes away ...
+    await until(lambda: cores[0].mode == "onboard", 5, "the switch to onboard")
+    edge2 = await Edge(port=port).start()  # ... and comes back as a new process (new epoch)
+    await until(lambda: cores[0].stats["edge_sessions"] == 2 and cores[0].mode == "edge", 15, "the return to the edge")
+    stop.set()
+    res = await asyncio.wait_for(agent, 10)
     await edge2.stop()
     st = res.core.stats
     assert st["switches_to_onboard"] >= 1 and st["switches_to_edge"] >= 1
@@ -140,7 +127,7 @@ async def test_cli_fly_sinr_feed_and_sigterm(tmp_path):
     kf = _key_file(tmp_path)
     from uavedge.keys import load_key
 
-    edge = await FakeEdgeServer(key=load_key(kf)).start()
+    edge = await Edge(key=load_key(kf)).start()
     log = tmp_path / "fly.csv"
     proc = await asyncio.create_subprocess_exec(
         UAVEDGE,
@@ -180,10 +167,9 @@ async def test_cli_fly_sinr_feed_and_sigterm(tmp_path):
                 await asyncio.sleep(0.25)
 
         feed = asyncio.create_task(feeder())
-        await asyncio.wait_for(edge.first_state.wait(), 10)
-        await asyncio.sleep(1.0)
+        await until(lambda: edge.stats["commands_tx"] >= 20, 20, "the agent to fly on the edge")
         sinr[0] = 2.0  # the SINR dips below s_th = 6 dB
-        await asyncio.sleep(1.0)
+        await until(lambda: log.is_file() and ",sinr," in log.read_text(), 10, "a row whose reason is sinr")
         feed.cancel()
         tr.close()
         proc.send_signal(signal.SIGTERM)
@@ -201,15 +187,13 @@ async def test_cli_fly_sinr_feed_and_sigterm(tmp_path):
     rows = read_csv(log)
     assert rows and "sinr" in {r["reason"] for r in rows}
     # unix_t is true unix time although the agent's clock is an hour behind
-    import time
-
     assert abs(float(rows[-1]["unix_t"]) - time.time()) < 60
 
 
 def test_cli_rejects_bad_flags(tmp_path, monkeypatch):
     from typer.testing import CliRunner
 
-    from uavedge.cli import app
+    from experiments.cli import app
 
     kf = _key_file(tmp_path)
     runner = CliRunner()

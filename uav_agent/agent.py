@@ -26,14 +26,18 @@ import numpy as np
 from uav_agent.kpi import FRESH, STALE, STALE_BOUND_S, KpiMonitor, KpiSample
 from uav_agent.pid import PositionPid
 from uav_agent.planner import FallbackPlanner
-from uav_agent.sim import VICON_ATT_STD, VICON_POS_STD, VICON_VEL_STD, Odometry, Vehicle, Wind
+from uav_agent.sim import VICON_ATT_STD, VICON_POS_STD, VICON_VEL_STD, Odometry, SimVehicle, Vehicle, Wind
 from uav_agent.sinr import SILENT_TIMEOUT_S, SinrMonitor
 from uav_agent.switch import EDGE, ONBOARD, KpiView, default_fallback, make_policy
+from uav_agent.vehicle import VehicleIO
 from uavedge import modem_feed, wire
+from uavedge.arrays import Vec
 from uavedge.clock import TimeSyncFilter
 from uavedge.missions import Circle, Mission
+from uavedge.model import hover_state
 from uavedge.params import CRAZYFLIE, MPC_DT_S, VehicleParams
 from uavedge.stats import Stats
+from uavedge.telemetry import Reason, Source
 
 COUNTERS = (
     "commands_rx",
@@ -65,6 +69,7 @@ COUNTERS = (
     "ticks_pid_fill",
 )
 
+KPI_SPEEDS = ("measured", "reference", "max")  # v of Eq. 8-9, see AgentCore._kpi_speed
 HOLD_PERIODS = 1.5  # a command covers its own period plus half a period of arrival jitter
 SLEW = (40.0, 3.0, 3.0)  # bumpless-transfer rate limits: thrust m/s^2 per s, roll and pitch rad/s
 
@@ -111,8 +116,37 @@ class _Cmd:
     applied: bool = False
 
 
+@dataclass(frozen=True)
+class CommandRecord:
+    """One received command as the agent judged it (kept only with ``record_commands``; benches read them)."""
+
+    t_arrival: float
+    verdict: str
+    status: str
+    solve_ms: float
+    l_loop: float
+
+
+def sim_vehicle(cfg: AgentConfig, now: float) -> SimVehicle:
+    """The simulated vehicle of ``cfg``: hovering at the mission's start, the plant's parameters and wind."""
+    x0 = hover_state(cfg.mission.reference(0.0).p)
+    vehicle = Vehicle(x0, cfg.plant or cfg.vehicle, cfg.wind, physics_hz=cfg.physics_hz, seed=cfg.seed)
+    odom = Odometry(
+        cfg.sensor_rate, cfg.pos_noise, cfg.vel_noise, cfg.att_noise, seed=None if cfg.seed is None else cfg.seed + 1
+    )
+    return SimVehicle(vehicle, odom, now)
+
+
 class AgentCore:
-    def __init__(self, cfg: AgentConfig, key: bytes, now: float, epoch: int | None = None) -> None:
+    def __init__(
+        self,
+        cfg: AgentConfig,
+        key: bytes,
+        now: float,
+        epoch: int | None = None,
+        vehicle: VehicleIO | None = None,
+        record_commands: bool = False,
+    ) -> None:
         self.cfg = cfg
         self.sealer = wire.Sealer(key, cfg.uav_id, epoch)
         self.opener = wire.Opener(key, wire.EDGE_TO_UAV)
@@ -124,27 +158,19 @@ class AgentCore:
         self.planner = FallbackPlanner(cfg.mission, cfg.fallback or default_fallback(cfg.policy))
         self.pid = PositionPid(p=cfg.vehicle)
         self.t0 = now if cfg.start_at is None else cfg.start_at
-        x0 = np.zeros(8)
-        x0[:3] = cfg.mission.reference(0.0).p
-        self.vehicle = Vehicle(x0, cfg.plant or cfg.vehicle, cfg.wind, physics_hz=cfg.physics_hz, seed=cfg.seed)
-        self.odom = Odometry(
-            cfg.sensor_rate,
-            cfg.pos_noise,
-            cfg.vel_noise,
-            cfg.att_noise,
-            seed=None if cfg.seed is None else cfg.seed + 1,
-        )
-        self.x_meas = self.odom.measure(self.vehicle.x)
+        self.vehicle: VehicleIO = vehicle if vehicle is not None else sim_vehicle(cfg, now)
+        self.x_meas: Vec = hover_state(cfg.mission.reference(0.0).p)  # until the first measurement
         self.t_sim = now
+        self.commands: list[CommandRecord] | None = [] if record_commands else None
+        self.sync_rtts: list[tuple[float, float]] = []  # (t, rtt) of each time-sync sample, with record_commands
         self.u = np.array(cfg.vehicle.u_hover)
-        self.mode, self.reason = ONBOARD, "no_session"
+        self.mode, self.reason = ONBOARD, Reason.NO_SESSION
         self.offset: float | None = None  # time-sync estimate, edge clock - agent clock
         self.edge_epoch: int | None = None
         self.session_open = False
         self.cmd: _Cmd | None = None
-        self.source = "pid"
+        self.source = Source.PID
         self._slewing = False
-        self._next_state = now
         self._next_control = now
         self._next_sync = now
         self._next_hello = now
@@ -178,7 +204,10 @@ class AgentCore:
             b = msg.body
             if "t2" in b and "t3" in b and self._adopt_edge(msg.epoch):
                 self.stats.inc("time_sync_rx")
-                if self.sync.add(b["t1"], b["t2"], b["t3"], now) is not None:
+                sample = self.sync.add(b["t1"], b["t2"], b["t3"], now)
+                if sample is not None:
+                    if self.commands is not None:
+                        self.sync_rtts.append((now, sample.rtt))
                     self.offset = self.sync.offset(now)
                     if now - b["t1"] <= self.cfg.stale_bound:
                         self._last_link_ok = now  # a fast round trip: link and edge alive
@@ -224,6 +253,8 @@ class AgentCore:
         self.session_open = True
         speed = self._kpi_speed(now)
         verdict, sample = self.kpi.on_command(now, b, speed, self.offset)
+        if self.commands is not None:
+            self.commands.append(CommandRecord(now, verdict, b["status"], b["solve_ms"], now - b["t_capture"]))
         if verdict != FRESH:
             self.stats.inc(f"commands_{verdict}")
         self._tick_verdict = verdict
@@ -263,14 +294,12 @@ class AgentCore:
     def step(self, now: float) -> tuple[list[bytes], dict[str, Any] | None]:
         """Advance to ``now``: physics, due datagrams, and the control tick if due."""
         out: list[bytes] = []
-        dt = now - self.t_sim
-        if dt > 0:
-            self.vehicle.step(self.u, dt)
-            self.t_sim = now
+        self.vehicle.advance(now)
+        self.t_sim = max(self.t_sim, now)
         t = self.mission_time(now)
-        if now >= self._next_state:
-            self._next_state = max(self._next_state + self.odom.period, now - self.odom.period)
-            self.x_meas = self.odom.measure(self.vehicle.x)
+        x = self.vehicle.odometry(now)
+        if x is not None:
+            self.x_meas = x
             body = {"x": [float(v) for v in self.x_meas], "t_capture": now, "t_mission": t}
             off = self.offset
             if off is not None:
@@ -320,18 +349,18 @@ class AgentCore:
         if decision.mode != self.mode:
             if decision.mode == ONBOARD:
                 self.stats.inc("switches_to_onboard")
-                self.planner.engage(t, self.vehicle.x[:3])
+                self.planner.engage(t, self.x_meas[:3])
             else:
                 self.planner.release()
-                self.stats.inc("edge_engagements" if decision.reason == "engaged" else "switches_to_edge")
+                self.stats.inc("edge_engagements" if decision.reason == Reason.ENGAGED else "switches_to_edge")
         self.mode, self.reason = decision.mode, decision.reason
         ref = self.cfg.mission.reference(t)  # computed once per tick: the PID's target on the edge, and the log's
         target = self.planner.reference(t) if self.mode == ONBOARD else ref
         u_pid = self.pid.update(period, self.x_meas, target)  # hot standby: runs every tick
-        u_target, source = u_pid, "pid"
+        u_target, source = u_pid, Source.PID
         if self.mode == EDGE:
             u_target, source = self._edge_input(now, u_pid)
-        family_changed = (source in ("pid", "pid_fill")) != (self.source in ("pid", "pid_fill"))
+        family_changed = source.onboard != self.source.onboard
         if family_changed:
             self._slewing = True
         if self._slewing:
@@ -343,12 +372,13 @@ class AgentCore:
             u_new = u_target
         p = self.cfg.vehicle
         self.u = np.clip(u_new, p.u_min, p.u_max)
+        self.vehicle.setpoint(self.u, now)
         self.source = source
         self.stats.inc("ticks")
         self.stats.inc("ticks_edge" if self.mode == EDGE else "ticks_onboard")
-        if source == "plan":
+        if source == Source.PLAN:
             self.stats.inc("ticks_plan")
-        elif source == "pid_fill":
+        elif source == Source.PID_FILL:
             self.stats.inc("ticks_pid_fill")
         return self._row(now, t, view, ref, target, source)
 
@@ -357,7 +387,7 @@ class AgentCore:
         """False for the ``edge-only`` baseline: no onboard controller, not even to fill gaps."""
         return self.cfg.policy != "edge-only"
 
-    def _edge_input(self, now: float, u_pid: np.ndarray) -> tuple[np.ndarray, str]:
+    def _edge_input(self, now: float, u_pid: Vec) -> tuple[Vec, Source]:
         """The newest command over its own period, then its plan, then a gap filler; never a re-applied command.
 
         With an onboard controller, the plan is played while the command's state is younger than the stale
@@ -366,26 +396,26 @@ class AgentCore:
         level hover input ("hover")."""
         c = self.cmd
         if self.has_onboard:
-            fill, fill_source, plan_age_limit = u_pid, "pid_fill", self.cfg.stale_bound
+            fill, fill_source, plan_age_limit = u_pid, Source.PID_FILL, self.cfg.stale_bound
         else:
-            fill, fill_source, plan_age_limit = np.array(self.cfg.vehicle.u_hover, dtype=float), "hover", math.inf
+            fill, fill_source, plan_age_limit = np.array(self.cfg.vehicle.u_hover, dtype=float), Source.HOVER, math.inf
         if c is None:
             return fill, fill_source
         age = now - c.t_arrival
         if not c.applied:
             c.applied = True
             self.stats.inc("commands_applied")
-            return c.u, "mpc"
+            return c.u, Source.MPC
         if age < HOLD_PERIODS * self.kpi.t_exec:
-            return c.u, "mpc"  # still within its own period (+ jitter margin; the tick is faster than commands)
+            return c.u, Source.MPC  # still within its own period (+ jitter margin; the tick is faster than commands)
         if c.plan and now - c.t_capture <= plan_age_limit:
             j = int(age / self.kpi.t_exec)
             if j < len(c.plan):
-                return np.array(c.plan[j], dtype=float), "plan"
+                return np.array(c.plan[j], dtype=float), Source.PLAN
         return fill, fill_source
 
     def _row(self, now: float, t: float, view: KpiView, ref, target, source: str) -> dict[str, Any]:
-        x = self.vehicle.x
+        x = self.vehicle.truth()
         s = self._tick_sample
         row = {
             "t": t,

@@ -2,21 +2,25 @@
 
 from __future__ import annotations
 
-import asyncio
 import json
 import sys
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 import typer
 
 from uav_agent.kpi import STALE_BOUND_S
-from uav_agent.sim import VICON_ATT_STD, VICON_POS_STD, VICON_VEL_STD
+from uav_agent.sim import PLANTS, VICON_ATT_STD, VICON_POS_STD, VICON_VEL_STD
 from uav_agent.sinr import SILENT_TIMEOUT_S
+from uavedge import flags
 from uavedge.keys import KeyError_, load_key
 from uavedge.missions import MISSIONS, by_name
-from uavedge.netaddr import hostport_flag
+from uavedge.runtime import run
 from uavedge.stats import setup_logging
+
+if TYPE_CHECKING:
+    from uav_agent.agent import AgentConfig
 
 app = typer.Typer(
     no_args_is_help=True,
@@ -34,12 +38,6 @@ def _vec3(value: str, flag: str) -> tuple[float, float, float]:
     if len(parts) != 3:
         raise typer.BadParameter(f"expected X,Y,Z in m/s, got {value!r}", param_hint=flag)
     return parts  # type: ignore[return-value]
-
-
-def _positive(value: float, flag: str, allow_zero: bool = False) -> float:
-    if not (value > 0 or (allow_zero and value == 0)) or value != value:
-        raise typer.BadParameter(f"must be {'>= 0' if allow_zero else '> 0'}, got {value}", param_hint=flag)
-    return value
 
 
 @app.command("fly")
@@ -117,19 +115,25 @@ def fly(
     ),
     rate_hz: float | None = typer.Option(None, "--rate", help="Command rate to ask the edge for (Hz)."),
     wind: str | None = typer.Option(None, "--wind", help="Steady wind X,Y,Z in m/s (default: none)."),
-    gust: float = typer.Option(0.0, "--gust", help="Wind gust standard deviation, m/s."),
-    plant_mismatch: float = typer.Option(
-        0.0,
+    plant: str = typer.Option(
+        "ideal",
+        "--plant",
+        help="The simulated vehicle: " + "; ".join(f"'{k}': {v.about}" for k, v in PLANTS.items()) + ". "
+        "--plant-mismatch and --gust override its values.",
+    ),
+    gust: float | None = typer.Option(None, "--gust", help="Wind gust standard deviation, m/s (default: the plant's)."),
+    plant_mismatch: float | None = typer.Option(
+        None,
         "--plant-mismatch",
         help="Make the simulated vehicle differ from the model: attitude time "
-        "constants x(1+F), drag x(1+2F). 0 = exactly the model.",
+        "constants x(1+F), drag x(1+2F); 0 = exactly the model (default: the plant's).",
     ),
     noise: bool = typer.Option(True, "--noise/--no-noise", help="Vicon-like odometry noise (2 mm, 5 mm/s)."),
     log_level: str = typer.Option("WARNING", "--log-level", help="Logging level (stderr)."),
 ) -> None:
     """Fly a mission: stream state to the edge, apply its commands, switch to the onboard PID when the KPIs
     say so. Emits a ready JSON line on start and the stats JSON line on exit (stderr)."""
-    from uav_agent.agent import AgentConfig
+    from uav_agent.agent import KPI_SPEEDS, AgentConfig
     from uav_agent.kpi import LATENCIES
     from uav_agent.planner import TARGETS
     from uav_agent.sim import Wind, mismatched
@@ -137,32 +141,29 @@ def fly(
     from uavedge.params import CRAZYFLIE
 
     setup_logging(log_level)
-    edge_addr = hostport_flag(edge, "--edge")
-    bind_addr = hostport_flag(bind, "--bind")
-    if kpi_port is not None and not 0 <= kpi_port <= 65535:
-        raise typer.BadParameter(f"port {kpi_port} out of range 0-65535", param_hint="--kpi-port")
+    edge_addr = flags.hostport_flag(edge, "--edge")
+    assert edge_addr is not None
+    bind_addr = flags.hostport_flag(bind, "--bind")
+    if kpi_port is not None:
+        flags.in_range(kpi_port, "--kpi-port", 0, 65535)
     try:
         mission_obj = by_name(mission)
     except ValueError as exc:
-        raise typer.BadParameter(str(exc), param_hint="--mission") from None
-    if policy not in POLICIES:
-        raise typer.BadParameter(
-            f"unknown policy {policy!r}; choose one of {', '.join(POLICIES)}", param_hint="--policy"
-        )
-    if fallback is not None and fallback not in TARGETS:
-        raise typer.BadParameter(f"choose one of {', '.join(TARGETS)}", param_hint="--fallback")
-    if latency not in LATENCIES:
-        raise typer.BadParameter(f"choose one of {', '.join(LATENCIES)}", param_hint="--latency")
-    if kpi_speed not in ("measured", "reference", "max"):
-        raise typer.BadParameter("choose one of measured, reference, max", param_hint="--kpi-speed")
+        flags.fail("--mission", str(exc))
+    flags.choice(policy, "--policy", POLICIES)
+    if fallback is not None:
+        flags.choice(fallback, "--fallback", TARGETS)
+    flags.choice(latency, "--latency", LATENCIES)
+    flags.choice(kpi_speed, "--kpi-speed", KPI_SPEEDS)
     if not 0 < len(uav_id) <= 64:
-        raise typer.BadParameter("must be 1 to 64 characters", param_hint="--uav-id")
-    _positive(duration, "--duration")
-    _positive(stale_bound, "--stale-bound")
-    _positive(sinr_timeout, "--sinr-timeout")
-    _positive(gust, "--gust", allow_zero=True)
-    if not 0 <= plant_mismatch <= 1:
-        raise typer.BadParameter(f"must be between 0 and 1, got {plant_mismatch}", param_hint="--plant-mismatch")
+        flags.fail("--uav-id", "must be 1 to 64 characters")
+    flags.positive(duration, "--duration")
+    flags.positive(stale_bound, "--stale-bound")
+    flags.positive(sinr_timeout, "--sinr-timeout")
+    flags.choice(plant, "--plant", PLANTS)
+    gust = PLANTS[plant].gust_std if gust is None else flags.positive(gust, "--gust", allow_zero=True)
+    mismatch = PLANTS[plant].mismatch if plant_mismatch is None else plant_mismatch
+    flags.in_range(mismatch, "--plant-mismatch", 0.0, 1.0)
     for name, val in (
         ("--deadline", deadline),
         ("--timeout", timeout),
@@ -170,22 +171,20 @@ def fly(
         ("--rate", rate_hz),
     ):
         if val is not None:
-            _positive(val, name)
+            flags.positive(val, name)
     if dwell is not None:
-        _positive(dwell, "--dwell", allow_zero=True)
-    for name, val in (("--sensor-rate", sensor_rate), ("--control-rate", control_rate)):
-        if not 1 <= val <= 1000:
-            raise typer.BadParameter(f"must be between 1 and 1000 Hz, got {val}", param_hint=name)
+        flags.positive(dwell, "--dwell", allow_zero=True)
+    flags.in_range(sensor_rate, "--sensor-rate", 1, 1000, "Hz")
+    flags.in_range(control_rate, "--control-rate", 1, 1000, "Hz")
     wind_obj = None
     if wind is not None or gust > 0:
         wind_obj = Wind(mean=_vec3(wind, "--wind") if wind else (0.0, 0.0, 0.0), gust_std=gust)
     try:
         key = load_key(key_file)
     except KeyError_ as exc:
-        typer.echo(f"error: {exc}", err=True)
-        raise typer.Exit(2) from None
+        flags.fail("--key-file", str(exc))
     if start_at is not None and start_at - time.time() > 3600:
-        raise typer.BadParameter("more than an hour in the future", param_hint="--start-at")
+        flags.fail("--start-at", "more than an hour in the future")
     opts = {"deadline": deadline, "dwell": dwell, "timeout": timeout, "threshold": rtt_threshold}
     cfg = AgentConfig(
         uav_id=uav_id,
@@ -208,7 +207,7 @@ def fly(
         pos_noise=VICON_POS_STD if noise else 0.0,
         vel_noise=VICON_VEL_STD if noise else 0.0,
         att_noise=VICON_ATT_STD if noise else 0.0,
-        plant=mismatched(CRAZYFLIE, plant_mismatch) if plant_mismatch else None,
+        plant=mismatched(CRAZYFLIE, mismatch) if mismatch else None,
         seed=seed,
     )
     if rate_hz:
@@ -216,10 +215,17 @@ def fly(
     raise typer.Exit(_run(cfg, key, edge_addr, bind_addr, kpi_port, log_file))
 
 
-def _run(cfg, key, edge_addr, bind_addr, kpi_port, log_file) -> int:
+def _run(
+    cfg: AgentConfig,
+    key: bytes,
+    edge_addr: tuple[str, int],
+    bind_addr: tuple[str, int] | None,
+    kpi_port: int | None,
+    log_file: Path | None,
+) -> int:
     from uav_agent.client import run_agent
 
-    def ready(info):
+    def ready(info: dict[str, Any]) -> None:
         sys.stderr.write(json.dumps(info) + "\n")
         sys.stderr.flush()
 
@@ -228,13 +234,7 @@ def _run(cfg, key, edge_addr, bind_addr, kpi_port, log_file) -> int:
         if log_file is not None:
             stream = sys.stdout if str(log_file) == "-" else open(log_file, "w", newline="")  # noqa: SIM115 - closed below
         try:
-            import uvloop
-
-            runner = uvloop.run
-        except ImportError:  # pragma: no cover
-            runner = asyncio.run
-        try:
-            result = runner(
+            result = run(
                 run_agent(cfg, key, edge_addr, bind=bind_addr, kpi_port=kpi_port, log_stream=stream, ready=ready)
             )
         except OSError as exc:

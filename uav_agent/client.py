@@ -10,17 +10,28 @@ import contextlib
 import dataclasses
 import logging
 import math
-import signal
 import socket
+import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, TextIO
 
 from uav_agent.agent import AgentConfig, AgentCore
 from uav_agent.telemetry import CsvLog
-from uavedge.clock import AgentClock
+from uavedge.runtime import on_stop_signals
 
 log = logging.getLogger("uav_agent")
+
+
+class AgentClock:
+    """The agent's wall clock, optionally skewed by ``offset`` seconds (``--clock-offset``) to prove that
+    nothing depends on the two clocks agreeing."""
+
+    def __init__(self, offset: float = 0.0) -> None:
+        self.offset = float(offset)
+
+    def now(self) -> float:
+        return time.time() + self.offset
 
 
 class _Datagrams(asyncio.DatagramProtocol):
@@ -91,10 +102,12 @@ async def run_agent(
     ready: Callable[[dict[str, Any]], None] | None = None,
     stop: asyncio.Event | None = None,
     install_signals: bool = True,
+    record_commands: bool = False,
+    on_core: Callable[[AgentCore], None] | None = None,
 ) -> RunResult:
     """Fly one mission against the edge at ``edge``; returns when the mission's duration has elapsed or on
-    SIGTERM/SIGINT (or when ``stop`` is set)."""
-    loop = asyncio.get_running_loop()
+    SIGTERM/SIGINT (or when ``stop`` is set). ``on_core`` sees the agent core once it exists (tests and benches
+    read its counters while it flies)."""
     stop = stop or asyncio.Event()
     by_signal = False
 
@@ -103,19 +116,38 @@ async def run_agent(
         by_signal = True
         stop.set()
 
-    if install_signals:
-        for sig in (signal.SIGTERM, signal.SIGINT):
-            with contextlib.suppress(NotImplementedError, RuntimeError):
-                loop.add_signal_handler(sig, on_signal)
+    with contextlib.ExitStack() as stack:
+        if install_signals:
+            stack.enter_context(on_stop_signals(on_signal))
+        result = await _fly(cfg, key, edge, bind, kpi_port, log_stream, ready, stop, record_commands, on_core)
+    result.stopped_by_signal = by_signal
+    return result
+
+
+async def _fly(
+    cfg: AgentConfig,
+    key: bytes,
+    edge: tuple[str, int],
+    bind: tuple[str, int] | None,
+    kpi_port: int | None,
+    log_stream: TextIO | None,
+    ready: Callable[[dict[str, Any]], None] | None,
+    stop: asyncio.Event,
+    record_commands: bool,
+    on_core: Callable[[AgentCore], None] | None,
+) -> RunResult:
+    loop = asyncio.get_running_loop()
     clock = AgentClock(cfg.clock_offset)
     if cfg.start_at is not None:  # unix time -> the agent's clock
         cfg = dataclasses.replace(cfg, start_at=cfg.start_at + cfg.clock_offset)
     resolved = await _resolve(edge[0], edge[1], stop)
-    core = AgentCore(cfg, key, clock.now())
+    core = AgentCore(cfg, key, clock.now(), record_commands=record_commands)
+    if on_core is not None:
+        on_core(core)
     tracker = _Tracker(cfg.mission.lead_in_s)
     csv = CsvLog(log_stream) if log_stream is not None else None
     if resolved is None:
-        return RunResult(core, 0, by_signal, None, None)
+        return RunResult(core, 0, False, None, None)
     edge_addr, family = resolved
     if bind is None:
         bind = ("::", 0) if family == socket.AF_INET6 else ("0.0.0.0", 0)
@@ -183,4 +215,4 @@ async def run_agent(
         transport.close()
         if feed_transport is not None:
             feed_transport.close()
-    return RunResult(core, csv.rows if csv else n_rows, by_signal, tracker.rmse(), tracker.max if tracker.n else None)
+    return RunResult(core, csv.rows if csv else n_rows, False, tracker.rmse(), tracker.max if tracker.n else None)

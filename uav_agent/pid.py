@@ -20,7 +20,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from uavedge.arrays import Vec
 from uavedge.missions import Reference
+from uavedge.model import tilt_for
 from uavedge.params import CRAZYFLIE, VehicleParams
 
 
@@ -54,19 +56,16 @@ class PositionPid:
     def reset(self) -> None:
         self.integral[:] = 0.0
 
-    def _to_input(self, acc: np.ndarray, x: np.ndarray) -> np.ndarray:
-        """Invert Eq. 1: a_x = T cos(phi) sin(theta), a_y = -T sin(phi), a_z = T cos(phi) cos(theta) - g."""
-        fx, fy, fz = acc[0], acc[1], acc[2] + self.p.g
-        fz = max(fz, 0.1 * self.p.g)
-        theta = math.atan2(fx, fz)
-        phi = math.atan2(-fy, math.hypot(fx, fz))
-        # thrust from the vertical balance at the vehicle's actual attitude (the LLC lags the reference)
-        cphi, cth = math.cos(x[6]), math.cos(x[7])
-        thrust = fz / max(cphi * cth, 0.5)
+    def _to_input(self, acc: Vec, x: Vec) -> Vec:
+        """The inverse of Eq. 1 (:func:`uavedge.model.tilt_for`) for the attitude; the thrust from the vertical
+        balance at the vehicle's actual attitude (the LLC lags the reference), then the inner attitude boost."""
+        f = np.array([acc[0], acc[1], max(acc[2] + self.p.g, 0.1 * self.p.g)])
+        _, phi, theta = tilt_for(f)
+        thrust = f[2] / max(math.cos(x[6]) * math.cos(x[7]), 0.5)
         b = self.g.att_boost
         return np.array([thrust, phi + b * (phi - x[6]), theta + b * (theta - x[7])])
 
-    def update(self, dt: float, x: np.ndarray, ref: Reference) -> np.ndarray:
+    def update(self, dt: float, x: Vec, ref: Reference) -> Vec:
         x = np.asarray(x, dtype=float)
         pos, vel = x[:3], x[3:6]
         e = ref.p - pos

@@ -12,7 +12,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from uavedge.model import dynamics, hover_state, rk4_step, saturate
+from uavedge.arrays import ArrayLike, Vec
+from uavedge.model import hover_state, rk4_step, saturate
 from uavedge.params import CRAZYFLIE, NX, VehicleParams
 
 PHYSICS_HZ = 400.0  # physics substeps per second (>= 200 Hz)
@@ -38,6 +39,27 @@ def mismatched(p: VehicleParams, f: float) -> VehicleParams:
 
 
 @dataclass(frozen=True)
+class Plant:
+    """A named simulated vehicle: how far it is from the MPC's model, and its gusts."""
+
+    mismatch: float  # see :func:`mismatched`
+    gust_std: float  # m/s
+    about: str
+
+
+# The MPC's model is Eq. 1 with the Crazyflie parameters; a real vehicle never matches its model exactly, and the
+# paper flew a real one. ``realistic`` (the default of every scenario) makes the plant's attitude response 20 %
+# slower and its drag 40 % larger than the model and adds 0.3 m/s wind gusts. ``ideal`` flies the model itself:
+# then the edge's delay compensation is exact and even 1 s of uplink latency costs almost no tracking accuracy,
+# which no real UAV shows.
+PLANTS: dict[str, Plant] = {
+    "realistic": Plant(0.2, 0.3, "not exactly the MPC's model: attitude 20% slower, drag 40% larger, 0.3 m/s gusts"),
+    "ideal": Plant(0.0, 0.0, "the model itself, no wind"),
+}
+DEFAULT_PLANT = "realistic"  # what scenarios fly (``uav fly`` alone flies ``ideal`` unless told)
+
+
+@dataclass(frozen=True)
 class Wind:
     """A steady wind ``mean`` (m/s, world frame) plus Ornstein-Uhlenbeck gusts of std ``gust_std`` (m/s)
     and correlation time ``gust_tau`` (s). It enters Eq. 1's linear drag: -A (v - w) = -A v + A w."""
@@ -58,10 +80,10 @@ class Vehicle:
         physics_hz: float = PHYSICS_HZ,
         seed: int | None = None,
     ) -> None:
-        if physics_hz < 200:
-            raise ValueError("physics_hz must be >= 200")
+        if not physics_hz > 0:
+            raise ValueError("physics_hz must be > 0")
         self.p = p
-        self.x = hover_state() if x0 is None else np.array(x0, dtype=float)
+        self.x: Vec = hover_state() if x0 is None else np.array(x0, dtype=float)
         if self.x.shape != (NX,):
             raise ValueError(f"x0 must have {NX} elements")
         self.wind = wind
@@ -81,7 +103,7 @@ class Vehicle:
         vw = np.asarray(w.mean, dtype=float) + self._gust
         return np.array([self.p.a_x, self.p.a_y, self.p.a_z]) * vw
 
-    def step(self, u, dt: float) -> np.ndarray:
+    def step(self, u: ArrayLike, dt: float) -> Vec:
         """Advance ``dt`` seconds with ``u`` = [T, phi_ref, theta_ref] held; returns the new true state."""
         self.u = saturate(u, self.p)
         if dt <= 0:
@@ -92,25 +114,10 @@ class Vehicle:
             d = self._wind_accel(h)
             if d is None:
                 self.x = rk4_step(self.x, self.u, h, self.p)
-            else:
-                self.x = _rk4_disturbed(self.x, self.u, h, self.p, d)
+            else:  # the wind's drag term, constant over the substep
+                self.x = rk4_step(self.x, self.u, h, self.p, disturbance=np.concatenate([np.zeros(3), d, np.zeros(2)]))
             self.t += h
         return self.x
-
-
-def _rk4_disturbed(x, u, h, p, d_acc) -> np.ndarray:
-    """RK4 of Eq. 1 (the shared :func:`dynamics`) plus a constant acceleration disturbance on v."""
-    d = np.zeros(NX)
-    d[3:6] = d_acc
-
-    def f(y):
-        return dynamics(y, u, p) + d
-
-    k1 = f(x)
-    k2 = f(x + h / 2 * k1)
-    k3 = f(x + h / 2 * k2)
-    k4 = f(x + h * k3)
-    return x + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
 
 
 # Vicon-like odometry noise (1 sigma): 2 mm position, 5 mm/s velocity, 0.2 mrad attitude.
@@ -138,7 +145,42 @@ class Odometry:
         self.std = np.array([pos_std] * 3 + [vel_std] * 3 + [att_std] * 2)
         self.rng = np.random.default_rng(seed)
 
-    def measure(self, x: np.ndarray) -> np.ndarray:
+    def measure(self, x: Vec) -> Vec:
         if not self.std.any():
             return np.array(x, dtype=float)
         return np.asarray(x, dtype=float) + self.std * self.rng.standard_normal(NX)
+
+
+class SimVehicle:
+    """The simulated vehicle behind the :class:`~uav_agent.vehicle.VehicleIO` interface: Eq. 1 physics
+    (:class:`Vehicle`) with wind, sampled by a Vicon-like :class:`Odometry` at its rate."""
+
+    def __init__(self, vehicle: Vehicle, odometry: Odometry, now: float) -> None:
+        self.vehicle = vehicle
+        self.odom = odometry
+        self.t = now
+        self.u = np.array(vehicle.p.u_hover, dtype=float)
+        self._next_sample = now
+
+    @property
+    def sensor_period(self) -> float:
+        return self.odom.period
+
+    def advance(self, now: float) -> None:
+        dt = now - self.t
+        if dt > 0:
+            self.vehicle.step(self.u, dt)
+            self.t = now
+
+    def odometry(self, now: float) -> Vec | None:
+        if now < self._next_sample:
+            return None
+        self._next_sample = max(self._next_sample + self.odom.period, now - self.odom.period)
+        return self.odom.measure(self.vehicle.x)
+
+    def setpoint(self, u: Vec, now: float) -> None:
+        self.advance(now)
+        self.u = np.array(u, dtype=float)
+
+    def truth(self) -> Vec:
+        return self.vehicle.x

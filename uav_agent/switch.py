@@ -31,8 +31,9 @@ from dataclasses import dataclass
 
 from uav_agent import sinr as sinr_mod
 from uavedge.params import E_TH_M, MPC_DT_S, S_TH_DB
+from uavedge.telemetry import Mode, Reason
 
-EDGE, ONBOARD = "edge", "onboard"
+EDGE, ONBOARD = Mode.EDGE, Mode.ONBOARD
 POLICIES = ("resilient", "paper", "timeout", "rtt", "edge-only", "onboard-only")
 
 
@@ -55,16 +56,16 @@ class KpiView:
 
 @dataclass(frozen=True)
 class Decision:
-    mode: str
-    reason: str
+    mode: Mode
+    reason: Reason
 
 
-def _sinr_bad(k: KpiView, threshold: float) -> str | None:
+def _sinr_bad(k: KpiView, threshold: float) -> Reason | None:
     """``sinr``/``sinr_silent`` if the SINR switch must open against ``threshold``, else None."""
     if k.sinr_status == sinr_mod.SILENT:
-        return "sinr_silent"
+        return Reason.SINR_SILENT
     if k.sinr_db is not None and k.sinr_status != sinr_mod.UNKNOWN and k.sinr_db < threshold:
-        return "sinr"
+        return Reason.SINR
     return None
 
 
@@ -78,10 +79,10 @@ class Policy:
     def update(self, now: float, k: KpiView) -> Decision:
         raise NotImplementedError
 
-    def _go(self, mode: str, reason: str) -> Decision:
+    def _go(self, mode: Mode, reason: Reason) -> Decision:
         if mode == EDGE and not self.engaged:
             self.engaged = True
-            reason = "engaged"
+            reason = Reason.ENGAGED
         self.mode = mode
         return Decision(mode, reason)
 
@@ -100,10 +101,10 @@ class PaperSwitch(Policy):
         if bad:
             return self._go(ONBOARD, bad)
         if not self.engaged and k.since_fresh == math.inf:
-            return self._go(ONBOARD, "no_session")
+            return self._go(ONBOARD, Reason.NO_SESSION)
         if k.e_window is not None and k.e_window > self.e_th:
-            return self._go(ONBOARD, "error")
-        return self._go(EDGE, "recovered" if self.mode == ONBOARD and self.engaged else "ok")
+            return self._go(ONBOARD, Reason.ERROR)
+        return self._go(EDGE, Reason.RECOVERED if self.mode == ONBOARD and self.engaged else Reason.OK)
 
 
 class ResilientSwitch(Policy):
@@ -141,29 +142,29 @@ class ResilientSwitch(Policy):
         alive = k.since_link_ok < k.since_fresh and k.since_link_ok <= self.deadline
         return self.compute_deadline if alive else self.deadline
 
-    def _trip(self, k: KpiView) -> str | None:
+    def _trip(self, k: KpiView) -> Reason | None:
         bad = _sinr_bad(k, self.s_th)
         if bad:
             return bad
         if k.since_fresh > self._deadline(k):
-            return "deadline"
+            return Reason.DEADLINE
         if k.e_pending > self.e_th:
-            return "error"
+            return Reason.ERROR
         for e in (k.e_short, k.e_window):
             if e is not None and e > self.e_th:
-                return "error"
+                return Reason.ERROR
         return None
 
-    def _good(self, k: KpiView) -> str | None:
+    def _good(self, k: KpiView) -> Reason | None:
         """None if every KPI is below its return threshold, else the reason it is not."""
         bad = _sinr_bad(k, self.s_return)
         if bad:
             return bad
         if k.since_fresh > self.deadline:
-            return "deadline" if self.engaged else "no_session"
+            return Reason.DEADLINE if self.engaged else Reason.NO_SESSION
         for e in (k.e_short, k.e_window):
             if e is not None and e >= self.e_return:
-                return "error"
+                return Reason.ERROR
         return None
 
     def update(self, now: float, k: KpiView) -> Decision:
@@ -172,7 +173,7 @@ class ResilientSwitch(Policy):
                 self.dwell = self.base_dwell  # a long good spell: trust the link again
             reason = self._trip(k)
             if reason is None:
-                return self._go(EDGE, "ok")
+                return self._go(EDGE, Reason.OK)
             if self.last_return is not None and now - self.last_return < self.flap_window:
                 self.dwell = min(max(self.dwell, 0.5) * 2.0, self.max_dwell)  # back off: it keeps failing
             self.last_trip, self.good_since = now, None
@@ -182,13 +183,13 @@ class ResilientSwitch(Policy):
             self.good_since = None
             return self._go(ONBOARD, not_good)
         if not self.engaged:
-            return self._go(EDGE, "engaged")
+            return self._go(EDGE, Reason.ENGAGED)
         if self.good_since is None:
             self.good_since = now
         if now - self.good_since >= self.dwell:
             self.last_return, self.good_since = now, None
-            return self._go(EDGE, "recovered")
-        return self._go(ONBOARD, "dwell")
+            return self._go(EDGE, Reason.RECOVERED)
+        return self._go(ONBOARD, Reason.DWELL)
 
 
 class TimeoutSwitch(Policy):
@@ -203,14 +204,14 @@ class TimeoutSwitch(Policy):
 
     def update(self, now: float, k: KpiView) -> Decision:
         if not self.engaged and k.since_fresh == math.inf:
-            return self._go(ONBOARD, "no_session")
+            return self._go(ONBOARD, Reason.NO_SESSION)
         if self.mode == EDGE:
             if k.since_valid > self.timeout:
-                return self._go(ONBOARD, "timeout")
-            return self._go(EDGE, "ok")
+                return self._go(ONBOARD, Reason.TIMEOUT)
+            return self._go(EDGE, Reason.OK)
         if k.fresh_rx or not self.engaged:
-            return self._go(EDGE, "recovered")
-        return self._go(ONBOARD, "timeout")
+            return self._go(EDGE, Reason.RECOVERED)
+        return self._go(ONBOARD, Reason.TIMEOUT)
 
 
 class RttSwitch(Policy):
@@ -225,21 +226,21 @@ class RttSwitch(Policy):
 
     def update(self, now: float, k: KpiView) -> Decision:
         if not self.engaged and k.since_fresh == math.inf:
-            return self._go(ONBOARD, "no_session")
+            return self._go(ONBOARD, Reason.NO_SESSION)
         if k.info_age > self.threshold:
-            return self._go(ONBOARD, "latency")
-        return self._go(EDGE, "recovered" if self.mode == ONBOARD else "ok")
+            return self._go(ONBOARD, Reason.LATENCY)
+        return self._go(EDGE, Reason.RECOVERED if self.mode == ONBOARD else Reason.OK)
 
 
 class FixedSwitch(Policy):
-    def __init__(self, mode: str) -> None:
+    def __init__(self, mode: Mode) -> None:
         super().__init__()
         self.name = "edge-only" if mode == EDGE else "onboard-only"
         self.mode = mode
         self.engaged = mode == EDGE
 
     def update(self, now: float, k: KpiView) -> Decision:
-        return Decision(self.mode, "policy")
+        return Decision(self.mode, Reason.POLICY)
 
 
 def make_policy(name: str, **opts) -> Policy:

@@ -15,20 +15,8 @@ are the normal case and the minimum of a window is still the best estimate avail
 
 from __future__ import annotations
 
-import time
 from collections import deque
 from dataclasses import dataclass
-
-
-class AgentClock:
-    """The agent's wall clock, optionally skewed by ``offset`` seconds (``--clock-offset``) to prove that
-    nothing depends on the two clocks agreeing."""
-
-    def __init__(self, offset: float = 0.0) -> None:
-        self.offset = float(offset)
-
-    def now(self) -> float:
-        return time.time() + self.offset
 
 
 @dataclass(frozen=True)

@@ -10,8 +10,6 @@ import os
 import secrets
 from pathlib import Path
 
-import typer
-
 KEY_BYTES = 32
 ENV_VAR = "UAVEDGE_KEY"
 HOWTO = "make one with `uavedge keygen PATH` and pass it with --key-file PATH (or set UAVEDGE_KEY)"
@@ -60,16 +58,3 @@ def load_key(key_file: str | os.PathLike | None) -> bytes:
             return load_key(env[1:])
         return _parse(env, f"${ENV_VAR}")
     raise KeyError_(f"no key given; {HOWTO}")
-
-
-def keygen_command(
-    path: Path = typer.Argument(..., help="Where to write the key (created with mode 0600)."),
-    force: bool = typer.Option(False, "--force", help="Replace an existing file."),
-) -> None:
-    """Write a fresh random 256-bit key for authenticating datagrams (mode 0600)."""
-    try:
-        p = write_key(path, overwrite=force)
-    except FileExistsError as exc:
-        typer.echo(f"error: {exc}", err=True)
-        raise typer.Exit(1) from None
-    typer.echo(f"wrote {p} (mode 0600)")

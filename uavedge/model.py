@@ -2,15 +2,21 @@
 
 The dynamics take an ``ops`` namespace that supplies ``sin``, ``cos`` and ``vertcat``: :data:`NUMPY_OPS` here,
 and ``edge_service.mpc`` passes CasADi's. This module never imports CasADi.
+
+It also holds the two facts every controller derives from Eq. 1: the hover state, and the inverse of Eq. 1's
+thrust rotation (:func:`tilt_for`), which maps a wanted specific-thrust vector to the thrust and attitude
+that produce it (the MPC's feed-forward references and the onboard PID both use it).
 """
 
 from __future__ import annotations
 
+import math
 from types import SimpleNamespace
 from typing import Any
 
 import numpy as np
 
+from uavedge.arrays import ArrayLike, Vec
 from uavedge.params import CRAZYFLIE, NU, NX, VehicleParams
 
 NUMPY_OPS = SimpleNamespace(sin=np.sin, cos=np.cos, vertcat=lambda *xs: np.array(xs, dtype=float))
@@ -38,39 +44,77 @@ def dynamics(x: Any, u: Any, p: VehicleParams = CRAZYFLIE, ops: Any = NUMPY_OPS)
     )
 
 
-def rk4_step(x: Any, u: Any, dt: float, p: VehicleParams = CRAZYFLIE, ops: Any = NUMPY_OPS) -> Any:
-    """One classic Runge-Kutta 4 step of Eq. 1 with the input held over ``dt``."""
-    k1 = dynamics(x, u, p, ops)
-    k2 = dynamics(x + dt / 2 * k1, u, p, ops)
-    k3 = dynamics(x + dt / 2 * k2, u, p, ops)
-    k4 = dynamics(x + dt * k3, u, p, ops)
+def rk4_step(
+    x: Any, u: Any, dt: float, p: VehicleParams = CRAZYFLIE, ops: Any = NUMPY_OPS, disturbance: Any = None
+) -> Any:
+    """One classic Runge-Kutta 4 step of Eq. 1 with the input held over ``dt``.
+
+    ``disturbance`` (numpy only): a constant term added to x_dot over the step (the simulator's wind, which
+    enters Eq. 1's linear drag as + A w on the acceleration)."""
+
+    def f(y: Any) -> Any:
+        xd = dynamics(y, u, p, ops)
+        return xd if disturbance is None else xd + disturbance
+
+    k1 = f(x)
+    k2 = f(x + dt / 2 * k1)
+    k3 = f(x + dt / 2 * k2)
+    k4 = f(x + dt * k3)
     return x + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
 
 
 def integrate(
-    x: np.ndarray, u: np.ndarray, duration: float, max_step: float = 0.005, p: VehicleParams = CRAZYFLIE
-) -> np.ndarray:
+    x: ArrayLike, u: ArrayLike, duration: float, max_step: float = 0.005, p: VehicleParams = CRAZYFLIE
+) -> Vec:
     """x after ``duration`` seconds with ``u`` held, in RK4 steps of at most ``max_step`` (numpy)."""
-    x = np.asarray(x, dtype=float)
+    xs: Vec = np.asarray(x, dtype=float)
     if duration <= 0:
-        return x.copy()
-    n = max(1, int(np.ceil(duration / max_step)))
+        return xs.copy()
+    n = max(1, math.ceil(duration / max_step))
     h = duration / n
-    u = np.asarray(u, dtype=float)
+    uu = np.asarray(u, dtype=float)
     for _ in range(n):
-        x = rk4_step(x, u, h, p)
-    return x
+        xs = rk4_step(xs, uu, h, p)
+    return xs
 
 
-def saturate(u: np.ndarray, p: VehicleParams = CRAZYFLIE) -> np.ndarray:
+def saturate(u: ArrayLike, p: VehicleParams = CRAZYFLIE) -> Vec:
     """Clip an input to the vehicle's bounds (the LLC never receives extreme commands, Eq. 7)."""
-    return np.clip(np.asarray(u, dtype=float), p.u_min, p.u_max)
+    out: Vec = np.clip(np.asarray(u, dtype=float), p.u_min, p.u_max)
+    return out
 
 
-def hover_state(position=(0.0, 0.0, 0.0)) -> np.ndarray:
+def hover_state(position: ArrayLike = (0.0, 0.0, 0.0)) -> Vec:
+    """The state of a vehicle hovering at ``position``: at rest, level."""
     x = np.zeros(NX)
-    x[:3] = position
+    x[:3] = np.asarray(position, dtype=float)[:3]
     return x
 
 
-__all__ = ["NU", "NUMPY_OPS", "NX", "dynamics", "hover_state", "integrate", "rk4_step", "saturate"]
+def tilt_for(f: ArrayLike) -> Vec:
+    """The inverse of Eq. 1's thrust rotation: rows ``[T, phi, theta]`` whose thrust vector is ``f``.
+
+    ``f`` (K x 3, or one 3-vector) is the specific thrust the vehicle must produce, acceleration + drag +
+    gravity compensation: f = a + A v + [0, 0, g]. With a_x = T cos(phi) sin(theta), a_y = -T sin(phi),
+    a_z = T cos(phi) cos(theta): T = |f|, phi = asin(-f_y / T) = atan2(-f_y, hypot(f_x, f_z)),
+    theta = atan2(f_x, f_z). The angles are the attitude itself (divide by K_phi, K_theta for references).
+    """
+    ff = np.atleast_2d(np.asarray(f, dtype=float))
+    thrust = np.maximum(np.linalg.norm(ff, axis=1), 1e-9)
+    phi = np.arctan2(-ff[:, 1], np.hypot(ff[:, 0], ff[:, 2]))
+    theta = np.arctan2(ff[:, 0], ff[:, 2])
+    out: Vec = np.column_stack([thrust, phi, theta])
+    return out if np.ndim(f) > 1 else out[0]
+
+
+__all__ = [
+    "NU",
+    "NUMPY_OPS",
+    "NX",
+    "dynamics",
+    "hover_state",
+    "integrate",
+    "rk4_step",
+    "saturate",
+    "tilt_for",
+]

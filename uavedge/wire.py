@@ -33,6 +33,8 @@ from typing import Any
 
 import msgpack
 
+from uavedge.params import NU, NX
+
 MAGIC = b"UE"
 VERSION = 1
 TAG_BYTES = 16
@@ -107,7 +109,7 @@ def _vec(n: int):
 def _plan(v: Any) -> list[list[float]]:
     if not isinstance(v, (list, tuple)) or len(v) > 200:
         raise ValueError("plan must be a list of at most 200 inputs")
-    return [_vec(3)(u) for u in v]
+    return [_vec(NU)(u) for u in v]
 
 
 def _status(v: Any) -> str:
@@ -134,10 +136,10 @@ SCHEMAS: dict[str, tuple[dict[str, Any], dict[str, Any]]] = {
     WELCOME: ({"echo": _int}, {"rate_hz": _num, "solver": _str}),
     # offset: the UAV's time-sync estimate (edge clock - UAV clock), so the edge can map t_capture into its
     # own clock for the uplink delay l_u (Eq. 3); absent until the first time-sync sample.
-    STATE: ({"x": _vec(8), "t_capture": _num, "t_mission": _num}, {"offset": _num}),
+    STATE: ({"x": _vec(NX), "t_capture": _num, "t_mission": _num}, {"offset": _num}),
     COMMAND: (
         {
-            "u": _vec(3),
+            "u": _vec(NU),
             "cmd_seq": _int,
             "t_gen": _num,
             "state_seq": _int,

@@ -1,8 +1,8 @@
 """Policy comparison: every (profile, policy, seed) run one after another, then a Markdown and a CSV table.
 
 Columns: max and RMS tracking error (after the lead-in), time onboard, switches, the delay from each
-impairment onset (SINR below s_th, or a degrading link phase; see :func:`uavedge.scenario.profile_impairments`)
-to the switch to onboard, and whether the run met the issue's targets (:func:`uavedge.scenario.check_targets`).
+impairment onset (SINR below s_th, or a degrading link phase; see :func:`experiments.catalog.profile_impairments`)
+to the switch to onboard, and whether the run met the issue's targets (:func:`experiments.catalog.check_targets`).
 """
 
 from __future__ import annotations
@@ -149,7 +149,7 @@ def write_tables(rows: list[dict[str, Any]], out_dir: str | Path, stem: str = "c
 
 def combinations(profiles: list[str], policies: list[str], scenarios: list[str] = ()) -> list[tuple[str, str]]:
     """(profile, policy) pairs: each named scenario's profile with its policies, then profiles x policies."""
-    from uavedge.scenario import SCENARIOS
+    from experiments.catalog import SCENARIOS
 
     out: list[tuple[str, str]] = []
     for name in scenarios:
@@ -175,7 +175,7 @@ def run_compare(
     edge_args: tuple[str, ...] = (),
 ) -> list[dict[str, Any]]:
     """Run every (profile, policy) for seeds 1..N one after another, rewriting the tables after each run."""
-    from uavedge.scenario import RunConfig, run_sync
+    from experiments.runner import RunConfig, run_sync
 
     out = Path(out_dir)
     rows: list[dict[str, Any]] = []

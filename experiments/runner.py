@@ -26,224 +26,26 @@ import signal
 import socket
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from experiments.impairments import load_profile
+from experiments.progress import Display, ProgressTracker
+from experiments.results import write_run_summary
+from netem_profiles.profile import Profile
+from uav_agent.sim import DEFAULT_PLANT
 from uavedge.keys import write_key
-from uavedge.params import E_TH_M, S_TH_DB
-from uavedge.summary import ONBOARD, parse_telemetry, read_telemetry, summarize, write_summary
+from uavedge.runtime import on_stop_signals
+from uavedge.runtime import run as run_loop
 
 CHILDREN = ("edge", "relay", "uav")
 
 
 # ------------------------------------------------------------------------------------------------
-# The named scenarios: the paper's experiments and ours
-# ------------------------------------------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class Scenario:
-    """A named experiment: a profile (its duration is the run's), the policies to fly, what it must show."""
-
-    name: str
-    profile: str
-    policies: tuple[str, ...]
-    shows: str
-
-
-SCENARIOS: dict[str, Scenario] = {
-    s.name: s
-    for s in (
-        Scenario("nominal", "nominal", ("resilient",), "no switch; tracking RMSE <= 0.05 m after the lead-in"),
-        Scenario(
-            "paper-sinr",
-            "paper-sinr",
-            ("paper", "resilient"),
-            "Fig. 3/4: exactly 3 switches to onboard and 3 back, each within 0.5 s of SINR < 6 dB",
-        ),
-        Scenario(
-            "paper-latency",
-            "paper-latency",
-            ("paper", "resilient", "edge-only"),
-            "Fig. 5-7: onboard after the 18.5 s congestion (<= 3 s paper, <= 1 s resilient), back after it "
-            "clears, windowed e crosses 0.15 m; edge-only's max error >= 2x resilient's",
-        ),
-        Scenario(
-            "blackout",
-            "blackout",
-            ("resilient", "timeout"),
-            "resilient onboard within 0.2 s of the loss, max error <= 0.5 m; timeout (1.0 s) slower",
-        ),
-        Scenario(
-            "bursty-loss",
-            "bursty-loss",
-            ("resilient", "edge-only"),
-            "Gilbert-Elliott loss bursts 10-50 s: bounded error, few switches",
-        ),
-        Scenario(
-            "jitter-reorder",
-            "jitter-reorder",
-            ("resilient", "edge-only"),
-            "Pareto jitter and reordering 10-50 s: old commands never applied, bounded error",
-        ),
-        Scenario(
-            "sinr-fade",
-            "sinr-fade",
-            ("resilient", "paper"),
-            "a slow fade through s_th into outage and back: onboard before the outage, back after",
-        ),
-    )
-}
-
-
-PAPER_EXPERIMENTS = ("nominal", "paper-sinr", "paper-latency", "blackout")
-
-
-@dataclass(frozen=True)
-class Check:
-    name: str
-    passed: bool
-    detail: str
-
-    def as_dict(self) -> dict[str, Any]:
-        return {"name": self.name, "passed": self.passed, "detail": self.detail}
-
-
-def _delays(summary: dict[str, Any], kind: str | None = None) -> list[float | None]:
-    return [d["delay_s"] for d in summary.get("impairments", []) if kind is None or d["kind"] == kind]
-
-
-def check_targets(summary: dict[str, Any]) -> list[Check]:
-    """The targets of the issue's experiments that apply to this run (by profile and policy).
-
-    Only the impairments inside the run's duration count, so shortened runs are checked on what they flew.
-    """
-    prof, pol = summary.get("profile"), summary.get("policy")
-    tr = summary.get("tracking", {})
-    sw = summary.get("switches", [])
-    n_on, n_edge = summary.get("switches_to_onboard", 0), summary.get("switches_to_edge", 0)
-    out = [
-        Check(
-            "ok",
-            bool(summary.get("ok")),
-            "every process exited cleanly"
-            if summary.get("ok")
-            else "; ".join(summary.get("errors", [])) or "a process failed",
-        )
-    ]
-    if prof == "nominal" and pol != "onboard-only":
-        rmse = tr.get("rmse_m")
-        out.append(Check("no switch", len(sw) == 0, f"{len(sw)} switches"))
-        out.append(Check("rmse <= 0.05 m", rmse is not None and rmse <= 0.05, f"rmse {rmse} m"))
-    if prof == "paper-sinr" and pol in ("paper", "resilient"):
-        dips = [d for d in summary.get("impairments", []) if d["kind"] == "sinr"]
-        out.append(
-            Check(
-                f"{len(dips)} switches to onboard and back",
-                n_on == len(dips) and n_edge == len(dips),
-                f"{n_on} to onboard, {n_edge} to edge",
-            )
-        )
-        ds = _delays(summary, "sinr")
-        out.append(
-            Check(
-                "each switch within 0.5 s of SINR < 6 dB",
-                bool(ds) and all(d is not None and d <= 0.5 for d in ds),
-                f"delays {ds} s",
-            )
-        )
-    if prof == "paper-latency" and pol in ("paper", "resilient"):
-        limit = 3.0 if pol == "paper" else 1.0
-        ds = _delays(summary)
-        first = ds[0] if ds else None
-        imp = summary.get("impairments", [])
-        t_end = imp[0]["t_end"] if imp else None
-        out.append(
-            Check(
-                f"onboard within {limit:g} s of the congestion",
-                first is not None and first <= limit,
-                f"delay {first} s",
-            )
-        )
-        back = [s for s in sw if s["to"] != ONBOARD and t_end is not None and s["t"] >= t_end]
-        if t_end is not None and t_end < summary.get("duration_s", 0):
-            out.append(
-                Check("back to edge after it clears", bool(back), f"first at {back[0]['t']} s" if back else "never")
-            )
-        out.append(Check("no other switches", n_on <= 1 and n_edge <= 1, f"{n_on} to onboard, {n_edge} to edge"))
-        cross = summary.get("error_estimate", {}).get("first_cross_t")
-        out.append(Check(f"windowed e crosses {E_TH_M} m", cross is not None, f"first at {cross} s"))
-    if prof == "blackout" and pol == "resilient":
-        ds = _delays(summary)
-        mx = tr.get("max_error_m")
-        out.append(
-            Check(
-                "onboard within 0.2 s of the loss",
-                bool(ds) and ds[0] is not None and ds[0] <= 0.2,
-                f"delay {ds[0] if ds else None} s",
-            )
-        )
-        out.append(Check("max error <= 0.5 m", mx is not None and mx <= 0.5, f"max error {mx} m"))
-    return out
-
-
-# ------------------------------------------------------------------------------------------------
-# Profiles -> impairment windows
-# ------------------------------------------------------------------------------------------------
-
-
-def profile_impairments(profile: Any, duration_s: float) -> list[dict[str, Any]]:
-    """The degrading windows of a profile inside [0, duration_s]: ``{"t_start", "t_end", "kind", "label"}``.
-
-    A segment of the profile's timeline degrades if its SINR is below s_th (kind ``sinr``), or else if its
-    links or bulk traffic differ from the ``[default]`` state (kind ``link``). Adjacent segments of one kind
-    merge.
-    """
-    default = profile.default
-    out: list[dict[str, Any]] = []
-    for seg in profile.timeline():
-        st = seg.state
-        if seg.start_s >= duration_s:
-            break
-        if st.sinr_db is not None and st.sinr_db < S_TH_DB:
-            kind = "sinr"
-        elif (
-            st.uplink != default.uplink
-            or st.downlink != default.downlink
-            or st.uplink_bulk_kbit > default.uplink_bulk_kbit
-        ):
-            kind = "link"
-        else:
-            continue
-        end = min(seg.end_s, duration_s)
-        if out and out[-1]["kind"] == kind and abs(out[-1]["t_end"] - seg.start_s) < 1e-9:
-            out[-1]["t_end"] = end
-        else:
-            out.append({"t_start": seg.start_s, "t_end": end, "kind": kind, "label": st.label})
-    return out
-
-
-def load_profile(name: str):
-    from netem_profiles.profile import load_profile as _load
-
-    return _load(name)
-
-
-# ------------------------------------------------------------------------------------------------
 # Command lines (pure)
 # ------------------------------------------------------------------------------------------------
-
-# The simulated vehicle. The MPC's model is Eq. 1 with the Crazyflie parameters; a real vehicle never matches its
-# model exactly, and the paper flew a real one. ``realistic`` (the default of every scenario) makes the plant's
-# attitude response 20 % slower and its drag 40 % larger than the model (uav fly --plant-mismatch 0.2) and adds
-# 0.3 m/s wind gusts. ``ideal`` flies the model itself: then the edge's delay compensation is exact and even
-# 1 s of uplink latency costs almost no tracking accuracy, which no real UAV shows.
-PLANTS: dict[str, tuple[str, ...]] = {
-    "realistic": ("--plant-mismatch", "0.2", "--gust", "0.3"),
-    "ideal": (),
-}
-DEFAULT_PLANT = "realistic"
 
 
 @dataclass
@@ -261,8 +63,8 @@ class RunConfig:
     stop_timeout_s: float = 10.0
     plots: bool = True
     python: str = field(default_factory=lambda: sys.executable)
-    cli: tuple[str, ...] | None = None  # the command prefix; default ``python -m uavedge.cli`` (tests fake it)
-    plant: str = DEFAULT_PLANT  # the simulated vehicle, see PLANTS
+    cli: tuple[str, ...] | None = None  # the command prefix; default ``python -m experiments.cli`` (tests fake it)
+    plant: str = DEFAULT_PLANT  # the simulated vehicle (uav_agent.sim.PLANTS)
     agent_args: tuple[str, ...] = ()  # extra `uav fly` flags, e.g. ("--gust", "0.3"); they override the plant's
     edge_args: tuple[str, ...] = ()  # extra `edge serve` flags
 
@@ -278,7 +80,7 @@ def default_out_dir(profile: str, policy: str, root: str | Path = "runs") -> Pat
 
 
 def _cli(cfg: RunConfig) -> list[str]:
-    return list(cfg.cli) if cfg.cli else [cfg.python, "-m", "uavedge.cli"]
+    return list(cfg.cli) if cfg.cli else [cfg.python, "-m", "experiments.cli"]
 
 
 def edge_argv(cfg: RunConfig, bind: str, key: Path) -> list[str]:
@@ -334,7 +136,7 @@ def uav_argv(cfg: RunConfig, edge: str, kpi_port: int, t0: float, duration: floa
     ]
     if cfg.fallback:
         argv += ["--fallback", cfg.fallback]
-    return argv + list(PLANTS[cfg.plant]) + list(cfg.agent_args)
+    return argv + ["--plant", cfg.plant] + list(cfg.agent_args)
 
 
 def free_udp_port() -> int:
@@ -342,71 +144,6 @@ def free_udp_port() -> int:
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
-
-
-# ------------------------------------------------------------------------------------------------
-# Progress (sans-IO: feed it the bytes the telemetry file grew by)
-# ------------------------------------------------------------------------------------------------
-
-
-class ProgressTracker:
-    """Follows a growing telemetry CSV: the last row, the mode and the number of switches so far."""
-
-    def __init__(self, duration_s: float) -> None:
-        self.duration_s = duration_s
-        self._buf = ""
-        self._header: list[str] | None = None
-        self.last: dict[str, str] = {}
-        self.switches = 0
-        self._mode: str | None = None
-
-    def feed(self, text: str) -> None:
-        self._buf += text
-        *lines, self._buf = self._buf.split("\n")
-        for line in lines:
-            cells = line.rstrip("\r").split(",")
-            if self._header is None:
-                self._header = [c.strip() for c in cells]
-                continue
-            row = dict(zip(self._header, cells))
-            try:
-                if float(row.get("t", "")) < 0:
-                    continue
-            except ValueError:
-                continue
-            self.last = row
-            m = row.get("mode", "")
-            if m:
-                if self._mode is not None and m != self._mode:
-                    self.switches += 1
-                self._mode = m
-
-    def line(self) -> str:
-        r = self.last
-        if not r:
-            return f"waiting for the mission start ({self.duration_s:g} s mission)"
-
-        def num(name: str, fmt: str) -> str:
-            try:
-                return format(float(r.get(name, "")), fmt)
-            except ValueError:
-                return "-"
-
-        try:
-            frac = min(1.0, max(0.0, float(r["t"]) / self.duration_s))
-        except (KeyError, ValueError, ZeroDivisionError):
-            frac = 0.0
-        bar = "#" * int(frac * 20) + "." * (20 - int(frac * 20))
-        return (
-            f"[{bar}] {num('t', '5.1f')}/{self.duration_s:g} s  mode {r.get('mode', '-') or '-':<7} "
-            f"err {num('error_m', '.3f')} m  e {num('e_window', '.3f')} m  sinr {num('sinr_db', '.0f')} dB"
-            f"  switches {self.switches}"
-        )
-
-
-# ------------------------------------------------------------------------------------------------
-# The asyncio shell
-# ------------------------------------------------------------------------------------------------
 
 
 class Child:
@@ -538,40 +275,6 @@ async def _wait_ready(child: Child, timeout: float, stop_event: asyncio.Event) -
     return False
 
 
-class _Display:
-    """The one-line progress display on stderr (a periodic line when stderr is not a terminal)."""
-
-    def __init__(self, enabled: bool, stream=None) -> None:
-        self.stream = stream or sys.stderr
-        self.enabled = enabled
-        self.tty = enabled and self.stream.isatty()
-        self._last_print = 0.0
-
-    def show(self, text: str, now: float) -> None:
-        if not self.enabled:
-            return
-        if self.tty:
-            self.stream.write("\r" + text[:150].ljust(150))
-            self.stream.flush()
-        elif now - self._last_print >= 5.0:
-            self._last_print = now
-            self.stream.write(text + "\n")
-            self.stream.flush()
-
-    def note(self, text: str) -> None:
-        if not self.enabled:
-            return
-        if self.tty:
-            self.stream.write("\r" + " " * 150 + "\r")
-        self.stream.write(text + "\n")
-        self.stream.flush()
-
-    def done(self) -> None:
-        if self.tty:
-            self.stream.write("\n")
-            self.stream.flush()
-
-
 async def run_scenario(
     cfg: RunConfig, *, progress: bool = True, stop_event: asyncio.Event | None = None, on_event=None
 ) -> dict[str, Any]:
@@ -589,20 +292,33 @@ async def run_scenario(
     tel_path = run_dir / "telemetry.csv"
     with contextlib.suppress(FileNotFoundError):
         tel_path.unlink()
-    display = _Display(progress)
+    display = Display(progress)
     stop_event = stop_event or asyncio.Event()
     errors: list[str] = []
     children: dict[str, Child] = {}
     tracker = ProgressTracker(duration)
 
-    loop = asyncio.get_running_loop()
-    installed = []
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        try:
-            loop.add_signal_handler(sig, stop_event.set)
-            installed.append(sig)
-        except (NotImplementedError, RuntimeError, ValueError):
-            pass
+    with on_stop_signals(stop_event.set):
+        await _fly(cfg, run_dir, key, tel_path, duration, display, stop_event, errors, children, tracker, on_event)
+    if stop_event.is_set():
+        errors.append("interrupted (Ctrl-C or SIGTERM): every child stopped")
+    return finish_run(run_dir, cfg, profile, duration, children, errors, display, interrupted=stop_event.is_set())
+
+
+async def _fly(
+    cfg: RunConfig,
+    run_dir: Path,
+    key: Path,
+    tel_path: Path,
+    duration: float,
+    display: Display,
+    stop_event: asyncio.Event,
+    errors: list[str],
+    children: dict[str, Child],
+    tracker: ProgressTracker,
+    on_event: Callable[[str, dict[str, Any]], None] | None,
+) -> None:
+    """Start the three children in order, supervise the flight, stop them (agent first, so it says bye)."""
     try:
         edge_addr = f"127.0.0.1:{free_udp_port()}"
         relay_addr = f"127.0.0.1:{free_udp_port()}"
@@ -644,11 +360,6 @@ async def run_scenario(
             child = children.get(name)
             if child is not None and child.proc is not None:
                 await child.stop(cfg.stop_timeout_s)
-        for sig in installed:
-            loop.remove_signal_handler(sig)
-    if stop_event.is_set():
-        errors.append("interrupted (Ctrl-C or SIGTERM): every child stopped")
-    return finish_run(run_dir, cfg, profile, duration, children, errors, display, interrupted=stop_event.is_set())
 
 
 async def _supervise(
@@ -656,7 +367,7 @@ async def _supervise(
     stop_event: asyncio.Event,
     tracker: ProgressTracker,
     tel_path: Path,
-    display: _Display,
+    display: Display,
     deadline: float,
     errors: list[str],
 ) -> None:
@@ -696,11 +407,11 @@ async def _supervise(
 def finish_run(
     run_dir: Path,
     cfg: RunConfig,
-    profile: Any,
+    profile: Profile,
     duration: float,
     children: dict[str, Child],
     errors: list[str],
-    display: _Display | None = None,
+    display: Display | None = None,
     interrupted: bool = False,
 ) -> dict[str, Any]:
     """Write summary.json (and plots) from what the run left behind."""
@@ -718,41 +429,27 @@ def finish_run(
             errors.append(f"{name} did not stop within {cfg.stop_timeout_s:g} s of SIGTERM; killed")
         elif c.returncode not in (0, None) and not any(e.startswith(name) for e in errors):
             errors.append(f"{name} exited with code {c.returncode}: {c.log_tail()}")
-    ok = not errors and all(e is not None and e["code"] == 0 and not e["killed"] for e in exits.values())
-    tel_path = run_dir / "telemetry.csv"
-    tel = read_telemetry(tel_path) if tel_path.is_file() else parse_telemetry("")
-    if not len(tel):
-        errors.append("no telemetry rows")
-        ok = False
-    summary = summarize(
-        tel,
-        profile=cfg.profile,
+    extra = {
+        "fallback": cfg.fallback,
+        "plant": cfg.plant,
+        "agent_args": list(cfg.agent_args),
+        "edge_args": list(cfg.edge_args),
+        "interrupted": interrupted,
+    }
+    return write_run_summary(
+        run_dir,
+        profile=profile,
+        profile_name=cfg.profile,
         policy=cfg.policy,
         mission=cfg.mission,
-        duration_s=duration,
+        duration=duration,
         seed=cfg.seed,
-        impairments=profile_impairments(profile, duration),
         counters=counters,
         exits=exits,
-        ok=ok,
         errors=errors,
+        extra=extra,
+        plots=cfg.plots,
     )
-    summary["run_dir"] = str(run_dir)
-    summary["fallback"] = cfg.fallback
-    summary["plant"] = cfg.plant
-    summary["agent_args"] = list(cfg.agent_args)
-    summary["edge_args"] = list(cfg.edge_args)
-    summary["interrupted"] = interrupted
-    summary["checks"] = [c.as_dict() for c in check_targets(summary)]
-    if cfg.plots and len(tel):
-        try:
-            from uavedge.report import make_plots
-
-            make_plots(tel, run_dir / "plots", summary)
-        except Exception as exc:
-            summary["errors"].append(f"plots: {type(exc).__name__}: {exc}")
-    write_summary(summary, run_dir / "summary.json")
-    return summary
 
 
 def summary_table(summary: dict[str, Any]) -> str:
@@ -797,9 +494,4 @@ def summary_table(summary: dict[str, Any]) -> str:
 
 def run_sync(cfg: RunConfig, *, progress: bool = True) -> dict[str, Any]:
     """:func:`run_scenario` in a fresh event loop (uvloop when available)."""
-    try:
-        import uvloop
-
-        return uvloop.run(run_scenario(cfg, progress=progress))
-    except ImportError:
-        return asyncio.run(run_scenario(cfg, progress=progress))
+    return run_loop(run_scenario(cfg, progress=progress))

@@ -1,23 +1,22 @@
-"""Benchmarks: ``bench mpc`` (solver paths on one closed loop) and ``bench edge`` (M UAVs against one edge).
+"""Benchmark drivers: ``bench mpc`` (solver paths on one closed loop) and ``bench edge`` (M UAVs against one edge).
 
 ``bench mpc``: each solver flies the same closed-loop circle without a network (the plant is
 :func:`uavedge.model.integrate`), in the same process, one after the other. Solve times exclude the first
-(cold-start) solve; they include everything ``Controller.solve`` does (warm-start shift, linearisation, QP).
+(cold-start) solve; they include everything ``Controller.solve`` does (warm-start shift, linearisation, QP),
+timed here around the call.
 
-``bench edge``: starts ``uavedge edge serve`` as a subprocess on 127.0.0.1:0 and drives M simulated UAV clients
-from this process over loopback UDP: each sends hello, then its state at 20 Hz (its own vehicle, Eq. 1,
-integrated with the commands it receives) and time-sync requests at 2 Hz (their RTT shows how long requests
-wait while solves run). After a warm-up, it counts for each
-UAV the 50 ms command slots: a deadline is missed when a gap between consecutive usable commands (status ok, not
-overrun or failed) spans more than one period (a gap of g periods misses round(g) - 1 slots; the window's edges
-count too). It reports commands/s, the share of missed deadlines, the edge's solve p99 (from the commands'
-solve_ms) and the state-to-command latency.
+``bench edge``: starts ``uavedge edge serve`` as a subprocess on 127.0.0.1:0 and drives M real UAV agents
+(:class:`~uav_agent.agent.AgentCore`, each with its own simulated vehicle, coarse physics to keep the load
+generator light) from this process over loopback UDP, at 20 Hz control and state rates. After a warm-up, it
+counts for each UAV the 50 ms command slots: a deadline is missed when a gap between consecutive usable
+commands (status ok, not overrun or failed) spans more than one period (a gap of g periods misses
+round(g) - 1 slots; the window's edges count too). It reports commands/s, the share of missed deadlines, the
+edge's solve p99 (from the commands' solve_ms), the state-to-command latency and the time-sync RTT.
 """
 
 from __future__ import annotations
 
 import asyncio
-import contextlib
 import itertools
 import json
 import os
@@ -26,10 +25,17 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from uavedge.arrays import ArrayLike
 from uavedge.params import MPC_DT_S
+from uavedge.runtime import run as run_loop
+
+if TYPE_CHECKING:
+    from edge_service.control import Controller
+    from uavedge.missions import Mission
 
 DEADLINE_TARGET = 0.01  # < 1% missed deadlines
 
@@ -37,12 +43,56 @@ DEADLINE_TARGET = 0.01  # < 1% missed deadlines
 # --------------------------------------------------------------------------------------------------
 # bench mpc
 # --------------------------------------------------------------------------------------------------
-def bench_mpc(solvers: list[str], horizon: int, seconds: float) -> dict:
-    from edge_service.mpc import FAST, REFERENCE, Controller, closed_loop, tracking_rmse
+def closed_loop(
+    controller: Controller, mission: Mission, duration: float, x0: ArrayLike | None = None, sim_step: float = 0.005
+) -> dict[str, Any]:
+    """Fly ``mission`` for ``duration`` s with ``controller`` and no network (plant: :func:`uavedge.model.integrate`,
+    exactly the model), one solve per dt, each timed here. Returns times, states, references, solve times (ms) and
+    whether each solve was usable; used by ``bench mpc`` and the tests."""
+    from edge_service.control import horizon_refs
+    from uavedge.model import hover_state, integrate
+
+    p = controller.params
+    dt = MPC_DT_S
+    x = np.array(x0, float) if x0 is not None else hover_state(mission.reference(0.0).p)
+    u_prev = np.array(p.u_hover)
+    n = round(duration / dt)
+    ts, xs, refs_p, solve_ms, oks = [], [], [], [], []
+    for i in range(n):
+        t = i * dt
+        t0 = time.perf_counter()
+        sol = controller.solve(x, u_prev, horizon_refs(mission, t, controller.horizon, dt, p))
+        solve_ms.append((time.perf_counter() - t0) * 1e3)
+        u = sol.u if sol.ok else u_prev
+        ts.append(t)
+        xs.append(x.copy())
+        refs_p.append(mission.reference(t).p)
+        oks.append(sol.ok)
+        x = integrate(x, u, dt, sim_step, p)
+        u_prev = u
+    return {
+        "t": np.array(ts),
+        "x": np.array(xs),
+        "ref": np.array(refs_p),
+        "solve_ms": np.array(solve_ms),
+        "ok": np.array(oks),
+    }
+
+
+def tracking_rmse(run: dict[str, Any], after: float = 0.0) -> float:
+    """RMSE of |p - p_ref| (m) over the samples of a :func:`closed_loop` run with t >= ``after``."""
+    m = run["t"] >= after
+    err = np.linalg.norm(run["x"][m, :3] - run["ref"][m], axis=1)
+    return float(np.sqrt(np.mean(err**2)))
+
+
+def bench_mpc(solvers: list[str], horizon: int, seconds: float) -> dict[str, Any]:
+    from edge_service.control import FAST, REFERENCE
+    from edge_service.mpc import Controller as Nmpc
     from uavedge.missions import by_name
 
     mission = by_name("circle")
-    out: dict = {
+    out: dict[str, Any] = {
         "solvers": {},
         "fast": FAST,
         "reference": REFERENCE,
@@ -53,7 +103,7 @@ def bench_mpc(solvers: list[str], horizon: int, seconds: float) -> dict:
         "load_avg": list(os.getloadavg()),
     }
     for name in solvers:
-        c = Controller(name, horizon=horizon)
+        c = Nmpc(name, horizon=horizon)
         run = closed_loop(c, mission, seconds)
         t = run["solve_ms"][1:]
         out["solvers"][name] = {
@@ -63,8 +113,8 @@ def bench_mpc(solvers: list[str], horizon: int, seconds: float) -> dict:
             "rmse_m": round(tracking_rmse(run, mission.lead_in_s), 6),
             "cold_ms": round(float(run["solve_ms"][0]), 3),
             "solves": len(t),
-            "failed": int(sum(s == "failed" for s in run["status"])),
-            "overrun": int(sum(s == "overrun" for s in run["status"])),
+            "failed": int((~run["ok"]).sum()),
+            "overrun": int((t > MPC_DT_S * 1e3).sum()),
         }
     s = out["solvers"]
     if FAST in s and REFERENCE in s:
@@ -97,50 +147,6 @@ def format_mpc(r: dict) -> str:
 # --------------------------------------------------------------------------------------------------
 # bench edge
 # --------------------------------------------------------------------------------------------------
-class _Uav(asyncio.DatagramProtocol):
-    def __init__(self, key: bytes, uav_id: str, mission) -> None:
-        from uavedge.params import CRAZYFLIE
-        from uavedge.wire import EDGE_TO_UAV, Opener, Sealer
-
-        self.sealer, self.opener = Sealer(key, uav_id), Opener(key, EDGE_TO_UAV)
-        self.mission = mission
-        self.x = np.zeros(8)
-        self.x[:3] = mission.reference(0.0).p
-        self.u = np.array(CRAZYFLIE.u_hover)
-        self.welcomed = asyncio.Event()
-        self.transport = None
-        self.cmds: list[tuple[float, str, float, float]] = []  # (t_rx, status, solve_ms, latency)
-        self.rejected = 0
-        self.sync_rtt: list[float] = []
-
-    def connection_made(self, transport) -> None:
-        self.transport = transport
-
-    def datagram_received(self, data: bytes, addr) -> None:
-        from uavedge.wire import Rejected
-
-        t = time.time()
-        try:
-            m = self.opener.open(data)
-        except Rejected:
-            self.rejected += 1
-            return
-        if m.type == "welcome":
-            self.welcomed.set()
-        elif m.type == "time_sync" and "t2" in m.body:
-            b = m.body
-            self.sync_rtt.append((t - b["t1"]) - (b["t3"] - b["t2"]))
-        elif m.type == "command" and m.body["echo"] == self.sealer.epoch:
-            b = m.body
-            self.cmds.append((t, b["status"], b["solve_ms"], t - b["t_capture"]))
-            if b["status"] != "failed":
-                self.u = np.array(b["u"])
-
-    def send(self, mtype: str, body: dict) -> None:
-        if self.transport is not None:
-            self.transport.sendto(self.sealer.seal(mtype, body, time.time()))
-
-
 def _missed_slots(times: list[float], t0: float, t1: float, period: float) -> tuple[int, int]:
     """(missed, expected) 50 ms slots in [t0, t1] given the arrival times of usable commands."""
     expected = round((t1 - t0) / period)
@@ -151,58 +157,55 @@ def _missed_slots(times: list[float], t0: float, t1: float, period: float) -> tu
     return min(missed, expected), expected
 
 
-async def _drive(port: int, key: bytes, uavs: int, seconds: float, warmup: float) -> dict:
+async def _drive(port: int, key: bytes, uavs: int, seconds: float, warmup: float) -> dict[str, Any]:
+    """M real agents (the agent's own UDP shell and core) against the edge on 127.0.0.1:``port``."""
+    from uav_agent.agent import AgentConfig
+    from uav_agent.client import run_agent
     from uavedge.missions import by_name
-    from uavedge.model import integrate
 
-    loop = asyncio.get_running_loop()
-    mission = by_name("circle")
-    clients: list[_Uav] = []
-    for i in range(uavs):
-        _, c = await loop.create_datagram_endpoint(
-            lambda i=i: _Uav(key, f"bench-{i:03d}", mission), remote_addr=("127.0.0.1", port)
-        )
-        clients.append(c)
-
-    async def hello_until_welcome(c: _Uav) -> None:
-        while not c.welcomed.is_set():
-            c.send("hello", {"mission": mission.spec()})
-            with contextlib.suppress(TimeoutError):
-                await asyncio.wait_for(c.welcomed.wait(), 1.0)
-
-    await asyncio.wait_for(asyncio.gather(*(hello_until_welcome(c) for c in clients)), 60.0)
-    t_start = time.time()
-    period = MPC_DT_S
+    rate = 1.0 / MPC_DT_S
+    start = time.time() + 1.0  # hello, welcome and the cold starts before the flight
     total = warmup + seconds
-    k = 0
-    while True:
-        now = time.time()
-        t = now - t_start
-        if t >= total:
-            break
-        for c in clients:
-            c.x = integrate(c.x, c.u, period, max_step=period)
-            c.send("state", {"x": [float(v) for v in c.x], "t_capture": now, "t_mission": t, "offset": 0.0})
-            if k % 10 == 0:
-                c.send("time_sync", {"t1": now})
-        k += 1
-        await asyncio.sleep(max(0.0, t_start + k * period - time.time()))
-    for c in clients:
-        c.send("bye", {})
-    t0, t1 = t_start + warmup, t_start + total
+    cfgs = [
+        AgentConfig(
+            uav_id=f"bench-{i:03d}",
+            mission=by_name("circle"),
+            duration=total,
+            start_at=start,
+            sensor_rate=rate,
+            control_rate=rate,
+            physics_hz=rate,
+            pos_noise=0.0,
+            vel_noise=0.0,
+            att_noise=0.0,
+        )
+        for i in range(uavs)
+    ]
+    results = await asyncio.gather(
+        *(run_agent(c, key, ("127.0.0.1", port), install_signals=False, record_commands=True) for c in cfgs)
+    )
+    t0, t1 = start + warmup, start + total
+    period = MPC_DT_S
     missed = expected = 0
-    solve, lat, rtt, n_cmds, n_bad = [], [], [], 0, 0
-    for c in clients:
-        window = [x for x in c.cmds if t0 <= x[0] <= t1]
-        good = [x[0] for x in window if x[1] == "ok"]
+    solve: list[float] = []
+    lat: list[float] = []
+    rtt: list[float] = []
+    n_cmds = n_bad = 0
+    for res in results:
+        cmds = res.core.commands or []
+        window = [c for c in cmds if t0 <= c.t_arrival <= t1]
+        good = [c.t_arrival for c in window if c.status == "ok"]
         m, e = _missed_slots(good, t0, t1, period)
         missed, expected = missed + m, expected + e
         n_cmds += len(window)
-        n_bad += sum(1 for x in window if x[1] != "ok")
-        solve += [x[2] for x in window]
-        lat += [x[3] for x in window]
-        rtt += c.sync_rtt
-        c.transport.close()
+        n_bad += sum(1 for c in window if c.status != "ok")
+        solve += [c.solve_ms for c in window]
+        lat += [c.l_loop for c in window]
+        rtt += [r for t, r in res.core.sync_rtts if t0 <= t <= t1]
+
+    def pct(xs: list[float], q: float, scale: float = 1.0, nd: int = 3) -> float | None:
+        return round(scale * float(np.percentile(xs, q)), nd) if xs else None
+
     return {
         "uavs": uavs,
         "seconds": seconds,
@@ -211,12 +214,12 @@ async def _drive(port: int, key: bytes, uavs: int, seconds: float, warmup: float
         "missed": missed,
         "expected": expected,
         "overrun_or_failed": n_bad,
-        "solve_ms_p50": round(float(np.median(solve)), 3) if solve else None,
-        "solve_ms_p99": round(float(np.percentile(solve, 99)), 3) if solve else None,
-        "latency_ms_p50": round(1e3 * float(np.median(lat)), 2) if lat else None,
-        "latency_ms_p99": round(1e3 * float(np.percentile(lat, 99)), 2) if lat else None,
-        "time_sync_rtt_ms_p50": round(1e3 * float(np.median(rtt)), 3) if rtt else None,
-        "time_sync_rtt_ms_p99": round(1e3 * float(np.percentile(rtt, 99)), 3) if rtt else None,
+        "solve_ms_p50": pct(solve, 50),
+        "solve_ms_p99": pct(solve, 99),
+        "latency_ms_p50": pct(lat, 50, 1e3, 2),
+        "latency_ms_p99": pct(lat, 99, 1e3, 2),
+        "time_sync_rtt_ms_p50": pct(rtt, 50, 1e3),
+        "time_sync_rtt_ms_p99": pct(rtt, 99, 1e3),
     }
 
 
@@ -258,12 +261,7 @@ def bench_edge(uavs: int, seconds: float, solver: str = "rti", horizon: int = 40
                     port = int(obj["bind"].rsplit(":", 1)[1])
             if port is None:
                 raise RuntimeError("the edge did not report ready")
-            try:
-                import uvloop
-
-                result = uvloop.run(_drive(port, key, uavs, seconds, warmup))
-            except ImportError:  # pragma: no cover
-                result = asyncio.run(_drive(port, key, uavs, seconds, warmup))
+            result = run_loop(_drive(port, key, uavs, seconds, warmup))
         finally:
             proc.terminate()
             try:

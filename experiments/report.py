@@ -15,8 +15,8 @@ from typing import Any
 
 import numpy as np
 
+from experiments.summary import ONBOARD, Telemetry, read_telemetry
 from uavedge.params import E_TH_M, S_TH_DB
-from uavedge.summary import ONBOARD, Telemetry, read_telemetry
 
 PLOTS = ("fig3_xyz.png", "fig4_top.png", "fig5_ec_lc.png", "fig6_ed_ld.png", "fig7_error.png", "sinr.png")
 

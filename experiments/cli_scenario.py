@@ -7,38 +7,34 @@ from pathlib import Path
 
 import typer
 
+from netem_profiles.profile import Profile
+from uavedge import flags
+
 app = typer.Typer(no_args_is_help=True, add_completion=False, pretty_exceptions_enable=False)
 
 
-def _profile_or_exit(name: str, flag: str = "PROFILE"):
+def _profile_or_exit(name: str, flag: str = "PROFILE") -> Profile:
+    from experiments.impairments import load_profile
     from netem_profiles.profile import ProfileError
-    from uavedge.scenario import load_profile
 
     try:
         return load_profile(name)
     except ProfileError as exc:
-        typer.echo(f"error: {flag}: {exc}", err=True)
-        raise typer.Exit(2) from None
+        flags.fail(flag, str(exc))
 
 
 def _check_common(mission: str, duration: float | None) -> None:
     from uavedge.missions import MISSIONS
 
-    if mission not in MISSIONS:
-        typer.echo(f"error: --mission: unknown mission {mission!r}; choose one of {', '.join(MISSIONS)}", err=True)
-        raise typer.Exit(2)
-    if duration is not None and duration <= 0:
-        typer.echo("error: --duration: must be > 0 seconds", err=True)
-        raise typer.Exit(2)
+    flags.choice(mission, "--mission", MISSIONS)
+    if duration is not None:
+        flags.positive(duration, "--duration")
 
 
 def _check_plant(plant: str) -> str:
-    from uavedge.scenario import PLANTS
+    from uav_agent.sim import PLANTS
 
-    if plant not in PLANTS:
-        typer.echo(f"error: --plant: unknown plant {plant!r}; choose one of {', '.join(PLANTS)}", err=True)
-        raise typer.Exit(2)
-    return plant
+    return flags.choice(plant, "--plant", PLANTS)
 
 
 def _extra_args(wind: str | None, gust: float | None, agent_arg: list[str]) -> tuple[str, ...]:
@@ -47,10 +43,7 @@ def _extra_args(wind: str | None, gust: float | None, agent_arg: list[str]) -> t
     if wind is not None:
         out += ["--wind", wind]
     if gust is not None:
-        if gust < 0:
-            typer.echo("error: --gust: must be >= 0", err=True)
-            raise typer.Exit(2)
-        out += ["--gust", f"{gust:g}"]
+        out += ["--gust", f"{flags.positive(gust, '--gust', allow_zero=True):g}"]
     for a in agent_arg:
         out += a.split()
     return tuple(out)
@@ -100,13 +93,11 @@ def run_command(
     Writes telemetry.csv, the three logs, summary.json and plots/ to the run folder and prints a summary.
     Exits 0 if every process exited cleanly, 1 if not, 130 if interrupted.
     """
-    from uavedge.scenario import RunConfig, run_sync, summary_table
+    from experiments.runner import RunConfig, run_sync, summary_table
 
     _check_common(mission, duration)
     _profile_or_exit(profile)
-    if start_delay < 0:
-        typer.echo("error: --start-delay: must be >= 0", err=True)
-        raise typer.Exit(2)
+    flags.positive(start_delay, "--start-delay", allow_zero=True)
     cfg = RunConfig(
         profile=profile,
         policy=policy,
@@ -132,7 +123,8 @@ def run_command(
 @app.command("list")
 def list_command() -> None:
     """The named scenarios: the paper's experiments and ours, with profile, policies, duration and target."""
-    from uavedge.scenario import SCENARIOS, load_profile
+    from experiments.catalog import SCENARIOS
+    from experiments.impairments import load_profile
 
     def duration(profile: str) -> str:
         try:
@@ -180,13 +172,12 @@ def compare_command(
 
     Example: `uavedge scenario compare --profile paper-latency --policy resilient --policy edge-only`.
     """
-    from uavedge.compare import combinations, run_compare, to_markdown
-    from uavedge.scenario import PAPER_EXPERIMENTS, SCENARIOS, summary_table
+    from experiments.catalog import PAPER_EXPERIMENTS, SCENARIOS
+    from experiments.compare import combinations, run_compare, to_markdown
+    from experiments.runner import summary_table
 
     _check_common(mission, duration)
-    if seeds < 1:
-        typer.echo("error: --seeds: must be >= 1", err=True)
-        raise typer.Exit(2)
+    flags.in_range(seeds, "--seeds", 1, 10_000)
     names: list[str] = []
     for s in scenario:
         if s == "paper":
@@ -194,16 +185,11 @@ def compare_command(
         elif s in SCENARIOS:
             names.append(s)
         else:
-            typer.echo(
-                f"error: --scenario: unknown scenario {s!r}; choose paper or one of {', '.join(SCENARIOS)}", err=True
-            )
-            raise typer.Exit(2)
+            flags.fail("--scenario", f"unknown scenario {s!r}; choose paper or one of {', '.join(SCENARIOS)}")
     if bool(profile) != bool(policy):
-        typer.echo("error: --profile and --policy go together (give at least one of each)", err=True)
-        raise typer.Exit(2)
+        flags.fail("--profile/--policy", "they go together (give at least one of each)")
     if not profile and not names:
-        typer.echo("error: --profile/--policy or --scenario: nothing to run", err=True)
-        raise typer.Exit(2)
+        flags.fail("--profile/--policy or --scenario", "nothing to run")
     for p in profile:
         _profile_or_exit(p, "--profile")
     out_dir = out or Path("runs") / f"{time.strftime('%Y%m%d-%H%M%S')}-compare"
@@ -229,7 +215,7 @@ def report_command(
     run_dir: Path = typer.Argument(..., help="A run folder (with telemetry.csv), as written by `scenario run`."),
 ) -> None:
     """Regenerate the plots of a run folder: Fig. 3-7 of the paper and SINR against s_th."""
-    from uavedge.report import report_run
+    from experiments.report import report_run
 
     try:
         paths = report_run(run_dir)
@@ -238,3 +224,49 @@ def report_command(
         raise typer.Exit(2) from None
     for p in paths:
         typer.echo(str(p))
+
+
+COMPOSE_SERVICES = ("edge", "relay", "netem-uplink", "netem-downlink", "uav")
+
+
+@app.command("summarize")
+def summarize_command(
+    run_dir: Path = typer.Argument(..., help="The run folder (telemetry.csv and each service's NAME.log)."),
+    profile: str = typer.Option(..., "--profile", help="The profile the run flew."),
+    policy: str = typer.Option(..., "--policy", help="The agent's switch policy."),
+    mission: str = typer.Option("circle", "--mission", help="The mission flown."),
+    duration: float = typer.Option(..., "--duration", help="Mission seconds flown."),
+    seed: int | None = typer.Option(None, "--seed", help="The run's seed."),
+    exits: Path | None = typer.Option(None, "--exits", help="A folder of NAME files holding each service's exit code."),
+    interrupted: bool = typer.Option(False, "--interrupted", help="The flight was stopped before --duration."),
+    runner: str = typer.Option("docker compose", "--runner", help="What ran the services (recorded in the summary)."),
+) -> None:
+    """Write summary.json for a run whose services were started by something else (docker compose): the same
+    summary and target checks as `scenario run`, from the telemetry and the services' logs. Exits 0 if ok."""
+    from experiments.results import collect_service_logs, write_run_summary
+
+    prof = _profile_or_exit(profile, "--profile")
+    flags.positive(duration, "--duration")
+    exit_codes, counters, errors = collect_service_logs(run_dir, exits, COMPOSE_SERVICES)
+    summary = write_run_summary(
+        run_dir,
+        profile=prof,
+        profile_name=profile,
+        policy=policy,
+        mission=mission,
+        duration=duration,
+        seed=seed,
+        counters=counters,
+        exits=exit_codes,
+        errors=errors,
+        extra={"runner": runner, "interrupted": interrupted},
+        plots=False,
+    )
+    failed = [c["name"] for c in summary["checks"] if not c["passed"]]
+    typer.echo(
+        f"summary: {run_dir / 'summary.json'}: ok={summary['ok']}, rmse {summary['tracking'].get('rmse_m')} m, "
+        f"{len(summary['switches'])} switches"
+        + (f"; failed checks: {', '.join(failed)}" if failed else "; all checks passed"),
+        err=True,
+    )
+    raise typer.Exit(0 if summary["ok"] else 1)

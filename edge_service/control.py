@@ -1,0 +1,86 @@
+"""What the edge's protocol needs of a controller, with no CasADi: the Eq. 2 references of a horizon, the
+solution a controller returns, and the controller interface the NMPC (:mod:`edge_service.mpc`) implements.
+
+The edge core (:mod:`edge_service.core`) and the virtual-time lab use only this module, so edge protocol tests
+can run with a stub controller and no CasADi.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+
+from uavedge.arrays import ArrayLike, Vec
+from uavedge.missions import Mission
+from uavedge.model import tilt_for
+from uavedge.params import CRAZYFLIE, MPC_DT_S, MPC_HORIZON, VehicleParams
+
+SOLVERS = ("rti", "ipopt")  # the NMPC's solver paths (edge_service.mpc): the real-time one and the reference
+FAST, REFERENCE = SOLVERS
+
+
+@dataclass(frozen=True)
+class Refs:
+    """Horizon references of Eq. 2: ``x_d`` (N x 8) for x_1..x_N and ``u_d`` (N x 3) for u_0..u_{N-1}."""
+
+    x_d: Vec
+    u_d: Vec
+
+
+@dataclass(frozen=True)
+class Solution:
+    """What one solve produced. Its timing is the caller's (a solve never reads a clock)."""
+
+    u: Vec  # the first input u_0 (what the command carries)
+    plan: Vec  # u_0..u_{N-1} (N x 3)
+    ok: bool  # False: the solver produced no usable input (``u`` is then a level hover)
+    iterations: int = 1
+
+
+class Controller(Protocol):
+    """One session's controller: its own warm start, never solved by two threads at once."""
+
+    params: VehicleParams
+    horizon: int
+
+    def solve(self, x0: ArrayLike, u_prev: ArrayLike, refs: Refs) -> Solution: ...
+
+
+def feedforward_inputs(a_ref: ArrayLike, v_ref: ArrayLike, p: VehicleParams = CRAZYFLIE) -> Vec:
+    """u_d for each row of ``a_ref``, ``v_ref`` (K x 3): the thrust and attitude references that produce a_ref at
+    v_ref in Eq. 1 in steady attitude: the inverse of Eq. 1 (:func:`uavedge.model.tilt_for`) of
+    f = a_ref + A v_ref + [0, 0, g], divided by the attitude gains K_phi, K_theta, within the input bounds."""
+    f = np.atleast_2d(np.asarray(a_ref, float)) + np.array([p.a_x, p.a_y, p.a_z]) * np.atleast_2d(v_ref)
+    f[:, 2] += p.g
+    tilt = np.atleast_2d(tilt_for(f))
+    u = np.column_stack([tilt[:, 0], tilt[:, 1] / p.k_phi, tilt[:, 2] / p.k_theta])
+    out: Vec = np.clip(u, p.u_min, p.u_max)
+    return out
+
+
+def feedforward_input(a_ref: ArrayLike, v_ref: ArrayLike, p: VehicleParams = CRAZYFLIE) -> Vec:
+    """:func:`feedforward_inputs` for one reference point."""
+    out: Vec = feedforward_inputs(np.reshape(a_ref, (1, 3)), np.reshape(v_ref, (1, 3)), p)[0]
+    return out
+
+
+def horizon_refs(
+    mission: Mission, t_m: float, horizon: int = MPC_HORIZON, dt: float = MPC_DT_S, p: VehicleParams = CRAZYFLIE
+) -> Refs:
+    """Eq. 2 references for an estimated state at mission time ``t_m``: x_d,j and u_d,j at t_m + j dt.
+
+    x_d = [p_ref, v_ref, phi_ff, theta_ff] with the feed-forward attitude (the steady attitude of u_d),
+    u_d = :func:`feedforward_inputs` of a_ref.
+    """
+    pos, vel, acc = mission.references(t_m + dt * np.arange(1, horizon + 1))
+    u_d = feedforward_inputs(acc, vel, p)
+    x_d = np.column_stack([pos, vel, p.k_phi * u_d[:, 1], p.k_theta * u_d[:, 2]])
+    return Refs(x_d, u_d)
+
+
+def hover_solution(p: VehicleParams, horizon: int) -> Solution:
+    """The failed solve's answer: a level hover, never applied by the UAV."""
+    hover = np.array(p.u_hover)
+    return Solution(hover, np.tile(hover, (horizon, 1)), ok=False, iterations=0)

@@ -1,0 +1,5 @@
+"""``python -m experiments``: the ``uavedge`` command line."""
+
+from experiments.cli import main
+
+main()

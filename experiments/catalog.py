@@ -1,0 +1,217 @@
+"""The named scenarios and their targets, each defined once: a target's prose (``scenario list``, the
+scenario's "must show") and its check (``summary.json``'s ``checks``) come from the same object and the same
+constants.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+from uavedge.params import E_TH_M, S_TH_DB
+from uavedge.telemetry import Mode
+
+# The targets' numbers (the paper's experiments, as the project's issues set them).
+NOMINAL_RMSE_M = 0.05  # nominal: tracking RMSE after the lead-in
+SINR_SWITCH_S = 0.5  # paper-sinr: each switch to onboard within this of SINR < s_th
+LATENCY_SWITCH_S = {"paper": 3.0, "resilient": 1.0}  # paper-latency: onboard within this of the congestion
+BLACKOUT_SWITCH_S = 0.2  # blackout: resilient onboard within this of the loss
+BLACKOUT_MAX_ERROR_M = 0.5
+EDGE_ONLY_RATIO = 2.0  # paper-latency: edge-only's max error at least this times resilient's (compare tables)
+PX4_TIMEOUT_S = 1.0  # the timeout baseline's COM_OF_LOSS_T
+
+
+@dataclass(frozen=True)
+class Check:
+    name: str
+    passed: bool
+    detail: str
+
+    def as_dict(self) -> dict[str, Any]:
+        return {"name": self.name, "passed": self.passed, "detail": self.detail}
+
+
+Summary = dict[str, Any]
+
+
+@dataclass(frozen=True)
+class Target:
+    """One target of one profile, for the listed policies: ``says`` is its prose, ``check`` its test."""
+
+    profile: str
+    policies: tuple[str, ...] | None  # None: every policy but ``exclude``
+    says: str
+    check: Callable[[Summary], list[Check]]
+    exclude: tuple[str, ...] = ()
+
+    def applies(self, profile: str | None, policy: str | None) -> bool:
+        if profile != self.profile or policy in self.exclude:
+            return False
+        return self.policies is None or policy in self.policies
+
+
+def _delays(s: Summary, kind: str | None = None) -> list[float | None]:
+    return [d["delay_s"] for d in s.get("impairments", []) if kind is None or d["kind"] == kind]
+
+
+def _nominal(s: Summary) -> list[Check]:
+    sw, rmse = s.get("switches", []), s.get("tracking", {}).get("rmse_m")
+    return [
+        Check("no switch", len(sw) == 0, f"{len(sw)} switches"),
+        Check(f"rmse <= {NOMINAL_RMSE_M:g} m", rmse is not None and rmse <= NOMINAL_RMSE_M, f"rmse {rmse} m"),
+    ]
+
+
+def _sinr(s: Summary) -> list[Check]:
+    dips = [d for d in s.get("impairments", []) if d["kind"] == "sinr"]
+    n_on, n_edge = s.get("switches_to_onboard", 0), s.get("switches_to_edge", 0)
+    ds = _delays(s, "sinr")
+    return [
+        Check(
+            f"{len(dips)} switches to onboard and back",
+            n_on == len(dips) and n_edge == len(dips),
+            f"{n_on} to onboard, {n_edge} to edge",
+        ),
+        Check(
+            f"each switch within {SINR_SWITCH_S:g} s of SINR < {S_TH_DB:g} dB",
+            bool(ds) and all(d is not None and d <= SINR_SWITCH_S for d in ds),
+            f"delays {ds} s",
+        ),
+    ]
+
+
+def _latency(s: Summary) -> list[Check]:
+    limit = LATENCY_SWITCH_S[str(s.get("policy"))]
+    ds = _delays(s)
+    first = ds[0] if ds else None
+    imp = s.get("impairments", [])
+    t_end = imp[0]["t_end"] if imp else None
+    sw = s.get("switches", [])
+    n_on, n_edge = s.get("switches_to_onboard", 0), s.get("switches_to_edge", 0)
+    out = [
+        Check(f"onboard within {limit:g} s of the congestion", first is not None and first <= limit, f"delay {first} s")
+    ]
+    back = [x for x in sw if x["to"] != Mode.ONBOARD and t_end is not None and x["t"] >= t_end]
+    if t_end is not None and t_end < s.get("duration_s", 0):
+        out.append(Check("back to edge after it clears", bool(back), f"first at {back[0]['t']} s" if back else "never"))
+    out.append(Check("no other switches", n_on <= 1 and n_edge <= 1, f"{n_on} to onboard, {n_edge} to edge"))
+    cross = s.get("error_estimate", {}).get("first_cross_t")
+    out.append(Check(f"windowed e crosses {E_TH_M} m", cross is not None, f"first at {cross} s"))
+    return out
+
+
+def _blackout(s: Summary) -> list[Check]:
+    ds = _delays(s)
+    mx = s.get("tracking", {}).get("max_error_m")
+    first = ds[0] if ds else None
+    return [
+        Check(
+            f"onboard within {BLACKOUT_SWITCH_S:g} s of the loss",
+            first is not None and first <= BLACKOUT_SWITCH_S,
+            f"delay {first} s",
+        ),
+        Check(
+            f"max error <= {BLACKOUT_MAX_ERROR_M:g} m",
+            mx is not None and mx <= BLACKOUT_MAX_ERROR_M,
+            f"max error {mx} m",
+        ),
+    ]
+
+
+TARGETS: tuple[Target, ...] = (
+    Target(
+        "nominal",
+        None,
+        f"no switch; tracking RMSE <= {NOMINAL_RMSE_M:g} m after the lead-in",
+        _nominal,
+        exclude=("onboard-only",),
+    ),
+    Target(
+        "paper-sinr",
+        ("paper", "resilient"),
+        f"Fig. 3/4: one switch to onboard and one back per SINR dip (3 + 3), each within {SINR_SWITCH_S:g} s of "
+        f"SINR < {S_TH_DB:g} dB",
+        _sinr,
+    ),
+    Target(
+        "paper-latency",
+        ("paper", "resilient"),
+        "Fig. 5-7: onboard after the 18.5 s congestion (within "
+        + ", ".join(f"{v:g} s for {k}" for k, v in LATENCY_SWITCH_S.items())
+        + f"), back after it clears, no other switch, windowed e crosses {E_TH_M:g} m",
+        _latency,
+    ),
+    Target(
+        "blackout",
+        ("resilient",),
+        f"resilient onboard within {BLACKOUT_SWITCH_S:g} s of the loss, max error <= {BLACKOUT_MAX_ERROR_M:g} m",
+        _blackout,
+    ),
+)
+
+
+def check_targets(summary: Summary) -> list[Check]:
+    """The targets that apply to this run (by profile and policy), after the ``ok`` check.
+
+    Only the impairments inside the run's duration count, so shortened runs are checked on what they flew.
+    """
+    ok = bool(summary.get("ok"))
+    detail = "every process exited cleanly" if ok else "; ".join(summary.get("errors", [])) or "a process failed"
+    out = [Check("ok", ok, detail)]
+    for t in TARGETS:
+        if t.applies(summary.get("profile"), summary.get("policy")):
+            out.extend(t.check(summary))
+    return out
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """A named experiment: a profile (its duration is the run's), the policies to fly, what it is about.
+    What it must show is its targets' prose (:attr:`shows`)."""
+
+    name: str
+    profile: str
+    policies: tuple[str, ...]
+    about: str = ""
+
+    @property
+    def shows(self) -> str:
+        said = [t.says for t in TARGETS if any(t.applies(self.profile, p) for p in self.policies)]
+        return "; ".join([*said, self.about] if self.about else said)
+
+
+SCENARIOS: dict[str, Scenario] = {
+    s.name: s
+    for s in (
+        Scenario("nominal", "nominal", ("resilient",)),
+        Scenario("paper-sinr", "paper-sinr", ("paper", "resilient")),
+        Scenario(
+            "paper-latency",
+            "paper-latency",
+            ("paper", "resilient", "edge-only"),
+            f"edge-only's max error >= {EDGE_ONLY_RATIO:g}x resilient's",
+        ),
+        Scenario("blackout", "blackout", ("resilient", "timeout"), f"timeout ({PX4_TIMEOUT_S:g} s) slower"),
+        Scenario(
+            "bursty-loss",
+            "bursty-loss",
+            ("resilient", "edge-only"),
+            "Gilbert-Elliott loss bursts 10-50 s: bounded error, few switches",
+        ),
+        Scenario(
+            "jitter-reorder",
+            "jitter-reorder",
+            ("resilient", "edge-only"),
+            "Pareto jitter and reordering 10-50 s: old commands never applied, bounded error",
+        ),
+        Scenario(
+            "sinr-fade",
+            "sinr-fade",
+            ("resilient", "paper"),
+            "a slow fade through s_th into outage and back: onboard before the outage, back after",
+        ),
+    )
+}
+
+PAPER_EXPERIMENTS = ("nominal", "paper-sinr", "paper-latency", "blackout")

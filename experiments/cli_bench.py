@@ -1,0 +1,64 @@
+"""``uavedge bench mpc|edge``: benchmarks that print their figures (and JSON with --json)."""
+
+from __future__ import annotations
+
+import json
+
+import typer
+
+from edge_service.control import SOLVERS
+from uavedge import flags
+from uavedge.params import MPC_HORIZON
+
+app = typer.Typer(
+    no_args_is_help=True, add_completion=False, help="Benchmarks that print their figures (and JSON with --json)."
+)
+
+SOLVER_HELP = (
+    "NMPC solver: 'rti' (real-time path: one Gauss-Newton SQP iteration per sample, QP by HPIPM) "
+    "or 'ipopt' (reference: full NLP solve)."
+)
+
+
+@app.command("mpc")
+def bench_mpc_command(
+    horizon: int = typer.Option(MPC_HORIZON, "--horizon", help="Prediction horizon N."),
+    seconds: float = typer.Option(30.0, "--seconds", help="Closed-loop circle duration (s of simulated time)."),
+    solvers: str = typer.Option("rti,ipopt", "--solvers", help="Comma-separated solver names to compare."),
+    as_json: bool = typer.Option(False, "--json", help="Print one JSON object instead of a table."),
+) -> None:
+    """Solve times (median, p99, max) and circle tracking RMSE of each solver, same closed loop, same process."""
+    flags.in_range(horizon, "--horizon", 2, 200)
+    if not seconds > 6.0:
+        flags.fail("--seconds", "must be > 6 (the circle's lead-in)")
+    names = [s.strip() for s in solvers.split(",") if s.strip()]
+    for n in names:
+        flags.choice(n, "--solvers", SOLVERS)
+    from experiments.bench import bench_mpc, format_mpc
+
+    result = bench_mpc(names, horizon, seconds)
+    typer.echo(json.dumps(result) if as_json else format_mpc(result))
+
+
+@app.command("edge")
+def bench_edge_command(
+    uavs: int = typer.Option(20, "--uavs", help="Number of simulated UAV agents."),
+    seconds: float = typer.Option(10.0, "--seconds", help="Measurement duration per run (s)."),
+    solver: str = typer.Option("rti", "--solver", help=SOLVER_HELP),
+    horizon: int = typer.Option(MPC_HORIZON, "--horizon", help="Prediction horizon N."),
+    find_max: bool = typer.Option(False, "--find-max", help="Search the largest M with < 1% missed deadlines."),
+    max_uavs: int = typer.Option(64, "--max-uavs", help="Upper bound of the --find-max search."),
+    as_json: bool = typer.Option(False, "--json", help="Print one JSON object instead of a table."),
+) -> None:
+    """Drive M real UAV agents at 20 Hz over loopback UDP against one `uavedge edge serve` subprocess."""
+    flags.in_range(uavs, "--uavs", 1, 500)
+    flags.positive(seconds, "--seconds")
+    flags.choice(solver, "--solver", SOLVERS)
+    flags.in_range(horizon, "--horizon", 2, 200)
+    flags.in_range(max_uavs, "--max-uavs", 1, 500)
+    from experiments.bench import bench_edge, find_max_uavs, format_edge
+
+    result = (
+        find_max_uavs(seconds, solver, horizon, max_uavs) if find_max else bench_edge(uavs, seconds, solver, horizon)
+    )
+    typer.echo(json.dumps(result) if as_json else format_edge(result))

@@ -1,0 +1,303 @@
+"""The virtual-time lab: the real :class:`~uav_agent.agent.AgentCore` and the real
+:class:`~edge_service.core.EdgeCore` (with a real or stub controller) on one virtual clock, over an impaired
+link model, with no sockets and no sleeping. A 60 s mission runs in seconds, so policies can be compared over
+whole scenarios and many seeds.
+
+Time: one virtual clock ``s`` (seconds from the start). The agent's clock is ``s + agent_offset``, the edge's
+``s + edge_offset`` (they never agree unless told to); mission (and profile) time is ``s - warmup``.
+
+A solve takes ``solve_s`` virtual seconds (fixed, so runs are reproducible), or its measured CPU time with
+``solve_s="measured"``; the command leaves the edge then. Links are objects with ``uplink(t, size)`` and
+``downlink(t, size)`` returning the departure times of a datagram sent at profile time ``t`` (empty: lost),
+and ``sinr_db(t)``.
+"""
+
+from __future__ import annotations
+
+import heapq
+import itertools
+import math
+import random
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import numpy as np
+
+from edge_service.control import Controller
+from edge_service.core import CoreConfig, EdgeCore, Job, SetupJob
+from uav_agent.agent import AgentConfig, AgentCore
+from uavedge import modem_feed
+from uavedge.arrays import Vec
+from uavedge.telemetry import Mode, Reason
+
+
+class Link(Protocol):
+    """Both directions of one UAV's link, at profile time ``t`` (seconds; negative before the origin)."""
+
+    def uplink(self, t: float, size: int) -> list[float]: ...
+
+    def downlink(self, t: float, size: int) -> list[float]: ...
+
+    def sinr_db(self, t: float) -> float | None: ...
+
+
+@dataclass(frozen=True)
+class Phase:
+    """Link conditions from ``start`` to ``end`` (profile seconds). Delays in seconds, loss in [0, 1].
+    ``up_ramp`` grows the uplink delay by that many seconds per second after ``start`` (a filling queue),
+    capped at ``up_cap``."""
+
+    start: float = 0.0
+    end: float = math.inf
+    up_delay: float = 0.004
+    down_delay: float = 0.004
+    up_jitter: float = 0.001
+    down_jitter: float = 0.001
+    up_loss: float = 0.0
+    down_loss: float = 0.0
+    sinr_db: float | None = 20.0
+    up_ramp: float = 0.0
+    up_cap: float = 0.84
+
+
+@dataclass
+class PhaseLink:
+    """A simple seeded link of phases (a unit-test model; profiles have netem's exact semantics)."""
+
+    default: Phase = field(default_factory=Phase)
+    phases: list[Phase] = field(default_factory=list)
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        self.rng = random.Random(self.seed)
+
+    def at(self, t: float) -> Phase:
+        for ph in self.phases:
+            if ph.start <= t < ph.end:
+                return ph
+        return self.default
+
+    def uplink(self, t: float, size: int) -> list[float]:
+        ph = self.at(t)
+        if self.rng.random() < ph.up_loss:
+            return []
+        ramp = min(ph.up_ramp * (t - ph.start), ph.up_cap) if ph.up_ramp else 0.0
+        return [t + max(0.0, ph.up_delay + ramp + self.rng.gauss(0.0, ph.up_jitter))]
+
+    def downlink(self, t: float, size: int) -> list[float]:
+        ph = self.at(t)
+        if self.rng.random() < ph.down_loss:
+            return []
+        return [t + max(0.0, ph.down_delay + self.rng.gauss(0.0, ph.down_jitter))]
+
+    def sinr_db(self, t: float) -> float | None:
+        return self.at(t).sinr_db
+
+
+def nominal() -> PhaseLink:
+    return PhaseLink()
+
+
+def blackout(start: float = 10.0, end: float = 13.0) -> PhaseLink:
+    return PhaseLink(phases=[Phase(start, end, up_loss=1.0, down_loss=1.0)])
+
+
+def sinr_dips(
+    dips: tuple[tuple[float, float], ...] = ((10.0, 14.0), (24.0, 28.0), (38.0, 42.0)), low: float = 2.0
+) -> PhaseLink:
+    return PhaseLink(phases=[Phase(a, b, sinr_db=low) for a, b in dips])
+
+
+def congestion(start: float = 18.5, end: float = 38.5) -> PhaseLink:
+    """Like the paper-latency profile: uplink queue builds 0.2 s/s to 0.84 s, some loss; downlink degrades."""
+    return PhaseLink(
+        phases=[Phase(start, end, up_ramp=0.2, up_loss=0.03, down_delay=0.06, down_jitter=0.04, down_loss=0.05)]
+    )
+
+
+def flapping(start: float = 10.0, end: float = 40.0, on: float = 0.6, off: float = 0.6) -> PhaseLink:
+    """Blackouts of ``on`` seconds every ``on + off`` seconds (bursty loss)."""
+    phases, s = [], start
+    while s < end:
+        phases.append(Phase(s, s + on, up_loss=1.0, down_loss=1.0))
+        s += on + off
+    return PhaseLink(phases=phases)
+
+
+def mpc_factory(solver: str = "rti", horizon: int | None = None) -> Callable[[float], Controller]:
+    """The real NMPC (CasADi, imported here, lazily) for the edge's sessions."""
+    from edge_service.mpc import Controller as Nmpc
+    from uavedge.params import MPC_HORIZON
+
+    def build(period_s: float) -> Controller:
+        return Nmpc(solver, horizon=horizon or MPC_HORIZON)
+
+    return build
+
+
+SolveTime = float | str  # seconds, or "measured" (the solve's CPU time)
+
+
+@dataclass
+class SimResult:
+    rows: list[dict[str, Any]]
+    stats: dict[str, Any]
+    agent: AgentCore
+    edge_stats: dict[str, Any]
+
+    def switch_times(self, to: str = Mode.ONBOARD) -> list[float]:
+        """Mission times of switches to ``to`` (the first edge engagement is not a switch)."""
+        out = []
+        for a, b in itertools.pairwise(self.rows):
+            if a["mode"] != b["mode"] and b["mode"] == to and b["reason"] != Reason.ENGAGED:
+                out.append(b["t"])
+        return out
+
+    def column(self, name: str) -> Vec:
+        return np.array([np.nan if r.get(name) is None else r[name] for r in self.rows], dtype=float)
+
+
+@dataclass
+class _Lab:
+    """The event loop of one virtual run."""
+
+    agent: AgentCore
+    link: Link
+    warmup: float
+    agent_offset: float
+    edge_offset: float
+    events: list[tuple[float, int, str, Any]] = field(default_factory=list)
+    order: Any = field(default_factory=itertools.count)
+
+    def push(self, s: float, kind: str, data: Any = None) -> None:
+        heapq.heappush(self.events, (s, next(self.order), kind, data))
+
+    def up(self, s: float, data: bytes) -> None:
+        t = s - self.warmup
+        for dep in self.link.uplink(t, len(data)):
+            self.push(dep + self.warmup, "to_edge", data)
+
+    def down(self, s: float, data: bytes) -> None:
+        t = s - self.warmup
+        for dep in self.link.downlink(t, len(data)):
+            self.push(dep + self.warmup, "to_agent", data)
+
+
+def simulate(
+    cfg: AgentConfig,
+    link: Link | None = None,
+    *,
+    key: bytes = b"k" * 32,
+    controller: Callable[[float], Controller] | None = None,
+    edge_cfg: CoreConfig | None = None,
+    agent_offset: float = 0.0,
+    edge_offset: float = 1000.0,
+    solve_s: SolveTime = 0.005,
+    setup_s: float = 0.1,
+    warmup: float = 1.0,
+    edge_down: tuple[float, float] | None = None,
+    edge_stalls: tuple[tuple[float, float], ...] = (),
+) -> SimResult:
+    """Run one mission in virtual time. Mission t = 0 is at virtual ``warmup`` (the agent hovers before).
+
+    ``controller``: the edge sessions' controller factory (default: the real NMPC, :func:`mpc_factory`).
+    ``edge_down = (a, b)``: the edge process is dead from mission time a to b and comes back as a fresh
+    process (new epoch). ``edge_stalls``: windows of mission time in which the edge is alive (it answers time
+    sync) but its solves do not finish before the window ends (a loaded edge skipping ticks).
+    """
+    link = link or nominal()
+    factory = controller or mpc_factory()
+    ecfg = edge_cfg or CoreConfig()
+    cfg.clock_offset = agent_offset
+    cfg.start_at = warmup + agent_offset
+    agent = AgentCore(cfg, key, now=agent_offset)
+    lab = _Lab(agent, link, warmup, agent_offset, edge_offset)
+    edge: EdgeCore | None = EdgeCore(key, ecfg)
+    generation = 0  # bumps when the edge process restarts: the old one's pending results are dropped
+    period = 1.0 / max(cfg.sensor_rate, cfg.control_rate)
+    lab.push(0.0, "agent")
+    lab.push(0.0, "sinr")
+    end = warmup + cfg.duration
+    rows: list[dict[str, Any]] = []
+    edge_wake: float | None = None  # the virtual time of the scheduled edge wakeup
+
+    def edge_time(s: float) -> float:
+        return s + edge_offset
+
+    def schedule_edge(s: float) -> None:
+        nonlocal edge_wake
+        if edge is None:
+            return
+        w = edge.next_wakeup()
+        if w is None:
+            return
+        ws = max(s, w - edge_offset)
+        if edge_wake is None or ws < edge_wake - 1e-12:
+            edge_wake = ws
+            lab.push(ws, "edge_wake", generation)
+
+    def run_jobs(s: float, jobs: list[Job]) -> None:
+        for job in jobs:
+            if isinstance(job, SetupJob):
+                controller_obj, _ = job.run(factory)
+                lab.push(s + setup_s, "setup_done", (generation, job, controller_obj))
+                continue
+            t0 = time.process_time()
+            sol = job.run()
+            cpu = time.process_time() - t0
+            dt = cpu if solve_s == "measured" else float(solve_s)
+            t_m = s - warmup
+            for a, b in edge_stalls:
+                if a <= t_m < b:
+                    dt = max(dt, b - t_m)
+            lab.push(s + dt, "solved", (generation, job, sol, dt * 1e3))
+
+    while lab.events:
+        s, _, kind, data = heapq.heappop(lab.events)
+        if s > end + 1e-9:
+            break
+        t_m = s - warmup
+        if edge_down is not None:
+            dead = edge_down[0] <= t_m < edge_down[1]
+            if edge is not None and dead:
+                edge, generation, edge_wake = None, generation + 1, None
+            elif edge is None and not dead:
+                edge = EdgeCore(key, ecfg)  # a restarted edge: new epoch, no session
+        if kind == "agent":
+            out, row = agent.step(s + agent_offset)
+            for d in out:
+                lab.up(s, d)
+            if row is not None and row["t"] >= 0:
+                rows.append(row)
+            lab.push(s + period, "agent")
+        elif kind == "to_edge":
+            if edge is not None:
+                for send in edge.on_datagram(data, "uav", edge_time(s)):
+                    lab.down(s, send.data)
+                schedule_edge(s)
+        elif kind == "edge_wake":
+            if edge is not None and data == generation:
+                edge_wake = None
+                run_jobs(s, edge.due(edge_time(s)))
+                schedule_edge(s)
+        elif kind in ("setup_done", "solved"):
+            gen, job, *rest = data
+            if edge is None or gen != generation:
+                continue
+            if kind == "setup_done":
+                sends = edge.on_setup(job, rest[0], edge_time(s))
+            else:
+                sends = edge.on_solution(job, rest[0], rest[1], edge_time(s))
+            for send in sends:
+                lab.down(s, send.data)
+            schedule_edge(s)
+        elif kind == "to_agent":
+            agent.on_datagram(data, s + agent_offset)
+        elif kind == "sinr":
+            if cfg.sinr_enabled:
+                agent.on_sinr(modem_feed.encode(link.sinr_db(t_m), s), s + agent_offset)
+            lab.push(s + modem_feed.FEED_PERIOD_S, "sinr")
+    edge_stats = edge.stats.as_dict(**edge.stats_extra()) if edge is not None else {}
+    return SimResult(rows, agent.stats.as_dict(), agent, edge_stats)

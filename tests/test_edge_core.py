@@ -1,0 +1,208 @@
+"""The edge's protocol, sans-IO: :class:`EdgeCore` driven with datagrams and times, a stub controller, no
+socket, no thread, no CasADi."""
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from edge_service.control import Solution, hover_solution
+from edge_service.core import CoreConfig, EdgeCore, SetupJob, SolveJob
+from edge_service.session import SkipReason
+from uavedge.missions import by_name
+from uavedge.params import CRAZYFLIE, P_HOME
+from uavedge.stats import BASE_COUNTERS
+from uavedge.wire import EDGE_TO_UAV, REJECT_REASONS, Opener, Sealer
+
+KEY = bytes(range(32, 64))
+ADDR = ("10.0.0.7", 4242)
+
+
+class Stub:
+    """A controller that answers a level hover (or fails on demand) and records what it was asked."""
+
+    def __init__(self, fail=False):
+        self.params, self.horizon, self.fail, self.calls = CRAZYFLIE, 40, fail, []
+
+    def solve(self, x0, u_prev, refs):
+        self.calls.append((np.array(x0), np.array(u_prev), refs))
+        if self.fail:
+            return hover_solution(self.params, self.horizon)
+        u = np.array(CRAZYFLIE.u_hover)
+        return Solution(u, np.tile(u, (self.horizon, 1)), ok=True)
+
+
+def uav(uav_id="uav-1", epoch=None):
+    return Sealer(KEY, uav_id, epoch)
+
+
+def opened(sends):
+    o = Opener(KEY, EDGE_TO_UAV)
+    return [o.open(s.data) for s in sends]
+
+
+def state_body(t, x=None, t_mission=0.0, offset=0.0):
+    return {"x": list(x if x is not None else [*P_HOME, 0, 0, 0, 0, 0]), "t_capture": t, "t_mission": t_mission,
+            "offset": offset}  # fmt: skip
+
+
+def welcomed(core, u, now=0.0, stub=None):
+    """hello -> setup job -> run it with ``stub`` -> the welcome."""
+    assert core.on_datagram(u.seal("hello", {"mission": by_name("circle").spec()}, now), ADDR, now) == []
+    jobs = core.due(now)
+    assert len(jobs) == 1 and isinstance(jobs[0], SetupJob)
+    controller, cold = jobs[0].run(lambda period: stub or Stub())
+    assert cold.ok != controller.fail
+    sends = core.on_setup(jobs[0], controller, now + 0.1)
+    [w] = opened(sends)
+    assert w.type == "welcome" and w.body["echo"] == u.epoch and sends[0].addr == ADDR
+    return controller
+
+
+def test_hello_setup_welcome_then_ticks_at_the_rate():
+    core, u = EdgeCore(KEY, CoreConfig(rate_hz=20.0)), uav()
+    welcomed(core, u)
+    assert core.next_wakeup() == pytest.approx(0.15)  # the first tick, one period after the welcome
+    core.on_datagram(u.seal("state", state_body(0.12), 0.12), ADDR, 0.12)
+    assert core.due(0.14) == []  # not yet
+    [job] = core.due(0.15)
+    assert isinstance(job, SolveJob) and job.state_seq == 2
+    [cmd] = opened(core.on_solution(job, job.run(), 1.2, 0.151))
+    assert cmd.type == "command" and cmd.body["cmd_seq"] == 1 and cmd.body["status"] == "ok"
+    assert cmd.body["echo"] == u.epoch and cmd.body["t_capture"] == 0.12 and len(cmd.body["plan"]) == 40
+    assert core.next_wakeup() == pytest.approx(0.20)
+    assert core.stats["commands_tx"] == 1 and core.stats["solves_ok"] == 1
+
+
+def test_skipped_ticks_say_why():
+    core, u = EdgeCore(KEY, CoreConfig(rate_hz=20.0, max_state_age_s=0.5)), uav()
+    welcomed(core, u)
+    assert core.due(0.15) == [] and core.skipped[-1].reason == SkipReason.NO_STATE
+    core.on_datagram(u.seal("state", state_body(0.16), 0.16), ADDR, 0.16)
+    [job] = core.due(0.20)
+    assert core.due(0.25) == [] and core.skipped[-1].reason == SkipReason.BUSY  # never queued
+    core.on_solution(job, job.run(), 1.0, 0.26)
+    assert core.due(0.70) == [] and core.skipped[-1].reason == SkipReason.STATE_TOO_OLD
+    s = core.stats
+    assert s["ticks_no_state"] == 1 and s["ticks_skipped_busy"] == 1 and s["ticks_state_too_old"] == 1
+
+
+def test_a_late_loop_re_anchors_instead_of_bursting():
+    core, u = EdgeCore(KEY, CoreConfig(rate_hz=20.0)), uav()
+    welcomed(core, u)
+    core.due(5.0)  # the shell was stalled for ~5 s: one tick now ...
+    assert core.next_wakeup() == pytest.approx(5.0)  # ... one catch-up ...
+    core.due(5.0)
+    assert core.next_wakeup() == pytest.approx(5.05)  # ... then the period again, no burst of 100 ticks
+    assert core.stats["ticks"] == 2
+
+
+@pytest.mark.parametrize(
+    "solve_ms, fail, status", [(1.0, False, "ok"), (80.0, False, "overrun"), (1.0, True, "failed")]
+)
+def test_command_status_comes_from_the_measured_time_and_the_solution(solve_ms, fail, status):
+    core, u = EdgeCore(KEY), uav()
+    welcomed(core, u, stub=Stub(fail=fail))
+    core.on_datagram(u.seal("state", state_body(0.12), 0.12), ADDR, 0.12)
+    [job] = core.due(0.15)
+    [cmd] = opened(core.on_solution(job, job.run(), solve_ms, 0.2))
+    assert cmd.body["status"] == status and cmd.body["solve_ms"] == solve_ms
+    assert core.stats[f"solves_{status}"] == 1
+    # a failed solve is never "the last command sent" for the estimator
+    expected_last = CRAZYFLIE.u_hover
+    np.testing.assert_allclose(job.session.estimator.last_input, expected_last)
+
+
+def test_repeat_replace_ignore_and_bye():
+    core = EdgeCore(KEY)
+    old, new = uav(epoch=100), uav(epoch=200)
+    welcomed(core, old)
+    [w] = opened(core.on_datagram(old.seal("hello", {"mission": {"kind": "hover"}}, 1.0), ADDR, 1.0))
+    assert w.type == "welcome"  # a repeated hello is answered again
+    assert core.on_datagram(new.seal("hello", {"mission": {"kind": "hover"}}, 2.0), ADDR, 2.0) == []
+    [setup] = core.due(2.0)
+    assert core.table.get("uav-1").epoch == 200 and setup.session.epoch == 200
+    stale = uav(epoch=50)
+    assert core.on_datagram(stale.seal("hello", {"mission": {"kind": "hover"}}, 3.0), ADDR, 3.0) == []
+    core.on_datagram(new.seal("bye", {}, 4.0), ADDR, 4.0)
+    assert len(core.table) == 0
+    s = core.stats
+    assert s["sessions_opened"] == 1 and s["sessions_replaced"] == 1 and s["hello_repeat"] == 1
+    assert s["rejected_replay"] == 1 and s["sessions_closed"] == 1  # the old epoch never gets past the wire
+    assert core.on_setup(setup, Stub(), 4.1) == []  # the closed session's setup finishing late sends nothing
+
+
+def test_idle_sessions_expire_and_time_sync_keeps_them_alive():
+    core = EdgeCore(KEY, CoreConfig(idle_timeout_s=1.0))
+    a, b = uav("a"), uav("b")
+    welcomed(core, a)
+    welcomed(core, b)
+    for i in range(1, 30):  # b asks for the time every 0.1 s, a says nothing
+        t = 0.1 * i
+        [reply] = opened(core.on_datagram(b.seal("time_sync", {"t1": t}, t), ADDR, t))
+        assert reply.body["t1"] == t and reply.body["t2"] == t == reply.body["t3"]
+        core.due(t)
+    assert core.table.get("a") is None and core.table.get("b") is not None
+    assert core.stats["sessions_expired"] == 1
+
+
+def test_state_without_session_and_bad_mission_are_counted():
+    core, u = EdgeCore(KEY), uav()
+    assert core.on_datagram(u.seal("state", state_body(1.0), 1.0), ADDR, 1.0) == []
+    assert core.on_datagram(u.seal("hello", {"mission": {"kind": "warp"}}, 1.0), ADDR, 1.0) == []
+    assert core.due(1.0) == []
+    s = core.stats
+    assert s["states_no_session"] == 1 and s["hello_bad_mission"] == 1 and s["sessions_opened"] == 0
+    assert "warp" in core.errors[-1]
+
+
+def test_shutdown_says_bye_to_every_welcomed_session():
+    core = EdgeCore(KEY)
+    welcomed(core, uav("a"))
+    welcomed(core, uav("b"))
+    core.on_datagram(uav("c").seal("hello", {"mission": {"kind": "hover"}}, 1.0), ADDR, 1.0)  # not welcomed yet
+    byes = opened(core.shutdown(2.0))
+    assert sorted(m.uav_id for m in byes) == ["a", "b"] and core.stats["bye_tx"] == 2
+
+
+def test_a_failed_setup_closes_the_session_and_a_failed_solve_frees_it():
+    core, u = EdgeCore(KEY), uav()
+    core.on_datagram(u.seal("hello", {"mission": {"kind": "hover"}}, 0.0), ADDR, 0.0)
+    [setup] = core.due(0.0)
+    core.on_job_failed(setup, 0.1, "boom")
+    assert len(core.table) == 0 and core.stats["solver_errors"] == 1
+    again = uav()  # the UAV restarted
+    welcomed(core, again)
+    s = core.table.get("uav-1")
+    core.on_datagram(again.seal("state", state_body(1.0), 1.0), ADDR, 1.0)
+    [job] = core.due(1.0)
+    core.on_job_failed(job, 1.01, "boom")
+    assert not s.busy and core.stats["solver_errors"] == 2
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.lists(st.binary(max_size=300), max_size=8))
+def test_fuzzed_datagrams_are_counted_never_raise(datagrams):
+    core = EdgeCore(KEY)
+    good = Sealer(KEY, "u", epoch=1)
+    replayed = good.seal("bye", {}, 0.0)
+    for d in [*datagrams, replayed, replayed]:
+        core.on_datagram(d, ADDR, 0.0)
+        core.due(0.0)
+    s = core.stats
+    rejected = sum(s[f"rejected_{r}"] for r in REJECT_REASONS)
+    assert s["datagrams_rx"] == len(datagrams) + 2
+    assert s["accepted"] + rejected == s["datagrams_rx"]
+    assert s["rejected_replay"] >= 1
+    assert set(BASE_COUNTERS) <= set(s.counters)
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.integers(0, 10_000), st.integers(0, 7))
+def test_tampered_datagrams_rejected_and_counted(pos, bit):
+    core = EdgeCore(KEY)
+    data = bytearray(uav("u", 1).seal("state", state_body(1.0), 0.0))
+    data[pos % len(data)] ^= 1 << bit
+    core.on_datagram(bytes(data), ADDR, 0.0)
+    assert core.stats["accepted"] == 0
+    assert core.stats["rejected_auth"] + core.stats["rejected_malformed"] + core.stats["rejected_version"] == 1
