@@ -3,7 +3,7 @@
 Datagrams and the time go in; datagrams to send and jobs to run come out. It never touches a socket, a
 thread or a clock::
 
-    core = EdgeCore(key, CoreConfig())
+    core = EdgeCore(key, CoreConfig(), now=t0)
     sends = core.on_datagram(data, addr, now)       # hello, state, time_sync, bye: replies to send now
     for job in core.due(now):                       # session setups and tick solves whose time has come
         ...                                          # (the shell runs them: a thread pool, or inline)
@@ -59,6 +59,7 @@ from uavedge.wire import (
     Opener,
     Rejected,
     Sealer,
+    epoch_at,
 )
 
 COUNTERS = (
@@ -154,11 +155,18 @@ class EdgeCore:
     """The edge's sessions and protocol (sans-IO). ``stats`` holds every counter of the stats line."""
 
     def __init__(
-        self, key: bytes, cfg: CoreConfig | None = None, *, epoch: int | None = None, params: VehicleParams = CRAZYFLIE
+        self,
+        key: bytes,
+        cfg: CoreConfig | None = None,
+        *,
+        now: float,
+        epoch: int | None = None,
+        params: VehicleParams = CRAZYFLIE,
     ) -> None:
+        """``now``: the edge clock at the start; this incarnation's epoch is taken from it unless given."""
         self.cfg = cfg or CoreConfig()
         self.opener = Opener(key, UAV_TO_EDGE)
-        self.sealer = Sealer(key, "edge", epoch)
+        self.sealer = Sealer(key, "edge", epoch if epoch is not None else epoch_at(now))
         self.stats = Stats("edge", COUNTERS)
         self.table = SessionTable(self.cfg.rate_hz, params, self.cfg.estimator, self.cfg.lookahead_s)
         self.solve_ms: deque[float] = deque(maxlen=200_000)

@@ -26,6 +26,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from uavedge.arrays import ArrayLike, Vec
 from uavedge.model import dynamics, integrate
 from uavedge.params import CRAZYFLIE, VehicleParams
 
@@ -34,7 +35,7 @@ METHODS = ("model", "taylor")
 
 @dataclass(frozen=True)
 class Estimate:
-    x: np.ndarray  # estimated state at t_edge (edge clock)
+    x: Vec  # estimated state at t_edge (edge clock)
     l_u: float  # uplink delay used (s), after clamping
     l_u_raw: float | None  # measured uplink delay (None: no clock offset known yet)
     horizon_s: float  # how far the state was predicted (l_u + lookahead)
@@ -68,34 +69,34 @@ class Estimator:
         self.history_s = float(history_s)
         self.max_step = max_step
         self._times: list[float] = []  # send times (edge clock), ascending
-        self._inputs: list[np.ndarray] = []
+        self._inputs: list[Vec] = []
 
     # -- command history --------------------------------------------------------------------------
-    def record_command(self, t_edge: float, u) -> None:
+    def record_command(self, t_edge: float, u: ArrayLike) -> None:
         """A command carrying input ``u`` was sent at ``t_edge`` (edge clock)."""
-        u = np.asarray(u, float).copy()
+        uu: Vec = np.array(u, dtype=float)
         if self._times and t_edge < self._times[-1]:
             t_edge = self._times[-1]  # keep the history ordered (the edge clock is not monotonic)
         self._times.append(float(t_edge))
-        self._inputs.append(u)
+        self._inputs.append(uu)
         cutoff = t_edge - self.history_s
         drop = bisect.bisect_left(self._times, cutoff) - 1  # keep the one in effect at the cutoff
         if drop > 0:
             del self._times[:drop]
             del self._inputs[:drop]
 
-    def input_at(self, t_edge: float) -> np.ndarray:
+    def input_at(self, t_edge: float) -> Vec:
         """The command in effect at ``t_edge``: the last one sent at or before it (u_hover before any)."""
         i = bisect.bisect_right(self._times, t_edge) - 1
         return self._inputs[i].copy() if i >= 0 else np.array(self.p.u_hover)
 
     @property
-    def last_input(self) -> np.ndarray:
+    def last_input(self) -> Vec:
         return self._inputs[-1].copy() if self._inputs else np.array(self.p.u_hover)
 
-    def segments(self, t0: float, t1: float) -> list[tuple[float, np.ndarray]]:
+    def segments(self, t0: float, t1: float) -> list[tuple[float, Vec]]:
         """[(duration, u)] covering [t0, t1] with the commands in effect (split at their send times)."""
-        out: list[tuple[float, np.ndarray]] = []
+        out: list[tuple[float, Vec]] = []
         if t1 <= t0:
             return out
         t, u = t0, self.input_at(t0)
@@ -115,24 +116,24 @@ class Estimator:
             return None
         return t_arrival - (t_capture + offset)
 
-    def predict(self, x, t_from: float, t_to: float) -> np.ndarray:
+    def predict(self, x: ArrayLike, t_from: float, t_to: float) -> Vec:
         """The state ``x`` measured at ``t_from`` predicted to ``t_to`` (edge clock), Eq. 4-6."""
-        x = np.asarray(x, float).copy()
+        xs: Vec = np.array(x, dtype=float)
         horizon = t_to - t_from
         if horizon <= 0:
-            return x
+            return xs
         if self.method == "taylor":
-            xdot = dynamics(x, self.input_at(t_from), self.p)
-            out = x.copy()
-            out[0:3] = x[0:3] + x[3:6] * horizon  # Eq. 6: p_hat = p + v l_u
-            out[3:6] = x[3:6] + xdot[3:6] * horizon  # Eq. 5: v_hat = v + v_dot l_u
-            out[6:8] = x[6:8] + xdot[6:8] * horizon  # phi, theta "in a similar manner"
+            xdot = dynamics(xs, self.input_at(t_from), self.p)
+            out = xs.copy()
+            out[0:3] = xs[0:3] + xs[3:6] * horizon  # Eq. 6: p_hat = p + v l_u
+            out[3:6] = xs[3:6] + xdot[3:6] * horizon  # Eq. 5: v_hat = v + v_dot l_u
+            out[6:8] = xs[6:8] + xdot[6:8] * horizon  # phi, theta "in a similar manner"
             return out
         for duration, u in self.segments(t_from, t_to):  # Eq. 4, integral of the model
-            x = integrate(x, u, duration, self.max_step, self.p)
-        return x
+            xs = integrate(xs, u, duration, self.max_step, self.p)
+        return xs
 
-    def estimate(self, x, t_capture: float, t_mission: float, offset: float | None, now: float) -> Estimate:
+    def estimate(self, x: ArrayLike, t_capture: float, t_mission: float, offset: float | None, now: float) -> Estimate:
         """Delay-compensate a state captured at ``t_capture`` (UAV clock) for use at ``now`` (edge clock).
 
         Without a clock offset (no time-sync sample yet on the UAV) l_u is unknown and taken as 0.

@@ -24,6 +24,7 @@ This module imports CasADi; only the edge service imports it (lazily, from ``ser
 from __future__ import annotations
 
 from types import SimpleNamespace
+from typing import Any
 
 import casadi as ca
 import numpy as np
@@ -85,19 +86,19 @@ class _Ocp:
             self.lbw[self.iu[k] : self.iu[k] + NU] = lbu
             self.ubw[self.iu[k] : self.iu[k] + NU] = ubu
 
-    def _xa(self, w, k):
+    def _xa(self, w: Any, k: int) -> Any:
         return w[self.ix[k] : self.ix[k] + NA]
 
-    def _u(self, w, k):
+    def _u(self, w: Any, k: int) -> Any:
         return w[self.iu[k] : self.iu[k] + NU]
 
-    def bounds(self, xa0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def bounds(self, xa0: Vec) -> tuple[Vec, Vec]:
         lbw, ubw = self.lbw.copy(), self.ubw.copy()
         lbw[:NA] = xa0
         ubw[:NA] = xa0
         return lbw, ubw
 
-    def initial_guess(self, xa0: np.ndarray, refs: Refs) -> np.ndarray:
+    def initial_guess(self, xa0: Vec, refs: Refs) -> Vec:
         """Cold start: hold x_0 and the reference inputs (a feasible-enough guess for Newton steps)."""
         w = np.zeros(self.nw)
         xa = np.array(xa0, float)
@@ -109,7 +110,7 @@ class _Ocp:
         w[self.ix[self.N] :] = xa
         return w
 
-    def shift(self, w: np.ndarray) -> np.ndarray:
+    def shift(self, w: Vec) -> Vec:
         """Warm start: drop stage 0, repeat the last stage (the standard MPC shift)."""
         s = NA + NU
         out = np.empty_like(w)
@@ -122,7 +123,7 @@ class _Ocp:
         out[self.ix[self.N] :] = xa_next
         return out
 
-    def plan(self, w: np.ndarray) -> np.ndarray:
+    def plan(self, w: Vec) -> Vec:
         return np.array([w[i : i + NU] for i in self.iu])
 
 
@@ -149,9 +150,9 @@ class Controller:
         self.solver, self.horizon, self.dt, self.params = solver, horizon, dt, params
         self.cold_iterations = cold_iterations
         self.ocp = _Ocp(horizon, dt, weights, params)
-        self._w: np.ndarray | None = None
-        self._lam_g: np.ndarray | None = None
-        self._lam_x: np.ndarray | None = None
+        self._w: Vec | None = None
+        self._lam_g: Vec | None = None
+        self._lam_x: Vec | None = None
         if solver == "rti":
             self._build_rti()
         else:
@@ -170,7 +171,7 @@ class Controller:
         # ruins the interior point's conditioning (no convergence in 100 iterations); 1e3 (m, m/s, rad) is
         # far outside any reachable state. "speed_abs" + primal warm start from the shifted solution: about
         # 3 interior-point iterations per sample instead of 10-13.
-        opts = {
+        opts: dict[str, Any] = {
             "error_on_fail": False,
             "print_problem": False,
             "print_time": False,
@@ -182,7 +183,7 @@ class Controller:
     def _build_ipopt(self) -> None:
         o = self.ocp
         nlp = {"x": o.w, "p": o.par, "f": o.cost, "g": o.g}
-        opts = {
+        opts: dict[str, Any] = {
             "ipopt.print_level": 0,
             "print_time": False,
             "ipopt.sb": "yes",
@@ -231,7 +232,7 @@ class Controller:
         plan = np.clip(self.ocp.plan(w_out), self.params.u_min, self.params.u_max)
         return Solution(plan[0].copy(), plan, ok=True, iterations=iters)
 
-    def _rti(self, w, par, lbw, ubw, iterations: int):
+    def _rti(self, w: Vec, par: Vec, lbw: Vec, ubw: Vec, iterations: int) -> tuple[Vec, bool, int]:
         ok = True
         for i in range(iterations):
             H, g, A, b = self._qp_data(w, par)
@@ -246,8 +247,8 @@ class Controller:
                 return w, True, i + 1
         return w, ok, iterations
 
-    def _ipopt(self, w, par, lbw, ubw, cold: bool):
-        args = {"x0": w, "p": par, "lbx": lbw, "ubx": ubw, "lbg": 0.0, "ubg": 0.0}
+    def _ipopt(self, w: Vec, par: Vec, lbw: Vec, ubw: Vec, cold: bool) -> tuple[Vec, bool, int]:
+        args: dict[str, Any] = {"x0": w, "p": par, "lbx": lbw, "ubx": ubw, "lbg": 0.0, "ubg": 0.0}
         if not cold and self._lam_g is not None:
             args.update(lam_g0=self._lam_g, lam_x0=self._lam_x)
         sol = self._nlp(**args)

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import functools
 import logging
 import os
 import socket
@@ -83,7 +84,7 @@ class EdgeServer(asyncio.DatagramProtocol):
     ) -> None:
         self.cfg = cfg
         self.clock = clock
-        self.core = EdgeCore(key, cfg)
+        self.core = EdgeCore(key, cfg, now=clock())
         self.stats = self.core.stats
         self.factory = controller_factory or default_controller_factory
         self.rlog = RateLimitedLog(log)
@@ -174,10 +175,17 @@ class EdgeServer(asyncio.DatagramProtocol):
         for job in jobs:
             fut: Future[Any]
             if isinstance(job, SetupJob):
-                fut = self._pool.submit(_run_setup, job, lambda p: self.factory(self.cfg, p))
+                fut = self._pool.submit(_run_setup, job, self._build)
             else:
                 fut = self._pool.submit(_run_solve, job)
-            fut.add_done_callback(lambda f, j=job: loop.call_soon_threadsafe(self._finish, j, f))
+            fut.add_done_callback(functools.partial(self._done, loop, job))
+
+    def _done(self, loop: asyncio.AbstractEventLoop, job: Job, fut: Future[Any]) -> None:
+        """Worker thread: hand the finished job back to the event loop."""
+        loop.call_soon_threadsafe(self._finish, job, fut)
+
+    def _build(self, period_s: float) -> Controller:
+        return self.factory(self.cfg, period_s)
 
     def _finish(self, job: Job, fut: Future[Any]) -> None:
         now = self.clock()

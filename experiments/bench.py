@@ -249,6 +249,7 @@ def bench_edge(uavs: int, seconds: float, solver: str = "rti", horizon: int = 40
         try:
             port = None
             deadline = time.time() + 60
+            assert proc.stderr is not None
             while port is None and time.time() < deadline:
                 line = proc.stderr.readline()
                 if not line:

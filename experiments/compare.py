@@ -147,7 +147,9 @@ def write_tables(rows: list[dict[str, Any]], out_dir: str | Path, stem: str = "c
     return md, cs
 
 
-def combinations(profiles: list[str], policies: list[str], scenarios: list[str] = ()) -> list[tuple[str, str]]:
+def combinations(
+    profiles: list[str], policies: list[str], scenarios: tuple[str, ...] | list[str] = ()
+) -> list[tuple[str, str]]:
     """(profile, policy) pairs: each named scenario's profile with its policies, then profiles x policies."""
     from experiments.catalog import SCENARIOS
 
@@ -156,8 +158,7 @@ def combinations(profiles: list[str], policies: list[str], scenarios: list[str] 
         sc = SCENARIOS[name]
         out += [(sc.profile, pol) for pol in sc.policies]
     out += [(prof, pol) for prof in profiles for pol in policies]
-    seen: set[tuple[str, str]] = set()
-    return [c for c in out if not (c in seen or seen.add(c))]
+    return list(dict.fromkeys(out))  # first occurrence of each, in order
 
 
 def run_compare(

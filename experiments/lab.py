@@ -214,7 +214,7 @@ def simulate(
     cfg.start_at = warmup + agent_offset
     agent = AgentCore(cfg, key, now=agent_offset)
     lab = _Lab(agent, link, warmup, agent_offset, edge_offset)
-    edge: EdgeCore | None = EdgeCore(key, ecfg)
+    edge: EdgeCore | None = EdgeCore(key, ecfg, now=edge_offset)
     generation = 0  # bumps when the edge process restarts: the old one's pending results are dropped
     period = 1.0 / max(cfg.sensor_rate, cfg.control_rate)
     lab.push(0.0, "agent")
@@ -264,7 +264,7 @@ def simulate(
             if edge is not None and dead:
                 edge, generation, edge_wake = None, generation + 1, None
             elif edge is None and not dead:
-                edge = EdgeCore(key, ecfg)  # a restarted edge: new epoch, no session
+                edge = EdgeCore(key, ecfg, now=edge_time(s))  # a restarted edge: new epoch, no session
         if kind == "agent":
             out, row = agent.step(s + agent_offset)
             for d in out:

@@ -57,7 +57,7 @@ def _shade(ax, spans) -> None:
 
 
 def _title(meta: dict[str, Any], what: str) -> str:
-    bits = [meta.get(k) for k in ("profile", "policy") if meta.get(k)]
+    bits = [str(meta[k]) for k in ("profile", "policy") if meta.get(k)]
     return f"{what} ({', '.join(bits)})" if bits else what
 
 

@@ -24,41 +24,11 @@ import numpy as np
 
 from uavedge import missions
 from uavedge.params import E_TH_M, S_TH_DB
+from uavedge.telemetry import COLUMNS, TEXT_COLUMNS, Mode, parse_number
 
-# The telemetry contract (see the project brief); extra columns after these are allowed.
-TELEMETRY_COLUMNS = (
-    "t",
-    "unix_t",
-    "px",
-    "py",
-    "pz",
-    "ref_x",
-    "ref_y",
-    "ref_z",
-    "vx",
-    "vy",
-    "vz",
-    "mode",
-    "reason",
-    "thrust",
-    "roll",
-    "pitch",
-    "l_c",
-    "l_d",
-    "l_loop",
-    "k",
-    "e_c",
-    "e_d",
-    "e",
-    "e_window",
-    "sinr_db",
-    "error_m",
-    "target_x",
-    "target_y",
-    "target_z",
-)
-TEXT_COLUMNS = ("mode", "reason")
-ONBOARD, EDGE = "onboard", "edge"
+# The telemetry contract is the kernel's (columns, text columns, modes); extra columns after these are allowed.
+TELEMETRY_COLUMNS = COLUMNS
+ONBOARD, EDGE = Mode.ONBOARD, Mode.EDGE
 
 
 @dataclass
@@ -90,16 +60,6 @@ class Telemetry:
         return Telemetry({k: v[mask] for k, v in self.cols.items()})
 
 
-def _num(cell: str) -> float:
-    cell = cell.strip()
-    if not cell:
-        return math.nan
-    try:
-        return float(cell)
-    except ValueError:
-        return math.nan
-
-
 def parse_telemetry(text: str) -> Telemetry:
     """Parse a telemetry CSV (header line first). Unparseable numbers become NaN; short rows are padded."""
     reader = csv.reader(io.StringIO(text))
@@ -116,7 +76,7 @@ def parse_telemetry(text: str) -> Telemetry:
         if name in TEXT_COLUMNS:
             cols[name] = np.array([c.strip() for c in cells], dtype=object)
         else:
-            cols[name] = np.array([_num(c) for c in cells], dtype=float)
+            cols[name] = np.array([parse_number(c) for c in cells], dtype=float)
     tel = Telemetry(cols)
     if "t" in cols:  # drop rows without a mission time, keep time order
         keep = np.isfinite(cols["t"])

@@ -1,7 +1,11 @@
 # Sourced by scripts/demo and scripts/test: make (or reuse) the project venv and install the project into it.
-# UAVEDGE_VENV overrides the venv location; EXTRAS selects the pip extras to install.
+# UAVEDGE_VENV overrides the venv location; EXTRAS selects the pip extras to install; UAVEDGE_NO_SETUP=1 uses the
+# python on PATH as it is.
 set -euo pipefail
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+if [ "${UAVEDGE_NO_SETUP:-0}" = 1 ]; then  # use the python on PATH as it is (the tests run the scripts so)
+    return 0
+fi
 VENV="${UAVEDGE_VENV:-$ROOT/.venv}"
 PY="${PYTHON:-python3}"
 if [ ! -x "$VENV/bin/python" ]; then

@@ -1,8 +1,8 @@
 """End to end: short real runs through the real edge, relay and agent processes over loopback UDP.
 
 Each test flies a shortened scenario with :func:`experiments.runner.run_scenario` (the same code as
-`uavedge scenario run`) and asserts on its summary.json. Skipped, with the reason, only if one of the three
-commands is not there yet.
+`uavedge scenario run`) and asserts on its summary.json. A broken command line fails them (it is checked
+first, with the command's own error), never skips them.
 """
 
 from __future__ import annotations
@@ -21,21 +21,21 @@ pytestmark = pytest.mark.slow
 
 
 @functools.cache
-def _missing_command() -> str | None:
+def _broken_command() -> str | None:
     for cmd in (["edge", "serve"], ["netem", "relay"], ["uav", "fly"]):
         res = subprocess.run(
             [sys.executable, "-m", "experiments.cli", *cmd, "--help"], capture_output=True, text=True, timeout=120
         )
         if res.returncode != 0:
-            return f"`uavedge {' '.join(cmd)}` is not available yet (--help exited {res.returncode})"
+            return f"`uavedge {' '.join(cmd)} --help` exited {res.returncode}: {res.stderr.strip()[-500:]}"
     return None
 
 
 @pytest.fixture()
 def need_commands():
-    reason = _missing_command()
-    if reason:
-        pytest.skip(reason)
+    broken = _broken_command()
+    if broken:
+        pytest.fail(broken)
 
 
 async def _fly(tmp_path, profile, policy, duration):

@@ -60,7 +60,7 @@ def welcomed(core, u, now=0.0, stub=None):
 
 
 def test_hello_setup_welcome_then_ticks_at_the_rate():
-    core, u = EdgeCore(KEY, CoreConfig(rate_hz=20.0)), uav()
+    core, u = EdgeCore(KEY, CoreConfig(rate_hz=20.0), now=0.0), uav()
     welcomed(core, u)
     assert core.next_wakeup() == pytest.approx(0.15)  # the first tick, one period after the welcome
     core.on_datagram(u.seal("state", state_body(0.12), 0.12), ADDR, 0.12)
@@ -75,7 +75,7 @@ def test_hello_setup_welcome_then_ticks_at_the_rate():
 
 
 def test_skipped_ticks_say_why():
-    core, u = EdgeCore(KEY, CoreConfig(rate_hz=20.0, max_state_age_s=0.5)), uav()
+    core, u = EdgeCore(KEY, CoreConfig(rate_hz=20.0, max_state_age_s=0.5), now=0.0), uav()
     welcomed(core, u)
     assert core.due(0.15) == [] and core.skipped[-1].reason == SkipReason.NO_STATE
     core.on_datagram(u.seal("state", state_body(0.16), 0.16), ADDR, 0.16)
@@ -88,7 +88,7 @@ def test_skipped_ticks_say_why():
 
 
 def test_a_late_loop_re_anchors_instead_of_bursting():
-    core, u = EdgeCore(KEY, CoreConfig(rate_hz=20.0)), uav()
+    core, u = EdgeCore(KEY, CoreConfig(rate_hz=20.0), now=0.0), uav()
     welcomed(core, u)
     core.due(5.0)  # the shell was stalled for ~5 s: one tick now ...
     assert core.next_wakeup() == pytest.approx(5.0)  # ... one catch-up ...
@@ -101,7 +101,7 @@ def test_a_late_loop_re_anchors_instead_of_bursting():
     "solve_ms, fail, status", [(1.0, False, "ok"), (80.0, False, "overrun"), (1.0, True, "failed")]
 )
 def test_command_status_comes_from_the_measured_time_and_the_solution(solve_ms, fail, status):
-    core, u = EdgeCore(KEY), uav()
+    core, u = EdgeCore(KEY, now=0.0), uav()
     welcomed(core, u, stub=Stub(fail=fail))
     core.on_datagram(u.seal("state", state_body(0.12), 0.12), ADDR, 0.12)
     [job] = core.due(0.15)
@@ -114,7 +114,7 @@ def test_command_status_comes_from_the_measured_time_and_the_solution(solve_ms, 
 
 
 def test_repeat_replace_ignore_and_bye():
-    core = EdgeCore(KEY)
+    core = EdgeCore(KEY, now=0.0)
     old, new = uav(epoch=100), uav(epoch=200)
     welcomed(core, old)
     [w] = opened(core.on_datagram(old.seal("hello", {"mission": {"kind": "hover"}}, 1.0), ADDR, 1.0))
@@ -133,7 +133,7 @@ def test_repeat_replace_ignore_and_bye():
 
 
 def test_idle_sessions_expire_and_time_sync_keeps_them_alive():
-    core = EdgeCore(KEY, CoreConfig(idle_timeout_s=1.0))
+    core = EdgeCore(KEY, CoreConfig(idle_timeout_s=1.0), now=0.0)
     a, b = uav("a"), uav("b")
     welcomed(core, a)
     welcomed(core, b)
@@ -147,7 +147,7 @@ def test_idle_sessions_expire_and_time_sync_keeps_them_alive():
 
 
 def test_state_without_session_and_bad_mission_are_counted():
-    core, u = EdgeCore(KEY), uav()
+    core, u = EdgeCore(KEY, now=0.0), uav()
     assert core.on_datagram(u.seal("state", state_body(1.0), 1.0), ADDR, 1.0) == []
     assert core.on_datagram(u.seal("hello", {"mission": {"kind": "warp"}}, 1.0), ADDR, 1.0) == []
     assert core.due(1.0) == []
@@ -157,7 +157,7 @@ def test_state_without_session_and_bad_mission_are_counted():
 
 
 def test_shutdown_says_bye_to_every_welcomed_session():
-    core = EdgeCore(KEY)
+    core = EdgeCore(KEY, now=0.0)
     welcomed(core, uav("a"))
     welcomed(core, uav("b"))
     core.on_datagram(uav("c").seal("hello", {"mission": {"kind": "hover"}}, 1.0), ADDR, 1.0)  # not welcomed yet
@@ -166,12 +166,12 @@ def test_shutdown_says_bye_to_every_welcomed_session():
 
 
 def test_a_failed_setup_closes_the_session_and_a_failed_solve_frees_it():
-    core, u = EdgeCore(KEY), uav()
+    core, u = EdgeCore(KEY, now=0.0), uav(epoch=1)
     core.on_datagram(u.seal("hello", {"mission": {"kind": "hover"}}, 0.0), ADDR, 0.0)
     [setup] = core.due(0.0)
     core.on_job_failed(setup, 0.1, "boom")
     assert len(core.table) == 0 and core.stats["solver_errors"] == 1
-    again = uav()  # the UAV restarted
+    again = uav(epoch=2)  # the UAV restarted (a newer epoch)
     welcomed(core, again)
     s = core.table.get("uav-1")
     core.on_datagram(again.seal("state", state_body(1.0), 1.0), ADDR, 1.0)
@@ -183,7 +183,7 @@ def test_a_failed_setup_closes_the_session_and_a_failed_solve_frees_it():
 @settings(max_examples=300, deadline=None)
 @given(st.lists(st.binary(max_size=300), max_size=8))
 def test_fuzzed_datagrams_are_counted_never_raise(datagrams):
-    core = EdgeCore(KEY)
+    core = EdgeCore(KEY, now=0.0)
     good = Sealer(KEY, "u", epoch=1)
     replayed = good.seal("bye", {}, 0.0)
     for d in [*datagrams, replayed, replayed]:
@@ -200,7 +200,7 @@ def test_fuzzed_datagrams_are_counted_never_raise(datagrams):
 @settings(max_examples=300, deadline=None)
 @given(st.integers(0, 10_000), st.integers(0, 7))
 def test_tampered_datagrams_rejected_and_counted(pos, bit):
-    core = EdgeCore(KEY)
+    core = EdgeCore(KEY, now=0.0)
     data = bytearray(uav("u", 1).seal("state", state_body(1.0), 0.0))
     data[pos % len(data)] ^= 1 << bit
     core.on_datagram(bytes(data), ADDR, 0.0)

@@ -33,7 +33,7 @@ from uav_agent.vehicle import VehicleIO
 from uavedge import modem_feed, wire
 from uavedge.arrays import Vec
 from uavedge.clock import TimeSyncFilter
-from uavedge.missions import Circle, Mission
+from uavedge.missions import Circle, Mission, Reference
 from uavedge.model import hover_state
 from uavedge.params import CRAZYFLIE, MPC_DT_S, VehicleParams
 from uavedge.stats import Stats
@@ -108,8 +108,8 @@ class AgentConfig:
 
 @dataclass
 class _Cmd:
-    u: np.ndarray
-    plan: list | None
+    u: Vec
+    plan: list[list[float]] | None
     t_arrival: float
     t_capture: float
     cmd_seq: int
@@ -148,7 +148,7 @@ class AgentCore:
         record_commands: bool = False,
     ) -> None:
         self.cfg = cfg
-        self.sealer = wire.Sealer(key, cfg.uav_id, epoch)
+        self.sealer = wire.Sealer(key, cfg.uav_id, epoch if epoch is not None else wire.epoch_at(now))
         self.opener = wire.Opener(key, wire.EDGE_TO_UAV)
         self.stats = Stats("uav", COUNTERS)
         self.kpi = KpiMonitor(cfg.t_exec, latency=cfg.latency, stale_bound=cfg.stale_bound)
@@ -414,7 +414,9 @@ class AgentCore:
                 return np.array(c.plan[j], dtype=float), Source.PLAN
         return fill, fill_source
 
-    def _row(self, now: float, t: float, view: KpiView, ref, target, source: str) -> dict[str, Any]:
+    def _row(
+        self, now: float, t: float, view: KpiView, ref: Reference, target: Reference, source: Source
+    ) -> dict[str, Any]:
         x = self.vehicle.truth()
         s = self._tick_sample
         row = {

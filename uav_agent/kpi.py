@@ -117,17 +117,20 @@ class KpiMonitor:
         if verdict == FAILED:
             return verdict, None
         l_loop = now - body["t_capture"]
-        l_d = None
-        if self._valid_seq is None:
-            k, l_c, v = 0, None, None
-        else:
+        l_d: float | None = None
+        l_c: float | None = None
+        v: float | None = None
+        k = 0
+        if self._valid_seq is not None and self.last_valid_t is not None:
             k = seq - self._valid_seq - 1
             l_c = now - self.last_valid_t
             v = self._valid_speed
         if offset is not None:
             l_d = now - (body["t_gen"] - offset) + self.t_exec * k
-        e_c = e_d = e = None
-        if l_c is not None:
+        e_c: float | None = None
+        e_d: float | None = None
+        e: float | None = None
+        if l_c is not None and v is not None:
             l_err = l_d if (self.latency == "downlink" and l_d is not None) else l_loop + self.t_exec * k
             e_c, e_d = v * l_c, v * l_err
             e = (e_c + e_d) / 2.0  # Eq. 10

@@ -11,26 +11,34 @@ from __future__ import annotations
 
 import numpy as np
 
+from uavedge.arrays import ArrayLike
 from uavedge.missions import Hover, Mission, Reference, Waypoints
 from uavedge.params import P_HOME
 
 TARGETS = ("continue", "home", "hold")
 
 
+def _point(p: ArrayLike) -> tuple[float, float, float]:
+    x, y, z = (float(c) for c in np.asarray(p, dtype=float)[:3])
+    return x, y, z
+
+
 class FallbackPlanner:
-    def __init__(self, mission: Mission, target: str = "continue", home=P_HOME, speed: float = 0.5) -> None:
+    def __init__(
+        self, mission: Mission, target: str = "continue", home: ArrayLike = P_HOME, speed: float = 0.5
+    ) -> None:
         if target not in TARGETS:
             raise ValueError(f"--fallback: choose one of {', '.join(TARGETS)}")
         self.mission = mission
         self.target = target
-        self.home = tuple(float(c) for c in home)
+        self.home = _point(home)
         self.speed = speed
         self._plan: Mission | None = None
         self._t0 = 0.0
 
-    def engage(self, t: float, position) -> None:
+    def engage(self, t: float, position: ArrayLike) -> None:
         """The switch went onboard at mission time ``t`` with the UAV at ``position``."""
-        pos = tuple(float(c) for c in np.asarray(position)[:3])
+        pos = _point(position)
         self._t0 = t
         if self.target == "home":
             self._plan = Waypoints(points=(pos, self.home), speed=self.speed)

@@ -74,7 +74,7 @@ class Vehicle:
 
     def __init__(
         self,
-        x0=None,
+        x0: ArrayLike | None = None,
         p: VehicleParams = CRAZYFLIE,
         wind: Wind | None = None,
         physics_hz: float = PHYSICS_HZ,

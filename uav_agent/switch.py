@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any
 
 from uav_agent import sinr as sinr_mod
 from uavedge.params import E_TH_M, MPC_DT_S, S_TH_DB
@@ -243,14 +244,19 @@ class FixedSwitch(Policy):
         return Decision(self.mode, Reason.POLICY)
 
 
-def make_policy(name: str, **opts) -> Policy:
+def make_policy(name: str, **opts: Any) -> Policy:
     """A policy by name (``--policy``); ``opts`` override its defaults (unknown ones are ignored)."""
     import inspect
 
-    classes = {"resilient": ResilientSwitch, "paper": PaperSwitch, "timeout": TimeoutSwitch, "rtt": RttSwitch}
+    classes: dict[str, type[Policy]] = {
+        "resilient": ResilientSwitch,
+        "paper": PaperSwitch,
+        "timeout": TimeoutSwitch,
+        "rtt": RttSwitch,
+    }
     if name in classes:
         cls = classes[name]
-        allowed = inspect.signature(cls.__init__).parameters
+        allowed = inspect.signature(cls).parameters
         return cls(**{k: v for k, v in opts.items() if k in allowed and v is not None})
     if name == "edge-only":
         return FixedSwitch(EDGE)

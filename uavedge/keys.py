@@ -19,7 +19,7 @@ class KeyError_(ValueError):
     """The key is missing or unreadable; the message says how to make one."""
 
 
-def write_key(path: str | os.PathLike, *, overwrite: bool = False) -> Path:
+def write_key(path: str | os.PathLike[str], *, overwrite: bool = False) -> Path:
     """Write a fresh random key to ``path`` with mode 0600 (created that way, never world-readable)."""
     p = Path(path)
     if p.exists() and not overwrite:
@@ -44,14 +44,17 @@ def _parse(text: str, where: str) -> bytes:
     return key
 
 
-def load_key(key_file: str | os.PathLike | None) -> bytes:
+def load_key(key_file: str | os.PathLike[str] | None) -> bytes:
     """The key from ``key_file``, else from ``$UAVEDGE_KEY``; raises :class:`KeyError_` if neither."""
     if key_file:
         p = Path(key_file)
         try:
-            return _parse(p.read_text(), str(p))
+            text = p.read_bytes().decode("ascii")
         except OSError as exc:
             raise KeyError_(f"cannot read key file {p}: {exc.strerror}; {HOWTO}") from None
+        except UnicodeDecodeError:
+            raise KeyError_(f"{p}: not a hex key (not text); {HOWTO}") from None
+        return _parse(text, str(p))
     env = os.environ.get(ENV_VAR)
     if env:
         if env.startswith("@"):

@@ -6,20 +6,22 @@ the edge's horizon references and the onboard PID's targets come from one defini
 
 from __future__ import annotations
 
+import itertools
 import math
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
+from uavedge.arrays import ArrayLike, Vec
 from uavedge.params import P_HOME
 
 
 @dataclass(frozen=True)
 class Reference:
-    p: np.ndarray  # position (m)
-    v: np.ndarray  # velocity (m/s), feed-forward for the PID
-    a: np.ndarray  # acceleration (m/s^2), feed-forward for the PID
+    p: Vec  # position (m)
+    v: Vec  # velocity (m/s), feed-forward for the PID
+    a: Vec  # acceleration (m/s^2), feed-forward for the PID
 
 
 def _smootherstep(s: float) -> tuple[float, float, float]:
@@ -41,17 +43,17 @@ class Mission:
     def spec(self) -> dict[str, Any]:
         raise NotImplementedError
 
-    def references(self, times) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def references(self, times: ArrayLike) -> tuple[Vec, Vec, Vec]:
         """p, v, a at many times at once, each of shape (len(times), 3). Subclasses vectorise this; the
         edge calls it for every horizon (N = 40 points) at every tick."""
-        refs = [self.reference(float(t)) for t in times]
+        refs = [self.reference(float(t)) for t in np.atleast_1d(np.asarray(times, dtype=float))]
         return (
             np.array([r.p for r in refs]).reshape(-1, 3),
             np.array([r.v for r in refs]).reshape(-1, 3),
             np.array([r.a for r in refs]).reshape(-1, 3),
         )
 
-    def positions(self, times) -> np.ndarray:
+    def positions(self, times: ArrayLike) -> Vec:
         return self.references(times)[0]
 
 
@@ -65,8 +67,8 @@ class Hover(Mission):
     def reference(self, t: float) -> Reference:
         return Reference(np.array(self.point, dtype=float), np.zeros(3), np.zeros(3))
 
-    def references(self, times) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        n = len(times)
+    def references(self, times: ArrayLike) -> tuple[Vec, Vec, Vec]:
+        n = len(np.atleast_1d(np.asarray(times)))
         return np.tile(np.array(self.point, float), (n, 1)), np.zeros((n, 3)), np.zeros((n, 3))
 
     def spec(self) -> dict[str, Any]:
@@ -122,7 +124,7 @@ class Circle(Mission):
         a = (r_dd - r * th_d * th_d) * e_r + (r * th_dd + 2 * r_d * th_d) * e_t
         return Reference(p, v, a)
 
-    def references(self, times) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def references(self, times: ArrayLike) -> tuple[Vec, Vec, Vec]:
         """The same formulas as :meth:`reference`, over an array of times (one numpy pass)."""
         t = np.asarray(times, dtype=float)
         T, R, omega = self.lead_in_s, self.radius, self.speed / self.radius
@@ -174,10 +176,11 @@ class Waypoints(Mission):
                 raise ValueError(f"waypoints: point {i} must have 3 coordinates")
 
     @property
-    def _legs(self) -> list[tuple[float, float, np.ndarray, np.ndarray]]:
-        legs, t = [], 0.0
-        for a, b in zip(self.points[:-1], self.points[1:]):
-            a, b = np.array(a, float), np.array(b, float)
+    def _legs(self) -> list[tuple[float, float, Vec, Vec]]:
+        legs: list[tuple[float, float, Vec, Vec]] = []
+        t = 0.0
+        for pa, pb in itertools.pairwise(self.points):
+            a, b = np.array(pa, float), np.array(pb, float)
             dur = max(1.0, 1.875 * float(np.linalg.norm(b - a)) / self.speed)
             legs.append((t, dur, a, b))
             t += dur

@@ -28,6 +28,7 @@ import math
 import os
 import time
 from collections import OrderedDict
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -85,10 +86,10 @@ class Message:
 def _num(v: Any) -> float:
     if isinstance(v, bool) or not isinstance(v, (int, float)):
         raise ValueError("not a number")
-    v = float(v)
-    if not math.isfinite(v):
+    f = float(v)
+    if not math.isfinite(f):
         raise ValueError("not finite")
-    return v
+    return f
 
 
 def _int(v: Any) -> int:
@@ -97,7 +98,7 @@ def _int(v: Any) -> int:
     return v
 
 
-def _vec(n: int):
+def _vec(n: int) -> Callable[[Any], list[float]]:
     def check(v: Any) -> list[float]:
         if not isinstance(v, (list, tuple)) or len(v) != n:
             raise ValueError(f"not a list of {n} numbers")
@@ -113,12 +114,12 @@ def _plan(v: Any) -> list[list[float]]:
 
 
 def _status(v: Any) -> str:
-    if v not in STATUSES:
+    if not isinstance(v, str) or v not in STATUSES:
         raise ValueError(f"status must be one of {STATUSES}")
     return v
 
 
-def _mission(v: Any) -> dict:
+def _mission(v: Any) -> dict[str, Any]:
     if not isinstance(v, dict):
         raise ValueError("mission must be a map")
     return v  # validated by uavedge.missions.from_spec where it is used
@@ -176,13 +177,16 @@ def _check_body(mtype: str, body: Any) -> dict[str, Any]:
     return out
 
 
-def new_epoch() -> int:
-    """A fresh sender incarnation: wall-clock milliseconds in the high bits, randomness in the low 16.
+def epoch_at(t: float) -> int:
+    """A fresh sender incarnation started at time ``t`` (seconds): its milliseconds in the high bits,
+    randomness in the low 16. Growing across restarts of one host (so a session layer may prefer the newest),
+    unique with overwhelming probability across hosts. The sans-IO cores call it with their ``now``."""
+    return (max(0, int(t * 1000)) << 16 | int.from_bytes(os.urandom(2), "big")) & (2**64 - 1)
 
-    Monotonic across restarts of one host (so a session layer may prefer the newest), unique with
-    overwhelming probability across hosts.
-    """
-    return ((time.time_ns() // 1_000_000) << 16 | int.from_bytes(os.urandom(2), "big")) & (2**64 - 1)
+
+def new_epoch() -> int:
+    """:func:`epoch_at` the wall clock's now (for tools that have no clock of their own, e.g. a probe)."""
+    return epoch_at(time.time())
 
 
 class Sealer:
@@ -204,7 +208,7 @@ class Sealer:
         payload = msgpack.packb(
             [mtype, uav_id or self.uav_id, self.epoch, self.seq, float(ts), body], use_bin_type=True
         )
-        head = MAGIC + bytes([VERSION]) + payload
+        head = MAGIC + bytes([VERSION]) + bytes(payload)
         data = head + hmac.new(self._key, head, hashlib.sha256).digest()[:TAG_BYTES]
         if len(data) > MAX_DATAGRAM:
             raise ValueError(f"{mtype} datagram of {len(data)} bytes exceeds {MAX_DATAGRAM}")

@@ -1,0 +1,84 @@
+"""The house's layering, checked at run time (import-linter checks it statically in ./scripts/test):
+importing a kernel module loads no service, no orchestration and no CasADi; the UAV side never loads CasADi or
+the edge; the sans-IO cores import no asyncio/socket and read no clock."""
+
+import ast
+import json
+import pkgutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+import uavedge
+
+ROOT = Path(__file__).resolve().parents[1]
+SERVICES = ("edge_service", "uav_agent", "netem_profiles", "experiments", "casadi")
+KERNEL = sorted(f"uavedge.{m.name}" for m in pkgutil.iter_modules(uavedge.__path__))
+SANS_IO_CORES = (
+    "uavedge/clock.py",
+    "uavedge/model.py",
+    "uavedge/missions.py",
+    "uavedge/telemetry.py",
+    "uav_agent/agent.py",
+    "uav_agent/switch.py",
+    "uav_agent/kpi.py",
+    "uav_agent/pid.py",
+    "uav_agent/planner.py",
+    "uav_agent/sinr.py",
+    "uav_agent/vehicle.py",
+    "uav_agent/sim.py",
+    "edge_service/control.py",
+    "edge_service/core.py",
+    "edge_service/session.py",
+    "edge_service/estimator.py",
+    "edge_service/mpc.py",
+    "netem_profiles/engine.py",
+)
+CLOCKS = {"time", "monotonic", "perf_counter", "process_time", "time_ns", "monotonic_ns", "perf_counter_ns"}
+
+
+def _loaded_after(module: str) -> list[str]:
+    code = f"import sys, json, {module}; print(json.dumps(sorted(sys.modules)))"
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, cwd=ROOT)
+    assert r.returncode == 0, r.stderr
+    return json.loads(r.stdout)
+
+
+def test_the_kernel_is_listed():
+    assert {"uavedge.wire", "uavedge.model", "uavedge.missions", "uavedge.clock", "uavedge.telemetry"} <= set(KERNEL)
+
+
+@pytest.mark.parametrize("module", KERNEL)
+def test_a_kernel_module_loads_no_service_and_no_casadi(module):
+    bad = [m for m in _loaded_after(module) if m.split(".")[0] in SERVICES]
+    assert not bad, f"importing {module} loaded {bad}"
+
+
+@pytest.mark.parametrize("module", ["uav_agent.cli", "uav_agent.client", "uav_agent.agent", "netem_profiles.cli"])
+def test_the_uav_side_never_loads_casadi_or_the_edge(module):
+    bad = [m for m in _loaded_after(module) if m.split(".")[0] in ("casadi", "edge_service")]
+    assert not bad, f"importing {module} loaded {bad}"
+
+
+def test_the_root_cli_loads_no_casadi():
+    bad = [m for m in _loaded_after("experiments.cli") if m.split(".")[0] == "casadi"]
+    assert not bad, bad
+
+
+@pytest.mark.parametrize("path", SANS_IO_CORES)
+def test_a_sans_io_core_imports_no_io_and_reads_no_clock(path):
+    tree = ast.parse((ROOT / path).read_text(), path)
+    problems = []
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            names = [a.name.split(".")[0] for a in node.names]
+        elif isinstance(node, ast.ImportFrom):
+            names = [(node.module or "").split(".")[0]]
+        else:
+            names = []
+        problems += [f"line {node.lineno}: imports {n}" for n in names if n in ("asyncio", "socket", "time")]
+        if isinstance(node, ast.Attribute) and node.attr in CLOCKS and getattr(node.value, "id", "") == "time":
+            problems.append(f"line {node.lineno}: reads time.{node.attr}")
+    assert not problems, f"{path}: " + "; ".join(problems)
