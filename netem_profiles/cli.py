@@ -1,4 +1,4 @@
-"""``uavedge netem``: list, show, relay (userspace backend), apply (tc backend), import-trace."""
+"""``uavedge netem``: list, show, relay (userspace backend), apply (tc backend), import-trace (uccmisl, mahimahi)."""
 
 from __future__ import annotations
 
@@ -7,7 +7,9 @@ import contextlib
 import json
 import signal
 import sys
+from collections.abc import Awaitable, Callable
 from pathlib import Path
+from typing import Any
 
 import typer
 
@@ -52,8 +54,15 @@ def show_command(
 
     prof = _profile(profile)
     segs = prof.timeline()
+    mm = prof.mahimahi
+
+    def link_text(st: Any, direction: str) -> str:
+        if mm is not None and mm.trace(direction) is not None:
+            return mm.describe(direction)
+        return " ".join(render_args(getattr(st, direction)))
+
     if as_json:
-        out = {
+        out: dict[str, Any] = {
             "name": prof.name,
             "description": prof.description,
             "duration_s": prof.duration_s,
@@ -65,8 +74,8 @@ def show_command(
                     "label": s.state.label,
                     "sinr_db": s.state.sinr_db,
                     "uplink_bulk_kbit": s.state.uplink_bulk_kbit,
-                    "uplink": " ".join(render_args(s.state.uplink)),
-                    "downlink": " ".join(render_args(s.state.downlink)),
+                    "uplink": link_text(s.state, "uplink"),
+                    "downlink": link_text(s.state, "downlink"),
                 }
                 for s in segs
             ],
@@ -79,12 +88,12 @@ def show_command(
         st = s.state
         sinr = "-" if st.sinr_db is None else f"{st.sinr_db:g} dB"
         typer.echo(f"[{s.start_s:7.2f}, {s.end_s:7.2f}) {st.label}: sinr {sinr}, bulk {st.uplink_bulk_kbit:g} kbit/s")
-        typer.echo(f"    uplink:   {' '.join(render_args(st.uplink))}")
-        typer.echo(f"    downlink: {' '.join(render_args(st.downlink))}")
+        typer.echo(f"    uplink:   {link_text(st, 'uplink')}")
+        typer.echo(f"    downlink: {link_text(st, 'downlink')}")
 
 
-def _run_with_signals(coro_factory) -> object:
-    async def main():
+def _run_with_signals(coro_factory: Callable[[asyncio.Event], Awaitable[Any]]) -> Any:
+    async def main() -> Any:
         stop = asyncio.Event()
         loop = asyncio.get_running_loop()
         for sig in (signal.SIGTERM, signal.SIGINT):
@@ -132,6 +141,7 @@ def relay_command(
     listen_a = hostport_flag(listen, "--listen")
     edge_a = hostport_flag(edge, "--edge")
     kpi_a = hostport_flag(kpi_to, "--kpi-to")
+    assert listen_a is not None and edge_a is not None  # required options
     try:
         _run_with_signals(
             lambda stop: run_relay(prof, listen_a, edge_a, kpi_to=kpi_a, seed=seed, start_at=start_at, stop_event=stop)
@@ -169,11 +179,16 @@ def apply_command(
 ) -> None:
     """Apply PROFILE with Linux tc netem: each phase as `tc qdisc replace dev IFACE root netem ...` (restating
     every parameter) at its start, cleared at the end. Needs CAP_NET_ADMIN and the sch_netem module."""
-    from netem_profiles.tc import dry_run_text, run_apply
+    from netem_profiles.tc import check_tc_link, dry_run_text, run_apply
 
     if link not in ("uplink", "downlink"):
         raise typer.BadParameter(f"expected uplink or downlink, got {link!r}", param_hint="--link")
     prof = _profile(profile)
+    try:
+        check_tc_link(prof, link)
+    except ProfileError as exc:
+        typer.echo(f"error: apply: {exc}", err=True)
+        raise typer.Exit(2) from None
     if dry_run:
         typer.echo(dry_run_text(prof, dev, link), nl=False)
         return
@@ -185,15 +200,25 @@ def apply_command(
     raise typer.Exit(1 if failures else 0)
 
 
+FORMATS = ("uccmisl", "mahimahi")
+
+
 @app.command("import-trace")
 def import_trace_command(
-    csv_path: Path = typer.Argument(
+    paths: list[Path] = typer.Argument(
         ...,
-        help="A 5G measurement log in the uccmisl 5G data set format (columns "
+        metavar="CSV | UPLINK DOWNLINK",
+        help="uccmisl (default): a 5G measurement log in the uccmisl 5G data set format (columns "
         "Timestamp, SNR, PINGAVG, PINGLOSS, DL_bitrate, UL_bitrate; '-' = "
-        "missing).",
+        "missing). mahimahi: an uplink and a downlink Mahimahi trace (one integer millisecond per line, each a "
+        "1500-byte delivery opportunity).",
     ),
-    out: Path = typer.Option(..., "--out", help="The profile .toml to write; its trace CSV is written next to it."),
+    out: Path = typer.Option(
+        ...,
+        "--out",
+        help="The profile .toml to write; its trace CSV (uccmisl) or copies of both traces (mahimahi: .up and "
+        ".down) are written next to it.",
+    ),
     name: str | None = typer.Option(None, "--name", help="Profile name (default: the --out file's stem)."),
     start: float = typer.Option(0.0, "--start", help="Skip the first START seconds of the log."),
     duration: float | None = typer.Option(None, "--duration", help="Keep at most DURATION seconds."),
@@ -202,21 +227,104 @@ def import_trace_command(
         "--rate-from-bitrate",
         help="Turn DL/UL_bitrate into netem rate limits (they are used throughput, not capacity: off by default).",
     ),
+    fmt: str = typer.Option(
+        "uccmisl",
+        "--format",
+        help="The input format: uccmisl (one CSV) or mahimahi (UPLINK DOWNLINK traces: a profile with a "
+        "mahimahi table, flown by the relay; tc cannot apply it).",
+    ),
+    delay_ms: int = typer.Option(
+        0, "--delay-ms", min=0, help="mahimahi: one-way propagation delay in whole ms, each direction (as mm-delay)."
+    ),
+    uplink_queue: str = typer.Option(
+        "infinite", "--uplink-queue", help="mahimahi: the uplink queue, infinite or droptail (as mm-link)."
+    ),
+    uplink_queue_args: str = typer.Option(
+        "", "--uplink-queue-args", help="mahimahi: e.g. packets=100 or bytes=150000 (as mm-link)."
+    ),
+    downlink_queue: str = typer.Option(
+        "infinite", "--downlink-queue", help="mahimahi: the downlink queue, infinite or droptail (as mm-link)."
+    ),
+    downlink_queue_args: str = typer.Option(
+        "", "--downlink-queue-args", help="mahimahi: e.g. packets=100 or bytes=150000 (as mm-link)."
+    ),
+    sinr_db: float = typer.Option(
+        20.0, "--sinr-db", help="mahimahi: the SINR the modem feed reports (a Mahimahi trace has no radio KPI)."
+    ),
 ) -> None:
-    """Turn a public 5G measurement log into a trace-driven profile (TOML + CSV)."""
-    from netem_profiles.trace import TraceError, import_uccmisl
+    """Turn a public 5G measurement log (uccmisl) or a Mahimahi trace pair into a trace-driven profile."""
+    from netem_profiles.mahimahi import parse_queue
+    from netem_profiles.trace import TraceError, import_mahimahi, import_uccmisl
 
-    if not csv_path.is_file():
-        raise typer.BadParameter(f"{csv_path}: no such file", param_hint="CSV")
+    if fmt not in FORMATS:
+        raise typer.BadParameter(f"expected one of {', '.join(FORMATS)}, got {fmt!r}", param_hint="--format")
+    if fmt == "uccmisl":
+        for flag, given in (
+            ("--delay-ms", delay_ms != 0),
+            ("--uplink-queue", uplink_queue != "infinite"),
+            ("--uplink-queue-args", uplink_queue_args != ""),
+            ("--downlink-queue", downlink_queue != "infinite"),
+            ("--downlink-queue-args", downlink_queue_args != ""),
+            ("--sinr-db", sinr_db != 20.0),
+        ):
+            if given:
+                raise typer.BadParameter("only for --format mahimahi", param_hint=flag)
+        if len(paths) != 1:
+            raise typer.BadParameter(
+                f"--format uccmisl takes one CSV, got {len(paths)} paths (two traces: --format mahimahi)",
+                param_hint="CSV",
+            )
+        csv_path = paths[0]
+        if not csv_path.is_file():
+            raise typer.BadParameter(f"{csv_path}: no such file", param_hint="CSV")
+        try:
+            toml_p, csv_p = import_uccmisl(
+                csv_path, out, name=name, start_s=start, duration_s=duration, rate_from_bitrate=rate_from_bitrate
+            )
+            prof = load_profile(toml_p)
+        except (TraceError, ProfileError) as exc:
+            typer.echo(f"import-trace: {exc}", err=True)
+            raise typer.Exit(2) from None
+        typer.echo(f"wrote {toml_p} and {csv_p}: {len(prof.phases)} rows, {prof.duration_s:g} s")
+        return
+    if len(paths) != 2:
+        raise typer.BadParameter(
+            f"--format mahimahi takes two traces, UPLINK DOWNLINK, got {len(paths)}", param_hint="UPLINK DOWNLINK"
+        )
+    for flag, given in (("--start", start != 0.0), ("--rate-from-bitrate", rate_from_bitrate)):
+        if given:
+            raise typer.BadParameter("only for --format uccmisl", param_hint=flag)
+    queues = []
+    for flag, kind, args in (
+        ("--uplink-queue-args", uplink_queue, uplink_queue_args),
+        ("--downlink-queue-args", downlink_queue, downlink_queue_args),
+    ):
+        try:
+            queues.append(parse_queue(kind, args, flag.replace("-args", "")))
+        except ProfileError as exc:
+            raise typer.BadParameter(str(exc), param_hint=flag) from None
     try:
-        toml_p, csv_p = import_uccmisl(
-            csv_path, out, name=name, start_s=start, duration_s=duration, rate_from_bitrate=rate_from_bitrate
+        toml_p, up_p, down_p = import_mahimahi(
+            paths[0],
+            paths[1],
+            out,
+            name=name,
+            delay_ms=delay_ms,
+            duration_s=duration,
+            uplink_queue=queues[0],
+            downlink_queue=queues[1],
+            sinr_db=sinr_db,
         )
         prof = load_profile(toml_p)
     except (TraceError, ProfileError) as exc:
         typer.echo(f"import-trace: {exc}", err=True)
         raise typer.Exit(2) from None
-    typer.echo(f"wrote {toml_p} and {csv_p}: {len(prof.phases)} rows, {prof.duration_s:g} s")
+    mm = prof.mahimahi
+    assert mm is not None and mm.uplink is not None and mm.downlink is not None
+    typer.echo(
+        f"wrote {toml_p}, {up_p} and {down_p}: uplink {mm.uplink.mean_rate_bps / 1e6:.3g} Mbit/s mean, downlink "
+        f"{mm.downlink.mean_rate_bps / 1e6:.3g} Mbit/s mean, mm-delay {mm.delay_ms} ms, {prof.duration_s:g} s"
+    )
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -108,7 +108,7 @@ class EngineStats:
     bulk_dropped_limit: int = 0
     max_held: int = 0
 
-    def as_dict(self) -> dict:
+    def as_dict(self) -> dict[str, int]:
         return dict(self.__dict__)
 
 

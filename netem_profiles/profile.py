@@ -28,6 +28,22 @@ and any of ``uplink``, ``downlink``, ``sinr_db``, ``uplink_bulk_kbit``; each row
 
 Phases may not overlap; times are seconds from the profile origin; before 0 and from ``duration_s`` on the
 ``[default]`` state applies. Every validation error is a :class:`ProfileError` naming file, phase and field.
+
+A ``[mahimahi]`` table drives a direction by a Mahimahi cellular trace instead of netem (see
+:mod:`netem_profiles.mahimahi` for the semantics)::
+
+    [mahimahi]
+    uplink = "cell.up"                 # trace files, relative to the profile (either or both directions)
+    downlink = "cell.down"
+    delay_ms = 10                      # mm-delay: one-way, whole milliseconds, each direction (default 0)
+    uplink_queue = "droptail"          # mm-link --uplink-queue: infinite (default) | droptail
+    uplink_queue_args = "packets=100"  # mm-link --uplink-queue-args: packets=N and/or bytes=N
+    downlink_queue = "infinite"
+
+A trace-driven direction is the trace at all times (before 0 and after ``duration_s`` too: it repeats), so
+neither ``[default]``, a phase nor a trace CSV row may give a netem string for it, and ``[radio]`` may not act on
+it (set ``links`` to the netem directions). ``sinr_db`` (the modem KPI feed) and ``uplink_bulk_kbit`` (the
+modelled bulk source, which then joins the Mahimahi uplink queue) keep working in phases.
 """
 
 from __future__ import annotations
@@ -40,17 +56,37 @@ import tomllib
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
+from typing import Any
 
+from netem_profiles.errors import ProfileError, TraceError
+from netem_profiles.mahimahi import MahimahiConfig, MahimahiTrace, parse_queue, parse_trace
 from netem_profiles.radio import Radio, parse_radio
 from netem_profiles.spec import NetemSpec, SpecError, parse_netem
 
 STATE_FIELDS = ("uplink", "downlink", "sinr_db", "uplink_bulk_kbit")
-TOP_FIELDS = {"name", "description", "duration_s", "default", "phase", "radio", "trace"}
+TOP_FIELDS = {"name", "description", "duration_s", "default", "phase", "radio", "trace", "mahimahi"}
 PHASE_FIELDS = {"name", "start_s", "end_s", *STATE_FIELDS}
+MAHIMAHI_FIELDS = {
+    "uplink",
+    "downlink",
+    "delay_ms",
+    "uplink_queue",
+    "uplink_queue_args",
+    "downlink_queue",
+    "downlink_queue_args",
+}
+MAX_TEXT_BYTES = 64 * 1024 * 1024  # a profile, CSV trace or Mahimahi trace larger than this is refused
 
-
-class ProfileError(ValueError):
-    """A bad profile; the message names the file, the phase and the field."""
+__all__ = [
+    "PhaseState",
+    "Profile",
+    "ProfileError",
+    "Segment",
+    "list_profiles",
+    "load_profile",
+    "parse_profile",
+    "profiles_dir",
+]
 
 
 @dataclass(frozen=True)
@@ -75,17 +111,27 @@ def profiles_dir() -> Path:
     return Path(str(resources.files("netem_profiles") / "profiles"))
 
 
-def _num(value, where: str, key: str, *, minimum: float | None = None) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+def _is_finite_number(value: object) -> bool:
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        return False
+    try:
+        return math.isfinite(value)
+    except OverflowError:  # an int too large for a float
+        return False
+
+
+def _num(value: object, where: str, key: str, *, minimum: float | None = None) -> float:
+    if not _is_finite_number(value):
         raise ProfileError(f"{where}: field {key!r}: expected a number, got {value!r}")
+    assert isinstance(value, (int, float))
     if minimum is not None and value < minimum:
         raise ProfileError(f"{where}: field {key!r}: must be >= {minimum:g}, got {value!r}")
     return float(value)
 
 
-def _state_fields(table: dict, where: str) -> dict:
+def _state_fields(table: dict[str, Any], where: str) -> dict[str, Any]:
     """Validate the state fields present in ``table``; returns parsed values."""
-    out: dict = {}
+    out: dict[str, Any] = {}
     for key in ("uplink", "downlink"):
         if key in table:
             if not isinstance(table[key], str):
@@ -115,6 +161,7 @@ class Profile:
         radio: Radio | None,
         source: str,
         trace: str | None = None,
+        mahimahi: MahimahiConfig | None = None,
     ) -> None:
         self.name = name
         self.description = description
@@ -124,6 +171,7 @@ class Profile:
         self.radio = radio
         self.source = source
         self.trace = trace
+        self.mahimahi = mahimahi  # directions driven by a Mahimahi trace (None: both are netem)
         self._starts = [p[0] for p in phases]
 
     def __repr__(self) -> str:
@@ -161,8 +209,12 @@ class Profile:
                     segs.append(Segment(a, b, st))
         return segs
 
+    def trace_driven(self, direction: str) -> bool:
+        """Whether ``direction`` (``uplink``/``downlink``) is driven by a Mahimahi trace rather than netem."""
+        return self.mahimahi is not None and self.mahimahi.trace(direction) is not None
 
-def _resolve(base: dict, fields: dict, radio: Radio | None, label: str) -> PhaseState:
+
+def _resolve(base: dict[str, Any], fields: dict[str, Any], radio: Radio | None, label: str) -> PhaseState:
     merged = {**base, **fields}
     up = merged.get("uplink", NetemSpec())
     down = merged.get("downlink", NetemSpec())
@@ -175,11 +227,40 @@ def _resolve(base: dict, fields: dict, radio: Radio | None, label: str) -> Phase
     return PhaseState(up, down, sinr, merged.get("uplink_bulk_kbit", 0.0), label)
 
 
-def _read_trace(csv_path: Path, where: str, duration_s: float) -> list[tuple[float, float, str, dict]]:
+def _read_text(path: Path, where: str, key: str) -> str:
+    """A UTF-8 text file named by a profile field; :class:`ProfileError` names the field if it cannot be read."""
+    problem = None
     try:
-        text = csv_path.read_text(encoding="utf-8")
+        if not path.is_file():  # also refuses devices and FIFOs, which could block a service forever
+            problem = "not a readable file"
+        elif path.stat().st_size > MAX_TEXT_BYTES:
+            problem = f"larger than {MAX_TEXT_BYTES} bytes"
+        else:
+            return path.read_text(encoding="utf-8")
     except OSError as exc:
-        raise ProfileError(f"{where}: field 'trace': cannot read {str(csv_path)!r}: {exc.strerror}") from None
+        problem = f"cannot read it: {exc.strerror or exc}"
+    except ValueError as exc:  # UnicodeDecodeError, a NUL in the path
+        problem = f"cannot read it: {exc}"
+    raise ProfileError(f"{where}: field {key!r}: {str(path)!r}: {problem}")
+
+
+def _read_trace(csv_path: Path, where: str, duration_s: float) -> list[tuple[float, float, str, dict[str, Any]]]:
+    return parse_trace_csv(_read_text(csv_path, where, "trace"), str(csv_path), duration_s)
+
+
+def parse_trace_csv(text: str, source: str, duration_s: float) -> list[tuple[float, float, str, dict[str, Any]]]:
+    """The rows of a trace CSV (see the module docstring) as ``(start, end, where, fields)`` up to ``duration_s``.
+
+    The fields are not yet validated as state fields (:func:`parse_profile` does it, naming the row).
+    """
+    csv_path = source
+    try:
+        return _trace_rows(text, csv_path, duration_s)
+    except csv.Error as exc:
+        raise ProfileError(f"{csv_path}: not a readable CSV: {exc}") from None
+
+
+def _trace_rows(text: str, csv_path: str, duration_s: float) -> list[tuple[float, float, str, dict[str, Any]]]:
     reader = csv.DictReader(text.splitlines())
     cols = reader.fieldnames or []
     if "t_s" not in cols:
@@ -187,20 +268,21 @@ def _read_trace(csv_path: Path, where: str, duration_s: float) -> list[tuple[flo
     unknown = [c for c in cols if c not in ("t_s", *STATE_FIELDS)]
     if unknown:
         raise ProfileError(f"{csv_path}: header: field {unknown[0]!r}: unknown column")
-    rows = []
+    rows: list[tuple[float, str, dict[str, Any]]] = []
     last_t = -math.inf
     for n, row in enumerate(reader, start=2):
         here = f"{csv_path}: row {n}"
         try:
             t = float(row["t_s"])
-        except (TypeError, ValueError):
+        except (TypeError, ValueError, OverflowError):
             raise ProfileError(f"{here}: field 't_s': expected a number, got {row['t_s']!r}") from None
         if not math.isfinite(t) or t < 0 or t <= last_t:
             raise ProfileError(f"{here}: field 't_s': must be >= 0 and increasing, got {row['t_s']!r}")
         last_t = t
-        table: dict = {}
+        table: dict[str, Any] = {}
         for key in STATE_FIELDS:
-            cell = (row.get(key) or "").strip()
+            value = row.get(key)
+            cell = value.strip() if isinstance(value, str) else ""
             if cell:
                 if key in ("sinr_db", "uplink_bulk_kbit"):
                     try:
@@ -212,7 +294,7 @@ def _read_trace(csv_path: Path, where: str, duration_s: float) -> list[tuple[flo
         rows.append((t, here, table))
     if not rows:
         raise ProfileError(f"{csv_path}: no rows")
-    out = []
+    out: list[tuple[float, float, str, dict[str, Any]]] = []
     for k, (t, here, table) in enumerate(rows):
         if t >= duration_s:
             break
@@ -221,8 +303,61 @@ def _read_trace(csv_path: Path, where: str, duration_s: float) -> list[tuple[flo
     return out
 
 
-def parse_profile(data: dict, source: str, base_dir: Path | None = None) -> Profile:
+def _parse_mahimahi(table: dict[str, Any], source: str, base_dir: Path | None) -> MahimahiConfig:
+    where = f"{source}: [mahimahi]"
+    unknown = set(table) - MAHIMAHI_FIELDS
+    if unknown:
+        raise ProfileError(
+            f"{where}: field {sorted(unknown)[0]!r}: unknown (known: {', '.join(sorted(MAHIMAHI_FIELDS))})"
+        )
+    traces: dict[str, MahimahiTrace | None] = {"uplink": None, "downlink": None}
+    for direction in traces:
+        name = table.get(direction)
+        if name is None:
+            for key in (f"{direction}_queue", f"{direction}_queue_args"):
+                if key in table:
+                    raise ProfileError(f"{where}: field {key!r}: the {direction} has no trace (field {direction!r})")
+            continue
+        if not isinstance(name, str) or not name.strip():
+            raise ProfileError(f"{where}: field {direction!r}: expected a Mahimahi trace file name, got {name!r}")
+        path = Path(name)
+        if not path.is_absolute():
+            path = (base_dir or Path.cwd()) / path
+        text = _read_text(path, where, direction)
+        try:
+            traces[direction] = parse_trace(text, str(path))
+        except TraceError as exc:
+            raise ProfileError(f"{where}: field {direction!r}: {exc}") from None
+    if traces["uplink"] is None and traces["downlink"] is None:
+        raise ProfileError(f"{where}: field 'uplink': give an uplink and/or a downlink Mahimahi trace")
+    delay = table.get("delay_ms", 0)
+    if isinstance(delay, bool) or not isinstance(delay, int) or not 0 <= delay <= 3_600_000:
+        raise ProfileError(
+            f"{where}: field 'delay_ms': expected a whole number of milliseconds in 0..3600000 (as mm-delay), "
+            f"got {delay!r}"
+        )
+    queues = {
+        d: parse_queue(table.get(f"{d}_queue"), table.get(f"{d}_queue_args"), f"{where}: field '{d}_queue'")
+        for d in ("uplink", "downlink")
+    }
+    return MahimahiConfig(traces["uplink"], traces["downlink"], delay, queues["uplink"], queues["downlink"])
+
+
+def _no_netem_on_traces(table: dict[str, Any], where: str, mahimahi: MahimahiConfig | None) -> None:
+    if mahimahi is None:
+        return
+    for direction in mahimahi.directions():
+        if direction in table:
+            raise ProfileError(
+                f"{where}: field {direction!r}: this direction is driven by the Mahimahi trace "
+                f"[mahimahi].{direction}; remove the netem string (or the trace)"
+            )
+
+
+def parse_profile(data: dict[str, Any], source: str, base_dir: Path | None = None) -> Profile:
     """Validate a profile given as a TOML-decoded dict (``source`` names it in messages)."""
+    if not isinstance(data, dict):
+        raise ProfileError(f"{source}: expected a table of fields, got {type(data).__name__}")
     unknown = set(data) - TOP_FIELDS
     if unknown:
         raise ProfileError(
@@ -241,6 +376,20 @@ def parse_profile(data: dict, source: str, base_dir: Path | None = None) -> Prof
         if not isinstance(data["radio"], dict):
             raise ProfileError(f"{source}: field 'radio': expected a table")
         radio = parse_radio(data["radio"], source)
+    mahimahi = None
+    if "mahimahi" in data:
+        if not isinstance(data["mahimahi"], dict):
+            raise ProfileError(f"{source}: field 'mahimahi': expected a table [mahimahi]")
+        mahimahi = _parse_mahimahi(data["mahimahi"], source, base_dir)
+        if radio is not None:
+            driven = [d for d in radio.links if d in mahimahi.directions()]
+            if driven:
+                netem = [d for d in ("uplink", "downlink") if d not in mahimahi.directions()]
+                raise ProfileError(
+                    f"{source}: [radio]: field 'links': the {driven[0]} is driven by the Mahimahi trace "
+                    f"[mahimahi].{driven[0]} (the trace is its capacity); "
+                    + (f"set links = {netem!r}" if netem else "remove [radio]")
+                )
     default_tbl = data.get("default", {})
     if not isinstance(default_tbl, dict):
         raise ProfileError(f"{source}: field 'default': expected a table [default]")
@@ -248,10 +397,11 @@ def parse_profile(data: dict, source: str, base_dir: Path | None = None) -> Prof
     unknown = set(default_tbl) - set(STATE_FIELDS)
     if unknown:
         raise ProfileError(f"{where}: field {sorted(unknown)[0]!r}: unknown (known: {', '.join(STATE_FIELDS)})")
+    _no_netem_on_traces(default_tbl, where, mahimahi)
     base = _state_fields(default_tbl, where)
     default = _resolve(base, {}, radio, "default")
 
-    raw_phases: list[tuple[float, float, str, dict]] = []
+    raw_phases: list[tuple[float, float, str, dict[str, Any]]] = []
     trace = data.get("trace")
     if trace is not None:
         if "phase" in data:
@@ -295,8 +445,9 @@ def parse_profile(data: dict, source: str, base_dir: Path | None = None) -> Prof
                 raise ProfileError(
                     f"{h1}: field 'start_s': {s1:g} overlaps {h0.split(': ', 1)[1]} (which ends at {e0:g})"
                 )
-    resolved = []
+    resolved: list[tuple[float, float, PhaseState]] = []
     for start, end, here, table in raw_phases:
+        _no_netem_on_traces(table, here, mahimahi)
         fields = _state_fields(table, here)
         label = here.split(": ", 1)[1] if ": " in here else here
         if trace is not None:
@@ -311,6 +462,7 @@ def parse_profile(data: dict, source: str, base_dir: Path | None = None) -> Prof
         radio=radio,
         source=source,
         trace=trace,
+        mahimahi=mahimahi,
     )
 
 
@@ -327,27 +479,35 @@ def _find(name_or_path: str | Path) -> Path:
     raise ProfileError(f"{name_or_path}: no shipped profile or file of that name (shipped: {names})")
 
 
-def load_profile(name_or_path: str | Path) -> Profile:
+def load_profile(name_or_path: str | Path | Profile) -> Profile:
     """A shipped profile by name (``"paper-latency"``) or a TOML file by path."""
     if isinstance(name_or_path, Profile):
         return name_or_path
     path = _find(name_or_path)
     try:
+        too_big = path.stat().st_size > MAX_TEXT_BYTES
+    except OSError as exc:
+        raise ProfileError(f"{path}: cannot read: {exc}") from None
+    if too_big:
+        raise ProfileError(f"{path}: larger than {MAX_TEXT_BYTES} bytes")
+    try:
         data = tomllib.loads(path.read_text(encoding="utf-8"))
     except tomllib.TOMLDecodeError as exc:
         raise ProfileError(f"{path}: not valid TOML: {exc}") from None
-    except (OSError, UnicodeDecodeError) as exc:
+    except RecursionError:
+        raise ProfileError(f"{path}: not valid TOML: nested too deeply") from None
+    except (OSError, ValueError) as exc:  # ValueError: undecodable bytes (UnicodeDecodeError), NUL in the path
         raise ProfileError(f"{path}: cannot read: {exc}") from None
     return parse_profile(data, str(path), path.parent)
 
 
 def list_profiles() -> list[tuple[str, str]]:
     """(name, description) of every shipped profile, sorted by name."""
-    out = []
+    out: list[tuple[str, str]] = []
     for p in sorted(profiles_dir().glob("*.toml")):
         try:
             data = tomllib.loads(p.read_text(encoding="utf-8"))
             out.append((p.stem, " ".join(str(data.get("description", "")).split())))
-        except (tomllib.TOMLDecodeError, OSError):
+        except (tomllib.TOMLDecodeError, OSError, ValueError):
             out.append((p.stem, "(unreadable profile)"))
     return out

@@ -20,8 +20,11 @@ Constants and their sources:
 from __future__ import annotations
 
 import bisect
+import math
 from dataclasses import dataclass
+from typing import Any
 
+from netem_profiles.errors import ProfileError
 from netem_profiles.spec import NetemSpec
 
 CQI_EFFICIENCY = (
@@ -77,20 +80,28 @@ class Radio:
         return spec.with_(rate_bps=rate)
 
 
-def parse_radio(table: dict, where: str) -> Radio:
-    from netem_profiles.profile import ProfileError  # local: avoid an import cycle
+def _finite(v: Any) -> bool:
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        return False
+    try:
+        return math.isfinite(v)
+    except OverflowError:  # an int too large for a float
+        return False
 
+
+def parse_radio(table: dict[str, Any], where: str) -> Radio:
+    """The ``[radio]`` table, validated (:class:`ProfileError` names the file and the field)."""
     unknown = set(table) - RADIO_FIELDS
     if unknown:
         raise ProfileError(
             f"{where}: [radio]: unknown field {sorted(unknown)[0]!r} (known: {', '.join(sorted(RADIO_FIELDS))})"
         )
-    kw: dict = {}
+    kw: dict[str, Any] = {}
     for key in ("bandwidth_mhz", "share", "overhead", "outage_sinr_db"):
         if key in table:
             v = table[key]
-            if isinstance(v, bool) or not isinstance(v, (int, float)):
-                raise ProfileError(f"{where}: [radio]: field {key!r}: expected a number, got {v!r}")
+            if not _finite(v):
+                raise ProfileError(f"{where}: [radio]: field {key!r}: expected a finite number, got {v!r}")
             kw[key] = float(v)
     if kw.get("bandwidth_mhz", 1.0) <= 0:
         raise ProfileError(f"{where}: [radio]: field 'bandwidth_mhz': must be > 0")
@@ -105,12 +116,7 @@ def parse_radio(table: dict, where: str) -> Radio:
         kw["links"] = tuple(links)
     if "cqi_sinr_thresholds_db" in table:
         th = table["cqi_sinr_thresholds_db"]
-        if (
-            not isinstance(th, list)
-            or len(th) != 15
-            or any(isinstance(x, bool) or not isinstance(x, (int, float)) for x in th)
-            or list(th) != sorted(th)
-        ):
+        if not isinstance(th, list) or len(th) != 15 or not all(_finite(x) for x in th) or list(th) != sorted(th):
             raise ProfileError(f"{where}: [radio]: field 'cqi_sinr_thresholds_db': expected 15 increasing numbers")
         kw["cqi_sinr_thresholds_db"] = tuple(float(x) for x in th)
         kw.setdefault("outage_sinr_db", float(th[0]))

@@ -1,36 +1,43 @@
 """The userspace UDP relay: the loopback backend of a profile, same semantics as tc netem.
 
-UAV -> relay ``listen`` -> (uplink engine) -> per-UAV upstream socket -> ``edge``;
-edge -> that upstream socket -> (downlink engine) -> relay ``listen`` socket -> the UAV's source address.
+UAV -> relay ``listen`` -> (uplink) -> per-UAV upstream socket -> ``edge``;
+edge -> that upstream socket -> (downlink) -> relay ``listen`` socket -> the UAV's source address.
 
-Each UAV source address gets its own upstream socket and its own pair of engines (each UAV has its own
-radio link, so its own bulk traffic congests its own uplink). Payloads are opaque bytes. The asyncio layer
-only moves datagrams and fires timers; every decision is the sans-IO :class:`ImpairmentEngine`'s.
+Each UAV source address gets its own upstream socket and its own :class:`netem_profiles.link.ProfileLink` (each
+UAV has its own radio link, so its own bulk traffic congests its own uplink), with ``index`` its rank by first
+arrival. Payloads are opaque bytes. This module is the thin asyncio shell: it moves datagrams and fires timers;
+every decision (phases, netem or Mahimahi semantics, the bulk source, seeds) is the sans-IO ``ProfileLink``'s, whose
+docstring is the contract.
 
-Time: the profile's origin is ``start_at`` (unix time) or the launch time; mission ``t = time.time() -
-origin``; before the origin (and after ``duration_s``) the ``[default]`` state applies. Engines run on the
-event loop's monotonic clock. The profile's SINR goes to ``kpi_to`` every ``FEED_PERIOD_S`` (0.25 s) in the
-modem KPI feed format (:mod:`uavedge.modem_feed`).
+Time: the profile's origin is ``start_at`` (unix time) or the launch time. At start the relay fixes one mapping from
+profile time to its event loop's monotonic clock (``loop_time = profile_time + offset``), so every decision is in
+profile time and a step of the wall clock does not move the phases. The profile's SINR goes to ``kpi_to`` every
+``FEED_PERIOD_S`` (0.25 s) in the modem KPI feed format (:mod:`uavedge.modem_feed`).
 """
 
 from __future__ import annotations
 
 import asyncio
 import contextlib
+import functools
 import json
 import random
 import socket
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any
 
-from netem_profiles.engine import EngineStats, ImpairmentEngine
+from netem_profiles.engine import EngineStats, Verdict
+from netem_profiles.link import ProfileLink, feed_sinr_db
 from netem_profiles.profile import PhaseState, Profile, load_profile
 from uavedge.modem_feed import FEED_PERIOD_S, encode
 from uavedge.netaddr import parse_hostport
 
 MAX_UAVS = 256
 MAX_DATAGRAM = 65535
+Addr = tuple[Any, ...]
 
 
 @dataclass
@@ -48,10 +55,10 @@ class RelayStats:
     kpi_sent: int = 0
     uavs: int = 0
 
-    def as_dict(self, engines: dict[str, list[EngineStats]] | None = None) -> dict:
+    def as_dict(self, engines: dict[str, list[EngineStats]] | None = None) -> dict[str, Any]:
         """The stats line; ``engines`` adds each direction's engine counters, summed over the UAVs
         (``max_held``: the largest of them)."""
-        d = {"event": "stats", **self.__dict__}
+        d: dict[str, Any] = {"event": "stats", **self.__dict__}
         for direction, stats in (engines or {}).items():
             total: dict[str, int] = {}
             for st in stats:
@@ -61,7 +68,7 @@ class RelayStats:
         return d
 
 
-def _addr(value, field_name: str) -> tuple[str, int]:
+def _addr(value: str | tuple[str, int], field_name: str) -> tuple[str, int]:
     if isinstance(value, str):
         return parse_hostport(value, field=field_name)
     host, port = value
@@ -72,7 +79,7 @@ class _ListenProto(asyncio.DatagramProtocol):
     def __init__(self, relay: Relay) -> None:
         self.relay = relay
 
-    def datagram_received(self, data: bytes, addr) -> None:
+    def datagram_received(self, data: bytes, addr: Addr) -> None:
         self.relay.from_uav(data, addr)
 
     def error_received(self, exc: Exception) -> None:  # e.g. ICMP port unreachable from a gone UAV
@@ -83,7 +90,7 @@ class _UpstreamProto(asyncio.DatagramProtocol):
     def __init__(self, relay: Relay, uav: _Uav) -> None:
         self.relay, self.uav = relay, uav
 
-    def datagram_received(self, data: bytes, addr) -> None:
+    def datagram_received(self, data: bytes, addr: Addr) -> None:
         self.relay.from_edge(self.uav, data, addr)
 
     def error_received(self, exc: Exception) -> None:  # edge not (yet) listening: a datagram is lost
@@ -92,15 +99,14 @@ class _UpstreamProto(asyncio.DatagramProtocol):
 
 @dataclass
 class _Uav:
-    addr: tuple
-    up: ImpairmentEngine
-    down: ImpairmentEngine
+    addr: Addr
+    link: ProfileLink
     transport: asyncio.DatagramTransport | None = None
-    pending: list = field(default_factory=list)  # uplink datagrams that arrived before the socket opened
+    pending: list[bytes] = field(default_factory=list)  # uplink datagrams that arrived before the socket opened
 
 
 class Relay:
-    """The asyncio shell around the engines (one instance per ``run_relay``)."""
+    """The asyncio shell around one :class:`ProfileLink` per UAV (one instance per ``run_relay``)."""
 
     def __init__(self, profile: Profile, edge: tuple[str, int], *, seed: int | None, origin: float) -> None:
         self.profile = profile
@@ -108,48 +114,30 @@ class Relay:
         self.seed = seed if seed is not None else random.SystemRandom().randrange(2**32)
         self.origin = origin
         self.stats = RelayStats()
-        self.uavs: dict[tuple, _Uav] = {}
+        self.uavs: dict[Addr, _Uav] = {}
         self.loop = asyncio.get_running_loop()
+        # profile time = loop time - loop_origin, fixed once (the loop clock is monotonic, the wall clock is not)
+        self.loop_origin = self.loop.time() - (time.time() - origin)
         self.listen_transport: asyncio.DatagramTransport | None = None
-        self._tasks: set[asyncio.Task] = set()
-        self._state: PhaseState | None = None
+        self._tasks: set[asyncio.Task[None]] = set()
 
     # -------------------------------------------------------------- profile time
     def mission_time(self) -> float:
-        return time.time() - self.origin
+        """Now, in profile time (seconds from the profile's origin)."""
+        return self.loop.time() - self.loop_origin
 
     def state(self) -> PhaseState:
         return self.profile.at(self.mission_time())
 
-    def _sync(self, uav: _Uav, st: PhaseState, now: float) -> None:
-        uav.up.set_spec(st.uplink, now)
-        uav.up.set_bulk(st.uplink_bulk_kbit, now)
-        uav.down.set_spec(st.downlink, now)
-
-    def apply_state(self) -> None:
-        """Push the current state to every engine (called at phase boundaries and on each datagram)."""
-        st = self.state()
-        now = self.loop.time()
-        for uav in self.uavs.values():
-            self._sync(uav, st, now)
-
     # -------------------------------------------------------------- datagrams
-    def _uav(self, addr) -> _Uav | None:
+    def _uav(self, addr: Addr) -> _Uav | None:
         uav = self.uavs.get(addr)
         if uav is not None:
             return uav
         if len(self.uavs) >= MAX_UAVS:
             self.stats.rejected_sources += 1
             return None
-        k = len(self.uavs)
-        st = self.state()
-        now = self.loop.time()
-        uav = _Uav(
-            addr,
-            ImpairmentEngine(st.uplink, seed=f"{self.seed}/{k}/uplink"),
-            ImpairmentEngine(st.downlink, seed=f"{self.seed}/{k}/downlink"),
-        )
-        uav.up.set_bulk(st.uplink_bulk_kbit, now)
+        uav = _Uav(addr, ProfileLink(self.profile, self.seed, len(self.uavs)))
         self.uavs[addr] = uav
         self.stats.uavs = len(self.uavs)
         task = self.loop.create_task(self._open_upstream(uav))
@@ -175,7 +163,7 @@ class Relay:
             self._send_up(uav, data)
         uav.pending.clear()
 
-    def _account(self, v) -> None:
+    def _account(self, v: Verdict) -> None:
         s = self.stats
         if not v.departures:
             if v.reason == "loss":
@@ -190,24 +178,23 @@ class Relay:
         if v.reordered:
             s.reordered += 1
 
-    def _schedule(self, departures: list[float], send, data: bytes) -> None:
+    def _schedule(self, departures: list[float], send: Callable[[bytes], None], data: bytes) -> None:
         now = self.loop.time()
         for dep in departures:
-            if dep <= now:
+            when = dep + self.loop_origin  # profile time -> loop time
+            if when <= now:
                 send(data)
             else:
-                self.loop.call_at(dep, send, data)
+                self.loop.call_at(when, send, data)
 
-    def from_uav(self, data: bytes, addr) -> None:
+    def from_uav(self, data: bytes, addr: Addr) -> None:
         self.stats.datagrams_rx += 1
         uav = self._uav(addr)
         if uav is None:
             return
-        now = self.loop.time()
-        self._sync(uav, self.state(), now)
-        v = uav.up.submit(now, len(data))
+        v = uav.link.uplink(self.mission_time(), len(data))
         self._account(v)
-        self._schedule(v.departures, lambda d, u=uav: self._send_up(u, d), data)
+        self._schedule(v.departures, functools.partial(self._send_up, uav), data)
 
     def _send_up(self, uav: _Uav, data: bytes) -> None:
         if uav.transport is None:
@@ -221,13 +208,11 @@ class Relay:
         except OSError:
             self.stats.send_errors += 1
 
-    def from_edge(self, uav: _Uav, data: bytes, addr) -> None:
+    def from_edge(self, uav: _Uav, data: bytes, addr: Addr) -> None:
         self.stats.datagrams_rx += 1
-        now = self.loop.time()
-        self._sync(uav, self.state(), now)
-        v = uav.down.submit(now, len(data))
+        v = uav.link.downlink(self.mission_time(), len(data))
         self._account(v)
-        self._schedule(v.departures, lambda d, u=uav: self._send_down(u, d), data)
+        self._schedule(v.departures, functools.partial(self._send_down, uav), data)
 
     def _send_down(self, uav: _Uav, data: bytes) -> None:
         if self.listen_transport is None or self.listen_transport.is_closing():
@@ -236,6 +221,14 @@ class Relay:
             self.listen_transport.sendto(data, uav.addr)
         except OSError:
             self.stats.send_errors += 1
+
+    def engine_stats(self) -> dict[str, list[EngineStats]]:
+        """Each direction's engine counters of every UAV, brought up to now (bulk source included)."""
+        t = self.mission_time()
+        for uav in self.uavs.values():
+            uav.link.advance(t)
+        links = [uav.link.stats for uav in self.uavs.values()]
+        return {"uplink": [s.uplink for s in links], "downlink": [s.downlink for s in links]}
 
     def close(self) -> None:
         for uav in self.uavs.values():
@@ -253,7 +246,7 @@ async def _kpi_loop(relay: Relay, kpi_to: tuple[str, int], stop: asyncio.Event) 
         next_t = loop.time()
         while not stop.is_set():
             try:
-                transport.sendto(encode(relay.state().sinr_db, time.time(), "relay"))
+                transport.sendto(encode(feed_sinr_db(relay.profile, relay.mission_time()), time.time(), "relay"))
                 relay.stats.kpi_sent += 1
             except OSError:
                 relay.stats.send_errors += 1
@@ -264,31 +257,18 @@ async def _kpi_loop(relay: Relay, kpi_to: tuple[str, int], stop: asyncio.Event) 
         transport.close()
 
 
-async def _boundary_loop(relay: Relay, stop: asyncio.Event) -> None:
-    """Apply each phase at its start time exactly (bulk on/off, rate changes) even with no traffic."""
-    for t in relay.profile.change_times():
-        wait = t - relay.mission_time()
-        if wait > 0:
-            try:
-                await asyncio.wait_for(stop.wait(), timeout=wait)
-                return
-            except TimeoutError:
-                pass
-        relay.apply_state()
-
-
 async def run_relay(
     profile: Profile | str,
-    listen,
-    edge,
-    kpi_to=None,
+    listen: str | tuple[str, int],
+    edge: str | tuple[str, int],
+    kpi_to: str | tuple[str, int] | None = None,
     seed: int | None = None,
     start_at: float | None = None,
     stop_event: asyncio.Event | None = None,
     *,
-    on_ready=None,
+    on_ready: Callable[[tuple[str, int]], object] | None = None,
     quiet: bool = False,
-) -> dict:
+) -> dict[str, Any]:
     """Run the relay until ``stop_event`` is set (or the task is cancelled); returns the stats dict.
 
     ``listen``/``edge``/``kpi_to`` are ``"HOST:PORT"`` strings or ``(host, port)`` tuples. Once the listen
@@ -330,18 +310,12 @@ async def run_relay(
         on_ready(bound[:2])
     try:
         async with asyncio.TaskGroup() as tg:
-            tg.create_task(_boundary_loop(relay, stop))
             if kpi_addr is not None:
                 tg.create_task(_kpi_loop(relay, kpi_addr, stop))
             await stop.wait()
     finally:
         relay.close()
-        stats = relay.stats.as_dict(
-            {
-                "uplink": [u.up.stats for u in relay.uavs.values()],
-                "downlink": [u.down.stats for u in relay.uavs.values()],
-            }
-        )
+        stats = relay.stats.as_dict(relay.engine_stats())
         stats["profile"] = prof.name
         stats["seed"] = relay.seed
         if not quiet:

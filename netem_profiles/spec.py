@@ -24,8 +24,10 @@ is not told.
 
 from __future__ import annotations
 
+import math
 import re
 from dataclasses import dataclass, field, replace
+from typing import Any
 
 DISTRIBUTIONS = ("uniform", "normal", "pareto", "paretonormal")
 DEFAULT_LIMIT = 1000
@@ -67,6 +69,8 @@ _RATE_UNITS = {
     "gibps": 8 * 1024.0**3,
     "tibps": 8 * 1024.0**4,
 }
+MAX_TIME_S = 2**63 / 1e9  # iproute2 and the kernel hold netem times as signed 64-bit nanoseconds
+MAX_RATE_BPS = 8.0 * 2**64  # and rates as 64-bit bytes per second
 _NUM = re.compile(r"^([+-]?(?:\d+\.?\d*|\.\d+)(?:[eE][+-]?\d+)?)([a-zA-Z%]*)$")
 
 
@@ -105,7 +109,7 @@ class NetemSpec:
     def has_loss(self) -> bool:
         return self.loss_model != "random" or self.loss > 0
 
-    def with_(self, **changes) -> NetemSpec:
+    def with_(self, **changes: Any) -> NetemSpec:
         return replace(self, **changes)
 
 
@@ -113,7 +117,10 @@ def _split_num(tok: str, what: str) -> tuple[float, str]:
     m = _NUM.match(tok)
     if not m:
         raise SpecError(f"{what}: expected a number, got {tok!r}")
-    return float(m.group(1)), m.group(2).lower()
+    value = float(m.group(1))
+    if not math.isfinite(value):
+        raise SpecError(f"{what}: {tok!r} is not a finite number")
+    return value, m.group(2).lower()
 
 
 def parse_time(tok: str, what: str = "time") -> float:
@@ -122,7 +129,10 @@ def parse_time(tok: str, what: str = "time") -> float:
         raise SpecError(f"{what}: unknown time unit {unit!r} in {tok!r} (use s, ms, us)")
     if value < 0:
         raise SpecError(f"{what}: must not be negative, got {tok!r}")
-    return value * _TIME_UNITS[unit]
+    seconds = value * _TIME_UNITS[unit]
+    if seconds > MAX_TIME_S:
+        raise SpecError(f"{what}: {tok!r} is too large (tc holds at most {MAX_TIME_S:.3g} s)")
+    return seconds
 
 
 def parse_percent(tok: str, what: str = "percent") -> float:
@@ -140,7 +150,10 @@ def parse_rate(tok: str, what: str = "rate") -> float:
         raise SpecError(f"{what}: unknown rate unit {unit!r} in {tok!r} (use bit, kbit, mbit, gbit, bps)")
     if value < 0:
         raise SpecError(f"{what}: must not be negative, got {tok!r}")
-    return round(value * _RATE_UNITS[unit], 3)
+    bps = round(value * _RATE_UNITS[unit], 3)
+    if bps > MAX_RATE_BPS:
+        raise SpecError(f"{what}: {tok!r} is too large (tc holds at most {MAX_RATE_BPS:.3g} bit/s)")
+    return bps
 
 
 def _is_number(tok: str | None) -> bool:
@@ -164,7 +177,7 @@ def parse_netem(text: str) -> NetemSpec:
     toks = text.split()
     if toks and toks[0] == "netem":
         toks = toks[1:]
-    kw: dict = {}
+    kw: dict[str, Any] = {}
     seen: set[str] = set()
     i = 0
 
@@ -261,6 +274,8 @@ def parse_netem(text: str) -> NetemSpec:
         raise SpecError("reorder: needs a delay (iproute2: 'reordering not possible without specifying some delay')")
     if spec.reorder > 0 and spec.gap == 0:
         spec = spec.with_(gap=1)
+    if spec.reorder == 0 and spec.gap:  # a gap without reordering does nothing (and is not rendered back)
+        spec = spec.with_(gap=0)
     if spec.ecn and not spec.has_loss:
         raise SpecError("ecn: needs a loss model (iproute2: 'ecn requested without loss model')")
     return spec
@@ -271,13 +286,18 @@ def _pct(x: float) -> str:
     return f"{s}%"
 
 
+def _plain(x: float) -> str:
+    """A decimal with up to 3 decimals and no exponent (``%g`` would keep only 6 significant digits)."""
+    return f"{x:.3f}".rstrip("0").rstrip(".")
+
+
 def _time(x: float) -> str:
     us = round(x * 1e6, 3)
     if us == 0:
         return "0ms"
     if us % 1000 == 0:
         return f"{int(us // 1000)}ms"
-    return f"{us:g}us"
+    return f"{_plain(us)}us"
 
 
 def _rate(bps: float) -> str:
@@ -285,7 +305,7 @@ def _rate(bps: float) -> str:
         return "0bit"
     for unit, scale in (("gbit", 1e9), ("mbit", 1e6), ("kbit", 1e3)):
         if bps >= scale and (bps / scale) == round(bps / scale, 3):
-            return f"{bps / scale:g}{unit}"
+            return f"{_plain(bps / scale)}{unit}"
     return f"{bps:.0f}bit"
 
 

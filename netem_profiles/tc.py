@@ -10,6 +10,9 @@ the profile the qdisc is deleted (``tc qdisc del dev IFACE root``).
 When the runner shares the UAV's network namespace (compose sidecar) it also publishes the profile's SINR on
 the modem KPI feed and really sends the UAV's bulk uplink traffic (UDP, 1400-byte datagrams, to a discard
 target given by ``--bulk-to``) so that the kernel's rate-limited queue fills as in the paper.
+
+tc netem has no trace-driven delivery: a link that the profile's ``[mahimahi]`` table drives by a Mahimahi trace is
+refused (:func:`check_tc_link`, a :class:`ProfileError` naming the field and pointing to the relay).
 """
 
 from __future__ import annotations
@@ -23,6 +26,7 @@ import sys
 import time
 from dataclasses import dataclass
 
+from netem_profiles.errors import ProfileError
 from netem_profiles.profile import Profile
 from netem_profiles.spec import render_args
 from uavedge.modem_feed import FEED_PERIOD_S, encode
@@ -41,10 +45,21 @@ class TcStep:
         return shlex.join(self.argv)
 
 
+def check_tc_link(profile: Profile, link: str) -> None:
+    """Refuse a link that tc netem cannot apply (a Mahimahi trace): :class:`ProfileError` naming the field."""
+    if profile.trace_driven(link):
+        raise ProfileError(
+            f"{profile.source}: [mahimahi]: field {link!r}: the {link} is driven by a Mahimahi trace, which tc netem "
+            "cannot apply (it has no trace-driven delivery); run this profile through the userspace relay instead: "
+            "`uavedge netem relay` (relay mode of docker compose: docker/compose.relay.yml) or `uavedge scenario run`"
+        )
+
+
 def render_timeline(profile: Profile, dev: str, link: str, tc: str = "tc") -> list[TcStep]:
     """The tc commands of ``profile`` for one link (``uplink``/``downlink``) on ``dev``, with their times."""
     if link not in ("uplink", "downlink"):
         raise ValueError(f"--link: expected uplink or downlink, got {link!r}")
+    check_tc_link(profile, link)
     steps: list[TcStep] = []
     prev_dist = None
     for seg in profile.timeline():

@@ -23,6 +23,7 @@ SHIPPED = [
     "blackout",
     "bursty-loss",
     "jitter-reorder",
+    "mahimahi-outage",
     "nominal",
     "paper-latency",
     "paper-sinr",
@@ -109,7 +110,11 @@ def test_shipped_profile_loads_with_5g_edge_default(name):
     p = load_profile(name)
     assert p.name == name and p.duration_s > 0
     d = p.at(0.0)
-    for link in (d.uplink, d.downlink):
+    for direction in ("uplink", "downlink"):
+        if p.trace_driven(direction):  # a Mahimahi trace: its mm-delay is the one-way delay
+            assert p.mahimahi is not None and 2 <= p.mahimahi.delay_ms <= 6
+            continue
+        link = getattr(d, direction)
         assert 0.002 <= link.delay_s <= 0.006 and link.loss == 0
     assert 15 <= d.sinr_db <= 25
     assert p.at(-5) == p.default and p.at(p.duration_s + 1) == p.default

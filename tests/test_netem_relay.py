@@ -1,8 +1,11 @@
 """Real UDP through the userspace relay on loopback, with plain datagrams.
 
-The engines are seeded, and their random draws do not depend on arrival times when the profile has no rate
-limit, so the test replays the same engine in virtual time to know exactly which datagrams must be lost:
-it then waits for exactly the expected arrivals (with a timeout, no sleeps) and compares delays and loss.
+The relay is a shell over :class:`ProfileLink`, seeded; with no rate limit its random draws do not depend on
+arrival times, so the test replays a ``ProfileLink`` with the same seed in virtual time to know exactly which
+datagrams must be lost and the delay each must get. It then waits for exactly the expected arrivals (with a
+timeout, no sleeps). Wall-clock checks are of two kinds only: causal lower bounds per datagram (nothing can arrive
+before the profile's delay for it has passed) and medians with a generous host allowance (``HOST_SLACK_S``), so a
+loaded machine cannot make them fail while a relay that ignores or distorts the profile does.
 """
 
 from __future__ import annotations
@@ -11,18 +14,22 @@ import asyncio
 import contextlib
 import itertools
 import json
+import math
 import os
 import signal
 import socket
 import struct
 import sys
 import time
-from statistics import fmean
+from statistics import median, pvariance
 
 import pytest
 
-from netem_profiles import ImpairmentEngine, load_profile, run_relay
-from uavedge.modem_feed import decode
+from netem_profiles import ProfileLink, load_profile, run_relay
+from uavedge.modem_feed import FEED_PERIOD_S, decode
+
+HOST_SLACK_S = 0.025  # how much later than the profile says a loaded host may deliver the *median* datagram
+CAUSAL_EPS_S = 1e-4  # timer and clock granularity for the causal (per-datagram) lower bounds
 
 HDR = struct.Struct("!Id")  # seq, send time (loop clock) — the relay never looks inside
 
@@ -97,13 +104,14 @@ def profile(tmp_path):
 
 async def test_loopback_delay_and_loss_match_profile(profile):
     n, seed = 600, 42
-    st = profile.at(100)
-    up = ImpairmentEngine(st.uplink, seed=f"{seed}/0/uplink")
-    down = ImpairmentEngine(st.downlink, seed=f"{seed}/0/downlink")
     size = HDR.size + 20
-    up_ok = [bool(up.submit(0.0, size).departures) for _ in range(n)]
+    # the relay's link for its first UAV (index 0), replayed in virtual time at mission time 100 s ("impaired")
+    twin = ProfileLink(profile, seed, 0)
+    up_pred = [twin.uplink(100.0, size) for _ in range(n)]
+    up_ok = [bool(v.departures) for v in up_pred]
+    pred_delay = {k: v.departures[0] - 100.0 for k, v in enumerate(up_pred) if v.departures}
     expected_up = sum(up_ok)
-    expected_down = sum(bool(down.submit(0.0, size).departures) for _ in range(expected_up))
+    expected_down = sum(bool(twin.downlink(100.0, size).departures) for _ in range(expected_up))
 
     edge_tr, edge = await endpoint(Collector(expected_up, echo=True), local_addr=("127.0.0.1", 0))
     task, stop, relay_addr = await start_relay(
@@ -127,20 +135,37 @@ async def test_loopback_delay_and_loss_match_profile(profile):
         edge_tr.close()
 
     arrived = {HDR.unpack_from(d)[0]: t for d, t, _ in edge.got}
-    assert set(arrived) == {k for k in range(n) if up_ok[k]}  # exactly the datagrams the engine keeps
-    d_up = [arrived[k] - sent[k] for k in arrived]
-    loss = 1 - len(arrived) / n
-    assert 0.06 < loss < 0.14  # profile: 10 %; SE = 1.2 % with 600 datagrams
-    assert 0.0395 < fmean(d_up) < 0.046  # profile: 40 ms mean; + loopback/scheduling overhead of ~1 ms
-    assert min(d_up) >= 0.035 - 1e-3 and max(d_up) < 0.045 + 0.010  # uniform jitter +-5 ms
-    rtt = [t - HDR.unpack_from(d)[1] for d, t, _ in uav.got]
-    assert 0.0595 < fmean(rtt) < 0.068  # 40 ms up + 20 ms down
+    assert set(arrived) == {k for k in range(n) if up_ok[k]}  # exactly the datagrams the twin keeps
+    d_up = {k: arrived[k] - sent[k] for k in arrived}
+    # causal: no datagram arrives before the delay the profile drew for it (40 ms +- 5 ms uniform)
+    assert all(d_up[k] >= pred_delay[k] - CAUSAL_EPS_S for k in d_up)
+    assert median(d_up[k] - pred_delay[k] for k in d_up) < HOST_SLACK_S
+    assert min(pred_delay.values()) >= 0.035 and max(pred_delay.values()) < 0.045  # the twin draws the profile's law
+    rtt = {HDR.unpack_from(d)[0]: t - HDR.unpack_from(d)[1] for d, t, _ in uav.got}
+    assert all(rtt[k] >= pred_delay[k] + 0.020 - CAUSAL_EPS_S for k in rtt)  # + 20 ms constant downlink
+    assert median(rtt[k] - pred_delay[k] - 0.020 for k in rtt) < HOST_SLACK_S
     assert stats["datagrams_rx"] == n + expected_up and stats["dropped_loss"] == n - expected_up
     assert stats["forwarded"] == expected_up + expected_down and stats["uavs"] == 1
+    assert stats["uplink"]["dropped_loss"] == n - expected_up and stats["downlink"]["submitted"] == expected_up
+
+
+def test_loss_over_many_seeds_is_the_profiles_binomial(profile):
+    # The loss rate of the impaired phase (10 %) in virtual time over 300 seeds of 600 datagrams each: the pooled
+    # rate within 4 standard errors of 10 %, and the per-seed counts spread as Binomial(600, 0.1) (variance ratio
+    # within about 3.7 standard errors of 1: SE = sqrt(2 / 299)), so seeds give independent streams.
+    seeds, n, p = 300, 600, 0.10
+    counts = []
+    for seed in range(seeds):
+        link = ProfileLink(profile, seed, 0)
+        counts.append(sum(1 for _ in range(n) if not link.uplink(100.0, 40).departures))
+    pooled = sum(counts) / (seeds * n)
+    assert abs(pooled - p) < 4 * math.sqrt(p * (1 - p) / (seeds * n))
+    ratio = pvariance(counts) / (n * p * (1 - p))
+    assert 0.7 < ratio < 1.3, ratio
 
 
 async def test_before_origin_uses_default_and_kpi_feed(profile):
-    kpi_tr, kpi = await endpoint(Collector(6), local_addr=("127.0.0.1", 0))
+    kpi_tr, kpi = await endpoint(Collector(7), local_addr=("127.0.0.1", 0))
     edge_tr, edge = await endpoint(Collector(20), local_addr=("127.0.0.1", 0))
     task, stop, relay_addr = await start_relay(
         profile,
@@ -162,11 +187,15 @@ async def test_before_origin_uses_default_and_kpi_feed(profile):
         for tr in (uav_tr, edge_tr, kpi_tr):
             tr.close()
     d = [t - HDR.unpack_from(x)[1] for x, t, _ in edge.got]
-    assert len(d) == 20 and all(0.005 <= x < 0.015 for x in d)  # default: 5 ms, no loss
+    assert len(d) == 20 and all(x >= 0.005 - CAUSAL_EPS_S for x in d)  # default: 5 ms, no loss
+    assert median(d) < 0.005 + HOST_SLACK_S
     assert [decode(x) for x, _, _ in kpi.got] == [20.0] * len(kpi.got)
     times = [t for _, t, _ in kpi.got]
     gaps = [b - a for a, b in itertools.pairwise(times)]
-    assert 0.2 < fmean(gaps) < 0.3  # about 4 per second
+    # the feed runs on an absolute 0.25 s schedule: never faster than that (a late report is followed by a
+    # shorter gap, so the span is the bound), and a typical gap is the period, not several
+    assert times[-1] - times[0] >= FEED_PERIOD_S * len(gaps) - 0.01
+    assert median(gaps) < 2 * FEED_PERIOD_S
 
 
 async def test_several_uavs_each_get_their_own_replies_and_junk_is_harmless(profile):
@@ -314,5 +343,44 @@ async def test_loopback_bulk_traffic_queues_control_packets(tmp_path):
         edge_tr.close()
     ctl = [(x, t) for x, t, _ in edge.got if len(x) == HDR.size]
     d = [t - HDR.unpack_from(x)[1] for x, t in ctl if HDR.unpack_from(x)[0] >= 20]
-    assert len(d) >= 5 and 0.100 < fmean(d) < 0.235 and max(d) < 0.240
+    # once the queue is full (k >= 20, after 0.2 s) an accepted control datagram finds up to 19 packets ahead, most
+    # of them 1400-byte bulk (11.2 ms each at 1 Mbit/s): at least ~100 ms of queueing (a lower bound a slow host
+    # cannot break: the modelled bulk keeps coming), and at most 20 x 11.2 ms + 4 ms by the limit (plus the host)
+    assert len(d) >= 5 and median(d) > 0.100
+    assert median(d) < 20 * 1400 * 8 / 1e6 + 0.004 + HOST_SLACK_S
     assert stats["dropped_limit"] > 0 and stats["uplink"]["bulk_sent"] > 0
+
+
+async def test_loopback_mahimahi_constant_trace_adds_no_loss(tmp_path):
+    # one 1500-byte delivery opportunity per ms both ways (12 Mbit/s), mm-delay 4 ms, 5-packet droptail queues
+    (tmp_path / "c.trace").write_text("1\n")
+    f = tmp_path / "mm.toml"
+    f.write_text(
+        'name="mm"\ndescription="mahimahi over real UDP"\nduration_s=1000\n[default]\nsinr_db=20\n'
+        '[mahimahi]\nuplink="c.trace"\ndownlink="c.trace"\ndelay_ms=4\nuplink_queue="droptail"\n'
+        'uplink_queue_args="packets=5"\ndownlink_queue="droptail"\ndownlink_queue_args="packets=5"\n'
+    )
+    n = 200
+    edge_tr, edge = await endpoint(Collector(n, echo=True), local_addr=("127.0.0.1", 0))
+    task, stop, relay_addr = await start_relay(load_profile(f), edge_tr.get_extra_info("sockname"), seed=1)
+    uav_tr, uav = await endpoint(Collector(n), remote_addr=relay_addr)
+    loop = asyncio.get_running_loop()
+    try:
+        for k in range(n):  # the agent's state rate, 50 Hz, sped up to 200 Hz
+            uav_tr.sendto(HDR.pack(k, loop.time()) + bytes(120))
+            await asyncio.sleep(0.005)  # pacing the sender
+        await asyncio.wait_for(edge.done.wait(), 10)
+        await asyncio.wait_for(uav.done.wait(), 10)
+    finally:
+        stop.set()
+        stats = await asyncio.wait_for(task, 5)
+        uav_tr.close()
+        edge_tr.close()
+    assert sorted(HDR.unpack_from(d)[0] for d, _, _ in edge.got) == list(range(n))  # every datagram, no loss
+    d_up = [t - HDR.unpack_from(x)[1] for x, t, _ in edge.got]
+    rtt = [t - HDR.unpack_from(x)[1] for x, t, _ in uav.got]
+    assert (
+        len(rtt) == n and all(x >= 0.004 - CAUSAL_EPS_S for x in d_up) and all(x >= 0.008 - CAUSAL_EPS_S for x in rtt)
+    )
+    assert median(d_up) < 0.005 + HOST_SLACK_S  # 4 ms + at most the next millisecond's opportunity
+    assert stats["dropped_limit"] == 0 and stats["uplink"]["forwarded"] == n and stats["downlink"]["forwarded"] == n

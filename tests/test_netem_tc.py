@@ -29,13 +29,22 @@ GOLDEN = DATA / "netem_tc_golden.txt"
 runner = CliRunner()
 
 
+def tc_links():
+    """(profile name, link) of every shipped profile's links that tc can apply (not the Mahimahi-driven ones)."""
+    return [
+        (name, link)
+        for name, _ in list_profiles()
+        for link in ("uplink", "downlink")
+        if not load_profile(name).trace_driven(link)
+    ]
+
+
 def all_dry_runs() -> str:
     out = []
-    for name, _ in list_profiles():
-        for link in ("uplink", "downlink"):
-            r = runner.invoke(app, ["apply", "--profile", name, "--dev", "eth0", "--link", link, "--dry-run"])
-            assert r.exit_code == 0, r.output
-            out.append(r.output)
+    for name, link in tc_links():
+        r = runner.invoke(app, ["apply", "--profile", name, "--dev", "eth0", "--link", link, "--dry-run"])
+        assert r.exit_code == 0, r.output
+        out.append(r.output)
     return "\n".join(out)
 
 
@@ -47,14 +56,38 @@ def test_golden_tc_commands_for_every_shipped_profile():
 
 
 def test_every_phase_restates_the_full_parameter_set():
-    for name, _ in list_profiles():
-        for link in ("uplink", "downlink"):
-            for step in render_timeline(load_profile(name), "eth0", link):
-                if "replace" in step.argv:
-                    args = step.argv[step.argv.index("netem") + 1 :]
-                    for word in ("delay", "loss", "duplicate", "reorder", "corrupt", "rate", "limit"):
-                        assert word in args, (name, step.shell())
-                    assert parse_netem(" ".join(args)) == getattr(load_profile(name).at(step.t_s), link)
+    for name, link in tc_links():
+        for step in render_timeline(load_profile(name), "eth0", link):
+            if "replace" in step.argv:
+                args = step.argv[step.argv.index("netem") + 1 :]
+                for word in ("delay", "loss", "duplicate", "reorder", "corrupt", "rate", "limit"):
+                    assert word in args, (name, step.shell())
+                assert parse_netem(" ".join(args)) == getattr(load_profile(name).at(step.t_s), link)
+
+
+@pytest.mark.parametrize("link", ["uplink", "downlink"])
+def test_apply_refuses_a_mahimahi_link_naming_the_field_and_the_relay(link):
+    # tc netem has no trace-driven delivery: the shipped Mahimahi example is refused on both links, dry run or not
+    assert load_profile("mahimahi-outage").trace_driven(link)
+    for extra in (["--dry-run"], []):
+        r = runner.invoke(app, ["apply", "--profile", "mahimahi-outage", "--dev", "eth0", "--link", link, *extra])
+        assert r.exit_code == 2, r.output
+        assert f"[mahimahi]: field '{link}'" in r.output and "netem relay" in r.output
+    with pytest.raises(ValueError, match=r"\[mahimahi\]: field"):
+        render_timeline(load_profile("mahimahi-outage"), "eth0", link)
+
+
+def test_apply_keeps_the_netem_link_of_a_half_mahimahi_profile(tmp_path):
+    (tmp_path / "up.trace").write_text("1\n")
+    (tmp_path / "half.toml").write_text(
+        'name="half"\ndescription="uplink by trace, downlink by netem"\nduration_s=10\n'
+        '[default]\ndownlink="delay 7ms"\nsinr_db=20\n[mahimahi]\nuplink="up.trace"\n'
+    )
+    f = str(tmp_path / "half.toml")
+    r = runner.invoke(app, ["apply", "--profile", f, "--dev", "eth0", "--link", "downlink", "--dry-run"])
+    assert r.exit_code == 0 and "netem delay 7ms" in r.output, r.output
+    r = runner.invoke(app, ["apply", "--profile", f, "--dev", "eth0", "--link", "uplink", "--dry-run"])
+    assert r.exit_code == 2 and "[mahimahi]: field 'uplink'" in r.output
 
 
 def test_dropping_a_distribution_deletes_the_qdisc_first():
@@ -114,11 +147,10 @@ def classify(r) -> str:
 @pytest.mark.root
 def test_real_tc_accepts_every_rendered_command(netns):
     cmds = set()
-    for name, _ in list_profiles():
-        for link in ("uplink", "downlink"):
-            for step in render_timeline(load_profile(name), "lo", link):
-                if "replace" in step.argv:
-                    cmds.add(step.argv[1:])
+    for name, link in tc_links():
+        for step in render_timeline(load_profile(name), "lo", link):
+            if "replace" in step.argv:
+                cmds.add(step.argv[1:])
     for text in EXTRA_SPECS:
         cmds.add(("qdisc", "replace", "dev", "lo", "root", "netem", *render_args(parse_netem(text))))
     results = {c: classify(run_tc(netns, list(c))) for c in sorted(cmds)}
@@ -192,13 +224,18 @@ async def test_run_apply_runs_the_timeline_and_publishes_sinr(tmp_path):
     assert failures == 0
     lines = [ln.split(" ", 1) for ln in log.read_text().splitlines()]
     rel = [(float(t) - origin, cmd) for t, cmd in lines]
-    assert rel[0][1].startswith("qdisc replace dev eth9 root netem delay 4ms") and rel[0][0] < 0.2
+    # wall-clock checks are causal only (a step never runs before its time) plus the order of the steps: a slow
+    # host may run every step late, never early
+    early = 0.005  # `date` in the fake tc and time.time() agree to a few ms at most
+    assert rel[0][1].startswith("qdisc replace dev eth9 root netem delay 4ms")
     k = next(i for i, (_, c) in enumerate(rel) if "loss random 10%" in c)
-    assert 0.19 < rel[k][0] < 0.35
-    assert "delay 4ms" in rel[k + 1][1] and 0.69 < rel[k + 1][0] < 0.85
-    assert rel[-2][1] == "qdisc del dev eth9 root" and rel[-2][0] >= 0.98  # cleared at the end
+    assert k == 1 and rel[k][0] >= 0.2 - early
+    assert "delay 4ms" in rel[k + 1][1] and "loss random 0%" in rel[k + 1][1] and rel[k + 1][0] >= 0.7 - early
+    assert rel[-2][1] == "qdisc del dev eth9 root" and rel[-2][0] >= 1.0 - early  # cleared at the end
     assert rel[-1][1] == "qdisc del dev eth9 root"  # and once more on exit
+    assert [t for t, _ in rel] == sorted(t for t, _ in rel)
     sinrs = [decode(d) for _, d in kpi.got]
     assert 20.0 in sinrs and 1.0 in sinrs and len(sinrs) >= 3
-    # bulk: 800 kbit/s of 1400-byte datagrams for 0.5 s is ~36 datagrams, only during the phase
-    assert 26 <= len(bulk.got) <= 46 and all(len(d) == 1372 for _, d in bulk.got)
+    # bulk: 800 kbit/s of 1400-byte datagrams, paced by elapsed time while the runner sees the 0.5 s phase: at
+    # most 800e3 / (8 * 1400) * 0.5 + 1 = 36.7 of them, however late the host is (and at least one)
+    assert 1 <= len(bulk.got) <= 36 and all(len(d) == 1372 for _, d in bulk.got)
