@@ -371,3 +371,52 @@ def format_edge(r: dict) -> str:
         f"on {runs[-1]['cpus']} CPUs; deadline = a 50 ms slot without a usable command; times in ms)"
     )
     return "\n".join(lines)
+
+
+# --------------------------------------------------------------------------------------------------
+# bench lab
+# --------------------------------------------------------------------------------------------------
+def bench_lab(
+    profile: str = "paper-latency", policy: str = "resilient", sweep_runs: int = 4, jobs: tuple[int, ...] = (1, 2)
+) -> dict[str, Any]:
+    """The virtual-time lab's speed: one whole run (its wall time and CPU time against the mission's length,
+    in this process, on one core), then the same small sweep at each ``jobs``, side by side."""
+    from experiments.lab import run_virtual
+    from experiments.runner import RunConfig
+    from experiments.sweep import RunSpec, run_sweep
+
+    cfg = RunConfig(profile=profile, policy=policy, seed=1, plots=False)
+    w0, c0 = time.perf_counter(), time.process_time()
+    s = run_virtual(cfg, write=False)
+    wall, cpu = time.perf_counter() - w0, time.process_time() - c0
+    out: dict[str, Any] = {
+        "run": {
+            "profile": profile,
+            "policy": policy,
+            "mission_s": s["duration_s"],
+            "wall_s": round(wall, 3),
+            "cpu_s": round(cpu, 3),
+            "faster_than_real_time": round(s["duration_s"] / wall, 1),
+            "ok": s["ok"],
+        },
+        "sweep": [],
+        "cpus": os.cpu_count(),
+        "load_avg": list(os.getloadavg()),
+    }
+    specs = [RunSpec("blackout", "resilient", "circle", seed) for seed in range(1, sweep_runs + 1)]
+    for j in jobs:
+        r = run_sweep(specs, jobs=j)
+        out["sweep"].append({"jobs": j, "runs": len(specs), "wall_s": r["wall_s"], "runs_per_s": r["runs_per_s"]})
+    return out
+
+
+def format_lab(r: dict[str, Any]) -> str:
+    run = r["run"]
+    lines = [
+        f"one virtual run, {run['profile']} / {run['policy']}, {run['mission_s']:g} s mission: {run['wall_s']:.2f} s "
+        f"wall, {run['cpu_s']:.2f} s CPU ({run['faster_than_real_time']}x faster than real time)",
+        f"{'jobs':>5} {'runs':>5} {'wall s':>8} {'runs/s':>8}",
+    ]
+    lines += [f"{x['jobs']:>5} {x['runs']:>5} {x['wall_s']:>8.2f} {x['runs_per_s']:>8.3f}" for x in r["sweep"]]
+    lines.append(f"(blackout / resilient, 30 s missions; load avg {r['load_avg'][0]:.2f} on {r['cpus']} CPUs)")
+    return "\n".join(lines)

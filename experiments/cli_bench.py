@@ -62,3 +62,22 @@ def bench_edge_command(
         find_max_uavs(seconds, solver, horizon, max_uavs) if find_max else bench_edge(uavs, seconds, solver, horizon)
     )
     typer.echo(json.dumps(result) if as_json else format_edge(result))
+
+
+@app.command("lab")
+def bench_lab_command(
+    profile: str = typer.Option("paper-latency", "--profile", help="The profile of the timed run."),
+    policy: str = typer.Option("resilient", "--policy", help="The policy of the timed run."),
+    sweep_runs: int = typer.Option(4, "--sweep-runs", help="Runs of the small sweep timed at each --jobs."),
+    jobs: list[int] = typer.Option([1, 2], "--jobs", help="Process-pool sizes to time the sweep with (repeat)."),
+    as_json: bool = typer.Option(False, "--json", help="Print one JSON object instead of a table."),
+) -> None:
+    """The virtual-time lab's speed: one whole run with the real RTI MPC (wall and CPU time), then a sweep's
+    throughput at each --jobs, side by side in this process."""
+    from experiments.bench import bench_lab, format_lab
+
+    flags.in_range(sweep_runs, "--sweep-runs", 1, 1000)
+    for j in jobs:
+        flags.in_range(j, "--jobs", 1, 256)
+    result = bench_lab(profile, policy, sweep_runs, tuple(jobs))
+    typer.echo(json.dumps(result) if as_json else format_lab(result))

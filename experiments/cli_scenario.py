@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
+import json
+import os
 import time
 from pathlib import Path
+from typing import Any
 
 import typer
 
@@ -23,12 +26,45 @@ def _profile_or_exit(name: str, flag: str = "PROFILE") -> Profile:
         flags.fail(flag, str(exc))
 
 
-def _check_common(mission: str, duration: float | None) -> None:
+def _check_common(
+    mission: str, duration: float | None, policies: list[str] | None = None, fallback: str | None = None
+) -> None:
+    from uav_agent.planner import TARGETS
+    from uav_agent.switch import POLICIES
     from uavedge.missions import MISSIONS
 
     flags.choice(mission, "--mission", MISSIONS)
     if duration is not None:
         flags.positive(duration, "--duration")
+    for p in policies or ():
+        flags.choice(p, "--policy", POLICIES)
+    if fallback is not None:
+        flags.choice(fallback, "--fallback", TARGETS)
+
+
+def _solve_time(value: str) -> float | str:
+    """--solve-time: seconds a solve takes in virtual time, or 'measured' (its CPU time)."""
+    if value == "measured":
+        return value
+    try:
+        v = float(value)
+    except ValueError:
+        flags.fail("--solve-time", f"expected seconds or 'measured', got {value!r}")
+    return flags.in_range(v, "--solve-time", 0.0, 1.0, "s")
+
+
+_VIRTUAL = typer.Option(
+    False,
+    "--virtual",
+    help="Fly in virtual time: the real agent core, edge core, NMPC and the profile's link, on one virtual "
+    'clock, no sockets, no sleeping (seconds instead of minutes; summary.json says "clock": "virtual").',
+)
+_SOLVE_TIME = typer.Option(
+    "0.00125",
+    "--solve-time",
+    help="With --virtual: the virtual seconds a solve takes (default 0.00125, the rti solver's bench median), "
+    "or 'measured' to charge each solve's measured CPU time (not reproducible to the bit).",
+)
 
 
 def _check_plant(plant: str) -> str:
@@ -87,15 +123,19 @@ def run_command(
     agent_arg: list[str] = _AGENT_ARG,
     edge_arg: list[str] = _EDGE_ARG,
     quiet: bool = typer.Option(False, "--quiet", help="No progress line."),
+    virtual: bool = _VIRTUAL,
+    solve_time: str = _SOLVE_TIME,
 ) -> None:
-    """Fly one scenario: edge serve, netem relay and uav fly as separate processes over loopback UDP.
+    """Fly one scenario: edge serve, netem relay and uav fly as separate processes over loopback UDP (or, with
+    --virtual, the same parts in virtual time).
 
     Writes telemetry.csv, the three logs, summary.json and plots/ to the run folder and prints a summary.
     Exits 0 if every process exited cleanly, 1 if not, 130 if interrupted.
     """
     from experiments.runner import RunConfig, run_sync, summary_table
 
-    _check_common(mission, duration)
+    _check_common(mission, duration, [policy], fallback)
+    st = _solve_time(solve_time)
     _profile_or_exit(profile)
     flags.positive(start_delay, "--start-delay", allow_zero=True)
     cfg = RunConfig(
@@ -113,11 +153,35 @@ def run_command(
         agent_args=_extra_args(wind, gust, agent_arg),
         edge_args=tuple(w for a in edge_arg for w in a.split()),
     )
-    summary = run_sync(cfg, progress=not quiet)
+    if virtual:
+        summary = _run_virtual(cfg, st, quiet)
+    else:
+        summary = run_sync(cfg, progress=not quiet)
     typer.echo(summary_table(summary))
     if summary.get("interrupted"):
         raise typer.Exit(130)
     raise typer.Exit(0 if summary.get("ok") else 1)
+
+
+def _run_virtual(cfg: Any, solve_time: float | str, quiet: bool) -> dict[str, Any]:
+    from experiments.lab import run_virtual
+    from experiments.progress import Display, ProgressTracker
+
+    if cfg.agent_args or cfg.edge_args:
+        flags.fail("--virtual", "--agent-arg, --edge-arg, --wind and --gust are not available in virtual time yet")
+    display = Display(not quiet)
+    tracker = ProgressTracker(cfg.duration_s or _profile_or_exit(cfg.profile).duration_s)
+    rows = [0]
+
+    def progress(row: dict[str, Any]) -> None:
+        rows[0] += 1
+        if rows[0] % 250 == 0:
+            tracker.last = {k: str(v) for k, v in row.items()}
+            display.show(tracker.line(), time.monotonic())
+
+    summary = run_virtual(cfg, solve_time=solve_time, progress=progress)
+    display.done()
+    return summary
 
 
 @app.command("list")
@@ -167,8 +231,12 @@ def compare_command(
     agent_arg: list[str] = _AGENT_ARG,
     edge_arg: list[str] = _EDGE_ARG,
     quiet: bool = typer.Option(False, "--quiet", help="No progress line."),
+    virtual: bool = _VIRTUAL,
+    solve_time: str = _SOLVE_TIME,
+    jobs: int = typer.Option(0, "--jobs", help="With --virtual: runs in parallel (0: one per CPU)."),
 ) -> None:
-    """Run every profile x policy x seed one after another; write compare.md and compare.csv.
+    """Run every profile x policy x seed one after another; write compare.md and compare.csv. With --virtual,
+    the same combinations in the virtual-time lab, in parallel, with 95 % confidence intervals (sweep.md).
 
     Example: `uavedge scenario compare --profile paper-latency --policy resilient --policy edge-only`.
     """
@@ -193,6 +261,22 @@ def compare_command(
     for p in profile:
         _profile_or_exit(p, "--profile")
     out_dir = out or Path("runs") / f"{time.strftime('%Y%m%d-%H%M%S')}-compare"
+    if virtual:
+        _compare_virtual(
+            combinations(list(profile), list(policy), names),
+            seeds,
+            out_dir,
+            mission,
+            duration,
+            _check_plant(plant),
+            _solve_time(solve_time),
+            jobs,
+            quiet,
+            wind,
+            gust,
+            agent_arg,
+            edge_arg,
+        )
     rows = run_compare(
         combinations(list(profile), list(policy), names),
         seeds,
@@ -209,6 +293,41 @@ def compare_command(
     typer.echo(to_markdown(rows))
     typer.echo(f"tables: {out_dir / 'compare.md'}, {out_dir / 'compare.csv'}")
     raise typer.Exit(0 if all(r["ok"] for r in rows) else 1)
+
+
+def _compare_virtual(
+    combos: list[tuple[str, str]],
+    seeds: int,
+    out_dir: Path,
+    mission: str,
+    duration: float | None,
+    plant: str,
+    solve_time: float | str,
+    jobs: int,
+    quiet: bool,
+    *unsupported: Any,
+) -> None:
+    from experiments.progress import Display
+    from experiments.sweep import RunSpec, run_sweep, to_markdown, write_outputs
+
+    if any(unsupported):
+        flags.fail("--virtual", "--wind, --gust, --agent-arg and --edge-arg are not available in virtual time yet")
+    specs = [
+        RunSpec(p, q, mission, s, duration_s=duration, plant=plant, solve_time=solve_time)
+        for p, q in combos
+        for s in range(1, seeds + 1)
+    ]
+    display = Display(not quiet)
+    result = run_sweep(
+        specs,
+        jobs=jobs or os.cpu_count() or 1,
+        on_run=lambda r, done, total: display.show(f"{done}/{total} virtual runs", time.monotonic()),
+    )
+    display.done()
+    paths = write_outputs(result, out_dir)
+    typer.echo(to_markdown(result))
+    typer.echo(f"tables: {paths['md']}, {paths['csv']}, {paths['json']}")
+    raise typer.Exit(0 if all(r["error"] is None and r["ok"] for r in result["runs"]) else 1)
 
 
 def report_command(
@@ -270,3 +389,134 @@ def summarize_command(
         err=True,
     )
     raise typer.Exit(0 if summary["ok"] else 1)
+
+
+@app.command("sweep")
+def sweep_command(
+    profile: list[str] = typer.Option(..., "--profile", help="A profile (repeat for more)."),
+    policy: list[str] = typer.Option(..., "--policy", help="A policy (repeat for more)."),
+    mission: list[str] = typer.Option(["circle"], "--mission", help="A mission (repeat for more; default circle)."),
+    seeds: int = typer.Option(20, "--seeds", help="Seeds per combination: 1..N."),
+    jobs: int = typer.Option(0, "--jobs", help="Runs in parallel in a local process pool (0: one per CPU)."),
+    scheduler: str | None = typer.Option(
+        None, "--scheduler", help="A Dask distributed scheduler, tcp://HOST:PORT, for sweeps bigger than one machine."
+    ),
+    duration: float | None = typer.Option(None, "--duration", help="Mission seconds (default: each profile's)."),
+    plant: str = _PLANT,
+    fallback: str | None = typer.Option(None, "--fallback", help="The agent's fallback: continue, home, hold."),
+    solve_time: str = _SOLVE_TIME,
+    out: Path | None = typer.Option(None, "--out", help="Folder for the tables (default runs/<time>-sweep/)."),
+    no_plots: bool = typer.Option(False, "--no-plots", help="Skip the distribution plots."),
+    as_json: bool = typer.Option(False, "--json", help="Print sweep.json's groups and runs_per_s as one JSON line."),
+    quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
+) -> None:
+    """Every profile x policy x mission for N seeds in virtual time, in parallel: the mean and 95 % bootstrap
+    confidence interval of each metric per combination, and the share of runs that met the targets.
+
+    Writes sweep.json, sweep.csv, sweep.md and plots/ (a metric's distribution per combination). Exits 1 if a run
+    failed (each failed run is listed with its seed).
+    """
+    from experiments.progress import Display
+    from experiments.sweep import run_sweep, specs_for, to_markdown, write_outputs
+
+    for p in profile:
+        _profile_or_exit(p, "--profile")
+    for m in mission:
+        _check_common(m, duration, policy, fallback)
+    flags.in_range(seeds, "--seeds", 1, 100_000)
+    flags.positive(jobs, "--jobs", allow_zero=True)
+    if scheduler is not None and not scheduler.startswith(("tcp://", "tls://", "inproc://", "ucx://")):
+        flags.fail("--scheduler", f"expected tcp://HOST:PORT, got {scheduler!r}")
+    st = _solve_time(solve_time)
+    specs = specs_for(
+        list(profile),
+        list(policy),
+        list(mission),
+        seeds,
+        duration_s=duration,
+        plant=_check_plant(plant),
+        solve_time=st,
+        fallback=fallback,
+    )
+    n_jobs = jobs or os.cpu_count() or 1
+    display = Display(not quiet)
+    t0 = time.monotonic()
+    failed: list[str] = []
+
+    def on_run(r: dict[str, Any], done: int, total: int) -> None:
+        if r["error"]:
+            failed.append(f"{r['profile']} / {r['policy']} / {r['mission']} seed {r['seed']}: {r['error']}")
+        elapsed = time.monotonic() - t0
+        rate = done / elapsed if elapsed > 0 else 0.0
+        eta = (total - done) / rate if rate > 0 else float("nan")
+        bar = "#" * int(20 * done / total) + "." * (20 - int(20 * done / total))
+        display.show(
+            f"[{bar}] {done}/{total} runs, {rate:.2f} runs/s, ETA {eta:.0f} s, {len(failed)} failed",
+            time.monotonic() if done < total else float("inf"),
+        )
+
+    display.note(f"sweep: {len(specs)} virtual runs on {scheduler or f'{n_jobs} local processes'}")
+    result = run_sweep(specs, jobs=n_jobs, scheduler=scheduler, on_run=on_run)
+    display.done()
+    out_dir = out or Path("runs") / f"{time.strftime('%Y%m%d-%H%M%S')}-sweep"
+    paths = write_outputs(result, out_dir, plots=not no_plots)
+    if as_json:
+        typer.echo(
+            json.dumps(
+                {
+                    "groups": result["groups"],
+                    "runs_per_s": result["runs_per_s"],
+                    "runs": len(result["runs"]),
+                    "wall_s": result["wall_s"],
+                    "jobs": result["jobs"],
+                }
+            )
+        )
+    else:
+        typer.echo(to_markdown(result))
+        typer.echo(f"tables: {paths['md']}, {paths['csv']}, {paths['json']}")
+    for f in failed:
+        typer.echo(f"failed: {f}", err=True)
+    raise typer.Exit(1 if failed else 0)
+
+
+@app.command("crosscheck")
+def crosscheck_command(
+    profile: str = typer.Argument(..., help="A profile (see `uavedge netem list`)."),
+    policy: str = typer.Option("resilient", "--policy", help="The agent's switch policy."),
+    seeds: int = typer.Option(3, "--seeds", help="Seeds 1..K, each flown for real and in virtual time."),
+    mission: str = typer.Option("circle", "--mission", help="The mission."),
+    duration: float | None = typer.Option(None, "--duration", help="Mission seconds (default: the profile's)."),
+    plant: str = _PLANT,
+    solve_time: str = _SOLVE_TIME,
+    out: Path | None = typer.Option(
+        None, "--out", help="Folder for the runs and the table (default runs/<time>-crosscheck/)."
+    ),
+    as_json: bool = typer.Option(False, "--json", help="Print crosscheck.json instead of the table."),
+    quiet: bool = typer.Option(False, "--quiet", help="No progress line."),
+) -> None:
+    """K real-time UDP runs and K virtual runs of the same seeds, side by side: the difference of the medians
+    per metric, and whether the lab stays within its fidelity bounds (onset to switch 60 ms, RMSE and max error
+    15 %). The real runs take the profile's duration each."""
+    from experiments.crosscheck import run_crosscheck, to_markdown
+
+    _profile_or_exit(profile)
+    _check_common(mission, duration, [policy])
+    flags.in_range(seeds, "--seeds", 1, 1000)
+    out_dir = out or Path("runs") / f"{time.strftime('%Y%m%d-%H%M%S')}-crosscheck"
+    result = run_crosscheck(
+        profile,
+        policy,
+        seeds,
+        out_dir,
+        mission=mission,
+        duration_s=duration,
+        plant=_check_plant(plant),
+        solve_time=_solve_time(solve_time),
+        progress=not quiet,
+    )
+    typer.echo(json.dumps(result) if as_json else to_markdown(result))
+    if not as_json:
+        typer.echo(f"table: {out_dir / 'crosscheck.md'}")
+    ok = all(r["ok"] for r in result["real"] + result["virtual"])
+    raise typer.Exit(0 if ok else 1)

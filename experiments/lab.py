@@ -21,12 +21,14 @@ import random
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any, Protocol
 
 import numpy as np
 
 from edge_service.control import Controller
 from edge_service.core import CoreConfig, EdgeCore, Job, SetupJob
+from netem_profiles.engine import Verdict
 from uav_agent.agent import AgentConfig, AgentCore
 from uavedge import modem_feed
 from uavedge.arrays import Vec
@@ -34,11 +36,13 @@ from uavedge.telemetry import Mode, Reason
 
 
 class Link(Protocol):
-    """Both directions of one UAV's link, at profile time ``t`` (seconds; negative before the origin)."""
+    """Both directions of one UAV's link, at profile time ``t`` (seconds; negative before the origin): the
+    verdict's departures (empty: lost), and the SINR the modem feed reports. The real one is
+    :class:`netem_profiles.link.ProfileLink` (the relay's semantics); :class:`PhaseLink` is a unit-test model."""
 
-    def uplink(self, t: float, size: int) -> list[float]: ...
+    def uplink(self, t: float, size: int) -> Verdict: ...
 
-    def downlink(self, t: float, size: int) -> list[float]: ...
+    def downlink(self, t: float, size: int) -> Verdict: ...
 
     def sinr_db(self, t: float) -> float | None: ...
 
@@ -79,18 +83,18 @@ class PhaseLink:
                 return ph
         return self.default
 
-    def uplink(self, t: float, size: int) -> list[float]:
+    def uplink(self, t: float, size: int) -> Verdict:
         ph = self.at(t)
         if self.rng.random() < ph.up_loss:
-            return []
+            return Verdict([], "loss")
         ramp = min(ph.up_ramp * (t - ph.start), ph.up_cap) if ph.up_ramp else 0.0
-        return [t + max(0.0, ph.up_delay + ramp + self.rng.gauss(0.0, ph.up_jitter))]
+        return Verdict([t + max(0.0, ph.up_delay + ramp + self.rng.gauss(0.0, ph.up_jitter))])
 
-    def downlink(self, t: float, size: int) -> list[float]:
+    def downlink(self, t: float, size: int) -> Verdict:
         ph = self.at(t)
         if self.rng.random() < ph.down_loss:
-            return []
-        return [t + max(0.0, ph.down_delay + self.rng.gauss(0.0, ph.down_jitter))]
+            return Verdict([], "loss")
+        return Verdict([t + max(0.0, ph.down_delay + self.rng.gauss(0.0, ph.down_jitter))])
 
     def sinr_db(self, t: float) -> float | None:
         return self.at(t).sinr_db
@@ -146,6 +150,7 @@ class SimResult:
     stats: dict[str, Any]
     agent: AgentCore
     edge_stats: dict[str, Any]
+    link: Link | None = None
 
     def switch_times(self, to: str = Mode.ONBOARD) -> list[float]:
         """Mission times of switches to ``to`` (the first edge engagement is not a switch)."""
@@ -176,13 +181,13 @@ class _Lab:
 
     def up(self, s: float, data: bytes) -> None:
         t = s - self.warmup
-        for dep in self.link.uplink(t, len(data)):
-            self.push(dep + self.warmup, "to_edge", data)
+        for dep in self.link.uplink(t, len(data)).departures:
+            self.push(max(dep + self.warmup, s), "to_edge", data)
 
     def down(self, s: float, data: bytes) -> None:
         t = s - self.warmup
-        for dep in self.link.downlink(t, len(data)):
-            self.push(dep + self.warmup, "to_agent", data)
+        for dep in self.link.downlink(t, len(data)).departures:
+            self.push(max(dep + self.warmup, s), "to_agent", data)
 
 
 def simulate(
@@ -199,10 +204,16 @@ def simulate(
     warmup: float = 1.0,
     edge_down: tuple[float, float] | None = None,
     edge_stalls: tuple[tuple[float, float], ...] = (),
+    on_row: Callable[[dict[str, Any]], None] | None = None,
+    agent_phase: float = 0.0,
+    feed_phase: float = 0.0,
 ) -> SimResult:
     """Run one mission in virtual time. Mission t = 0 is at virtual ``warmup`` (the agent hovers before).
 
     ``controller``: the edge sessions' controller factory (default: the real NMPC, :func:`mpc_factory`).
+    ``on_row`` sees each telemetry row as it is made (the CSV writer, a progress display). ``agent_phase`` and
+    ``feed_phase`` delay the agent's first step and the first SINR report (real processes start at arbitrary
+    times relative to the mission's origin).
     ``edge_down = (a, b)``: the edge process is dead from mission time a to b and comes back as a fresh
     process (new epoch). ``edge_stalls``: windows of mission time in which the edge is alive (it answers time
     sync) but its solves do not finish before the window ends (a loaded edge skipping ticks).
@@ -217,8 +228,8 @@ def simulate(
     edge: EdgeCore | None = EdgeCore(key, ecfg, now=edge_offset)
     generation = 0  # bumps when the edge process restarts: the old one's pending results are dropped
     period = 1.0 / max(cfg.sensor_rate, cfg.control_rate)
-    lab.push(0.0, "agent")
-    lab.push(0.0, "sinr")
+    lab.push(agent_phase, "agent")
+    lab.push(feed_phase, "sinr")
     end = warmup + cfg.duration
     rows: list[dict[str, Any]] = []
     edge_wake: float | None = None  # the virtual time of the scheduled edge wakeup
@@ -266,11 +277,16 @@ def simulate(
             elif edge is None and not dead:
                 edge = EdgeCore(key, ecfg, now=edge_time(s))  # a restarted edge: new epoch, no session
         if kind == "agent":
+            if agent.done(s + agent_offset):  # the flight is over: the agent says bye and stops, as its shell does
+                lab.up(s, agent.bye(s + agent_offset))
+                continue
             out, row = agent.step(s + agent_offset)
             for d in out:
                 lab.up(s, d)
             if row is not None and row["t"] >= 0:
                 rows.append(row)
+                if on_row is not None:
+                    on_row(row)
             lab.push(s + period, "agent")
         elif kind == "to_edge":
             if edge is not None:
@@ -300,4 +316,126 @@ def simulate(
                 agent.on_sinr(modem_feed.encode(link.sinr_db(t_m), s), s + agent_offset)
             lab.push(s + modem_feed.FEED_PERIOD_S, "sinr")
     edge_stats = edge.stats.as_dict(**edge.stats_extra()) if edge is not None else {}
-    return SimResult(rows, agent.stats.as_dict(), agent, edge_stats)
+    return SimResult(rows, agent.stats.as_dict(), agent, edge_stats, link)
+
+
+# ------------------------------------------------------------------------------------------------------------
+# A scenario run in virtual time: the same run as `scenario run`, with the profile's real link and no sockets
+# ------------------------------------------------------------------------------------------------------------
+
+VIRTUAL_EPOCH = 1_767_225_600.0  # mission clocks start here (2026-01-01T00:00:00Z): unix_t stays reproducible
+WARMUP_S = 2.0  # before mission t = 0 the agent hovers, says hello, is welcomed (the runner gives it ~4 s)
+DEFAULT_SOLVE_S = 0.00125  # `uavedge bench mpc`: the rti solver's median on the 2-core CI machine, 1.23 ms
+
+
+def agent_config_for(
+    profile_name: str, policy: str, mission: str, duration: float, seed: int, fallback: str | None, plant: str
+) -> AgentConfig:
+    """The agent a scenario run flies (the flags `experiments.runner.uav_argv` gives `uav fly`): the mission by
+    name, the policy and fallback, the plant's mismatch and gusts, Vicon-like noise, the SINR feed on."""
+    from uav_agent.sim import PLANTS, Wind, mismatched
+    from uavedge.missions import by_name
+    from uavedge.params import CRAZYFLIE
+
+    pl = PLANTS[plant]
+    return AgentConfig(
+        mission=by_name(mission),
+        policy=policy,
+        fallback=fallback,
+        duration=duration,
+        seed=seed,
+        sinr_enabled=True,
+        plant=mismatched(CRAZYFLIE, pl.mismatch) if pl.mismatch else None,
+        wind=Wind(gust_std=pl.gust_std) if pl.gust_std > 0 else None,
+    )
+
+
+def run_virtual(
+    cfg: Any,
+    *,
+    solve_time: SolveTime = DEFAULT_SOLVE_S,
+    write: bool = True,
+    progress: Callable[[dict[str, Any]], None] | None = None,
+) -> dict[str, Any]:
+    """Fly ``cfg`` (an :class:`experiments.runner.RunConfig`) in virtual time: the real agent core, the real
+    edge core with the real NMPC, the profile's real link (:class:`netem_profiles.link.ProfileLink`, the relay's
+    semantics and seeds), one virtual clock. Writes the run folder as `scenario run` does (telemetry.csv,
+    summary.json with ``"clock": "virtual"``, plots) unless ``write`` is False; returns the summary."""
+    from experiments.impairments import load_profile
+    from experiments.results import write_run_summary
+    from experiments.runner import default_out_dir
+    from experiments.summary import telemetry_from_rows
+    from netem_profiles.link import ProfileLink
+    from uav_agent.telemetry import CsvLog
+
+    if cfg.agent_args or cfg.edge_args:
+        raise ValueError("--virtual: --agent-arg/--edge-arg are not supported in virtual time yet")
+    profile = load_profile(cfg.profile)
+    duration = float(cfg.duration_s if cfg.duration_s is not None else profile.duration_s)
+    agent_cfg = agent_config_for(cfg.profile, cfg.policy, cfg.mission, duration, cfg.seed, cfg.fallback, cfg.plant)
+    link = ProfileLink(profile, cfg.seed, 0)
+    run_dir = Path(cfg.out_dir) if cfg.out_dir else default_out_dir(cfg.profile, cfg.policy)
+    stream = None
+    if write:
+        run_dir.mkdir(parents=True, exist_ok=True)
+        stream = open(run_dir / "telemetry.csv", "w", newline="")  # noqa: SIM115 - closed below
+    csv_log = CsvLog(stream) if stream is not None else None
+
+    def on_row(row: dict[str, Any]) -> None:
+        if csv_log is not None:
+            csv_log.write(row)
+        if progress is not None:
+            progress(row)
+
+    phases = random.Random(f"lab-phases/{cfg.seed}")  # where the agent's ticks and the SINR feed fall, per seed
+    agent_phase = phases.uniform(0.0, 1.0 / max(agent_cfg.sensor_rate, agent_cfg.control_rate))
+    feed_phase = phases.uniform(0.0, modem_feed.FEED_PERIOD_S)
+    try:
+        res = simulate(
+            agent_cfg,
+            link,
+            key=b"virtual-lab-key-".ljust(32, b"."),
+            controller=mpc_factory(cfg.solver or "rti"),
+            agent_offset=VIRTUAL_EPOCH - WARMUP_S,
+            edge_offset=VIRTUAL_EPOCH - WARMUP_S,
+            solve_s=solve_time,
+            warmup=WARMUP_S,
+            on_row=on_row,
+            agent_phase=agent_phase,
+            feed_phase=feed_phase,
+        )
+    finally:
+        if stream is not None:
+            stream.close()
+    ok_exit = {"code": 0, "killed": False}
+    core = res.agent
+    counters = {
+        "edge": {"event": "stats", **res.edge_stats},
+        "relay": {"event": "stats", "service": "relay", **link.stats.as_dict()},
+        "uav": core.stats.as_dict(policy=agent_cfg.policy, uav_id=agent_cfg.uav_id, rows=len(res.rows), mode=core.mode),
+    }
+    extra = {
+        "clock": "virtual",
+        "solve_time": solve_time,
+        "fallback": cfg.fallback,
+        "plant": cfg.plant,
+        "agent_args": [],
+        "edge_args": [],
+        "interrupted": False,
+    }
+    return write_run_summary(
+        run_dir,
+        profile=profile,
+        profile_name=cfg.profile,
+        policy=cfg.policy,
+        mission=cfg.mission,
+        duration=duration,
+        seed=cfg.seed,
+        counters=counters,
+        exits={"edge": ok_exit, "relay": ok_exit, "uav": ok_exit},
+        errors=[],
+        extra=extra,
+        plots=cfg.plots,
+        telemetry=telemetry_from_rows(res.rows),
+        write=write,
+    )

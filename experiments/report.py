@@ -200,11 +200,14 @@ def make_plots(tel: Telemetry, out_dir: str | Path, meta: dict[str, Any] | None 
 
 
 def report_run(run_dir: str | Path) -> list[Path]:
-    """Regenerate ``run_dir/plots/`` from ``run_dir/telemetry.csv`` (labels from summary.json if present)."""
+    """Regenerate ``run_dir/plots/`` from ``run_dir/telemetry.csv``, else ``run_dir/telemetry.mcap`` (labels
+    from summary.json if present)."""
     import json
 
     run = Path(run_dir)
     tel_path = run / "telemetry.csv"
+    if not tel_path.is_file() and (run / "telemetry.mcap").is_file():
+        tel_path = run / "telemetry.mcap"
     if not tel_path.is_file():
         raise FileNotFoundError(f"{tel_path} not found: is {run} a run folder (from `uavedge scenario run`)?")
     meta: dict[str, Any] = {}

@@ -12,7 +12,7 @@ from typing import Any
 
 from experiments.catalog import check_targets
 from experiments.impairments import profile_impairments
-from experiments.summary import last_stats, parse_telemetry, read_telemetry, summarize, write_summary
+from experiments.summary import Telemetry, last_stats, parse_telemetry, read_telemetry, summarize, write_summary
 from netem_profiles.profile import Profile
 
 
@@ -30,12 +30,18 @@ def write_run_summary(
     errors: list[str],
     extra: dict[str, Any] | None = None,
     plots: bool = True,
+    telemetry: Telemetry | None = None,
+    write: bool = True,
 ) -> dict[str, Any]:
-    """Summarise ``run_dir/telemetry.csv``; ``ok`` when there are no errors, every service exited 0 (and was
-    not killed) and the log has rows. Writes ``summary.json`` (and ``plots/``) and returns the summary."""
+    """Summarise ``run_dir/telemetry.csv`` (or ``telemetry``, already in memory); ``ok`` when there are no errors,
+    every service exited 0 (and was not killed) and the log has rows. Writes ``summary.json`` (and ``plots/``)
+    unless ``write`` is False, and returns the summary."""
     ok = not errors and all(e is not None and e["code"] == 0 and not e.get("killed") for e in exits.values())
     tel_path = run_dir / "telemetry.csv"
-    tel = read_telemetry(tel_path) if tel_path.is_file() else parse_telemetry("")
+    if telemetry is not None:
+        tel = telemetry
+    else:
+        tel = read_telemetry(tel_path) if tel_path.is_file() else parse_telemetry("")
     if not len(tel):
         errors.append("no telemetry rows")
         ok = False
@@ -55,14 +61,15 @@ def write_run_summary(
     summary["run_dir"] = str(run_dir)
     summary.update(extra or {})
     summary["checks"] = [c.as_dict() for c in check_targets(summary)]
-    if plots and len(tel):
+    if write and plots and len(tel):
         try:
             from experiments.report import make_plots
 
             make_plots(tel, run_dir / "plots", summary)
         except Exception as exc:  # a plot failure must not lose the summary
             summary["errors"].append(f"plots: {type(exc).__name__}: {exc}")
-    write_summary(summary, run_dir / "summary.json")
+    if write:
+        write_summary(summary, run_dir / "summary.json")
     return summary
 
 

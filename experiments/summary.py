@@ -24,7 +24,7 @@ import numpy as np
 
 from uavedge import missions
 from uavedge.params import E_TH_M, S_TH_DB
-from uavedge.telemetry import COLUMNS, TEXT_COLUMNS, Mode, parse_number
+from uavedge.telemetry import ALL_COLUMNS, COLUMNS, TEXT_COLUMNS, Mode, format_cell, parse_number
 
 # The telemetry contract is the kernel's (columns, text columns, modes); extra columns after these are allowed.
 TELEMETRY_COLUMNS = COLUMNS
@@ -84,7 +84,27 @@ def parse_telemetry(text: str) -> Telemetry:
     return tel
 
 
+def telemetry_from_rows(rows: Iterable[dict[str, Any]], columns: tuple[str, ...] = ALL_COLUMNS) -> Telemetry:
+    """The agent's rows as a :class:`Telemetry`, each cell passed through the CSV's own format, so a summary of
+    the rows equals the summary of the CSV they would have written."""
+    rows = list(rows)
+    cols: dict[str, np.ndarray] = {}
+    for name in columns:
+        cells = [format_cell(r.get(name)) for r in rows]
+        if name in TEXT_COLUMNS:
+            cols[name] = np.array(cells, dtype=object)
+        else:
+            cols[name] = np.array([parse_number(c) for c in cells], dtype=float)
+    tel = Telemetry(cols)
+    return tel.select(np.isfinite(cols["t"])) if "t" in cols else tel
+
+
 def read_telemetry(path: str | Path) -> Telemetry:
+    """A telemetry log: MCAP for ``*.mcap`` (:func:`experiments.mcap_telemetry.read_mcap`), CSV otherwise."""
+    if Path(path).suffix.lower() == ".mcap":
+        from experiments.mcap_telemetry import read_mcap
+
+        return read_mcap(path)
     return parse_telemetry(Path(path).read_text(errors="replace"))
 
 
@@ -97,7 +117,7 @@ def tracking_error(tel: Telemetry, mission: missions.Mission | None) -> np.ndarr
     """|p - p_ref(t)| per row: against ``mission.reference(t)`` if given, else the logged ref_x/y/z."""
     p = np.column_stack([tel["px"], tel["py"], tel["pz"]])
     if mission is not None:
-        ref = np.array([mission.reference(float(t)).p for t in tel["t"]]) if len(tel) else np.zeros((0, 3))
+        ref = mission.positions(tel["t"]) if len(tel) else np.zeros((0, 3))
     else:
         ref = np.column_stack([tel["ref_x"], tel["ref_y"], tel["ref_z"]])
     return np.linalg.norm(p - ref, axis=1) if len(tel) else np.zeros(0)

@@ -56,11 +56,28 @@ def test_gusts_are_seeded():
 def test_odometry_noise_is_vicon_like():
     odo = Odometry(rate_hz=100, seed=1)
     x = hover_state((1, 2, 3))
-    m = np.array([odo.measure(x) for _ in range(2000)])
+    m = np.array([odo.measure(x, 0.01 * k) for k in range(2000)])
     assert odo.period == pytest.approx(0.01)
     assert np.std(m[:, 0]) == pytest.approx(0.002, rel=0.15)
     assert np.std(m[:, 3]) == pytest.approx(0.005, rel=0.15)
     assert np.allclose(Odometry(50, 0, 0, 0).measure(x), x)
+
+
+def test_noise_and_gusts_are_functions_of_the_seed_and_the_time():
+    """Common random numbers: however a run steps (real time jitters, virtual time does not), the same seed gives
+    the same sensor noise and the same gusts at the same mission time."""
+    a, b = Odometry(50, seed=7), Odometry(50, seed=7)
+    x = hover_state((0, 0, 1))
+    times = [0.02 * k for k in range(200)]
+    sparse = {t: a.measure(x, t) for t in times[::3]}  # one run samples every third period ...
+    dense = {t: b.measure(x, t + 0.003) for t in times}  # ... the other every period, 3 ms later
+    for t, v in sparse.items():
+        np.testing.assert_allclose(v, dense[t])
+    assert not np.allclose(Odometry(50, seed=8).measure(x, 1.0), a.measure(x, 1.02))
+    w = Wind(gust_std=0.3)
+    v1, v2 = Vehicle(x, wind=w, seed=3, t0=-4.0), Vehicle(x, wind=w, seed=3, t0=-2.0)
+    np.testing.assert_allclose(v1.gust(5.0), v2.gust(5.0))
+    assert np.linalg.norm(v1.gust(5.0)) > 0
 
 
 def test_odometry_rate_validated():

@@ -130,11 +130,10 @@ class CommandRecord:
 def sim_vehicle(cfg: AgentConfig, now: float) -> SimVehicle:
     """The simulated vehicle of ``cfg``: hovering at the mission's start, the plant's parameters and wind."""
     x0 = hover_state(cfg.mission.reference(0.0).p)
-    vehicle = Vehicle(x0, cfg.plant or cfg.vehicle, cfg.wind, physics_hz=cfg.physics_hz, seed=cfg.seed)
-    odom = Odometry(
-        cfg.sensor_rate, cfg.pos_noise, cfg.vel_noise, cfg.att_noise, seed=None if cfg.seed is None else cfg.seed + 1
-    )
-    return SimVehicle(vehicle, odom, now)
+    t0 = now if cfg.start_at is None else cfg.start_at  # mission time 0 on the agent's clock
+    vehicle = Vehicle(x0, cfg.plant or cfg.vehicle, cfg.wind, physics_hz=cfg.physics_hz, seed=cfg.seed, t0=now - t0)
+    odom = Odometry(cfg.sensor_rate, cfg.pos_noise, cfg.vel_noise, cfg.att_noise, seed=cfg.seed)
+    return SimVehicle(vehicle, odom, now, t0)
 
 
 class AgentCore:

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from uavedge.arrays import ArrayLike, Vec
-from uavedge.model import hover_state, rk4_step, saturate
+from uavedge.model import hover_state, rk4_floats, saturate
 from uavedge.params import CRAZYFLIE, NX, VehicleParams
 
 PHYSICS_HZ = 400.0  # physics substeps per second (>= 200 Hz)
@@ -69,8 +69,41 @@ class Wind:
     gust_tau: float = 2.0
 
 
+GRID_ORIGIN_S = -30.0  # disturbance and noise streams start here (mission time): common to every run of a seed
+GUST_GRID_S = 0.005  # the gusts' time grid (200 Hz)
+
+
+class SeededStream:
+    """Standard normal draws (``dim`` per cell) on a fixed time grid: the draw of the cell that holds ``t``.
+
+    The cells are numbered from ``origin`` and drawn in order from one seeded generator, so the value at a
+    given time depends on the seed and the time only, not on when or how often the stream is asked: a run in
+    real time and one in virtual time, whose steps fall at other times, see the same gusts and the same sensor
+    noise (common random numbers). Queries must not go back by more than the current cell.
+    """
+
+    BLOCK = 512
+
+    def __init__(self, seed: int | None, step: float, dim: int, origin: float = GRID_ORIGIN_S, salt: int = 0) -> None:
+        self.rng = np.random.default_rng(None if seed is None else [seed, salt])
+        self.step, self.dim, self.origin = step, dim, origin
+        self._first = 0  # cell index of _block[0]
+        self._block = self.rng.standard_normal((self.BLOCK, dim))
+
+    def cell(self, t: float) -> int:
+        return max(0, math.floor((t - self.origin) / self.step + 1e-9))
+
+    def at_cell(self, k: int) -> Vec:
+        while k >= self._first + self.BLOCK:
+            self._first += self.BLOCK
+            self._block = self.rng.standard_normal((self.BLOCK, self.dim))
+        out: Vec = self._block[max(0, k - self._first)]
+        return out
+
+
 class Vehicle:
-    """Eq. 1 plant. ``step(u, dt)`` holds the (saturated) input over ``dt`` in RK4 substeps."""
+    """Eq. 1 plant. ``step(u, dt)`` holds the (saturated) input over ``dt`` in RK4 substeps; ``t`` is mission
+    time (the wind's gusts are a function of it, see :class:`SeededStream`)."""
 
     def __init__(
         self,
@@ -79,6 +112,7 @@ class Vehicle:
         wind: Wind | None = None,
         physics_hz: float = PHYSICS_HZ,
         seed: int | None = None,
+        t0: float = 0.0,
     ) -> None:
         if not physics_hz > 0:
             raise ValueError("physics_hz must be > 0")
@@ -88,20 +122,33 @@ class Vehicle:
             raise ValueError(f"x0 must have {NX} elements")
         self.wind = wind
         self.max_step = 1.0 / physics_hz
-        self.rng = np.random.default_rng(seed)
+        self._gusts = SeededStream(seed, GUST_GRID_S, 3, salt=1)
         self._gust = np.zeros(3)
+        self._gust_cell = -1
         self.u = np.array(p.u_hover, dtype=float)
-        self.t = 0.0
+        self.t = t0
 
-    def _wind_accel(self, h: float) -> np.ndarray | None:
+    def gust(self, t: float) -> Vec:
+        """The Ornstein-Uhlenbeck gust at time ``t``: exact discretisation on the stream's grid, from rest at its
+        origin, so it is a function of the seed and ``t`` (catching up cell by cell, in order)."""
+        w = self.wind
+        assert w is not None
+        k = self._gusts.cell(t)
+        if k > self._gust_cell:
+            a = math.exp(-GUST_GRID_S / w.gust_tau)
+            b = w.gust_std * math.sqrt(1 - a * a)
+            for j in range(self._gust_cell + 1, k + 1):
+                self._gust = a * self._gust + b * self._gusts.at_cell(j)
+            self._gust_cell = k
+        return self._gust
+
+    def _wind_accel(self) -> Vec | None:
         w = self.wind
         if w is None or (w.gust_std == 0 and not any(w.mean)):
             return None
-        if w.gust_std > 0:  # exact OU discretisation
-            a = math.exp(-h / w.gust_tau)
-            self._gust = a * self._gust + w.gust_std * math.sqrt(1 - a * a) * self.rng.standard_normal(3)
-        vw = np.asarray(w.mean, dtype=float) + self._gust
-        return np.array([self.p.a_x, self.p.a_y, self.p.a_z]) * vw
+        vw = np.asarray(w.mean, dtype=float) + (self.gust(self.t) if w.gust_std > 0 else 0.0)
+        out: Vec = np.array([self.p.a_x, self.p.a_y, self.p.a_z]) * vw
+        return out
 
     def step(self, u: ArrayLike, dt: float) -> Vec:
         """Advance ``dt`` seconds with ``u`` = [T, phi_ref, theta_ref] held; returns the new true state."""
@@ -110,13 +157,14 @@ class Vehicle:
             return self.x
         n = max(1, math.ceil(dt / self.max_step - 1e-9))
         h = dt / n
+        x = tuple(float(v) for v in self.x)
+        u_t = tuple(float(v) for v in self.u)
         for _ in range(n):
-            d = self._wind_accel(h)
-            if d is None:
-                self.x = rk4_step(self.x, self.u, h, self.p)
-            else:  # the wind's drag term, constant over the substep
-                self.x = rk4_step(self.x, self.u, h, self.p, disturbance=np.concatenate([np.zeros(3), d, np.zeros(2)]))
+            d = self._wind_accel()
+            # the wind's drag term, constant over the substep
+            x = rk4_floats(x, u_t, h, self.p, None if d is None else (0.0, 0.0, 0.0, *map(float, d), 0.0, 0.0))
             self.t += h
+        self.x = np.array(x, dtype=float)
         return self.x
 
 
@@ -143,22 +191,26 @@ class Odometry:
         self.rate_hz = rate_hz
         self.period = 1.0 / rate_hz
         self.std = np.array([pos_std] * 3 + [vel_std] * 3 + [att_std] * 2)
-        self.rng = np.random.default_rng(seed)
+        self._noise = SeededStream(seed, self.period, NX, salt=2)
 
-    def measure(self, x: Vec) -> Vec:
+    def measure(self, x: Vec, t: float = 0.0) -> Vec:
+        """``x`` plus the noise of the sensor period that holds mission time ``t`` (see :class:`SeededStream`)."""
         if not self.std.any():
             return np.array(x, dtype=float)
-        return np.asarray(x, dtype=float) + self.std * self.rng.standard_normal(NX)
+        out: Vec = np.asarray(x, dtype=float) + self.std * self._noise.at_cell(self._noise.cell(t))
+        return out
 
 
 class SimVehicle:
     """The simulated vehicle behind the :class:`~uav_agent.vehicle.VehicleIO` interface: Eq. 1 physics
     (:class:`Vehicle`) with wind, sampled by a Vicon-like :class:`Odometry` at its rate."""
 
-    def __init__(self, vehicle: Vehicle, odometry: Odometry, now: float) -> None:
+    def __init__(self, vehicle: Vehicle, odometry: Odometry, now: float, t0: float | None = None) -> None:
+        """``now``: the agent's clock at the start; ``t0``: its mission origin on that clock (default ``now``)."""
         self.vehicle = vehicle
         self.odom = odometry
         self.t = now
+        self.t0 = now if t0 is None else t0
         self.u = np.array(vehicle.p.u_hover, dtype=float)
         self._next_sample = now
 
@@ -176,7 +228,7 @@ class SimVehicle:
         if now < self._next_sample:
             return None
         self._next_sample = max(self._next_sample + self.odom.period, now - self.odom.period)
-        return self.odom.measure(self.vehicle.x)
+        return self.odom.measure(self.vehicle.x, now - self.t0)
 
     def setpoint(self, u: Vec, now: float) -> None:
         self.advance(now)

@@ -20,6 +20,9 @@ from uavedge.arrays import ArrayLike, Vec
 from uavedge.params import CRAZYFLIE, NU, NX, VehicleParams
 
 NUMPY_OPS = SimpleNamespace(sin=np.sin, cos=np.cos, vertcat=lambda *xs: np.array(xs, dtype=float))
+# The same Eq. 1 over plain Python floats (a state is a tuple): several times faster than numpy on 8 numbers, for
+# the hot loops (the simulator's 400 Hz physics, the estimator's prediction over the uplink delay).
+FLOAT_OPS = SimpleNamespace(sin=math.sin, cos=math.cos, vertcat=lambda *xs: xs)
 
 
 def dynamics(x: Any, u: Any, p: VehicleParams = CRAZYFLIE, ops: Any = NUMPY_OPS) -> Any:
@@ -63,19 +66,36 @@ def rk4_step(
     return x + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
 
 
+def rk4_floats(
+    x: tuple[float, ...], u: tuple[float, ...], dt: float, p: VehicleParams = CRAZYFLIE, disturbance: Any = None
+) -> tuple[float, ...]:
+    """:func:`rk4_step` over floats: the same :func:`dynamics` (with :data:`FLOAT_OPS`), the same RK4."""
+
+    def f(y: tuple[float, ...]) -> tuple[float, ...]:
+        xd: tuple[float, ...] = dynamics(y, u, p, FLOAT_OPS)
+        return xd if disturbance is None else tuple(a + b for a, b in zip(xd, disturbance))
+
+    h2 = dt / 2
+    k1 = f(x)
+    k2 = f(tuple(a + h2 * b for a, b in zip(x, k1)))
+    k3 = f(tuple(a + h2 * b for a, b in zip(x, k2)))
+    k4 = f(tuple(a + dt * b for a, b in zip(x, k3)))
+    h6 = dt / 6
+    return tuple(a + h6 * (b1 + 2 * b2 + 2 * b3 + b4) for a, b1, b2, b3, b4 in zip(x, k1, k2, k3, k4))
+
+
 def integrate(
     x: ArrayLike, u: ArrayLike, duration: float, max_step: float = 0.005, p: VehicleParams = CRAZYFLIE
 ) -> Vec:
-    """x after ``duration`` seconds with ``u`` held, in RK4 steps of at most ``max_step`` (numpy)."""
-    xs: Vec = np.asarray(x, dtype=float)
-    if duration <= 0:
-        return xs.copy()
-    n = max(1, math.ceil(duration / max_step))
-    h = duration / n
-    uu = np.asarray(u, dtype=float)
-    for _ in range(n):
-        xs = rk4_step(xs, uu, h, p)
-    return xs
+    """x after ``duration`` seconds with ``u`` held, in RK4 steps of at most ``max_step``."""
+    xs = tuple(float(v) for v in np.asarray(x, dtype=float))
+    if duration > 0:
+        n = max(1, math.ceil(duration / max_step))
+        h = duration / n
+        uu = tuple(float(v) for v in np.asarray(u, dtype=float))
+        for _ in range(n):
+            xs = rk4_floats(xs, uu, h, p)
+    return np.array(xs, dtype=float)
 
 
 def saturate(u: ArrayLike, p: VehicleParams = CRAZYFLIE) -> Vec:
@@ -114,6 +134,7 @@ __all__ = [
     "dynamics",
     "hover_state",
     "integrate",
+    "rk4_floats",
     "rk4_step",
     "saturate",
     "tilt_for",

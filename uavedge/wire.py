@@ -84,6 +84,8 @@ class Message:
 
 
 def _num(v: Any) -> float:
+    if type(v) is float and v - v == 0.0:  # the common case, fast: a finite float (inf - inf and nan are nan)
+        return v
     if isinstance(v, bool) or not isinstance(v, (int, float)):
         raise ValueError("not a number")
     f = float(v)

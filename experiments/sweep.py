@@ -1,0 +1,351 @@
+"""Sweeps in the virtual-time lab: every profile x policy x mission for N seeds, in parallel, with statistics.
+
+Each run is :func:`experiments.lab.run_virtual` (the real cores, the profile's real link, the real NMPC), run in
+a local process pool or on a Dask distributed cluster (``scheduler="tcp://HOST:PORT"``). Per combination it
+reports n, and for each metric the mean with a 95 % bootstrap confidence interval (percentile method, 2,000
+resamples, a fixed seed, so a sweep's tables are reproducible) and the median; and the share of runs that met
+every target of :mod:`experiments.catalog`. A failed run is kept with its seed and its error, never dropped.
+
+Outputs: ``sweep.json`` (``{"runs": [...], "groups": [...], "runs_per_s": F}``), ``sweep.csv`` (one row per
+run), ``sweep.md`` (one row per group) and ``plots/`` (the distribution of each metric per group).
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import itertools
+import json
+import math
+import os
+import time
+from collections.abc import Callable, Iterable, Iterator
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from uavedge.telemetry import Mode
+
+METRICS = (
+    "rmse_m",
+    "p95_error_m",
+    "max_error_m",
+    "onset_to_switch_s",
+    "time_onboard_s",
+    "switches_to_onboard",
+    "switches_to_edge",
+    "flaps",
+)
+FLAP_WINDOW_S = 1.0  # a return to the edge undone by a trip within this long is a flap
+BOOTSTRAP_RESAMPLES = 2000
+BOOTSTRAP_SEED = 20261214
+
+
+@dataclass(frozen=True)
+class RunSpec:
+    """One virtual run of a sweep."""
+
+    profile: str
+    policy: str
+    mission: str
+    seed: int
+    duration_s: float | None = None
+    plant: str = "realistic"
+    solve_time: float | str = 0.00125
+    fallback: str | None = None
+
+    @property
+    def group(self) -> tuple[str, str, str]:
+        return (self.profile, self.policy, self.mission)
+
+
+def flaps(switches: list[dict[str, Any]], window_s: float = FLAP_WINDOW_S) -> int:
+    """Returns to the edge followed by a trip back onboard within ``window_s`` (chatter)."""
+    n = 0
+    for a, b in itertools.pairwise(switches):
+        if a["to"] == Mode.EDGE and b["to"] == Mode.ONBOARD and b["t"] - a["t"] < window_s:
+            n += 1
+    return n
+
+
+def metrics_of(summary: dict[str, Any]) -> dict[str, float | None]:
+    """The sweep's metrics of one run's summary (None where a run has no value, e.g. no impairment)."""
+    tr = summary.get("tracking", {})
+    delays = [d.get("delay_s") for d in summary.get("impairments", [])]
+    return {
+        "rmse_m": tr.get("rmse_m"),
+        "p95_error_m": tr.get("p95_error_m"),
+        "max_error_m": tr.get("max_error_m"),
+        "onset_to_switch_s": delays[0] if delays else None,
+        "time_onboard_s": summary.get("time_onboard_s"),
+        "switches_to_onboard": summary.get("switches_to_onboard"),
+        "switches_to_edge": summary.get("switches_to_edge"),
+        "flaps": flaps(summary.get("switches", [])),
+    }
+
+
+def run_one(spec: RunSpec) -> dict[str, Any]:
+    """One virtual run (in a worker process): its metrics, whether it met its targets, or its error."""
+    from experiments.lab import run_virtual
+    from experiments.runner import RunConfig
+
+    out: dict[str, Any] = {**asdict(spec), "ok": False, "error": None, "passed": False, "checks_missed": []}
+    t0 = time.perf_counter()
+    try:
+        cfg = RunConfig(
+            profile=spec.profile,
+            policy=spec.policy,
+            mission=spec.mission,
+            duration_s=spec.duration_s,
+            seed=spec.seed,
+            plant=spec.plant,
+            fallback=spec.fallback,
+            plots=False,
+        )
+        s = run_virtual(cfg, solve_time=spec.solve_time, write=False)
+    except Exception as exc:  # a failed run is reported with its seed, never dropped
+        out["error"] = f"{type(exc).__name__}: {exc}"
+        out.update(dict.fromkeys(METRICS))
+        out["wall_s"] = round(time.perf_counter() - t0, 3)
+        return out
+    out.update(metrics_of(s))
+    missed = [c["name"] for c in s.get("checks", []) if not c["passed"]]
+    out.update(ok=bool(s.get("ok")), passed=not missed, checks_missed=missed, wall_s=round(time.perf_counter() - t0, 3))
+    out["switch_times"] = [(sw["t"], str(sw["to"]), str(sw["reason"])) for sw in s.get("switches", [])]
+    return out
+
+
+# ------------------------------------------------------------------------------------------------------------
+# statistics
+# ------------------------------------------------------------------------------------------------------------
+
+
+def bootstrap_ci(
+    values: Iterable[float], level: float = 0.95, resamples: int = BOOTSTRAP_RESAMPLES, seed: int = BOOTSTRAP_SEED
+) -> tuple[float, float] | None:
+    """The percentile bootstrap confidence interval of the mean (None for no values; one value: [v, v])."""
+    x = np.asarray([v for v in values if v is not None and math.isfinite(v)], dtype=float)
+    if not len(x):
+        return None
+    if len(x) == 1 or np.all(x == x[0]):
+        return (float(x[0]), float(x[0]))
+    rng = np.random.default_rng(seed)
+    means = x[rng.integers(0, len(x), size=(resamples, len(x)))].mean(axis=1)
+    a = (1 - level) / 2
+    return (float(np.quantile(means, a)), float(np.quantile(means, 1 - a)))
+
+
+def summarize_group(runs: list[dict[str, Any]]) -> dict[str, Any]:
+    """n, the metrics (mean, ci95, median, n of runs with a value) and the pass rate of one combination."""
+    good = [r for r in runs if r["error"] is None]
+    metrics: dict[str, Any] = {}
+    for name in METRICS:
+        vals = [float(r[name]) for r in good if r.get(name) is not None and math.isfinite(float(r[name]))]
+        ci = bootstrap_ci(vals)
+        metrics[name] = {
+            "mean": round(float(np.mean(vals)), 6) if vals else None,
+            "ci95": [round(ci[0], 6), round(ci[1], 6)] if ci else None,
+            "median": round(float(np.median(vals)), 6) if vals else None,
+            "n": len(vals),
+        }
+    first = runs[0]
+    return {
+        "profile": first["profile"],
+        "policy": first["policy"],
+        "mission": first["mission"],
+        "n": len(runs),
+        "failed": [{"seed": r["seed"], "error": r["error"]} for r in runs if r["error"] is not None],
+        "metrics": metrics,
+        "pass_rate": round(sum(1 for r in runs if r["passed"]) / len(runs), 4) if runs else None,
+    }
+
+
+def group_runs(runs: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    by: dict[tuple[str, str, str], list[dict[str, Any]]] = {}
+    for r in runs:
+        by.setdefault((r["profile"], r["policy"], r["mission"]), []).append(r)
+    return [summarize_group(sorted(v, key=lambda r: r["seed"])) for v in by.values()]
+
+
+# ------------------------------------------------------------------------------------------------------------
+# running
+# ------------------------------------------------------------------------------------------------------------
+
+
+def specs_for(profiles: list[str], policies: list[str], missions: list[str], seeds: int, **kw: Any) -> list[RunSpec]:
+    return [
+        RunSpec(p, q, m, s, **kw) for p in profiles for q in policies for m in missions for s in range(1, seeds + 1)
+    ]
+
+
+def _local(specs: list[RunSpec], jobs: int) -> Iterator[dict[str, Any]]:
+    if jobs <= 1:
+        for spec in specs:
+            yield run_one(spec)
+        return
+    with ProcessPoolExecutor(max_workers=jobs) as pool:
+        futures = [pool.submit(run_one, s) for s in specs]
+        for f in as_completed(futures):
+            yield f.result()
+
+
+def _dask(specs: list[RunSpec], scheduler: str) -> Iterator[dict[str, Any]]:
+    try:
+        from distributed import Client
+        from distributed import as_completed as dask_completed
+    except ImportError:
+        raise RuntimeError("--scheduler needs Dask: pip install 'uavedge[dask]'") from None
+    with Client(scheduler) as client:
+        futures = client.map(run_one, specs, pure=False)
+        for f in dask_completed(futures):
+            yield f.result()
+
+
+def run_sweep(
+    specs: list[RunSpec],
+    *,
+    jobs: int = 1,
+    scheduler: str | None = None,
+    on_run: Callable[[dict[str, Any], int, int], None] | None = None,
+) -> dict[str, Any]:
+    """Run every spec (a process pool of ``jobs``, or the Dask cluster at ``scheduler``); returns
+    ``{"runs", "groups", "runs_per_s", "wall_s", "jobs"}``. ``on_run(result, done, total)`` after each run."""
+    t0 = time.perf_counter()
+    runs: list[dict[str, Any]] = []
+    source = _dask(specs, scheduler) if scheduler else _local(specs, jobs)
+    for r in source:
+        runs.append(r)
+        if on_run is not None:
+            on_run(r, len(runs), len(specs))
+    wall = time.perf_counter() - t0
+    runs.sort(key=lambda r: (r["profile"], r["policy"], r["mission"], r["seed"]))
+    return {
+        "runs": runs,
+        "groups": group_runs(runs),
+        "runs_per_s": round(len(runs) / wall, 3) if wall > 0 else None,
+        "wall_s": round(wall, 2),
+        "jobs": jobs if not scheduler else None,
+        "scheduler": scheduler,
+        "cpus": os.cpu_count(),
+    }
+
+
+# ------------------------------------------------------------------------------------------------------------
+# outputs
+# ------------------------------------------------------------------------------------------------------------
+
+RUN_COLUMNS = ("profile", "policy", "mission", "seed", "ok", "passed", *METRICS, "error", "wall_s")
+LABELS = {
+    "rmse_m": "RMSE (m)",
+    "p95_error_m": "p95 err (m)",
+    "max_error_m": "max err (m)",
+    "onset_to_switch_s": "onset -> switch (s)",
+    "time_onboard_s": "onboard (s)",
+    "switches_to_onboard": "to onboard",
+    "switches_to_edge": "to edge",
+    "flaps": "flaps",
+}
+
+
+def _cell(m: dict[str, Any], digits: int = 3) -> str:
+    if m["mean"] is None:
+        return "never" if m["n"] == 0 else ""
+    lo, hi = m["ci95"]
+    return f"{m['mean']:.{digits}f} [{lo:.{digits}f}, {hi:.{digits}f}]"
+
+
+def to_markdown(result: dict[str, Any]) -> str:
+    head = ["profile", "policy", "mission", "n", *[LABELS[m] for m in METRICS], "targets met"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "|".join("---" for _ in head) + "|"]
+    for g in result["groups"]:
+        cells = [g["profile"], g["policy"], g["mission"], str(g["n"])]
+        cells += [
+            _cell(
+                g["metrics"][m], 2 if m in ("time_onboard_s", "switches_to_onboard", "switches_to_edge", "flaps") else 3
+            )
+            for m in METRICS
+        ]
+        cells.append("" if g["pass_rate"] is None else f"{100 * g['pass_rate']:.0f} %")
+        lines.append("| " + " | ".join(cells) + " |")
+    failed = [
+        f"- {g['profile']} / {g['policy']} / {g['mission']} seed {f['seed']}: {f['error']}"
+        for g in result["groups"]
+        for f in g["failed"]
+    ]
+    notes = [
+        "",
+        f"Mean [95 % bootstrap CI] over the seeds; onset -> switch: the first impairment's onset to the switch "
+        f"onboard (runs that never switched are not in its mean); flaps: a return to the edge undone within "
+        f"{FLAP_WINDOW_S:g} s. {len(result['runs'])} runs, {result['runs_per_s']} runs/s.",
+    ]
+    if failed:
+        notes += ["", "Failed runs:", "", *failed]
+    return "\n".join(lines + notes) + "\n"
+
+
+def to_csv(result: dict[str, Any]) -> str:
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=RUN_COLUMNS, extrasaction="ignore", lineterminator="\n")
+    w.writeheader()
+    for r in result["runs"]:
+        w.writerow({k: "" if r.get(k) is None else r.get(k) for k in RUN_COLUMNS})
+    return buf.getvalue()
+
+
+def plot_distributions(result: dict[str, Any], out_dir: Path) -> list[Path]:
+    """One figure per metric: the distribution over the seeds of each combination (box plot with the runs)."""
+    import matplotlib
+
+    matplotlib.use("Agg", force=True)
+    import matplotlib.pyplot as plt
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    paths = []
+    groups = result["groups"]
+    labels = [
+        f"{g['profile']}\n{g['policy']}" + (f"\n{g['mission']}" if g["mission"] != "circle" else "") for g in groups
+    ]
+    for name in METRICS:
+        data = []
+        for g in groups:
+            data.append(
+                [
+                    float(r[name])
+                    for r in result["runs"]
+                    if (r["profile"], r["policy"], r["mission"]) == (g["profile"], g["policy"], g["mission"])
+                    and r.get(name) is not None
+                ]
+            )
+        if not any(data):
+            continue
+        fig, ax = plt.subplots(figsize=(max(5.0, 1.3 * len(groups)), 3.6))
+        ax.boxplot([d if d else [np.nan] for d in data], tick_labels=labels, showfliers=False)
+        rng = np.random.default_rng(0)
+        for i, d in enumerate(data, start=1):
+            ax.plot(i + rng.uniform(-0.12, 0.12, len(d)), d, ".", alpha=0.5, ms=4)
+        ax.set_ylabel(LABELS[name])
+        ax.set_title(f"{LABELS[name]} over {max(g['n'] for g in groups)} seeds per combination")
+        ax.tick_params(axis="x", labelsize=7)
+        fig.tight_layout()
+        p = out_dir / f"{name}.png"
+        fig.savefig(p, dpi=110)
+        plt.close(fig)
+        paths.append(p)
+    return paths
+
+
+def write_outputs(result: dict[str, Any], out_dir: Path, plots: bool = True) -> dict[str, Path]:
+    out_dir.mkdir(parents=True, exist_ok=True)
+    paths = {"json": out_dir / "sweep.json", "csv": out_dir / "sweep.csv", "md": out_dir / "sweep.md"}
+    paths["json"].write_text(json.dumps(result, indent=1) + "\n")
+    paths["csv"].write_text(to_csv(result))
+    paths["md"].write_text("# Sweep (virtual time)\n\n" + to_markdown(result))
+    if plots:
+        try:
+            plot_distributions(result, out_dir / "plots")
+        except Exception as exc:  # a plot failure must not lose the tables
+            result.setdefault("errors", []).append(f"plots: {type(exc).__name__}: {exc}")
+    return paths
