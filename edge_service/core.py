@@ -25,13 +25,12 @@ from __future__ import annotations
 import heapq
 import itertools
 from collections import deque
-from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
-from edge_service.control import Controller, Solution, horizon_refs
+from edge_service.control import Controller, ControllerFactory, Solution, horizon_refs
 from edge_service.session import (
     Hello,
     Session,
@@ -129,9 +128,9 @@ class SetupJob:
 
     session: Session
 
-    def run(self, factory: Callable[[float], Controller]) -> tuple[Controller, Solution]:
+    def run(self, factory: ControllerFactory) -> tuple[Controller, Solution]:
         s = self.session
-        controller = factory(s.period_s)
+        controller = factory(s.period_s, 1 if s.mission.zones else 0)
         refs = horizon_refs(s.mission, 0.0, controller.horizon, MPC_DT_S, controller.params)
         return controller, controller.solve(cold_start_state(s.mission), controller.params.u_hover, refs)
 

@@ -42,55 +42,109 @@ from edge_service.control import (
 )
 from uavedge.arrays import ArrayLike, Vec
 from uavedge.model import rk4_step
-from uavedge.params import CRAZYFLIE, DEFAULT_WEIGHTS, MPC_DT_S, MPC_HORIZON, NU, NX, MpcWeights, VehicleParams
+from uavedge.params import (
+    CRAZYFLIE,
+    DEFAULT_WEIGHTS,
+    KEEPOUT_MARGIN_M,
+    KEEPOUT_MU,
+    KEEPOUT_RHO,
+    MPC_DT_S,
+    MPC_HORIZON,
+    NU,
+    NX,
+    MpcWeights,
+    VehicleParams,
+)
 
 CASADI_OPS = SimpleNamespace(sin=ca.sin, cos=ca.cos, vertcat=ca.vertcat)
 NA = NX + NU  # augmented state x_aug = [x; u_prev]
 
 
 class _Ocp:
-    """The symbolic OCP shared by both paths: variable layout, bounds and the Eq. 2 cost."""
+    """The symbolic OCP shared by both paths: variable layout, bounds, the Eq. 2 cost and the keep-out zones.
 
-    def __init__(self, horizon: int, dt: float, weights: MpcWeights, p: VehicleParams) -> None:
-        self.N, self.dt, self.p = horizon, dt, p
+    With ``zones`` = 1, each stage's input carries one slack s_k >= 0 and the stage keeps out of its zone i_k (the
+    nearest to its reference, :func:`edge_service.control.nearest_zones`) with the soft constraint
+
+        |p_{k,xy} - c_{i_k}| - (r_{i_k} + margin) + s_k >= 0        (vertical cylinders)
+
+    (on x_k, k < N: each stage's constraints may only touch its own variables) with the exact penalty ``rho`` s_k
+    (+ a small quadratic ``mu`` s_k^2 for the QP's conditioning) in the cost:
+    with rho above the constraint's multipliers the solution is the hard-constrained one whenever that exists,
+    and the problem stays feasible when it does not (the UAV starts inside a zone, a gust pushes it in). The
+    zones' centres and radii are parameters, so one build serves every mission with zones.
+    """
+
+    def __init__(self, horizon: int, dt: float, weights: MpcWeights, p: VehicleParams, zones: int = 0) -> None:
+        self.N, self.dt, self.p, self.nz = horizon, dt, p, zones
         N = horizon
-        self.nw = N * (NA + NU) + NA
-        # w = [xa_0, u_0, xa_1, u_1, ..., xa_N]  (HPIPM's ordering)
-        self.ix = [k * (NA + NU) for k in range(N + 1)]
-        self.iu = [k * (NA + NU) + NA for k in range(N)]
+        self.ns = 1 if zones else 0  # slacks per stage
+        self.nu = NU + self.ns
+        stride = NA + self.nu
+        self.nw = N * stride + NA
+        # w = [xa_0, u_0, xa_1, u_1, ..., xa_N]  (HPIPM's ordering); u_k = [T, phi_ref, theta_ref, (slack)]
+        self.ix = [k * stride for k in range(N + 1)]
+        self.iu = [k * stride + NA for k in range(N)]
         w = ca.SX.sym("w", self.nw)
-        par = ca.SX.sym("p", N * (NX + NU))  # [x_d (N x 8) row-major, u_d (N x 3) row-major]
+        # [x_d (N x 8) row-major, u_d (N x 3) row-major, each stage's zone (N x 3: cx, cy, r) row-major]
+        self.npar = N * (NX + NU) + (3 * N if zones else 0)
+        par = ca.SX.sym("p", self.npar)
         x_d = ca.reshape(par[: N * NX], NX, N)
-        u_d = ca.reshape(par[N * NX :], NU, N)
+        u_d = ca.reshape(par[N * NX : N * (NX + NU)], NU, N)
+        zpar = ca.reshape(par[N * (NX + NU) :], 3, N) if zones else ca.SX(3, 0)
         qx, qu, qdu = (ca.DM(weights.q_x), ca.DM(weights.q_u), ca.DM(weights.q_du))
         xs = ca.SX.sym("x", NX)
         us = ca.SX.sym("u", NU)
         self.f_rk4 = ca.Function("f_rk4", [xs, us], [rk4_step(xs, us, dt, p, CASADI_OPS)])
         cost = 0
-        gaps = []
+        rows, is_gap = [], []  # per stage: the gap rows, then the keep-out rows on (x_k, u_k) (HPIPM's order)
         for k in range(N):
-            xa, u, xa_next = self._xa(w, k), self._u(w, k), self._xa(w, k + 1)
+            xa, uk, xa_next = self._xa(w, k), self._u(w, k), self._xa(w, k + 1)
+            u = uk[:NU]
             x, u_prev = xa[:NX], xa[NX:]
             du = u - u_prev
             eu = u - u_d[:, k]
             ex = xa_next[:NX] - x_d[:, k]
             cost += ca.dot(qx * ex, ex) + ca.dot(qu * eu, eu) + ca.dot(qdu * du, du)
             # gap_k (HPIPM's [A_k B_k -I] row): f(x_k, u_k) - x_{k+1}
-            gaps.append(ca.vertcat(self.f_rk4(x, u), u) - xa_next)
+            rows.append(ca.vertcat(self.f_rk4(x, u), u) - xa_next)
+            is_gap += [True] * NA
+            if zones:  # on x_k (x_0 is the estimate, fixed: its slack absorbs it), with the slack of u_k
+                slack = uk[NU]
+                cost += KEEPOUT_RHO * slack + KEEPOUT_MU * slack * slack
+                d = ca.sqrt((x[0] - zpar[0, k]) ** 2 + (x[1] - zpar[1, k]) ** 2 + 1e-6)
+                rows.append(d - (zpar[2, k] + KEEPOUT_MARGIN_M) + slack)
+                is_gap.append(False)
         self.w, self.par, self.cost = w, par, cost
-        self.g = ca.vertcat(*gaps)
+        self.g = ca.vertcat(*rows)
+        self.is_gap = np.array(is_gap)
+        self.lbg = np.zeros(self.g.shape[0])
+        self.ubg = np.where(self.is_gap, 0.0, np.inf)
         lbu, ubu = np.array(p.u_min), np.array(p.u_max)
         self.lbw = np.full(self.nw, -np.inf)
         self.ubw = np.full(self.nw, np.inf)
         for k in range(N):
             self.lbw[self.iu[k] : self.iu[k] + NU] = lbu
             self.ubw[self.iu[k] : self.iu[k] + NU] = ubu
+            if self.ns:
+                self.lbw[self.iu[k] + NU] = 0.0  # the slack; no upper bound
 
     def _xa(self, w: Any, k: int) -> Any:
         return w[self.ix[k] : self.ix[k] + NA]
 
     def _u(self, w: Any, k: int) -> Any:
-        return w[self.iu[k] : self.iu[k] + NU]
+        return w[self.iu[k] : self.iu[k] + self.nu]
+
+    def params(self, refs: Refs) -> Vec:
+        if bool(self.nz) != (refs.zones is not None):
+            raise ValueError(
+                f"this controller was built for {self.nz} keep-out constraint(s) per stage, the references have "
+                f"{'none' if refs.zones is None else 'zones'}"
+            )
+        parts = [np.asarray(refs.x_d, float).ravel(), np.asarray(refs.u_d, float).ravel()]
+        if refs.zones is not None:
+            parts.append(np.asarray(refs.zones, float).reshape(self.N, 3).ravel())
+        return np.concatenate(parts)
 
     def bounds(self, xa0: Vec) -> tuple[Vec, Vec]:
         lbw, ubw = self.lbw.copy(), self.ubw.copy()
@@ -112,19 +166,22 @@ class _Ocp:
 
     def shift(self, w: Vec) -> Vec:
         """Warm start: drop stage 0, repeat the last stage (the standard MPC shift)."""
-        s = NA + NU
+        s = NA + self.nu
         out = np.empty_like(w)
         out[:-s] = w[s:]
-        last_u = w[self.iu[self.N - 1] : self.iu[self.N - 1] + NU]
+        last = w[self.iu[self.N - 1] : self.iu[self.N - 1] + self.nu]
         xa_n = w[self.ix[self.N] :]
-        out[self.iu[self.N - 1] : self.iu[self.N - 1] + NU] = last_u
-        xa_next = np.concatenate([np.asarray(self.f_rk4(xa_n[:NX], last_u)).ravel(), last_u])
+        out[self.iu[self.N - 1] : self.iu[self.N - 1] + self.nu] = last
+        xa_next = np.concatenate([np.asarray(self.f_rk4(xa_n[:NX], last[:NU])).ravel(), last[:NU]])
         out[self.ix[self.N - 1] : self.ix[self.N - 1] + NA] = xa_n
         out[self.ix[self.N] :] = xa_next
         return out
 
     def plan(self, w: Vec) -> Vec:
         return np.array([w[i : i + NU] for i in self.iu])
+
+    def slacks(self, w: Vec) -> Vec:
+        return np.array([w[i + NU] for i in self.iu]) if self.ns else np.zeros(0)
 
 
 class Controller:
@@ -142,6 +199,7 @@ class Controller:
         weights: MpcWeights = DEFAULT_WEIGHTS,
         params: VehicleParams = CRAZYFLIE,
         cold_iterations: int = 20,
+        zones: int = 0,
     ) -> None:
         if solver not in SOLVERS:
             raise ValueError(f"--solver: unknown solver {solver!r}; choose one of {', '.join(SOLVERS)}")
@@ -149,7 +207,8 @@ class Controller:
             raise ValueError("--horizon: must be >= 2")
         self.solver, self.horizon, self.dt, self.params = solver, horizon, dt, params
         self.cold_iterations = cold_iterations
-        self.ocp = _Ocp(horizon, dt, weights, params)
+        self.zones = zones
+        self.ocp = _Ocp(horizon, dt, weights, params, zones)
         self._w: Vec | None = None
         self._lam_g: Vec | None = None
         self._lam_x: Vec | None = None
@@ -167,6 +226,7 @@ class Controller:
         A = ca.jacobian(o.g, o.w)
         b = ca.mtimes(A, o.w) - o.g  # linearised gaps: A w = A wbar - g(wbar)
         self._qp_data = ca.Function("qp_data", [o.w, o.par], [H, g_lin, A, b])
+        self._is_gap = o.is_gap
         # HPIPM treats every bound as a constraint and replaces infinite ones by ``inf``; its default (1e8)
         # ruins the interior point's conditioning (no convergence in 100 iterations); 1e3 (m, m/s, rad) is
         # far outside any reachable state. "speed_abs" + primal warm start from the shifted solution: about
@@ -176,7 +236,17 @@ class Controller:
             "print_problem": False,
             "print_time": False,
             "inf": 1e3,
-            "hpipm": {"iter_max": 50, "mode": "speed_abs", "warm_start": 1},
+            # residual tolerances 1e-5 (the default's 1e-8 buys nothing a 20 Hz loop can use: the closed-loop
+            # tracking is the same to 1 %, measured by bench mpc) save an interior-point iteration or two
+            "hpipm": {
+                "iter_max": 50,
+                "mode": "speed_abs",
+                "warm_start": 1,
+                "res_g_max": 1e-5,
+                "res_b_max": 1e-5,
+                "res_d_max": 1e-5,
+                "res_m_max": 1e-5,
+            },
         }
         self._qp = ca.conic("qp", "hpipm", {"h": H.sparsity(), "a": A.sparsity()}, opts)
 
@@ -212,7 +282,7 @@ class Controller:
         start from the shifted previous solution. A solve never reads a clock: its caller times it.
         """
         xa0 = np.concatenate([np.asarray(x0, float).ravel(), np.asarray(u_prev, float).ravel()])
-        par = np.concatenate([np.asarray(refs.x_d, float).ravel(), np.asarray(refs.u_d, float).ravel()])
+        par = self.ocp.params(refs)
         cold = self._w is None
         w = self.ocp.initial_guess(xa0, refs) if self._w is None else self.ocp.shift(self._w)
         w[:NA] = xa0
@@ -235,8 +305,11 @@ class Controller:
     def _rti(self, w: Vec, par: Vec, lbw: Vec, ubw: Vec, iterations: int) -> tuple[Vec, bool, int]:
         ok = True
         for i in range(iterations):
-            H, g, A, b = self._qp_data(w, par)
-            sol = self._qp(h=H, g=g, a=A, lba=b, uba=b, lbx=lbw, ubx=ubw, x0=w)
+            H, g, A, b_dm = self._qp_data(w, par)
+            b = np.asarray(b_dm).ravel()
+            # the dynamics' gaps are equalities; the keep-out rows are J w >= J w_bar - h(w_bar)
+            uba = np.where(self._is_gap, b, np.inf)
+            sol = self._qp(h=H, g=g, a=A, lba=b, uba=uba, lbx=lbw, ubx=ubw, x0=w)
             ok = bool(self._qp.stats().get("success", False))
             w_new = np.asarray(sol["x"]).ravel()
             if not ok:
@@ -248,7 +321,7 @@ class Controller:
         return w, ok, iterations
 
     def _ipopt(self, w: Vec, par: Vec, lbw: Vec, ubw: Vec, cold: bool) -> tuple[Vec, bool, int]:
-        args: dict[str, Any] = {"x0": w, "p": par, "lbx": lbw, "ubx": ubw, "lbg": 0.0, "ubg": 0.0}
+        args: dict[str, Any] = {"x0": w, "p": par, "lbx": lbw, "ubx": ubw, "lbg": self.ocp.lbg, "ubg": self.ocp.ubg}
         if not cold and self._lam_g is not None:
             args.update(lam_g0=self._lam_g, lam_x0=self._lam_x)
         sol = self._nlp(**args)

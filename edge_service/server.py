@@ -26,7 +26,7 @@ from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Any
 
-from edge_service.control import Controller, Solution
+from edge_service.control import Controller, ControllerFactory, Solution
 from edge_service.core import CoreConfig, EdgeCore, Job, Send, SetupJob, SolveJob
 from uavedge.arrays import Addr
 from uavedge.params import MPC_DT_S
@@ -45,17 +45,17 @@ class EdgeConfig(CoreConfig):
     workers: int = 0  # solver threads, 0: one per CPU
 
 
-ControllerFactory = Callable[[EdgeConfig, float], Controller]
+ServerFactory = Callable[[EdgeConfig, float, int], Controller]
 _BUILD_LOCK = threading.Lock()
 
 
-def default_controller_factory(cfg: EdgeConfig, period_s: float) -> Controller:
+def default_controller_factory(cfg: EdgeConfig, period_s: float, zones: int) -> Controller:
     from edge_service.mpc import Controller as Nmpc  # lazy: CasADi
 
-    return Nmpc(cfg.solver, horizon=cfg.horizon, dt=MPC_DT_S)
+    return Nmpc(cfg.solver, horizon=cfg.horizon, dt=MPC_DT_S, zones=zones)
 
 
-def _run_setup(job: SetupJob, factory: Callable[[float], Controller]) -> tuple[Controller, Solution, float]:
+def _run_setup(job: SetupJob, factory: ControllerFactory) -> tuple[Controller, Solution, float]:
     """Worker thread. CasADi is not thread-safe while it constructs functions and loads solver plugins (two
     sessions opening at once crashed the process), so builds are serialised; solves of distinct controllers
     do run concurrently."""
@@ -80,7 +80,7 @@ class EdgeServer(asyncio.DatagramProtocol):
         key: bytes,
         cfg: EdgeConfig,
         clock: Callable[[], float] = time.time,
-        controller_factory: ControllerFactory | None = None,
+        controller_factory: ServerFactory | None = None,
     ) -> None:
         self.cfg = cfg
         self.clock = clock
@@ -184,8 +184,8 @@ class EdgeServer(asyncio.DatagramProtocol):
         """Worker thread: hand the finished job back to the event loop."""
         loop.call_soon_threadsafe(self._finish, job, fut)
 
-    def _build(self, period_s: float) -> Controller:
-        return self.factory(self.cfg, period_s)
+    def _build(self, period_s: float, zones: int) -> Controller:
+        return self.factory(self.cfg, period_s, zones)
 
     def _finish(self, job: Job, fut: Future[Any]) -> None:
         now = self.clock()
@@ -218,7 +218,7 @@ async def serve(
     cfg: EdgeConfig,
     ready: Callable[[tuple[str, int]], None] | None = None,
     stop: asyncio.Event | None = None,
-    controller_factory: ControllerFactory | None = None,
+    controller_factory: ServerFactory | None = None,
 ) -> EdgeServer:
     """Run an edge server until SIGTERM/SIGINT (or ``stop``); returns the server (its stats are final)."""
     stop = stop or asyncio.Event()

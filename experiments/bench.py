@@ -60,8 +60,9 @@ def closed_loop(
     ts, xs, refs_p, solve_ms, oks = [], [], [], [], []
     for i in range(n):
         t = i * dt
+        refs = horizon_refs(mission, t, controller.horizon, dt, p)
         t0 = time.perf_counter()
-        sol = controller.solve(x, u_prev, horizon_refs(mission, t, controller.horizon, dt, p))
+        sol = controller.solve(x, u_prev, refs)
         solve_ms.append((time.perf_counter() - t0) * 1e3)
         u = sol.u if sol.ok else u_prev
         ts.append(t)
@@ -86,27 +87,34 @@ def tracking_rmse(run: dict[str, Any], after: float = 0.0) -> float:
     return float(np.sqrt(np.mean(err**2)))
 
 
-def bench_mpc(solvers: list[str], horizon: int, seconds: float) -> dict[str, Any]:
+BENCH_SECONDS = {"circle": 30.0, "figure8": 30.0, "obstacles": 55.0}  # obstacles: the whole route (52.5 s)
+
+
+def bench_mpc(solvers: list[str], horizon: int, seconds: float | None, mission_name: str = "circle") -> dict[str, Any]:
     from edge_service.control import FAST, REFERENCE
     from edge_service.mpc import Controller as Nmpc
-    from uavedge.missions import by_name
+    from uavedge.missions import keepout_depth, load_mission
 
-    mission = by_name("circle")
+    mission = load_mission(mission_name)
+    seconds = seconds if seconds is not None else BENCH_SECONDS.get(mission_name, 30.0)
     out: dict[str, Any] = {
         "solvers": {},
         "fast": FAST,
         "reference": REFERENCE,
         "horizon": horizon,
         "seconds": seconds,
-        "mission": "circle",
+        "mission": mission_name,
+        "zones": len(mission.zones),
         "cpus": os.cpu_count(),
         "load_avg": list(os.getloadavg()),
     }
     for name in solvers:
-        c = Nmpc(name, horizon=horizon)
+        c = Nmpc(name, horizon=horizon, zones=1 if mission.zones else 0)
         run = closed_loop(c, mission, seconds)
         t = run["solve_ms"][1:]
+        depth = keepout_depth(mission.zones, run["x"][:, :3])
         out["solvers"][name] = {
+            "keepout_max_depth_m": round(max(0.0, float(depth.max())), 4) if mission.zones else None,
             "median_ms": round(float(np.median(t)), 3),
             "p99_ms": round(float(np.percentile(t, 99)), 3),
             "max_ms": round(float(t.max()), 3),
@@ -126,7 +134,7 @@ def bench_mpc(solvers: list[str], horizon: int, seconds: float) -> dict[str, Any
 
 def format_mpc(r: dict) -> str:
     lines = [
-        f"closed-loop circle, N = {r['horizon']}, {r['seconds']:.0f} s, load avg {r['load_avg'][0]:.2f} "
+        f"closed-loop {r['mission']}, N = {r['horizon']}, {r['seconds']:.0f} s, load avg {r['load_avg'][0]:.2f} "
         f"on {r['cpus']} CPUs (times exclude the cold start)",
         f"{'solver':<8} {'median ms':>10} {'p99 ms':>8} {'max ms':>8} {'cold ms':>8} {'RMSE m':>10} "
         f"{'overrun':>8} {'failed':>7}",
@@ -136,6 +144,9 @@ def format_mpc(r: dict) -> str:
             f"{name:<8} {s['median_ms']:>10.3f} {s['p99_ms']:>8.3f} {s['max_ms']:>8.3f} "
             f"{s['cold_ms']:>8.2f} {s['rmse_m']:>10.6f} {s['overrun']:>8d} {s['failed']:>7d}"
         )
+    for name, sv in r["solvers"].items():
+        if sv.get("keepout_max_depth_m") is not None:
+            lines.append(f"{name}: deepest keep-out penetration {sv['keepout_max_depth_m']:.4f} m ({r['zones']} zones)")
     if "p99_speedup" in r:
         lines.append(
             f"p99 speed-up {r['fast']} vs {r['reference']}: {r['p99_speedup']}x; "

@@ -23,20 +23,31 @@ SOLVER_HELP = (
 @app.command("mpc")
 def bench_mpc_command(
     horizon: int = typer.Option(MPC_HORIZON, "--horizon", help="Prediction horizon N."),
-    seconds: float = typer.Option(30.0, "--seconds", help="Closed-loop circle duration (s of simulated time)."),
+    seconds: float | None = typer.Option(
+        None, "--seconds", help="Closed-loop duration (s of simulated time; default 30, obstacles 55: its whole route)."
+    ),
     solvers: str = typer.Option("rti,ipopt", "--solvers", help="Comma-separated solver names to compare."),
+    mission: str = typer.Option(
+        "circle", "--mission", help="circle, figure8 (most of the tilt authority), obstacles (keep-out zones), ..."
+    ),
     as_json: bool = typer.Option(False, "--json", help="Print one JSON object instead of a table."),
 ) -> None:
-    """Solve times (median, p99, max) and circle tracking RMSE of each solver, same closed loop, same process."""
+    """Solve times (median, p99, max) and tracking RMSE of each solver, same closed loop, same process."""
+    from uavedge.missions import load_mission
+
     flags.in_range(horizon, "--horizon", 2, 200)
-    if not seconds > 6.0:
-        flags.fail("--seconds", "must be > 6 (the circle's lead-in)")
+    try:
+        m = load_mission(mission)
+    except ValueError as exc:
+        flags.fail("--mission", str(exc))
+    if seconds is not None and not seconds > m.lead_in_s:
+        flags.fail("--seconds", f"must be > {m.lead_in_s:g} (the mission's lead-in)")
     names = [s.strip() for s in solvers.split(",") if s.strip()]
     for n in names:
         flags.choice(n, "--solvers", SOLVERS)
     from experiments.bench import bench_mpc, format_mpc
 
-    result = bench_mpc(names, horizon, seconds)
+    result = bench_mpc(names, horizon, seconds, mission)
     typer.echo(json.dumps(result) if as_json else format_mpc(result))
 
 

@@ -31,9 +31,12 @@ def _check_common(
 ) -> None:
     from uav_agent.planner import TARGETS
     from uav_agent.switch import POLICIES
-    from uavedge.missions import MISSIONS
+    from uavedge.missions import load_mission
 
-    flags.choice(mission, "--mission", MISSIONS)
+    try:
+        load_mission(mission)
+    except ValueError as exc:
+        flags.fail("--mission", str(exc))
     if duration is not None:
         flags.positive(duration, "--duration")
     for p in policies or ():
@@ -52,6 +55,12 @@ def _solve_time(value: str) -> float | str:
         flags.fail("--solve-time", f"expected seconds or 'measured', got {value!r}")
     return flags.in_range(v, "--solve-time", 0.0, 1.0, "s")
 
+
+MISSION_HELP = (
+    "A mission: hover, circle (the paper's), waypoints, figure8 (fast, needs most of the tilt authority) or "
+    "obstacles (a route through keep-out zones), or the path of a .json/.toml mission spec file."
+)
+FOUR_POLICIES = ("edge-only", "onboard-only", "paper", "resilient")
 
 _VIRTUAL = typer.Option(
     False,
@@ -105,7 +114,7 @@ def run_command(
     policy: str = typer.Option(
         "resilient", "--policy", help="The agent's switch policy (e.g. resilient, paper, edge-only, timeout)."
     ),
-    mission: str = typer.Option("circle", "--mission", help="hover, circle (the paper's) or waypoints."),
+    mission: str = typer.Option("circle", "--mission", help=MISSION_HELP),
     duration: float | None = typer.Option(None, "--duration", help="Mission seconds (default: the profile's)."),
     seed: int = typer.Option(1, "--seed", help="Seed of the relay's impairments and the agent's noise."),
     out: Path | None = typer.Option(None, "--out", help="Run folder (default runs/<time>-<profile>-<policy>/)."),
@@ -210,7 +219,12 @@ def list_command() -> None:
 @app.command("compare")
 def compare_command(
     profile: list[str] = typer.Option([], "--profile", help="A profile to run (repeat for more)."),
-    policy: list[str] = typer.Option([], "--policy", help="A policy to run on every --profile (repeat for more)."),
+    policy: list[str] = typer.Option(
+        [],
+        "--policy",
+        help="A policy to run on every --profile (repeat for more; default: edge-only, onboard-only, paper and "
+        "resilient, side by side).",
+    ),
     scenario: list[str] = typer.Option(
         [],
         "--scenario",
@@ -220,7 +234,7 @@ def compare_command(
     ),
     seeds: int = typer.Option(1, "--seeds", help="Seeds per combination (1..N)."),
     duration: float | None = typer.Option(None, "--duration", help="Mission seconds (default: each profile's)."),
-    mission: str = typer.Option("circle", "--mission", help="hover, circle or waypoints."),
+    mission: str = typer.Option("circle", "--mission", help=MISSION_HELP),
     out: Path | None = typer.Option(
         None, "--out", help="Folder for the runs and the tables (default runs/<time>-compare/)."
     ),
@@ -244,7 +258,7 @@ def compare_command(
     from experiments.compare import combinations, run_compare, to_markdown
     from experiments.runner import summary_table
 
-    _check_common(mission, duration)
+    _check_common(mission, duration, list(policy))
     flags.in_range(seeds, "--seeds", 1, 10_000)
     names: list[str] = []
     for s in scenario:
@@ -254,8 +268,10 @@ def compare_command(
             names.append(s)
         else:
             flags.fail("--scenario", f"unknown scenario {s!r}; choose paper or one of {', '.join(SCENARIOS)}")
-    if bool(profile) != bool(policy):
-        flags.fail("--profile/--policy", "they go together (give at least one of each)")
+    if policy and not profile:
+        flags.fail("--policy", "goes with --profile (the policies to fly on each profile)")
+    if profile and not policy:
+        policy = list(FOUR_POLICIES)  # the four-way comparison: both pure strategies and both switches
     if not profile and not names:
         flags.fail("--profile/--policy or --scenario", "nothing to run")
     for p in profile:
@@ -394,7 +410,9 @@ def summarize_command(
 @app.command("sweep")
 def sweep_command(
     profile: list[str] = typer.Option(..., "--profile", help="A profile (repeat for more)."),
-    policy: list[str] = typer.Option(..., "--policy", help="A policy (repeat for more)."),
+    policy: list[str] = typer.Option(
+        list(FOUR_POLICIES), "--policy", help="A policy (repeat for more; default: the four-way comparison)."
+    ),
     mission: list[str] = typer.Option(["circle"], "--mission", help="A mission (repeat for more; default circle)."),
     seeds: int = typer.Option(20, "--seeds", help="Seeds per combination: 1..N."),
     jobs: int = typer.Option(0, "--jobs", help="Runs in parallel in a local process pool (0: one per CPU)."),

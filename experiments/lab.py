@@ -26,7 +26,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from edge_service.control import Controller
+from edge_service.control import Controller, ControllerFactory
 from edge_service.core import CoreConfig, EdgeCore, Job, SetupJob
 from netem_profiles.engine import Verdict
 from uav_agent.agent import AgentConfig, AgentCore
@@ -130,13 +130,13 @@ def flapping(start: float = 10.0, end: float = 40.0, on: float = 0.6, off: float
     return PhaseLink(phases=phases)
 
 
-def mpc_factory(solver: str = "rti", horizon: int | None = None) -> Callable[[float], Controller]:
+def mpc_factory(solver: str = "rti", horizon: int | None = None) -> ControllerFactory:
     """The real NMPC (CasADi, imported here, lazily) for the edge's sessions."""
     from edge_service.mpc import Controller as Nmpc
     from uavedge.params import MPC_HORIZON
 
-    def build(period_s: float) -> Controller:
-        return Nmpc(solver, horizon=horizon or MPC_HORIZON)
+    def build(period_s: float, zones: int = 0) -> Controller:
+        return Nmpc(solver, horizon=horizon or MPC_HORIZON, zones=zones)
 
     return build
 
@@ -195,7 +195,7 @@ def simulate(
     link: Link | None = None,
     *,
     key: bytes = b"k" * 32,
-    controller: Callable[[float], Controller] | None = None,
+    controller: ControllerFactory | None = None,
     edge_cfg: CoreConfig | None = None,
     agent_offset: float = 0.0,
     edge_offset: float = 1000.0,
@@ -334,12 +334,12 @@ def agent_config_for(
     """The agent a scenario run flies (the flags `experiments.runner.uav_argv` gives `uav fly`): the mission by
     name, the policy and fallback, the plant's mismatch and gusts, Vicon-like noise, the SINR feed on."""
     from uav_agent.sim import PLANTS, Wind, mismatched
-    from uavedge.missions import by_name
+    from uavedge.missions import load_mission
     from uavedge.params import CRAZYFLIE
 
     pl = PLANTS[plant]
     return AgentConfig(
-        mission=by_name(mission),
+        mission=load_mission(mission),
         policy=policy,
         fallback=fallback,
         duration=duration,

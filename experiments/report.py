@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 
 from experiments.summary import ONBOARD, Telemetry, read_telemetry
+from uavedge.missions import KeepOut, load_mission
 from uavedge.params import E_TH_M, S_TH_DB
 
 PLOTS = ("fig3_xyz.png", "fig4_top.png", "fig5_ec_lc.png", "fig6_ed_ld.png", "fig7_error.png", "sinr.png")
@@ -84,6 +85,14 @@ def fig3_xyz(tel: Telemetry, path: Path, meta: dict[str, Any]) -> Path:
     return path
 
 
+def _zones(meta: dict[str, Any]) -> tuple[KeepOut, ...]:
+    """The keep-out zones of the run's mission (by name or spec file), if any."""
+    try:
+        return load_mission(str(meta.get("mission") or "")).zones
+    except ValueError:
+        return ()
+
+
 def fig4_top(tel: Telemetry, path: Path, meta: dict[str, Any]) -> Path:
     plt = _plt()
     fig, ax = plt.subplots(figsize=(6, 6))
@@ -92,6 +101,14 @@ def fig4_top(tel: Telemetry, path: Path, meta: dict[str, Any]) -> Path:
     on = tel["mode"] == ONBOARD
     if on.any():
         ax.plot(tel["px"][on], tel["py"][on], ".", color="tab:red", ms=2, label="onboard")
+    zones = _zones(meta)
+    for i, z in enumerate(zones):
+        ax.add_patch(
+            plt.Circle(
+                (z.x, z.y), z.radius, color="tab:orange", alpha=0.25, lw=0, label="keep-out zone" if i == 0 else None
+            )
+        )
+        ax.add_patch(plt.Circle((z.x, z.y), z.radius, fill=False, color="tab:orange", lw=1))
     ax.set_aspect("equal", adjustable="datalim")
     ax.set_xlabel("x (m)")
     ax.set_ylabel("y (m)")

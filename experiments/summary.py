@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 
 from uavedge import missions
-from uavedge.params import E_TH_M, S_TH_DB
+from uavedge.params import E_TH_M, KEEPOUT_MARGIN_M, S_TH_DB
 from uavedge.telemetry import ALL_COLUMNS, COLUMNS, TEXT_COLUMNS, Mode, format_cell, parse_number
 
 # The telemetry contract is the kernel's (columns, text columns, modes); extra columns after these are allowed.
@@ -133,9 +133,15 @@ def _pct(x: np.ndarray, q: float, scale: float = 1.0) -> float | None:
     return round(float(np.percentile(x, q)) * scale, 6) if len(x) else None
 
 
-def tracking_metrics(t: np.ndarray, err: np.ndarray, lead_in_s: float) -> dict[str, Any]:
-    """RMSE, 95th percentile and max of the tracking error over rows with t >= lead_in_s."""
-    sel = _finite(np.asarray(err)[np.asarray(t) >= lead_in_s])
+def tracking_metrics(
+    t: np.ndarray, err: np.ndarray, lead_in_s: float, feasible: np.ndarray | None = None
+) -> dict[str, Any]:
+    """RMSE, 95th percentile and max of the tracking error over rows with t >= lead_in_s (and, for a mission with
+    keep-out zones, only where the reference is ``feasible``: outside every zone and the MPC's margin)."""
+    keep = np.asarray(t) >= lead_in_s
+    if feasible is not None:
+        keep &= feasible
+    sel = _finite(np.asarray(err)[keep])
     if not len(sel):
         return {"rmse_m": None, "p95_error_m": None, "max_error_m": None, "lead_in_s": lead_in_s, "samples": 0}
     return {
@@ -239,9 +245,62 @@ def _mission(name: str | None) -> missions.Mission | None:
     if not name:
         return None
     try:
-        return missions.by_name(name)
+        return missions.load_mission(name)
     except ValueError:
         return None
+
+
+def _row_durations(t: np.ndarray) -> np.ndarray:
+    """Each row's share of the flight: until the next row (the last: the median tick)."""
+    if len(t) < 2:
+        return np.zeros(len(t))
+    return np.append(np.diff(t), float(np.median(np.diff(t))))
+
+
+def route_progress(route: np.ndarray, pos: np.ndarray, gate_m: float = 1.0) -> float:
+    """The share of the route's length flown: legs are followed in order (the current leg, or the next one once
+    the UAV is nearer to it), each position within ``gate_m`` of its leg counts as far as its projection, and the
+    furthest point reached counts (a UAV that flies around a zone and back onto the route keeps its progress)."""
+    seg = np.diff(route[:, :2], axis=0)
+    lens = np.linalg.norm(seg, axis=1)
+    total = float(lens.sum())
+    if total <= 0 or not len(pos):
+        return 1.0 if total <= 0 else 0.0
+    cum = np.concatenate([[0.0], np.cumsum(lens)])
+
+    def project(j: int, p: np.ndarray) -> tuple[float, float]:
+        if lens[j] == 0:
+            return 1.0, float(np.linalg.norm(p - route[j, :2]))
+        tau = float(np.clip(np.dot(p - route[j, :2], seg[j]) / lens[j] ** 2, 0.0, 1.0))
+        return tau, float(np.linalg.norm(p - (route[j, :2] + tau * seg[j])))
+
+    j, best = 0, 0.0
+    for p in pos[:, :2]:
+        tau, d = project(j, p)
+        while j + 1 < len(lens):
+            tau2, d2 = project(j + 1, p)
+            if (tau >= 1.0 or d2 < d) and tau2 > 0.0:
+                j, tau, d = j + 1, tau2, d2
+            else:
+                break
+        if d <= gate_m:
+            best = max(best, cum[j] + tau * lens[j])
+    return round(float(min(best / total, 1.0)), 4)
+
+
+def keepout_metrics(tel: Telemetry, m: missions.Mission) -> dict[str, Any]:
+    """Time inside a keep-out zone and the deepest penetration (the whole flight), and the route progress."""
+    out: dict[str, Any] = {}
+    pos = np.column_stack([tel["px"], tel["py"], tel["pz"]])
+    if m.zones:
+        depth = missions.keepout_depth(m.zones, pos) if len(tel) else np.zeros(0)
+        inside = depth > 0
+        out["keepout_violation_s"] = round(float(_row_durations(tel["t"])[inside].sum()), 4)
+        out["keepout_max_depth_m"] = round(max(0.0, float(depth.max())) if len(depth) else 0.0, 6)
+    route = m.route()
+    if route is not None and len(route) > 1:
+        out["route_progress"] = route_progress(route, pos)
+    return out
 
 
 def _t_end(t: np.ndarray, duration_s: float | None) -> float | None:
@@ -279,6 +338,10 @@ def summarize(
     m = _mission(mission)
     err = tracking_error(tel, m)
     lead_in = m.lead_in_s if m is not None else 0.0
+    feasible = None
+    if m is not None and m.zones and len(tel):
+        refs = m.positions(tel["t"])
+        feasible = missions.keepout_depth(m.zones, refs) < -KEEPOUT_MARGIN_M
     switches = extract_switches(t, mode, reason)
     if impairments is None:
         impairments = [{"t_start": a, "t_end": b, "kind": "sinr"} for a, b in windows_below(t, tel["sinr_db"], S_TH_DB)]
@@ -293,7 +356,7 @@ def summarize(
         "duration_s": duration_s if duration_s is not None else (round(float(t[-1]), 3) if len(t) else 0.0),
         "seed": seed,
         "rows": len(tel),
-        "tracking": tracking_metrics(t, err, lead_in),
+        "tracking": {**tracking_metrics(t, err, lead_in, feasible), **(keepout_metrics(tel, m) if m else {})},
         "switches": switches,
         "switches_to_onboard": sum(1 for s in switches if s["to"] == ONBOARD),
         "switches_to_edge": sum(1 for s in switches if s["to"] == EDGE),

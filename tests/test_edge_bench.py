@@ -45,6 +45,23 @@ def test_bench_mpc_json_shape():
     assert "p99_speedup" in out and "rti" in format_mpc(out)
 
 
+def test_bench_mpc_with_keepout_zones():
+    pytest.importorskip("casadi")
+    r = subprocess.run(
+        [UAVEDGE, "bench", "mpc", "--mission", "obstacles", "--horizon", "12", "--seconds", "5", "--json"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert r.returncode == 0, r.stderr
+    out = json.loads(r.stdout)
+    assert out["mission"] == "obstacles" and out["zones"] == 3
+    for s in out["solvers"].values():
+        assert s["keepout_max_depth_m"] is not None and s["failed"] == 0
+    bad = subprocess.run([UAVEDGE, "bench", "mpc", "--mission", "loop"], capture_output=True, text=True, timeout=60)
+    assert bad.returncode == 2 and "--mission" in bad.stderr
+
+
 def test_format_edge_table():
     run = {
         "uavs": 3,

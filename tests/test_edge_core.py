@@ -51,7 +51,7 @@ def welcomed(core, u, now=0.0, stub=None):
     assert core.on_datagram(u.seal("hello", {"mission": by_name("circle").spec()}, now), ADDR, now) == []
     jobs = core.due(now)
     assert len(jobs) == 1 and isinstance(jobs[0], SetupJob)
-    controller, cold = jobs[0].run(lambda period: stub or Stub())
+    controller, cold = jobs[0].run(lambda period, zones: stub or Stub())
     assert cold.ok != controller.fail
     sends = core.on_setup(jobs[0], controller, now + 0.1)
     [w] = opened(sends)

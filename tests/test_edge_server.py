@@ -105,7 +105,7 @@ async def test_time_sync_and_other_sessions_served_while_a_solve_blocks_its_thre
     gate, started = threading.Event(), threading.Event()
     made = []
 
-    def factory(cfg, period_s):
+    def factory(cfg, period_s, zones):
         made.append(Hover(gate, started) if not made else Hover())
         return made[-1]
 
@@ -132,7 +132,7 @@ async def test_time_sync_and_other_sessions_served_while_a_solve_blocks_its_thre
 
 
 async def test_the_timer_expires_an_idle_session():
-    async with Running(EdgeConfig(port=0, horizon=10, idle_timeout_s=0.3), factory=lambda c, p: Hover()) as r:
+    async with Running(EdgeConfig(port=0, horizon=10, idle_timeout_s=0.3), factory=lambda c, p, z: Hover()) as r:
         c = await probe(r.port)
         c.send("hello", hello())
         await c.expect("welcome")
@@ -141,7 +141,7 @@ async def test_the_timer_expires_an_idle_session():
 
 
 async def test_socket_garbage_counted_and_service_alive():
-    async with Running(factory=lambda c, p: Hover()) as r:
+    async with Running(factory=lambda c, p, z: Hover()) as r:
         c = await probe(r.port)
         for data in (b"UE", b"UE\x01" + b"\x00" * 40, b"\xff" * 9000, bytes(100)):
             c.transport.sendto(data)
@@ -154,7 +154,7 @@ async def test_socket_garbage_counted_and_service_alive():
 
 
 async def test_shutdown_says_bye_to_every_session():
-    r = Running(EdgeConfig(port=0, horizon=10), factory=lambda c, p: Hover())
+    r = Running(EdgeConfig(port=0, horizon=10), factory=lambda c, p, z: Hover())
     async with r:
         c = await probe(r.port)
         c.send("hello", hello())

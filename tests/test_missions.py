@@ -50,8 +50,10 @@ def test_lead_in_is_smooth():
 def test_waypoints_pass_through_points_and_end_at_last():
     w = missions.by_name("waypoints")
     t = 0.0
-    for t0, dur, a, _b in w._legs:
+    t0s, durs, starts, ends = w._legs
+    for t0, dur, a, b in zip(t0s, durs, starts, ends):
         assert np.allclose(w.reference(t0).p, a)
+        assert np.allclose(w.reference(t0 + dur).p, b)
         t = t0 + dur
     assert np.allclose(w.reference(t + 5).p, w.points[-1])
     assert np.allclose(w.reference(t + 5).v, 0)

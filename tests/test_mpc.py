@@ -8,7 +8,7 @@ pytest.importorskip("casadi")
 from edge_service.control import Refs, feedforward_input, horizon_refs
 from edge_service.mpc import Controller
 from experiments.bench import closed_loop, tracking_rmse
-from uavedge.missions import Circle, Hover, by_name
+from uavedge.missions import Circle, Hover, KeepOut, by_name
 from uavedge.model import dynamics
 from uavedge.params import CRAZYFLIE, MPC_HORIZON, P_HOME
 
@@ -115,3 +115,31 @@ def test_unknown_solver_rejected():
 def test_refs_type():
     r = Refs(np.zeros((3, 8)), np.zeros((3, 3)))
     assert r.x_d.shape == (3, 8)
+
+
+@pytest.mark.parametrize("solver", ["rti", "ipopt"])
+def test_keepout_zones_are_flown_around(solver):
+    """The obstacle route's first leg goes through a zone: the MPC (both paths) flies around it, the edge's plan
+    bends the reference along the zone, and the soft constraint keeps the UAV out of the zone."""
+    from uavedge.missions import keepout_depth
+
+    m = by_name("obstacles")
+    c = Controller(solver, zones=1)
+    run = closed_loop(c, m, 16.0)  # the first leg, past the first zone
+    depth = keepout_depth(m.zones, run["x"][:, :3])
+    assert depth.max() < 0.0, depth.max()
+    assert run["x"][:, 0].max() > 3.0  # it got past the zone along the leg
+    assert np.abs(run["x"][:, 1] - 4.0).max() > 0.5  # by going round it
+
+
+def test_one_keepout_build_serves_any_zones():
+    from uavedge.missions import Waypoints
+
+    c = Controller("rti", horizon=20, zones=1)
+    for zones in ((KeepOut(2.0, 0.0, 0.5),), (KeepOut(1.0, 0.2, 0.3), KeepOut(3.0, -0.2, 0.3))):
+        c.reset()
+        m = Waypoints(points=((0.0, 0.0, 1.0), (4.0, 0.0, 1.0)), speed=0.5, zones=zones)
+        sol = c.solve(np.array([0.0, 0.0, 1.0, 0, 0, 0, 0, 0]), CRAZYFLIE.u_hover, horizon_refs(m, 2.0, 20))
+        assert sol.ok
+    with pytest.raises(ValueError, match="keep-out"):
+        Controller("rti", horizon=20).solve(np.zeros(8), CRAZYFLIE.u_hover, horizon_refs(m, 0.0, 20))

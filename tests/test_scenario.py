@@ -178,8 +178,10 @@ def test_scenario_list_and_bad_flags():
     assert res.exit_code == 2 and "--mission" in res.output
     res = CliRunner().invoke(app, ["scenario", "run", "nominal", "--duration", "-1"])
     assert res.exit_code == 2 and "--duration" in res.output
-    res = CliRunner().invoke(app, ["scenario", "compare", "--profile", "nominal", "--policy", "x", "--seeds", "0"])
+    res = CliRunner().invoke(app, ["scenario", "compare", "--profile", "nominal", "--policy", "paper", "--seeds", "0"])
     assert res.exit_code == 2 and "--seeds" in res.output
+    res = CliRunner().invoke(app, ["scenario", "compare", "--profile", "nominal", "--policy", "x"])
+    assert res.exit_code == 2 and "--policy" in res.output
 
 
 # ------------------------------------------------------------------------------------------------
@@ -327,8 +329,12 @@ def test_compare_combinations_and_flags():
     ]
     res = CliRunner().invoke(app, ["scenario", "compare", "--scenario", "nope"])
     assert res.exit_code == 2 and "--scenario" in res.output
-    res = CliRunner().invoke(app, ["scenario", "compare", "--profile", "nominal"])
-    assert res.exit_code == 2 and "--policy" in res.output
+    res = CliRunner().invoke(app, ["scenario", "compare", "--policy", "paper"])
+    assert res.exit_code == 2 and "--policy" in res.output and "--profile" in res.output
+    # --profile alone: the four-way comparison (both pure strategies and both switches)
+    from experiments.cli_scenario import FOUR_POLICIES
+
+    assert set(FOUR_POLICIES) == {"edge-only", "onboard-only", "paper", "resilient"}
     res = CliRunner().invoke(app, ["scenario", "compare"])
     assert res.exit_code == 2 and "nothing to run" in res.output
 

@@ -80,7 +80,7 @@ class AgentConfig:
     mission: Mission = field(default_factory=Circle)
     policy: str = "resilient"
     policy_opts: dict[str, Any] = field(default_factory=dict)
-    fallback: str | None = None  # None: default_fallback(policy)
+    fallback: str | None = None  # None: default_fallback(policy, mission)
     duration: float = 60.0  # mission seconds, then stop
     start_at: float | None = None  # mission t = 0 at this time on the agent's clock (None: at start)
     clock_offset: float = 0.0  # the agent's clock = unix time + clock_offset
@@ -154,11 +154,13 @@ class AgentCore:
         self.sync = TimeSyncFilter()
         self.sinr = SinrMonitor(cfg.sinr_enabled, cfg.sinr_timeout, start=now)
         self.policy = make_policy(cfg.policy, **cfg.policy_opts)
-        self.planner = FallbackPlanner(cfg.mission, cfg.fallback or default_fallback(cfg.policy))
+        self.planner = FallbackPlanner(cfg.mission, cfg.fallback or default_fallback(cfg.policy, cfg.mission))
         self.pid = PositionPid(p=cfg.vehicle)
         self.t0 = now if cfg.start_at is None else cfg.start_at
         self.vehicle: VehicleIO = vehicle if vehicle is not None else sim_vehicle(cfg, now)
         self.x_meas: Vec = hover_state(cfg.mission.reference(0.0).p)  # until the first measurement
+        # the flight starts onboard: the fallback target applies until the edge engages (hold: hover at the start)
+        self.planner.engage(0.0, self.x_meas[:3])
         self.t_sim = now
         self.commands: list[CommandRecord] | None = [] if record_commands else None
         self.sync_rtts: list[tuple[float, float]] = []  # (t, rtt) of each time-sync sample, with record_commands

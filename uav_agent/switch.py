@@ -31,6 +31,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from uav_agent import sinr as sinr_mod
+from uavedge.missions import Mission
 from uavedge.params import E_TH_M, MPC_DT_S, S_TH_DB
 from uavedge.telemetry import Mode, Reason
 
@@ -265,6 +266,10 @@ def make_policy(name: str, **opts: Any) -> Policy:
     raise ValueError(f"--policy: unknown policy {name!r}; choose one of {', '.join(POLICIES)}")
 
 
-def default_fallback(policy: str) -> str:
-    """``home`` for the paper policy (reproduces Fig. 4), ``continue`` otherwise."""
+def default_fallback(policy: str, mission: Mission | None = None) -> str:
+    """``hold`` for a mission with keep-out zones (the onboard PID knows nothing of them: it hovers where the switch
+    happened, the paper's safe hover, rather than fly the reference through a zone); ``home`` for the paper policy
+    (reproduces Fig. 4); ``continue`` otherwise."""
+    if mission is not None and mission.zones:
+        return "hold"
     return "home" if policy == "paper" else "continue"

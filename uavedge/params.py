@@ -23,6 +23,11 @@ P_HOME = (0.0, 4.0, 0.8)  # p_home = [0, 4, 0.8], the circle's centre (Fig. 4 ca
 MPC_DT_S = 0.05  # 20 Hz: f_exec of the paper's Eq. 9; the LTU NMPC runs at 20 Hz
 MPC_HORIZON = 40  # N = 40 (LTU NMPC code for this model): a 2 s look-ahead
 
+# Keep-out zones (missions' vertical cylinders), soft constraints of the edge's MPC with an exact penalty
+KEEPOUT_MARGIN_M = 0.15  # the MPC keeps the UAV's centre this far outside a zone (its size and its tracking error)
+KEEPOUT_RHO = 400.0  # exact (L1) penalty per m of violation per stage: above the constraint's multipliers
+KEEPOUT_MU = 10.0  # a small quadratic on the slack, for the QP's conditioning
+
 
 @dataclass(frozen=True)
 class VehicleParams:
