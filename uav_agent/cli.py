@@ -1,7 +1,10 @@
-"""``uavedge uav fly``: the UAV agent service (simulated vehicle, onboard PID, KPI monitor, switch)."""
+"""``uavedge uav fly``: the UAV agent service (simulated or real vehicle, onboard PID, KPI monitor, switch), and
+``uavedge uav sim-autopilot``: the simulator behind a MAVLink endpoint, for ``uav fly --vehicle mavlink:...``."""
 
 from __future__ import annotations
 
+import contextlib
+import dataclasses
 import json
 import sys
 import time
@@ -15,12 +18,18 @@ from uav_agent.sim import PLANTS, VICON_ATT_STD, VICON_POS_STD, VICON_VEL_STD
 from uav_agent.sinr import SILENT_TIMEOUT_S
 from uavedge import flags
 from uavedge.keys import KeyError_, load_key
-from uavedge.missions import MISSIONS, by_name
+from uavedge.missions import MISSIONS, load_mission
 from uavedge.runtime import run
 from uavedge.stats import setup_logging
 
 if TYPE_CHECKING:
     from uav_agent.agent import AgentConfig
+    from uav_agent.client import TelemetrySink
+    from uav_agent.drivers import VehicleSpec
+    from uav_agent.sim import Wind
+    from uavedge.params import VehicleParams
+
+LOG_FORMATS = {"": "csv", ".csv": "csv", ".mcap": "mcap"}  # by suffix; '-' is CSV on stdout
 
 app = typer.Typer(
     no_args_is_help=True,
@@ -30,6 +39,67 @@ app = typer.Typer(
 )
 
 
+def _log_format(path: Path) -> str:
+    """The telemetry format of a ``--log`` path (by its suffix); a usage error naming --log otherwise."""
+    if str(path) == "-":
+        return "csv"
+    fmt = LOG_FORMATS.get(path.suffix.lower())
+    if fmt is None:
+        flags.fail(
+            "--log", f"unknown format {path.suffix!r} of {str(path)!r}: use .csv or .mcap ('-' for CSV on stdout)"
+        )
+    if fmt == "mcap":
+        import importlib.util
+
+        if importlib.util.find_spec("mcap") is None:
+            flags.fail("--log", f"{str(path)!r}: MCAP telemetry needs the mcap package: pip install 'uavedge[mcap]'")
+    return fmt
+
+
+def _signing_key(path: Path | None, flag: str) -> bytes | None:
+    """A MAVLink 2 signing secret: a key file of 64 hex characters (``uavedge keygen PATH`` writes one)."""
+    if path is None:
+        return None
+    from uav_agent.mavlink import SIGNING_KEY_BYTES
+
+    try:
+        key = load_key(path)
+    except KeyError_ as exc:
+        flags.fail(flag, str(exc))
+    if len(key) != SIGNING_KEY_BYTES:
+        flags.fail(flag, f"a MAVLink 2 signing key has {SIGNING_KEY_BYTES} bytes (64 hex characters), got {len(key)}")
+    return key
+
+
+def _vehicle_spec(vehicle: str, autopilot: str, hover_thrust: float | None, signing_key: Path | None) -> VehicleSpec:
+    """``--vehicle`` and the flags that go with it, checked; every complaint names its flag."""
+    from uav_agent.crazyflie import THRUST_MAX, THRUST_MIN
+    from uav_agent.drivers import AUTOPILOTS, missing_extra, parse_vehicle
+
+    try:
+        spec = parse_vehicle(vehicle)
+    except ValueError as exc:
+        flags.fail("--vehicle", str(exc))
+    missing = missing_extra(spec.kind)
+    if missing:
+        flags.fail("--vehicle", missing)
+    flags.choice(autopilot, "--autopilot", AUTOPILOTS)
+    if autopilot != "auto" and spec.kind != "mavlink":
+        flags.fail("--autopilot", "only with --vehicle mavlink:ENDPOINT")
+    if signing_key is not None and spec.kind != "mavlink":
+        flags.fail("--signing-key", "MAVLink 2 signing: only with --vehicle mavlink:ENDPOINT")
+    if hover_thrust is not None:
+        if spec.kind == "mavlink":
+            flags.in_range(hover_thrust, "--hover-thrust", 0.01, 1.0, "(normalised thrust, as MPC_THR_HOVER)")
+        elif spec.kind == "crazyflie":
+            flags.in_range(hover_thrust, "--hover-thrust", THRUST_MIN, THRUST_MAX, "(cflib thrust)")
+        else:
+            flags.fail("--hover-thrust", "only with a real vehicle (--vehicle mavlink:... or crazyflie:...)")
+    return dataclasses.replace(
+        spec, autopilot=autopilot, hover_thrust=hover_thrust, signing_key=_signing_key(signing_key, "--signing-key")
+    )
+
+
 def _vec3(value: str, flag: str) -> tuple[float, float, float]:
     try:
         parts = tuple(float(v) for v in value.split(","))
@@ -37,7 +107,25 @@ def _vec3(value: str, flag: str) -> tuple[float, float, float]:
         parts = ()
     if len(parts) != 3:
         raise typer.BadParameter(f"expected X,Y,Z in m/s, got {value!r}", param_hint=flag)
-    return parts  # type: ignore[return-value]
+    return (parts[0], parts[1], parts[2])
+
+
+def _plant_flags(
+    plant: str, gust: float | None, plant_mismatch: float | None, wind: str | None
+) -> tuple[Wind | None, VehicleParams | None]:
+    """The simulated vehicle's flags (``--plant``, ``--gust``, ``--plant-mismatch``, ``--wind``), checked:
+    the wind and the plant's parameters (None: exactly the model)."""
+    from uav_agent.sim import Wind, mismatched
+    from uavedge.params import CRAZYFLIE
+
+    flags.choice(plant, "--plant", PLANTS)
+    gust_std = PLANTS[plant].gust_std if gust is None else flags.positive(gust, "--gust", allow_zero=True)
+    mismatch = PLANTS[plant].mismatch if plant_mismatch is None else plant_mismatch
+    flags.in_range(mismatch, "--plant-mismatch", 0.0, 1.0)
+    wind_obj = None
+    if wind is not None or gust_std > 0:
+        wind_obj = Wind(mean=_vec3(wind, "--wind") if wind else (0.0, 0.0, 0.0), gust_std=gust_std)
+    return wind_obj, (mismatched(CRAZYFLIE, mismatch) if mismatch else None)
 
 
 @app.command("fly")
@@ -56,7 +144,12 @@ def fly(
         "Without it the SINR is unknown and the SINR switch stays "
         "closed; with it, a feed silent for --sinr-timeout is bad signal.",
     ),
-    mission: str = typer.Option("circle", "--mission", help=f"Mission: {', '.join(MISSIONS)}."),
+    mission: str = typer.Option(
+        "circle",
+        "--mission",
+        help=f"Mission: {', '.join(MISSIONS)}, or the path of a .json/.toml mission spec (kind, its fields, and "
+        "optional keep-out zones: [{center: [x, y], radius: r}]).",
+    ),
     policy: str = typer.Option(
         "resilient",
         "--policy",
@@ -66,12 +159,40 @@ def fly(
         None,
         "--fallback",
         help="Onboard target: continue (fly the mission with the PID), home "
-        "(p_home, as the paper's Fig. 4) or hold. Default: home for "
-        "--policy paper, continue otherwise.",
+        "(p_home, as the paper's Fig. 4) or hold. Default: hold for a mission with keep-out zones (the PID knows "
+        "nothing of them), home for --policy paper, continue otherwise.",
     ),
     duration: float = typer.Option(60.0, "--duration", help="Mission seconds to fly, then stop."),
-    log_file: Path | None = typer.Option(
-        None, "--log", help="Telemetry CSV, one row per control tick ('-' for stdout)."
+    log_files: list[Path] | None = typer.Option(
+        None,
+        "--log",
+        help="Telemetry, one row per control tick: FILE.csv (CSV), FILE.mcap (MCAP, Foxglove-ready channels) or "
+        "'-' (CSV on stdout). May be given more than once; the suffix picks the format.",
+    ),
+    vehicle: str = typer.Option(
+        "sim",
+        "--vehicle",
+        help="What flies: sim (the simulator, default), mavlink:ENDPOINT (a PX4 or ArduPilot autopilot, e.g. "
+        "mavlink:udpin:0.0.0.0:14540) or crazyflie:URI (e.g. crazyflie:radio://0/80/2M/E7E7E7E7E7). With a real "
+        "vehicle the simulator flags (--plant, --wind, --gust, --noise) do not apply. See docs/vehicles.md.",
+    ),
+    autopilot: str = typer.Option(
+        "auto",
+        "--autopilot",
+        help="mavlink: whose conventions, px4 (offboard) or ardupilot (guided); auto: from the autopilot's HEARTBEAT.",
+    ),
+    hover_thrust: float | None = typer.Option(
+        None,
+        "--hover-thrust",
+        help="The vehicle's hover command, through which thrust maps linearly: mavlink a normalised thrust "
+        "(default: the autopilot's MPC_THR_HOVER / MOT_THST_HOVER, read over MAVLink); crazyflie a cflib thrust "
+        "in 10001-60000 (default 36000, the firmware's hover base thrust).",
+    ),
+    signing_key: Path | None = typer.Option(
+        None,
+        "--signing-key",
+        help="mavlink: sign every message with this MAVLink 2 secret and accept only signed ones (a key file of "
+        "64 hex characters; `uavedge keygen PATH` writes one).",
     ),
     uav_id: str = typer.Option("uav1", "--uav-id", help="This UAV's id (1-64 characters)."),
     start_at: float | None = typer.Option(
@@ -136,9 +257,7 @@ def fly(
     from uav_agent.agent import KPI_SPEEDS, AgentConfig
     from uav_agent.kpi import LATENCIES
     from uav_agent.planner import TARGETS
-    from uav_agent.sim import Wind, mismatched
     from uav_agent.switch import POLICIES
-    from uavedge.params import CRAZYFLIE
 
     setup_logging(log_level)
     edge_addr = flags.hostport_flag(edge, "--edge")
@@ -147,7 +266,7 @@ def fly(
     if kpi_port is not None:
         flags.in_range(kpi_port, "--kpi-port", 0, 65535)
     try:
-        mission_obj = by_name(mission)
+        mission_obj = load_mission(mission)
     except ValueError as exc:
         flags.fail("--mission", str(exc))
     flags.choice(policy, "--policy", POLICIES)
@@ -160,10 +279,7 @@ def fly(
     flags.positive(duration, "--duration")
     flags.positive(stale_bound, "--stale-bound")
     flags.positive(sinr_timeout, "--sinr-timeout")
-    flags.choice(plant, "--plant", PLANTS)
-    gust = PLANTS[plant].gust_std if gust is None else flags.positive(gust, "--gust", allow_zero=True)
-    mismatch = PLANTS[plant].mismatch if plant_mismatch is None else plant_mismatch
-    flags.in_range(mismatch, "--plant-mismatch", 0.0, 1.0)
+    wind_obj, plant_params = _plant_flags(plant, gust, plant_mismatch, wind)
     for name, val in (
         ("--deadline", deadline),
         ("--timeout", timeout),
@@ -176,9 +292,12 @@ def fly(
         flags.positive(dwell, "--dwell", allow_zero=True)
     flags.in_range(sensor_rate, "--sensor-rate", 1, 1000, "Hz")
     flags.in_range(control_rate, "--control-rate", 1, 1000, "Hz")
-    wind_obj = None
-    if wind is not None or gust > 0:
-        wind_obj = Wind(mean=_vec3(wind, "--wind") if wind else (0.0, 0.0, 0.0), gust_std=gust)
+    logs = list(log_files or [])
+    for path in logs:
+        _log_format(path)
+    if sum(str(p) == "-" for p in logs) > 1:
+        flags.fail("--log", "'-' (stdout) given more than once")
+    spec = _vehicle_spec(vehicle, autopilot, hover_thrust, signing_key)
     try:
         key = load_key(key_file)
     except KeyError_ as exc:
@@ -207,12 +326,31 @@ def fly(
         pos_noise=VICON_POS_STD if noise else 0.0,
         vel_noise=VICON_VEL_STD if noise else 0.0,
         att_noise=VICON_ATT_STD if noise else 0.0,
-        plant=mismatched(CRAZYFLIE, mismatch) if mismatch else None,
+        plant=plant_params,
         seed=seed,
     )
     if rate_hz:
         cfg.t_exec = 1.0 / rate_hz
-    raise typer.Exit(_run(cfg, key, edge_addr, bind_addr, kpi_port, log_file))
+    raise typer.Exit(_run(cfg, key, edge_addr, bind_addr, kpi_port, logs, spec))
+
+
+def _open_logs(stack: contextlib.ExitStack, paths: list[Path]) -> list[TelemetrySink]:
+    """One sink per ``--log`` (opened now, closed, and an MCAP file finished, when ``stack`` closes)."""
+    from uav_agent.telemetry import CsvLog
+
+    sinks: list[TelemetrySink] = []
+    for path in paths:
+        if str(path) == "-":
+            sinks.append(CsvLog(sys.stdout))
+        elif _log_format(path) == "mcap":
+            from uav_agent.mcap_log import McapLog
+
+            mcap = McapLog(stack.enter_context(open(path, "wb")))  # noqa: SIM115 - closed by the stack
+            stack.callback(mcap.close)
+            sinks.append(mcap)
+        else:
+            sinks.append(CsvLog(stack.enter_context(open(path, "w", newline=""))))  # noqa: SIM115
+    return sinks
 
 
 def _run(
@@ -221,29 +359,36 @@ def _run(
     edge_addr: tuple[str, int],
     bind_addr: tuple[str, int] | None,
     kpi_port: int | None,
-    log_file: Path | None,
+    log_files: list[Path],
+    spec: VehicleSpec,
 ) -> int:
     from uav_agent.client import run_agent
+    from uav_agent.drivers import VehicleError
 
     def ready(info: dict[str, Any]) -> None:
         sys.stderr.write(json.dumps(info) + "\n")
         sys.stderr.flush()
 
-    stream = None
-    try:
-        if log_file is not None:
-            stream = sys.stdout if str(log_file) == "-" else open(log_file, "w", newline="")  # noqa: SIM115 - closed below
+    with contextlib.ExitStack() as stack:
+        try:
+            sinks = _open_logs(stack, log_files)
+        except OSError as exc:
+            typer.echo(f"error: --log: cannot open: {exc}", err=True)
+            return 1
         try:
             result = run(
-                run_agent(cfg, key, edge_addr, bind=bind_addr, kpi_port=kpi_port, log_stream=stream, ready=ready)
+                run_agent(cfg, key, edge_addr, bind=bind_addr, kpi_port=kpi_port, logs=sinks, ready=ready, vehicle=spec)
             )
+        except VehicleError as exc:
+            typer.echo(f"error: {exc}", err=True)
+            return 1
         except OSError as exc:
             typer.echo(f"error: cannot open socket: {exc}", err=True)
             return 1
-    finally:
-        if stream is not None and stream is not sys.stdout:
-            stream.close()
     core = result.core
+    extra: dict[str, Any] = {"vehicle": result.vehicle, "setpoints_tx": result.setpoints_tx}
+    if result.vehicle_stats:
+        extra["vehicle_stats"] = result.vehicle_stats
     core.stats.emit(
         policy=cfg.policy,
         uav_id=cfg.uav_id,
@@ -253,5 +398,124 @@ def _run(
         max_error_m=result.max_error_m,
         signal=result.stopped_by_signal,
         mode=core.mode,
+        **extra,
     )
     return 0
+
+
+@app.command("sim-autopilot")
+def sim_autopilot(
+    mavlink: str = typer.Option(
+        ...,
+        "--mavlink",
+        help="The MAVLink endpoint: udpout:HOST:PORT (send to an agent listening with "
+        "--vehicle mavlink:udpin:HOST:PORT) or udpin:HOST:PORT (listen; answer whoever speaks).",
+    ),
+    rate: float = typer.Option(50.0, "--rate", help="Odometry rate (the sensor rate), Hz."),
+    signing_key: Path | None = typer.Option(
+        None,
+        "--signing-key",
+        help="Sign every message with this MAVLink 2 secret and drop unsigned or badly signed ones "
+        "(64 hex characters; `uavedge keygen PATH`).",
+    ),
+    seed: int | None = typer.Option(None, "--seed", help="Seed of the sensor noise and wind (as `uav fly --seed`)."),
+    mission: str = typer.Option("circle", "--mission", help="Start hovering at this mission's start point."),
+    start_at: float | None = typer.Option(
+        None,
+        "--start-at",
+        help="Unix time of mission t = 0 (give the agent's): gusts and sensor noise are functions of the seed and "
+        "the mission time, so the same --seed and --start-at give the simulator flight's (default: now).",
+    ),
+    autopilot: str = typer.Option(
+        "px4", "--autopilot", help="Act as px4 (offboard, MPC_THR_HOVER) or ardupilot (guided, MOT_THST_HOVER)."
+    ),
+    hover_thrust: float | None = typer.Option(
+        None, "--hover-thrust", help="The hover parameter it reports and applies (default 0.5 PX4, 0.35 ArduPilot)."
+    ),
+    odometry: str | None = typer.Option(
+        None,
+        "--odometry",
+        help="odometry (ODOMETRY, velocity in the body frame; PX4's default here) or local-position "
+        "(LOCAL_POSITION_NED + ATTITUDE; ArduPilot's default here).",
+    ),
+    offboard_timeout: float = typer.Option(
+        1.0,
+        "--offboard-timeout",
+        help="Hold position after this long without a setpoint (s), as PX4's COM_OF_LOSS_T (default 1).",
+    ),
+    wind: str | None = typer.Option(None, "--wind", help="Steady wind X,Y,Z in m/s (default: none)."),
+    plant: str = typer.Option(
+        "ideal",
+        "--plant",
+        help="The simulated vehicle: " + "; ".join(f"'{k}': {v.about}" for k, v in PLANTS.items()) + ".",
+    ),
+    gust: float | None = typer.Option(None, "--gust", help="Wind gust standard deviation, m/s (default: the plant's)."),
+    plant_mismatch: float | None = typer.Option(
+        None, "--plant-mismatch", help="Attitude time constants x(1+F), drag x(1+2F) (default: the plant's)."
+    ),
+    noise: bool = typer.Option(True, "--noise/--no-noise", help="Vicon-like odometry noise (2 mm, 5 mm/s)."),
+    log_level: str = typer.Option("WARNING", "--log-level", help="Logging level (stderr)."),
+) -> None:
+    """Our simulated vehicle behind a MAVLink endpoint, as a PX4 or ArduPilot autopilot: HEARTBEAT at 1 Hz,
+    odometry in NED at --rate, SET_ATTITUDE_TARGET applied, parameters answered. Runs until SIGTERM/SIGINT;
+    a ready JSON line on start, the stats JSON line (setpoints_rx, ...) on exit (stderr)."""
+    from uav_agent.agent import AgentConfig
+    from uav_agent.drivers import missing_extra
+    from uav_agent.mavlink import parse_endpoint
+    from uav_agent.sim_autopilot import ODOMETRY_FORMS, build, run_sim_autopilot
+
+    setup_logging(log_level)
+    missing = missing_extra("mavlink")
+    if missing:
+        flags.fail("--mavlink", missing.replace("--vehicle mavlink:...", "sim-autopilot"))
+    try:
+        endpoint = parse_endpoint(mavlink)
+    except ValueError as exc:
+        flags.fail("--mavlink", str(exc))
+    flags.in_range(rate, "--rate", 1, 1000, "Hz")
+    try:
+        mission_obj = load_mission(mission)
+    except ValueError as exc:
+        flags.fail("--mission", str(exc))
+    flags.choice(autopilot, "--autopilot", ("px4", "ardupilot"))
+    if hover_thrust is not None:
+        flags.in_range(hover_thrust, "--hover-thrust", 0.01, 1.0, "(normalised thrust)")
+    if odometry is not None:
+        flags.choice(odometry, "--odometry", ODOMETRY_FORMS)
+    flags.positive(offboard_timeout, "--offboard-timeout")
+    if start_at is not None and start_at - time.time() > 3600:
+        flags.fail("--start-at", "more than an hour in the future")
+    wind_obj, plant_params = _plant_flags(plant, gust, plant_mismatch, wind)
+    key = _signing_key(signing_key, "--signing-key")
+    cfg = AgentConfig(
+        mission=mission_obj,
+        sensor_rate=rate,
+        wind=wind_obj,
+        pos_noise=VICON_POS_STD if noise else 0.0,
+        vel_noise=VICON_VEL_STD if noise else 0.0,
+        att_noise=VICON_ATT_STD if noise else 0.0,
+        plant=plant_params,
+        seed=seed,
+        start_at=start_at,
+    )
+    core = build(
+        time.time(),
+        cfg=cfg,
+        kind=autopilot,
+        hover_thrust=hover_thrust,
+        odometry=odometry,
+        signing_key=key,
+        offboard_timeout=offboard_timeout,
+    )
+
+    def ready(info: dict[str, Any]) -> None:
+        sys.stderr.write(json.dumps(info) + "\n")
+        sys.stderr.flush()
+
+    try:
+        stats = run(run_sim_autopilot(core, endpoint, ready=ready))
+    except OSError as exc:
+        typer.echo(f"error: --mavlink {endpoint}: cannot open socket: {exc}", err=True)
+        raise typer.Exit(1) from None
+    sys.stderr.write(json.dumps(stats) + "\n")
+    sys.stderr.flush()

@@ -1,6 +1,7 @@
 """The asyncio shell around :class:`AgentCore`: one UDP socket to the edge, an optional modem KPI feed socket
-on 127.0.0.1, a fixed-rate ticker, the telemetry CSV, clean stop on SIGTERM/SIGINT. It only moves datagrams
-and fires timers; every decision is the core's.
+on 127.0.0.1, a fixed-rate ticker, the telemetry logs (CSV, MCAP), clean stop on SIGTERM/SIGINT, and with a
+real vehicle (``vehicle=``, see :mod:`uav_agent.drivers`) its driver, flushed after every step of the core. It
+only moves datagrams and fires timers; every decision is the core's.
 """
 
 from __future__ import annotations
@@ -12,12 +13,14 @@ import logging
 import math
 import socket
 import time
-from collections.abc import Callable
-from dataclasses import dataclass
-from typing import Any, TextIO
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any, Protocol, TextIO
 
 from uav_agent.agent import AgentConfig, AgentCore
+from uav_agent.drivers import Driver, VehicleSpec, make_driver
 from uav_agent.telemetry import CsvLog
+from uavedge.model import hover_state
 from uavedge.runtime import on_stop_signals
 
 log = logging.getLogger("uav_agent")
@@ -48,6 +51,16 @@ class _Datagrams(asyncio.DatagramProtocol):
         log.debug("socket error: %s", exc)
 
 
+class TelemetrySink(Protocol):
+    """A telemetry log: :class:`uav_agent.telemetry.CsvLog`, :class:`uav_agent.mcap_log.McapLog`."""
+
+    rows: int
+
+    def write(self, row: Mapping[str, Any]) -> None: ...
+
+    def flush(self) -> None: ...
+
+
 @dataclass
 class RunResult:
     core: AgentCore
@@ -55,6 +68,9 @@ class RunResult:
     stopped_by_signal: bool
     rmse_m: float | None
     max_error_m: float | None
+    vehicle: str = "sim"
+    setpoints_tx: int = 0  # setpoints handed to the vehicle (sent to a real one; applied by the simulator)
+    vehicle_stats: dict[str, int] = field(default_factory=dict)  # a real vehicle's driver and adapter counters
 
 
 class _Tracker:
@@ -104,10 +120,14 @@ async def run_agent(
     install_signals: bool = True,
     record_commands: bool = False,
     on_core: Callable[[AgentCore], None] | None = None,
+    logs: Sequence[TelemetrySink] = (),
+    vehicle: VehicleSpec | None = None,
 ) -> RunResult:
     """Fly one mission against the edge at ``edge``; returns when the mission's duration has elapsed or on
     SIGTERM/SIGINT (or when ``stop`` is set). ``on_core`` sees the agent core once it exists (tests and benches
-    read its counters while it flies)."""
+    read its counters while it flies). Telemetry goes to ``log_stream`` (CSV) and to every sink in ``logs``.
+    ``vehicle`` (default: the simulator) selects a real vehicle; its driver is started before the core and
+    closed on the way out (:class:`uav_agent.drivers.VehicleError` if it cannot be reached)."""
     stop = stop or asyncio.Event()
     by_signal = False
 
@@ -119,7 +139,11 @@ async def run_agent(
     with contextlib.ExitStack() as stack:
         if install_signals:
             stack.enter_context(on_stop_signals(on_signal))
-        result = await _fly(cfg, key, edge, bind, kpi_port, log_stream, ready, stop, record_commands, on_core)
+        sinks: list[TelemetrySink] = [CsvLog(log_stream)] if log_stream is not None else []
+        sinks += list(logs)
+        result = await _fly(
+            cfg, key, edge, bind, kpi_port, sinks, ready, stop, record_commands, on_core, vehicle or VehicleSpec()
+        )
     result.stopped_by_signal = by_signal
     return result
 
@@ -130,24 +154,70 @@ async def _fly(
     edge: tuple[str, int],
     bind: tuple[str, int] | None,
     kpi_port: int | None,
-    log_stream: TextIO | None,
+    sinks: list[TelemetrySink],
     ready: Callable[[dict[str, Any]], None] | None,
     stop: asyncio.Event,
     record_commands: bool,
     on_core: Callable[[AgentCore], None] | None,
+    spec: VehicleSpec,
 ) -> RunResult:
     loop = asyncio.get_running_loop()
     clock = AgentClock(cfg.clock_offset)
     if cfg.start_at is not None:  # unix time -> the agent's clock
         cfg = dataclasses.replace(cfg, start_at=cfg.start_at + cfg.clock_offset)
     resolved = await _resolve(edge[0], edge[1], stop)
-    core = AgentCore(cfg, key, clock.now(), record_commands=record_commands)
+    x0 = hover_state(cfg.mission.reference(0.0).p)  # what a real vehicle's adapter reports until it hears one
+    driver = make_driver(spec, clock.now, x0, cfg.sensor_rate, cfg.clock_offset)
+    if driver is not None and resolved is not None:
+        await driver.start()
+    try:
+        return await _fly_with(
+            cfg,
+            key,
+            edge,
+            bind,
+            kpi_port,
+            sinks,
+            ready,
+            stop,
+            record_commands,
+            on_core,
+            spec,
+            loop,
+            clock,
+            resolved,
+            driver,
+        )
+    finally:
+        if driver is not None:
+            await driver.close()
+
+
+async def _fly_with(
+    cfg: AgentConfig,
+    key: bytes,
+    edge: tuple[str, int],
+    bind: tuple[str, int] | None,
+    kpi_port: int | None,
+    sinks: list[TelemetrySink],
+    ready: Callable[[dict[str, Any]], None] | None,
+    stop: asyncio.Event,
+    record_commands: bool,
+    on_core: Callable[[AgentCore], None] | None,
+    spec: VehicleSpec,
+    loop: asyncio.AbstractEventLoop,
+    clock: AgentClock,
+    resolved: tuple[Any, int] | None,
+    driver: Driver | None,
+) -> RunResult:
+    core = AgentCore(
+        cfg, key, clock.now(), vehicle=driver.vehicle if driver is not None else None, record_commands=record_commands
+    )
     if on_core is not None:
         on_core(core)
     tracker = _Tracker(cfg.mission.lead_in_s)
-    csv = CsvLog(log_stream) if log_stream is not None else None
     if resolved is None:
-        return RunResult(core, 0, False, None, None)
+        return RunResult(core, 0, False, None, None, vehicle=str(spec))
     edge_addr, family = resolved
     if bind is None:
         bind = ("::", 0) if family == socket.AF_INET6 else ("0.0.0.0", 0)
@@ -168,6 +238,7 @@ async def _fly(
             "edge": f"{edge[0]}:{edge[1]}",
             "epoch": core.sealer.epoch,
             "policy": cfg.policy,
+            **(driver.info() if driver is not None else {"vehicle": str(spec)}),
         }
         if feed_transport is not None:
             fl = feed_transport.get_extra_info("sockname")
@@ -191,13 +262,15 @@ async def _fly(
             out, row = core.step(now)
             for d in out:
                 send(d)
+            if driver is not None:
+                driver.flush(now)
             if row is not None and row["t"] >= 0:
                 tracker.add(row)
                 n_rows += 1
-                if csv is not None:
-                    csv.write(row)
+                for sink in sinks:
+                    sink.write(row)
                     if n_rows % 50 == 0:
-                        csv.flush()
+                        sink.flush()
             next_t += period
             delay = next_t - loop.time()
             if delay < -0.5:  # fell far behind (suspended?): do not burst to catch up
@@ -210,9 +283,18 @@ async def _fly(
                 await asyncio.sleep(0)
         send(core.bye(clock.now()))
     finally:
-        if csv is not None:
-            csv.flush()
+        for sink in sinks:
+            sink.flush()
         transport.close()
         if feed_transport is not None:
             feed_transport.close()
-    return RunResult(core, csv.rows if csv else n_rows, False, tracker.rmse(), tracker.max if tracker.n else None)
+    return RunResult(
+        core,
+        sinks[0].rows if sinks else n_rows,
+        False,
+        tracker.rmse(),
+        tracker.max if tracker.n else None,
+        vehicle=str(spec),
+        setpoints_tx=driver.setpoints_tx if driver is not None else core.stats["ticks"],
+        vehicle_stats=driver.stats() if driver is not None else {},
+    )
