@@ -20,7 +20,7 @@ from uavedge.arrays import Addr, Vec
 from uavedge.missions import Mission, from_spec
 from uavedge.model import hover_state
 from uavedge.params import CRAZYFLIE, MPC_DT_S, VehicleParams
-from uavedge.wire import Message
+from uavedge.wire import Message, pack_plan
 
 MIN_RATE_HZ, MAX_RATE_HZ = 1.0, 100.0
 
@@ -158,7 +158,7 @@ class Session:
             "t_mission": job.t_mission,
         }
         if send_plan:
-            body["plan"] = [[float(v) for v in row] for row in solution.plan]
+            body["plan"] = pack_plan(solution.plan)
         return body
 
     def solve_aborted(self) -> None:

@@ -37,6 +37,7 @@ if TYPE_CHECKING:
     from edge_service.control import Controller
     from uavedge.missions import Mission
 
+UDP_IP_HEADER_BYTES = 28
 DEADLINE_TARGET = 0.01  # < 1% missed deadlines
 
 
@@ -202,7 +203,11 @@ async def _drive(port: int, key: bytes, uavs: int, seconds: float, warmup: float
     lat: list[float] = []
     rtt: list[float] = []
     n_cmds = n_bad = 0
+    state_b = state_n = cmd_b = cmd_n = 0
     for res in results:
+        st = res.core.stats
+        state_b, state_n = state_b + st["state_bytes_tx"], state_n + st["states_tx"]
+        cmd_b, cmd_n = cmd_b + st["command_bytes_rx"], cmd_n + st["commands_rx"]
         cmds = res.core.commands or []
         window = [c for c in cmds if t0 <= c.t_arrival <= t1]
         good = [c.t_arrival for c in window if c.status == "ok"]
@@ -216,6 +221,12 @@ async def _drive(port: int, key: bytes, uavs: int, seconds: float, warmup: float
 
     def pct(xs: list[float], q: float, scale: float = 1.0, nd: int = 3) -> float | None:
         return round(scale * float(np.percentile(xs, q)), nd) if xs else None
+
+    state_bytes = state_b / state_n if state_n else None
+    cmd_bytes = cmd_b / cmd_n if cmd_n else None
+
+    def kbit_s(size: float | None, hz: float) -> float | None:  # with the UDP and IPv4 headers (28 bytes)
+        return None if size is None else round((size + UDP_IP_HEADER_BYTES) * 8 * hz / 1e3, 1)
 
     return {
         "uavs": uavs,
@@ -231,6 +242,10 @@ async def _drive(port: int, key: bytes, uavs: int, seconds: float, warmup: float
         "latency_ms_p99": pct(lat, 99, 1e3, 2),
         "time_sync_rtt_ms_p50": pct(rtt, 50, 1e3),
         "time_sync_rtt_ms_p99": pct(rtt, 99, 1e3),
+        "state_bytes": None if state_bytes is None else round(state_bytes, 1),
+        "command_bytes": None if cmd_bytes is None else round(cmd_bytes, 1),
+        "state_kbit_s_per_uav": kbit_s(state_bytes, rate),
+        "command_kbit_s_per_uav": kbit_s(cmd_bytes, rate),
     }
 
 
@@ -254,7 +269,6 @@ def bench_edge(uavs: int, seconds: float, solver: str = "rti", horizon: int = 40
             solver,
             "--horizon",
             str(horizon),
-            "--no-plan",
         ]
         proc = subprocess.Popen(cmd, stderr=subprocess.PIPE, text=True)
         try:
@@ -367,6 +381,13 @@ def format_edge(r: dict) -> str:
             f"{x['latency_ms_p50'] or 0:>8.2f} {x['latency_ms_p99'] or 0:>8.2f} "
             f"{x.get('time_sync_rtt_ms_p99') or 0:>13.3f} {'yes' if x['meets_target'] else 'no':>4}"
         )
+    for x in runs:
+        if x.get("command_bytes"):
+            lines.append(
+                f"M = {x['uavs']}: command {x['command_bytes']:.0f} B ({x['command_kbit_s_per_uav']} kbit/s per "
+                f"UAV), state {x['state_bytes']:.0f} B ({x['state_kbit_s_per_uav']} kbit/s per UAV), with "
+                f"UDP/IP headers"
+            )
     for x in runs:
         cpu = (x.get("edge") or {}).get("cpu_ms_per_command")
         if cpu:

@@ -12,7 +12,7 @@ from edge_service.session import SkipReason
 from uavedge.missions import by_name
 from uavedge.params import CRAZYFLIE, P_HOME
 from uavedge.stats import BASE_COUNTERS
-from uavedge.wire import EDGE_TO_UAV, REJECT_REASONS, Opener, Sealer
+from uavedge.wire import EDGE_TO_UAV, REJECT_REASONS, Opener, Sealer, pack_state
 
 KEY = bytes(range(32, 64))
 ADDR = ("10.0.0.7", 4242)
@@ -42,7 +42,7 @@ def opened(sends):
 
 
 def state_body(t, x=None, t_mission=0.0, offset=0.0):
-    return {"x": list(x if x is not None else [*P_HOME, 0, 0, 0, 0, 0]), "t_capture": t, "t_mission": t_mission,
+    return {"x": pack_state(x if x is not None else [*P_HOME, 0, 0, 0, 0, 0]), "t_capture": t, "t_mission": t_mission,
             "offset": offset}  # fmt: skip
 
 

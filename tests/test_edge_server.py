@@ -14,7 +14,7 @@ from edge_service.control import Solution
 from edge_service.server import EdgeConfig, EdgeServer
 from uavedge.missions import by_name
 from uavedge.params import CRAZYFLIE, P_HOME
-from uavedge.wire import EDGE_TO_UAV, Opener, Rejected, Sealer
+from uavedge.wire import EDGE_TO_UAV, VERSION, Opener, Rejected, Sealer, pack_state
 
 KEY = bytes(range(32, 64))
 TIMEOUT = 20.0
@@ -53,7 +53,7 @@ def hello():
 
 
 def state():
-    return {"x": [*P_HOME, 0, 0, 0, 0, 0], "t_capture": time.time(), "t_mission": 0.0, "offset": 0.0}
+    return {"x": pack_state([*P_HOME, 0, 0, 0, 0, 0]), "t_capture": time.time(), "t_mission": 0.0, "offset": 0.0}
 
 
 async def probe(port, uav_id="uav-1"):
@@ -143,14 +143,14 @@ async def test_the_timer_expires_an_idle_session():
 async def test_socket_garbage_counted_and_service_alive():
     async with Running(factory=lambda c, p, z: Hover()) as r:
         c = await probe(r.port)
-        for data in (b"UE", b"UE\x01" + b"\x00" * 40, b"\xff" * 9000, bytes(100)):
+        for data in (b"UE", b"UE" + bytes([VERSION]) + b"\x00" * 40, b"\xff" * 9000, bytes(100), b"UE\x01" + bytes(40)):
             c.transport.sendto(data)
         c.transport.sendto(Sealer(b"x" * 32, "evil").seal("hello", hello(), 0.0))
         c.send("time_sync", {"t1": 1.0})
         await c.expect("time_sync")
     s = r.server.stats
     assert s["rejected_malformed"] >= 2 and s["rejected_auth"] == 2 and s["rejected_oversized"] == 1
-    assert s["accepted"] == 1 and s["time_sync_replies"] == 1
+    assert s["accepted"] == 1 and s["time_sync_replies"] == 1 and s["rejected_version"] == 1  # an old build's
 
 
 async def test_shutdown_says_bye_to_every_session():

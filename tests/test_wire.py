@@ -15,7 +15,12 @@ OTHER = bytes(32)
 
 BODIES = {
     "hello": {"mission": {"kind": "circle"}, "rate_hz": 20.0},
-    "state": {"x": [0.0, 4.0, 0.8, 0, 0, 0, 0, 0], "t_capture": 12.5, "t_mission": 1.0, "offset": -0.25},
+    "state": {
+        "x": wire.pack_state([0.0, 4.0, 0.8, 0, 0, 0, 0, 0]),
+        "t_capture": 12.5,
+        "t_mission": 1.0,
+        "offset": -0.25,
+    },
     "time_sync": {"t1": 1.0},
     "bye": {},
     "welcome": {"echo": 77, "rate_hz": 20.0, "solver": "rti"},
@@ -28,7 +33,7 @@ BODIES = {
         "echo": 77,
         "solve_ms": 1.2,
         "status": "ok",
-        "plan": [[9.81, 0.0, 0.0]] * 40,
+        "plan": wire.pack_plan([[9.81, 0.0, 0.0]] * 40),
         "t_mission": 0.5,
     },
 }
@@ -40,16 +45,48 @@ def roundtrip(mtype, body, accept):
     return m
 
 
+DECODED = {  # what the schema check makes of the compact fields
+    "state": {**BODIES["state"], "x": [0.0, 4.0, 0.800000011920929, 0, 0, 0, 0, 0]},
+    "command": {
+        **BODIES["command"],
+        "plan": [[9.81 + e, 0.0, 0.0] for e in [wire._plan(wire.pack_plan([[9.81, 0, 0]]))[0][0] - 9.81] * 40],
+    },
+}
+
+
 @pytest.mark.parametrize("mtype", ["hello", "state", "time_sync", "bye"])
 def test_uplink_round_trip(mtype):
     m = roundtrip(mtype, BODIES[mtype], UAV_TO_EDGE)
     assert (m.type, m.uav_id, m.epoch, m.seq, m.ts) == (mtype, "uav-1", 1000, 1, 5.0)
-    assert m.body == BODIES[mtype]
+    assert m.body == DECODED.get(mtype, BODIES[mtype])
 
 
 @pytest.mark.parametrize("mtype", ["welcome", "command", "time_sync", "bye"])
 def test_downlink_round_trip(mtype):
-    assert roundtrip(mtype, BODIES[mtype], EDGE_TO_UAV).body == BODIES[mtype]
+    assert roundtrip(mtype, BODIES[mtype], EDGE_TO_UAV).body == DECODED.get(mtype, BODIES[mtype])
+
+
+def test_the_plan_travels_compactly_within_its_error_bound():
+    rng = __import__("numpy").random.default_rng(0)
+    import numpy as np
+
+    rows = np.column_stack([rng.uniform(0.3 * 9.81, 1.9 * 9.81, 200), rng.uniform(-0.3, 0.3, (200, 2))])
+    back = np.array(wire._plan(wire.pack_plan(rows)))
+    assert np.all(np.abs(back - rows) <= wire.PLAN_STEP / 2 + 1e-12)
+    body = {
+        **BODIES["command"],
+        "u": [12.3456789, -0.1234, 0.2345],
+        "plan": wire.pack_plan(rows[:40]),
+        "t_gen": 1.7e9,
+        "t_capture": 1.7e9,
+        "t_mission": 123.456,
+    }
+    data = Sealer(KEY, "edge", epoch=2**62).seal("command", body, 1.7e9, uav_id="uav-1234567890")
+    assert len(data) <= 600, len(data)  # a command with its whole plan (N = 40)
+    state = {**BODIES["state"], "t_capture": 1.7e9, "offset": 0.0123}
+    assert len(Sealer(KEY, "uav-1234567890", epoch=2**62).seal("state", state, 1.7e9)) <= 160  # was 180 (float64)
+    x = rng.uniform(-1e4, 1e4, 8)
+    np.testing.assert_allclose(wire._state_vec(wire.pack_state(x)), x, rtol=6e-8)
 
 
 def test_edge_sealer_sets_uav_id_per_message():
@@ -135,18 +172,19 @@ def _signed(payload_obj) -> bytes:
     import hashlib
     import hmac
 
-    head = b"UE\x01" + msgpack.packb(payload_obj, use_bin_type=True)
+    head = b"UE" + bytes([wire.VERSION]) + msgpack.packb(payload_obj, use_bin_type=True)
     return head + hmac.new(KEY, head, hashlib.sha256).digest()[:TAG_BYTES]
 
 
 @pytest.mark.parametrize(
     "body",
     [
-        {"x": [0.0] * 7, "t_capture": 1.0, "t_mission": 0.0},
-        {"x": [0.0] * 8, "t_capture": float("nan"), "t_mission": 0.0},
-        {"x": [0.0] * 8, "t_capture": True, "t_mission": 0.0},
-        {"x": ["a"] * 8, "t_capture": 1.0, "t_mission": 0.0},
-        {"x": [0.0] * 8, "t_mission": 0.0},
+        {"x": bytes(28), "t_capture": 1.0, "t_mission": 0.0},
+        {"x": wire.pack_state([0.0] * 8), "t_capture": float("nan"), "t_mission": 0.0},
+        {"x": wire.pack_state([0.0] * 8), "t_capture": True, "t_mission": 0.0},
+        {"x": [0.0] * 8, "t_capture": 1.0, "t_mission": 0.0},
+        {"x": wire.pack_state([float("nan")] * 8), "t_capture": 1.0, "t_mission": 0.0},
+        {"x": wire.pack_state([0.0] * 8), "t_mission": 0.0},
         [1, 2, 3],
     ],
 )

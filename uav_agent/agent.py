@@ -67,6 +67,8 @@ COUNTERS = (
     "ticks_onboard",
     "ticks_plan",
     "ticks_pid_fill",
+    "state_bytes_tx",
+    "command_bytes_rx",
 )
 
 KPI_SPEEDS = ("measured", "reference", "max")  # v of Eq. 8-9, see AgentCore._kpi_speed
@@ -200,6 +202,7 @@ class AgentCore:
             return
         self.stats.inc("accepted")
         if msg.type == wire.COMMAND:
+            self.stats.inc("command_bytes_rx", len(data))
             self._on_command(msg, now)
         elif msg.type == wire.TIME_SYNC:
             b = msg.body
@@ -301,12 +304,14 @@ class AgentCore:
         x = self.vehicle.odometry(now)
         if x is not None:
             self.x_meas = x
-            body = {"x": [float(v) for v in self.x_meas], "t_capture": now, "t_mission": t}
+            body = {"x": wire.pack_state(self.x_meas), "t_capture": now, "t_mission": t}
             off = self.offset
             if off is not None:
                 body["offset"] = off
-            out.append(self.sealer.seal(wire.STATE, body, now))
+            datagram = self.sealer.seal(wire.STATE, body, now)
+            out.append(datagram)
             self.stats.inc("states_tx")
+            self.stats.inc("state_bytes_tx", len(datagram))
         if self.kpi.since_valid(now) > self.cfg.reopen_after and self.session_open:
             self.session_open = False  # presumed lost: keep trying to reopen it
         if not self.session_open and now >= self._next_hello:

@@ -33,11 +33,13 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import msgpack
+import numpy as np
 
+from uavedge.arrays import ArrayLike
 from uavedge.params import NU, NX
 
 MAGIC = b"UE"
-VERSION = 1
+VERSION = 2  # 2: the compact state and plan (float32 and int16 bins)
 TAG_BYTES = 16
 HEADER_BYTES = len(MAGIC) + 1
 MAX_DATAGRAM = 8192
@@ -109,10 +111,43 @@ def _vec(n: int) -> Callable[[Any], list[float]]:
     return check
 
 
+# Compact encodings (msgpack ``bin``), each defined once here, with its error bound.
+# The plan: per input row [T, phi_ref, theta_ref] as little-endian int16, q = round((v - offset) / step):
+#   T in [0, 40] m/s^2 (2 g beyond the thrust limit), step 40/65534: error <= 3.1e-4 m/s^2
+#   angles in [-pi/2, pi/2] rad, step pi/65534: error <= 2.4e-5 rad (0.0014 deg)
+PLAN_OFFSET = np.array([20.0, 0.0, 0.0])
+PLAN_STEP = np.array([40.0 / 65534, math.pi / 65534, math.pi / 65534])
+MAX_PLAN_ROWS = 200
+# The state x: little-endian float32, relative error <= 6e-8 (0.6 mm at 10 km, 1e-7 rad).
+
+
+def pack_plan(rows: ArrayLike) -> bytes:
+    """The plan (K x 3 inputs) as the command's ``plan`` bin; values beyond the ranges are clipped to them."""
+    q = np.rint((np.asarray(rows, dtype=float).reshape(-1, NU) - PLAN_OFFSET) / PLAN_STEP)
+    return np.clip(q, -32767, 32767).astype("<i2").tobytes()
+
+
+def pack_state(x: ArrayLike) -> bytes:
+    """A state x (NX numbers) as the state's ``x`` bin (float32)."""
+    return np.asarray(x, dtype="<f4").reshape(NX).tobytes()
+
+
 def _plan(v: Any) -> list[list[float]]:
-    if not isinstance(v, (list, tuple)) or len(v) > 200:
-        raise ValueError("plan must be a list of at most 200 inputs")
-    return [_vec(NU)(u) for u in v]
+    if not isinstance(v, bytes) or len(v) % (2 * NU) or len(v) > 2 * NU * MAX_PLAN_ROWS:
+        raise ValueError(f"plan must be a bin of at most {MAX_PLAN_ROWS} rows of {NU} int16")
+    q = np.frombuffer(v, dtype="<i2").reshape(-1, NU)
+    out: list[list[float]] = (q * PLAN_STEP + PLAN_OFFSET).tolist()
+    return out
+
+
+def _state_vec(v: Any) -> list[float]:
+    if not isinstance(v, bytes) or len(v) != 4 * NX:
+        raise ValueError(f"x must be a bin of {NX} float32")
+    x = np.frombuffer(v, dtype="<f4").astype(float)
+    if not np.all(np.isfinite(x)):
+        raise ValueError("not finite")
+    out: list[float] = x.tolist()
+    return out
 
 
 def _status(v: Any) -> str:
@@ -139,7 +174,7 @@ SCHEMAS: dict[str, tuple[dict[str, Any], dict[str, Any]]] = {
     WELCOME: ({"echo": _int}, {"rate_hz": _num, "solver": _str}),
     # offset: the UAV's time-sync estimate (edge clock - UAV clock), so the edge can map t_capture into its
     # own clock for the uplink delay l_u (Eq. 3); absent until the first time-sync sample.
-    STATE: ({"x": _vec(NX), "t_capture": _num, "t_mission": _num}, {"offset": _num}),
+    STATE: ({"x": _state_vec, "t_capture": _num, "t_mission": _num}, {"offset": _num}),
     COMMAND: (
         {
             "u": _vec(NU),
