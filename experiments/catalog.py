@@ -15,11 +15,16 @@ from uavedge.telemetry import Mode
 # The targets' numbers (the paper's experiments, as the project's issues set them).
 NOMINAL_RMSE_M = 0.05  # nominal: tracking RMSE after the lead-in
 SINR_SWITCH_S = 0.5  # paper-sinr: each switch to onboard within this of SINR < s_th
-LATENCY_SWITCH_S = {"paper": 3.0, "resilient": 1.0}  # paper-latency: onboard within this of the congestion
+LATENCY_SWITCH_S = {"paper": 3.0, "resilient": 1.0, "plan": 3.0}  # paper-latency: onboard within this of the congestion
 BLACKOUT_SWITCH_S = 0.2  # blackout: resilient onboard within this of the loss
 BLACKOUT_MAX_ERROR_M = 0.5
 EDGE_ONLY_RATIO = 2.0  # paper-latency: edge-only's max error at least this times resilient's (compare tables)
 PX4_TIMEOUT_S = 1.0  # the timeout baseline's COM_OF_LOSS_T
+PLAN_HORIZON_S = 2.0  # the edge's plan: N = 40 steps of 50 ms
+PLAN_BLACKOUT_MAX_ERROR_M = 0.10  # blackout: plan onboard before its plan runs out, max error within this
+BURST_ONBOARD_S = 5.0  # bursty-loss: plan spends at most this long onboard (the plan bridges the bursts)
+OBSTACLE_MISSIONS = ("obstacles",)
+HOLE_SWITCH_S = 0.2  # mahimahi-outage: resilient onboard within this of each coverage hole
 
 
 @dataclass(frozen=True)
@@ -44,9 +49,10 @@ class Target:
     says: str
     check: Callable[[Summary], list[Check]]
     exclude: tuple[str, ...] = ()
+    missions: tuple[str, ...] = ("circle",)  # the paper's experiments fly the circle
 
-    def applies(self, profile: str | None, policy: str | None) -> bool:
-        if profile != self.profile or policy in self.exclude:
+    def applies(self, profile: str | None, policy: str | None, mission: str | None = "circle") -> bool:
+        if profile != self.profile or policy in self.exclude or (mission or "circle") not in self.missions:
             return False
         return self.policies is None or policy in self.policies
 
@@ -101,6 +107,47 @@ def _latency(s: Summary) -> list[Check]:
     return out
 
 
+def _blackout_plan(s: Summary) -> list[Check]:
+    ds = _delays(s)
+    mx = s.get("tracking", {}).get("max_error_m")
+    first = ds[0] if ds else None
+    return [
+        Check(
+            f"onboard before the plan runs out ({PLAN_HORIZON_S:g} s)",
+            first is not None and first < PLAN_HORIZON_S,
+            f"delay {first} s",
+        ),
+        Check(
+            f"max error <= {PLAN_BLACKOUT_MAX_ERROR_M:g} m",
+            mx is not None and mx <= PLAN_BLACKOUT_MAX_ERROR_M,
+            f"max error {mx} m",
+        ),
+    ]
+
+
+def _bursts_plan(s: Summary) -> list[Check]:
+    from experiments.sweep import flaps
+
+    n, onboard = flaps(s.get("switches", [])), s.get("time_onboard_s")
+    return [
+        Check("no flaps (a return undone within 1 s)", n == 0, f"{n} flaps"),
+        Check(
+            f"at most {BURST_ONBOARD_S:g} s onboard",
+            onboard is not None and onboard <= BURST_ONBOARD_S,
+            f"{onboard} s onboard",
+        ),
+    ]
+
+
+def _keepout(s: Summary) -> list[Check]:
+    tr = s.get("tracking", {})
+    depth, progress = tr.get("keepout_max_depth_m"), tr.get("route_progress")
+    out = [Check("never inside a keep-out zone", depth is not None and depth <= 0.0, f"deepest {depth} m")]
+    if s.get("profile") == "nominal":
+        out.append(Check("completes the route", progress is not None and progress >= 0.99, f"progress {progress}"))
+    return out
+
+
 def _blackout(s: Summary) -> list[Check]:
     ds = _delays(s)
     mx = s.get("tracking", {}).get("max_error_m")
@@ -119,6 +166,23 @@ def _blackout(s: Summary) -> list[Check]:
     ]
 
 
+def _holes(s: Summary) -> list[Check]:
+    holes = [w for w in s.get("impairments", []) if w["t_end"] - w["t_start"] >= 1.0]
+    ds = [w["delay_s"] for w in holes]
+    sw = s.get("switches", [])
+    ends = [w["t_end"] for w in holes]
+    nexts = [w["t_start"] for w in holes[1:]] + [s.get("duration_s", 0)]
+    back = [any(x["to"] != Mode.ONBOARD and a <= x["t"] < b for x in sw) for a, b in zip(ends, nexts) if a < b]
+    return [
+        Check(
+            f"onboard within {HOLE_SWITCH_S:g} s of each hole",
+            bool(ds) and all(d is not None and d <= HOLE_SWITCH_S for d in ds),
+            f"delays {ds} s",
+        ),
+        Check("back to edge before the next hole", all(back), f"{sum(back)} of {len(back)} returns"),
+    ]
+
+
 TARGETS: tuple[Target, ...] = (
     Target(
         "nominal",
@@ -129,14 +193,14 @@ TARGETS: tuple[Target, ...] = (
     ),
     Target(
         "paper-sinr",
-        ("paper", "resilient"),
+        ("paper", "resilient", "plan"),
         f"Fig. 3/4: one switch to onboard and one back per SINR dip (3 + 3), each within {SINR_SWITCH_S:g} s of "
         f"SINR < {S_TH_DB:g} dB",
         _sinr,
     ),
     Target(
         "paper-latency",
-        ("paper", "resilient"),
+        ("paper", "resilient", "plan"),
         "Fig. 5-7: onboard after the 18.5 s congestion (within "
         + ", ".join(f"{v:g} s for {k}" for k, v in LATENCY_SWITCH_S.items())
         + f"), back after it clears, no other switch, windowed e crosses {E_TH_M:g} m",
@@ -148,6 +212,33 @@ TARGETS: tuple[Target, ...] = (
         f"resilient onboard within {BLACKOUT_SWITCH_S:g} s of the loss, max error <= {BLACKOUT_MAX_ERROR_M:g} m",
         _blackout,
     ),
+    Target(
+        "blackout",
+        ("plan",),
+        f"plan onboard before its plan runs out ({PLAN_HORIZON_S:g} s), max error <= {PLAN_BLACKOUT_MAX_ERROR_M:g} m",
+        _blackout_plan,
+    ),
+    Target(
+        "bursty-loss",
+        ("plan",),
+        f"plan: no flaps, at most {BURST_ONBOARD_S:g} s onboard (the plan bridges the bursts)",
+        _bursts_plan,
+    ),
+    Target(
+        "mahimahi-outage",
+        ("resilient",),
+        f"resilient onboard within {HOLE_SWITCH_S:g} s of each 2 s coverage hole of the Mahimahi trace, back before "
+        "the next",
+        _holes,
+    ),
+    Target(
+        "nominal",
+        ("edge-only", "plan", "resilient"),
+        "obstacles: never inside a zone, the route completed",
+        _keepout,
+        missions=OBSTACLE_MISSIONS,
+    ),
+    Target("blackout", ("plan", "resilient"), "obstacles: never inside a zone", _keepout, missions=OBSTACLE_MISSIONS),
 )
 
 
@@ -160,7 +251,7 @@ def check_targets(summary: Summary) -> list[Check]:
     detail = "every process exited cleanly" if ok else "; ".join(summary.get("errors", [])) or "a process failed"
     out = [Check("ok", ok, detail)]
     for t in TARGETS:
-        if t.applies(summary.get("profile"), summary.get("policy")):
+        if t.applies(summary.get("profile"), summary.get("policy"), summary.get("mission")):
             out.extend(t.check(summary))
     return out
 
@@ -177,26 +268,28 @@ class Scenario:
 
     @property
     def shows(self) -> str:
-        said = [t.says for t in TARGETS if any(t.applies(self.profile, p) for p in self.policies)]
+        said = [
+            t.says for t in TARGETS if any(t.applies(self.profile, p, m) for p in self.policies for m in t.missions)
+        ]
         return "; ".join([*said, self.about] if self.about else said)
 
 
 SCENARIOS: dict[str, Scenario] = {
     s.name: s
     for s in (
-        Scenario("nominal", "nominal", ("resilient",)),
-        Scenario("paper-sinr", "paper-sinr", ("paper", "resilient")),
+        Scenario("nominal", "nominal", ("plan",)),
+        Scenario("paper-sinr", "paper-sinr", ("paper", "resilient", "plan")),
         Scenario(
             "paper-latency",
             "paper-latency",
-            ("paper", "resilient", "edge-only"),
+            ("paper", "resilient", "plan", "edge-only"),
             f"edge-only's max error >= {EDGE_ONLY_RATIO:g}x resilient's",
         ),
-        Scenario("blackout", "blackout", ("resilient", "timeout"), f"timeout ({PX4_TIMEOUT_S:g} s) slower"),
+        Scenario("blackout", "blackout", ("resilient", "plan", "timeout"), f"timeout ({PX4_TIMEOUT_S:g} s) slower"),
         Scenario(
             "bursty-loss",
             "bursty-loss",
-            ("resilient", "edge-only"),
+            ("plan", "resilient", "edge-only"),
             "Gilbert-Elliott loss bursts 10-50 s: bounded error, few switches",
         ),
         Scenario(
@@ -211,6 +304,7 @@ SCENARIOS: dict[str, Scenario] = {
             ("resilient", "paper"),
             "a slow fade through s_th into outage and back: onboard before the outage, back after",
         ),
+        Scenario("mahimahi-outage", "mahimahi-outage", ("resilient", "plan", "edge-only")),
     )
 }
 

@@ -60,7 +60,7 @@ MISSION_HELP = (
     "A mission: hover, circle (the paper's), waypoints, figure8 (fast, needs most of the tilt authority) or "
     "obstacles (a route through keep-out zones), or the path of a .json/.toml mission spec file."
 )
-FOUR_POLICIES = ("edge-only", "onboard-only", "paper", "resilient")
+COMPARE_POLICIES = ("edge-only", "onboard-only", "paper", "resilient", "plan")  # both pure strategies, three switches
 
 _VIRTUAL = typer.Option(
     False,
@@ -112,7 +112,9 @@ _EDGE_ARG = typer.Option(
 def run_command(
     profile: str = typer.Argument(..., help="A shipped netem profile (see `uavedge netem list`) or a TOML path."),
     policy: str = typer.Option(
-        "resilient", "--policy", help="The agent's switch policy (e.g. resilient, paper, edge-only, timeout)."
+        "plan",
+        "--policy",
+        help="The agent's switch policy (plan, the default; resilient, paper, edge-only, timeout, ...).",
     ),
     mission: str = typer.Option("circle", "--mission", help=MISSION_HELP),
     duration: float | None = typer.Option(None, "--duration", help="Mission seconds (default: the profile's)."),
@@ -271,7 +273,7 @@ def compare_command(
     if policy and not profile:
         flags.fail("--policy", "goes with --profile (the policies to fly on each profile)")
     if profile and not policy:
-        policy = list(FOUR_POLICIES)  # the four-way comparison: both pure strategies and both switches
+        policy = list(COMPARE_POLICIES)  # both pure strategies against the three switches
     if not profile and not names:
         flags.fail("--profile/--policy or --scenario", "nothing to run")
     for p in profile:
@@ -411,7 +413,9 @@ def summarize_command(
 def sweep_command(
     profile: list[str] = typer.Option(..., "--profile", help="A profile (repeat for more)."),
     policy: list[str] = typer.Option(
-        list(FOUR_POLICIES), "--policy", help="A policy (repeat for more; default: the four-way comparison)."
+        list(COMPARE_POLICIES),
+        "--policy",
+        help="A policy (repeat for more; default: both pure strategies and the three switches).",
     ),
     mission: list[str] = typer.Option(["circle"], "--mission", help="A mission (repeat for more; default circle)."),
     seeds: int = typer.Option(20, "--seeds", help="Seeds per combination: 1..N."),
@@ -501,7 +505,7 @@ def sweep_command(
 @app.command("crosscheck")
 def crosscheck_command(
     profile: str = typer.Argument(..., help="A profile (see `uavedge netem list`)."),
-    policy: str = typer.Option("resilient", "--policy", help="The agent's switch policy."),
+    policy: str = typer.Option("plan", "--policy", help="The agent's switch policy."),
     seeds: int = typer.Option(3, "--seeds", help="Seeds 1..K, each flown for real and in virtual time."),
     mission: str = typer.Option("circle", "--mission", help="The mission."),
     duration: float | None = typer.Option(None, "--duration", help="Mission seconds (default: the profile's)."),

@@ -6,6 +6,7 @@
 - Fig. 6 ``fig6_ed_ld.png``: e_d with l_d (Eq. 9).
 - Fig. 7 ``fig7_error.png``: raw e (Eq. 10), its sliding-window average and e_th.
 - ``sinr.png``: the SINR the UAV saw against s_th.
+- ``plan.png``: the plan's KPIs: plan deviation and plan remaining, against the plan policy's bounds.
 """
 
 from __future__ import annotations
@@ -19,7 +20,7 @@ from experiments.summary import ONBOARD, Telemetry, read_telemetry
 from uavedge.missions import KeepOut, load_mission
 from uavedge.params import E_TH_M, S_TH_DB
 
-PLOTS = ("fig3_xyz.png", "fig4_top.png", "fig5_ec_lc.png", "fig6_ed_ld.png", "fig7_error.png", "sinr.png")
+PLOTS = ("fig3_xyz.png", "fig4_top.png", "fig5_ec_lc.png", "fig6_ed_ld.png", "fig7_error.png", "sinr.png", "plan.png")
 
 
 def _plt():
@@ -200,6 +201,34 @@ def sinr_plot(tel: Telemetry, path: Path, meta: dict[str, Any]) -> Path:
     )
 
 
+def plan_plot(tel: Telemetry, path: Path, meta: dict[str, Any]) -> Path:
+    """Plan deviation (m) and plan remaining (s) over time, with the plan policy's default bounds."""
+    from uav_agent.switch import PlanSwitch
+
+    bounds = PlanSwitch()
+    plt = _plt()
+    t = tel["t"]
+    fig, ax = plt.subplots(figsize=(9, 4))
+    ax.plot(*_xy(tel, "plan_deviation"), "tab:blue", lw=1, label="plan deviation (m)")
+    ax.axhline(bounds.bound, color="tab:blue", ls="--", lw=0.8, label=f"deviation bound {bounds.bound:g} m")
+    ax.set_xlabel("t (s)")
+    ax.set_ylabel("plan deviation (m)", color="tab:blue")
+    ax2 = ax.twinx()
+    ax2.plot(*_xy(tel, "plan_remaining"), "tab:orange", lw=1, label="plan remaining (s)")
+    ax2.axhline(bounds.margin, color="tab:orange", ls="--", lw=0.8, label=f"margin {bounds.margin:g} s")
+    ax2.set_ylabel("plan remaining (s)", color="tab:orange")
+    ax2.set_ylim(bottom=0)
+    _shade(ax, _onboard_spans(t, tel["mode"]))
+    lines = ax.get_legend_handles_labels()
+    lines2 = ax2.get_legend_handles_labels()
+    ax.legend(lines[0] + lines2[0], lines[1] + lines2[1], fontsize=8, loc="upper right")
+    ax.set_title(_title(meta, "The plan's KPIs"))
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
 def make_plots(tel: Telemetry, out_dir: str | Path, meta: dict[str, Any] | None = None) -> list[Path]:
     """Write every plot of :data:`PLOTS` into ``out_dir`` (created); returns the paths."""
     out = Path(out_dir)
@@ -213,6 +242,7 @@ def make_plots(tel: Telemetry, out_dir: str | Path, meta: dict[str, Any] | None 
         _err_lat(tel, out / PLOTS[3], meta, "e_d", "l_d", "Fig. 6: e_d with l_d (Eq. 9)"),
         fig7_error(tel, out / PLOTS[4], meta),
         sinr_plot(tel, out / PLOTS[5], meta),
+        plan_plot(tel, out / PLOTS[6], meta),
     ]
 
 

@@ -36,6 +36,7 @@ from experiments.progress import Display, ProgressTracker
 from experiments.results import write_run_summary
 from netem_profiles.profile import Profile
 from uav_agent.sim import DEFAULT_PLANT
+from uav_agent.switch import DEFAULT_POLICY
 from uavedge.keys import write_key
 from uavedge.runtime import on_stop_signals
 from uavedge.runtime import run as run_loop
@@ -51,7 +52,7 @@ CHILDREN = ("edge", "relay", "uav")
 @dataclass
 class RunConfig:
     profile: str
-    policy: str = "resilient"
+    policy: str = DEFAULT_POLICY
     mission: str = "circle"
     duration_s: float | None = None  # None: the profile's duration
     seed: int = 1

@@ -319,7 +319,9 @@ async def test_loopback_bulk_traffic_queues_control_packets(tmp_path):
     uav_tr, _ = await endpoint(Collector(), remote_addr=relay_addr)
     loop = asyncio.get_running_loop()
     try:
-        for k in range(100):
+        # a control datagram gets in only in the short window after a departure before the next bulk packet
+        # (whose phase the host's timing sets), so a few percent pass: send enough for a handful
+        for k in range(200):
             uav_tr.sendto(HDR.pack(k, loop.time()))
             await asyncio.sleep(0.01)  # pacing the sender
         # the queue is FIFO (constant delay + rate): once a marker comes out, every earlier survivor has.
@@ -346,7 +348,7 @@ async def test_loopback_bulk_traffic_queues_control_packets(tmp_path):
     # once the queue is full (k >= 20, after 0.2 s) an accepted control datagram finds up to 19 packets ahead, most
     # of them 1400-byte bulk (11.2 ms each at 1 Mbit/s): at least ~100 ms of queueing (a lower bound a slow host
     # cannot break: the modelled bulk keeps coming), and at most 20 x 11.2 ms + 4 ms by the limit (plus the host)
-    assert len(d) >= 5 and median(d) > 0.100
+    assert len(d) >= 3 and median(d) > 0.100
     assert median(d) < 20 * 1400 * 8 / 1e6 + 0.004 + HOST_SLACK_S
     assert stats["dropped_limit"] > 0 and stats["uplink"]["bulk_sent"] > 0
 

@@ -38,6 +38,14 @@ def test_profile_impairments_of_the_shipped_profiles():
     bo = profile_impairments(load_profile("blackout"), 30.0)
     assert [(w["t_start"], w["t_end"]) for w in bo] == [(10, 13)]
     assert profile_impairments(load_profile("nominal"), 60.0) == []
+    # a Mahimahi trace's coverage holes, from the last delivery opportunity before each (the uplink's, every
+    # 4 ms, at 3.996 s) to the first after it, in each 10 s period
+    mm = profile_impairments(load_profile("mahimahi-outage"), 25.0)
+    assert [(round(w["t_start"], 3), round(w["t_end"], 3), w["kind"]) for w in mm] == [
+        (3.996, 6, "link"),
+        (13.996, 16, "link"),
+        (23.996, 25, "link"),
+    ]
 
 
 def _summary(**kw):
@@ -324,17 +332,19 @@ def test_compare_combinations_and_flags():
     assert combos == [
         ("paper-sinr", "paper"),
         ("paper-sinr", "resilient"),
+        ("paper-sinr", "plan"),
         ("blackout", "resilient"),
+        ("blackout", "plan"),
         ("blackout", "timeout"),
     ]
     res = CliRunner().invoke(app, ["scenario", "compare", "--scenario", "nope"])
     assert res.exit_code == 2 and "--scenario" in res.output
     res = CliRunner().invoke(app, ["scenario", "compare", "--policy", "paper"])
     assert res.exit_code == 2 and "--policy" in res.output and "--profile" in res.output
-    # --profile alone: the four-way comparison (both pure strategies and both switches)
-    from experiments.cli_scenario import FOUR_POLICIES
+    # --profile alone: both pure strategies against the three switches
+    from experiments.cli_scenario import COMPARE_POLICIES
 
-    assert set(FOUR_POLICIES) == {"edge-only", "onboard-only", "paper", "resilient"}
+    assert set(COMPARE_POLICIES) == {"edge-only", "onboard-only", "paper", "resilient", "plan"}
     res = CliRunner().invoke(app, ["scenario", "compare"])
     assert res.exit_code == 2 and "nothing to run" in res.output
 

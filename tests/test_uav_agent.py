@@ -100,7 +100,12 @@ def test_wrong_echo_replay_forgery_and_garbage_rejected():
     assert core.stats["rejected_replay"] == 1
     forged = wire.Sealer(b"x" * 32, "edge").seal(wire.COMMAND, {}, 1.0)
     core.on_datagram(forged, 1.03)
-    for junk in (b"", b"UE" + bytes([wire.VERSION]) + b"garbage" + b"\x00" * 16, b"\x00" * 9000, b"UE\x09" + b"\x00" * 20):
+    for junk in (
+        b"",
+        b"UE" + bytes([wire.VERSION]) + b"garbage" + b"\x00" * 16,
+        b"\x00" * 9000,
+        b"UE\x09" + b"\x00" * 20,
+    ):
         core.on_datagram(junk, 1.03)
     s = core.stats
     assert s["rejected_auth"] == 2 and s["rejected_oversized"] == 1 and s["rejected_version"] == 1

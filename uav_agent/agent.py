@@ -25,10 +25,11 @@ import numpy as np
 
 from uav_agent.kpi import FRESH, STALE, STALE_BOUND_S, KpiMonitor, KpiSample
 from uav_agent.pid import PositionPid
+from uav_agent.plan import PlanTracker
 from uav_agent.planner import FallbackPlanner
 from uav_agent.sim import VICON_ATT_STD, VICON_POS_STD, VICON_VEL_STD, Odometry, SimVehicle, Vehicle, Wind
 from uav_agent.sinr import SILENT_TIMEOUT_S, SinrMonitor
-from uav_agent.switch import EDGE, ONBOARD, KpiView, default_fallback, make_policy
+from uav_agent.switch import DEFAULT_POLICY, EDGE, ONBOARD, KpiView, default_fallback, make_policy
 from uav_agent.vehicle import VehicleIO
 from uavedge import modem_feed, wire
 from uavedge.arrays import Vec
@@ -80,7 +81,7 @@ SLEW = (40.0, 3.0, 3.0)  # bumpless-transfer rate limits: thrust m/s^2 per s, ro
 class AgentConfig:
     uav_id: str = "uav1"
     mission: Mission = field(default_factory=Circle)
-    policy: str = "resilient"
+    policy: str = DEFAULT_POLICY
     policy_opts: dict[str, Any] = field(default_factory=dict)
     fallback: str | None = None  # None: default_fallback(policy, mission)
     duration: float = 60.0  # mission seconds, then stop
@@ -164,6 +165,9 @@ class AgentCore:
         # the flight starts onboard: the fallback target applies until the edge engages (hold: hover at the start)
         self.planner.engage(0.0, self.x_meas[:3])
         self.t_sim = now
+        self.plans = PlanTracker(cfg.vehicle)  # the newest command's plan and what it predicts (uav_agent.plan)
+        self._plan_t: float | None = None  # when the newest plan arrived
+        self._plan_first: int | None = None  # cmd_seq of a plan whose first input is not applied yet
         self.commands: list[CommandRecord] | None = [] if record_commands else None
         self.sync_rtts: list[tuple[float, float]] = []  # (t, rtt) of each time-sync sample, with record_commands
         self.u = np.array(cfg.vehicle.u_hover)
@@ -264,6 +268,8 @@ class AgentCore:
         self._tick_verdict = verdict
         if sample is not None:
             self._tick_sample = sample
+        if verdict in (FRESH, STALE):
+            self._new_plan(b, now)
         # edge-only is the system without an onboard controller: nothing else can fly, so it applies
         # late (stale) commands too, as an offboard-only UAV would.
         if verdict == FRESH or (verdict == STALE and not self.has_onboard):
@@ -271,6 +277,16 @@ class AgentCore:
                 self.stats.inc("commands_superseded")
             self.cmd = _Cmd(np.array(b["u"]), b.get("plan"), now, b["t_capture"], b["cmd_seq"])
             self._fresh_rx = True
+
+    def _new_plan(self, b: dict[str, Any], now: float) -> None:
+        """A fresh or late command: its plan (time-indexed from its stamps) and the trajectory it predicts."""
+        rows = b.get("plan") or [b["u"]]
+        t_plan = b.get("t_mission")
+        if t_plan is None:  # an edge that does not stamp the plan: it starts where the command answers
+            t_plan = b["t_capture"] - self.t0
+        plan = self.plans.on_command(b["state_seq"], float(t_plan), rows, b["cmd_seq"], self.kpi.t_exec)
+        if plan is not None:
+            self._plan_t, self._plan_first = now, b["cmd_seq"]
 
     def _kpi_speed(self, now: float) -> float:
         """v of Eq. 8-9. ``measured``: |v| from odometry (the paper). ``reference``: the mission's speed
@@ -309,6 +325,7 @@ class AgentCore:
             if off is not None:
                 body["offset"] = off
             datagram = self.sealer.seal(wire.STATE, body, now)
+            self.plans.state_sent(self.sealer.seq, t, self.x_meas)
             out.append(datagram)
             self.stats.inc("states_tx")
             self.stats.inc("state_bytes_tx", len(datagram))
@@ -334,6 +351,8 @@ class AgentCore:
 
     def kpi_view(self, now: float) -> KpiView:
         k = self.kpi
+        plan = self.plans.plan
+        t = self.mission_time(now)
         return KpiView(
             now=now,
             e_window=k.e_window,
@@ -346,6 +365,9 @@ class AgentCore:
             sinr_status=self.sinr.status(now),
             fresh_rx=self._fresh_rx,
             since_link_ok=math.inf if self._last_link_ok is None else now - self._last_link_ok,
+            since_plan=math.inf if self._plan_t is None else now - self._plan_t,
+            plan_deviation=None if plan is None else plan.deviation(t, self.x_meas),
+            plan_remaining=0.0 if plan is None else plan.remaining(t),
         )
 
     def _control(self, now: float, t: float, period: float) -> dict[str, Any]:
@@ -365,7 +387,7 @@ class AgentCore:
         u_pid = self.pid.update(period, self.x_meas, target)  # hot standby: runs every tick
         u_target, source = u_pid, Source.PID
         if self.mode == EDGE:
-            u_target, source = self._edge_input(now, u_pid)
+            u_target, source = self._plan_input(t, u_pid) if self.flies_plan else self._edge_input(now, u_pid)
         family_changed = source.onboard != self.source.onboard
         if family_changed:
             self._slewing = True
@@ -379,6 +401,7 @@ class AgentCore:
         p = self.cfg.vehicle
         self.u = np.clip(u_new, p.u_min, p.u_max)
         self.vehicle.setpoint(self.u, now)
+        self.plans.input_applied(t, self.u)
         self.source = source
         self.stats.inc("ticks")
         self.stats.inc("ticks_edge" if self.mode == EDGE else "ticks_onboard")
@@ -387,6 +410,25 @@ class AgentCore:
         elif source == Source.PID_FILL:
             self.stats.inc("ticks_pid_fill")
         return self._row(now, t, view, ref, target, source)
+
+    @property
+    def flies_plan(self) -> bool:
+        """The ``plan`` policy flies the edge's plan through gaps, time-indexed, for as long as it judges it
+        trustworthy (plan deviation and plan remaining), instead of the PID after the stale bound."""
+        return self.cfg.policy == "plan"
+
+    def _plan_input(self, t: float, u_pid: Vec) -> tuple[Vec, Source]:
+        """The newest plan's input for mission time ``t`` (the first input of a new plan counts as the command
+        applied); the hot-standby PID where no plan covers ``t``."""
+        plan = self.plans.plan
+        u = None if plan is None else plan.input_at(t)
+        if plan is None or u is None:
+            return u_pid, Source.PID_FILL
+        if self._plan_first == plan.cmd_seq:
+            self._plan_first = None
+            self.stats.inc("commands_applied")
+            return u, Source.MPC
+        return u, Source.PLAN
 
     @property
     def has_onboard(self) -> bool:
@@ -454,6 +496,8 @@ class AgentCore:
             "e_pending": view.e_pending,
             "offset": self.offset,
             "since_fresh": view.since_fresh,
+            "plan_deviation": view.plan_deviation,
+            "plan_remaining": view.plan_remaining if self.plans.plan is not None else None,
         }
         row.update(l_c=None, l_d=None, l_loop=None, k=None, e_c=None, e_d=None, e=None, cmd_seq=None)
         if s is not None:

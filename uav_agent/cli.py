@@ -16,6 +16,7 @@ import typer
 from uav_agent.kpi import STALE_BOUND_S
 from uav_agent.sim import PLANTS, VICON_ATT_STD, VICON_POS_STD, VICON_VEL_STD
 from uav_agent.sinr import SILENT_TIMEOUT_S
+from uav_agent.switch import DEFAULT_POLICY
 from uavedge import flags
 from uavedge.keys import KeyError_, load_key
 from uavedge.missions import MISSIONS, load_mission
@@ -151,9 +152,10 @@ def fly(
         "optional keep-out zones: [{center: [x, y], radius: r}]).",
     ),
     policy: str = typer.Option(
-        "resilient",
+        DEFAULT_POLICY,
         "--policy",
-        help="Switch policy: resilient (default), paper, timeout, rtt, edge-only, onboard-only.",
+        help="Switch policy: plan (default: judges gaps by their effect on the edge's plan), resilient (the paper's "
+        "switch with a dead-link deadline), paper, timeout, rtt, edge-only, onboard-only.",
     ),
     fallback: str | None = typer.Option(
         None,
@@ -225,11 +227,23 @@ def fly(
         help="resilient: onboard after this long (s) without a fresh command (default 3 command periods = 0.15 s).",
     ),
     dwell: float | None = typer.Option(
-        None, "--dwell", help="resilient: KPIs must stay good this long (s) before returning to the edge (default 1)."
+        None,
+        "--dwell",
+        help="resilient, plan: KPIs must stay good this long (s) before returning to the edge (default 1).",
     ),
     timeout: float | None = typer.Option(None, "--timeout", help="timeout policy: COM_OF_LOSS_T (s, default 1)."),
     rtt_threshold: float | None = typer.Option(
         None, "--rtt-threshold", help="rtt policy: latency threshold (s, default 0.25)."
+    ),
+    plan_deviation: float | None = typer.Option(
+        None,
+        "--plan-deviation",
+        help="plan policy: go onboard when the flight leaves the edge's plan by more than this (m, default 0.05).",
+    ),
+    plan_margin: float | None = typer.Option(
+        None,
+        "--plan-margin",
+        help="plan policy: go onboard when less than this much of the plan's horizon is left (s, default 0.5).",
     ),
     sinr_timeout: float = typer.Option(
         SILENT_TIMEOUT_S, "--sinr-timeout", help="A KPI feed without a SINR value for this long (s) is bad signal."
@@ -285,9 +299,12 @@ def fly(
         ("--timeout", timeout),
         ("--rtt-threshold", rtt_threshold),
         ("--rate", rate_hz),
+        ("--plan-deviation", plan_deviation),
     ):
         if val is not None:
             flags.positive(val, name)
+    if plan_margin is not None:
+        flags.in_range(plan_margin, "--plan-margin", 0.0, 10.0, "s")
     if dwell is not None:
         flags.positive(dwell, "--dwell", allow_zero=True)
     flags.in_range(sensor_rate, "--sensor-rate", 1, 1000, "Hz")
@@ -304,7 +321,14 @@ def fly(
         flags.fail("--key-file", str(exc))
     if start_at is not None and start_at - time.time() > 3600:
         flags.fail("--start-at", "more than an hour in the future")
-    opts = {"deadline": deadline, "dwell": dwell, "timeout": timeout, "threshold": rtt_threshold}
+    opts = {
+        "deadline": deadline,
+        "dwell": dwell,
+        "timeout": timeout,
+        "threshold": rtt_threshold,
+        "plan_deviation": plan_deviation,
+        "plan_margin": plan_margin,
+    }
     cfg = AgentConfig(
         uav_id=uav_id,
         mission=mission_obj,

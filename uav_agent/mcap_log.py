@@ -11,7 +11,8 @@ is on exactly one channel (``t``, the mission time, on every plain channel; ``un
   orientation is the identity (the commanded attitude is on ``/input``).
 * ``/velocity`` (vx, vy, vz), ``/input`` (thrust, roll, pitch: the applied u), ``/mode`` (mode, reason, the
   input's source and the command's verdict), ``/kpi`` (Eq. 8-10: l_c, l_d, l_loop, k, e_c, e_d, e, e_window,
-  and e_short, e_pending, cmd_seq, offset, since_fresh), ``/sinr`` (sinr_db), ``/tracking`` (error_m): plain
+  and e_short, e_pending, cmd_seq, offset, since_fresh), ``/plan`` (plan_deviation, plan_remaining), ``/sinr``
+  (sinr_db), ``/tracking`` (error_m): plain
   JSON-schema channels; unknown values are ``null``.
 """
 
@@ -23,7 +24,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import IO, Any
 
-from uavedge.telemetry import ALL_COLUMNS
+from uavedge.telemetry import ALL_COLUMNS, TEXT_COLUMNS
 
 FRAME_ID = "world"
 LIBRARY = "uavedge"
@@ -57,6 +58,8 @@ DESCRIPTIONS = {
     "offset": "time-sync estimate: edge clock - agent clock (s)",
     "since_fresh": "seconds since the last fresh command",
     "sinr_db": "SINR reported by the modem (dB)",
+    "plan_deviation": "distance between the position and the newest plan's prediction at now (m)",
+    "plan_remaining": "seconds of the newest plan's horizon left",
     "error_m": "tracking error |p - p_ref| (m)",
 }
 
@@ -97,7 +100,7 @@ POSE_IN_FRAME_SCHEMA: dict[str, Any] = {
     "required": ["timestamp", "frame_id", "pose"],
 }
 
-TEXT_FIELDS = ("mode", "reason", "u_source", "verdict")
+TEXT_FIELDS = TEXT_COLUMNS
 INTEGER_FIELDS = ("k", "cmd_seq")
 
 
@@ -172,6 +175,7 @@ CHANNELS: tuple[ChannelSpec, ...] = (
             "since_fresh",
         ),
     ),
+    ChannelSpec("/plan", "uavedge.Plan", ("t", "plan_deviation", "plan_remaining")),
     ChannelSpec("/sinr", "uavedge.Sinr", ("t", "sinr_db")),
     ChannelSpec("/tracking", "uavedge.Tracking", ("t", "error_m")),
 )

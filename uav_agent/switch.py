@@ -36,7 +36,8 @@ from uavedge.params import E_TH_M, MPC_DT_S, S_TH_DB
 from uavedge.telemetry import Mode, Reason
 
 EDGE, ONBOARD = Mode.EDGE, Mode.ONBOARD
-POLICIES = ("resilient", "paper", "timeout", "rtt", "edge-only", "onboard-only")
+POLICIES = ("plan", "resilient", "paper", "timeout", "rtt", "edge-only", "onboard-only")
+DEFAULT_POLICY = "plan"  # it bridges what its plan bridges and trips on what the gap does to the flight
 
 
 @dataclass(frozen=True)
@@ -54,6 +55,9 @@ class KpiView:
     sinr_status: str = sinr_mod.UNKNOWN  # unknown | ok | low | silent (low is judged against s_th)
     fresh_rx: bool = False  # a fresh command arrived since the previous tick
     since_link_ok: float = math.inf  # time since a fast time-sync round trip (the edge and link are alive)
+    since_plan: float = math.inf  # time since the newest plan arrived (fresh or late)
+    plan_deviation: float | None = None  # |p - the newest plan's prediction at now| (m); None: no plan
+    plan_remaining: float = 0.0  # seconds of the newest plan's horizon left at now
 
 
 @dataclass(frozen=True)
@@ -194,6 +198,101 @@ class ResilientSwitch(Policy):
         return self._go(ONBOARD, Reason.DWELL)
 
 
+class PlanSwitch(Policy):
+    """Judge a gap by what it does to the plan (the newest command's horizon, :mod:`uav_agent.plan`).
+
+    On the edge the UAV flies the plan, time-indexed, through any gap; it goes onboard when the paper's triggers
+    fire (SINR below s_th; the windowed error estimate e above e_th), or when the plan cannot be trusted any
+    more: the flight has left it by more than ``plan_deviation`` (``plan_deviation``), or less than
+    ``plan_margin`` seconds of it are left (``plan_exhausted``). A burst of loss that the plan bridges costs
+    nothing; a dead link or a plan played too long does.
+
+    The way back: every KPI below its return threshold (SINR >= s_return, e_window < e_return, a plan just
+    received with at least ``plan_margin + return_reserve`` seconds left and a deviation under half the bound)
+    for a dwell that doubles (up to ``max_dwell``) when a trip follows a return within ``flap_window``. A plan
+    that arrives with margin + reserve left runs out no sooner than ``return_reserve`` after a return, so no
+    outage undoes a return within a second through the plan's horizon."""
+
+    name = "plan"
+
+    def __init__(
+        self,
+        e_th: float = E_TH_M,
+        e_return: float = 0.10,
+        s_th: float = S_TH_DB,
+        s_return: float = 9.0,
+        plan_deviation: float = 0.05,
+        plan_margin: float = 0.5,
+        dwell: float = 1.0,
+        max_dwell: float = 16.0,
+        flap_window: float = 3.0,
+        return_reserve: float = 1.0,
+        deadline: float = 3 * MPC_DT_S,
+    ) -> None:
+        super().__init__()
+        if not (0 < e_return <= e_th) or s_return < s_th or plan_deviation <= 0 or plan_margin < 0 or dwell < 0:
+            raise ValueError(
+                "plan: need 0 < e_return <= e_th, s_return >= s_th, plan_deviation > 0, plan_margin >= 0, dwell >= 0"
+            )
+        self.e_th, self.e_return, self.s_th, self.s_return = e_th, e_return, s_th, s_return
+        self.bound, self.margin, self.reserve = plan_deviation, plan_margin, return_reserve
+        self.base_dwell, self.max_dwell, self.flap_window, self.deadline = dwell, max_dwell, flap_window, deadline
+        self.dwell = dwell
+        self.good_since: float | None = None
+        self.last_return: float | None = None
+
+    def _trip(self, k: KpiView) -> Reason | None:
+        bad = _sinr_bad(k, self.s_th)
+        if bad:
+            return bad
+        if k.plan_remaining < self.margin:
+            return Reason.PLAN_EXHAUSTED
+        if k.plan_deviation is not None and k.plan_deviation > self.bound:
+            return Reason.PLAN_DEVIATION
+        if k.e_window is not None and k.e_window > self.e_th:
+            return Reason.ERROR
+        return None
+
+    def _good(self, k: KpiView) -> Reason | None:
+        """None if every KPI is below its return threshold, else the reason it is not."""
+        bad = _sinr_bad(k, self.s_return)
+        if bad:
+            return bad
+        if k.since_plan > self.deadline:
+            return Reason.PLAN_EXHAUSTED if self.engaged else Reason.NO_SESSION
+        if k.plan_remaining < self.margin + self.reserve:
+            return Reason.PLAN_EXHAUSTED
+        if k.plan_deviation is None or k.plan_deviation >= self.bound / 2:
+            return Reason.PLAN_DEVIATION
+        if k.e_window is not None and k.e_window >= self.e_return:
+            return Reason.ERROR
+        return None
+
+    def update(self, now: float, k: KpiView) -> Decision:
+        if self.mode == EDGE:
+            if self.last_return is not None and now - self.last_return > 2 * self.flap_window:
+                self.dwell = self.base_dwell  # a long good spell: trust the link again
+            reason = self._trip(k)
+            if reason is None:
+                return self._go(EDGE, Reason.OK)
+            if self.last_return is not None and now - self.last_return < self.flap_window:
+                self.dwell = min(max(self.dwell, 0.5) * 2.0, self.max_dwell)  # back off: it keeps failing
+            self.good_since = None
+            return self._go(ONBOARD, reason)
+        not_good = self._good(k)
+        if not_good is not None:
+            self.good_since = None
+            return self._go(ONBOARD, not_good)
+        if not self.engaged:
+            return self._go(EDGE, Reason.ENGAGED)
+        if self.good_since is None:
+            self.good_since = now
+        if now - self.good_since >= self.dwell:
+            self.last_return, self.good_since = now, None
+            return self._go(EDGE, Reason.RECOVERED)
+        return self._go(ONBOARD, Reason.DWELL)
+
+
 class TimeoutSwitch(Policy):
     """PX4 offboard-loss style: onboard after ``timeout`` s without a command (COM_OF_LOSS_T, default 1.0 s),
     back on the first fresh command. Commands count when received (PX4 stamps setpoints on receipt)."""
@@ -251,6 +350,7 @@ def make_policy(name: str, **opts: Any) -> Policy:
 
     classes: dict[str, type[Policy]] = {
         "resilient": ResilientSwitch,
+        "plan": PlanSwitch,
         "paper": PaperSwitch,
         "timeout": TimeoutSwitch,
         "rtt": RttSwitch,

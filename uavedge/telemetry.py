@@ -34,6 +34,8 @@ class Reason(StrEnum):
     DWELL = "dwell"  # KPIs good, waiting out the return dwell
     RECOVERED = "recovered"  # back to the edge
     POLICY = "policy"  # a fixed-mode baseline (edge-only, onboard-only)
+    PLAN_DEVIATION = "plan_deviation"  # the flight has left the edge's plan by more than the bound
+    PLAN_EXHAUSTED = "plan_exhausted"  # less of the plan's horizon is left than the margin
 
 
 class Source(StrEnum):
@@ -82,7 +84,17 @@ COLUMNS = (
     "target_y",
     "target_z",
 )
-EXTRA_COLUMNS = ("u_source", "verdict", "cmd_seq", "e_short", "e_pending", "offset", "since_fresh")
+EXTRA_COLUMNS = (
+    "u_source",
+    "verdict",
+    "cmd_seq",
+    "e_short",
+    "e_pending",
+    "offset",
+    "since_fresh",
+    "plan_deviation",  # |p - the newest plan's prediction at now| (m)
+    "plan_remaining",  # seconds of the newest plan's horizon left
+)
 ALL_COLUMNS = COLUMNS + EXTRA_COLUMNS
 TEXT_COLUMNS = ("mode", "reason", "u_source", "verdict")
 

@@ -124,7 +124,7 @@ MAX_PLAN_ROWS = 200
 def pack_plan(rows: ArrayLike) -> bytes:
     """The plan (K x 3 inputs) as the command's ``plan`` bin; values beyond the ranges are clipped to them."""
     q = np.rint((np.asarray(rows, dtype=float).reshape(-1, NU) - PLAN_OFFSET) / PLAN_STEP)
-    return np.clip(q, -32767, 32767).astype("<i2").tobytes()
+    return bytes(np.clip(q, -32767, 32767).astype("<i2").tobytes())
 
 
 def pack_state(x: ArrayLike) -> bytes:

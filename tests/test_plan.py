@@ -1,0 +1,149 @@
+"""The plan onboard (time-indexed horizon, its predicted trajectory), the plan policy stepped through time, and
+the plan flown through gaps in virtual time."""
+
+import math
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from uav_agent.plan import Plan, PlanTracker
+from uav_agent.switch import EDGE, ONBOARD, KpiView, PlanSwitch
+from uavedge.model import hover_state, integrate
+from uavedge.params import CRAZYFLIE
+from uavedge.telemetry import Reason
+
+HOVER = np.array(CRAZYFLIE.u_hover)
+
+
+def test_a_plan_is_indexed_by_its_stamps_and_predicts_the_model():
+    tr = PlanTracker()
+    x0 = hover_state((1.0, 2.0, 1.0))
+    tr.state_sent(7, 10.0, x0)
+    tr.input_applied(9.5, HOVER)
+    up = HOVER + [2.0, 0.0, 0.05]  # climb and pitch: the prediction must move
+    rows = np.array([up] * 20 + [HOVER] * 20)
+    plan = tr.on_command(7, 10.1, rows, cmd_seq=3)
+    assert plan is tr.plan and plan.t0 == 10.1 and plan.t_end == pytest.approx(12.1)
+    np.testing.assert_allclose(plan.input_at(10.1), up)
+    np.testing.assert_allclose(plan.input_at(11.07), up)  # stage 19 (10.1 + 19 * 0.05 = 11.05)
+    np.testing.assert_allclose(plan.input_at(11.12), HOVER)  # stage 20
+    assert plan.input_at(12.2) is None and plan.input_at(10.0) is None
+    assert plan.remaining(11.6) == pytest.approx(0.5) and plan.remaining(13.0) == 0.0
+    # the prediction: the applied hover from the capture to the plan's start, then the plan's inputs
+    x = integrate(x0, HOVER, 0.1)
+    for u in rows[:10]:
+        x = integrate(x, u, 0.05)
+    np.testing.assert_allclose(plan.position_at(10.6), x[:3], atol=1e-4)
+    assert plan.deviation(10.6, x[:3] + [0.0, 0.03, 0.0]) == pytest.approx(0.03, abs=1e-4)
+
+
+def test_input_at_the_boundaries_of_a_stage():
+    p = Plan(0.0, 0.05, np.array([[1.0, 0, 0], [2.0, 0, 0]]), np.array([0.0, 0.1]), np.zeros((2, 3)), 1)
+    assert p.input_at(0.0)[0] == 1.0 and p.input_at(0.04999)[0] == 1.0 and p.input_at(0.05)[0] == 2.0
+    assert p.input_at(0.1) is None
+
+
+def test_no_plan_without_the_state_it_answers():
+    tr = PlanTracker()
+    tr.state_sent(5, 1.0, hover_state())
+    assert tr.on_command(4, 1.0, [HOVER], 1) is None  # a state from before a restart
+    assert tr.on_command(5, 1.0, np.zeros((0, 3)), 1) is None
+
+
+def view(t, **kw):
+    base = {
+        "now": t,
+        "since_plan": 0.02,
+        "plan_deviation": 0.005,
+        "plan_remaining": 1.95,
+        "sinr_db": 20.0,
+        "sinr_status": "ok",
+        "since_fresh": 0.02,
+    }
+    return KpiView(**{**base, **kw})
+
+
+def run(policy, views):
+    return [(t, *policy.update(t, v).__dict__.values()) for t, v in views]
+
+
+def test_plan_policy_engages_then_trips_on_what_the_gap_does():
+    p = PlanSwitch()
+    assert p.update(0.0, view(0.0, since_plan=math.inf, plan_deviation=None, plan_remaining=0.0)).reason == (
+        Reason.NO_SESSION
+    )
+    assert p.update(0.02, view(0.02)).mode == EDGE  # engaged
+    # a 0.6 s gap: the plan bridges it (remaining falls, deviation small): no trip
+    for k in range(30):
+        t = 0.04 + 0.02 * k
+        d = p.update(t, view(t, since_plan=0.02 * k, since_fresh=0.02 * k, plan_remaining=1.95 - 0.02 * k))
+        assert d.mode == EDGE and d.reason == Reason.OK
+    assert p.update(1.0, view(1.0, plan_deviation=0.06)).reason == Reason.PLAN_DEVIATION
+    p2 = PlanSwitch()
+    p2.update(0.0, view(0.0))
+    assert p2.update(0.1, view(0.1, plan_remaining=0.49)).reason == Reason.PLAN_EXHAUSTED
+    p3 = PlanSwitch()
+    p3.update(0.0, view(0.0))
+    assert p3.update(0.1, view(0.1, sinr_db=4.0, sinr_status="low")).reason == Reason.SINR
+    p4 = PlanSwitch()
+    p4.update(0.0, view(0.0))
+    assert p4.update(0.1, view(0.1, e_window=0.2)).reason == Reason.ERROR
+
+
+def test_the_way_back_needs_a_dwell_and_a_plan_with_reserve_and_backs_off():
+    p = PlanSwitch(dwell=1.0)
+    p.update(0.0, view(0.0))
+    p.update(0.1, view(0.1, plan_remaining=0.2))  # exhausted: onboard
+    assert p.mode == ONBOARD
+    assert p.update(0.2, view(0.2, plan_remaining=1.4)).reason == Reason.PLAN_EXHAUSTED  # < margin + reserve
+    assert p.update(0.3, view(0.3, plan_deviation=0.03)).reason == Reason.PLAN_DEVIATION  # >= bound / 2
+    assert p.update(0.4, view(0.4)).reason == Reason.DWELL
+    assert p.update(1.39, view(1.39)).mode == ONBOARD
+    d = p.update(1.41, view(1.41))
+    assert d.mode == EDGE and d.reason == Reason.RECOVERED
+    p.update(2.0, view(2.0, plan_remaining=0.1))  # undone within the flap window: the dwell doubles
+    assert p.dwell == 2.0
+
+
+def test_plan_flags_are_checked_by_name(tmp_path):
+    from experiments.cli import app
+    from uavedge.keys import write_key
+
+    key = write_key(tmp_path / "k")
+    for args, flag in ((["--plan-deviation", "-1"], "--plan-deviation"), (["--plan-margin", "20"], "--plan-margin")):
+        r = CliRunner().invoke(app, ["uav", "fly", "--edge", "127.0.0.1:9", "--key-file", str(key), *args])
+        assert r.exit_code == 2 and flag in r.output, r.output
+
+
+pytest.importorskip("casadi")
+
+
+def _sim(policy, link, duration=20.0):
+    from experiments import lab
+    from uav_agent.agent import AgentConfig
+
+    cfg = AgentConfig(policy=policy, duration=duration, sinr_enabled=True, physics_hz=200, seed=1)
+    return lab.simulate(cfg, link)
+
+
+def test_a_short_outage_is_flown_on_the_plan_not_handed_to_the_pid():
+    from experiments import lab
+
+    gap = lab.PhaseLink(phases=[lab.Phase(10.0, 10.6, up_loss=1.0, down_loss=1.0)])
+    plan = _sim("plan", gap, 14.0)
+    assert plan.switch_times("onboard") == [] and plan.stats["ticks_plan"] > 25
+    resilient = _sim("resilient", gap, 14.0)
+    assert len(resilient.switch_times("onboard")) == 1  # its deadline of 3 command periods trips
+
+
+def test_a_long_outage_goes_onboard_before_the_plan_runs_out():
+    from experiments import lab
+
+    r = _sim("plan", lab.blackout(10.0, 14.0), 20.0)
+    (t_on,) = r.switch_times("onboard")
+    assert 10.0 < t_on < 12.0  # the plan has 2 s: onboard before it runs out
+    on = next(row for row in r.rows if row["t"] >= t_on)
+    assert on["reason"] in (Reason.PLAN_DEVIATION, Reason.PLAN_EXHAUSTED)
+    t, err = r.column("t"), r.column("error_m")
+    assert err[t > 6].max() <= 0.10

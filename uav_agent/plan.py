@@ -1,0 +1,117 @@
+"""The plan onboard, a first-class object (sans-IO): the newest command's whole horizon, time-indexed by its
+stamps, and the trajectory it predicts.
+
+A command answers the state the agent captured at ``t_capture``; the edge solved Eq. 2 from its estimate of
+that state at mission time ``t_mission`` (the capture time plus the uplink delay it compensated, Eq. 3-6), so
+the plan's input j holds over mission time [t_mission + j dt, t_mission + (j + 1) dt).
+
+The prediction is the agent's own (the edge sends only the inputs, which keeps the command small): from the
+very state it sent (its own record, by ``state_seq``), Eq. 1 is integrated with the inputs it actually applied
+until the plan starts, then with the plan's inputs. That is what the plan expects the vehicle to do, so:
+
+* **plan deviation** = |measured position - the prediction at now|: how far the flight has left the plan
+  (model mismatch, wind, a stale plan played too long);
+* **plan remaining** = the seconds of horizon left at now.
+
+Together they judge a gap by its effect on the flight, not by counting command periods.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+
+from uavedge.arrays import ArrayLike, Vec
+from uavedge.history import InputHistory, integrate_through
+from uavedge.model import integrate
+from uavedge.params import CRAZYFLIE, MPC_DT_S, VehicleParams
+
+PREDICT_STEP_S = 0.05  # the prediction's RK4 step: one per plan input (Eq. 1's fastest time constant is 0.5 s)
+
+
+@dataclass(frozen=True)
+class Plan:
+    """One command's plan: ``inputs`` (N x 3) from mission time ``t0``, one per ``dt``; ``times`` and
+    ``positions`` the predicted trajectory (from the captured state's time to the plan's end)."""
+
+    t0: float
+    dt: float
+    inputs: Vec
+    times: Vec
+    positions: Vec
+    cmd_seq: int
+
+    @property
+    def t_end(self) -> float:
+        return self.t0 + self.dt * len(self.inputs)
+
+    def input_at(self, t: float) -> Vec | None:
+        """The plan's input for mission time ``t`` (None before it starts or after it ends)."""
+        j = int(np.floor((t - self.t0) / self.dt + 1e-9))
+        if j < 0 or j >= len(self.inputs):
+            return None
+        out: Vec = self.inputs[j]
+        return out
+
+    def remaining(self, t: float) -> float:
+        """Seconds of horizon left at mission time ``t`` (0 once it has run out)."""
+        return max(0.0, self.t_end - t)
+
+    def position_at(self, t: float) -> Vec:
+        """The predicted position at mission time ``t`` (held at the ends)."""
+        out: Vec = np.array([np.interp(t, self.times, self.positions[:, i]) for i in range(3)])
+        return out
+
+    def deviation(self, t: float, position: ArrayLike) -> float:
+        """|position - the prediction at t| (m)."""
+        return float(np.linalg.norm(np.asarray(position, dtype=float)[:3] - self.position_at(t)))
+
+
+class PlanTracker:
+    """Keeps what a plan is built from: the states the agent sent (by sequence number) and the inputs it
+    applied; turns each fresh command into a :class:`Plan`."""
+
+    def __init__(self, params: VehicleParams = CRAZYFLIE, keep_s: float = 5.0, sent: int = 400) -> None:
+        self.p = params
+        self.applied = InputHistory(params.u_hover, keep_s)
+        self._sent: deque[tuple[int, float, Vec]] = deque(maxlen=sent)  # (state seq, mission time, x)
+        self.plan: Plan | None = None
+
+    def state_sent(self, seq: int, t: float, x: ArrayLike) -> None:
+        self._sent.append((seq, t, np.array(x, dtype=float)))
+
+    def input_applied(self, t: float, u: ArrayLike) -> None:
+        self.applied.record(t, u)
+
+    def _state(self, seq: int) -> tuple[float, Vec] | None:
+        for s, t, x in reversed(self._sent):
+            if s == seq:
+                return t, x
+            if s < seq:
+                break
+        return None
+
+    def on_command(self, state_seq: int, t_mission: float, inputs: ArrayLike, cmd_seq: int,
+                   dt: float = MPC_DT_S) -> Plan | None:  # fmt: skip
+        """A command whose plan starts at mission time ``t_mission``: the new plan (None if the state it
+        answers is not in the record, e.g. after a restart, or it has no inputs)."""
+        rows = np.atleast_2d(np.asarray(inputs, dtype=float))
+        found = self._state(state_seq)
+        if found is None or not rows.size:
+            return None
+        t_c, x_c = found
+        times = [t_c]
+        positions = [x_c[:3]]
+        x = x_c
+        if t_mission > t_c:  # from the capture to the plan's start: what the agent applied meanwhile
+            x = integrate_through(x, self.applied.segments(t_c, t_mission), PREDICT_STEP_S, self.p)
+        times.append(max(t_mission, t_c))
+        positions.append(x[:3])
+        for u in rows:
+            x = integrate(x, u, dt, PREDICT_STEP_S, self.p)
+            times.append(times[-1] + dt)
+            positions.append(x[:3])
+        self.plan = Plan(float(t_mission), dt, rows, np.array(times), np.array(positions), cmd_seq)
+        return self.plan
