@@ -5,6 +5,7 @@ constants.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -25,6 +26,7 @@ PLAN_BLACKOUT_MAX_ERROR_M = 0.10  # blackout: plan onboard before its plan runs 
 BURST_ONBOARD_S = 5.0  # bursty-loss: plan spends at most this long onboard (the plan bridges the bursts)
 OBSTACLE_MISSIONS = ("obstacles",)
 HOLE_SWITCH_S = 0.2  # mahimahi-outage: resilient onboard within this of each coverage hole
+EDGES_DOWN_SWITCH_S = {"resilient": BLACKOUT_SWITCH_S, "plan": PLAN_HORIZON_S, "timeout": PX4_TIMEOUT_S + 0.1}
 
 
 @dataclass(frozen=True)
@@ -242,14 +244,36 @@ TARGETS: tuple[Target, ...] = (
 )
 
 
+def _edges_down(s: Summary) -> list[Check]:
+    """A run with redundant edges, some killed (``--kill-edge``): no switch while one is alive; onboard within
+    the policy's usual delay once none is."""
+    down = [w for w in s.get("impairments", []) if w["kind"] == "edge"]
+    sw = [x for x in s.get("switches", []) if x["to"] == Mode.ONBOARD]
+    t_dead = down[0]["t_start"] if down else math.inf
+    early = [x["t"] for x in sw if x["t"] < t_dead]
+    out = [Check("no switch while an edge is alive", not early, f"switches onboard at {early} s")]
+    limit = EDGES_DOWN_SWITCH_S.get(str(s.get("policy")))
+    if down and limit is not None:
+        d = down[0]["delay_s"]
+        out.append(
+            Check(f"onboard within {limit:g} s once every edge is down", d is not None and d <= limit, f"delay {d} s")
+        )
+    return out
+
+
 def check_targets(summary: Summary) -> list[Check]:
     """The targets that apply to this run (by profile and policy), after the ``ok`` check.
 
     Only the impairments inside the run's duration count, so shortened runs are checked on what they flew.
+    A run that kills edges (redundancy) is checked on what that must show instead of the profile's targets.
     """
     ok = bool(summary.get("ok"))
     detail = "every process exited cleanly" if ok else "; ".join(summary.get("errors", [])) or "a process failed"
     out = [Check("ok", ok, detail)]
+    if summary.get("kill_edges"):
+        if summary.get("policy") in ("edge-only", "onboard-only"):
+            return out
+        return out + _edges_down(summary)
     for t in TARGETS:
         if t.applies(summary.get("profile"), summary.get("policy"), summary.get("mission")):
             out.extend(t.check(summary))

@@ -11,6 +11,7 @@ from typing import Any
 import typer
 
 from netem_profiles.profile import Profile
+from uav_agent.links import MAX_EDGES
 from uavedge import flags
 
 app = typer.Typer(no_args_is_help=True, add_completion=False, pretty_exceptions_enable=False)
@@ -106,6 +107,37 @@ _AGENT_ARG = typer.Option([], "--agent-arg", help="Extra `uav fly` flags, quoted
 _EDGE_ARG = typer.Option(
     [], "--edge-arg", help="Extra `edge serve` flags, quoted (e.g. '--estimator taylor'); repeatable."
 )
+_EDGES = typer.Option(
+    1,
+    "--edges",
+    help="Redundant edges, each with its own link (the profile's, own random streams): the agent sends each "
+    "state to each and applies the freshest command (uav fly --edge A --edge B). Virtual time only.",
+)
+_KILL_EDGE = typer.Option(
+    [], "--kill-edge", help="I@T: edge I (0-based) dies for good at mission second T (SIGKILL). Virtual; repeatable."
+)
+
+
+def _edges_flags(edges: int, kill_edge: list[str], virtual: bool = True) -> tuple[int, tuple[tuple[int, float], ...]]:
+    """--edges and --kill-edge, checked: (edges, ((index, t), ...))."""
+    flags.in_range(edges, "--edges", 1, MAX_EDGES)
+    kills: list[tuple[int, float]] = []
+    for k in kill_edge:
+        i, sep, t = k.partition("@")
+        try:
+            idx, when = int(i), float(t)
+        except ValueError:
+            idx, when = -1, float("nan")
+        if not sep or not 0 <= idx < edges or not when >= 0:
+            flags.fail("--kill-edge", f"expected I@T with 0 <= I < --edges ({edges}) and T >= 0 s, got {k!r}")
+        kills.append((idx, when))
+    if (edges > 1 or kills) and not virtual:
+        flags.fail(
+            "--edges",
+            "redundant and killed edges run in virtual time (--virtual); with real processes, start the edges "
+            "and fly `uav fly --edge A --edge B`",
+        )
+    return edges, tuple(kills)
 
 
 @app.command("run")
@@ -136,6 +168,8 @@ def run_command(
     quiet: bool = typer.Option(False, "--quiet", help="No progress line."),
     virtual: bool = _VIRTUAL,
     solve_time: str = _SOLVE_TIME,
+    edges: int = _EDGES,
+    kill_edge: list[str] = _KILL_EDGE,
 ) -> None:
     """Fly one scenario: edge serve, netem relay and uav fly as separate processes over loopback UDP (or, with
     --virtual, the same parts in virtual time).
@@ -149,6 +183,7 @@ def run_command(
     st = _solve_time(solve_time)
     _profile_or_exit(profile)
     flags.positive(start_delay, "--start-delay", allow_zero=True)
+    n_edges, kills = _edges_flags(edges, kill_edge, virtual)
     cfg = RunConfig(
         profile=profile,
         policy=policy,
@@ -163,6 +198,8 @@ def run_command(
         plant=_check_plant(plant),
         agent_args=_extra_args(wind, gust, agent_arg),
         edge_args=tuple(w for a in edge_arg for w in a.split()),
+        edges=n_edges,
+        kill_edges=kills,
     )
     if virtual:
         summary = _run_virtual(cfg, st, quiet)
@@ -431,6 +468,8 @@ def sweep_command(
     no_plots: bool = typer.Option(False, "--no-plots", help="Skip the distribution plots."),
     as_json: bool = typer.Option(False, "--json", help="Print sweep.json's groups and runs_per_s as one JSON line."),
     quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
+    edges: int = _EDGES,
+    kill_edge: list[str] = _KILL_EDGE,
 ) -> None:
     """Every profile x policy x mission for N seeds in virtual time, in parallel: the mean and 95 % bootstrap
     confidence interval of each metric per combination, and the share of runs that met the targets.
@@ -450,6 +489,7 @@ def sweep_command(
     if scheduler is not None and not scheduler.startswith(("tcp://", "tls://", "inproc://", "ucx://")):
         flags.fail("--scheduler", f"expected tcp://HOST:PORT, got {scheduler!r}")
     st = _solve_time(solve_time)
+    n_edges, kills = _edges_flags(edges, kill_edge)
     specs = specs_for(
         list(profile),
         list(policy),
@@ -459,6 +499,8 @@ def sweep_command(
         plant=_check_plant(plant),
         solve_time=st,
         fallback=fallback,
+        edges=n_edges,
+        kill_edges=kills,
     )
     n_jobs = jobs or os.cpu_count() or 1
     display = Display(not quiet)

@@ -165,11 +165,24 @@ class SimResult:
 
 
 @dataclass
+class _Edge:
+    """One edge process of a virtual run: its core (None while dead), its link to the agent, its generation
+    (bumped on a restart: the old process's pending results are dropped), its scheduled wakeup."""
+
+    index: int
+    link: Link
+    core: EdgeCore | None
+    down: tuple[float, float] | None = None
+    generation: int = 0
+    wake: float | None = None
+    last_stats: dict[str, Any] = field(default_factory=dict)  # its counters when it last died
+
+
+@dataclass
 class _Lab:
     """The event loop of one virtual run."""
 
     agent: AgentCore
-    link: Link
     warmup: float
     agent_offset: float
     edge_offset: float
@@ -179,15 +192,15 @@ class _Lab:
     def push(self, s: float, kind: str, data: Any = None) -> None:
         heapq.heappush(self.events, (s, next(self.order), kind, data))
 
-    def up(self, s: float, data: bytes) -> None:
+    def up(self, edge: _Edge, s: float, data: bytes) -> None:
         t = s - self.warmup
-        for dep in self.link.uplink(t, len(data)).departures:
-            self.push(max(dep + self.warmup, s), "to_edge", data)
+        for dep in edge.link.uplink(t, len(data)).departures:
+            self.push(max(dep + self.warmup, s), "to_edge", (edge.index, data))
 
-    def down(self, s: float, data: bytes) -> None:
+    def down(self, edge: _Edge, s: float, data: bytes) -> None:
         t = s - self.warmup
-        for dep in self.link.downlink(t, len(data)).departures:
-            self.push(max(dep + self.warmup, s), "to_agent", data)
+        for dep in edge.link.downlink(t, len(data)).departures:
+            self.push(max(dep + self.warmup, s), "to_agent", (edge.index, data))
 
 
 def simulate(
@@ -207,6 +220,8 @@ def simulate(
     on_row: Callable[[dict[str, Any]], None] | None = None,
     agent_phase: float = 0.0,
     feed_phase: float = 0.0,
+    links: list[Link] | None = None,
+    edges_down: dict[int, tuple[float, float]] | None = None,
 ) -> SimResult:
     """Run one mission in virtual time. Mission t = 0 is at virtual ``warmup`` (the agent hovers before).
 
@@ -215,45 +230,52 @@ def simulate(
     ``feed_phase`` delay the agent's first step and the first SINR report (real processes start at arbitrary
     times relative to the mission's origin).
     ``edge_down = (a, b)``: the edge process is dead from mission time a to b and comes back as a fresh
-    process (new epoch). ``edge_stalls``: windows of mission time in which the edge is alive (it answers time
-    sync) but its solves do not finish before the window ends (a loaded edge skipping ticks).
+    process (new epoch; ``b = inf``: it never comes back). ``edge_stalls``: windows of mission time in which
+    the edge is alive (it answers time sync) but its solves do not finish before the window ends (a loaded edge
+    skipping ticks).
+    Redundant edges: ``links`` gives one link per edge (``cfg.edges`` of them; the SINR feed is the first
+    link's), ``edges_down`` the dead window of each edge by index (``edge_down`` is edge 0's).
     """
-    link = link or nominal()
+    n = max(1, cfg.edges)
+    if links is None:
+        links = [link or nominal()]
+    if len(links) != n:
+        raise ValueError(f"{n} edges need {n} links, got {len(links)}")
+    down = dict(edges_down or {})
+    if edge_down is not None:
+        down[0] = edge_down
     factory = controller or mpc_factory()
     ecfg = edge_cfg or CoreConfig()
     cfg.clock_offset = agent_offset
     cfg.start_at = warmup + agent_offset
     agent = AgentCore(cfg, key, now=agent_offset)
-    lab = _Lab(agent, link, warmup, agent_offset, edge_offset)
-    edge: EdgeCore | None = EdgeCore(key, ecfg, now=edge_offset)
-    generation = 0  # bumps when the edge process restarts: the old one's pending results are dropped
+    lab = _Lab(agent, warmup, agent_offset, edge_offset)
+    edges = [_Edge(i, lk, EdgeCore(key, ecfg, now=edge_offset), down.get(i)) for i, lk in enumerate(links)]
     period = 1.0 / max(cfg.sensor_rate, cfg.control_rate)
     lab.push(agent_phase, "agent")
     lab.push(feed_phase, "sinr")
     end = warmup + cfg.duration
     rows: list[dict[str, Any]] = []
-    edge_wake: float | None = None  # the virtual time of the scheduled edge wakeup
 
     def edge_time(s: float) -> float:
         return s + edge_offset
 
-    def schedule_edge(s: float) -> None:
-        nonlocal edge_wake
-        if edge is None:
+    def schedule_edge(e: _Edge, s: float) -> None:
+        if e.core is None:
             return
-        w = edge.next_wakeup()
+        w = e.core.next_wakeup()
         if w is None:
             return
         ws = max(s, w - edge_offset)
-        if edge_wake is None or ws < edge_wake - 1e-12:
-            edge_wake = ws
-            lab.push(ws, "edge_wake", generation)
+        if e.wake is None or ws < e.wake - 1e-12:
+            e.wake = ws
+            lab.push(ws, "edge_wake", (e.index, e.generation))
 
-    def run_jobs(s: float, jobs: list[Job]) -> None:
+    def run_jobs(e: _Edge, s: float, jobs: list[Job]) -> None:
         for job in jobs:
             if isinstance(job, SetupJob):
                 controller_obj, _ = job.run(factory)
-                lab.push(s + setup_s, "setup_done", (generation, job, controller_obj))
+                lab.push(s + setup_s, "setup_done", (e.index, e.generation, job, controller_obj))
                 continue
             t0 = time.process_time()
             sol = job.run()
@@ -263,60 +285,68 @@ def simulate(
             for a, b in edge_stalls:
                 if a <= t_m < b:
                     dt = max(dt, b - t_m)
-            lab.push(s + dt, "solved", (generation, job, sol, dt * 1e3))
+            lab.push(s + dt, "solved", (e.index, e.generation, job, sol, dt * 1e3))
 
     while lab.events:
         s, _, kind, data = heapq.heappop(lab.events)
         if s > end + 1e-9:
             break
         t_m = s - warmup
-        if edge_down is not None:
-            dead = edge_down[0] <= t_m < edge_down[1]
-            if edge is not None and dead:
-                edge, generation, edge_wake = None, generation + 1, None
-            elif edge is None and not dead:
-                edge = EdgeCore(key, ecfg, now=edge_time(s))  # a restarted edge: new epoch, no session
+        for e in edges:
+            if e.down is None:
+                continue
+            dead = e.down[0] <= t_m < e.down[1]
+            if e.core is not None and dead:
+                e.last_stats = e.core.stats.as_dict(**e.core.stats_extra())
+                e.core, e.generation, e.wake = None, e.generation + 1, None
+            elif e.core is None and not dead:
+                e.core = EdgeCore(key, ecfg, now=edge_time(s))  # a restarted edge: new epoch, no session
         if kind == "agent":
             if agent.done(s + agent_offset):  # the flight is over: the agent says bye and stops, as its shell does
-                lab.up(s, agent.bye(s + agent_offset))
+                for e in edges:
+                    lab.up(e, s, agent.bye(s + agent_offset))
                 continue
             out, row = agent.step(s + agent_offset)
-            for d in out:
-                lab.up(s, d)
+            for i, d in out:
+                lab.up(edges[i], s, d)
             if row is not None and row["t"] >= 0:
                 rows.append(row)
                 if on_row is not None:
                     on_row(row)
             lab.push(s + period, "agent")
         elif kind == "to_edge":
-            if edge is not None:
-                for send in edge.on_datagram(data, "uav", edge_time(s)):
-                    lab.down(s, send.data)
-                schedule_edge(s)
+            e = edges[data[0]]
+            if e.core is not None:
+                for send in e.core.on_datagram(data[1], "uav", edge_time(s)):
+                    lab.down(e, s, send.data)
+                schedule_edge(e, s)
         elif kind == "edge_wake":
-            if edge is not None and data == generation:
-                edge_wake = None
-                run_jobs(s, edge.due(edge_time(s)))
-                schedule_edge(s)
+            e = edges[data[0]]
+            if e.core is not None and data[1] == e.generation:
+                e.wake = None
+                run_jobs(e, s, e.core.due(edge_time(s)))
+                schedule_edge(e, s)
         elif kind in ("setup_done", "solved"):
-            gen, job, *rest = data
-            if edge is None or gen != generation:
+            i, gen, job, *rest = data
+            e = edges[i]
+            if e.core is None or gen != e.generation:
                 continue
             if kind == "setup_done":
-                sends = edge.on_setup(job, rest[0], edge_time(s))
+                sends = e.core.on_setup(job, rest[0], edge_time(s))
             else:
-                sends = edge.on_solution(job, rest[0], rest[1], edge_time(s))
+                sends = e.core.on_solution(job, rest[0], rest[1], edge_time(s))
             for send in sends:
-                lab.down(s, send.data)
-            schedule_edge(s)
+                lab.down(e, s, send.data)
+            schedule_edge(e, s)
         elif kind == "to_agent":
-            agent.on_datagram(data, s + agent_offset)
+            agent.on_datagram(data[1], s + agent_offset, edge=data[0])
         elif kind == "sinr":
             if cfg.sinr_enabled:
-                agent.on_sinr(modem_feed.encode(link.sinr_db(t_m), s), s + agent_offset)
+                agent.on_sinr(modem_feed.encode(links[0].sinr_db(t_m), s), s + agent_offset)
             lab.push(s + modem_feed.FEED_PERIOD_S, "sinr")
-    edge_stats = edge.stats.as_dict(**edge.stats_extra()) if edge is not None else {}
-    return SimResult(rows, agent.stats.as_dict(), agent, edge_stats, link)
+    first = edges[0].core
+    edge_stats = first.stats.as_dict(**first.stats_extra()) if first is not None else edges[0].last_stats
+    return SimResult(rows, agent.stats.as_dict(), agent, edge_stats, links[0])
 
 
 # ------------------------------------------------------------------------------------------------------------
@@ -373,7 +403,12 @@ def run_virtual(
     profile = load_profile(cfg.profile)
     duration = float(cfg.duration_s if cfg.duration_s is not None else profile.duration_s)
     agent_cfg = agent_config_for(cfg.profile, cfg.policy, cfg.mission, duration, cfg.seed, cfg.fallback, cfg.plant)
-    link = ProfileLink(profile, cfg.seed, 0)
+    agent_cfg.edges = cfg.edges
+    profile_links = [ProfileLink(profile, cfg.seed, i) for i in range(cfg.edges)]  # one per edge, own streams
+    link = profile_links[0]
+    for i, _ in cfg.kill_edges:
+        if not 0 <= i < cfg.edges:
+            raise ValueError(f"--kill-edge: edge {i} of {cfg.edges} (0..{cfg.edges - 1})")
     run_dir = Path(cfg.out_dir) if cfg.out_dir else default_out_dir(cfg.profile, cfg.policy)
     stream = None
     if write:
@@ -403,6 +438,8 @@ def run_virtual(
             on_row=on_row,
             agent_phase=agent_phase,
             feed_phase=feed_phase,
+            links=list(profile_links),
+            edges_down={i: (t, math.inf) for i, t in cfg.kill_edges},
         )
     finally:
         if stream is not None:
@@ -423,8 +460,17 @@ def run_virtual(
         "edge_args": [],
         "interrupted": False,
     }
+    if cfg.edges > 1 or cfg.kill_edges:
+        extra.update(edges=cfg.edges, kill_edges=[list(k) for k in cfg.kill_edges])
+    killed = dict(cfg.kill_edges)
+    staged = []
+    if len(killed) == cfg.edges:  # every edge dies: from the last death on, no edge is left
+        t_dead = max(killed.values())
+        if t_dead < duration:
+            staged.append({"t_start": t_dead, "t_end": duration, "kind": "edge", "label": "every edge down"})
     return write_run_summary(
         run_dir,
+        impairments=staged,
         profile=profile,
         profile_name=cfg.profile,
         policy=cfg.policy,

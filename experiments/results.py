@@ -32,10 +32,12 @@ def write_run_summary(
     plots: bool = True,
     telemetry: Telemetry | None = None,
     write: bool = True,
+    impairments: list[dict[str, Any]] | None = None,
 ) -> dict[str, Any]:
     """Summarise ``run_dir/telemetry.csv`` (or ``telemetry``, already in memory); ``ok`` when there are no errors,
     every service exited 0 (and was not killed) and the log has rows. Writes ``summary.json`` (and ``plots/``)
-    unless ``write`` is False, and returns the summary."""
+    unless ``write`` is False, and returns the summary. ``impairments``: windows beyond the profile's (an edge
+    outage the run staged), measured like the profile's."""
     ok = not errors and all(e is not None and e["code"] == 0 and not e.get("killed") for e in exits.values())
     tel_path = run_dir / "telemetry.csv"
     if telemetry is not None:
@@ -52,7 +54,9 @@ def write_run_summary(
         mission=mission,
         duration_s=duration,
         seed=seed,
-        impairments=profile_impairments(profile, duration),
+        impairments=sorted(
+            profile_impairments(profile, duration) + list(impairments or []), key=lambda w: w["t_start"]
+        ),
         counters=counters,
         exits=exits,
         ok=ok,

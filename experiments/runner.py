@@ -68,6 +68,8 @@ class RunConfig:
     plant: str = DEFAULT_PLANT  # the simulated vehicle (uav_agent.sim.PLANTS)
     agent_args: tuple[str, ...] = ()  # extra `uav fly` flags, e.g. ("--gust", "0.3"); they override the plant's
     edge_args: tuple[str, ...] = ()  # extra `edge serve` flags
+    edges: int = 1  # redundant edges (virtual time only, for now): uav fly --edge A --edge B
+    kill_edges: tuple[tuple[int, float], ...] = ()  # (edge index, mission second it dies for good); virtual
 
 
 def default_out_dir(profile: str, policy: str, root: str | Path = "runs") -> Path:

@@ -303,6 +303,13 @@ def keepout_metrics(tel: Telemetry, m: missions.Mission) -> dict[str, Any]:
     return out
 
 
+def _ticks_by_edge(tel: Telemetry) -> dict[str, int]:
+    """Control ticks each edge drove (its index in uav fly's --edge list); {} for a log without the column."""
+    ed = _finite(tel["edge"])
+    idx, n = np.unique(ed.astype(int), return_counts=True)
+    return {str(int(i)): int(c) for i, c in zip(idx, n)}
+
+
 def _t_end(t: np.ndarray, duration_s: float | None) -> float | None:
     """Where the last row's mode ends: one tick after it, but not beyond the mission's duration."""
     if len(t) < 2:
@@ -362,6 +369,7 @@ def summarize(
         "switches_to_edge": sum(1 for s in switches if s["to"] == EDGE),
         "initial_mode": str(mode[0]) if len(mode) else None,
         "time_onboard_s": time_in_mode(t, mode, ONBOARD, _t_end(t, duration_s)),
+        "ticks_by_edge": _ticks_by_edge(tel),
         "impairments": onset_delays(impairments, switches, t, mode),
         "mpc": {
             "solve_p50_ms": edge_stats.get("solve_p50_ms", edge_stats.get("solve_ms_median")),

@@ -56,6 +56,8 @@ class RunSpec:
     plant: str = "realistic"
     solve_time: float | str = 0.00125
     fallback: str | None = None
+    edges: int = 1
+    kill_edges: tuple[tuple[int, float], ...] = ()
 
     @property
     def group(self) -> tuple[str, str, str]:
@@ -104,6 +106,8 @@ def run_one(spec: RunSpec) -> dict[str, Any]:
             plant=spec.plant,
             fallback=spec.fallback,
             plots=False,
+            edges=spec.edges,
+            kill_edges=spec.kill_edges,
         )
         s = run_virtual(cfg, solve_time=spec.solve_time, write=False)
     except Exception as exc:  # a failed run is reported with its seed, never dropped

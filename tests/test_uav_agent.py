@@ -188,7 +188,7 @@ def test_hello_repeats_until_welcome_and_reopens_after_silence():
         while t < t_end - 1e-9:
             t = round(t + 0.02, 6)
             out, _ = core.step(t)
-            for d in out:
+            for _, d in out:
                 m = wire.Opener(KEY, wire.UAV_TO_EDGE).open(d)
                 if m.type == wire.HELLO:
                     hellos.append(t)

@@ -207,6 +207,10 @@ def test_cli_rejects_bad_flags(tmp_path, monkeypatch):
         (["--edge", "1.2.3.4:1", "--latency", "rtt"], "--latency"),
         (["--edge", "1.2.3.4:1", "--kpi-port", "70000"], "--kpi-port"),
         (["--edge", "1.2.3.4:1", "--wind", "1,2"], "--wind"),
+        (["--edge", "1.2.3.4:1", "--edge", "1.2.3.4:1"], "--edge"),
+        (["--edge", "1.2.3.4:1", "--edge", "bad"], "--edge"),
+        (["--edge", "1.2.3.4:1", "--rebind-after", "-1"], "--rebind-after"),
+        ([a for i in range(9) for a in ("--edge", f"1.2.3.4:{i + 1}")], "--edge"),
     ):
         r = runner.invoke(app, ["uav", "fly", *args, "--key-file", str(kf)])
         assert r.exit_code == 2 and flag in r.output, (args, r.output)

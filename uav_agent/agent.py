@@ -2,11 +2,17 @@
 together. The asyncio shell (:mod:`uav_agent.client`) and the virtual-time harness (:mod:`uav_agent.harness`)
 drive the same :class:`AgentCore`:
 
-* ``on_datagram(data, now)``: an edge datagram (welcome, command, time_sync reply, bye);
+* ``on_datagram(data, now, edge=0)``: a datagram from edge ``edge`` (welcome, command, time_sync reply, bye);
 * ``on_sinr(datagram, now)``: a modem feed datagram;
-* ``step(now) -> (datagrams to send, telemetry row or None)``: advances the vehicle to ``now``, sends what is
-  due (hello until welcomed, state at the sensor rate, time-sync requests), and at each control tick runs the
-  switch and applies an input.
+* ``step(now) -> ([(edge, datagram) to send], telemetry row or None)``: advances the vehicle to ``now``, sends
+  what is due to each edge (hello until welcomed, state at the sensor rate, time-sync requests), and at each
+  control tick runs the switch and applies an input.
+
+Redundant edges (``AgentConfig.edges`` > 1, ``uav fly --edge A --edge B``): each edge is an
+:class:`~uav_agent.links.EdgeLink` with its own session, epoch, anti-replay window, KPI monitor and clock
+offset; every state goes to every edge; the freshest valid command of any edge (the one answering the newest
+state) is applied, and the switch sees the best of the edges' KPIs (each KPI the best over the edges), so the
+UAV goes onboard only when no edge is good. Each telemetry row says which edge drove the tick (``edge``).
 
 What is applied in ``edge`` mode: a fresh command, over its own period (plus half a period of jitter); then, if
 the command carried
@@ -23,7 +29,8 @@ from typing import Any
 
 import numpy as np
 
-from uav_agent.kpi import FRESH, STALE, STALE_BOUND_S, KpiMonitor, KpiSample
+from uav_agent.kpi import FRESH, STALE, STALE_BOUND_S, KpiMonitor
+from uav_agent.links import EdgeLink
 from uav_agent.pid import PositionPid
 from uav_agent.plan import PlanTracker
 from uav_agent.planner import FallbackPlanner
@@ -33,7 +40,6 @@ from uav_agent.switch import DEFAULT_POLICY, EDGE, ONBOARD, KpiView, default_fal
 from uav_agent.vehicle import VehicleIO
 from uavedge import modem_feed, wire
 from uavedge.arrays import Vec
-from uavedge.clock import TimeSyncFilter
 from uavedge.missions import Circle, Mission, Reference
 from uavedge.model import hover_state
 from uavedge.params import CRAZYFLIE, MPC_DT_S, VehicleParams
@@ -50,6 +56,7 @@ COUNTERS = (
     "commands_wrong_echo",
     "commands_old_epoch",
     "commands_superseded",
+    "commands_not_freshest",
     "switches_to_onboard",
     "switches_to_edge",
     "edge_engagements",
@@ -70,6 +77,7 @@ COUNTERS = (
     "ticks_pid_fill",
     "state_bytes_tx",
     "command_bytes_rx",
+    "rebinds",
 )
 
 KPI_SPEEDS = ("measured", "reference", "max")  # v of Eq. 8-9, see AgentCore._kpi_speed
@@ -107,6 +115,7 @@ class AgentConfig:
     vehicle: VehicleParams = CRAZYFLIE  # what the onboard PID and the input bounds assume (the model)
     plant: VehicleParams | None = None  # the simulated vehicle's true parameters (None: exactly the model)
     physics_hz: float = 400.0
+    edges: int = 1  # redundant edges (uav fly --edge A --edge B): each state goes to each
 
 
 @dataclass
@@ -116,6 +125,7 @@ class _Cmd:
     t_arrival: float
     t_capture: float
     cmd_seq: int
+    link: int = 0  # the edge it came from
     applied: bool = False
 
 
@@ -150,11 +160,22 @@ class AgentCore:
         record_commands: bool = False,
     ) -> None:
         self.cfg = cfg
+        if cfg.edges < 1:
+            raise ValueError(f"edges: at least one edge, got {cfg.edges}")
         self.sealer = wire.Sealer(key, cfg.uav_id, epoch if epoch is not None else wire.epoch_at(now))
-        self.opener = wire.Opener(key, wire.EDGE_TO_UAV)
         self.stats = Stats("uav", COUNTERS)
-        self.kpi = KpiMonitor(cfg.t_exec, latency=cfg.latency, stale_bound=cfg.stale_bound)
-        self.sync = TimeSyncFilter()
+        self.links = [
+            EdgeLink(
+                i,
+                wire.Opener(key, wire.EDGE_TO_UAV),
+                KpiMonitor(cfg.t_exec, latency=cfg.latency, stale_bound=cfg.stale_bound),
+                next_hello=now,
+                next_sync=now,
+            )
+            for i in range(cfg.edges)
+        ]
+        self.active = 0  # the edge whose command was adopted last
+        self.t_start = now
         self.sinr = SinrMonitor(cfg.sinr_enabled, cfg.sinr_timeout, start=now)
         self.policy = make_policy(cfg.policy, **cfg.policy_opts)
         self.planner = FallbackPlanner(cfg.mission, cfg.fallback or default_fallback(cfg.policy, cfg.mission))
@@ -165,28 +186,39 @@ class AgentCore:
         # the flight starts onboard: the fallback target applies until the edge engages (hold: hover at the start)
         self.planner.engage(0.0, self.x_meas[:3])
         self.t_sim = now
-        self.plans = PlanTracker(cfg.vehicle)  # the newest command's plan and what it predicts (uav_agent.plan)
+        # the newest command's plan and what it predicts (uav_agent.plan); it keeps ~8 s of the states sent
+        self.plans = PlanTracker(cfg.vehicle, sent=400 * cfg.edges)
         self._plan_t: float | None = None  # when the newest plan arrived
-        self._plan_first: int | None = None  # cmd_seq of a plan whose first input is not applied yet
+        self._plan_capture: float | None = None  # the capture time of the state the newest plan answers
+        self._plan_link = 0  # the edge the newest plan came from
+        self._plan_unapplied = False  # the newest plan's first input is not applied yet
         self.commands: list[CommandRecord] | None = [] if record_commands else None
         self.sync_rtts: list[tuple[float, float]] = []  # (t, rtt) of each time-sync sample, with record_commands
         self.u = np.array(cfg.vehicle.u_hover)
         self.mode, self.reason = ONBOARD, Reason.NO_SESSION
-        self.offset: float | None = None  # time-sync estimate, edge clock - agent clock
-        self.edge_epoch: int | None = None
-        self.session_open = False
         self.cmd: _Cmd | None = None
         self.source = Source.PID
         self._slewing = False
         self._next_control = now
-        self._next_sync = now
-        self._next_hello = now
         self._fresh_rx = False
-        self._last_link_ok: float | None = None
-        self._tick_sample: KpiSample | None = None
-        self._tick_verdict: str | None = None
         self.last_row: dict[str, Any] | None = None
         self.rows = 0
+
+    # -- the active edge (the one whose command was adopted last) -----------------------------------------
+    @property
+    def kpi(self) -> KpiMonitor:
+        """The active edge's KPI monitor (Eq. 8-10)."""
+        return self.links[self.active].kpi
+
+    @property
+    def offset(self) -> float | None:
+        """The active edge's time-sync estimate, its clock - the agent's clock."""
+        return self.links[self.active].offset
+
+    @property
+    def session_open(self) -> bool:
+        """Whether any edge has a session open."""
+        return any(lk.session_open for lk in self.links)
 
     # -- time --------------------------------------------------------------------------------------
     def mission_time(self, now: float) -> float:
@@ -196,97 +228,111 @@ class AgentCore:
         return self.mission_time(now) >= self.cfg.duration
 
     # -- inbound -----------------------------------------------------------------------------------
-    def on_datagram(self, data: bytes, now: float) -> None:
-        """One datagram from the edge (never raises; rejects are counted)."""
+    def on_datagram(self, data: bytes, now: float, edge: int = 0) -> None:
+        """One datagram from edge ``edge`` (never raises; rejects are counted)."""
         self.stats.inc("datagrams_rx")
+        if not 0 <= edge < len(self.links):
+            self.stats.inc("rejected_unknown_edge")
+            return
+        link = self.links[edge]
         try:
-            msg = self.opener.open(data)
+            msg = link.opener.open(data)
         except wire.Rejected as exc:
             self.stats.inc(f"rejected_{exc.reason}")
             return
         self.stats.inc("accepted")
+        link.last_rx = now
         if msg.type == wire.COMMAND:
             self.stats.inc("command_bytes_rx", len(data))
-            self._on_command(msg, now)
+            self._on_command(link, msg, now)
         elif msg.type == wire.TIME_SYNC:
             b = msg.body
-            if "t2" in b and "t3" in b and self._adopt_edge(msg.epoch):
+            if "t2" in b and "t3" in b and self._adopt_edge(link, msg.epoch):
                 self.stats.inc("time_sync_rx")
-                sample = self.sync.add(b["t1"], b["t2"], b["t3"], now)
+                sample = link.sync.add(b["t1"], b["t2"], b["t3"], now)
                 if sample is not None:
-                    if self.commands is not None:
+                    if self.commands is not None and edge == 0:
                         self.sync_rtts.append((now, sample.rtt))
-                    self.offset = self.sync.offset(now)
+                    link.offset = link.sync.offset(now)
                     if now - b["t1"] <= self.cfg.stale_bound:
-                        self._last_link_ok = now  # a fast round trip: link and edge alive
+                        link.last_link_ok = now  # a fast round trip: link and edge alive
         elif msg.type == wire.WELCOME:
             if msg.body["echo"] != self.sealer.epoch:
                 self.stats.inc("commands_wrong_echo")
                 return
             self.stats.inc("welcomes_rx")
-            self._adopt_edge(msg.epoch)
-            self.session_open = True
+            self._adopt_edge(link, msg.epoch)
+            link.session_open = True
             rate = msg.body.get("rate_hz")
             if rate and rate > 0:
-                self.kpi.t_exec = 1.0 / rate
+                link.kpi.t_exec = 1.0 / rate
         elif msg.type == wire.BYE:
             self.stats.inc("byes_rx")
-            if msg.epoch == self.edge_epoch:
-                self.session_open = False
-                self._next_hello = now
+            if msg.epoch == link.epoch:
+                link.session_open = False
+                link.next_hello = now
 
-    def _adopt_edge(self, epoch: int) -> bool:
-        """Track the edge incarnation; a newer epoch is a new session (k starts over). False if older."""
-        if self.edge_epoch == epoch:
+    def _adopt_edge(self, link: EdgeLink, epoch: int) -> bool:
+        """Track the edge's incarnation; a newer epoch is a new session (k starts over). False if older."""
+        adopted = link.adopt(epoch)
+        if adopted is None:  # a new incarnation: its predecessor's command is void
+            self.stats.inc("edge_sessions")
+            if self.cmd is not None and self.cmd.link == link.index:
+                self.cmd = None
             return True
-        if self.edge_epoch is not None and epoch < self.edge_epoch:
-            return False
-        self.edge_epoch = epoch
-        self.kpi.reset_session()
-        self.cmd = None
-        self.sync = TimeSyncFilter()  # a new edge may run on another host: its clock offset starts over
-        self.offset = None
-        self.stats.inc("edge_sessions")
-        return True
+        return adopted
 
-    def _on_command(self, msg: wire.Message, now: float) -> None:
+    def _on_command(self, link: EdgeLink, msg: wire.Message, now: float) -> None:
         self.stats.inc("commands_rx")
+        link.counters["commands_rx"] += 1
         b = msg.body
         if b["echo"] != self.sealer.epoch:
             self.stats.inc("commands_wrong_echo")
             return
-        if not self._adopt_edge(msg.epoch):
+        if not self._adopt_edge(link, msg.epoch):
             self.stats.inc("commands_old_epoch")
             return
-        self.session_open = True
+        link.session_open = True
         speed = self._kpi_speed(now)
-        verdict, sample = self.kpi.on_command(now, b, speed, self.offset)
+        verdict, sample = link.kpi.on_command(now, b, speed, link.offset)
         if self.commands is not None:
             self.commands.append(CommandRecord(now, verdict, b["status"], b["solve_ms"], now - b["t_capture"]))
         if verdict != FRESH:
             self.stats.inc(f"commands_{verdict}")
-        self._tick_verdict = verdict
+        else:
+            link.counters["commands_fresh"] += 1
+        link.tick_verdict = verdict
         if sample is not None:
-            self._tick_sample = sample
+            link.tick_sample = sample
         if verdict in (FRESH, STALE):
-            self._new_plan(b, now)
+            self._new_plan(link, b, now)
         # edge-only is the system without an onboard controller: nothing else can fly, so it applies
         # late (stale) commands too, as an offboard-only UAV would.
         if verdict == FRESH or (verdict == STALE and not self.has_onboard):
-            if self.cmd is not None and not self.cmd.applied:
+            c = self.cmd
+            if c is not None and c.link != link.index and b["t_capture"] < c.t_capture:
+                self.stats.inc("commands_not_freshest")  # another edge answered a newer state
+                return
+            if c is not None and not c.applied:
                 self.stats.inc("commands_superseded")
-            self.cmd = _Cmd(np.array(b["u"]), b.get("plan"), now, b["t_capture"], b["cmd_seq"])
+            self.cmd = _Cmd(np.array(b["u"]), b.get("plan"), now, b["t_capture"], b["cmd_seq"], link.index)
+            link.counters["commands_adopted"] += 1
+            self.active = link.index
             self._fresh_rx = True
 
-    def _new_plan(self, b: dict[str, Any], now: float) -> None:
-        """A fresh or late command: its plan (time-indexed from its stamps) and the trajectory it predicts."""
+    def _new_plan(self, link: EdgeLink, b: dict[str, Any], now: float) -> None:
+        """A fresh or late command: its plan (time-indexed from its stamps) and the trajectory it predicts,
+        unless another edge's plan answers a newer state."""
+        if self._plan_capture is not None and b["t_capture"] < self._plan_capture and link.index != self._plan_link:
+            return
         rows = b.get("plan") or [b["u"]]
         t_plan = b.get("t_mission")
         if t_plan is None:  # an edge that does not stamp the plan: it starts where the command answers
             t_plan = b["t_capture"] - self.t0
-        plan = self.plans.on_command(b["state_seq"], float(t_plan), rows, b["cmd_seq"], self.kpi.t_exec)
+        plan = self.plans.on_command(b["state_seq"], float(t_plan), rows, b["cmd_seq"], link.kpi.t_exec)
         if plan is not None:
-            self._plan_t, self._plan_first = now, b["cmd_seq"]
+            self._plan_t, self._plan_capture, self._plan_link = now, b["t_capture"], link.index
+            self._plan_unapplied = True
 
     def _kpi_speed(self, now: float) -> float:
         """v of Eq. 8-9. ``measured``: |v| from odometry (the paper). ``reference``: the mission's speed
@@ -311,37 +357,39 @@ class AgentCore:
         self.sinr.on_report(value, now)
 
     # -- outbound + control --------------------------------------------------------------------------
-    def step(self, now: float) -> tuple[list[bytes], dict[str, Any] | None]:
-        """Advance to ``now``: physics, due datagrams, and the control tick if due."""
-        out: list[bytes] = []
+    def step(self, now: float) -> tuple[list[tuple[int, bytes]], dict[str, Any] | None]:
+        """Advance to ``now``: physics, due datagrams (``(edge, datagram)`` pairs), and the control tick if due."""
+        out: list[tuple[int, bytes]] = []
         self.vehicle.advance(now)
         self.t_sim = max(self.t_sim, now)
         t = self.mission_time(now)
         x = self.vehicle.odometry(now)
         if x is not None:
             self.x_meas = x
-            body = {"x": wire.pack_state(self.x_meas), "t_capture": now, "t_mission": t}
-            off = self.offset
-            if off is not None:
-                body["offset"] = off
-            datagram = self.sealer.seal(wire.STATE, body, now)
-            self.plans.state_sent(self.sealer.seq, t, self.x_meas)
-            out.append(datagram)
-            self.stats.inc("states_tx")
-            self.stats.inc("state_bytes_tx", len(datagram))
-        if self.kpi.since_valid(now) > self.cfg.reopen_after and self.session_open:
-            self.session_open = False  # presumed lost: keep trying to reopen it
-        if not self.session_open and now >= self._next_hello:
-            self._next_hello = now + self.cfg.hello_period
-            body = {"mission": self.cfg.mission.spec()}
-            if self.cfg.rate_hz:
-                body["rate_hz"] = self.cfg.rate_hz
-            out.append(self.sealer.seal(wire.HELLO, body, now))
-            self.stats.inc("hellos_tx")
-        if now >= self._next_sync:
-            self._next_sync = now + self.cfg.time_sync_period
-            out.append(self.sealer.seal(wire.TIME_SYNC, {"t1": now}, now))
-            self.stats.inc("time_sync_tx")
+            packed = wire.pack_state(self.x_meas)
+        for link in self.links:
+            if x is not None:  # to every edge, each with its own clock offset (edges may run on other hosts)
+                body: dict[str, Any] = {"x": packed, "t_capture": now, "t_mission": t}
+                if link.offset is not None:
+                    body["offset"] = link.offset
+                datagram = self.sealer.seal(wire.STATE, body, now)
+                self.plans.state_sent(self.sealer.seq, t, self.x_meas)
+                out.append((link.index, datagram))
+                self.stats.inc("states_tx")
+                self.stats.inc("state_bytes_tx", len(datagram))
+            if link.kpi.since_valid(now) > self.cfg.reopen_after and link.session_open:
+                link.session_open = False  # presumed lost: keep trying to reopen it
+            if not link.session_open and now >= link.next_hello:
+                link.next_hello = now + self.cfg.hello_period
+                hello: dict[str, Any] = {"mission": self.cfg.mission.spec()}
+                if self.cfg.rate_hz:
+                    hello["rate_hz"] = self.cfg.rate_hz
+                out.append((link.index, self.sealer.seal(wire.HELLO, hello, now)))
+                self.stats.inc("hellos_tx")
+            if now >= link.next_sync:
+                link.next_sync = now + self.cfg.time_sync_period
+                out.append((link.index, self.sealer.seal(wire.TIME_SYNC, {"t1": now}, now)))
+                self.stats.inc("time_sync_tx")
         row = None
         if now >= self._next_control:
             period = 1.0 / self.cfg.control_rate
@@ -349,22 +397,29 @@ class AgentCore:
             row = self._control(now, t, period)
         return out, row
 
+    def silent_for(self, edge: int, now: float) -> float:
+        """Seconds without an authenticated datagram from edge ``edge`` (since the start if none yet)."""
+        return self.links[edge].since_rx(now, self.t_start)
+
     def kpi_view(self, now: float) -> KpiView:
-        k = self.kpi
+        """What the switch sees: each link KPI the best over the edges (one edge: exactly its KPIs), so the
+        switch opens only when no edge is good; the SINR (one modem) and the newest plan."""
+        kpis = [lk.kpi for lk in self.links]
+        heard = [k for k in kpis if k.last_valid_t is not None]  # e_pending is 0 for an edge never heard
         plan = self.plans.plan
         t = self.mission_time(now)
         return KpiView(
             now=now,
-            e_window=k.e_window,
-            e_short=k.e_short,
-            e_pending=k.e_pending(now),
-            since_fresh=k.since_fresh(now),
-            since_valid=k.since_valid(now),
-            info_age=k.info_age(now),
+            e_window=_best(k.e_window for k in kpis),
+            e_short=_best(k.e_short for k in kpis),
+            e_pending=min((k.e_pending(now) for k in heard), default=0.0),
+            since_fresh=min(k.since_fresh(now) for k in kpis),
+            since_valid=min(k.since_valid(now) for k in kpis),
+            info_age=min(k.info_age(now) for k in kpis),
             sinr_db=self.sinr.current(now),
             sinr_status=self.sinr.status(now),
             fresh_rx=self._fresh_rx,
-            since_link_ok=math.inf if self._last_link_ok is None else now - self._last_link_ok,
+            since_link_ok=min(lk.since_link_ok(now) for lk in self.links),
             since_plan=math.inf if self._plan_t is None else now - self._plan_t,
             plan_deviation=None if plan is None else plan.deviation(t, self.x_meas),
             plan_remaining=0.0 if plan is None else plan.remaining(t),
@@ -386,8 +441,13 @@ class AgentCore:
         target = self.planner.reference(t) if self.mode == ONBOARD else ref
         u_pid = self.pid.update(period, self.x_meas, target)  # hot standby: runs every tick
         u_target, source = u_pid, Source.PID
+        driver: int | None = None
         if self.mode == EDGE:
             u_target, source = self._plan_input(t, u_pid) if self.flies_plan else self._edge_input(now, u_pid)
+            if source in (Source.MPC, Source.PLAN):
+                driver = self._plan_link if self.flies_plan else (self.cmd.link if self.cmd is not None else None)
+                if driver is not None:
+                    self.links[driver].counters["ticks_driven"] += 1
         family_changed = source.onboard != self.source.onboard
         if family_changed:
             self._slewing = True
@@ -409,7 +469,7 @@ class AgentCore:
             self.stats.inc("ticks_plan")
         elif source == Source.PID_FILL:
             self.stats.inc("ticks_pid_fill")
-        return self._row(now, t, view, ref, target, source)
+        return self._row(now, t, view, ref, target, source, driver)
 
     @property
     def flies_plan(self) -> bool:
@@ -424,8 +484,8 @@ class AgentCore:
         u = None if plan is None else plan.input_at(t)
         if plan is None or u is None:
             return u_pid, Source.PID_FILL
-        if self._plan_first == plan.cmd_seq:
-            self._plan_first = None
+        if self._plan_unapplied:
+            self._plan_unapplied = False
             self.stats.inc("commands_applied")
             return u, Source.MPC
         return u, Source.PLAN
@@ -454,19 +514,21 @@ class AgentCore:
             c.applied = True
             self.stats.inc("commands_applied")
             return c.u, Source.MPC
-        if age < HOLD_PERIODS * self.kpi.t_exec:
+        t_exec = self.links[c.link].kpi.t_exec
+        if age < HOLD_PERIODS * t_exec:
             return c.u, Source.MPC  # still within its own period (+ jitter margin; the tick is faster than commands)
         if c.plan and now - c.t_capture <= plan_age_limit:
-            j = int(age / self.kpi.t_exec)
+            j = int(age / t_exec)
             if j < len(c.plan):
                 return np.array(c.plan[j], dtype=float), Source.PLAN
         return fill, fill_source
 
     def _row(
-        self, now: float, t: float, view: KpiView, ref: Reference, target: Reference, source: Source
+        self, now: float, t: float, view: KpiView, ref: Reference, target: Reference, source: Source, driver: int | None
     ) -> dict[str, Any]:
         x = self.vehicle.truth()
-        s = self._tick_sample
+        active = self.links[self.active]
+        s = active.tick_sample
         row = {
             "t": t,
             "unix_t": now - self.cfg.clock_offset,
@@ -491,19 +553,20 @@ class AgentCore:
             "target_y": target.p[1],
             "target_z": target.p[2],
             "u_source": source,
-            "verdict": self._tick_verdict,
+            "verdict": active.tick_verdict,
             "e_short": view.e_short,
             "e_pending": view.e_pending,
             "offset": self.offset,
             "since_fresh": view.since_fresh,
             "plan_deviation": view.plan_deviation,
             "plan_remaining": view.plan_remaining if self.plans.plan is not None else None,
+            "edge": driver,
         }
         row.update(l_c=None, l_d=None, l_loop=None, k=None, e_c=None, e_d=None, e=None, cmd_seq=None)
         if s is not None:
             row.update(l_c=s.l_c, l_d=s.l_d, l_loop=s.l_loop, k=s.k, e_c=s.e_c, e_d=s.e_d, e=s.e, cmd_seq=s.cmd_seq)
-        self._tick_sample = None
-        self._tick_verdict = None
+        for lk in self.links:
+            lk.tick_sample, lk.tick_verdict = None, None
         self.last_row = row
         self.rows += 1
         return row
@@ -512,4 +575,15 @@ class AgentCore:
         return self.sealer.seal(wire.BYE, {}, now)
 
     def summary(self) -> dict[str, Any]:
-        return {"policy": self.cfg.policy, "uav_id": self.cfg.uav_id, "epoch": self.sealer.epoch}
+        return {
+            "policy": self.cfg.policy,
+            "uav_id": self.cfg.uav_id,
+            "epoch": self.sealer.epoch,
+            "edges": [lk.summary() for lk in self.links],
+        }
+
+
+def _best(values: Any) -> float | None:
+    """The smallest of the known values (None if none is known)."""
+    known = [v for v in values if v is not None]
+    return min(known) if known else None

@@ -14,6 +14,7 @@ from typing import TYPE_CHECKING, Any
 import typer
 
 from uav_agent.kpi import STALE_BOUND_S
+from uav_agent.links import MAX_EDGES, REBIND_AFTER_S
 from uav_agent.sim import PLANTS, VICON_ATT_STD, VICON_POS_STD, VICON_VEL_STD
 from uav_agent.sinr import SILENT_TIMEOUT_S
 from uav_agent.switch import DEFAULT_POLICY
@@ -131,7 +132,19 @@ def _plant_flags(
 
 @app.command("fly")
 def fly(
-    edge: str = typer.Option(..., "--edge", help="The edge (or the netem relay in front of it) as HOST:PORT."),
+    edge: list[str] = typer.Option(
+        ...,
+        "--edge",
+        help="The edge (or the netem relay in front of it) as HOST:PORT. Repeat for redundant edges: each state "
+        "goes to each, the freshest valid command of any is applied, onboard only when no edge is good.",
+    ),
+    rebind_after: float = typer.Option(
+        REBIND_AFTER_S,
+        "--rebind-after",
+        help="After this many seconds without a datagram from an edge, move that edge's socket to a fresh "
+        "source port (a stale conntrack entry can black-hole a UDP flow to a Kubernetes Service after a pod "
+        "restart); 0: never.",
+    ),
     key_file: Path | None = typer.Option(
         None, "--key-file", help="Shared datagram key (else $UAVEDGE_KEY); make one with `uavedge keygen PATH`."
     ),
@@ -274,8 +287,12 @@ def fly(
     from uav_agent.switch import POLICIES
 
     setup_logging(log_level)
-    edge_addr = flags.hostport_flag(edge, "--edge")
-    assert edge_addr is not None
+    edge_addrs = [flags.hostport_flag(e, "--edge") for e in edge]
+    if len(set(edge_addrs)) != len(edge_addrs):
+        flags.fail("--edge", "the same edge given twice")
+    if len(edge_addrs) > MAX_EDGES:
+        flags.fail("--edge", f"at most {MAX_EDGES} edges, got {len(edge_addrs)}")
+    flags.positive(rebind_after, "--rebind-after", allow_zero=True)
     bind_addr = flags.hostport_flag(bind, "--bind")
     if kpi_port is not None:
         flags.in_range(kpi_port, "--kpi-port", 0, 65535)
@@ -352,10 +369,12 @@ def fly(
         att_noise=VICON_ATT_STD if noise else 0.0,
         plant=plant_params,
         seed=seed,
+        edges=len(edge_addrs),
     )
     if rate_hz:
         cfg.t_exec = 1.0 / rate_hz
-    raise typer.Exit(_run(cfg, key, edge_addr, bind_addr, kpi_port, logs, spec))
+    addrs = [a for a in edge_addrs if a is not None]
+    raise typer.Exit(_run(cfg, key, addrs, bind_addr, kpi_port, logs, spec, rebind_after))
 
 
 def _open_logs(stack: contextlib.ExitStack, paths: list[Path]) -> list[TelemetrySink]:
@@ -380,11 +399,12 @@ def _open_logs(stack: contextlib.ExitStack, paths: list[Path]) -> list[Telemetry
 def _run(
     cfg: AgentConfig,
     key: bytes,
-    edge_addr: tuple[str, int],
+    edge_addrs: list[tuple[str, int]],
     bind_addr: tuple[str, int] | None,
     kpi_port: int | None,
     log_files: list[Path],
     spec: VehicleSpec,
+    rebind_after: float,
 ) -> int:
     from uav_agent.client import run_agent
     from uav_agent.drivers import VehicleError
@@ -401,7 +421,18 @@ def _run(
             return 1
         try:
             result = run(
-                run_agent(cfg, key, edge_addr, bind=bind_addr, kpi_port=kpi_port, logs=sinks, ready=ready, vehicle=spec)
+                run_agent(
+                    cfg,
+                    key,
+                    edge_addrs,
+                    bind=bind_addr,
+                    kpi_port=kpi_port,
+                    logs=sinks,
+                    ready=ready,
+                    vehicle=spec,
+                    rebind_after=rebind_after,
+                    on_event=ready,
+                )
             )
         except VehicleError as exc:
             typer.echo(f"error: {exc}", err=True)
@@ -422,6 +453,7 @@ def _run(
         max_error_m=result.max_error_m,
         signal=result.stopped_by_signal,
         mode=core.mode,
+        edges=core.summary()["edges"],
         **extra,
     )
     return 0

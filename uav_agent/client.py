@@ -1,7 +1,11 @@
-"""The asyncio shell around :class:`AgentCore`: one UDP socket to the edge, an optional modem KPI feed socket
+"""The asyncio shell around :class:`AgentCore`: one UDP socket per edge, an optional modem KPI feed socket
 on 127.0.0.1, a fixed-rate ticker, the telemetry logs (CSV, MCAP), clean stop on SIGTERM/SIGINT, and with a
 real vehicle (``vehicle=``, see :mod:`uav_agent.drivers`) its driver, flushed after every step of the core. It
 only moves datagrams and fires timers; every decision is the core's.
+
+Conntrack-proof: an edge silent for ``rebind_after`` seconds gets a fresh socket (a new source port), so a
+UDP flow that a stale conntrack entry black-holes after a pod or kube-proxy restart (kubernetes #122740) is
+re-established; each rebind is announced as a ``{"event": "rebind", ...}`` line and counted (``rebinds``).
 """
 
 from __future__ import annotations
@@ -19,6 +23,7 @@ from typing import Any, Protocol, TextIO
 
 from uav_agent.agent import AgentConfig, AgentCore
 from uav_agent.drivers import Driver, VehicleSpec, make_driver
+from uav_agent.links import REBIND_AFTER_S
 from uav_agent.telemetry import CsvLog
 from uavedge.model import hover_state
 from uavedge.runtime import on_stop_signals
@@ -107,10 +112,17 @@ async def _resolve(host: str, port: int, stop: asyncio.Event) -> tuple[Any, int]
     return None
 
 
+Addr = tuple[str, int]
+
+
+def _is_addr(edge: object) -> bool:
+    return isinstance(edge, tuple) and len(edge) == 2 and isinstance(edge[0], str)
+
+
 async def run_agent(
     cfg: AgentConfig,
     key: bytes,
-    edge: tuple[str, int],
+    edge: Addr | Sequence[Addr],
     *,
     bind: tuple[str, int] | None = None,
     kpi_port: int | None = None,
@@ -122,12 +134,21 @@ async def run_agent(
     on_core: Callable[[AgentCore], None] | None = None,
     logs: Sequence[TelemetrySink] = (),
     vehicle: VehicleSpec | None = None,
+    rebind_after: float = REBIND_AFTER_S,
+    on_event: Callable[[dict[str, Any]], None] | None = None,
 ) -> RunResult:
-    """Fly one mission against the edge at ``edge``; returns when the mission's duration has elapsed or on
-    SIGTERM/SIGINT (or when ``stop`` is set). ``on_core`` sees the agent core once it exists (tests and benches
-    read its counters while it flies). Telemetry goes to ``log_stream`` (CSV) and to every sink in ``logs``.
-    ``vehicle`` (default: the simulator) selects a real vehicle; its driver is started before the core and
-    closed on the way out (:class:`uav_agent.drivers.VehicleError` if it cannot be reached)."""
+    """Fly one mission against the edge at ``edge`` (or the redundant edges of a list); returns when the
+    mission's duration has elapsed or on SIGTERM/SIGINT (or when ``stop`` is set). ``on_core`` sees the agent
+    core once it exists (tests and benches read its counters while it flies). Telemetry goes to ``log_stream``
+    (CSV) and to every sink in ``logs``. ``vehicle`` (default: the simulator) selects a real vehicle; its driver
+    is started before the core and closed on the way out (:class:`uav_agent.drivers.VehicleError` if it cannot
+    be reached). ``rebind_after``: seconds of silence from an edge before its socket moves to a fresh port (0:
+    never); ``on_event`` sees each such event (default: logged)."""
+    edges: list[Addr] = [edge] if _is_addr(edge) else list(edge)  # type: ignore[list-item,arg-type]
+    if not edges:
+        raise ValueError("at least one edge")
+    if cfg.edges != len(edges):
+        cfg = dataclasses.replace(cfg, edges=len(edges))
     stop = stop or asyncio.Event()
     by_signal = False
 
@@ -141,129 +162,190 @@ async def run_agent(
             stack.enter_context(on_stop_signals(on_signal))
         sinks: list[TelemetrySink] = [CsvLog(log_stream)] if log_stream is not None else []
         sinks += list(logs)
-        result = await _fly(
-            cfg, key, edge, bind, kpi_port, sinks, ready, stop, record_commands, on_core, vehicle or VehicleSpec()
-        )
+        shell = _Shell(edges, bind, kpi_port, sinks, ready, stop, rebind_after, on_event)
+        result = await _fly(cfg, key, shell, record_commands, on_core, vehicle or VehicleSpec())
     result.stopped_by_signal = by_signal
     return result
+
+
+@dataclass
+class _Shell:
+    """What the shell needs besides the core's config: where the edges are and where things go."""
+
+    edges: list[Addr]
+    bind: Addr | None
+    kpi_port: int | None
+    sinks: list[TelemetrySink]
+    ready: Callable[[dict[str, Any]], None] | None
+    stop: asyncio.Event
+    rebind_after: float
+    on_event: Callable[[dict[str, Any]], None] | None
 
 
 async def _fly(
     cfg: AgentConfig,
     key: bytes,
-    edge: tuple[str, int],
-    bind: tuple[str, int] | None,
-    kpi_port: int | None,
-    sinks: list[TelemetrySink],
-    ready: Callable[[dict[str, Any]], None] | None,
-    stop: asyncio.Event,
+    shell: _Shell,
     record_commands: bool,
     on_core: Callable[[AgentCore], None] | None,
     spec: VehicleSpec,
 ) -> RunResult:
-    loop = asyncio.get_running_loop()
     clock = AgentClock(cfg.clock_offset)
     if cfg.start_at is not None:  # unix time -> the agent's clock
         cfg = dataclasses.replace(cfg, start_at=cfg.start_at + cfg.clock_offset)
-    resolved = await _resolve(edge[0], edge[1], stop)
+    resolved: list[tuple[Any, int]] = []
+    for host, port in shell.edges:
+        r = await _resolve(host, port, shell.stop)
+        if r is None:
+            break
+        resolved.append(r)
     x0 = hover_state(cfg.mission.reference(0.0).p)  # what a real vehicle's adapter reports until it hears one
     driver = make_driver(spec, clock.now, x0, cfg.sensor_rate, cfg.clock_offset)
-    if driver is not None and resolved is not None:
+    complete = len(resolved) == len(shell.edges)
+    if driver is not None and complete:
         await driver.start()
     try:
-        return await _fly_with(
-            cfg,
-            key,
-            edge,
-            bind,
-            kpi_port,
-            sinks,
-            ready,
-            stop,
-            record_commands,
-            on_core,
-            spec,
-            loop,
-            clock,
-            resolved,
-            driver,
-        )
+        return await _fly_with(cfg, key, shell, record_commands, on_core, spec, clock, resolved, driver)
     finally:
         if driver is not None:
             await driver.close()
 
 
+class _Sockets:
+    """One UDP socket per edge, each movable to a fresh source port (:meth:`rebind`)."""
+
+    def __init__(self, core: AgentCore, clock: AgentClock, resolved: list[tuple[Any, int]], bind: Addr | None):
+        self.core, self.clock = core, clock
+        self.addrs = [addr for addr, _ in resolved]
+        self.families = [fam for _, fam in resolved]
+        self.bind = bind
+        self.transports: list[asyncio.DatagramTransport | None] = [None] * len(resolved)
+
+    def _local(self, i: int, first: bool) -> Addr:
+        if self.bind is not None:
+            return self.bind if (i == 0 and first) else (self.bind[0], 0)
+        return ("::", 0) if self.families[i] == socket.AF_INET6 else ("0.0.0.0", 0)
+
+    async def open(self, i: int, first: bool = False) -> None:
+        loop = asyncio.get_running_loop()
+        core, clock = self.core, self.clock
+        transport, _ = await loop.create_datagram_endpoint(
+            lambda: _Datagrams(lambda d: core.on_datagram(d, clock.now(), i)), local_addr=self._local(i, first)
+        )
+        self.transports[i] = transport
+
+    def port(self, i: int) -> Any:
+        t = self.transports[i]
+        return None if t is None else t.get_extra_info("sockname")
+
+    async def rebind(self, i: int) -> tuple[Any, Any]:
+        old = self.port(i)
+        t = self.transports[i]
+        if t is not None:
+            t.close()
+        self.transports[i] = None
+        await self.open(i)
+        return old, self.port(i)
+
+    def send(self, i: int, d: bytes) -> None:
+        t = self.transports[i]
+        if t is None:
+            return
+        try:
+            t.sendto(d, self.addrs[i])
+        except OSError as exc:
+            log.debug("send failed: %s", exc)
+
+    def close(self) -> None:
+        for t in self.transports:
+            if t is not None:
+                t.close()
+
+
 async def _fly_with(
     cfg: AgentConfig,
     key: bytes,
-    edge: tuple[str, int],
-    bind: tuple[str, int] | None,
-    kpi_port: int | None,
-    sinks: list[TelemetrySink],
-    ready: Callable[[dict[str, Any]], None] | None,
-    stop: asyncio.Event,
+    shell: _Shell,
     record_commands: bool,
     on_core: Callable[[AgentCore], None] | None,
     spec: VehicleSpec,
-    loop: asyncio.AbstractEventLoop,
     clock: AgentClock,
-    resolved: tuple[Any, int] | None,
+    resolved: list[tuple[Any, int]],
     driver: Driver | None,
 ) -> RunResult:
+    loop = asyncio.get_running_loop()
     core = AgentCore(
         cfg, key, clock.now(), vehicle=driver.vehicle if driver is not None else None, record_commands=record_commands
     )
+    for link, (host, port) in zip(core.links, shell.edges, strict=True):
+        link.name = f"{host}:{port}"
     if on_core is not None:
         on_core(core)
     tracker = _Tracker(cfg.mission.lead_in_s)
-    if resolved is None:
+    if len(resolved) != len(shell.edges):
         return RunResult(core, 0, False, None, None, vehicle=str(spec))
-    edge_addr, family = resolved
-    if bind is None:
-        bind = ("::", 0) if family == socket.AF_INET6 else ("0.0.0.0", 0)
-    transport, _ = await loop.create_datagram_endpoint(
-        lambda: _Datagrams(lambda d: core.on_datagram(d, clock.now())), local_addr=bind
-    )
+    sockets = _Sockets(core, clock, resolved, shell.bind)
+    sinks = shell.sinks
     feed_transport = None
     try:
-        if kpi_port is not None:
+        for i in range(len(resolved)):
+            await sockets.open(i, first=True)
+        if shell.kpi_port is not None:
             feed_transport, _ = await loop.create_datagram_endpoint(
-                lambda: _Datagrams(lambda d: core.on_sinr(d, clock.now())), local_addr=("127.0.0.1", kpi_port)
+                lambda: _Datagrams(lambda d: core.on_sinr(d, clock.now())), local_addr=("127.0.0.1", shell.kpi_port)
             )
-        local = transport.get_extra_info("sockname")
-        info = {
+        local = sockets.port(0)
+        names = [lk.name for lk in core.links]
+        info: dict[str, Any] = {
             "event": "ready",
             "service": "uav",
             "bind": f"{local[0]}:{local[1]}",
-            "edge": f"{edge[0]}:{edge[1]}",
+            "edge": names[0],
             "epoch": core.sealer.epoch,
             "policy": cfg.policy,
             **(driver.info() if driver is not None else {"vehicle": str(spec)}),
         }
+        if len(names) > 1:
+            info["edges"] = names
         if feed_transport is not None:
             fl = feed_transport.get_extra_info("sockname")
             info["kpi"] = f"{fl[0]}:{fl[1]}"
-        if ready:
-            ready(info)
-
-        def send(d: bytes) -> None:
-            try:
-                transport.sendto(d, edge_addr)
-            except OSError as exc:
-                log.debug("send failed: %s", exc)
+        if shell.ready:
+            shell.ready(info)
 
         period = 1.0 / max(cfg.sensor_rate, cfg.control_rate)
         next_t = loop.time()
         n_rows = 0
-        while not stop.is_set():
+        rebound = [clock.now()] * len(resolved)  # when each socket was (re)bound
+        while not shell.stop.is_set():
             now = clock.now()
             if core.done(now):
                 break
             out, row = core.step(now)
-            for d in out:
-                send(d)
+            for i, d in out:
+                sockets.send(i, d)
             if driver is not None:
                 driver.flush(now)
+            if shell.rebind_after > 0:
+                for i in range(len(resolved)):
+                    silent = core.silent_for(i, now)
+                    if silent > shell.rebind_after and now - rebound[i] > shell.rebind_after:
+                        rebound[i] = now
+                        old, new = await sockets.rebind(i)
+                        core.stats.inc("rebinds")
+                        core.links[i].counters["rebinds"] += 1
+                        event = {
+                            "event": "rebind",
+                            "service": "uav",
+                            "edge": core.links[i].name,
+                            "silent_s": round(silent, 3),
+                            "from": f"{old[0]}:{old[1]}" if old else None,
+                            "to": f"{new[0]}:{new[1]}" if new else None,
+                        }
+                        if shell.on_event is not None:
+                            shell.on_event(event)
+                        else:
+                            log.warning("%s", event)
             if row is not None and row["t"] >= 0:
                 tracker.add(row)
                 n_rows += 1
@@ -278,14 +360,15 @@ async def _fly_with(
                 delay = 0.0
             if delay > 0:
                 with contextlib.suppress(TimeoutError):
-                    await asyncio.wait_for(stop.wait(), delay)
+                    await asyncio.wait_for(shell.stop.wait(), delay)
             else:
                 await asyncio.sleep(0)
-        send(core.bye(clock.now()))
+        for i in range(len(resolved)):
+            sockets.send(i, core.bye(clock.now()))
     finally:
         for sink in sinks:
             sink.flush()
-        transport.close()
+        sockets.close()
         if feed_transport is not None:
             feed_transport.close()
     return RunResult(

@@ -43,6 +43,7 @@ DESCRIPTIONS = {
     "mode": "who drives the low-level controller: edge | onboard",
     "reason": "why the switch policy chose the mode",
     "u_source": "where the applied input came from: mpc | plan | pid | pid_fill | hover",
+    "edge": "which edge drove the tick (index in uav fly's --edge list; null when onboard control drove)",
     "verdict": "the verdict on the command received at this tick (fresh, stale, ...)",
     "l_c": "uplink latency l_c (s), Eq. 8",
     "l_d": "downlink latency l_d (s), Eq. 9",
@@ -154,7 +155,7 @@ CHANNELS: tuple[ChannelSpec, ...] = (
     _pose("/target", ("target_x", "target_y", "target_z")),
     ChannelSpec("/velocity", "uavedge.Velocity", ("t", "vx", "vy", "vz")),
     ChannelSpec("/input", "uavedge.Input", ("t", "thrust", "roll", "pitch")),
-    ChannelSpec("/mode", "uavedge.Mode", ("t", "mode", "reason", "u_source", "verdict")),
+    ChannelSpec("/mode", "uavedge.Mode", ("t", "mode", "reason", "u_source", "verdict", "edge")),
     ChannelSpec(
         "/kpi",
         "uavedge.Kpi",

@@ -94,6 +94,7 @@ EXTRA_COLUMNS = (
     "since_fresh",
     "plan_deviation",  # |p - the newest plan's prediction at now| (m)
     "plan_remaining",  # seconds of the newest plan's horizon left
+    "edge",  # which edge drove the tick (its index in uav fly's --edge list); empty when onboard control drove
 )
 ALL_COLUMNS = COLUMNS + EXTRA_COLUMNS
 TEXT_COLUMNS = ("mode", "reason", "u_source", "verdict")
