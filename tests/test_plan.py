@@ -36,10 +36,16 @@ def test_a_plan_is_indexed_by_its_stamps_and_predicts_the_model():
         x = integrate(x, u, 0.05)
     np.testing.assert_allclose(plan.position_at(10.6), x[:3], atol=1e-4)
     assert plan.deviation(10.6, x[:3] + [0.0, 0.03, 0.0]) == pytest.approx(0.03, abs=1e-4)
+    # predicted lazily: only as far as asked (10 of the 40 inputs), and then the same to the end
+    assert len(plan._times) == 2 + 10
+    for u in rows[10:]:
+        x = integrate(x, u, 0.05)
+    np.testing.assert_allclose(plan.position_at(20.0), x[:3], atol=1e-4)  # held after the end
+    np.testing.assert_allclose(plan.position_at(9.0), x0[:3], atol=1e-12)  # and before the capture
 
 
 def test_input_at_the_boundaries_of_a_stage():
-    p = Plan(0.0, 0.05, np.array([[1.0, 0, 0], [2.0, 0, 0]]), np.array([0.0, 0.1]), np.zeros((2, 3)), 1)
+    p = Plan(0.0, 0.05, np.array([[1.0, 0, 0], [2.0, 0, 0]]), 1)
     assert p.input_at(0.0)[0] == 1.0 and p.input_at(0.04999)[0] == 1.0 and p.input_at(0.05)[0] == 2.0
     assert p.input_at(0.1) is None
 

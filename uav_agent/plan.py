@@ -19,7 +19,6 @@ Together they judge a gap by its effect on the flight, not by counting command p
 from __future__ import annotations
 
 from collections import deque
-from dataclasses import dataclass
 
 import numpy as np
 
@@ -31,17 +30,36 @@ from uavedge.params import CRAZYFLIE, MPC_DT_S, VehicleParams
 PREDICT_STEP_S = 0.05  # the prediction's RK4 step: one per plan input (Eq. 1's fastest time constant is 0.5 s)
 
 
-@dataclass(frozen=True)
 class Plan:
-    """One command's plan: ``inputs`` (N x 3) from mission time ``t0``, one per ``dt``; ``times`` and
-    ``positions`` the predicted trajectory (from the captured state's time to the plan's end)."""
+    """One command's plan: ``inputs`` (N x 3) from mission time ``t0``, one per ``dt``, and the trajectory it
+    predicts: from ``t_capture`` (the state the command answers) through ``x_start`` at ``t0`` (the state then,
+    after the inputs applied meanwhile), then through the plan's inputs.
 
-    t0: float
-    dt: float
-    inputs: Vec
-    times: Vec
-    positions: Vec
-    cmd_seq: int
+    The prediction is made lazily, input by input, only as far as someone asks (:meth:`position_at`): a plan
+    that is superseded 50 ms later costs one or two RK4 steps, not the horizon's forty."""
+
+    def __init__(
+        self,
+        t0: float,
+        dt: float,
+        inputs: ArrayLike,
+        cmd_seq: int,
+        *,
+        x_start: ArrayLike | None = None,
+        t_capture: float | None = None,
+        p_capture: ArrayLike | None = None,
+        params: VehicleParams = CRAZYFLIE,
+    ) -> None:
+        self.t0, self.dt, self.cmd_seq = float(t0), float(dt), cmd_seq
+        self.inputs: Vec = np.atleast_2d(np.asarray(inputs, dtype=float))
+        self.params = params
+        x = np.zeros(8) if x_start is None else np.asarray(x_start, dtype=float)
+        t_c = self.t0 if t_capture is None else min(float(t_capture), self.t0)
+        p_c = x[:3] if p_capture is None else np.asarray(p_capture, dtype=float)[:3]
+        self._times: list[float] = [t_c, self.t0]
+        self._positions: list[Vec] = [p_c, x[:3].copy()]
+        self._x: Vec = x.copy()  # the predicted state at _times[-1]
+        self._next = 0  # the next input to integrate through
 
     @property
     def t_end(self) -> float:
@@ -59,9 +77,18 @@ class Plan:
         """Seconds of horizon left at mission time ``t`` (0 once it has run out)."""
         return max(0.0, self.t_end - t)
 
+    def _predict_to(self, t: float) -> None:
+        while self._times[-1] < t and self._next < len(self.inputs):
+            self._x = integrate(self._x, self.inputs[self._next], self.dt, PREDICT_STEP_S, self.params)
+            self._next += 1
+            self._times.append(self.t0 + self.dt * self._next)
+            self._positions.append(self._x[:3].copy())
+
     def position_at(self, t: float) -> Vec:
         """The predicted position at mission time ``t`` (held at the ends)."""
-        out: Vec = np.array([np.interp(t, self.times, self.positions[:, i]) for i in range(3)])
+        self._predict_to(t)
+        pos = np.array(self._positions)
+        out: Vec = np.array([np.interp(t, self._times, pos[:, i]) for i in range(3)])
         return out
 
     def deviation(self, t: float, position: ArrayLike) -> float:
@@ -102,16 +129,8 @@ class PlanTracker:
         if found is None or not rows.size:
             return None
         t_c, x_c = found
-        times = [t_c]
-        positions = [x_c[:3]]
         x = x_c
         if t_mission > t_c:  # from the capture to the plan's start: what the agent applied meanwhile
             x = integrate_through(x, self.applied.segments(t_c, t_mission), PREDICT_STEP_S, self.p)
-        times.append(max(t_mission, t_c))
-        positions.append(x[:3])
-        for u in rows:
-            x = integrate(x, u, dt, PREDICT_STEP_S, self.p)
-            times.append(times[-1] + dt)
-            positions.append(x[:3])
-        self.plan = Plan(float(t_mission), dt, rows, np.array(times), np.array(positions), cmd_seq)
+        self.plan = Plan(float(t_mission), dt, rows, cmd_seq, x_start=x, t_capture=t_c, p_capture=x_c, params=self.p)
         return self.plan
