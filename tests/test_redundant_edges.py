@@ -9,6 +9,7 @@ import math
 
 import numpy as np
 import pytest
+from waiting import json_event
 
 from uav_agent.agent import AgentConfig, AgentCore
 from uavedge import wire
@@ -256,19 +257,6 @@ async def test_shell_rebinds_the_socket_of_a_silent_edge(tmp_path):
 # ----------------------------------------------------------------------------------------------------------
 
 
-async def _json_line(stream, want, timeout=60.0):
-    while True:
-        line = await asyncio.wait_for(stream.readline(), timeout)
-        if not line:
-            raise AssertionError(f"stream ended before a {want!r} line")
-        try:
-            obj = json.loads(line)
-        except ValueError:
-            continue
-        if obj.get("event") == want:
-            return obj
-
-
 def _rows(path):
     """The log's complete rows so far: t, unix_t and edge as numbers (edge NaN when onboard control drove)."""
     from uav_agent.telemetry import read_csv
@@ -318,14 +306,14 @@ async def test_sigkill_one_edge_then_both(tmp_path):
                 uavedge, "edge", "serve", "--bind", "127.0.0.1:0", "--key-file", str(kf),
                 stderr=subprocess.PIPE, start_new_session=True,
             )  # fmt: skip
-            edges.append((p, await _json_line(p.stderr, "ready")))
+            edges.append((p, await json_event(p.stderr, "ready", 60)))
         log = tmp_path / "t.csv"
         agent = await asyncio.create_subprocess_exec(
             uavedge, "uav", "fly", "--edge", edges[0][1]["bind"], "--edge", edges[1][1]["bind"],
             "--key-file", str(kf), "--policy", "resilient", "--duration", "14", "--seed", "2", "--log", str(log),
             stderr=subprocess.PIPE,
         )  # fmt: skip
-        ready = await _json_line(agent.stderr, "ready")
+        ready = await json_event(agent.stderr, "ready", 60)
         assert ready["edges"] == [edges[0][1]["bind"], edges[1][1]["bind"]]
         await _until_row(log, lambda r: r["t"] >= 3.0 and r["mode"] == "edge", 60)
         os.killpg(edges[0][0].pid, signal.SIGKILL)  # the edge and any worker it has
@@ -333,7 +321,7 @@ async def test_sigkill_one_edge_then_both(tmp_path):
         await _until_row(log, lambda r: r["unix_t"] >= kill_a + 3.0, 60)
         os.killpg(edges[1][0].pid, signal.SIGKILL)
         kill_b = time.time()
-        stats = await _json_line(agent.stderr, "stats", timeout=60)
+        stats = await json_event(agent.stderr, "stats", 60)
         assert await asyncio.wait_for(agent.wait(), 10) == 0
     finally:
         for p in [agent] + [e[0] for e in edges]:

@@ -14,6 +14,8 @@ import pytest
 
 pytest.importorskip("casadi")
 
+from waiting import json_event, until
+
 from edge_service.server import EdgeConfig, EdgeServer
 from uav_agent.agent import AgentConfig
 from uav_agent.client import run_agent
@@ -24,15 +26,6 @@ from uavedge.missions import Hover
 
 UAVEDGE = str(Path(sys.executable).with_name("uavedge"))
 KEY = b"u" * 32
-
-
-async def until(cond, timeout, what):
-    """Wait until ``cond()`` holds (checked every 10 ms), or fail after ``timeout`` s saying ``what``."""
-    deadline = time.monotonic() + timeout
-    while not cond():
-        if time.monotonic() > deadline:
-            raise AssertionError(f"timed out after {timeout} s waiting for {what}")
-        await asyncio.sleep(0.01)
 
 
 class Edge:
@@ -110,19 +103,6 @@ def _key_file(tmp_path):
     return p
 
 
-async def _read_json_line(stream, want, timeout=20.0):
-    while True:
-        line = await asyncio.wait_for(stream.readline(), timeout)
-        if not line:
-            raise AssertionError(f"stream ended before a {want!r} line")
-        try:
-            obj = json.loads(line)
-        except ValueError:
-            continue
-        if obj.get("event") == want:
-            return obj
-
-
 async def test_cli_fly_sinr_feed_and_sigterm(tmp_path):
     kf = _key_file(tmp_path)
     from uavedge.keys import load_key
@@ -152,7 +132,7 @@ async def test_cli_fly_sinr_feed_and_sigterm(tmp_path):
         stderr=subprocess.PIPE,
     )
     try:
-        ready = await _read_json_line(proc.stderr, "ready")
+        ready = await json_event(proc.stderr, "ready")
         kpi_port = int(ready["kpi"].rsplit(":", 1)[1])
         loop = asyncio.get_running_loop()
         tr, _ = await loop.create_datagram_endpoint(asyncio.DatagramProtocol, remote_addr=("127.0.0.1", kpi_port))
@@ -173,7 +153,7 @@ async def test_cli_fly_sinr_feed_and_sigterm(tmp_path):
         feed.cancel()
         tr.close()
         proc.send_signal(signal.SIGTERM)
-        stats = await _read_json_line(proc.stderr, "stats")
+        stats = await json_event(proc.stderr, "stats")
         assert await asyncio.wait_for(proc.wait(), 10) == 0
     finally:
         if proc.returncode is None:
@@ -233,7 +213,7 @@ async def test_closed_loop_against_real_edge(tmp_path):
         UAVEDGE, "edge", "serve", "--bind", "127.0.0.1:0", "--key-file", str(kf), stderr=subprocess.PIPE
     )
     try:
-        ready = await _read_json_line(edge.stderr, "ready", timeout=60)
+        ready = await json_event(edge.stderr, "ready", timeout=60)
         log = tmp_path / "cl.csv"
         agent = await asyncio.create_subprocess_exec(
             UAVEDGE,
@@ -255,7 +235,7 @@ async def test_closed_loop_against_real_edge(tmp_path):
             "3",
             stderr=subprocess.PIPE,
         )
-        stats = await _read_json_line(agent.stderr, "stats", timeout=90)
+        stats = await json_event(agent.stderr, "stats", timeout=90)
         assert await asyncio.wait_for(agent.wait(), 10) == 0
     finally:
         for p in (locals().get("agent"), edge):

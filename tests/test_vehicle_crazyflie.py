@@ -133,6 +133,7 @@ from cflib.crazyflie import Crazyflie  # noqa: E402
 from cflib.crazyflie.log import LogTocElement  # noqa: E402
 from cflib.crazyflie.toc import Toc  # noqa: E402
 from cflib.crtp.crtpstack import CRTPPacket, CRTPPort  # noqa: E402
+from waiting import until  # noqa: E402
 
 TOC = ["x", "y", "z", "vx", "vy", "vz", "roll", "pitch", "yaw"]  # stateEstimate.*, all floats
 
@@ -185,14 +186,6 @@ def fake_crazyflie() -> tuple[Crazyflie, FakeFirmware]:
         toc.add_element(LogTocElement(i, bytes([0x07]) + f"stateEstimate\0{name}\0".encode()))
     cf.log.toc = toc
     return cf, fw
-
-
-async def until(cond, timeout, what):
-    deadline = time.monotonic() + timeout
-    while not cond():
-        if time.monotonic() > deadline:
-            raise AssertionError(f"timed out after {timeout} s waiting for {what}")
-        await asyncio.sleep(0.01)
 
 
 async def test_driver_against_cflib_log_and_commander_without_a_radio():

@@ -22,6 +22,7 @@ import pytest
 pytest.importorskip("pymavlink")
 
 from pymavlink.dialects.v20 import common as mav2
+from waiting import until
 
 from uav_agent.agent import AgentConfig
 from uav_agent.drivers import (
@@ -432,14 +433,6 @@ def test_cli_refuses_bad_vehicle_flags(tmp_path):
 # ------------------------------------------------------------------------------------------------
 # Over loopback UDP: the driver and the autopilot's shell (in this process)
 # ------------------------------------------------------------------------------------------------
-
-
-async def until(cond, timeout, what):
-    deadline = time.monotonic() + timeout
-    while not cond():
-        if time.monotonic() > deadline:
-            raise AssertionError(f"timed out after {timeout} s waiting for {what}")
-        await asyncio.sleep(0.01)
 
 
 @pytest.mark.parametrize("signed", [False, True])
