@@ -7,7 +7,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from uavedge import wire
+from uavedge import keys, wire
 from uavedge.wire import EDGE_TO_UAV, MAX_DATAGRAM, REJECT_REASONS, TAG_BYTES, UAV_TO_EDGE, Opener, Rejected, Sealer
 
 KEY = bytes(range(32))
@@ -262,3 +262,81 @@ def test_signed_random_structures_never_crash(mtype, epoch, seq, body):
         for v in m.body.values():
             if isinstance(v, float):
                 assert math.isfinite(v)
+
+
+# --------------------------------------------------------------------------------------------------
+# per-UAV keys (a fleet secret) and the bounded replay state
+# --------------------------------------------------------------------------------------------------
+FLEET = keys.FleetKeys(bytes(range(100, 132)))
+
+
+def test_a_uav_key_speaks_for_its_own_id_only():
+    edge_in, edge_out = Opener(FLEET, UAV_TO_EDGE), Sealer(FLEET, "edge", epoch=9)
+    key_a = FLEET.key_for("uav-a")
+    assert edge_in.open(Sealer(key_a, "uav-a", epoch=1).seal("state", BODIES["state"], 1.0)).uav_id == "uav-a"
+    forged = Sealer(key_a, "uav-b", epoch=1).seal("state", BODIES["state"], 1.0)  # A's key, B's id
+    with pytest.raises(Rejected) as e:
+        edge_in.open(forged)
+    assert e.value.reason == "auth"
+    # the edge seals what it sends B with B's key: B opens it, A cannot
+    cmd = edge_out.seal("command", BODIES["command"], 2.0, uav_id="uav-b")
+    assert Opener(FLEET.key_for("uav-b"), EDGE_TO_UAV).open(cmd).uav_id == "uav-b"
+    with pytest.raises(Rejected) as e:
+        Opener(key_a, EDGE_TO_UAV).open(cmd)
+    assert e.value.reason == "auth"
+    with pytest.raises(Rejected) as e:  # a shared-key datagram at a fleet edge
+        edge_in.open(Sealer(KEY, "uav-a", epoch=2).seal("bye", {}, 0.0))
+    assert e.value.reason == "auth"
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.integers(0, 10_000), st.integers(0, 7))
+def test_fleet_mode_rejects_every_bit_flip(pos, bit):
+    data = bytearray(Sealer(FLEET.key_for("u1"), "u1", epoch=1).seal("state", BODIES["state"], 0.0))
+    data[pos % len(data)] ^= 1 << bit
+    with pytest.raises(Rejected) as e:
+        Opener(FLEET, UAV_TO_EDGE).open(bytes(data))
+    assert e.value.reason in ("auth", "malformed", "version")
+
+
+def _bye(uav_id, epoch, seq):
+    s = Sealer(KEY, uav_id, epoch=epoch)
+    s.seq = seq - 1
+    return s.seal("bye", {}, 0.0)
+
+
+def test_replay_state_is_bounded_and_forgetting_never_revives_old_datagrams():
+    o = Opener(KEY, UAV_TO_EDGE, wire.ReplayState(max_peers=4, max_tombstones=8, floor_buckets=64))
+    recorded = [_bye(f"u{i}", 100 + i, 1) for i in range(40)]
+    for d in recorded:
+        o.open(d)
+    assert len(o.replay) == 4 and o.replay.tombstones == 8 and o.replay.evicted == 36 and o.replay.forgotten == 28
+    for d in recorded:  # windows (the newest 4), tombstones (8) or floors (28): every one is still a replay
+        with pytest.raises(Rejected) as e:
+            o.open(d)
+        assert e.value.reason == "replay"
+    o.open(_bye("u30", 130, 2))  # a tombstoned id carries on with its next sequence number ...
+    o.open(_bye("u0", 1000, 1))  # ... and a forgotten one with a newer epoch (a restart)
+    o.open(_bye("never-seen", 1000, 1))  # a new id: any epoch above its slot's floor
+
+
+@settings(max_examples=150, deadline=None)
+@given(
+    st.lists(
+        st.tuples(st.integers(0, 11), st.integers(1, 4), st.integers(1, 6)), min_size=1, max_size=120
+    )  # (uav, epoch, seq)
+)
+def test_bounded_replay_state_never_accepts_what_it_accepted_before(events):
+    """Against an unbounded record of every accepted (uav_id, epoch, seq): the bounded state, however much it
+    forgets, never accepts one twice."""
+    o = Opener(KEY, UAV_TO_EDGE, wire.ReplayState(max_peers=2, max_tombstones=2, floor_buckets=4))
+    accepted = set()
+    for uav, epoch, seq in events:
+        who = (f"u{uav}", epoch, seq)
+        try:
+            o.open(_bye(*who))
+        except Rejected as e:
+            assert e.reason == "replay"
+            continue
+        assert who not in accepted, f"{who} accepted twice"
+        accepted.add(who)

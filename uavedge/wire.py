@@ -5,12 +5,15 @@ Datagram layout (bytes)::
     b"UE" | version (1 byte) | msgpack [type, uav_id, epoch, seq, ts, body] | tag (16 bytes)
 
 * ``tag`` = HMAC-SHA256(key, everything before the tag), truncated to 128 bits (MAVLink 2 signing truncates
-  to 48 bits; 128 keeps forgery out of reach for any link lifetime).
+  to 48 bits; 128 keeps forgery out of reach for any link lifetime). ``key`` is the shared key, or, with a
+  fleet secret (:mod:`uavedge.keys`), the key derived for the datagram's uav_id (in both directions), so a
+  UAV's key speaks for its own uav_id only.
 * ``epoch`` names one incarnation of the sender (a service restart picks a new one); ``seq`` counts the
   sender's datagrams within it. Receivers keep a sliding anti-replay window per (uav_id, epoch), as IPsec
   does (RFC 4303 3.4.3), so a replayed or far-too-old datagram is rejected while a restarted peer, with a
   fresh epoch, is not mistaken for a replay. Commands also echo the UAV epoch they answer, so commands
-  recorded in an earlier flight can never be replayed into a later one.
+  recorded in an earlier flight can never be replayed into a later one. That state is bounded however many
+  uav_ids a receiver hears (:class:`ReplayState`), and forgetting an id never makes its old datagrams valid.
 * Commands carry their own per-session counter ``cmd_seq`` (1, 2, 3 ...), so the UAV's count k of dropped
   commands (Eq. 8-9) is not disturbed by the other message types sharing ``seq``.
 * ``ts`` is the sender's clock (seconds). No timestamp freshness is enforced at this layer, since clocks
@@ -36,6 +39,7 @@ import msgpack
 import numpy as np
 
 from uavedge.arrays import ArrayLike
+from uavedge.keys import Keyring, as_keyring
 from uavedge.params import NU, NX
 
 MAGIC = b"UE"
@@ -45,6 +49,9 @@ HEADER_BYTES = len(MAGIC) + 1
 MAX_DATAGRAM = 8192
 REPLAY_WINDOW = 1024  # sequence numbers remembered per (uav_id, epoch)
 EPOCHS_PER_PEER = 4  # older incarnations' windows kept (late datagrams of a restarted peer)
+MAX_PEERS = 4096  # uav_ids with windows (the most recently heard); see ReplayState
+MAX_TOMBSTONES = 65536  # uav_ids beyond those with their newest epoch and sequence number
+FLOOR_BUCKETS = 65536  # epoch floors for the uav_ids forgotten beyond those
 MAX_UAV_ID_LEN = 64
 
 # Message types and the direction each travels.
@@ -227,12 +234,13 @@ def new_epoch() -> int:
 
 
 class Sealer:
-    """Builds authenticated datagrams for one sender incarnation (sans-IO: the caller passes ``ts``)."""
+    """Builds authenticated datagrams for one sender incarnation (sans-IO: the caller passes ``ts``).
 
-    def __init__(self, key: bytes, uav_id: str, epoch: int | None = None) -> None:
-        if not key:
-            raise ValueError("a key is required")
-        self._key = key
+    ``key``: the sender's key (bytes), or a keyring (:mod:`uavedge.keys`): the edge seals each datagram with the
+    key of the uav_id it goes to (with a fleet secret, that UAV's derived key)."""
+
+    def __init__(self, key: bytes | Keyring, uav_id: str, epoch: int | None = None) -> None:
+        self._keys = as_keyring(key)
         self.uav_id = uav_id
         self.epoch = new_epoch() if epoch is None else epoch
         self.seq = 0
@@ -242,11 +250,10 @@ class Sealer:
         if mtype not in TYPES:
             raise ValueError(f"unknown message type {mtype!r}")
         self.seq += 1
-        payload = msgpack.packb(
-            [mtype, uav_id or self.uav_id, self.epoch, self.seq, float(ts), body], use_bin_type=True
-        )
+        who = uav_id or self.uav_id
+        payload = msgpack.packb([mtype, who, self.epoch, self.seq, float(ts), body], use_bin_type=True)
         head = MAGIC + bytes([VERSION]) + bytes(payload)
-        data = head + hmac.new(self._key, head, hashlib.sha256).digest()[:TAG_BYTES]
+        data = head + hmac.new(self._keys.key_for(who), head, hashlib.sha256).digest()[:TAG_BYTES]
         if len(data) > MAX_DATAGRAM:
             raise ValueError(f"{mtype} datagram of {len(data)} bytes exceeds {MAX_DATAGRAM}")
         return data
@@ -257,9 +264,9 @@ class _ReplayWindow:
 
     __slots__ = ("bits", "top")
 
-    def __init__(self) -> None:
-        self.top = 0
-        self.bits = 0  # bit i set <=> seq (top - i) seen
+    def __init__(self, top: int = 0, bits: int = 0) -> None:
+        self.top = top
+        self.bits = bits  # bit i set <=> seq (top - i) seen
 
     def check(self, seq: int) -> bool:
         if seq > self.top:
@@ -270,10 +277,109 @@ class _ReplayWindow:
     def commit(self, seq: int) -> None:
         if seq > self.top:
             shift = seq - self.top
-            self.bits = ((self.bits << shift) | 1) & ((1 << REPLAY_WINDOW) - 1) if shift < REPLAY_WINDOW else 1
+            self.bits = ((self.bits << shift) | 1) & WINDOW_MASK if shift < REPLAY_WINDOW else 1
             self.top = seq
         else:
             self.bits |= 1 << (self.top - seq)
+
+
+WINDOW_MASK = (1 << REPLAY_WINDOW) - 1
+
+
+class ReplayState:
+    """The anti-replay state of one receiver, per uav_id, in bounded memory.
+
+    Three tiers, each bounded:
+
+    1. **Windows** of the ``max_peers`` most recently heard uav_ids: a window per epoch (the newest
+       :data:`EPOCHS_PER_PEER`); a never-seen epoch is accepted only if it is newer than every epoch kept.
+    2. **Tombstones** of the next ``max_tombstones`` uav_ids (least recently heard first out of tier 1): the
+       newest epoch and its highest sequence number only. A datagram of such an id is accepted only if its epoch
+       is newer, or the same epoch with a higher sequence number (a UAV that was merely quiet carries on; what
+       was accepted before can never be again: everything at or below the top counts as seen).
+    3. **Floors** for the ids that left tier 2 too: ``floor_buckets`` slots indexed by a keyed hash of the uav_id
+       (the key is random per receiver, so nobody can aim at a slot), each the newest epoch of any id forgotten
+       into it. A forgotten (or never seen) id's datagram is accepted only if its epoch is newer than its slot's
+       floor, so no datagram accepted before can be replayed, however long the receiver has run.
+
+    The price of tier 3 is on never-seen ids only: a new uav_id whose epoch (its start time) is older than the
+    newest epoch of some id forgotten into the same slot is refused (``replay``) until it restarts. That takes
+    ``max_peers + max_tombstones`` (69,632 by default) distinct ids heard since, so it is a concern only for a
+    long-running edge with a big churn of ids; the live fleet is never forgotten (each datagram makes an id the
+    most recently heard). Memory: ~1 KB per tier-1 id, ~150 B per tombstone, 8 B per floor slot.
+    """
+
+    def __init__(
+        self, max_peers: int = MAX_PEERS, max_tombstones: int = MAX_TOMBSTONES, floor_buckets: int = FLOOR_BUCKETS
+    ) -> None:
+        self.max_peers = max(1, max_peers)
+        self.max_tombstones = max(0, max_tombstones)
+        self._peers: OrderedDict[str, OrderedDict[int, _ReplayWindow]] = OrderedDict()
+        self._tombs: OrderedDict[str, tuple[int, int]] = OrderedDict()  # uav_id -> (newest epoch, its top seq)
+        self._floors = [-1] * max(1, floor_buckets)
+        self._salt = os.urandom(16)
+        self.evicted = 0  # ids moved from tier 1 to tier 2
+        self.forgotten = 0  # ids moved from tier 2 to tier 3
+
+    def __len__(self) -> int:
+        return len(self._peers)
+
+    @property
+    def tombstones(self) -> int:
+        return len(self._tombs)
+
+    def _slot(self, uav_id: str) -> int:
+        h = hashlib.blake2b(uav_id.encode("utf-8", "surrogatepass"), digest_size=8, key=self._salt).digest()
+        return int.from_bytes(h, "big") % len(self._floors)
+
+    def window(self, uav_id: str, epoch: int) -> _ReplayWindow | None:
+        """The window to check ``(uav_id, epoch)`` against, or None if that epoch may not be opened. Touches
+        nothing: :meth:`commit` records the datagram once it is fully validated."""
+        per_peer = self._peers.get(uav_id)
+        if per_peer is not None:
+            w = per_peer.get(epoch)
+            if w is not None:
+                return w
+            return _ReplayWindow() if epoch > max(per_peer) else None
+        tomb = self._tombs.get(uav_id)
+        if tomb is not None:
+            newest, top = tomb
+            if epoch > newest:
+                return _ReplayWindow()
+            return _ReplayWindow(top, WINDOW_MASK) if epoch == newest else None
+        return _ReplayWindow() if epoch > self._floors[self._slot(uav_id)] else None
+
+    def commit(self, uav_id: str, epoch: int, window: _ReplayWindow, seq: int) -> None:
+        per_peer = self._peers.get(uav_id)
+        if per_peer is None:
+            self._tombs.pop(uav_id, None)  # back in tier 1 (its window carries the tombstone's top)
+            per_peer = self._peers[uav_id] = OrderedDict()
+            self._evict()
+        else:
+            self._peers.move_to_end(uav_id)
+        if epoch not in per_peer:
+            per_peer[epoch] = window
+            if len(per_peer) > EPOCHS_PER_PEER:
+                del per_peer[min(per_peer)]
+        window.commit(seq)
+
+    def _evict(self) -> None:
+        while len(self._peers) > self.max_peers:
+            uav_id, per_peer = self._peers.popitem(last=False)
+            newest = max(per_peer)
+            self.evicted += 1
+            if self.max_tombstones:
+                self._tombs[uav_id] = (newest, per_peer[newest].top)
+            else:
+                self._forget(uav_id, newest)
+            while len(self._tombs) > self.max_tombstones:
+                old_id, (old_epoch, _) = self._tombs.popitem(last=False)
+                self._forget(old_id, old_epoch)
+
+    def _forget(self, uav_id: str, epoch: int) -> None:
+        i = self._slot(uav_id)
+        self._floors[i] = max(self._floors[i], epoch)
+        self.forgotten += 1
 
 
 class Opener:
@@ -282,14 +388,16 @@ class Opener:
     ``accept`` is the set of types this receiver takes (:data:`UAV_TO_EDGE` on the edge, :data:`EDGE_TO_UAV`
     on a UAV). :meth:`open` returns a :class:`Message` or raises :class:`Rejected`; the sequence number is
     committed to the replay window only after the whole datagram has been validated.
+
+    ``key``: the key (bytes), or a keyring (:mod:`uavedge.keys`). With a fleet secret the tag is checked with
+    the key of the uav_id the datagram claims (its header is decoded first, to read it), so a datagram that
+    claims another UAV's id fails as ``auth``. The replay state is bounded (:class:`ReplayState`).
     """
 
-    def __init__(self, key: bytes, accept: frozenset[str]) -> None:
-        if not key:
-            raise ValueError("a key is required")
-        self._key = key
+    def __init__(self, key: bytes | Keyring, accept: frozenset[str], replay: ReplayState | None = None) -> None:
+        self._keys = as_keyring(key)
         self._accept = accept
-        self._windows: dict[str, OrderedDict[int, _ReplayWindow]] = {}
+        self.replay = replay if replay is not None else ReplayState()
 
     def open(self, data: bytes) -> Message:
         if len(data) > MAX_DATAGRAM:
@@ -299,12 +407,15 @@ class Opener:
         if data[2] != VERSION:
             raise Rejected("version", f"version {data[2]}, this build speaks {VERSION}")
         head, tag = data[:-TAG_BYTES], data[-TAG_BYTES:]
-        if not hmac.compare_digest(hmac.new(self._key, head, hashlib.sha256).digest()[:TAG_BYTES], tag):
-            raise Rejected("auth", "bad tag")
-        try:
-            obj = msgpack.unpackb(head[HEADER_BYTES:], raw=False, strict_map_key=True)
-        except Exception as exc:  # msgpack raises several types on garbage; all mean malformed
-            raise Rejected("malformed", f"msgpack: {type(exc).__name__}") from None
+        if self._keys.fleet:  # the key depends on the claimed uav_id: decode first, authenticate before any use
+            obj = _unpack(head)
+            claimed = obj[1] if isinstance(obj, list) and len(obj) == 6 else None
+            if not isinstance(claimed, str) or not 0 < len(claimed) <= MAX_UAV_ID_LEN:
+                raise Rejected("malformed", "uav_id")
+            _authenticate(self._keys.key_for(claimed), head, tag)
+        else:
+            _authenticate(self._keys.key_for(""), head, tag)
+            obj = _unpack(head)
         if not isinstance(obj, list) or len(obj) != 6:
             raise Rejected("malformed", "header is not a 6-element array")
         mtype, uav_id, epoch, seq, ts, body = obj
@@ -317,32 +428,22 @@ class Opener:
         except ValueError as exc:
             raise Rejected("malformed", f"header: {exc}") from None
         clean = _check_body(mtype, body)
-        window = self._window(uav_id, epoch)
+        window = self.replay.window(uav_id, epoch)
         if window is None:
             raise Rejected("replay", f"{uav_id} epoch {epoch} is older than its newest")
         if not window.check(seq):
             raise Rejected("replay", f"{uav_id} epoch {epoch} seq {seq}")
-        self._commit(uav_id, epoch, window, seq)
+        self.replay.commit(uav_id, epoch, window, seq)
         return Message(mtype, uav_id, epoch, seq, ts, clean)
 
-    def _window(self, uav_id: str, epoch: int) -> _ReplayWindow | None:
-        """The window of (uav_id, epoch), or ``None`` if that epoch may not be opened.
 
-        A never-seen epoch is accepted only if it is newer than every epoch seen from that peer (epochs grow
-        across restarts, see :func:`new_epoch`); so an evicted or recorded old incarnation cannot be replayed.
-        """
-        per_peer = self._windows.setdefault(uav_id, OrderedDict())
-        w = per_peer.get(epoch)
-        if w is not None:
-            return w
-        if per_peer and epoch < max(per_peer):
-            return None
-        return _ReplayWindow()
+def _authenticate(key: bytes, head: bytes, tag: bytes) -> None:
+    if not hmac.compare_digest(hmac.new(key, head, hashlib.sha256).digest()[:TAG_BYTES], tag):
+        raise Rejected("auth", "bad tag")
 
-    def _commit(self, uav_id: str, epoch: int, window: _ReplayWindow, seq: int) -> None:
-        per_peer = self._windows[uav_id]
-        if epoch not in per_peer:
-            per_peer[epoch] = window
-            while len(per_peer) > EPOCHS_PER_PEER:
-                per_peer.popitem(last=False)
-        window.commit(seq)
+
+def _unpack(head: bytes) -> Any:
+    try:
+        return msgpack.unpackb(head[HEADER_BYTES:], raw=False, strict_map_key=True)
+    except Exception as exc:  # msgpack raises several types on garbage; all mean malformed
+        raise Rejected("malformed", f"msgpack: {type(exc).__name__}") from None
