@@ -6,7 +6,9 @@ Importing this module must not import CasADi (the UAV image has none): the comma
 from __future__ import annotations
 
 import json
+import os
 import sys
+from pathlib import Path
 
 import typer
 
@@ -30,7 +32,9 @@ SOLVER_HELP = (
 @app.command("serve")
 def serve_command(
     bind: str = typer.Option("127.0.0.1:9000", "--bind", help="UDP HOST:PORT to listen on (port 0: ephemeral)."),
-    key_file: str | None = typer.Option(None, "--key-file", help="Shared key file (or set UAVEDGE_KEY)."),
+    key_file: str | None = typer.Option(
+        None, "--key-file", help="Key file: a shared key or a fleet secret (or set UAVEDGE_KEY)."
+    ),
     solver: str = typer.Option("rti", "--solver", help=SOLVER_HELP),
     horizon: int = typer.Option(MPC_HORIZON, "--horizon", help="Prediction horizon N (steps of 50 ms)."),
     rate: float = typer.Option(
@@ -39,7 +43,28 @@ def serve_command(
         help="Control rate per session, Hz (a UAV's hello may ask for another, clamped to 1-100 Hz).",
     ),
     idle_timeout: float = typer.Option(10.0, "--idle-timeout", help="Close a session silent for this many s."),
-    workers: int = typer.Option(0, "--workers", help="Solver threads (0: one per CPU)."),
+    workers: int = typer.Option(
+        0,
+        "--workers",
+        help="Edge processes on the one UDP port (SO_REUSEPORT: each UAV stays on one), under a supervisor that "
+        "restarts a dead one; 0: one per CPU available; 1: a single process.",
+    ),
+    threads: int = typer.Option(
+        0, "--threads", help="Solver threads per process (0: 2, one per shared NMPC build: without and with zones)."
+    ),
+    max_sessions: int = typer.Option(
+        32,
+        "--max-sessions",
+        help="Sessions per process at most; a hello beyond that is refused (hello_rejected_cap) unless it can take "
+        "the place of a session that never sent a state.",
+    ),
+    hello_rate: float = typer.Option(
+        2.0, "--hello-rate", help="Hellos per second per source address (token bucket; a UAV sends at most 1/s)."
+    ),
+    hello_burst: int = typer.Option(5, "--hello-burst", help="The token bucket's size (hellos at once)."),
+    allow: str | None = typer.Option(
+        None, "--allow", help="File of the uav_ids allowed a session, one per line ('#' comments); default: any."
+    ),
     estimator: str = typer.Option(
         "model",
         "--estimator",
@@ -57,10 +82,14 @@ def serve_command(
 ) -> None:
     """Serve NMPC commands to UAV agents over authenticated UDP until SIGTERM/SIGINT.
 
-    Prints {"event": "ready", "bind": "HOST:PORT"} on stderr when listening, and one
-    {"event": "stats", ...} line on exit.
+    Prints {"event": "ready", "bind": "HOST:PORT"} on stderr when listening, and one {"event": "stats", ...}
+    line on exit (with --workers W: the sums over the W processes).
+
+    --key-file takes a shared key or a fleet secret (`uavedge keygen --fleet`); with a fleet secret each UAV
+    flies with its own key, derived for its uav_id (`uavedge keygen --uav ID --from FLEET`), which speaks for
+    that uav_id only.
     """
-    from uavedge.keys import KeyError_, load_key
+    from uavedge.keys import KeyError_, load_keyring
     from uavedge.runtime import run
     from uavedge.stats import setup_logging
 
@@ -71,16 +100,22 @@ def serve_command(
     flags.in_range(horizon, "--horizon", 2, 200)
     flags.in_range(rate, "--rate", 1.0, 100.0, "Hz")
     flags.positive(idle_timeout, "--idle-timeout")
-    flags.positive(workers, "--workers", allow_zero=True)
+    flags.in_range(workers, "--workers", 0, 256)
+    flags.in_range(threads, "--threads", 0, 64)
+    flags.in_range(max_sessions, "--max-sessions", 1, 100_000)
+    flags.in_range(hello_rate, "--hello-rate", 0.01, 10_000.0, "Hz")
+    flags.in_range(hello_burst, "--hello-burst", 1, 100_000)
     flags.choice(estimator, "--estimator", METHODS)
     flags.in_range(lookahead, "--lookahead", 0.0, 1.0, "s")
     try:
-        key = load_key(key_file)
+        keyring = load_keyring(key_file)
     except KeyError_ as exc:
         flags.fail("--key-file", str(exc))
+    allowed = _allow_list(allow) if allow is not None else None
     setup_logging(log_level)
 
     from edge_service.server import EdgeConfig, serve
+    from edge_service.supervisor import available_cpus, supervise
 
     cfg = EdgeConfig(
         host=host,
@@ -89,21 +124,53 @@ def serve_command(
         horizon=horizon,
         rate_hz=rate,
         idle_timeout_s=idle_timeout,
-        workers=workers,
+        threads=threads,
         estimator=estimator,
         lookahead_s=lookahead,
         send_plan=not no_plan,
+        max_sessions=max_sessions,
+        hello_rate_hz=hello_rate,
+        hello_burst=hello_burst,
+        allow=allowed,
     )
+    n_workers = workers or available_cpus()
 
-    def ready(bound: tuple[str, int]) -> None:
+    def ready(bound: tuple[str, int], pids: list[int]) -> None:
         h, p = bound
         shown = f"[{h}]:{p}" if ":" in h else f"{h}:{p}"
         event = {"event": "ready", "service": "edge", "bind": shown, "solver": solver, "horizon": horizon}
-        sys.stderr.write(json.dumps({**event, "rate_hz": rate}) + "\n")
+        event.update(rate_hz=rate, workers=n_workers, pids=pids, fleet_keys=keyring.fleet)
+        sys.stderr.write(json.dumps(event) + "\n")
         sys.stderr.flush()
 
     try:
-        server = run(serve(key, cfg, ready))
+        if n_workers == 1:
+            server = run(serve(keyring, cfg, lambda bound: ready(bound, [os.getpid()])))
+            server.stats.emit(**server.stats_extra(), workers=1)
+            return
+        stats = run(supervise(cfg, n_workers, key_file, ready, log_level=log_level))
     except OSError as exc:
         flags.fail("--bind", f"cannot listen on {bind}: {exc.strerror or exc}")
-    server.stats.emit(**server.stats_extra())
+    sys.stderr.write(json.dumps(stats) + "\n")
+    sys.stderr.flush()
+    if "error" in stats:
+        raise typer.Exit(1)
+
+
+def _allow_list(path: str) -> frozenset[str]:
+    """The uav_ids of an --allow file: one per line, blank lines and '#' comments ignored."""
+    from uavedge.wire import MAX_UAV_ID_LEN
+
+    try:
+        text = Path(path).read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as exc:
+        flags.fail("--allow", f"cannot read {path}: {getattr(exc, 'strerror', None) or exc}")
+    ids = set()
+    for n, raw in enumerate(text.splitlines(), 1):
+        line = raw.split("#", 1)[0].strip()
+        if not line:
+            continue
+        if len(line) > MAX_UAV_ID_LEN or any(c.isspace() for c in line):
+            flags.fail("--allow", f"{path}:{n}: not a uav_id (1-{MAX_UAV_ID_LEN} characters, no spaces): {line!r}")
+        ids.add(line)
+    return frozenset(ids)

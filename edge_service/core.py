@@ -32,6 +32,9 @@ import numpy as np
 
 from edge_service.control import Controller, ControllerFactory, Solution, horizon_refs
 from edge_service.session import (
+    Admission,
+    AdmissionConfig,
+    Admit,
     Hello,
     Session,
     SessionTable,
@@ -41,6 +44,7 @@ from edge_service.session import (
     cold_start_state,
 )
 from uavedge.arrays import Addr
+from uavedge.keys import Keyring
 from uavedge.params import CRAZYFLIE, MPC_DT_S, MPC_HORIZON, VehicleParams
 from uavedge.stats import Stats
 from uavedge.wire import (
@@ -66,7 +70,11 @@ COUNTERS = (
     "hello_repeat",
     "hello_ignored",
     "hello_bad_mission",
+    "hello_not_allowed",
+    "hello_rate_limited",
+    "hello_rejected_cap",
     "sessions_opened",
+    "sessions_preempted",
     "sessions_replaced",
     "sessions_closed",
     "sessions_expired",
@@ -88,6 +96,7 @@ COUNTERS = (
     "solves_failed",
     "solver_errors",
     "send_errors",
+    "datagrams_tx",
     "no_l_u",
 )
 EPS = 1e-9  # a tick due at t fires at now >= t - EPS (float sums of periods)
@@ -111,6 +120,33 @@ class CoreConfig:
     lookahead_s: float = 0.0
     max_state_age_s: float = 1.0
     send_plan: bool = True
+    max_sessions: int = 32  # admission (edge_service.session.Admission): sessions at most
+    hello_rate_hz: float = 2.0  # hellos per second per source address, after a burst of
+    hello_burst: int = 5
+    allow: frozenset[str] | None = None  # the uav_ids allowed a session (None: any)
+
+    def admission(self) -> AdmissionConfig:
+        return AdmissionConfig(self.max_sessions, self.hello_rate_hz, self.hello_burst, self.allow)
+
+
+class SolveTimes:
+    """The newest ``size`` solve times (ms), in a ring allocated once (so a long-running edge's memory stays
+    flat)."""
+
+    def __init__(self, size: int = 65536) -> None:
+        self._buf = np.zeros(size)
+        self._buf.fill(0.0)  # touch every page now: the process's memory does not creep up as the ring fills
+        self._n = 0
+
+    def append(self, ms: float) -> None:
+        self._buf[self._n % len(self._buf)] = ms
+        self._n += 1
+
+    def __len__(self) -> int:
+        return min(self._n, len(self._buf))
+
+    def values(self) -> np.ndarray[Any, np.dtype[np.float64]]:
+        return self._buf[: len(self)].copy()
 
 
 @dataclass(frozen=True)
@@ -155,20 +191,22 @@ class EdgeCore:
 
     def __init__(
         self,
-        key: bytes,
+        key: bytes | Keyring,
         cfg: CoreConfig | None = None,
         *,
         now: float,
         epoch: int | None = None,
         params: VehicleParams = CRAZYFLIE,
     ) -> None:
-        """``now``: the edge clock at the start; this incarnation's epoch is taken from it unless given."""
+        """``key``: the shared key, or a keyring (a fleet secret: each UAV's own key). ``now``: the edge clock at
+        the start; this incarnation's epoch is taken from it unless given."""
         self.cfg = cfg or CoreConfig()
+        self.admission = Admission(self.cfg.admission())
         self.opener = Opener(key, UAV_TO_EDGE)
         self.sealer = Sealer(key, "edge", epoch if epoch is not None else epoch_at(now))
         self.stats = Stats("edge", COUNTERS)
         self.table = SessionTable(self.cfg.rate_hz, params, self.cfg.estimator, self.cfg.lookahead_s)
-        self.solve_ms: deque[float] = deque(maxlen=200_000)
+        self.solve_ms = SolveTimes()
         self.skipped: deque[TickSkipped] = deque(maxlen=1000)  # the newest skipped ticks, for inspection
         self.errors: deque[str] = deque(maxlen=100)  # the newest rejected hellos and failures, for the log
         self._pending: list[Session] = []  # sessions waiting for their setup job
@@ -229,6 +267,10 @@ class EdgeCore:
 
     def _on_hello(self, msg: Message, addr: Addr, now: float) -> list[Send]:
         self.stats.inc("hello_rx")
+        verdict = self.admission.screen(msg, addr, now)
+        if verdict != Admit.OK:
+            self.stats.inc(verdict.value)
+            return []
         decision = self.table.classify_hello(msg)
         if decision == Hello.IGNORE:
             self.stats.inc("hello_ignored")
@@ -242,12 +284,19 @@ class EdgeCore:
             if s.ready:
                 return [self._seal(WELCOME, s.welcome_body(self.cfg.solver), s.uav_id, addr, now)]
             return []
+        room = self.admission.room(self.table, now) if decision == Hello.OPEN else None
+        if room == Admit.CAP:
+            self.stats.inc(Admit.CAP.value)
+            self.errors.append(f"hello from {msg.uav_id} ({addr}): {len(self.table)} sessions, the cap")
+            return []
         try:
             s = self.table.open(msg, addr, now)
         except ValueError as exc:
             self.stats.inc("hello_bad_mission")
             self.errors.append(f"hello from {msg.uav_id} ({addr}): {exc}")
             return []
+        if isinstance(room, Session):  # its place goes to the new session
+            self._close(room.uav_id, "sessions_preempted")
         self.stats.inc("sessions_replaced" if decision == Hello.REPLACE else "sessions_opened")
         self._pending.append(s)
         return []
@@ -360,9 +409,19 @@ class EdgeCore:
     # -- reporting --------------------------------------------------------------------------------------
     def stats_extra(self) -> dict[str, Any]:
         """The stats line's figures beyond the counters: sessions, solver, solve-time percentiles."""
-        out: dict[str, Any] = {"sessions": len(self.table), "solver": self.cfg.solver, "horizon": self.cfg.horizon}
-        if self.solve_ms:
-            arr = np.array(self.solve_ms)
+        replay = self.opener.replay
+        out: dict[str, Any] = {
+            "sessions": len(self.table),
+            "solver": self.cfg.solver,
+            "horizon": self.cfg.horizon,
+            "max_sessions": self.cfg.max_sessions,
+            "replay_ids": len(replay),
+            "replay_tombstones": replay.tombstones,
+            "replay_evicted": replay.evicted,
+            "hello_sources": len(self.admission.rate),
+        }
+        if len(self.solve_ms):
+            arr = self.solve_ms.values()
             out.update(
                 solve_ms_median=round(float(np.median(arr)), 3),
                 solve_ms_p99=round(float(np.percentile(arr, 99)), 3),

@@ -23,6 +23,7 @@ This module imports CasADi; only the edge service imports it (lazily, from ``ser
 
 from __future__ import annotations
 
+from contextlib import AbstractContextManager, nullcontext
 from types import SimpleNamespace
 from typing import Any
 
@@ -33,6 +34,7 @@ from edge_service.control import (
     FAST,
     REFERENCE,
     SOLVERS,
+    ControllerFactory,
     Refs,
     Solution,
     feedforward_input,
@@ -184,11 +186,17 @@ class _Ocp:
         return np.array([w[i + NU] for i in self.iu]) if self.ns else np.zeros(0)
 
 
-class Controller:
-    """One NMPC instance (Eq. 2) with its own warm start; not thread-safe (one session owns one).
+class CompiledNmpc:
+    """The compiled part of the NMPC (Eq. 2): the OCP and its CasADi functions (the QP data and HPIPM for
+    ``rti``, the ipopt NLP for ``ipopt``), built once and shared by every session's :class:`Controller`, which
+    keeps only its own warm start. Building one takes ~60-100 ms (measured, N = 40); a session then costs no
+    build at all.
 
-    ``solve(x0, u_prev, refs)`` returns a :class:`~edge_service.control.Solution`; ``ok`` is False if the
-    solver produced no usable input (the caller then sends a ``failed`` command, never applied).
+    Not safe to call from two threads at once: concurrent calls of one HPIPM conic or of one ipopt nlpsol crash
+    the process (measured with CasADi 3.8.2: a segmentation fault or glibc's "malloc(): unaligned tcache chunk"
+    within 100 concurrent solves, in every run), although CasADi checks out separate memory per call. So the
+    controllers sharing one are given one ``guard`` (a lock, from the caller: this module never touches a
+    thread), held around each solve. Building is not thread-safe either (the caller serialises builds).
     """
 
     def __init__(
@@ -198,7 +206,6 @@ class Controller:
         dt: float = MPC_DT_S,
         weights: MpcWeights = DEFAULT_WEIGHTS,
         params: VehicleParams = CRAZYFLIE,
-        cold_iterations: int = 20,
         zones: int = 0,
     ) -> None:
         if solver not in SOLVERS:
@@ -206,16 +213,16 @@ class Controller:
         if horizon < 2:
             raise ValueError("--horizon: must be >= 2")
         self.solver, self.horizon, self.dt, self.params = solver, horizon, dt, params
-        self.cold_iterations = cold_iterations
         self.zones = zones
         self.ocp = _Ocp(horizon, dt, weights, params, zones)
-        self._w: Vec | None = None
-        self._lam_g: Vec | None = None
-        self._lam_x: Vec | None = None
         if solver == "rti":
             self._build_rti()
         else:
             self._build_ipopt()
+
+    def controller(self, guard: AbstractContextManager[Any] | None = None, cold_iterations: int = 20) -> Controller:
+        """A session's controller on this build: its own warm start, no build."""
+        return Controller(compiled=self, guard=guard, cold_iterations=cold_iterations)
 
     # -------------------------------------------------------------------------------------------
     def _build_rti(self) -> None:
@@ -225,8 +232,8 @@ class Controller:
         g_lin = ca.substitute(g_lin, o.w, ca.DM.zeros(o.nw))
         A = ca.jacobian(o.g, o.w)
         b = ca.mtimes(A, o.w) - o.g  # linearised gaps: A w = A wbar - g(wbar)
-        self._qp_data = ca.Function("qp_data", [o.w, o.par], [H, g_lin, A, b])
-        self._is_gap = o.is_gap
+        self.qp_data = ca.Function("qp_data", [o.w, o.par], [H, g_lin, A, b])
+        self.is_gap = o.is_gap
         # HPIPM treats every bound as a constraint and replaces infinite ones by ``inf``; its default (1e8)
         # ruins the interior point's conditioning (no convergence in 100 iterations); 1e3 (m, m/s, rad) is
         # far outside any reachable state. "speed_abs" + primal warm start from the shifted solution: about
@@ -248,7 +255,7 @@ class Controller:
                 "res_m_max": 1e-5,
             },
         }
-        self._qp = ca.conic("qp", "hpipm", {"h": H.sparsity(), "a": A.sparsity()}, opts)
+        self.qp = ca.conic("qp", "hpipm", {"h": H.sparsity(), "a": A.sparsity()}, opts)
 
     def _build_ipopt(self) -> None:
         o = self.ocp
@@ -263,8 +270,40 @@ class Controller:
             "ipopt.warm_start_init_point": "yes",
             "ipopt.mu_init": 1e-3,
         }
-        self._nlp = ca.nlpsol("nlp", "ipopt", nlp, opts)
-        self._ng = o.g.shape[0]
+        self.nlp = ca.nlpsol("nlp", "ipopt", nlp, opts)
+
+
+class Controller:
+    """One session's NMPC (Eq. 2): its own warm start over a :class:`CompiledNmpc` (its own build, unless
+    ``compiled`` is given; then it shares that one, and ``guard`` is held around each solve). Never solved by
+    two threads at once (one session owns one).
+
+    ``solve(x0, u_prev, refs)`` returns a :class:`~edge_service.control.Solution`; ``ok`` is False if the
+    solver produced no usable input (the caller then sends a ``failed`` command, never applied).
+    """
+
+    def __init__(
+        self,
+        solver: str = FAST,
+        horizon: int = MPC_HORIZON,
+        dt: float = MPC_DT_S,
+        weights: MpcWeights = DEFAULT_WEIGHTS,
+        params: VehicleParams = CRAZYFLIE,
+        cold_iterations: int = 20,
+        zones: int = 0,
+        *,
+        compiled: CompiledNmpc | None = None,
+        guard: AbstractContextManager[Any] | None = None,
+    ) -> None:
+        c = compiled or CompiledNmpc(solver, horizon, dt, weights, params, zones)
+        self.compiled = c
+        self.solver, self.horizon, self.dt, self.params, self.zones = c.solver, c.horizon, c.dt, c.params, c.zones
+        self.ocp = c.ocp
+        self.cold_iterations = cold_iterations
+        self._guard: AbstractContextManager[Any] = guard if guard is not None else nullcontext()
+        self._w: Vec | None = None
+        self._lam_g: Vec | None = None
+        self._lam_x: Vec | None = None
 
     # -------------------------------------------------------------------------------------------
     def reset(self) -> None:
@@ -281,6 +320,10 @@ class Controller:
         The first call (or the first after :meth:`reset` or a failure) is a cold start; later calls warm
         start from the shifted previous solution. A solve never reads a clock: its caller times it.
         """
+        with self._guard:  # the shared build's functions (f_rk4 in the guess too), one caller at a time
+            return self._solve(x0, u_prev, refs)
+
+    def _solve(self, x0: ArrayLike, u_prev: ArrayLike, refs: Refs) -> Solution:
         xa0 = np.concatenate([np.asarray(x0, float).ravel(), np.asarray(u_prev, float).ravel()])
         par = self.ocp.params(refs)
         cold = self._w is None
@@ -304,13 +347,14 @@ class Controller:
 
     def _rti(self, w: Vec, par: Vec, lbw: Vec, ubw: Vec, iterations: int) -> tuple[Vec, bool, int]:
         ok = True
+        c = self.compiled
         for i in range(iterations):
-            H, g, A, b_dm = self._qp_data(w, par)
+            H, g, A, b_dm = c.qp_data(w, par)
             b = np.asarray(b_dm).ravel()
             # the dynamics' gaps are equalities; the keep-out rows are J w >= J w_bar - h(w_bar)
-            uba = np.where(self._is_gap, b, np.inf)
-            sol = self._qp(h=H, g=g, a=A, lba=b, uba=uba, lbx=lbw, ubx=ubw, x0=w)
-            ok = bool(self._qp.stats().get("success", False))
+            uba = np.where(c.is_gap, b, np.inf)
+            sol = c.qp(h=H, g=g, a=A, lba=b, uba=uba, lbx=lbw, ubx=ubw, x0=w)
+            ok = bool(c.qp.stats().get("success", False))  # memory 0's: the guard makes it this call's
             w_new = np.asarray(sol["x"]).ravel()
             if not ok:
                 return w_new, False, i + 1
@@ -324,12 +368,28 @@ class Controller:
         args: dict[str, Any] = {"x0": w, "p": par, "lbx": lbw, "ubx": ubw, "lbg": self.ocp.lbg, "ubg": self.ocp.ubg}
         if not cold and self._lam_g is not None:
             args.update(lam_g0=self._lam_g, lam_x0=self._lam_x)
-        sol = self._nlp(**args)
-        st = self._nlp.stats()
+        nlp = self.compiled.nlp
+        sol = nlp(**args)
+        st = nlp.stats()  # memory 0's: the guard makes it this call's
         ok = bool(st.get("success", False))
         self._lam_g = np.asarray(sol["lam_g"]).ravel()
         self._lam_x = np.asarray(sol["lam_x"]).ravel()
         return np.asarray(sol["x"]).ravel(), ok, int(st.get("iter_count", 0))
+
+
+def shared_factory(solver: str = FAST, horizon: int = MPC_HORIZON) -> ControllerFactory:
+    """A controller factory whose controllers share one build per keep-out setting (0 or 1 zone constraints per
+    stage): for a driver that solves one session at a time (the virtual-time lab, a bench). No guard: the
+    caller never solves two at once."""
+    builds: dict[int, CompiledNmpc] = {}
+
+    def build(period_s: float, zones: int = 0) -> Controller:
+        compiled = builds.get(zones)
+        if compiled is None:
+            compiled = builds[zones] = CompiledNmpc(solver, horizon, zones=zones)
+        return compiled.controller()
+
+    return build
 
 
 __all__ = [
@@ -337,10 +397,12 @@ __all__ = [
     "FAST",
     "REFERENCE",
     "SOLVERS",
+    "CompiledNmpc",
     "Controller",
     "Refs",
     "Solution",
     "feedforward_input",
     "feedforward_inputs",
     "horizon_refs",
+    "shared_factory",
 ]

@@ -2,12 +2,18 @@
 solves in a thread pool. Every decision is the core's; this module only moves datagrams, fires the timer at
 the core's :meth:`~edge_service.core.EdgeCore.next_wakeup`, runs its jobs and times them.
 
-Concurrency: CasADi 3.8 releases the GIL while a CasADi function runs (measured: a 1 ms ``time.sleep`` loop in
-the main thread kept a 1.07 ms median while 25-95 ms ipopt solves ran in a worker thread), so solves run in a
-``ThreadPoolExecutor`` and the event loop keeps serving datagrams and time-sync requests meanwhile. Each session
-owns its controller (its own warm start, never solved by two threads at once: a session whose previous solve
-still runs skips its tick, ``ticks_skipped_busy``), so a slow session never queues work or delays the others
-beyond sharing the pool.
+Concurrency: solves run in a ``ThreadPoolExecutor`` (``--threads``), so the event loop keeps serving datagrams
+and time-sync requests while one runs (CasADi releases the GIL inside its functions: measured, a busy loop in the
+main thread kept 65 % of its speed while RTI solves ran in a worker thread; the rest of a solve is numpy and
+Python, holding it). Every session of this process shares one compiled NMPC per keep-out setting (0 or 1 zone
+constraints per stage: at most two builds, made once, the first before the ready line), so a session's setup is
+its cold start and nothing else; each session keeps only its own warm start. Calls into one build are serialised
+by its lock, since concurrent calls of one HPIPM conic or ipopt nlpsol crash the process (measured, see
+:class:`edge_service.mpc.CompiledNmpc`); builds are serialised too (two concurrent builds crashed). Threads do not
+add solver throughput (measured: two threads, each with its own build, took as long for twice the solves as one
+thread for the solves alone): more cores are used by more processes (``edge serve --workers``,
+:mod:`edge_service.supervisor`). A session whose previous solve still runs skips its tick
+(``ticks_skipped_busy``), so a slow session never queues work.
 """
 
 from __future__ import annotations
@@ -16,7 +22,6 @@ import asyncio
 import contextlib
 import functools
 import logging
-import os
 import socket
 import sys
 import threading
@@ -29,11 +34,15 @@ from typing import Any
 from edge_service.control import Controller, ControllerFactory, Solution
 from edge_service.core import CoreConfig, EdgeCore, Job, Send, SetupJob, SolveJob
 from uavedge.arrays import Addr
+from uavedge.keys import Keyring
 from uavedge.params import MPC_DT_S
 from uavedge.runtime import on_stop_signals
 from uavedge.stats import RateLimitedLog
 
 log = logging.getLogger("uavedge.edge")
+
+
+AUTO_THREADS = 2  # --threads 0: one solver thread per shared build (missions without and with keep-out zones)
 
 
 @dataclass
@@ -42,26 +51,37 @@ class EdgeConfig(CoreConfig):
 
     host: str = "127.0.0.1"
     port: int = 0
-    workers: int = 0  # solver threads, 0: one per CPU
+    threads: int = 0  # solver threads, 0: AUTO_THREADS
 
 
 ServerFactory = Callable[[EdgeConfig, float, int], Controller]
-_BUILD_LOCK = threading.Lock()
+_BUILD_LOCK = threading.Lock()  # CasADi builds one at a time (two concurrent builds crashed the process)
+_BUILDS: dict[tuple[str, int, int], tuple[Any, threading.Lock]] = {}  # (solver, horizon, zones) -> (build, lock)
+
+
+def shared_build(solver: str, horizon: int, zones: int) -> tuple[Any, threading.Lock]:
+    """This process's compiled NMPC for (solver, horizon, zones) and the lock its callers share: built once."""
+    key = (solver, horizon, 1 if zones else 0)
+    with _BUILD_LOCK:
+        found = _BUILDS.get(key)
+        if found is None:
+            from edge_service.mpc import CompiledNmpc  # lazy: CasADi
+
+            found = _BUILDS[key] = (CompiledNmpc(solver, horizon, MPC_DT_S, zones=key[2]), threading.Lock())
+        return found
 
 
 def default_controller_factory(cfg: EdgeConfig, period_s: float, zones: int) -> Controller:
-    from edge_service.mpc import Controller as Nmpc  # lazy: CasADi
-
-    return Nmpc(cfg.solver, horizon=cfg.horizon, dt=MPC_DT_S, zones=zones)
+    """A session's NMPC on the shared build: its own warm start, no build."""
+    compiled, lock = shared_build(cfg.solver, cfg.horizon, zones)
+    controller: Controller = compiled.controller(guard=lock)
+    return controller
 
 
 def _run_setup(job: SetupJob, factory: ControllerFactory) -> tuple[Controller, Solution, float]:
-    """Worker thread. CasADi is not thread-safe while it constructs functions and loads solver plugins (two
-    sessions opening at once crashed the process), so builds are serialised; solves of distinct controllers
-    do run concurrently."""
+    """Worker thread: the session's controller (on the shared build) and its cold start, timed."""
     t0 = time.perf_counter()
-    with _BUILD_LOCK:
-        controller, cold = job.run(factory)
+    controller, cold = job.run(factory)
     return controller, cold, (time.perf_counter() - t0) * 1e3
 
 
@@ -77,7 +97,7 @@ class EdgeServer(asyncio.DatagramProtocol):
 
     def __init__(
         self,
-        key: bytes,
+        key: bytes | Keyring,
         cfg: EdgeConfig,
         clock: Callable[[], float] = time.time,
         controller_factory: ServerFactory | None = None,
@@ -90,25 +110,38 @@ class EdgeServer(asyncio.DatagramProtocol):
         self.rlog = RateLimitedLog(log)
         self.transport: asyncio.DatagramTransport | None = None
         self.bound: tuple[str, int] | None = None
-        self._pool = ThreadPoolExecutor(max_workers=cfg.workers or os.cpu_count() or 2, thread_name_prefix="mpc")
+        self._pool = ThreadPoolExecutor(max_workers=cfg.threads or AUTO_THREADS, thread_name_prefix="mpc")
         self._cpu0 = time.process_time()
         self._cpu_first: tuple[float, int] | None = None  # (CPU time, commands) at the newest session's welcome
         self._wake = asyncio.Event()
         self._loop: asyncio.AbstractEventLoop | None = None
 
     # -- lifecycle ------------------------------------------------------------------------------
-    async def start(self) -> tuple[str, int]:
+    async def start(self, sock: socket.socket | None = None) -> tuple[str, int]:
+        """Listen on ``cfg.host:cfg.port``, or on ``sock`` (already bound: a worker's share of the port, see
+        :mod:`edge_service.supervisor`); replies leave from the same socket, so from the address the UAV sent
+        to."""
         self._loop = asyncio.get_running_loop()
-        family = socket.AF_INET6 if ":" in self.cfg.host else socket.AF_INET
-        transport, _ = await self._loop.create_datagram_endpoint(
-            lambda: self, local_addr=(self.cfg.host, self.cfg.port), family=family
-        )
+        if sock is not None:
+            transport, _ = await self._loop.create_datagram_endpoint(lambda: self, sock=sock)
+        else:
+            family = socket.AF_INET6 if ":" in self.cfg.host else socket.AF_INET
+            transport, _ = await self._loop.create_datagram_endpoint(
+                lambda: self, local_addr=(self.cfg.host, self.cfg.port), family=family
+            )
         self.transport = transport
-        sock = transport.get_extra_info("socket")
+        s = transport.get_extra_info("socket")
         with contextlib.suppress(OSError):
-            sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
-        self.bound = sock.getsockname()[:2]
+            s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
+        self.bound = s.getsockname()[:2]
         return self.bound
+
+    async def warm_up(self) -> None:
+        """Build the shared NMPC for missions without keep-out zones now (in the pool), so the first session
+        costs no build. Only with the default controller factory (a test's stub needs none)."""
+        if self.factory is default_controller_factory:
+            loop = asyncio.get_running_loop()
+            await loop.run_in_executor(self._pool, shared_build, self.cfg.solver, self.cfg.horizon, 0)
 
     async def run(self, stop: asyncio.Event) -> None:
         """Serve until ``stop`` is set; then say bye to every session and close the socket."""
@@ -135,11 +168,14 @@ class EdgeServer(asyncio.DatagramProtocol):
     def stats_extra(self) -> dict[str, Any]:
         out = self.core.stats_extra()
         out["cpu_s"] = round(time.process_time() - self._cpu0, 3)
+        out["threads"] = self._pool._max_workers
         if self._cpu_first is not None and self.stats["commands_tx"] > self._cpu_first[1]:
             # process CPU time (all threads: decoding, estimator, references, solves) per command sent, since the
-            # newest session was welcomed (so controller builds and cold starts are left out)
+            # newest session was welcomed (so cold starts are left out); the window's CPU and commands too, so a
+            # supervisor can sum them over its workers
             n = self.stats["commands_tx"] - self._cpu_first[1]
-            out["cpu_ms_per_command"] = round(1e3 * (time.process_time() - self._cpu_first[0]) / n, 3)
+            cpu = time.process_time() - self._cpu_first[0]
+            out.update(cpu_ms_per_command=round(1e3 * cpu / n, 3), cpu_window_s=round(cpu, 4), cpu_window_commands=n)
         return out
 
     # -- datagrams ------------------------------------------------------------------------------
@@ -164,6 +200,7 @@ class EdgeServer(asyncio.DatagramProtocol):
                 return
             try:
                 self.transport.sendto(s.data, s.addr)
+                self.stats.inc("datagrams_tx")
             except OSError as exc:
                 self.stats.inc("send_errors")
                 self.rlog.warning("send-error", "send to %s failed: %s", s.addr, exc)
@@ -214,21 +251,43 @@ class EdgeServer(asyncio.DatagramProtocol):
 
 
 async def serve(
-    key: bytes,
+    key: bytes | Keyring,
     cfg: EdgeConfig,
     ready: Callable[[tuple[str, int]], None] | None = None,
     stop: asyncio.Event | None = None,
     controller_factory: ServerFactory | None = None,
+    *,
+    sock: socket.socket | None = None,
+    snapshot: Callable[[dict[str, Any]], None] | None = None,
+    snapshot_period_s: float = 1.0,
 ) -> EdgeServer:
-    """Run an edge server until SIGTERM/SIGINT (or ``stop``); returns the server (its stats are final)."""
+    """Run an edge server until SIGTERM/SIGINT (or ``stop``); returns the server (its stats are final).
+    ``sock``: listen on this bound socket. ``snapshot``: called every ``snapshot_period_s`` with the stats so far
+    (a supervisor keeps the newest, in case the process dies)."""
     stop = stop or asyncio.Event()
     # Solver threads run some Python (warm-start shift, references) holding the GIL; a short switch interval
     # hands it back to the event loop within 1 ms instead of 5, so datagrams and time-sync replies wait less.
     sys.setswitchinterval(0.001)
     server = EdgeServer(key, cfg, controller_factory=controller_factory)
     with on_stop_signals(stop.set):
-        bound = await server.start()
+        bound = await server.start(sock)
+        await server.warm_up()
         if ready is not None:
             ready(bound)
-        await server.run(stop)
+        ticker = asyncio.ensure_future(_snapshots(server, snapshot, snapshot_period_s, stop)) if snapshot else None
+        try:
+            await server.run(stop)
+        finally:
+            if ticker is not None:
+                ticker.cancel()
     return server
+
+
+async def _snapshots(
+    server: EdgeServer, snapshot: Callable[[dict[str, Any]], None], period_s: float, stop: asyncio.Event
+) -> None:
+    while not stop.is_set():
+        with contextlib.suppress(TimeoutError):
+            await asyncio.wait_for(stop.wait(), period_s)
+        if not stop.is_set():
+            snapshot(server.stats.as_dict(**server.stats_extra()))

@@ -7,10 +7,17 @@ the time of arrival and turns its tick decisions into solve jobs.
 Hello handling: a hello whose epoch is newer than the session's replaces the session (the UAV restarted); one
 with the same epoch is a repeat (the UAV resends hello every second until welcomed) and is answered with
 another welcome; an older epoch is ignored.
+
+Admission (:class:`Admission`), before any of that, so that one key holder cannot starve the fleet: an optional
+allow-list of uav_ids; a token bucket of hellos per source address (a UAV says hello once a second at most, a
+flood from one source gets its burst and no more); and a cap on sessions, at which a new session may only take
+the place of the oldest one that never sent a state (a hello nobody followed up: a flood's), never of a UAV
+that is flying.
 """
 
 from __future__ import annotations
 
+from collections import OrderedDict
 from dataclasses import dataclass, field
 from enum import StrEnum
 
@@ -234,6 +241,70 @@ class SessionTable:
         return [k for k, s in self.sessions.items() if s.expired(now, idle_timeout_s)]
 
 
+class Admit(StrEnum):
+    """Whether a hello may go on to the session table, and why not."""
+
+    OK = "ok"
+    NOT_ALLOWED = "hello_not_allowed"  # its uav_id is not on the allow-list
+    RATE_LIMITED = "hello_rate_limited"  # its source address said hello too often
+    CAP = "hello_rejected_cap"  # the table is full of sessions that all sent states
+
+
+class HelloRateLimit:
+    """A token bucket of hellos per source address (sans-IO): ``burst`` at once, then ``rate_hz`` per second. At
+    most ``max_sources`` buckets (least recently used dropped: such a source starts again with a full bucket)."""
+
+    def __init__(self, rate_hz: float, burst: int, max_sources: int = 4096) -> None:
+        self.rate_hz, self.burst, self.max_sources = float(rate_hz), max(1, int(burst)), max(1, max_sources)
+        self._buckets: OrderedDict[object, tuple[float, float]] = OrderedDict()  # source -> (tokens, at)
+
+    def __len__(self) -> int:
+        return len(self._buckets)
+
+    def allow(self, addr: Addr, now: float) -> bool:
+        key = tuple(addr[:2]) if isinstance(addr, tuple) else addr
+        tokens, at = self._buckets.pop(key, (float(self.burst), now))
+        tokens = min(float(self.burst), tokens + max(0.0, now - at) * self.rate_hz)
+        ok = tokens >= 1.0
+        self._buckets[key] = (tokens - 1.0 if ok else tokens, now)
+        if len(self._buckets) > self.max_sources:
+            self._buckets.popitem(last=False)
+        return ok
+
+
+@dataclass(frozen=True)
+class AdmissionConfig:
+    max_sessions: int = 32
+    hello_rate_hz: float = 2.0
+    hello_burst: int = 5
+    allow: frozenset[str] | None = None  # None: every uav_id
+    preempt_after_s: float = 1.0  # a session this old without a state may give its place to a new one (a UAV
+    # sends states at the sensor rate from its first step, so a real one has sent 50 by then)
+
+
+class Admission:
+    """The hello admission decisions (sans-IO); the counters are the caller's (:class:`Admit` names them)."""
+
+    def __init__(self, cfg: AdmissionConfig) -> None:
+        self.cfg = cfg
+        self.rate = HelloRateLimit(cfg.hello_rate_hz, cfg.hello_burst)
+
+    def screen(self, msg: Message, addr: Addr, now: float) -> Admit:
+        """Before the hello is classified: the allow-list, then the source's rate."""
+        if self.cfg.allow is not None and msg.uav_id not in self.cfg.allow:
+            return Admit.NOT_ALLOWED
+        if not self.rate.allow(addr, now):
+            return Admit.RATE_LIMITED
+        return Admit.OK
+
+    def room(self, table: SessionTable, now: float) -> Session | Admit | None:
+        """Room for a new session: None (there is), the session to pre-empt for it, or :attr:`Admit.CAP`."""
+        if len(table) < self.cfg.max_sessions:
+            return None
+        idle = [s for s in table.sessions.values() if s.state is None and now - s.created >= self.cfg.preempt_after_s]
+        return min(idle, key=lambda s: s.created) if idle else Admit.CAP
+
+
 def cold_start_state(mission: Mission) -> Vec:
     """The state a cold start solves from: hovering at the mission's start point."""
     return hover_state(mission.reference(0.0).p)
@@ -244,7 +315,11 @@ __all__ = [
     "OPEN",
     "REPEAT",
     "REPLACE",
+    "Admission",
+    "AdmissionConfig",
+    "Admit",
     "Hello",
+    "HelloRateLimit",
     "Session",
     "SessionTable",
     "SkipReason",

@@ -37,16 +37,45 @@ app.command("report")(report_command)
 def keygen_command(
     path: Path = typer.Argument(..., help="Where to write the key (created with mode 0600)."),
     force: bool = typer.Option(False, "--force", help="Replace an existing file."),
+    fleet: bool = typer.Option(
+        False, "--fleet", help="Write a fleet secret (for the edge only): each UAV then gets its own derived key."
+    ),
+    uav: str | None = typer.Option(
+        None, "--uav", help="Write the key of this uav_id, derived from the fleet secret given with --from."
+    ),
+    from_file: Path | None = typer.Option(None, "--from", help="The fleet secret to derive --uav's key from."),
 ) -> None:
-    """Write a fresh random 256-bit key for authenticating datagrams (mode 0600)."""
-    from uavedge.keys import write_key
+    """Write a fresh random 256-bit shared key for authenticating datagrams (mode 0600); or, with --fleet, a
+    fleet secret for the edge; or, with --uav ID --from FLEET, the key UAV ID flies with (HKDF-SHA256 of the
+    fleet secret over its uav_id), which authenticates that uav_id only."""
+    from uavedge import flags
+    from uavedge.keys import KeyError_, write_fleet_secret, write_key, write_uav_key
+    from uavedge.wire import MAX_UAV_ID_LEN
 
+    if fleet and (uav is not None or from_file is not None):
+        flags.fail("--fleet", "writes a new fleet secret; derive a UAV's key with --uav ID --from FLEET instead")
+    if (uav is None) != (from_file is None):
+        flags.fail("--uav" if uav is None else "--from", "--uav ID and --from FLEET go together")
+    if uav is not None and not 0 < len(uav) <= MAX_UAV_ID_LEN:
+        flags.fail("--uav", f"must be 1 to {MAX_UAV_ID_LEN} characters")
+    if uav is not None:
+        try:
+            uav.encode("utf-8")
+        except UnicodeEncodeError:
+            flags.fail("--uav", "must be valid UTF-8")
     try:
-        p = write_key(path, overwrite=force)
+        if fleet:
+            p, what = write_fleet_secret(path, overwrite=force), "fleet secret (for the edge only)"
+        elif uav is not None and from_file is not None:
+            p, what = write_uav_key(from_file, uav, path, overwrite=force), f"key of UAV {uav!r}"
+        else:
+            p, what = write_key(path, overwrite=force), "shared key"
     except FileExistsError as exc:
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(1) from None
-    typer.echo(f"wrote {p} (mode 0600)")
+    except KeyError_ as exc:
+        flags.fail("--from", str(exc))
+    typer.echo(f"wrote {p}: {what} (mode 0600)")
 
 
 def main() -> None:

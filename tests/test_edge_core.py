@@ -206,3 +206,78 @@ def test_tampered_datagrams_rejected_and_counted(pos, bit):
     core.on_datagram(bytes(data), ADDR, 0.0)
     assert core.stats["accepted"] == 0
     assert core.stats["rejected_auth"] + core.stats["rejected_malformed"] + core.stats["rejected_version"] == 1
+
+
+# -- admission --------------------------------------------------------------------------------------
+HOVER = {"mission": {"kind": "hover"}}
+
+
+def test_hellos_are_rate_limited_per_source_address():
+    core = EdgeCore(KEY, CoreConfig(hello_rate_hz=2.0, hello_burst=5, max_sessions=100), now=0.0)
+    for i in range(20):  # a flood of distinct ids from one source: its burst, no more
+        core.on_datagram(uav(f"flood-{i}").seal("hello", HOVER, 0.0), ADDR, 0.0)
+    assert core.stats["sessions_opened"] == 5 and core.stats["hello_rate_limited"] == 15
+    core.on_datagram(uav("real").seal("hello", HOVER, 0.0), ("10.0.0.8", 4242), 0.0)  # another source
+    assert core.table.get("real") is not None
+    for i in range(3):  # one second later: two more tokens
+        core.on_datagram(uav(f"late-{i}").seal("hello", HOVER, 1.0), ADDR, 1.0)
+    assert core.stats["sessions_opened"] == 8 and core.stats["hello_rate_limited"] == 16
+
+
+def test_only_allowed_ids_get_a_session():
+    core = EdgeCore(KEY, CoreConfig(allow=frozenset({"uav-1"})), now=0.0)
+    core.on_datagram(uav("intruder").seal("hello", HOVER, 0.0), ADDR, 0.0)
+    welcomed(core, uav("uav-1"))
+    assert core.stats["hello_not_allowed"] == 1 and core.table.get("intruder") is None
+    [reply] = opened(core.on_datagram(uav("intruder").seal("time_sync", {"t1": 1.0}, 1.0), ADDR, 1.0))
+    assert reply.type == "time_sync"  # the probes' time sync needs no session
+
+
+def test_the_cap_refuses_and_only_sessions_that_never_sent_a_state_give_way():
+    core = EdgeCore(KEY, CoreConfig(max_sessions=2, rate_hz=20.0), now=0.0)
+    flying, idle = uav("flying"), uav("idle")
+    welcomed(core, flying)
+    welcomed(core, idle)
+    core.on_datagram(flying.seal("state", state_body(0.05), 0.05), ADDR, 0.05)
+    newcomer = uav("newcomer")
+    assert core.on_datagram(newcomer.seal("hello", HOVER, 0.5), ("10.0.0.9", 1), 0.5) == []
+    assert core.stats["hello_rejected_cap"] == 1 and len(core.table) == 2  # "idle" is too young to give way
+    core.on_datagram(newcomer.seal("hello", HOVER, 1.5), ("10.0.0.9", 1), 1.5)
+    assert core.table.get("idle") is None and core.table.get("newcomer") is not None
+    assert core.table.get("flying") is not None and core.stats["sessions_preempted"] == 1
+    third = uav("third")
+    core.on_datagram(third.seal("hello", HOVER, 9.0), ("10.0.0.10", 1), 9.0)
+    core.on_datagram(newcomer.seal("state", state_body(9.0), 9.0), ("10.0.0.9", 1), 9.0)
+    assert core.table.get("third") is not None  # newcomer had not sent a state by then: it gave way ...
+    fourth = uav("fourth")
+    core.on_datagram(fourth.seal("hello", HOVER, 9.1), ("10.0.0.11", 1), 9.1)
+    assert core.table.get("fourth") is None and core.stats["hello_rejected_cap"] == 2  # ... a flying UAV never
+
+
+def test_with_a_fleet_secret_a_uav_key_speaks_for_its_own_id_only():
+    from uavedge.keys import FleetKeys
+
+    ring = FleetKeys(bytes(range(32)))
+    core = EdgeCore(ring, now=0.0)
+    a = Sealer(ring.key_for("uav-a"), "uav-a")
+    core.on_datagram(Sealer(ring.key_for("uav-a"), "uav-b").seal("hello", HOVER, 0.0), ADDR, 0.0)  # A as B
+    assert core.stats["rejected_auth"] == 1 and core.table.get("uav-b") is None
+    core.on_datagram(a.seal("hello", HOVER, 0.0), ADDR, 0.0)
+    [setup] = core.due(0.0)
+    controller, _ = setup.run(lambda period, zones: Stub())
+    [send] = core.on_setup(setup, controller, 0.1)
+    welcome = Opener(ring.key_for("uav-a"), EDGE_TO_UAV).open(send.data)  # sealed with A's own key
+    assert welcome.type == "welcome" and welcome.uav_id == "uav-a"
+
+
+def test_a_flood_from_many_sources_fills_the_cap_and_a_real_uav_gets_in_at_its_next_hello():
+    core = EdgeCore(KEY, CoreConfig(max_sessions=32, rate_hz=20.0), now=0.0)
+    for i in range(3000):  # 300 source addresses, 10 hellos each, within 0.3 s
+        t = i * 1e-4
+        core.on_datagram(uav(f"flood-{i}").seal("hello", HOVER, t), (f"10.1.{i % 300 // 250}.{i % 250}", 9), t)
+    assert len(core.table) == 32 and core.stats["hello_rejected_cap"] + core.stats["hello_rate_limited"] == 2968
+    real, addr = uav("real"), ("10.9.9.9", 4000)
+    core.on_datagram(real.seal("hello", HOVER, 0.3), addr, 0.3)
+    assert core.table.get("real") is None  # the flood's sessions are too young to give way yet ...
+    core.on_datagram(real.seal("hello", HOVER, 1.3), addr, 1.3)  # ... its next hello, a second later
+    assert core.table.get("real") is not None and len(core.table) == 32 and core.stats["sessions_preempted"] == 1

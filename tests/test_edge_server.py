@@ -173,3 +173,56 @@ async def test_real_nmpc_sessions_get_commands():
         cmd = await c.expect("command")
         assert cmd.body["status"] in ("ok", "overrun") and len(cmd.body["plan"]) == 20
         assert CRAZYFLIE.t_min <= cmd.body["u"][0] <= CRAZYFLIE.t_max
+
+
+async def test_sessions_share_one_nmpc_build_and_its_lock_keeps_concurrent_solves_safe():
+    """Six real NMPC sessions on four solver threads: one build, no crash (concurrent calls of one HPIPM build
+    crash without the lock), every session commanded; the replies leave from the port the UAVs sent to."""
+    pytest.importorskip("casadi")
+    from edge_service import server as srv
+
+    async with Running(EdgeConfig(port=0, horizon=20, threads=4)) as r:
+        await r.server.warm_up()
+        builds = dict(srv._BUILDS)
+        probes = [await probe(r.port, f"uav-{i}") for i in range(6)]
+        for p in probes:
+            p.send("hello", hello())
+        for p in probes:
+            await p.expect("welcome")
+        for _ in range(3):
+            for p in probes:
+                p.send("state", state())
+            for p in probes:
+                cmd = await p.expect("command")
+                assert cmd.body["status"] in ("ok", "overrun")
+        sessions = list(r.server.core.table.sessions.values())
+        assert len({id(s.controller.compiled) for s in sessions}) == 1  # one build for all six
+        assert builds == srv._BUILDS  # a session's setup built nothing
+        assert r.server.stats["solver_errors"] == 0 and r.server.stats["datagrams_tx"] >= 6 + 18
+
+
+def test_the_stats_line_carries_the_admission_and_replay_figures():
+    s = EdgeServer(KEY, EdgeConfig(port=0, max_sessions=7), controller_factory=lambda c, p, z: Hover())
+    extra = s.stats_extra()
+    assert extra["max_sessions"] == 7 and extra["replay_ids"] == 0 and extra["threads"] == 2
+    for name in ("hello_rate_limited", "hello_rejected_cap", "hello_not_allowed", "sessions_preempted"):
+        assert s.stats[name] == 0
+
+
+async def test_healthcheck_probes_at_the_same_moment_never_collide():
+    """Readiness and liveness probes may run in the same millisecond: each has its own uav_id, so neither is
+    refused as a replay of the other (with one shared id the later-started one could look older)."""
+    import importlib.util
+    from pathlib import Path
+
+    spec = importlib.util.spec_from_file_location("healthcheck", Path(__file__).parents[1] / "docker/healthcheck.py")
+    hc = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(hc)
+    async with Running(factory=lambda c, p, z: Hover()) as r:
+        loop = asyncio.get_running_loop()
+        for _ in range(5):
+            results = await asyncio.gather(
+                *(loop.run_in_executor(None, hc.probe, ("127.0.0.1", r.port), KEY, 5.0) for _ in range(4))
+            )
+            assert all(results)
+    assert r.server.stats["rejected_replay"] == 0 and r.server.stats["time_sync_replies"] == 20

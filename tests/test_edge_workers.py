@@ -1,0 +1,282 @@
+"""`edge serve --workers W`: W processes on one UDP port (SO_REUSEPORT) under a supervisor: one ready line, one
+stats line summed over the workers, replies from the port the UAVs sent to, each UAV on one worker, a killed
+worker restarted and its UAV back on the edge; per-UAV keys end to end; the new flags checked by name."""
+
+import asyncio
+import contextlib
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from edge_service.server import EdgeConfig
+from edge_service.supervisor import Supervisor, aggregate, available_cpus, bind_group
+from uavedge.keys import load_key, load_keyring, write_fleet_secret, write_key, write_uav_key
+from uavedge.missions import by_name
+from uavedge.params import P_HOME
+from uavedge.wire import EDGE_TO_UAV, Opener, Rejected, Sealer, pack_state
+
+UAVEDGE = str(Path(sys.executable).with_name("uavedge"))
+ROOT = Path(__file__).resolve().parents[1]
+TIMEOUT = 60.0
+
+
+def _env():
+    return {k: v for k, v in os.environ.items() if k != "UAVEDGE_KEY"}
+
+
+async def until(cond, timeout, what):
+    deadline = time.monotonic() + timeout
+    while not cond():
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out after {timeout} s waiting for {what}")
+        await asyncio.sleep(0.02)
+
+
+class Edge:
+    """`uavedge edge serve` as a subprocess; every JSON line of its stderr kept by event."""
+
+    def __init__(self, *args):
+        self.args, self.lines = args, []
+
+    async def __aenter__(self):
+        self.proc = await asyncio.create_subprocess_exec(
+            UAVEDGE, "edge", "serve", "--bind", "127.0.0.1:0", *self.args, stderr=asyncio.subprocess.PIPE, env=_env()
+        )
+        self.reader = asyncio.ensure_future(self._read())
+        await until(lambda: self.events("ready") or self.proc.returncode is not None, TIMEOUT, "the ready line")
+        [self.ready] = self.events("ready")
+        self.port = int(self.ready["bind"].rsplit(":", 1)[1])
+        return self
+
+    async def _read(self):
+        while line := await self.proc.stderr.readline():
+            with contextlib.suppress(ValueError):
+                self.lines.append(json.loads(line))
+
+    def events(self, name):
+        return [e for e in self.lines if isinstance(e, dict) and e.get("event") == name]
+
+    async def stop(self):
+        if self.proc.returncode is None:
+            self.proc.send_signal(signal.SIGTERM)
+        rc = await asyncio.wait_for(self.proc.wait(), TIMEOUT)
+        await asyncio.wait_for(self.reader, TIMEOUT)
+        return rc
+
+    async def __aexit__(self, *exc):
+        if self.proc.returncode is None:
+            await self.stop()
+
+
+class Probe(asyncio.DatagramProtocol):
+    def __init__(self, key, uav_id):
+        self.sealer, self.opener, self.inbox = Sealer(key, uav_id), Opener(key, EDGE_TO_UAV), asyncio.Queue()
+
+    def connection_made(self, transport):
+        self.transport = transport
+
+    def datagram_received(self, data, addr):
+        with contextlib.suppress(Rejected):
+            self.inbox.put_nowait((self.opener.open(data), addr))
+
+    def send(self, mtype, body):
+        self.transport.sendto(self.sealer.seal(mtype, body, time.time()))
+
+    async def expect(self, mtype):
+        async def get():
+            while (m := await self.inbox.get())[0].type != mtype:
+                pass
+            return m
+
+        return await asyncio.wait_for(get(), TIMEOUT)
+
+
+async def _probe(key, uav_id, port):
+    _, p = await asyncio.get_running_loop().create_datagram_endpoint(
+        lambda: Probe(key, uav_id), remote_addr=("127.0.0.1", port)
+    )
+    return p
+
+
+def _children(pid):
+    try:
+        return sorted(int(x) for x in Path(f"/proc/{pid}/task/{pid}/children").read_text().split())
+    except OSError:
+        return []
+
+
+async def test_two_workers_one_port_one_ready_and_one_stats_line(tmp_path):
+    pytest.importorskip("casadi")
+    key_file = write_key(tmp_path / "k.key")
+    key = load_key(key_file)
+    async with Edge("--key-file", str(key_file), "--workers", "2", "--horizon", "20") as edge:
+        assert edge.ready["workers"] == 2 and len(set(edge.ready["pids"])) == 2
+        assert _children(edge.proc.pid) == sorted(edge.ready["pids"])
+        probes = [await _probe(key, f"uav-{i:02d}", edge.port) for i in range(24)]  # 24 source addresses
+        for p in probes:
+            p.send("hello", {"mission": by_name("hover").spec()})
+        for p in probes:
+            _, addr = await p.expect("welcome")
+            assert addr == ("127.0.0.1", edge.port)  # the reply leaves from the port the UAV sent to
+        for p in probes:
+            p.send("state", {"x": pack_state([*P_HOME, 0, 0, 0, 0, 0]), "t_capture": time.time(), "t_mission": 0.0})
+        for p in probes:
+            cmd, addr = await p.expect("command")
+            assert cmd.body["status"] in ("ok", "overrun") and addr == ("127.0.0.1", edge.port)
+        assert await edge.stop() == 0
+    [stats] = edge.events("stats")
+    assert len(edge.events("ready")) == 1
+    assert stats["service"] == "edge" and stats["workers"] == 2 and stats["worker_restarts"] == 0
+    assert stats["sessions_opened"] == 24 and stats["hello_rx"] == 24 and stats["commands_tx"] >= 24
+    assert stats["accepted"] == stats["datagrams_rx"] == 48 and stats["bye_tx"] == 24
+    assert stats["max_sessions"] == 64 and stats["cpu_s"] > 0
+    per = stats["per_worker"]
+    assert sum(w["sessions"] for w in per) == 24 and all(w["sessions"] > 0 for w in per)  # each UAV on one
+
+
+@pytest.mark.slow
+async def test_a_killed_worker_is_restarted_and_its_uav_flies_on_the_edge_again(tmp_path):
+    pytest.importorskip("casadi")
+    from uav_agent.agent import AgentConfig
+    from uav_agent.client import run_agent
+    from uavedge.missions import Hover
+
+    key_file = write_key(tmp_path / "k.key")
+    key = load_key(key_file)
+    async with Edge("--key-file", str(key_file), "--workers", "2") as edge:
+        stop, cores = asyncio.Event(), []
+        cfg = AgentConfig(mission=Hover(), duration=60.0, seed=1)
+        agent = asyncio.ensure_future(
+            run_agent(
+                cfg, key, ("127.0.0.1", edge.port), bind=("127.0.0.1", 0), install_signals=False, stop=stop,
+                on_core=cores.append,
+            )
+        )  # fmt: skip
+        await until(lambda: cores and cores[0].stats["commands_applied"] >= 20, 30, "20 commands applied")
+        old = edge.ready["pids"]
+        for pid in old:  # whichever worker has the UAV dies
+            os.kill(pid, signal.SIGKILL)
+        await until(lambda: len(set(_children(edge.proc.pid)) - set(old)) == 2, 30, "two new workers")
+        await until(lambda: cores[0].mode == "onboard" or cores[0].stats["edge_sessions"] >= 2, 10, "the loss")
+        await until(lambda: cores[0].stats["edge_sessions"] == 2 and cores[0].mode == "edge", 30, "the return")
+        applied = cores[0].stats["commands_applied"]
+        await until(lambda: cores[0].stats["commands_applied"] >= applied + 20, 10, "commands again")
+        stop.set()
+        res = await asyncio.wait_for(agent, 10)
+        assert await edge.stop() == 0
+    [stats] = edge.events("stats")
+    assert stats["worker_restarts"] == 2 and stats["workers_lost"] == 2
+    assert res.core.stats["rejected_replay"] == 0 and res.core.stats["commands_out_of_order"] == 0
+    assert stats["sessions_opened"] >= 1  # at least the new worker's (a killed one's last snapshot may be lost)
+
+
+@pytest.mark.slow
+async def test_per_uav_keys_end_to_end(tmp_path):
+    """A fleet secret at the edge, a derived key per UAV: `uav fly` flies with its own key; a datagram sealed
+    with its key that claims another id is rejected as auth; the allow-list refuses another fleet member; the
+    healthcheck derives a key for itself."""
+    pytest.importorskip("casadi")
+    fleet = write_fleet_secret(tmp_path / "fleet.key")
+    uav1 = write_uav_key(fleet, "uav1", tmp_path / "uav1.key")
+    uav2 = write_uav_key(fleet, "uav2", tmp_path / "uav2.key")
+    (tmp_path / "allow.txt").write_text("# the fleet\nuav1\n\nhealthcheck-x  # not a probe's id\n")
+    async with Edge("--key-file", str(fleet), "--workers", "2", "--allow", str(tmp_path / "allow.txt")) as edge:
+        assert edge.ready["fleet_keys"] is True
+        forged = await _probe(load_key(uav1), "uav2", edge.port)  # uav1's key, uav2's id
+        forged.send("hello", {"mission": by_name("hover").spec()})
+        outsider = await _probe(load_key(uav2), "uav2", edge.port)  # a fleet member not on the list
+        outsider.send("hello", {"mission": by_name("hover").spec()})
+        outsider.send("time_sync", {"t1": 1.0})
+        assert (await outsider.expect("time_sync"))[0].body["t1"] == 1.0
+        hc = await asyncio.create_subprocess_exec(
+            sys.executable, str(ROOT / "docker" / "healthcheck.py"), f"127.0.0.1:{edge.port}", str(fleet),
+            "--timeout", "5", stderr=asyncio.subprocess.PIPE,
+        )  # fmt: skip
+        _, hc_err = await asyncio.wait_for(hc.communicate(), TIMEOUT)
+        assert hc.returncode == 0, hc_err
+        fly = await asyncio.create_subprocess_exec(
+            UAVEDGE, "uav", "fly", "--edge", f"127.0.0.1:{edge.port}", "--key-file", str(uav1), "--uav-id", "uav1",
+            "--mission", "hover", "--duration", "3", stderr=asyncio.subprocess.PIPE, env=_env(),
+        )  # fmt: skip
+        _, err = await asyncio.wait_for(fly.communicate(), TIMEOUT)
+        assert fly.returncode == 0, err.decode()[-2000:]
+        assert await edge.stop() == 0
+    uav_stats = [json.loads(line) for line in err.decode().splitlines() if line.startswith('{"event": "stats"')]
+    assert uav_stats and uav_stats[-1]["welcomes_rx"] == 1 and uav_stats[-1]["commands_applied"] > 10
+    [stats] = edge.events("stats")
+    assert stats["rejected_auth"] == 1 and stats["hello_not_allowed"] == 1 and stats["sessions_opened"] == 1
+    assert isinstance(load_keyring(fleet).key_for("uav1"), bytes)
+
+
+def _serve(*args, tmp_path):
+    key_file = write_key(tmp_path / "k.key", overwrite=True)
+    return subprocess.run(
+        [UAVEDGE, "edge", "serve", "--key-file", str(key_file), *args],
+        capture_output=True,
+        text=True,
+        env=_env(),
+        timeout=TIMEOUT,
+    )
+
+
+@pytest.mark.parametrize(
+    "args, flag",
+    [
+        (["--workers", "-1"], "--workers"),
+        (["--workers", "1000"], "--workers"),
+        (["--threads", "65"], "--threads"),
+        (["--max-sessions", "0"], "--max-sessions"),
+        (["--hello-rate", "0"], "--hello-rate"),
+        (["--hello-burst", "0"], "--hello-burst"),
+        (["--allow", "/nonexistent/allow.txt"], "--allow"),
+    ],
+)
+def test_new_flags_are_checked_by_name(tmp_path, args, flag):
+    r = _serve(*args, tmp_path=tmp_path)
+    assert r.returncode == 2 and flag in r.stderr, r.stderr
+
+
+def test_a_bad_allow_list_and_a_taken_port_are_refused_by_name(tmp_path):
+    (tmp_path / "allow").write_text("uav1\nnot an id\n")
+    r = _serve("--allow", str(tmp_path / "allow"), tmp_path=tmp_path)
+    assert r.returncode == 2 and "--allow" in r.stderr and ":2" in r.stderr
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as held:
+        held.bind(("127.0.0.1", 0))
+        port = held.getsockname()[1]
+        r = _serve("--bind", f"127.0.0.1:{port}", "--workers", "2", tmp_path=tmp_path)
+    assert r.returncode == 2 and "--bind" in r.stderr
+
+
+async def test_a_worker_that_never_gets_ready_stops_the_edge_with_an_error(tmp_path):
+    cfg = EdgeConfig(host="127.0.0.1", port=0)
+    sup = Supervisor(cfg, 2, str(write_key(tmp_path / "k")), python="/bin/false")
+    stats = await asyncio.wait_for(sup.run(), TIMEOUT)
+    assert "before it was ready" in stats["error"] and stats["worker_restarts"] == 0
+
+
+def test_the_socket_group_shares_an_ephemeral_port_and_sums_add_up():
+    socks = bind_group("127.0.0.1", 0, 3)
+    try:
+        ports = {s.getsockname()[1] for s in socks}
+        assert len(ports) == 1 and ports.pop() > 0
+    finally:
+        for s in socks:
+            s.close()
+    parts = [
+        {"event": "stats", "commands_tx": 10, "sessions": 2, "cpu_window_s": 0.03, "cpu_window_commands": 10,
+         "solve_ms_p99": 2.0, "solve_ms_median": 1.0, "solver": "rti", "horizon": 40, "cpu_s": 0.5},
+        {"event": "stats", "commands_tx": 30, "sessions": 1, "cpu_window_s": 0.06, "cpu_window_commands": 30,
+         "solve_ms_p99": 3.0, "solve_ms_median": 2.0, "solver": "rti", "horizon": 40, "cpu_s": 0.25},
+    ]  # fmt: skip
+    a = aggregate(parts)
+    assert a["commands_tx"] == 40 and a["sessions"] == 3 and a["horizon"] == 40 and a["solver"] == "rti"
+    assert a["cpu_ms_per_command"] == pytest.approx(2.25) and a["solve_ms_p99"] == 3.0 and a["cpu_s"] == 0.75
+    assert a["solve_ms_median"] == pytest.approx(1.75)
+    assert 1 <= available_cpus() <= (os.cpu_count() or 1)
