@@ -5,13 +5,15 @@
 (cold-start) solve; they include everything ``Controller.solve`` does (warm-start shift, linearisation, QP),
 timed here around the call.
 
-``bench edge``: starts ``uavedge edge serve`` as a subprocess on 127.0.0.1:0 and drives M real UAV agents
+``bench edge``: starts ``uavedge edge serve --workers W`` as a subprocess on 127.0.0.1:0 and drives M real UAV agents
 (:class:`~uav_agent.agent.AgentCore`, each with its own simulated vehicle, coarse physics to keep the load
 generator light) from this process over loopback UDP, at 20 Hz control and state rates. After a warm-up, it
 counts for each UAV the 50 ms command slots: a deadline is missed when a gap between consecutive usable
 commands (status ok, not overrun or failed) spans more than one period (a gap of g periods misses
 round(g) - 1 slots; the window's edges count too). It reports commands/s, the share of missed deadlines, the
-edge's solve p99 (from the commands' solve_ms), the state-to-command latency and the time-sync RTT.
+edge's solve p99 (from the commands' solve_ms), the state-to-command latency and the time-sync RTT, and the CPU
+every edge process spent per command in the window (from /proc) with the UAVs per core that implies
+(``--compare-workers 1,2`` runs the same fleet against each W in one invocation).
 """
 
 from __future__ import annotations
@@ -169,8 +171,11 @@ def _missed_slots(times: list[float], t0: float, t1: float, period: float) -> tu
     return min(missed, expected), expected
 
 
-async def _drive(port: int, key: bytes, uavs: int, seconds: float, warmup: float) -> dict[str, Any]:
-    """M real agents (the agent's own UDP shell and core) against the edge on 127.0.0.1:``port``."""
+async def _drive(
+    port: int, key: bytes, uavs: int, seconds: float, warmup: float, pids: list[int] | None = None
+) -> dict[str, Any]:
+    """M real agents (the agent's own UDP shell and core) against the edge on 127.0.0.1:``port``; with ``pids``,
+    the CPU those processes spend in the measurement window too."""
     from uav_agent.agent import AgentConfig
     from uav_agent.client import run_agent
     from uavedge.missions import by_name
@@ -193,10 +198,19 @@ async def _drive(port: int, key: bytes, uavs: int, seconds: float, warmup: float
         )
         for i in range(uavs)
     ]
+    t0, t1 = start + warmup, start + total
+    cpu: list[float] = []
+
+    async def sample_cpu() -> None:
+        for t in (t0, t1):
+            await asyncio.sleep(max(0.0, t - time.time()))
+            cpu.append(_proc_cpu_s(pids or []))
+
+    sampler = asyncio.ensure_future(sample_cpu())
     results = await asyncio.gather(
         *(run_agent(c, key, ("127.0.0.1", port), install_signals=False, record_commands=True) for c in cfgs)
     )
-    t0, t1 = start + warmup, start + total
+    await asyncio.wait_for(sampler, 10)
     period = MPC_DT_S
     missed = expected = 0
     solve: list[float] = []
@@ -246,34 +260,74 @@ async def _drive(port: int, key: bytes, uavs: int, seconds: float, warmup: float
         "command_bytes": None if cmd_bytes is None else round(cmd_bytes, 1),
         "state_kbit_s_per_uav": kbit_s(state_bytes, rate),
         "command_kbit_s_per_uav": kbit_s(cmd_bytes, rate),
+        "edge_cpu_ms_per_command": round(1e3 * (cpu[1] - cpu[0]) / n_cmds, 3) if pids and n_cmds else None,
     }
 
 
-def bench_edge(uavs: int, seconds: float, solver: str = "rti", horizon: int = 40, warmup: float = 2.0) -> dict:
-    """One run: a fresh `uavedge edge serve` subprocess, M clients, ``seconds`` measured after ``warmup``."""
+def _proc_cpu_s(pids: list[int]) -> float:
+    """User + system CPU seconds of ``pids`` so far (all their threads), from /proc (gone processes count 0)."""
+    tick = os.sysconf("SC_CLK_TCK")
+    total = 0.0
+    for pid in pids:
+        try:
+            fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+        except (OSError, IndexError):
+            continue
+        total += (int(fields[11]) + int(fields[12])) / tick  # utime, stime (fields 14 and 15 of stat)
+    return total
+
+
+def _edge_argv(
+    solver: str, horizon: int, workers: int, threads: int | None, max_sessions: int, key_file: Path
+) -> list[str]:
+    exe = str(Path(sys.executable).with_name("uavedge"))
+    argv = [exe, "edge", "serve", "--bind", "127.0.0.1:0", "--key-file", str(key_file), "--solver", solver]
+    argv += ["--horizon", str(horizon), "--workers", str(workers), "--max-sessions", str(max_sessions)]
+    return argv + (["--threads", str(threads)] if threads is not None else [])
+
+
+EDGE_FIELDS = (
+    "ticks",
+    "ticks_skipped_busy",
+    "commands_tx",
+    "solves_overrun",
+    "solves_failed",
+    "solve_ms_p99",
+    "cpu_s",
+    "cpu_ms_per_command",
+    "rejected_replay",
+    "rejected_malformed",
+    "hello_rejected_cap",
+    "hello_rate_limited",
+    "workers",
+    "worker_restarts",
+    "threads",
+)
+
+
+def bench_edge(
+    uavs: int,
+    seconds: float,
+    solver: str = "rti",
+    horizon: int = 40,
+    warmup: float = 2.0,
+    workers: int = 1,
+    threads: int | None = None,
+) -> dict:
+    """One run: a fresh `uavedge edge serve --workers W` subprocess, M clients, ``seconds`` measured after
+    ``warmup``. The edge's CPU per command is measured from /proc over the measurement window (every edge
+    process: the supervisor and its workers, all threads) against the commands the clients received in it; the
+    UAVs per core it implies is the 50 ms period over that."""
     from uavedge.keys import load_key, write_key
 
     with tempfile.TemporaryDirectory() as tmp:
         key_file = write_key(Path(tmp) / "bench.key")
         key = load_key(key_file)
-        exe = str(Path(sys.executable).with_name("uavedge"))
-        cmd = [
-            exe,
-            "edge",
-            "serve",
-            "--bind",
-            "127.0.0.1:0",
-            "--key-file",
-            str(key_file),
-            "--solver",
-            solver,
-            "--horizon",
-            str(horizon),
-        ]
+        cmd = _edge_argv(solver, horizon, workers, threads, uavs + 8, key_file)
         proc = subprocess.Popen(cmd, stderr=subprocess.PIPE, text=True)
         try:
-            port = None
-            deadline = time.time() + 60
+            port, pids = None, [proc.pid]
+            deadline = time.time() + 120
             assert proc.stderr is not None
             while port is None and time.time() < deadline:
                 line = proc.stderr.readline()
@@ -285,13 +339,14 @@ def bench_edge(uavs: int, seconds: float, solver: str = "rti", horizon: int = 40
                     continue
                 if obj.get("event") == "ready":
                     port = int(obj["bind"].rsplit(":", 1)[1])
+                    pids = sorted({proc.pid, *obj.get("pids", [])})
             if port is None:
                 raise RuntimeError("the edge did not report ready")
-            result = run_loop(_drive(port, key, uavs, seconds, warmup))
+            result = run_loop(_drive(port, key, uavs, seconds, warmup, pids))
         finally:
             proc.terminate()
             try:
-                _, err = proc.communicate(timeout=30)
+                _, err = proc.communicate(timeout=60)
             except subprocess.TimeoutExpired:
                 proc.kill()
                 _, err = proc.communicate()
@@ -303,39 +358,39 @@ def bench_edge(uavs: int, seconds: float, solver: str = "rti", horizon: int = 40
                 continue
             if obj.get("event") == "stats":
                 stats = obj
+        cpu_ms = result.pop("edge_cpu_ms_per_command", None)
         result.update(
             solver=solver,
             horizon=horizon,
+            workers=workers,
             load_avg=list(os.getloadavg()),
             cpus=os.cpu_count(),
             meets_target=result["missed_deadline_share"] < DEADLINE_TARGET,
+            edge_cpu_ms_per_command=cpu_ms,
+            uavs_per_core=round(1e3 * MPC_DT_S / cpu_ms, 1) if cpu_ms else None,
         )
         if stats:
-            result["edge"] = {
-                k: stats.get(k)
-                for k in (
-                    "ticks",
-                    "ticks_skipped_busy",
-                    "commands_tx",
-                    "solves_overrun",
-                    "solves_failed",
-                    "solve_ms_p99",
-                    "cpu_s",
-                    "cpu_ms_per_command",
-                    "rejected_replay",
-                    "rejected_malformed",
-                )
-            }
+            result["edge"] = {k: stats.get(k) for k in EDGE_FIELDS}
         return result
 
 
-def find_max_uavs(seconds: float, solver: str, horizon: int, max_uavs: int) -> dict:
+def compare_workers(
+    uavs: int, seconds: float, solver: str, horizon: int, workers: list[int], threads: int | None = None
+) -> dict:
+    """The same fleet against ``edge serve --workers W`` for each W, one after the other, in this invocation."""
+    runs = [bench_edge(uavs, seconds, solver, horizon, workers=w, threads=threads) for w in workers]
+    return {"uavs": uavs, "compare_workers": workers, "runs": runs}
+
+
+def find_max_uavs(
+    seconds: float, solver: str, horizon: int, max_uavs: int, workers: int = 1, threads: int | None = None
+) -> dict:
     """Largest M with < 1% missed deadlines: grow by doubling from 20 (or shrink), then bisect."""
     runs: dict[int, dict] = {}
 
     def ok(m: int) -> bool:
         if m not in runs:
-            runs[m] = bench_edge(m, seconds, solver, horizon)
+            runs[m] = bench_edge(m, seconds, solver, horizon, workers=workers, threads=threads)
         return runs[m]["meets_target"]
 
     lo, hi = 0, None
@@ -363,6 +418,7 @@ def find_max_uavs(seconds: float, solver: str, horizon: int, max_uavs: int) -> d
         best = lo
     return {
         "max_uavs": best,
+        "workers": workers,
         "target": f"missed deadlines < {100 * DEADLINE_TARGET:.0f}%",
         "runs": [runs[k] for k in sorted(runs)],
     }
@@ -371,36 +427,41 @@ def find_max_uavs(seconds: float, solver: str, horizon: int, max_uavs: int) -> d
 def format_edge(r: dict) -> str:
     runs = r.get("runs", [r])
     lines = [
-        f"{'UAVs':>5} {'cmd/s':>8} {'missed':>8} {'solve p50':>10} {'solve p99':>10} {'lat p50':>8} "
-        f"{'lat p99':>8} {'sync RTT p99':>13} {'ok':>4}"
+        f"{'W':>3} {'UAVs':>5} {'cmd/s':>8} {'missed':>8} {'solve p50':>10} {'solve p99':>10} {'lat p50':>8} "
+        f"{'lat p99':>8} {'sync RTT p99':>13} {'CPU ms/cmd':>11} {'UAVs/core':>10} {'ok':>4}"
     ]
     for x in runs:
+        cpu = x.get("edge_cpu_ms_per_command")
+        per_core = x.get("uavs_per_core")
         lines.append(
-            f"{x['uavs']:>5d} {x['commands_per_s']:>8.1f} {100 * x['missed_deadline_share']:>7.2f}% "
+            f"{x.get('workers', 1):>3d} {x['uavs']:>5d} {x['commands_per_s']:>8.1f} "
+            f"{100 * x['missed_deadline_share']:>7.2f}% "
             f"{x['solve_ms_p50'] or 0:>10.3f} {x['solve_ms_p99'] or 0:>10.3f} "
             f"{x['latency_ms_p50'] or 0:>8.2f} {x['latency_ms_p99'] or 0:>8.2f} "
-            f"{x.get('time_sync_rtt_ms_p99') or 0:>13.3f} {'yes' if x['meets_target'] else 'no':>4}"
+            f"{x.get('time_sync_rtt_ms_p99') or 0:>13.3f} {cpu if cpu is not None else '-':>11} "
+            f"{per_core if per_core is not None else '-':>10} {'yes' if x['meets_target'] else 'no':>4}"
         )
     for x in runs:
         if x.get("command_bytes"):
             lines.append(
-                f"M = {x['uavs']}: command {x['command_bytes']:.0f} B ({x['command_kbit_s_per_uav']} kbit/s per "
-                f"UAV), state {x['state_bytes']:.0f} B ({x['state_kbit_s_per_uav']} kbit/s per UAV), with "
-                f"UDP/IP headers"
+                f"W = {x.get('workers', 1)}, M = {x['uavs']}: command {x['command_bytes']:.0f} B "
+                f"({x['command_kbit_s_per_uav']} kbit/s per UAV), state {x['state_bytes']:.0f} B "
+                f"({x['state_kbit_s_per_uav']} kbit/s per UAV), with UDP/IP headers"
             )
     for x in runs:
-        cpu = (x.get("edge") or {}).get("cpu_ms_per_command")
-        if cpu:
+        per_core = x.get("uavs_per_core")
+        if per_core:
             lines.append(
-                f"M = {x['uavs']}: edge CPU {cpu:.2f} ms per command -> about "
-                f"{int(x['cpus'] * 1e3 * MPC_DT_S / cpu)} UAVs at 20 Hz if the edge had all {x['cpus']} "
-                f"CPUs to itself"
+                f"W = {x.get('workers', 1)}, M = {x['uavs']}: the edge spent {x['edge_cpu_ms_per_command']:.2f} ms "
+                f"of CPU per command (all its processes, /proc) -> {per_core:g} UAVs at 20 Hz per core, about "
+                f"{int(per_core * x['cpus'])} on {x['cpus']} cores if the edge had them to itself"
             )
     if "max_uavs" in r:
-        lines.append(f"largest M with {r['target']}: {r['max_uavs']}")
+        lines.append(f"largest M with {r['target']} (W = {r.get('workers', 1)}): {r['max_uavs']}")
     lines.append(
         f"(solver {runs[0]['solver']}, N = {runs[0]['horizon']}, load avg {runs[-1]['load_avg'][0]:.2f} "
-        f"on {runs[-1]['cpus']} CPUs; deadline = a 50 ms slot without a usable command; times in ms)"
+        f"on {runs[-1]['cpus']} CPUs, the clients sharing them; W = edge worker processes; deadline = a 50 ms "
+        f"slot without a usable command; times in ms)"
     )
     return "\n".join(lines)
 

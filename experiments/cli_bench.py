@@ -1,4 +1,4 @@
-"""``uavedge bench mpc|edge``: benchmarks that print their figures (and JSON with --json)."""
+"""``uavedge bench mpc|edge|lab``: benchmarks that print their figures (and JSON with --json)."""
 
 from __future__ import annotations
 
@@ -57,21 +57,48 @@ def bench_edge_command(
     seconds: float = typer.Option(10.0, "--seconds", help="Measurement duration per run (s)."),
     solver: str = typer.Option("rti", "--solver", help=SOLVER_HELP),
     horizon: int = typer.Option(MPC_HORIZON, "--horizon", help="Prediction horizon N."),
+    workers: int = typer.Option(1, "--workers", help="`edge serve --workers W`: edge processes on the one port."),
+    compare_workers: str | None = typer.Option(
+        None,
+        "--compare-workers",
+        help="Comma-separated W values (1,2): the same fleet against each, side by side.",
+    ),
+    threads: int | None = typer.Option(None, "--threads", help="`edge serve --threads`: solver threads per process."),
     find_max: bool = typer.Option(False, "--find-max", help="Search the largest M with < 1% missed deadlines."),
     max_uavs: int = typer.Option(64, "--max-uavs", help="Upper bound of the --find-max search."),
     as_json: bool = typer.Option(False, "--json", help="Print one JSON object instead of a table."),
 ) -> None:
-    """Drive M real UAV agents at 20 Hz over loopback UDP against one `uavedge edge serve` subprocess."""
+    """Drive M real UAV agents at 20 Hz over loopback UDP against one `uavedge edge serve` subprocess (with W
+    worker processes): commands/s, missed deadlines, the edge's CPU per command and the UAVs per core it implies."""
     flags.in_range(uavs, "--uavs", 1, 500)
     flags.positive(seconds, "--seconds")
     flags.choice(solver, "--solver", SOLVERS)
     flags.in_range(horizon, "--horizon", 2, 200)
     flags.in_range(max_uavs, "--max-uavs", 1, 500)
+    flags.in_range(workers, "--workers", 1, 64)
+    if threads is not None:
+        flags.in_range(threads, "--threads", 0, 64)
+    compare: list[int] = []
+    if compare_workers is not None:
+        try:
+            compare = [int(w) for w in compare_workers.split(",") if w.strip()]
+        except ValueError:
+            flags.fail("--compare-workers", f"not a comma-separated list of integers: {compare_workers!r}")
+        if not compare:
+            flags.fail("--compare-workers", "give at least one W")
+        for w in compare:
+            flags.in_range(w, "--compare-workers", 1, 64)
+        if find_max:
+            flags.fail("--compare-workers", "use --find-max with --workers W, one W per invocation")
     from experiments.bench import bench_edge, find_max_uavs, format_edge
+    from experiments.bench import compare_workers as compare_runs
 
-    result = (
-        find_max_uavs(seconds, solver, horizon, max_uavs) if find_max else bench_edge(uavs, seconds, solver, horizon)
-    )
+    if compare:
+        result = compare_runs(uavs, seconds, solver, horizon, compare, threads)
+    elif find_max:
+        result = find_max_uavs(seconds, solver, horizon, max_uavs, workers, threads)
+    else:
+        result = bench_edge(uavs, seconds, solver, horizon, workers=workers, threads=threads)
     typer.echo(json.dumps(result) if as_json else format_edge(result))
 
 

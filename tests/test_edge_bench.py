@@ -84,3 +84,46 @@ def test_format_edge_table():
 def test_bench_flags_are_validated():
     r = subprocess.run([UAVEDGE, "bench", "edge", "--uavs", "0"], capture_output=True, text=True, timeout=60)
     assert r.returncode != 0 and "--uavs" in r.stderr
+
+
+def test_format_edge_shows_workers_cpu_per_command_and_uavs_per_core():
+    base = {
+        "uavs": 4, "commands_per_s": 80.0, "missed_deadline_share": 0.0, "solve_ms_p50": 1.0, "solve_ms_p99": 2.0,
+        "latency_ms_p50": 3.0, "latency_ms_p99": 4.0, "meets_target": True, "solver": "rti", "horizon": 40,
+        "load_avg": [0.1, 0.1, 0.1], "cpus": 2,
+    }  # fmt: skip
+    runs = [
+        {**base, "workers": 1, "edge_cpu_ms_per_command": 2.5, "uavs_per_core": 20.0},
+        {**base, "workers": 2, "edge_cpu_ms_per_command": 2.6, "uavs_per_core": 19.2},
+    ]
+    text = format_edge({"uavs": 4, "compare_workers": [1, 2], "runs": runs})
+    assert "UAVs/core" in text and "19.2 UAVs at 20 Hz per core" in text and "W = 2, M = 4" in text
+
+
+@pytest.mark.slow
+def test_bench_edge_compares_worker_counts_side_by_side():
+    pytest.importorskip("casadi")
+    r = subprocess.run(
+        [UAVEDGE, "bench", "edge", "--uavs", "3", "--seconds", "2", "--horizon", "10", "--compare-workers", "1,2",
+         "--json"],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    out = json.loads(r.stdout)
+    assert out["compare_workers"] == [1, 2] and [x["workers"] for x in out["runs"]] == [1, 2]
+    for x in out["runs"]:
+        assert x["edge"]["workers"] == x["workers"] and x["commands_per_s"] > 0
+        assert x["edge_cpu_ms_per_command"] > 0 and x["uavs_per_core"] > 0
+        assert 0.0 <= x["missed_deadline_share"] <= 1.0
+
+
+def test_bench_edge_worker_flags_are_validated():
+    for args, flag in (
+        (["--compare-workers", "one,two"], "--compare-workers"),
+        (["--compare-workers", "1,2", "--find-max"], "--compare-workers"),
+        (["--workers", "0"], "--workers"),
+    ):
+        r = subprocess.run([UAVEDGE, "bench", "edge", *args], capture_output=True, text=True, timeout=60)
+        assert r.returncode == 2 and flag in r.stderr, (args, r.stderr)

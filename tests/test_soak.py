@@ -1,0 +1,64 @@
+"""scripts/soak: the 2-minute version of the documented 30-minute soak (5 UAVs through bursty-loss against one
+edge with its default workers); it must find no growth, no death and no uncounted datagram. Also its pieces."""
+
+import json
+import os
+import subprocess
+import sys
+import tomllib
+from pathlib import Path
+
+import pytest
+
+from experiments.soak import growth, looped_profile
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _soak(*args, timeout=600):
+    env = {**os.environ, "UAVEDGE_NO_SETUP": "1", "PATH": f"{Path(sys.executable).parent}:{os.environ['PATH']}"}
+    env.pop("UAVEDGE_KEY", None)
+    return subprocess.run(
+        [str(ROOT / "scripts" / "soak"), *args], capture_output=True, text=True, timeout=timeout, env=env, cwd=ROOT
+    )
+
+
+@pytest.mark.slow
+def test_a_two_minute_soak_finds_no_leak_no_death_and_no_uncounted_datagram(tmp_path):
+    pytest.importorskip("casadi")
+    # --rebind-after 0: the UAVs keep their source ports. A rebind (after 2 s of silence) is a new source to the
+    # relay, whose table of sources never shrinks (a relay that expires idle sources can drop the flag)
+    r = _soak("--minutes", "2", "--uavs", "5", "--sample", "2", "--rebind-after", "0", "--out", str(tmp_path), "--json")
+    report = json.loads(r.stdout.strip().splitlines()[-1])
+    assert r.returncode == 0 and report["ok"], (report.get("failures"), r.stderr[-3000:])
+    assert {"edge", "relay", "fleet"} <= set(report["processes"])
+    d = report["datagrams"]
+    assert d["edge_datagrams_rx"] > 5 * 50 * 60  # five UAVs' states for two minutes, less the bursts
+    assert d["relay_uplink_forwarded"] == d["edge_datagrams_rx"] == d["edge_accepted_plus_rejected"]
+    assert d["edge_datagrams_tx"] == d["relay_downlink_submitted"]
+    saved = json.loads((tmp_path / "soak.json").read_text())
+    assert saved["samples"] and saved["ok"]
+
+
+def test_the_soak_profile_repeats_the_bursts_over_the_whole_soak(tmp_path):
+    p = looped_profile("bursty-loss", 300.0, tmp_path)
+    data = tomllib.loads(p.read_text())
+    starts = [ph["start_s"] for ph in data["phase"]]
+    assert data["duration_s"] == 360 and starts == [10, 70, 130, 190, 250, 310]
+    assert all(ph["uplink"] == data["phase"][0]["uplink"] for ph in data["phase"])
+
+
+def test_growth_compares_the_medians_of_the_first_and_last_samples():
+    base, final, g = growth([100, 101, 99, 100, 100, 104, 105, 106], 3)
+    assert (base, final) == (100, 105) and g == pytest.approx(0.05)
+
+
+def test_soak_flags_are_checked_by_name():
+    for args, flag in (
+        (["--minutes", "0"], "--minutes"),
+        (["--uavs", "0"], "--uavs"),
+        (["--profile", "nope"], "--profile"),
+        (["--minutes", "0.6", "--sample", "10"], "--minutes"),
+    ):
+        r = _soak(*args, timeout=60)
+        assert r.returncode == 2 and flag in r.stderr, (args, r.stderr)
