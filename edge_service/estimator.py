@@ -21,13 +21,13 @@ delay, so the command fits the moment it will be applied.
 
 from __future__ import annotations
 
-import bisect
 from dataclasses import dataclass
 
 import numpy as np
 
 from uavedge.arrays import ArrayLike, Vec
-from uavedge.model import dynamics, integrate
+from uavedge.history import InputHistory, integrate_through
+from uavedge.model import dynamics
 from uavedge.params import CRAZYFLIE, VehicleParams
 
 METHODS = ("model", "taylor")
@@ -68,45 +68,24 @@ class Estimator:
         self.max_delay_s = float(max_delay_s)
         self.history_s = float(history_s)
         self.max_step = max_step
-        self._times: list[float] = []  # send times (edge clock), ascending
-        self._inputs: list[Vec] = []
+        self.history = InputHistory(params.u_hover, history_s)  # the commands sent, by edge-clock send time
 
     # -- command history --------------------------------------------------------------------------
     def record_command(self, t_edge: float, u: ArrayLike) -> None:
-        """A command carrying input ``u`` was sent at ``t_edge`` (edge clock)."""
-        uu: Vec = np.array(u, dtype=float)
-        if self._times and t_edge < self._times[-1]:
-            t_edge = self._times[-1]  # keep the history ordered (the edge clock is not monotonic)
-        self._times.append(float(t_edge))
-        self._inputs.append(uu)
-        cutoff = t_edge - self.history_s
-        drop = bisect.bisect_left(self._times, cutoff) - 1  # keep the one in effect at the cutoff
-        if drop > 0:
-            del self._times[:drop]
-            del self._inputs[:drop]
+        """A command carrying input ``u`` was sent at ``t_edge`` (edge clock; kept ordered if it steps back)."""
+        self.history.record(t_edge, u)
 
     def input_at(self, t_edge: float) -> Vec:
         """The command in effect at ``t_edge``: the last one sent at or before it (u_hover before any)."""
-        i = bisect.bisect_right(self._times, t_edge) - 1
-        return self._inputs[i].copy() if i >= 0 else np.array(self.p.u_hover)
+        return self.history.at(t_edge)
 
     @property
     def last_input(self) -> Vec:
-        return self._inputs[-1].copy() if self._inputs else np.array(self.p.u_hover)
+        return self.history.last
 
     def segments(self, t0: float, t1: float) -> list[tuple[float, Vec]]:
         """[(duration, u)] covering [t0, t1] with the commands in effect (split at their send times)."""
-        out: list[tuple[float, Vec]] = []
-        if t1 <= t0:
-            return out
-        t, u = t0, self.input_at(t0)
-        i = bisect.bisect_right(self._times, t0)
-        while i < len(self._times) and self._times[i] < t1:
-            out.append((self._times[i] - t, u))
-            t, u = self._times[i], self._inputs[i]
-            i += 1
-        out.append((t1 - t, u))
-        return [(d, u) for d, u in out if d > 0]
+        return self.history.segments(t0, t1)
 
     # -- Eq. 3-6 --------------------------------------------------------------------------------
     @staticmethod
@@ -129,9 +108,7 @@ class Estimator:
             out[3:6] = xs[3:6] + xdot[3:6] * horizon  # Eq. 5: v_hat = v + v_dot l_u
             out[6:8] = xs[6:8] + xdot[6:8] * horizon  # phi, theta "in a similar manner"
             return out
-        for duration, u in self.segments(t_from, t_to):  # Eq. 4, integral of the model
-            xs = integrate(xs, u, duration, self.max_step, self.p)
-        return xs
+        return integrate_through(xs, self.segments(t_from, t_to), self.max_step, self.p)  # Eq. 4: the model's integral
 
     def estimate(self, x: ArrayLike, t_capture: float, t_mission: float, offset: float | None, now: float) -> Estimate:
         """Delay-compensate a state captured at ``t_capture`` (UAV clock) for use at ``now`` (edge clock).

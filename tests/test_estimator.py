@@ -99,7 +99,7 @@ def test_history_is_pruned_but_keeps_the_command_in_effect():
     est = Estimator(history_s=1.0)
     for i in range(100):
         est.record_command(i * 0.05, [CRAZYFLIE.g, 0.001 * i, 0.0])
-    assert len(est._times) < 30
+    assert len(est.history) < 30
     np.testing.assert_allclose(est.input_at(4.0)[1], 0.080)
     np.testing.assert_allclose(est.last_input[1], 0.099)
 
