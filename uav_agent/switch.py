@@ -113,7 +113,55 @@ class PaperSwitch(Policy):
         return self._go(EDGE, Reason.RECOVERED if self.mode == ONBOARD and self.engaged else Reason.OK)
 
 
-class ResilientSwitch(Policy):
+class HysteresisPolicy(Policy):
+    """A switch with trips (:meth:`_trip`, on the edge) and return conditions (:meth:`_good`, onboard): back to
+    the edge only after every return condition held for a dwell, which doubles (up to ``max_dwell``) when a trip
+    follows a return within ``flap_window`` and is reset after a good spell of twice that. Subclasses set
+    ``base_dwell``, ``dwell``, ``max_dwell`` and ``flap_window`` and define the two judgements."""
+
+    base_dwell: float
+    dwell: float
+    max_dwell: float
+    flap_window: float
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.good_since: float | None = None
+        self.last_return: float | None = None
+        self.last_trip: float | None = None
+
+    def _trip(self, k: KpiView) -> Reason | None:
+        raise NotImplementedError
+
+    def _good(self, k: KpiView) -> Reason | None:
+        raise NotImplementedError
+
+    def update(self, now: float, k: KpiView) -> Decision:
+        if self.mode == EDGE:
+            if self.last_return is not None and now - self.last_return > 2 * self.flap_window:
+                self.dwell = self.base_dwell  # a long good spell: trust the link again
+            reason = self._trip(k)
+            if reason is None:
+                return self._go(EDGE, Reason.OK)
+            if self.last_return is not None and now - self.last_return < self.flap_window:
+                self.dwell = min(max(self.dwell, 0.5) * 2.0, self.max_dwell)  # back off: it keeps failing
+            self.last_trip, self.good_since = now, None
+            return self._go(ONBOARD, reason)
+        not_good = self._good(k)
+        if not_good is not None:
+            self.good_since = None
+            return self._go(ONBOARD, not_good)
+        if not self.engaged:
+            return self._go(EDGE, Reason.ENGAGED)
+        if self.good_since is None:
+            self.good_since = now
+        if now - self.good_since >= self.dwell:
+            self.last_return, self.good_since = now, None
+            return self._go(EDGE, Reason.RECOVERED)
+        return self._go(ONBOARD, Reason.DWELL)
+
+
+class ResilientSwitch(HysteresisPolicy):
     name = "resilient"
 
     def __init__(
@@ -135,9 +183,6 @@ class ResilientSwitch(Policy):
         self.deadline, self.base_dwell, self.max_dwell, self.flap_window = deadline, dwell, max_dwell, flap_window
         self.compute_deadline = max(compute_deadline, deadline)
         self.dwell = dwell
-        self.good_since: float | None = None
-        self.last_return: float | None = None
-        self.last_trip: float | None = None
 
     def _deadline(self, k: KpiView) -> float:
         """The hard deadline on fresh commands: 3 command periods while nothing shows that the link is up.
@@ -173,32 +218,8 @@ class ResilientSwitch(Policy):
                 return Reason.ERROR
         return None
 
-    def update(self, now: float, k: KpiView) -> Decision:
-        if self.mode == EDGE:
-            if self.last_return is not None and now - self.last_return > 2 * self.flap_window:
-                self.dwell = self.base_dwell  # a long good spell: trust the link again
-            reason = self._trip(k)
-            if reason is None:
-                return self._go(EDGE, Reason.OK)
-            if self.last_return is not None and now - self.last_return < self.flap_window:
-                self.dwell = min(max(self.dwell, 0.5) * 2.0, self.max_dwell)  # back off: it keeps failing
-            self.last_trip, self.good_since = now, None
-            return self._go(ONBOARD, reason)
-        not_good = self._good(k)
-        if not_good is not None:
-            self.good_since = None
-            return self._go(ONBOARD, not_good)
-        if not self.engaged:
-            return self._go(EDGE, Reason.ENGAGED)
-        if self.good_since is None:
-            self.good_since = now
-        if now - self.good_since >= self.dwell:
-            self.last_return, self.good_since = now, None
-            return self._go(EDGE, Reason.RECOVERED)
-        return self._go(ONBOARD, Reason.DWELL)
 
-
-class PlanSwitch(Policy):
+class PlanSwitch(HysteresisPolicy):
     """Judge a gap by what it does to the plan (the newest command's horizon, :mod:`uav_agent.plan`).
 
     On the edge the UAV flies the plan, time-indexed, through any gap; it goes onboard when the paper's triggers
@@ -238,8 +259,6 @@ class PlanSwitch(Policy):
         self.bound, self.margin, self.reserve = plan_deviation, plan_margin, return_reserve
         self.base_dwell, self.max_dwell, self.flap_window, self.deadline = dwell, max_dwell, flap_window, deadline
         self.dwell = dwell
-        self.good_since: float | None = None
-        self.last_return: float | None = None
 
     def _trip(self, k: KpiView) -> Reason | None:
         bad = _sinr_bad(k, self.s_th)
@@ -267,30 +286,6 @@ class PlanSwitch(Policy):
         if k.e_window is not None and k.e_window >= self.e_return:
             return Reason.ERROR
         return None
-
-    def update(self, now: float, k: KpiView) -> Decision:
-        if self.mode == EDGE:
-            if self.last_return is not None and now - self.last_return > 2 * self.flap_window:
-                self.dwell = self.base_dwell  # a long good spell: trust the link again
-            reason = self._trip(k)
-            if reason is None:
-                return self._go(EDGE, Reason.OK)
-            if self.last_return is not None and now - self.last_return < self.flap_window:
-                self.dwell = min(max(self.dwell, 0.5) * 2.0, self.max_dwell)  # back off: it keeps failing
-            self.good_since = None
-            return self._go(ONBOARD, reason)
-        not_good = self._good(k)
-        if not_good is not None:
-            self.good_since = None
-            return self._go(ONBOARD, not_good)
-        if not self.engaged:
-            return self._go(EDGE, Reason.ENGAGED)
-        if self.good_since is None:
-            self.good_since = now
-        if now - self.good_since >= self.dwell:
-            self.last_return, self.good_since = now, None
-            return self._go(EDGE, Reason.RECOVERED)
-        return self._go(ONBOARD, Reason.DWELL)
 
 
 class TimeoutSwitch(Policy):
