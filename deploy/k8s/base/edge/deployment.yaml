@@ -20,15 +20,15 @@
 #          container for the rest of a 100 ms period, i.e. two control periods without commands.
 #          Whole CPUs with requests == limits give the Guaranteed QoS class: exclusive cores under the kubelet's
 #          static CPU manager policy, and the last pods to be evicted under node pressure.
-#   memory VmRSS measured: 52 MB idle (CasADi loads with the first session), 73 MB with 1 session, 117 MB with
-#          20, 162 MB with 40: 2.3 MB per session, and the process keeps its peak after sessions expire.
-#            73 MB + 2.3 MB x 40 sessions (twice the fleet: a restarted UAV's old session lives until the 10 s
-#            idle timeout)                                                        = 165 MB
+#   memory VmRSS measured in the 30-minute soak (scripts/soak --minutes 30 --uavs 20, --workers 2): the
+#          supervisor 52.6 MB, each worker 65.2 / 66.3 MB with its 10 sessions (every session shares its
+#          process's one compiled NMPC, so a session costs its warm start and estimator only), flat over the
+#          30 minutes (growth 0.6 % at most)                                      = 184 MB
+#          + twice the fleet's sessions (a restarted UAV's old session lives until the 10 s idle timeout),
+#            2.3 MB each at most (measured before the build was shared)           ~  46 MB
 #          + two probe processes at once (readiness and liveness), 22 MB each     =  44 MB
-#                                                                                 = 209 MB
-#          + a second CasADi process (73 MB) should --workers 2 ever mean two processes (SO_REUSEPORT workers)
-#                                                                                 = 282 MB
-#          -> requests = limits = 384Mi (36 % above the largest of those).
+#                                                                                 = 274 MB
+#          -> requests = limits = 384Mi (40 % above that).
 # A bigger fleet per pod: scale cpu by 56 m per UAV (keep it at or below ~60 % of the limit) and memory by
 # 2.3 MB x 2 per UAV, and set --workers to the CPU count; or run more edges (more pairs).
 apiVersion: apps/v1
@@ -103,8 +103,9 @@ spec:
             - 0.0.0.0:7000
             - --key-file
             - /run/uavedge/key.hex
-            # As many solver workers as the CPU limit: the default (0: one per CPU) would count the node's
-            # CPUs, not this container's 2.
+            # Two edge processes on the one port (SO_REUSEPORT, each UAV stays on one), one per CPU of the limit,
+            # under a supervisor that restarts a dead one. The default (0) would find the same 2 from the
+            # container's cgroup CPU quota; it is explicit here so that the sizing below reads with it.
             - --workers
             - "2"
           env:
@@ -126,8 +127,8 @@ spec:
               memory: 384Mi
           # UDP has no tcpSocket or httpGet probe: every probe runs the image's authenticated healthcheck, the
           # one docker compose uses (docker/healthcheck.py): one HMAC-authenticated time_sync request to the
-          # edge's port, exit 0 on a valid reply within --timeout. Its own uav_id ("healthcheck") never touches
-          # a UAV's session. timeoutSeconds covers the python start (0.1 s) and the reply wait.
+          # edge's port, exit 0 on a valid reply within --timeout. Each probe has its own random uav_id
+          # ("healthcheck-" + 8 hex digits), so it never touches a UAV's session and two probes never collide. timeoutSeconds covers the python start (0.1 s) and the reply wait.
           startupProbe:
             # The edge listens 0.3 s after it starts here; up to 60 s on a slow or busy node.
             exec:
