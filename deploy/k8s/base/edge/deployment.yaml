@@ -9,13 +9,16 @@
 # Sizing, for a fleet of 20 UAVs at 20 Hz per pod (in the pair, each edge is sized to carry the whole fleet
 # alone, since it must when the other one is down). Figures from `uavedge bench edge` and from /proc/PID/status
 # of `uavedge edge serve` (solver rti, N = 40) on the project's 2-core CI machine:
-#   cpu    the edge spends 2.8 ms of CPU per command (the whole process: solves, estimator, datagrams, time sync)
-#            20 UAVs x 20 commands/s x 2.8 ms                                     = 1.12 CPU
+#   cpu    the edge spends 2.2 ms of CPU per command (the whole process: solves, estimator, datagrams, time
+#          sync; bench edge, 20 UAVs: 2.18 ms with one worker, 2.14 with two; the 30-minute soak: 2.25 ms)
+#            20 UAVs x 20 commands/s x 2.2 ms                                     = 0.88 CPU
 #          + probes: one healthcheck run costs 0.10 s of CPU (a python start and one time_sync exchange);
 #            readiness every 5 s, liveness every 15 s: 0.10/5 + 0.10/15           = 0.03 CPU
-#                                                                                 = 1.15 CPU
-#          -> requests = limits = 2 CPU, 58 % busy on average. The bench held 20 UAVs on 2 cores with 0.00 %
-#          missed 50 ms deadlines and 23 at most (its clients sharing those cores). The headroom absorbs the
+#                                                                                 = 0.91 CPU
+#          -> requests = limits = 2 CPU, 46 % busy on average, with --workers 2 so that both cores solve
+#          (one process's solves share one compiled NMPC and run one at a time: one core at most). The bench
+#          held 30 UAVs on 2 cores with 0.28 % missed 50 ms deadlines with two workers (8.7 % with one),
+#          its clients sharing those cores. The headroom absorbs the
 #          bursts when many UAVs' ticks line up: a limit near the average would let the CFS quota throttle the
 #          container for the rest of a 100 ms period, i.e. two control periods without commands.
 #          Whole CPUs with requests == limits give the Guaranteed QoS class: exclusive cores under the kubelet's
@@ -29,7 +32,7 @@
 #          + two probe processes at once (readiness and liveness), 22 MB each     =  44 MB
 #                                                                                 = 274 MB
 #          -> requests = limits = 384Mi (40 % above that).
-# A bigger fleet per pod: scale cpu by 56 m per UAV (keep it at or below ~60 % of the limit) and memory by
+# A bigger fleet per pod: scale cpu by 44 m per UAV (keep it at or below ~60 % of the limit) and memory by
 # 2.3 MB x 2 per UAV, and set --workers to the CPU count; or run more edges (more pairs).
 apiVersion: apps/v1
 kind: Deployment
