@@ -39,6 +39,8 @@ METRICS = (
     "switches_to_edge",
     "flaps",
 )
+# missions with keep-out zones or a route (issue 11): per run, and in a group's metrics where its runs have them
+MISSION_METRICS = ("keepout_violation_s", "keepout_max_depth_m", "route_progress")
 FLAP_WINDOW_S = 1.0  # a return to the edge undone by a trip within this long is a flap
 BOOTSTRAP_RESAMPLES = 2000
 BOOTSTRAP_SEED = 20261214
@@ -86,6 +88,7 @@ def metrics_of(summary: dict[str, Any]) -> dict[str, float | None]:
         "switches_to_onboard": summary.get("switches_to_onboard"),
         "switches_to_edge": summary.get("switches_to_edge"),
         "flaps": flaps(summary.get("switches", [])),
+        **{name: tr.get(name) for name in MISSION_METRICS},
     }
 
 
@@ -112,7 +115,7 @@ def run_one(spec: RunSpec) -> dict[str, Any]:
         s = run_virtual(cfg, solve_time=spec.solve_time, write=False)
     except Exception as exc:  # a failed run is reported with its seed, never dropped
         out["error"] = f"{type(exc).__name__}: {exc}"
-        out.update(dict.fromkeys(METRICS))
+        out.update(dict.fromkeys((*METRICS, *MISSION_METRICS)))
         out["wall_s"] = round(time.perf_counter() - t0, 3)
         return out
     out.update(metrics_of(s))
@@ -146,8 +149,10 @@ def summarize_group(runs: list[dict[str, Any]]) -> dict[str, Any]:
     """n, the metrics (mean, ci95, median, n of runs with a value) and the pass rate of one combination."""
     good = [r for r in runs if r["error"] is None]
     metrics: dict[str, Any] = {}
-    for name in METRICS:
+    for name in (*METRICS, *MISSION_METRICS):
         vals = [float(r[name]) for r in good if r.get(name) is not None and math.isfinite(float(r[name]))]
+        if name in MISSION_METRICS and not vals:
+            continue  # a mission without zones or a route
         ci = bootstrap_ci(vals)
         metrics[name] = {
             "mean": round(float(np.mean(vals)), 6) if vals else None,
@@ -241,7 +246,7 @@ def run_sweep(
 # outputs
 # ------------------------------------------------------------------------------------------------------------
 
-RUN_COLUMNS = ("profile", "policy", "mission", "seed", "ok", "passed", *METRICS, "error", "wall_s")
+RUN_COLUMNS = ("profile", "policy", "mission", "seed", "ok", "passed", *METRICS, *MISSION_METRICS, "error", "wall_s")
 LABELS = {
     "rmse_m": "RMSE (m)",
     "p95_error_m": "p95 err (m)",
@@ -251,6 +256,9 @@ LABELS = {
     "switches_to_onboard": "to onboard",
     "switches_to_edge": "to edge",
     "flaps": "flaps",
+    "keepout_violation_s": "in a zone (s)",
+    "keepout_max_depth_m": "zone depth (m)",
+    "route_progress": "route flown",
 }
 
 
@@ -262,7 +270,8 @@ def _cell(m: dict[str, Any], digits: int = 3) -> str:
 
 
 def to_markdown(result: dict[str, Any]) -> str:
-    head = ["profile", "policy", "mission", "n", *[LABELS[m] for m in METRICS], "targets met"]
+    shown = (*METRICS, *(m for m in MISSION_METRICS if any(m in g["metrics"] for g in result["groups"])))
+    head = ["profile", "policy", "mission", "n", *[LABELS[m] for m in shown], "targets met"]
     lines = ["| " + " | ".join(head) + " |", "|" + "|".join("---" for _ in head) + "|"]
     for g in result["groups"]:
         cells = [g["profile"], g["policy"], g["mission"], str(g["n"])]
@@ -270,7 +279,9 @@ def to_markdown(result: dict[str, Any]) -> str:
             _cell(
                 g["metrics"][m], 2 if m in ("time_onboard_s", "switches_to_onboard", "switches_to_edge", "flaps") else 3
             )
-            for m in METRICS
+            if m in g["metrics"]
+            else ""
+            for m in shown
         ]
         cells.append("" if g["pass_rate"] is None else f"{100 * g['pass_rate']:.0f} %")
         lines.append("| " + " | ".join(cells) + " |")

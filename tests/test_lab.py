@@ -13,7 +13,16 @@ from typer.testing import CliRunner
 from experiments.cli import app
 from experiments.lab import run_virtual
 from experiments.runner import RunConfig
-from experiments.sweep import RunSpec, bootstrap_ci, flaps, run_one, run_sweep, write_outputs
+from experiments.sweep import (
+    RunSpec,
+    bootstrap_ci,
+    flaps,
+    run_one,
+    run_sweep,
+    summarize_group,
+    to_markdown,
+    write_outputs,
+)
 
 DURATION = 12.0  # blackout's outage is 10-13 s: a short run still sees its onset
 
@@ -75,6 +84,26 @@ def test_bootstrap_ci_brackets_the_mean_and_is_reproducible():
 def test_a_failed_run_is_reported_with_its_seed():
     r = run_one(RunSpec("blackout", "resilient", "no-such-mission", 9, duration_s=2.0))
     assert r["seed"] == 9 and r["error"] and "mission" in r["error"] and r["rmse_m"] is None
+
+
+def _run(mission, **metrics):
+    base = dict.fromkeys(("rmse_m", "p95_error_m", "max_error_m", "onset_to_switch_s", "time_onboard_s"), 0.02)
+    base.update(switches_to_onboard=0, switches_to_edge=0, flaps=0)
+    return {"profile": "nominal", "policy": "edge-only", "mission": mission, "seed": 1, "error": None,
+            "passed": True, **base, **metrics}  # fmt: skip
+
+
+def test_zone_and_route_metrics_are_summarized_where_the_mission_has_them():
+    inside = _run("obstacles", keepout_violation_s=0.4, keepout_max_depth_m=0.1, route_progress=0.8)
+    zones = summarize_group(
+        [_run("obstacles", keepout_violation_s=0.0, keepout_max_depth_m=0.0, route_progress=1.0), inside]
+    )
+    circle = summarize_group([_run("circle", keepout_violation_s=None, keepout_max_depth_m=None, route_progress=None)])
+    assert zones["metrics"]["keepout_violation_s"]["mean"] == pytest.approx(0.2)
+    assert zones["metrics"]["route_progress"]["mean"] == pytest.approx(0.9)
+    assert "keepout_violation_s" not in circle["metrics"] and "route_progress" not in circle["metrics"]
+    md = to_markdown({"groups": [zones, circle], "runs": [], "runs_per_s": 1.0})
+    assert "in a zone (s)" in md and "route flown" in md
 
 
 def test_sweep_groups_and_outputs(tmp_path):
