@@ -311,7 +311,8 @@ def to_csv(result: dict[str, Any]) -> str:
 
 
 def plot_distributions(result: dict[str, Any], out_dir: Path) -> list[Path]:
-    """One figure per metric: the distribution over the seeds of each combination (box plot with the runs)."""
+    """One figure per metric: a panel per (profile, mission), in it the distribution over the seeds of each policy
+    (box plot with the runs as dots), so that policies compare side by side where they met the same link."""
     import matplotlib
 
     matplotlib.use("Agg", force=True)
@@ -320,33 +321,38 @@ def plot_distributions(result: dict[str, Any], out_dir: Path) -> list[Path]:
     out_dir.mkdir(parents=True, exist_ok=True)
     paths = []
     groups = result["groups"]
-    labels = [
-        f"{g['profile']}\n{g['policy']}" + (f"\n{g['mission']}" if g["mission"] != "circle" else "") for g in groups
-    ]
-    for name in METRICS:
-        data = []
-        for g in groups:
-            data.append(
-                [
-                    float(r[name])
-                    for r in result["runs"]
-                    if (r["profile"], r["policy"], r["mission"]) == (g["profile"], g["policy"], g["mission"])
-                    and r.get(name) is not None
-                ]
-            )
-        if not any(data):
+    panels: dict[tuple[str, str], list[dict[str, Any]]] = {}
+    for g in groups:
+        panels.setdefault((g["profile"], g["mission"]), []).append(g)
+    by_group: dict[tuple[str, str, str], list[dict[str, Any]]] = {}
+    for r in result["runs"]:
+        by_group.setdefault((r["profile"], r["policy"], r["mission"]), []).append(r)
+    ncols = min(3, len(panels))
+    nrows = -(-len(panels) // ncols)
+    for name in (*METRICS, *MISSION_METRICS):
+        if not any(r.get(name) is not None for r in result["runs"]):
             continue
-        fig, ax = plt.subplots(figsize=(max(5.0, 1.3 * len(groups)), 3.6))
-        ax.boxplot([d if d else [np.nan] for d in data], tick_labels=labels, showfliers=False)
+        width = max(1.1 * max(len(v) for v in panels.values()), 4.0)
+        fig, axes = plt.subplots(nrows, ncols, figsize=(width * ncols, 2.8 * nrows), squeeze=False)
         rng = np.random.default_rng(0)
-        for i, d in enumerate(data, start=1):
-            ax.plot(i + rng.uniform(-0.12, 0.12, len(d)), d, ".", alpha=0.5, ms=4)
-        ax.set_ylabel(LABELS[name])
-        ax.set_title(f"{LABELS[name]} over {max(g['n'] for g in groups)} seeds per combination")
-        ax.tick_params(axis="x", labelsize=7)
+        for ax, ((profile, mission), gs) in zip(axes.flat, panels.items(), strict=False):
+            data = [
+                [float(r[name]) for r in by_group[(g["profile"], g["policy"], g["mission"])] if r.get(name) is not None]
+                for g in gs
+            ]
+            ax.boxplot([d if d else [np.nan] for d in data], tick_labels=[g["policy"] for g in gs], showfliers=False)
+            for i, d in enumerate(data, start=1):
+                ax.plot(i + rng.uniform(-0.12, 0.12, len(d)), d, ".", alpha=0.5, ms=3)
+            ax.set_title(profile if mission == "circle" else f"{profile}, {mission}", fontsize=9)
+            ax.set_ylabel(LABELS[name], fontsize=8)
+            ax.tick_params(axis="x", labelsize=7, rotation=30)
+            ax.tick_params(axis="y", labelsize=7)
+        for ax in list(axes.flat)[len(panels) :]:
+            ax.set_visible(False)
+        fig.suptitle(f"{LABELS[name]} over {max(g['n'] for g in groups)} seeds per combination", fontsize=10)
         fig.tight_layout()
         p = out_dir / f"{name}.png"
-        fig.savefig(p, dpi=110)
+        fig.savefig(p, dpi=100)
         plt.close(fig)
         paths.append(p)
     return paths
