@@ -4,8 +4,10 @@ The supervisor binds W UDP sockets to the port with ``SO_REUSEPORT`` (the first 
 it learns the ephemeral port; the others on that port) and starts one worker process per socket
 (:mod:`edge_service.worker`), which serves on the socket it inherits (:meth:`EdgeServer.start(sock)
 <edge_service.server.EdgeServer.start>`) and replies from it, so replies come from the address the UAV sent to.
-Linux hashes each datagram's 4-tuple onto one socket of the group, so one UAV (one source address) always lands
-on the same worker, with its session, warm start and estimator. Workers share nothing but the port.
+A classic BPF program on the group (:mod:`edge_service.steering`) picks the socket from the uav_id in each
+datagram's header, so one UAV always lands on the same worker, with its session, warm start and estimator,
+even when its source port changes (its rebind, a NAT); where the program cannot be attached, Linux's hash of
+the 4-tuple decides (``steering`` in the stats says which). Workers share nothing but the port.
 
 The supervisor keeps its own copy of every socket open and never reads from it. So the group never changes: a
 worker's death does not move the other workers' UAVs (Linux re-deals a reuseport group's flows when a socket
@@ -42,6 +44,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+from edge_service import steering
 from edge_service.server import EdgeConfig
 from uavedge.runtime import on_stop_signals
 
@@ -149,6 +152,7 @@ class Supervisor:
         self.procs: list[asyncio.subprocess.Process | None] = [None] * workers
         self.incarnations: list[list[_Incarnation]] = [[] for _ in range(workers)]
         self.restarts = 0
+        self.steering = "4-tuple"
         self.failed: str | None = None
         self.stopping = False
         self._stop = asyncio.Event()
@@ -159,6 +163,10 @@ class Supervisor:
     def bind(self) -> tuple[str, int]:
         self.socks = bind_group(self.cfg.host, self.cfg.port, self.n)
         self.bound = self.socks[0].getsockname()[:2]
+        # each UAV to one worker by its uav_id, whatever its source port (edge_service.steering)
+        self.steering = "uav_id" if self.n > 1 and steering.attach(self.socks[0], self.n) else "4-tuple"
+        if self.n > 1 and self.steering != "uav_id":
+            log.warning("cannot attach the uav_id steering program: a UAV whose source port changes may move worker")
         return self.bound
 
     @property
@@ -311,6 +319,7 @@ class Supervisor:
         out = aggregate(parts)
         out.update(
             workers=self.n,
+            steering=self.steering,
             worker_restarts=self.restarts,
             workers_lost=lost,
             supervisor_cpu_s=round(time.process_time() - self._cpu0, 3),
