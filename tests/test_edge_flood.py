@@ -5,7 +5,6 @@ flight on the edge; the edge counts what it refused. (Before admission control t
 sessions and the UAV waited 8.9 s for its first command, then flew 61 % of 15 s on the edge.)"""
 
 import asyncio
-import json
 import signal
 import sys
 import time
@@ -14,6 +13,8 @@ from pathlib import Path
 import pytest
 
 pytest.importorskip("casadi")
+
+from waiting import json_event
 
 from uav_agent.agent import AgentConfig
 from uav_agent.client import run_agent
@@ -24,20 +25,6 @@ from uavedge.wire import Sealer
 UAVEDGE = str(Path(sys.executable).with_name("uavedge"))
 FLOOD = 3000
 FLIGHT_S = 12.0
-
-
-async def _event(stream, name, timeout=90.0):
-    async def read():
-        while line := await stream.readline():
-            try:
-                obj = json.loads(line)
-            except ValueError:
-                continue
-            if obj.get("event") == name:
-                return obj
-        raise AssertionError(f"the edge's stderr ended before a {name!r} line")
-
-    return await asyncio.wait_for(read(), timeout)
 
 
 class _Rows:
@@ -62,7 +49,7 @@ async def test_a_real_uav_flies_on_the_edge_through_a_hello_flood(tmp_path):
         UAVEDGE, "edge", "serve", "--bind", "127.0.0.1:0", "--key-file", str(key_file), stderr=asyncio.subprocess.PIPE
     )
     try:
-        ready = await _event(edge.stderr, "ready")
+        ready = await json_event(edge.stderr, "ready", 90.0)
         port = int(ready["bind"].rsplit(":", 1)[1])
         loop = asyncio.get_running_loop()
         flood, _ = await loop.create_datagram_endpoint(asyncio.DatagramProtocol, remote_addr=("127.0.0.1", port))
@@ -93,7 +80,7 @@ async def test_a_real_uav_flies_on_the_edge_through_a_hello_flood(tmp_path):
     finally:
         if edge.returncode is None:
             edge.send_signal(signal.SIGTERM)
-    stats = await _event(edge.stderr, "stats", 30)
+    stats = await json_event(edge.stderr, "stats", 30)
     assert await asyncio.wait_for(edge.wait(), 30) == 0
 
     first = min(c.t_arrival for c in res.core.commands)

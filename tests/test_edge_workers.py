@@ -14,6 +14,7 @@ import time
 from pathlib import Path
 
 import pytest
+from waiting import until
 
 from edge_service.server import EdgeConfig
 from edge_service.supervisor import Supervisor, aggregate, available_cpus, bind_group
@@ -29,14 +30,6 @@ TIMEOUT = 60.0
 
 def _env():
     return {k: v for k, v in os.environ.items() if k != "UAVEDGE_KEY"}
-
-
-async def until(cond, timeout, what):
-    deadline = time.monotonic() + timeout
-    while not cond():
-        if time.monotonic() > deadline:
-            raise AssertionError(f"timed out after {timeout} s waiting for {what}")
-        await asyncio.sleep(0.02)
 
 
 class Edge:
