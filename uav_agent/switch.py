@@ -128,7 +128,6 @@ class HysteresisPolicy(Policy):
         super().__init__()
         self.good_since: float | None = None
         self.last_return: float | None = None
-        self.last_trip: float | None = None
 
     def _trip(self, k: KpiView) -> Reason | None:
         raise NotImplementedError
@@ -145,7 +144,7 @@ class HysteresisPolicy(Policy):
                 return self._go(EDGE, Reason.OK)
             if self.last_return is not None and now - self.last_return < self.flap_window:
                 self.dwell = min(max(self.dwell, 0.5) * 2.0, self.max_dwell)  # back off: it keeps failing
-            self.last_trip, self.good_since = now, None
+            self.good_since = None
             return self._go(ONBOARD, reason)
         not_good = self._good(k)
         if not_good is not None:
