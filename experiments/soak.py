@@ -42,6 +42,7 @@ from typing import Any
 import typer
 
 from uavedge import flags
+from uavedge.runtime import on_stop_signals
 
 GROWTH_LIMIT = 0.05
 READY_TIMEOUT_S = 120.0
@@ -436,9 +437,6 @@ async def fly_fleet(
     from uavedge.missions import by_name
 
     stop = asyncio.Event()
-    loop = asyncio.get_running_loop()
-    for sig in (signal.SIGTERM, signal.SIGINT):
-        loop.add_signal_handler(sig, stop.set)
     sinks = [_ModeCount() for _ in range(uavs)]
     # the real agent at its real rates (states at 50 Hz), with coarse physics (one RK4 step per tick, as bench edge
     # does), so that 20 of them in one process leave the edge its cores on a 2-core machine (at 400 Hz physics
@@ -456,12 +454,13 @@ async def fly_fleet(
     ]
     print(json.dumps({"event": "ready", "service": "fleet", "uavs": uavs}), file=sys.stderr, flush=True)
     extra: dict[str, Any] = {} if rebind_after is None else {"rebind_after": rebind_after}
-    results = await asyncio.gather(
-        *(
-            run_agent(c, key, edge, bind=("127.0.0.1", 0), install_signals=False, stop=stop, logs=[s], **extra)
-            for c, s in zip(cfgs, sinks)
+    with on_stop_signals(stop.set):
+        results = await asyncio.gather(
+            *(
+                run_agent(c, key, edge, bind=("127.0.0.1", 0), install_signals=False, stop=stop, logs=[s], **extra)
+                for c, s in zip(cfgs, sinks)
+            )
         )
-    )
     total: dict[str, Any] = {"event": "stats", "service": "fleet", "per_uav": []}
     for res, sink in zip(results, sinks):
         st = dict(res.core.stats.counters)
