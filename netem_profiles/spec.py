@@ -255,6 +255,8 @@ def parse_netem(text: str) -> NetemSpec:
                 if not (i + 1 < len(toks) and re.match(r"^[+-]?\d+$", toks[i + 1])):
                     break
                 kw[key] = _int(nxt(f"rate {name}"), f"rate {name}", minimum=-(2**31) if "overhead" in key else 0)
+            if not kw["rate_bps"]:  # rate 0 is no rate limit: its per-packet overheads mean nothing (tc drops them)
+                kw.update(packet_overhead=0, cell_size=0, cell_overhead=0)
         elif word == "limit":
             kw["limit"] = _int(nxt("limit"), "limit", minimum=1)
         elif word == "slot":
