@@ -128,7 +128,7 @@ def _blackout_plan(s: Summary) -> list[Check]:
 
 
 def _bursts_plan(s: Summary) -> list[Check]:
-    from experiments.sweep import flaps
+    from experiments.summary import flaps
 
     n, onboard = flaps(s.get("switches", [])), s.get("time_onboard_s")
     return [

@@ -78,7 +78,7 @@ _SOLVE_TIME = typer.Option(
 
 
 def _check_plant(plant: str) -> str:
-    from uav_agent.sim import PLANTS
+    from uav_agent.vehicles.sim import PLANTS
 
     return flags.choice(plant, "--plant", PLANTS)
 

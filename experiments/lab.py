@@ -363,7 +363,7 @@ def agent_config_for(
 ) -> AgentConfig:
     """The agent a scenario run flies (the flags `experiments.runner.uav_argv` gives `uav fly`): the mission by
     name, the policy and fallback, the plant's mismatch and gusts, Vicon-like noise, the SINR feed on."""
-    from uav_agent.sim import PLANTS, Wind, mismatched
+    from uav_agent.vehicles.sim import PLANTS, Wind, mismatched
     from uavedge.missions import load_mission
     from uavedge.params import CRAZYFLIE
 

@@ -1,4 +1,4 @@
-"""MCAP telemetry -> :class:`experiments.summary.Telemetry`, the same columns as the CSV reader gives, so the
+"""MCAP telemetry -> :class:`experiments.telemetry.Telemetry`, the same columns as the CSV reader gives, so the
 summaries, reports and plots read either format unchanged.
 
 The channel layout is the writer's (:data:`uav_agent.mcap_log.CHANNELS`): each row is one message on every
@@ -15,9 +15,10 @@ from typing import Any
 
 import numpy as np
 
-from experiments.summary import TELEMETRY_COLUMNS, TEXT_COLUMNS, Telemetry
+from experiments.telemetry import Telemetry
 from uav_agent.mcap_log import CHANNELS, TIME_COLUMN
-from uavedge.telemetry import ALL_COLUMNS
+from uavedge.telemetry import ALL_COLUMNS, TEXT_COLUMNS
+from uavedge.telemetry import COLUMNS as TELEMETRY_COLUMNS
 
 
 def _messages(path: Path) -> list[tuple[str, int, int, bytes]]:

@@ -35,8 +35,8 @@ from experiments.impairments import load_profile
 from experiments.progress import Display, ProgressTracker
 from experiments.results import write_run_summary
 from netem_profiles.profile import Profile
-from uav_agent.sim import DEFAULT_PLANT
 from uav_agent.switch import DEFAULT_POLICY
+from uav_agent.vehicles.sim import DEFAULT_PLANT
 from uavedge.keys import write_key
 from uavedge.runtime import on_stop_signals
 from uavedge.runtime import run as run_loop
@@ -65,7 +65,7 @@ class RunConfig:
     plots: bool = True
     python: str = field(default_factory=lambda: sys.executable)
     cli: tuple[str, ...] | None = None  # the command prefix; default ``python -m experiments.cli`` (tests fake it)
-    plant: str = DEFAULT_PLANT  # the simulated vehicle (uav_agent.sim.PLANTS)
+    plant: str = DEFAULT_PLANT  # the simulated vehicle (uav_agent.vehicles.sim.PLANTS)
     agent_args: tuple[str, ...] = ()  # extra `uav fly` flags, e.g. ("--gust", "0.3"); they override the plant's
     edge_args: tuple[str, ...] = ()  # extra `edge serve` flags
     edges: int = 1  # redundant edges (virtual time only, for now): uav fly --edge A --edge B

@@ -13,15 +13,16 @@ from __future__ import annotations
 
 import csv
 import io
+import itertools
 import json
 import math
 from collections.abc import Iterable
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from experiments.telemetry import Telemetry
 from uavedge import missions
 from uavedge.params import E_TH_M, KEEPOUT_MARGIN_M, S_TH_DB
 from uavedge.telemetry import ALL_COLUMNS, COLUMNS, TEXT_COLUMNS, Mode, format_cell, parse_number
@@ -29,35 +30,7 @@ from uavedge.telemetry import ALL_COLUMNS, COLUMNS, TEXT_COLUMNS, Mode, format_c
 # The telemetry contract is the kernel's (columns, text columns, modes); extra columns after these are allowed.
 TELEMETRY_COLUMNS = COLUMNS
 ONBOARD, EDGE = Mode.ONBOARD, Mode.EDGE
-
-
-@dataclass
-class Telemetry:
-    """Columns of a telemetry log: floats (NaN where unknown) and the text columns ``mode``/``reason``."""
-
-    cols: dict[str, np.ndarray]
-
-    def __len__(self) -> int:
-        return len(self.cols.get("t", ()))
-
-    def __getitem__(self, name: str) -> np.ndarray:
-        if name in self.cols:
-            return self.cols[name]
-        if name in TEXT_COLUMNS:
-            return np.array([""] * len(self), dtype=object)
-        return np.full(len(self), np.nan)
-
-    def has(self, name: str) -> bool:
-        """True if the column exists and holds at least one known value."""
-        col = self.cols.get(name)
-        if col is None or len(col) == 0:
-            return False
-        if name in TEXT_COLUMNS:
-            return any(bool(v) for v in col)
-        return bool(np.isfinite(col).any())
-
-    def select(self, mask: np.ndarray) -> Telemetry:
-        return Telemetry({k: v[mask] for k, v in self.cols.items()})
+FLAP_WINDOW_S = 1.0  # a return to the edge undone by a trip within this long is a flap
 
 
 def parse_telemetry(text: str) -> Telemetry:
@@ -111,6 +84,15 @@ def read_telemetry(path: str | Path) -> Telemetry:
 # ------------------------------------------------------------------------------------------------
 # Metrics
 # ------------------------------------------------------------------------------------------------
+
+
+def flaps(switches: list[dict[str, Any]], window_s: float = FLAP_WINDOW_S) -> int:
+    """Returns to the edge followed by a trip back onboard within ``window_s`` (chatter)."""
+    n = 0
+    for a, b in itertools.pairwise(switches):
+        if a["to"] == Mode.EDGE and b["to"] == Mode.ONBOARD and b["t"] - a["t"] < window_s:
+            n += 1
+    return n
 
 
 def tracking_error(tel: Telemetry, mission: missions.Mission | None) -> np.ndarray:

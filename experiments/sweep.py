@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import csv
 import io
-import itertools
 import json
 import math
 import os
@@ -27,7 +26,7 @@ from typing import Any
 
 import numpy as np
 
-from uavedge.telemetry import Mode
+from experiments.summary import FLAP_WINDOW_S, flaps
 
 METRICS = (
     "rmse_m",
@@ -41,7 +40,6 @@ METRICS = (
 )
 # missions with keep-out zones or a route (issue 11): per run, and in a group's metrics where its runs have them
 MISSION_METRICS = ("keepout_violation_s", "keepout_max_depth_m", "route_progress")
-FLAP_WINDOW_S = 1.0  # a return to the edge undone by a trip within this long is a flap
 BOOTSTRAP_RESAMPLES = 2000
 BOOTSTRAP_SEED = 20261214
 
@@ -64,15 +62,6 @@ class RunSpec:
     @property
     def group(self) -> tuple[str, str, str]:
         return (self.profile, self.policy, self.mission)
-
-
-def flaps(switches: list[dict[str, Any]], window_s: float = FLAP_WINDOW_S) -> int:
-    """Returns to the edge followed by a trip back onboard within ``window_s`` (chatter)."""
-    n = 0
-    for a, b in itertools.pairwise(switches):
-        if a["to"] == Mode.EDGE and b["to"] == Mode.ONBOARD and b["t"] - a["t"] < window_s:
-            n += 1
-    return n
 
 
 def metrics_of(summary: dict[str, Any]) -> dict[str, float | None]:

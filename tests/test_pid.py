@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from uav_agent.pid import PidGains, PositionPid
-from uav_agent.sim import Vehicle
+from uav_agent.vehicles.sim import Vehicle
 from uavedge.missions import Circle, Hover, Reference
 from uavedge.model import hover_state
 from uavedge.params import CRAZYFLIE, P_HOME

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from uav_agent.sim import Odometry, Vehicle, Wind
+from uav_agent.vehicles.sim import Odometry, Vehicle, Wind
 from uavedge.model import hover_state, integrate
 from uavedge.params import CRAZYFLIE
 

@@ -14,7 +14,8 @@ import time
 import numpy as np
 import pytest
 
-from uav_agent.crazyflie import (
+from uav_agent.vehicles.conventions import thrust_axis
+from uav_agent.vehicles.crazyflie import (
     ATTITUDE_BLOCK,
     HOVER_THRUST,
     POSE_BLOCK,
@@ -24,7 +25,7 @@ from uav_agent.crazyflie import (
     attitude_from_cflib,
     setpoint_to_cflib,
 )
-from uav_agent.drivers import VehicleSpec, thrust_axis
+from uav_agent.vehicles.drivers import VehicleSpec
 from uavedge.params import CRAZYFLIE
 
 G = CRAZYFLIE.g
@@ -189,7 +190,7 @@ def fake_crazyflie() -> tuple[Crazyflie, FakeFirmware]:
 
 
 async def test_driver_against_cflib_log_and_commander_without_a_radio():
-    from uav_agent.drivers import CrazyflieDriver
+    from uav_agent.vehicles.drivers import CrazyflieDriver
 
     driver = CrazyflieDriver(VehicleSpec("crazyflie", "radio://0/80/2M"), time.time, np.zeros(8), 50.0)
     cf, fw = fake_crazyflie()
@@ -230,7 +231,7 @@ async def test_driver_against_cflib_log_and_commander_without_a_radio():
 
 
 async def test_no_radio_is_a_clear_error_not_a_crash():
-    from uav_agent.drivers import CrazyflieDriver, VehicleError
+    from uav_agent.vehicles.drivers import CrazyflieDriver, VehicleError
 
     driver = CrazyflieDriver(VehicleSpec("crazyflie", "usb://7"), time.time, np.zeros(8), 50.0)
     with pytest.raises(VehicleError, match=r"--vehicle crazyflie:usb://7: cannot connect"):
@@ -247,7 +248,7 @@ HARDWARE_URI = os.environ.get("UAVEDGE_CRAZYFLIE_URI")
     "reads stateEstimate; it sends no thrust)",
 )
 async def test_a_real_crazyflie_reports_its_state():
-    from uav_agent.drivers import CrazyflieDriver
+    from uav_agent.vehicles.drivers import CrazyflieDriver
 
     driver = CrazyflieDriver(VehicleSpec("crazyflie", HARDWARE_URI or ""), time.time, np.zeros(8), 50.0)
     await driver.start()

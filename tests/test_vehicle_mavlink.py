@@ -25,7 +25,8 @@ from pymavlink.dialects.v20 import common as mav2
 from waiting import until
 
 from uav_agent.agent import AgentConfig
-from uav_agent.drivers import (
+from uav_agent.pid import PositionPid
+from uav_agent.vehicles.drivers import (
     MavlinkDriver,
     VehicleSpec,
     parse_vehicle,
@@ -33,7 +34,7 @@ from uav_agent.drivers import (
     thrust_command,
     thrust_from_command,
 )
-from uav_agent.mavlink import (
+from uav_agent.vehicles.mavlink import (
     HEADING_NED,
     TYPE_MASK_ATTITUDE_THRUST,
     MavlinkCodec,
@@ -48,8 +49,7 @@ from uav_agent.mavlink import (
     quaternion_to_attitude,
     state_from_ned,
 )
-from uav_agent.pid import PositionPid
-from uav_agent.sim_autopilot import SimAutopilot, build, run_sim_autopilot
+from uav_agent.vehicles.sim_autopilot import SimAutopilot, build, run_sim_autopilot
 from uavedge.keys import write_key
 from uavedge.missions import Hover, Reference
 from uavedge.model import hover_state

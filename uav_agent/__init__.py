@@ -2,8 +2,8 @@
 
 Modules (sans-IO cores, thin asyncio shell):
 
-* :mod:`uav_agent.sim`: ``Vehicle`` (Eq. 1, RK4 >= 200 Hz, saturation, wind), ``Odometry`` (Vicon-like).
-* :mod:`uav_agent.vehicle`: ``VehicleIO``, what the core drives (the simulator or a real vehicle's adapter).
+* :mod:`uav_agent.vehicles.sim`: ``Vehicle`` (Eq. 1, RK4 >= 200 Hz, saturation, wind), ``Odometry`` (Vicon-like).
+* :mod:`uav_agent.vehicles.interface`: ``VehicleIO``, what the core drives (the simulator or a real vehicle's adapter).
 * :mod:`uav_agent.pid`: ``PositionPid`` (Eq. 7, anti-windup, derivative on measurement, feed-forward).
 * :mod:`uav_agent.planner`: ``FallbackPlanner`` (continue | home | hold).
 * :mod:`uav_agent.kpi`: ``KpiMonitor`` (Eq. 8-10: k, l_c, l_d, loop age, e_c, e_d, e, 50-sample window).
@@ -16,9 +16,8 @@ Modules (sans-IO cores, thin asyncio shell):
   more redundant edges.
 * :mod:`uav_agent.client`: the asyncio UDP shell (``run_agent``: a socket per edge, rebinding a silent one);
   :mod:`uav_agent.cli`: ``uavedge uav fly`` and ``uavedge uav sim-autopilot``.
-* :mod:`uav_agent.drivers`, :mod:`uav_agent.mavlink`, :mod:`uav_agent.crazyflie`: real vehicles
-  (``uav fly --vehicle mavlink:...`` / ``crazyflie:...``); :mod:`uav_agent.sim_autopilot`: the simulator behind
-  a MAVLink endpoint.
+* :mod:`uav_agent.vehicles`: what flies: the simulator, the adapters to real vehicles (``uav fly --vehicle
+  mavlink:...`` / ``crazyflie:...``), their drivers, and the simulator behind a MAVLink endpoint.
 * :mod:`uav_agent.telemetry`, :mod:`uav_agent.mcap_log`: the CSV and MCAP logs.
 
 The virtual-time lab that drives ``AgentCore`` against the real edge core is :mod:`experiments.lab`.

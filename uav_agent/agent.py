@@ -34,10 +34,10 @@ from uav_agent.links import EdgeLink
 from uav_agent.pid import PositionPid
 from uav_agent.plan import PlanTracker
 from uav_agent.planner import FallbackPlanner
-from uav_agent.sim import VICON_ATT_STD, VICON_POS_STD, VICON_VEL_STD, Odometry, SimVehicle, Vehicle, Wind
 from uav_agent.sinr import SILENT_TIMEOUT_S, SinrMonitor
 from uav_agent.switch import DEFAULT_POLICY, EDGE, ONBOARD, KpiView, default_fallback, make_policy
-from uav_agent.vehicle import VehicleIO
+from uav_agent.vehicles.interface import VehicleIO
+from uav_agent.vehicles.sim import VICON_ATT_STD, VICON_POS_STD, VICON_VEL_STD, Odometry, SimVehicle, Vehicle, Wind
 from uavedge import modem_feed, wire
 from uavedge.arrays import Vec
 from uavedge.missions import Circle, Mission, Reference

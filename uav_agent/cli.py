@@ -15,9 +15,9 @@ import typer
 
 from uav_agent.kpi import STALE_BOUND_S
 from uav_agent.links import MAX_EDGES, REBIND_AFTER_S
-from uav_agent.sim import PLANTS, VICON_ATT_STD, VICON_POS_STD, VICON_VEL_STD
 from uav_agent.sinr import SILENT_TIMEOUT_S
 from uav_agent.switch import DEFAULT_POLICY
+from uav_agent.vehicles.sim import PLANTS, VICON_ATT_STD, VICON_POS_STD, VICON_VEL_STD
 from uavedge import flags
 from uavedge.keys import KeyError_, load_key
 from uavedge.missions import MISSIONS, load_mission
@@ -27,8 +27,8 @@ from uavedge.stats import setup_logging
 if TYPE_CHECKING:
     from uav_agent.agent import AgentConfig
     from uav_agent.client import TelemetrySink
-    from uav_agent.drivers import VehicleSpec
-    from uav_agent.sim import Wind
+    from uav_agent.vehicles.drivers import VehicleSpec
+    from uav_agent.vehicles.sim import Wind
     from uavedge.params import VehicleParams
 
 LOG_FORMATS = {"": "csv", ".csv": "csv", ".mcap": "mcap"}  # by suffix; '-' is CSV on stdout
@@ -62,7 +62,7 @@ def _signing_key(path: Path | None, flag: str) -> bytes | None:
     """A MAVLink 2 signing secret: a key file of 64 hex characters (``uavedge keygen PATH`` writes one)."""
     if path is None:
         return None
-    from uav_agent.mavlink import SIGNING_KEY_BYTES
+    from uav_agent.vehicles.mavlink import SIGNING_KEY_BYTES
 
     try:
         key = load_key(path)
@@ -75,8 +75,8 @@ def _signing_key(path: Path | None, flag: str) -> bytes | None:
 
 def _vehicle_spec(vehicle: str, autopilot: str, hover_thrust: float | None, signing_key: Path | None) -> VehicleSpec:
     """``--vehicle`` and the flags that go with it, checked; every complaint names its flag."""
-    from uav_agent.crazyflie import THRUST_MAX, THRUST_MIN
-    from uav_agent.drivers import AUTOPILOTS, missing_extra, parse_vehicle
+    from uav_agent.vehicles.crazyflie import THRUST_MAX, THRUST_MIN
+    from uav_agent.vehicles.drivers import AUTOPILOTS, missing_extra, parse_vehicle
 
     try:
         spec = parse_vehicle(vehicle)
@@ -117,7 +117,7 @@ def _plant_flags(
 ) -> tuple[Wind | None, VehicleParams | None]:
     """The simulated vehicle's flags (``--plant``, ``--gust``, ``--plant-mismatch``, ``--wind``), checked:
     the wind and the plant's parameters (None: exactly the model)."""
-    from uav_agent.sim import Wind, mismatched
+    from uav_agent.vehicles.sim import Wind, mismatched
     from uavedge.params import CRAZYFLIE
 
     flags.choice(plant, "--plant", PLANTS)
@@ -407,7 +407,7 @@ def _run(
     rebind_after: float,
 ) -> int:
     from uav_agent.client import run_agent
-    from uav_agent.drivers import VehicleError
+    from uav_agent.vehicles.drivers import VehicleError
 
     def ready(info: dict[str, Any]) -> None:
         sys.stderr.write(json.dumps(info) + "\n")
@@ -516,9 +516,9 @@ def sim_autopilot(
     odometry in NED at --rate, SET_ATTITUDE_TARGET applied, parameters answered. Runs until SIGTERM/SIGINT;
     a ready JSON line on start, the stats JSON line (setpoints_rx, ...) on exit (stderr)."""
     from uav_agent.agent import AgentConfig
-    from uav_agent.drivers import missing_extra
-    from uav_agent.mavlink import parse_endpoint
-    from uav_agent.sim_autopilot import ODOMETRY_FORMS, build, run_sim_autopilot
+    from uav_agent.vehicles.drivers import missing_extra
+    from uav_agent.vehicles.mavlink import parse_endpoint
+    from uav_agent.vehicles.sim_autopilot import ODOMETRY_FORMS, build, run_sim_autopilot
 
     setup_logging(log_level)
     missing = missing_extra("mavlink")

@@ -1,6 +1,6 @@
 """The asyncio shell around :class:`AgentCore`: one UDP socket per edge, an optional modem KPI feed socket
 on 127.0.0.1, a fixed-rate ticker, the telemetry logs (CSV, MCAP), clean stop on SIGTERM/SIGINT, and with a
-real vehicle (``vehicle=``, see :mod:`uav_agent.drivers`) its driver, flushed after every step of the core. It
+real vehicle (``vehicle=``, see :mod:`uav_agent.vehicles.drivers`) its driver, flushed after every step of the core. It
 only moves datagrams and fires timers; every decision is the core's.
 
 Conntrack-proof: an edge silent for ``rebind_after`` seconds gets a fresh socket (a new source port), so a
@@ -22,9 +22,9 @@ from dataclasses import dataclass, field
 from typing import Any, Protocol, TextIO
 
 from uav_agent.agent import AgentConfig, AgentCore
-from uav_agent.drivers import Driver, VehicleSpec, make_driver
 from uav_agent.links import REBIND_AFTER_S
 from uav_agent.telemetry import CsvLog
+from uav_agent.vehicles.drivers import Driver, VehicleSpec, make_driver
 from uavedge.model import hover_state
 from uavedge.runtime import on_stop_signals
 
@@ -141,7 +141,7 @@ async def run_agent(
     mission's duration has elapsed or on SIGTERM/SIGINT (or when ``stop`` is set). ``on_core`` sees the agent
     core once it exists (tests and benches read its counters while it flies). Telemetry goes to ``log_stream``
     (CSV) and to every sink in ``logs``. ``vehicle`` (default: the simulator) selects a real vehicle; its driver
-    is started before the core and closed on the way out (:class:`uav_agent.drivers.VehicleError` if it cannot
+    is started before the core and closed on the way out (:class:`uav_agent.vehicles.drivers.VehicleError` if it cannot
     be reached). ``rebind_after``: seconds of silence from an edge before its socket moves to a fresh port (0:
     never); ``on_event`` sees each such event (default: logged)."""
     edges: list[Addr] = [edge] if _is_addr(edge) else list(edge)  # type: ignore[list-item,arg-type]

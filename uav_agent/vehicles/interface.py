@@ -1,7 +1,7 @@
 """The vehicle as the agent core sees it (sans-IO): read the state, write a thrust + roll/pitch setpoint.
 
 :class:`~uav_agent.agent.AgentCore` drives one :class:`VehicleIO`. The simulator
-(:class:`uav_agent.sim.SimVehicle`) is one implementation; adapters to real autopilots implement the same
+(:class:`uav_agent.vehicles.sim.SimVehicle`) is one implementation; adapters to real autopilots implement the same
 methods over buffers that their I/O shell fills and drains, so the core never does I/O.
 """
 

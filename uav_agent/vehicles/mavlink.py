@@ -1,6 +1,6 @@
-"""MAVLink autopilots (PX4 offboard, ArduPilot guided) behind :class:`~uav_agent.vehicle.VehicleIO`, sans-IO.
+"""MAVLink autopilots (PX4 offboard, ArduPilot guided) behind :class:`~uav_agent.vehicles.interface.VehicleIO`, sans-IO.
 
-Three parts, none of which touches a socket or a clock (the driver, :class:`uav_agent.drivers.MavlinkDriver`,
+Three parts, none of which touches a socket or a clock (the driver, :class:`uav_agent.vehicles.drivers.MavlinkDriver`,
 moves the bytes and passes the time):
 
 * **Frames**, written once. Our frame is x east, y north, z up; the body frame's x axis points east (yaw 0 in
@@ -19,7 +19,7 @@ moves the bytes and passes the time):
 
 Setpoint conventions (``docs/vehicles.md`` has the sources): SET_ATTITUDE_TARGET with ``type_mask`` = 7
 (ignore the three body rates; attitude and thrust used), ``q`` = the attitude above, ``thrust`` =
-``hover * T / g`` clipped to 0..1 (:func:`uav_agent.drivers.thrust_command`). PX4 reads ``thrust`` as the
+``hover * T / g`` clipped to 0..1 (:func:`uav_agent.vehicles.drivers.thrust_command`). PX4 reads ``thrust`` as the
 normalised collective thrust (multicopters: thrust_body[2] = -thrust) in offboard mode and leaves offboard if
 setpoints stop for COM_OF_LOSS_T; ArduPilot Copter reads it as thrust only with GUID_OPTIONS bit 3 (8,
 "SetAttitudeTarget interprets Thrust As Thrust"), else as a climb rate (0.5 = hold altitude), so the adapter
@@ -35,7 +35,7 @@ from typing import Any
 
 import numpy as np
 
-from uav_agent.drivers import thrust_command
+from uav_agent.vehicles.conventions import thrust_command
 from uavedge.arrays import ArrayLike, Vec
 from uavedge.model import hover_state, tilt_for
 from uavedge.netaddr import parse_hostport

@@ -1,20 +1,20 @@
-"""Real vehicles behind :class:`~uav_agent.vehicle.VehicleIO`: the ``--vehicle`` spec, the conventions every
-adapter shares, and the asyncio drivers (the shell).
+"""Real vehicles behind :class:`~uav_agent.vehicles.interface.VehicleIO`: the ``--vehicle`` spec and the
+asyncio drivers (the shell).
 
 A real vehicle is two objects, as everywhere in this project:
 
 * a sans-IO adapter that implements ``VehicleIO`` over two buffers, the newest odometry received and the
-  setpoints to send (:class:`uav_agent.mavlink.MavlinkVehicle`, :class:`uav_agent.crazyflie.CrazyflieVehicle`);
-  it is fed bytes or decoded log records with the time, and it is drained of what to send; it never touches
-  a socket, a radio or a clock;
+  setpoints to send (:class:`~uav_agent.vehicles.mavlink.MavlinkVehicle`,
+  :class:`~uav_agent.vehicles.crazyflie.CrazyflieVehicle`); it is fed bytes or decoded log records with the
+  time, and it is drained of what to send; it never touches a socket, a radio or a clock;
 * a driver here that moves bytes between the socket or radio and that adapter (:class:`MavlinkDriver` over
   UDP, :class:`CrazyflieDriver` over cflib's radio link) and that the agent's shell
   (:func:`uav_agent.client.run_agent`) flushes after every step of the core.
 
-The conventions shared by every adapter are defined once here: the thrust mapping
-(:func:`thrust_command` / :func:`thrust_from_command`) and the thrust axis of Eq. 1 (:func:`thrust_axis`,
-evaluated from :func:`uavedge.model.dynamics` itself). The frame conversions of each vehicle live in its adapter
-module (NED/FRD in :mod:`uav_agent.mavlink`, the Crazyflie's legacy angles in :mod:`uav_agent.crazyflie`).
+The conventions shared by every adapter are defined once in :mod:`uav_agent.vehicles.conventions` (the
+thrust mapping and the thrust axis of Eq. 1). The frame conversions of each vehicle live in its adapter
+module (NED/FRD in :mod:`~uav_agent.vehicles.mavlink`, the Crazyflie's legacy angles in
+:mod:`~uav_agent.vehicles.crazyflie`).
 See ``docs/vehicles.md`` for the conventions and their sources.
 """
 
@@ -33,14 +33,12 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from uavedge.arrays import Vec
-from uavedge.model import dynamics
-from uavedge.params import CRAZYFLIE, NX, VehicleParams
 
 if TYPE_CHECKING:
-    from uav_agent.crazyflie import CrazyflieVehicle
-    from uav_agent.mavlink import Endpoint, MavlinkVehicle
+    from uav_agent.vehicles.crazyflie import CrazyflieVehicle
+    from uav_agent.vehicles.mavlink import Endpoint, MavlinkVehicle
 
-log = logging.getLogger("uav_agent.drivers")
+log = logging.getLogger("uav_agent.vehicles.drivers")
 
 VEHICLE_KINDS = ("sim", "mavlink", "crazyflie")
 AUTOPILOTS = ("auto", "px4", "ardupilot")
@@ -85,7 +83,7 @@ def parse_vehicle(text: str) -> VehicleSpec:
     if not address:
         raise ValueError(f"{kind} needs an address: expected {SPEC_HELP}")
     if kind == "mavlink":
-        from uav_agent.mavlink import parse_endpoint  # pure parsing: works without pymavlink
+        from uav_agent.vehicles.mavlink import parse_endpoint  # pure parsing: works without pymavlink
 
         parse_endpoint(address)  # raises ValueError naming the form
     elif "://" not in address:
@@ -101,38 +99,6 @@ def missing_extra(kind: str) -> str | None:
     if importlib.util.find_spec(module) is not None:
         return None
     return f"--vehicle {kind}:... needs {module}: pip install 'uavedge[{extra}]'"
-
-
-# ------------------------------------------------------------------------------------------------
-# Conventions every adapter shares (defined once)
-# ------------------------------------------------------------------------------------------------
-
-
-def thrust_command(thrust: float, hover: float, g: float = CRAZYFLIE.g) -> float:
-    """Our mass-normalised thrust T (m/s^2, hover = g) -> the vehicle's thrust command, linear through the
-    hover point: ``hover * T / g``. ``hover`` is the vehicle's command at hover: PX4's MPC_THR_HOVER (a
-    normalised thrust in 0..1), ArduPilot's MOT_THST_HOVER (0..1), the Crazyflie's hover thrust (10001..60000).
-    Linear is right for PX4 and ArduPilot (their normalised thrust is linearised by THR_MDL_FAC / MOT_THST_EXPO)
-    and for a Crazyflie with battery compensation (the command is thrust, 65536 = 60 g). The caller clips to
-    the vehicle's range."""
-    return hover * thrust / g
-
-
-def thrust_from_command(command: float, hover: float, g: float = CRAZYFLIE.g) -> float:
-    """The inverse of :func:`thrust_command`."""
-    return g * command / hover
-
-
-def thrust_axis(phi: float, theta: float, p: VehicleParams = CRAZYFLIE) -> Vec:
-    """The unit thrust direction of Eq. 1 in our frame (x east, y north, z up) for roll ``phi`` and pitch
-    ``theta``: [cos(phi) sin(theta), -sin(phi), cos(phi) cos(theta)]. Evaluated from the model itself (the
-    acceleration of unit thrust at rest, plus g), so the rotation is written once; its inverse is
-    :func:`uavedge.model.tilt_for`."""
-    x = np.zeros(NX)
-    x[6], x[7] = phi, theta
-    acc = np.asarray(dynamics(x, np.array([1.0, phi, theta]), p), dtype=float)[3:6]
-    acc[2] += p.g
-    return acc
 
 
 # ------------------------------------------------------------------------------------------------
@@ -246,10 +212,11 @@ class UdpLink:
 
 
 class MavlinkDriver(Driver):
-    """``--vehicle mavlink:ENDPOINT``: a :class:`~uav_agent.mavlink.MavlinkVehicle` behind a :class:`UdpLink`."""
+    """``--vehicle mavlink:ENDPOINT``: a :class:`~uav_agent.vehicles.mavlink.MavlinkVehicle` behind a
+    :class:`UdpLink`."""
 
     def __init__(self, spec: VehicleSpec, now: Callable[[], float], x0: Vec, sensor_rate: float, clock_offset: float):
-        from uav_agent.mavlink import MavlinkVehicle, parse_endpoint
+        from uav_agent.vehicles.mavlink import MavlinkVehicle, parse_endpoint
 
         self.spec = spec
         self.now = now
@@ -290,7 +257,7 @@ class MavlinkDriver(Driver):
 
 
 class CrazyflieDriver(Driver):
-    """``--vehicle crazyflie:URI``: a :class:`~uav_agent.crazyflie.CrazyflieVehicle` behind cflib.
+    """``--vehicle crazyflie:URI``: a :class:`~uav_agent.vehicles.crazyflie.CrazyflieVehicle` behind cflib.
 
     cflib is threaded: its log callbacks arrive on cflib's incoming-packet thread and are handed to the event
     loop (``call_soon_threadsafe``), so the adapter is only ever touched from the loop. Setpoints go out through
@@ -300,7 +267,7 @@ class CrazyflieDriver(Driver):
     CONNECT_TIMEOUT_S = 15.0
 
     def __init__(self, spec: VehicleSpec, now: Callable[[], float], x0: Vec, sensor_rate: float) -> None:
-        from uav_agent.crazyflie import CrazyflieVehicle
+        from uav_agent.vehicles.crazyflie import CrazyflieVehicle
 
         self.spec = spec
         self.now = now
@@ -428,7 +395,4 @@ __all__ = [
     "make_driver",
     "missing_extra",
     "parse_vehicle",
-    "thrust_axis",
-    "thrust_command",
-    "thrust_from_command",
 ]

@@ -1,6 +1,6 @@
-"""The Crazyflie behind :class:`~uav_agent.vehicle.VehicleIO`, sans-IO (cflib's units and sign conventions).
+"""The Crazyflie behind :class:`~uav_agent.vehicles.interface.VehicleIO`, sans-IO (cflib's units and sign conventions).
 
-The adapter never touches the radio: :class:`uav_agent.drivers.CrazyflieDriver` sets up the log blocks it
+The adapter never touches the radio: :class:`uav_agent.vehicles.drivers.CrazyflieDriver` sets up the log blocks it
 declares (:meth:`CrazyflieVehicle.log_blocks`), hands it the records cflib decodes (:meth:`~CrazyflieVehicle.on_log`)
 and sends what it returns (:meth:`~CrazyflieVehicle.take_setpoints`) with ``cf.commander.send_setpoint``.
 
@@ -19,7 +19,7 @@ Conventions (``docs/vehicles.md`` has the sources):
 * **Yaw.** Eq. 1 has none: the yaw rate sent is 0, so the firmware holds the heading it had when its thrust
   started (place the Crazyflie facing its world +x).
 * **Thrust.** cflib's thrust is an integer in 10001..60000; ``thrust = hover * T / g``
-  (:func:`uav_agent.drivers.thrust_command`), rounded and clipped, with ``hover`` = 36000 by default (the
+  (:func:`uav_agent.vehicles.drivers.thrust_command`), rounded and clipped, with ``hover`` = 36000 by default (the
   firmware's hover base thrust, posCtlPid.thrustBase). Linear because with battery compensation the firmware
   treats the command as thrust (65536 = 60 g, motors.c). The legacy commander ignores thrust until it has seen
   a setpoint with thrust 0 (crtp_commander_rpyt.c: ``thrustLocked``), so the first setpoint sent is all zeros.
@@ -35,7 +35,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from uav_agent.drivers import thrust_axis, thrust_command
+from uav_agent.vehicles.conventions import thrust_axis, thrust_command
 from uavedge.arrays import ArrayLike, Vec
 from uavedge.model import hover_state, tilt_for
 from uavedge.params import CRAZYFLIE, VehicleParams

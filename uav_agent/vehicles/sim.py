@@ -202,7 +202,7 @@ class Odometry:
 
 
 class SimVehicle:
-    """The simulated vehicle behind the :class:`~uav_agent.vehicle.VehicleIO` interface: Eq. 1 physics
+    """The simulated vehicle behind the :class:`~uav_agent.vehicles.interface.VehicleIO` interface: Eq. 1 physics
     (:class:`Vehicle`) with wind, sampled by a Vicon-like :class:`Odometry` at its rate."""
 
     def __init__(self, vehicle: Vehicle, odometry: Odometry, now: float, t0: float | None = None) -> None:

@@ -2,13 +2,13 @@
 autopilot in offboard (guided) mode would be, so ``uav fly --vehicle mavlink:...`` flies the whole loop with
 real MAVLink messages in between.
 
-:class:`SimAutopilot` is sans-IO: the simulator of :mod:`uav_agent.sim` (built by
+:class:`SimAutopilot` is sans-IO: the simulator of :mod:`uav_agent.vehicles.sim` (built by
 :func:`uav_agent.agent.sim_vehicle`, so the same seed gives the same noise and wind as ``uav fly``), the
-frames of :mod:`uav_agent.mavlink` and a :class:`~uav_agent.mavlink.MavlinkCodec`.
+frames of :mod:`uav_agent.vehicles.mavlink` and a :class:`~uav_agent.vehicles.mavlink.MavlinkCodec`.
 
 * ``receive(data, now)``: SET_ATTITUDE_TARGET is checked as the autopilots check it (addressed to us, attitude
   and thrust used with the three body rates ignored, a finite unit quaternion; ArduPilot's test is
-  | |q| - 1 | <= 1e-3), converted back to our frame (:func:`~uav_agent.mavlink.quaternion_to_attitude`, the
+  | |q| - 1 | <= 1e-3), converted back to our frame (:func:`~uav_agent.vehicles.mavlink.quaternion_to_attitude`, the
   thrust through the hover parameter) and applied from ``now`` on; PARAM_REQUEST_READ is answered for the
   hover thrust (and GUID_OPTIONS as ArduPilot); SET_MESSAGE_INTERVAL is acknowledged. A setpoint older than
   the newest (its time_boot_ms) is never applied. Anything malformed, unsigned or badly signed (with
@@ -19,7 +19,7 @@ frames of :mod:`uav_agent.mavlink` and a :class:`~uav_agent.mavlink.MavlinkCodec
   (PX4's COM_OF_LOSS_T, 1 s by default), and before the first one, the vehicle holds its position with the
   onboard PID (:class:`uav_agent.pid.PositionPid`), as the autopilots' failsafe would.
 
-:func:`run_sim_autopilot` is the asyncio shell: one :class:`uav_agent.drivers.UdpLink`, a ticker at the
+:func:`run_sim_autopilot` is the asyncio shell: one :class:`uav_agent.vehicles.drivers.UdpLink`, a ticker at the
 sensor rate, clean stop on SIGTERM/SIGINT with a ``{"event": "stats", "service": "sim-autopilot", ...}`` line.
 """
 
@@ -37,8 +37,10 @@ from typing import Any
 import numpy as np
 
 from uav_agent.agent import AgentConfig, sim_vehicle
-from uav_agent.drivers import UdpLink, thrust_from_command
-from uav_agent.mavlink import (
+from uav_agent.pid import PositionPid
+from uav_agent.vehicles.conventions import thrust_from_command
+from uav_agent.vehicles.drivers import UdpLink
+from uav_agent.vehicles.mavlink import (
     GUIDED_OPTIONS_PARAM,
     GUIDED_THRUST_AS_THRUST,
     HOVER_PARAMS,
@@ -51,12 +53,11 @@ from uav_agent.mavlink import (
     require_pymavlink,
     signing_time,
 )
-from uav_agent.pid import PositionPid
-from uav_agent.sim import SimVehicle
+from uav_agent.vehicles.sim import SimVehicle
 from uavedge.missions import Reference
 from uavedge.runtime import on_stop_signals
 
-log = logging.getLogger("uav_agent.sim_autopilot")
+log = logging.getLogger("uav_agent.vehicles.sim_autopilot")
 
 ODOMETRY_FORMS = ("odometry", "local-position")
 DEFAULT_HOVER = {"px4": 0.5, "ardupilot": 0.35}  # MPC_THR_HOVER and MOT_THST_HOVER defaults
