@@ -34,7 +34,6 @@ from edge_service.control import (
     FAST,
     REFERENCE,
     SOLVERS,
-    ControllerFactory,
     Refs,
     Solution,
     feedforward_input,
@@ -188,7 +187,7 @@ class _Ocp:
 
 class CompiledNmpc:
     """The compiled part of the NMPC (Eq. 2): the OCP and its CasADi functions (the QP data and HPIPM for
-    ``rti``, the ipopt NLP for ``ipopt``), built once and shared by every session's :class:`Controller`, which
+    ``rti``, the ipopt NLP for ``ipopt``), built once and shared by every session's :class:`Nmpc`, which
     keeps only its own warm start. Building one takes ~60-100 ms (measured, N = 40); a session then costs no
     build at all.
 
@@ -220,9 +219,9 @@ class CompiledNmpc:
         else:
             self._build_ipopt()
 
-    def controller(self, guard: AbstractContextManager[Any] | None = None, cold_iterations: int = 20) -> Controller:
+    def controller(self, guard: AbstractContextManager[Any] | None = None, cold_iterations: int = 20) -> Nmpc:
         """A session's controller on this build: its own warm start, no build."""
-        return Controller(compiled=self, guard=guard, cold_iterations=cold_iterations)
+        return Nmpc(compiled=self, guard=guard, cold_iterations=cold_iterations)
 
     # -------------------------------------------------------------------------------------------
     def _build_rti(self) -> None:
@@ -273,7 +272,7 @@ class CompiledNmpc:
         self.nlp = ca.nlpsol("nlp", "ipopt", nlp, opts)
 
 
-class Controller:
+class Nmpc:
     """One session's NMPC (Eq. 2): its own warm start over a :class:`CompiledNmpc` (its own build, unless
     ``compiled`` is given; then it shares that one, and ``guard`` is held around each solve). Never solved by
     two threads at once (one session owns one).
@@ -377,32 +376,16 @@ class Controller:
         return np.asarray(sol["x"]).ravel(), ok, int(st.get("iter_count", 0))
 
 
-def shared_factory(solver: str = FAST, horizon: int = MPC_HORIZON) -> ControllerFactory:
-    """A controller factory whose controllers share one build per keep-out setting (0 or 1 zone constraints per
-    stage): for a driver that solves one session at a time (the virtual-time lab, a bench). No guard: the
-    caller never solves two at once."""
-    builds: dict[int, CompiledNmpc] = {}
-
-    def build(period_s: float, zones: int = 0) -> Controller:
-        compiled = builds.get(zones)
-        if compiled is None:
-            compiled = builds[zones] = CompiledNmpc(solver, horizon, zones=zones)
-        return compiled.controller()
-
-    return build
-
-
 __all__ = [
     "CASADI_OPS",
     "FAST",
     "REFERENCE",
     "SOLVERS",
     "CompiledNmpc",
-    "Controller",
+    "Nmpc",
     "Refs",
     "Solution",
     "feedforward_input",
     "feedforward_inputs",
     "horizon_refs",
-    "shared_factory",
 ]

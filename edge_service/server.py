@@ -24,18 +24,18 @@ import functools
 import logging
 import socket
 import sys
-import threading
 import time
 from collections.abc import Callable
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Any
 
+from edge_service.builds import controller_factory as controller_factory_for
+from edge_service.builds import shared_build
 from edge_service.control import Controller, ControllerFactory, Solution
 from edge_service.core import CoreConfig, EdgeCore, Job, Send, SetupJob, SolveJob
 from uavedge.arrays import Addr
 from uavedge.keys import Keyring
-from uavedge.params import MPC_DT_S
 from uavedge.runtime import on_stop_signals
 from uavedge.stats import RateLimitedLog
 
@@ -52,30 +52,6 @@ class EdgeConfig(CoreConfig):
     host: str = "127.0.0.1"
     port: int = 0
     threads: int = 0  # solver threads, 0: AUTO_THREADS
-
-
-ServerFactory = Callable[[EdgeConfig, float, int], Controller]
-_BUILD_LOCK = threading.Lock()  # CasADi builds one at a time (two concurrent builds crashed the process)
-_BUILDS: dict[tuple[str, int, int], tuple[Any, threading.Lock]] = {}  # (solver, horizon, zones) -> (build, lock)
-
-
-def shared_build(solver: str, horizon: int, zones: int) -> tuple[Any, threading.Lock]:
-    """This process's compiled NMPC for (solver, horizon, zones) and the lock its callers share: built once."""
-    key = (solver, horizon, 1 if zones else 0)
-    with _BUILD_LOCK:
-        found = _BUILDS.get(key)
-        if found is None:
-            from edge_service.mpc import CompiledNmpc  # lazy: CasADi
-
-            found = _BUILDS[key] = (CompiledNmpc(solver, horizon, MPC_DT_S, zones=key[2]), threading.Lock())
-        return found
-
-
-def default_controller_factory(cfg: EdgeConfig, period_s: float, zones: int) -> Controller:
-    """A session's NMPC on the shared build: its own warm start, no build."""
-    compiled, lock = shared_build(cfg.solver, cfg.horizon, zones)
-    controller: Controller = compiled.controller(guard=lock)
-    return controller
 
 
 def _run_setup(job: SetupJob, factory: ControllerFactory) -> tuple[Controller, Solution, float]:
@@ -100,13 +76,14 @@ class EdgeServer(asyncio.DatagramProtocol):
         key: bytes | Keyring,
         cfg: EdgeConfig,
         clock: Callable[[], float] = time.time,
-        controller_factory: ServerFactory | None = None,
+        controller_factory: ControllerFactory | None = None,
     ) -> None:
         self.cfg = cfg
         self.clock = clock
         self.core = EdgeCore(key, cfg, now=clock())
         self.stats = self.core.stats
-        self.factory = controller_factory or default_controller_factory
+        self.factory = controller_factory or controller_factory_for(cfg.solver, cfg.horizon)
+        self._shared = controller_factory is None  # the shared builds (warm_up builds one ahead)
         self.rlog = RateLimitedLog(log)
         self.transport: asyncio.DatagramTransport | None = None
         self.bound: tuple[str, int] | None = None
@@ -139,7 +116,7 @@ class EdgeServer(asyncio.DatagramProtocol):
     async def warm_up(self) -> None:
         """Build the shared NMPC for missions without keep-out zones now (in the pool), so the first session
         costs no build. Only with the default controller factory (a test's stub needs none)."""
-        if self.factory is default_controller_factory:
+        if self._shared:
             loop = asyncio.get_running_loop()
             await loop.run_in_executor(self._pool, shared_build, self.cfg.solver, self.cfg.horizon, 0)
 
@@ -222,7 +199,7 @@ class EdgeServer(asyncio.DatagramProtocol):
         loop.call_soon_threadsafe(self._finish, job, fut)
 
     def _build(self, period_s: float, zones: int) -> Controller:
-        return self.factory(self.cfg, period_s, zones)
+        return self.factory(period_s, zones)
 
     def _finish(self, job: Job, fut: Future[Any]) -> None:
         now = self.clock()
@@ -255,7 +232,7 @@ async def serve(
     cfg: EdgeConfig,
     ready: Callable[[tuple[str, int]], None] | None = None,
     stop: asyncio.Event | None = None,
-    controller_factory: ServerFactory | None = None,
+    controller_factory: ControllerFactory | None = None,
     *,
     sock: socket.socket | None = None,
     snapshot: Callable[[dict[str, Any]], None] | None = None,

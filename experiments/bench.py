@@ -94,8 +94,8 @@ BENCH_SECONDS = {"circle": 30.0, "figure8": 30.0, "obstacles": 55.0}  # obstacle
 
 
 def bench_mpc(solvers: list[str], horizon: int, seconds: float | None, mission_name: str = "circle") -> dict[str, Any]:
+    from edge_service.builds import controller_factory
     from edge_service.control import FAST, REFERENCE
-    from edge_service.mpc import Controller as Nmpc
     from uavedge.missions import keepout_depth, load_mission
 
     mission = load_mission(mission_name)
@@ -112,7 +112,7 @@ def bench_mpc(solvers: list[str], horizon: int, seconds: float | None, mission_n
         "load_avg": list(os.getloadavg()),
     }
     for name in solvers:
-        c = Nmpc(name, horizon=horizon, zones=1 if mission.zones else 0)
+        c = controller_factory(name, horizon)(MPC_DT_S, 1 if mission.zones else 0)
         run = closed_loop(c, mission, seconds)
         t = run["solve_ms"][1:]
         depth = keepout_depth(mission.zones, run["x"][:, :3])

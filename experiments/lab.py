@@ -26,7 +26,8 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from edge_service.control import Controller, ControllerFactory
+from edge_service.builds import controller_factory
+from edge_service.control import ControllerFactory
 from edge_service.core import CoreConfig, EdgeCore, Job, SetupJob
 from netem_profiles.engine import Verdict
 from uav_agent.agent import AgentConfig, AgentCore
@@ -130,17 +131,6 @@ def flapping(start: float = 10.0, end: float = 40.0, on: float = 0.6, off: float
     return PhaseLink(phases=phases)
 
 
-def mpc_factory(solver: str = "rti", horizon: int | None = None) -> ControllerFactory:
-    """The real NMPC (CasADi, imported here, lazily) for the edge's sessions."""
-    from edge_service.mpc import Controller as Nmpc
-    from uavedge.params import MPC_HORIZON
-
-    def build(period_s: float, zones: int = 0) -> Controller:
-        return Nmpc(solver, horizon=horizon or MPC_HORIZON, zones=zones)
-
-    return build
-
-
 SolveTime = float | str  # seconds, or "measured" (the solve's CPU time)
 
 
@@ -225,7 +215,8 @@ def simulate(
 ) -> SimResult:
     """Run one mission in virtual time. Mission t = 0 is at virtual ``warmup`` (the agent hovers before).
 
-    ``controller``: the edge sessions' controller factory (default: the real NMPC, :func:`mpc_factory`).
+    ``controller``: the edge sessions' controller factory (default: the real NMPC on the shared builds,
+    :func:`edge_service.builds.controller_factory`).
     ``on_row`` sees each telemetry row as it is made (the CSV writer, a progress display). ``agent_phase`` and
     ``feed_phase`` delay the agent's first step and the first SINR report (real processes start at arbitrary
     times relative to the mission's origin).
@@ -244,7 +235,7 @@ def simulate(
     down = dict(edges_down or {})
     if edge_down is not None:
         down[0] = edge_down
-    factory = controller or mpc_factory()
+    factory = controller or controller_factory()
     ecfg = edge_cfg or CoreConfig()
     cfg.clock_offset = agent_offset
     cfg.start_at = warmup + agent_offset
@@ -430,7 +421,7 @@ def run_virtual(
             agent_cfg,
             link,
             key=b"virtual-lab-key-".ljust(32, b"."),
-            controller=mpc_factory(cfg.solver or "rti"),
+            controller=controller_factory(cfg.solver or "rti"),
             agent_offset=VIRTUAL_EPOCH - WARMUP_S,
             edge_offset=VIRTUAL_EPOCH - WARMUP_S,
             solve_s=solve_time,

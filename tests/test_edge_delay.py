@@ -10,7 +10,7 @@ import pytest
 
 pytest.importorskip("casadi")
 
-from edge_service.mpc import Controller
+from edge_service.mpc import Nmpc
 from edge_service.session import SessionTable, SolveJob
 from uavedge.missions import Circle
 from uavedge.model import integrate
@@ -24,7 +24,7 @@ def fly(delay_s: float, compensate: bool, seconds: float = 16.0, method: str = "
     mission = Circle()
     table = SessionTable(estimator_method=method)
     s = table.open(Message("hello", "u", 1, 1, 0.0, {"mission": mission.spec()}), None, 0.0)
-    s.controller = Controller("rti")
+    s.controller = Nmpc("rti")
     s.ready = True
     x = np.array([*mission.reference(0.0).p, 0, 0, 0, 0, 0], float)
     u = np.array(CRAZYFLIE.u_hover)

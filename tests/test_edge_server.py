@@ -105,7 +105,7 @@ async def test_time_sync_and_other_sessions_served_while_a_solve_blocks_its_thre
     gate, started = threading.Event(), threading.Event()
     made = []
 
-    def factory(cfg, period_s, zones):
+    def factory(period_s, zones):
         made.append(Hover(gate, started) if not made else Hover())
         return made[-1]
 
@@ -132,7 +132,7 @@ async def test_time_sync_and_other_sessions_served_while_a_solve_blocks_its_thre
 
 
 async def test_the_timer_expires_an_idle_session():
-    async with Running(EdgeConfig(port=0, horizon=10, idle_timeout_s=0.3), factory=lambda c, p, z: Hover()) as r:
+    async with Running(EdgeConfig(port=0, horizon=10, idle_timeout_s=0.3), factory=lambda p, z: Hover()) as r:
         c = await probe(r.port)
         c.send("hello", hello())
         await c.expect("welcome")
@@ -141,7 +141,7 @@ async def test_the_timer_expires_an_idle_session():
 
 
 async def test_socket_garbage_counted_and_service_alive():
-    async with Running(factory=lambda c, p, z: Hover()) as r:
+    async with Running(factory=lambda p, z: Hover()) as r:
         c = await probe(r.port)
         for data in (b"UE", b"UE" + bytes([VERSION]) + b"\x00" * 40, b"\xff" * 9000, bytes(100), b"UE\x01" + bytes(40)):
             c.transport.sendto(data)
@@ -154,7 +154,7 @@ async def test_socket_garbage_counted_and_service_alive():
 
 
 async def test_shutdown_says_bye_to_every_session():
-    r = Running(EdgeConfig(port=0, horizon=10), factory=lambda c, p, z: Hover())
+    r = Running(EdgeConfig(port=0, horizon=10), factory=lambda p, z: Hover())
     async with r:
         c = await probe(r.port)
         c.send("hello", hello())
@@ -179,7 +179,7 @@ async def test_sessions_share_one_nmpc_build_and_its_lock_keeps_concurrent_solve
     """Six real NMPC sessions on four solver threads: one build, no crash (concurrent calls of one HPIPM build
     crash without the lock), every session commanded; the replies leave from the port the UAVs sent to."""
     pytest.importorskip("casadi")
-    from edge_service import server as srv
+    from edge_service import builds as srv
 
     async with Running(EdgeConfig(port=0, horizon=20, threads=4)) as r:
         await r.server.warm_up()
@@ -202,7 +202,7 @@ async def test_sessions_share_one_nmpc_build_and_its_lock_keeps_concurrent_solve
 
 
 def test_the_stats_line_carries_the_admission_and_replay_figures():
-    s = EdgeServer(KEY, EdgeConfig(port=0, max_sessions=7), controller_factory=lambda c, p, z: Hover())
+    s = EdgeServer(KEY, EdgeConfig(port=0, max_sessions=7), controller_factory=lambda p, z: Hover())
     extra = s.stats_extra()
     assert extra["max_sessions"] == 7 and extra["replay_ids"] == 0 and extra["threads"] == 2
     for name in ("hello_rate_limited", "hello_rejected_cap", "hello_not_allowed", "sessions_preempted"):
@@ -218,7 +218,7 @@ async def test_healthcheck_probes_at_the_same_moment_never_collide():
     spec = importlib.util.spec_from_file_location("healthcheck", Path(__file__).parents[1] / "docker/healthcheck.py")
     hc = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(hc)
-    async with Running(factory=lambda c, p, z: Hover()) as r:
+    async with Running(factory=lambda p, z: Hover()) as r:
         loop = asyncio.get_running_loop()
         for _ in range(5):
             results = await asyncio.gather(

@@ -6,7 +6,7 @@ import pytest
 pytest.importorskip("casadi")
 
 from edge_service.control import Refs, feedforward_input, horizon_refs
-from edge_service.mpc import Controller
+from edge_service.mpc import Nmpc
 from experiments.bench import closed_loop, tracking_rmse
 from uavedge.missions import Circle, Hover, KeepOut, by_name
 from uavedge.model import dynamics
@@ -15,7 +15,7 @@ from uavedge.params import CRAZYFLIE, MPC_HORIZON, P_HOME
 
 @pytest.fixture(scope="module")
 def rti():
-    return Controller("rti")
+    return Nmpc("rti")
 
 
 def test_feedforward_reproduces_the_reference_acceleration():
@@ -73,9 +73,9 @@ def test_inputs_respect_bounds(rti):
 
 
 def test_ipopt_matches_rti_on_the_circle():
-    ip = Controller("ipopt")
+    ip = Nmpc("ipopt")
     run = closed_loop(ip, by_name("circle"), 8.0)
-    fast = Controller("rti")
+    fast = Nmpc("rti")
     run2 = closed_loop(fast, by_name("circle"), 8.0)
     np.testing.assert_allclose(run["x"][:, :3], run2["x"][:, :3], atol=5e-3)
 
@@ -102,14 +102,14 @@ def test_failed_solve_is_reported_and_resets(rti):
 
 
 def test_horizon_is_configurable():
-    c = Controller("rti", horizon=12)
+    c = Nmpc("rti", horizon=12)
     sol = c.solve(np.array([*P_HOME, 0, 0, 0, 0, 0]), CRAZYFLIE.u_hover, horizon_refs(Hover(), 0.0, 12))
     assert sol.plan.shape == (12, 3)
 
 
 def test_unknown_solver_rejected():
     with pytest.raises(ValueError, match="--solver"):
-        Controller("nope")
+        Nmpc("nope")
 
 
 def test_refs_type():
@@ -124,7 +124,7 @@ def test_keepout_zones_are_flown_around(solver):
     from uavedge.missions import keepout_depth
 
     m = by_name("obstacles")
-    c = Controller(solver, zones=1)
+    c = Nmpc(solver, zones=1)
     run = closed_loop(c, m, 16.0)  # the first leg, past the first zone
     depth = keepout_depth(m.zones, run["x"][:, :3])
     assert depth.max() < 0.0, depth.max()
@@ -135,11 +135,11 @@ def test_keepout_zones_are_flown_around(solver):
 def test_one_keepout_build_serves_any_zones():
     from uavedge.missions import Waypoints
 
-    c = Controller("rti", horizon=20, zones=1)
+    c = Nmpc("rti", horizon=20, zones=1)
     for zones in ((KeepOut(2.0, 0.0, 0.5),), (KeepOut(1.0, 0.2, 0.3), KeepOut(3.0, -0.2, 0.3))):
         c.reset()
         m = Waypoints(points=((0.0, 0.0, 1.0), (4.0, 0.0, 1.0)), speed=0.5, zones=zones)
         sol = c.solve(np.array([0.0, 0.0, 1.0, 0, 0, 0, 0, 0]), CRAZYFLIE.u_hover, horizon_refs(m, 2.0, 20))
         assert sol.ok
     with pytest.raises(ValueError, match="keep-out"):
-        Controller("rti", horizon=20).solve(np.zeros(8), CRAZYFLIE.u_hover, horizon_refs(m, 0.0, 20))
+        Nmpc("rti", horizon=20).solve(np.zeros(8), CRAZYFLIE.u_hover, horizon_refs(m, 0.0, 20))

@@ -161,6 +161,7 @@ def test_virtual_run_with_a_killed_edge_is_checked_on_redundancy(tmp_path):
 
 def _fly(policy, edges_down, seed=3, duration=12.0):
     pytest.importorskip("casadi")
+    from edge_service.builds import controller_factory
     from experiments import lab
     from experiments.lab import agent_config_for
 
@@ -170,7 +171,7 @@ def _fly(policy, edges_down, seed=3, duration=12.0):
     return lab.simulate(
         cfg,
         links=links,
-        controller=lab.mpc_factory("rti"),
+        controller=controller_factory("rti"),
         solve_s=0.00125,
         warmup=2.0,
         edges_down=edges_down,

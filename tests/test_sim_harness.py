@@ -6,6 +6,7 @@ import pytest
 
 pytest.importorskip("casadi")
 
+from edge_service.builds import controller_factory
 from edge_service.control import Solution, hover_solution
 from experiments import lab as H
 from uav_agent.agent import AgentConfig
@@ -99,7 +100,7 @@ def test_edge_restart_new_session_and_clock_offsets():
 
 def test_failed_solves_are_skipped_not_applied():
     cfg = AgentConfig(duration=10, physics_hz=200, seed=1)
-    mpc = H.mpc_factory()
+    mpc = controller_factory()
     r = H.simulate(cfg, H.nominal(), controller=lambda period, zones: Flaky(mpc(period, zones), 4))
     assert r.stats["commands_failed"] > 20
     assert r.switch_times("onboard") == []

@@ -1,0 +1,47 @@
+"""The one controller factory: every session of a process shares one compiled NMPC per (solver, horizon, keep-out
+setting), built once, with the lock its callers share. The edge server, the virtual-time lab and the benches all
+take their controllers from :func:`controller_factory`.
+
+A build takes ~60-100 ms (N = 40), so a session's setup is its cold start and nothing else; each session's
+controller keeps only its own warm start. Builds are serialised (two concurrent CasADi builds crashed the
+process), and so are the calls into one build (concurrent calls of one HPIPM conic or ipopt nlpsol crash it:
+measured, see :class:`edge_service.mpc.CompiledNmpc`). Importing this module does not import CasADi; the first
+build does.
+"""
+
+from __future__ import annotations
+
+import threading
+from typing import TYPE_CHECKING
+
+from edge_service.control import FAST, Controller, ControllerFactory
+from uavedge.params import MPC_DT_S, MPC_HORIZON
+
+if TYPE_CHECKING:
+    from edge_service.mpc import CompiledNmpc
+
+_BUILD_LOCK = threading.Lock()
+_BUILDS: dict[tuple[str, int, int], tuple[CompiledNmpc, threading.Lock]] = {}
+
+
+def shared_build(solver: str, horizon: int, zones: int) -> tuple[CompiledNmpc, threading.Lock]:
+    """This process's compiled NMPC for (solver, horizon, zones) and the lock its callers share: built once."""
+    key = (solver, horizon, 1 if zones else 0)
+    with _BUILD_LOCK:
+        found = _BUILDS.get(key)
+        if found is None:
+            from edge_service.mpc import CompiledNmpc  # lazy: CasADi
+
+            found = _BUILDS[key] = (CompiledNmpc(solver, horizon, MPC_DT_S, zones=key[2]), threading.Lock())
+        return found
+
+
+def controller_factory(solver: str = FAST, horizon: int = MPC_HORIZON) -> ControllerFactory:
+    """Controllers on this process's shared builds: each session its own warm start, one lock per build."""
+
+    def build(period_s: float, zones: int = 0) -> Controller:
+        compiled, lock = shared_build(solver, horizon, zones)
+        controller: Controller = compiled.controller(guard=lock)
+        return controller
+
+    return build
