@@ -337,7 +337,7 @@ class EdgeCore:
             if s.closed:
                 continue
             self.stats.inc("ticks")
-            decision = s.plan_tick(now, self.cfg.max_state_age_s)
+            decision = s.tick(now, self.cfg.max_state_age_s)
             if isinstance(decision, TickSkipped):
                 self.stats.inc(SKIP_COUNTERS[decision.reason])
                 self.skipped.append(decision)
@@ -423,7 +423,7 @@ class EdgeCore:
         if len(self.solve_ms):
             arr = self.solve_ms.values()
             out.update(
-                solve_ms_median=round(float(np.median(arr)), 3),
+                solve_ms_p50=round(float(np.median(arr)), 3),
                 solve_ms_p99=round(float(np.percentile(arr, 99)), 3),
                 solve_ms_max=round(float(arr.max()), 3),
             )

@@ -123,7 +123,7 @@ class Session:
         self.state, self.state_rx, self.state_addr = msg, now, addr
         return True
 
-    def plan_tick(self, now: float, max_state_age_s: float = 1.0) -> SolveJob | TickSkipped:
+    def tick(self, now: float, max_state_age_s: float = 1.0) -> SolveJob | TickSkipped:
         """A tick: the solve to run now, or why there is none (busy: skip, do not queue; no recent state)."""
         self.counters["ticks"] += 1
         reason: SkipReason | None = None

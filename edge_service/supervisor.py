@@ -52,7 +52,7 @@ log = logging.getLogger("uavedge.edge.supervisor")
 
 BACKOFF_MIN_S, BACKOFF_MAX_S, BACKOFF_RESET_S = 0.25, 8.0, 30.0
 READY_TIMEOUT_S = 180.0
-NOT_SUMMED = {"event", "service", "solver", "horizon", "pid", "solve_ms_median", "solve_ms_p99", "solve_ms_max"}
+NOT_SUMMED = {"event", "service", "solver", "horizon", "pid", "solve_ms_p50", "solve_ms_p99", "solve_ms_max"}
 
 
 def available_cpus() -> int:
@@ -109,10 +109,10 @@ def aggregate(parts: list[dict[str, Any]]) -> dict[str, Any]:
         vals = [p[k] for p in parts if p.get(k) is not None]
         if vals:
             out[k] = max(vals)
-    med = [(p["solve_ms_median"], p.get("commands_tx", 0)) for p in parts if p.get("solve_ms_median") is not None]
+    med = [(p["solve_ms_p50"], p.get("commands_tx", 0)) for p in parts if p.get("solve_ms_p50") is not None]
     if med:
         w = sum(n for _, n in med)
-        out["solve_ms_median"] = round(sum(m * n for m, n in med) / w, 3) if w else med[0][0]
+        out["solve_ms_p50"] = round(sum(m * n for m, n in med) / w, 3) if w else med[0][0]
     for k in ("cpu_s", "cpu_window_s"):
         if k in out:
             out[k] = round(out[k], 4)

@@ -11,7 +11,7 @@ from typing import Any
 import typer
 
 from netem_profiles.profile import Profile
-from uav_agent.links import MAX_EDGES
+from uav_agent.peers import MAX_EDGES
 from uavedge import flags
 
 app = typer.Typer(no_args_is_help=True, add_completion=False, pretty_exceptions_enable=False)
@@ -30,7 +30,7 @@ def _profile_or_exit(name: str, flag: str = "PROFILE") -> Profile:
 def _check_common(
     mission: str, duration: float | None, policies: list[str] | None = None, fallback: str | None = None
 ) -> None:
-    from uav_agent.planner import TARGETS
+    from uav_agent.fallback import FALLBACKS
     from uav_agent.switch import POLICIES
     from uavedge.missions import load_mission
 
@@ -43,7 +43,7 @@ def _check_common(
     for p in policies or ():
         flags.choice(p, "--policy", POLICIES)
     if fallback is not None:
-        flags.choice(fallback, "--fallback", TARGETS)
+        flags.choice(fallback, "--fallback", FALLBACKS)
 
 
 def _solve_time(value: str) -> float | str:

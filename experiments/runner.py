@@ -482,7 +482,7 @@ def summary_table(summary: dict[str, Any]) -> str:
         ),
         ("onset -> switch", ", ".join(f(d, ".2f") + " s" for d in delays) if delays else "no impairment"),
         ("l_d", f"p50 {f(lat.get('l_d_p50_ms'), '.1f')} ms, p99 {f(lat.get('l_d_p99_ms'), '.1f')} ms"),
-        ("mpc solve", f"p50 {f(mpc.get('solve_p50_ms'), '.1f')} ms, p99 {f(mpc.get('solve_p99_ms'), '.1f')} ms"),
+        ("mpc solve", f"p50 {f(mpc.get('solve_ms_p50'), '.1f')} ms, p99 {f(mpc.get('solve_ms_p99'), '.1f')} ms"),
     ]
     for c in summary.get("checks", []):
         rows.append(("target" if c["passed"] else "MISSED", f"{c['name']}: {c['detail']}"))

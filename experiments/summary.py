@@ -354,9 +354,9 @@ def summarize(
         "ticks_by_edge": _ticks_by_edge(tel),
         "impairments": onset_delays(impairments, switches, t, mode),
         "mpc": {
-            "solve_p50_ms": edge_stats.get("solve_p50_ms", edge_stats.get("solve_ms_median")),
-            "solve_p99_ms": edge_stats.get("solve_p99_ms", edge_stats.get("solve_ms_p99")),
-            "solve_max_ms": edge_stats.get("solve_max_ms", edge_stats.get("solve_ms_max")),
+            "solve_ms_p50": edge_stats.get("solve_ms_p50"),
+            "solve_ms_p99": edge_stats.get("solve_ms_p99"),
+            "solve_ms_max": edge_stats.get("solve_ms_max"),
         },
         "latency": {
             "l_d_p50_ms": _pct(tel["l_d"], 50, 1e3),

@@ -40,7 +40,7 @@ def fly(delay_s: float, compensate: bool, seconds: float = 16.0, method: str = "
         sent.append((now + n_delay * DT, Message("state", "u", 1, k + 1, now, body)))
         while sent and sent[0][0] <= now + 1e-9:
             s.on_state(sent.pop(0)[1], "addr", now)
-        job = s.plan_tick(now)
+        job = s.tick(now)
         if isinstance(job, SolveJob):
             sol = job.run()
             s.command_body(job, sol, "ok", 1.0, now)

@@ -82,14 +82,14 @@ def test_tick_needs_ready_and_a_recent_state():
     t = SessionTable()
     s = t.open(hello(5), None, 0.0)
     s.ready = True
-    assert s.plan_tick(0.5) == TickSkipped("uav-1", SkipReason.NO_STATE)
+    assert s.tick(0.5) == TickSkipped("uav-1", SkipReason.NO_STATE)
     s.ready = False
     s.on_state(state(5, 1), "a", 1.0)
-    assert s.plan_tick(1.01) == TickSkipped("uav-1", SkipReason.NOT_READY)  # the cold start is not done
+    assert s.tick(1.01) == TickSkipped("uav-1", SkipReason.NOT_READY)  # the cold start is not done
     s.ready = True
-    assert s.plan_tick(2.5, max_state_age_s=1.0) == TickSkipped("uav-1", SkipReason.STATE_TOO_OLD)
+    assert s.tick(2.5, max_state_age_s=1.0) == TickSkipped("uav-1", SkipReason.STATE_TOO_OLD)
     assert s.counters["no_state"] == 1 and s.counters["not_ready"] == 1 and s.counters["state_too_old"] == 1
-    job = s.plan_tick(1.05)
+    job = s.tick(1.05)
     assert isinstance(job, SolveJob) and s.busy
 
 
@@ -98,10 +98,10 @@ def test_busy_session_skips_the_tick():
     s = t.open(hello(5), None, 0.0)
     s.ready = True
     s.on_state(state(5, 1), "a", 1.0)
-    job = s.plan_tick(1.0)
-    assert s.plan_tick(1.05) == TickSkipped("uav-1", SkipReason.BUSY) and s.counters["busy"] == 1
+    job = s.tick(1.0)
+    assert s.tick(1.05) == TickSkipped("uav-1", SkipReason.BUSY) and s.counters["busy"] == 1
     s.command_body(job, sol(), STATUS_OK, 1.0, 1.06)
-    assert not s.busy and isinstance(s.plan_tick(1.1), SolveJob)
+    assert not s.busy and isinstance(s.tick(1.1), SolveJob)
 
 
 def test_tick_delay_compensates_with_the_state_offset():
@@ -110,7 +110,7 @@ def test_tick_delay_compensates_with_the_state_offset():
     s.ready = True
     x = [0, 0, 1, 1.0, 0, 0, 0, 0]
     s.on_state(state(5, 1, x=x, t_capture=100.0, t_mission=2.0, offset=50.0), "a", 150.2)
-    job = s.plan_tick(150.2)
+    job = s.tick(150.2)
     assert job.estimate.l_u == pytest.approx(0.2)
     assert job.x0[0] == pytest.approx(0.2) and job.t_mission == pytest.approx(2.2)
     assert job.state_seq == 1 and job.t_capture == 100.0
@@ -122,14 +122,14 @@ def test_command_body_fits_the_wire_schema_and_counts():
     s = t.open(hello(77), None, 0.0)
     s.ready = True
     s.on_state(state(77, 3, t_capture=9.0), "a", 9.02)
-    job = s.plan_tick(9.02)
+    job = s.tick(9.02)
     body = s.command_body(job, sol((10.0, 0.01, -0.02)), STATUS_OK, 1.5, 9.025)
     m = Opener(KEY, EDGE_TO_UAV).open(Sealer(KEY, "edge").seal("command", body, 9.025, uav_id="uav-1"))
     assert m.body["cmd_seq"] == 1 and m.body["echo"] == 77 and m.body["state_seq"] == 3
     assert m.body["t_capture"] == 9.0 and m.body["t_gen"] == 9.025 and m.body["status"] == STATUS_OK
     assert len(m.body["plan"]) == 40
     np.testing.assert_allclose(s.estimator.last_input, [10.0, 0.01, -0.02])
-    job2 = s.plan_tick(9.07)
+    job2 = s.tick(9.07)
     body2 = s.command_body(job2, sol((1.0, 0.1, 0.1), ok=False), STATUS_FAILED, 1.5, 9.08, send_plan=False)
     assert body2["cmd_seq"] == 2 and "plan" not in body2 and body2["status"] == STATUS_FAILED
     np.testing.assert_allclose(s.estimator.last_input, [10.0, 0.01, -0.02])  # failed: never applied

@@ -264,12 +264,12 @@ def test_the_socket_group_shares_an_ephemeral_port_and_sums_add_up():
             s.close()
     parts = [
         {"event": "stats", "commands_tx": 10, "sessions": 2, "cpu_window_s": 0.03, "cpu_window_commands": 10,
-         "solve_ms_p99": 2.0, "solve_ms_median": 1.0, "solver": "rti", "horizon": 40, "cpu_s": 0.5},
+         "solve_ms_p99": 2.0, "solve_ms_p50": 1.0, "solver": "rti", "horizon": 40, "cpu_s": 0.5},
         {"event": "stats", "commands_tx": 30, "sessions": 1, "cpu_window_s": 0.06, "cpu_window_commands": 30,
-         "solve_ms_p99": 3.0, "solve_ms_median": 2.0, "solver": "rti", "horizon": 40, "cpu_s": 0.25},
+         "solve_ms_p99": 3.0, "solve_ms_p50": 2.0, "solver": "rti", "horizon": 40, "cpu_s": 0.25},
     ]  # fmt: skip
     a = aggregate(parts)
     assert a["commands_tx"] == 40 and a["sessions"] == 3 and a["horizon"] == 40 and a["solver"] == "rti"
     assert a["cpu_ms_per_command"] == pytest.approx(2.25) and a["solve_ms_p99"] == 3.0 and a["cpu_s"] == 0.75
-    assert a["solve_ms_median"] == pytest.approx(1.75)
+    assert a["solve_ms_p50"] == pytest.approx(1.75)
     assert 1 <= available_cpus() <= (os.cpu_count() or 1)

@@ -59,7 +59,7 @@ def test_the_virtual_run_is_the_scenario_run(tmp_path):
 def test_measured_solve_time_charges_the_solves(tmp_path):
     s = run_virtual(_cfg(tmp_path, "m", duration_s=4.0), solve_time="measured")
     assert s["ok"] and s["solve_time"] == "measured"
-    assert s["counters"]["edge"]["solve_ms_median"] != pytest.approx(1.25)  # not the fixed default
+    assert s["counters"]["edge"]["solve_ms_p50"] != pytest.approx(1.25)  # not the fixed default
 
 
 def test_flaps_count_returns_undone_within_a_second():

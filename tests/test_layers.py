@@ -25,7 +25,7 @@ SANS_IO_CORES = (
     "uav_agent/switch.py",
     "uav_agent/kpi.py",
     "uav_agent/pid.py",
-    "uav_agent/planner.py",
+    "uav_agent/fallback.py",
     "uav_agent/sinr.py",
     "uav_agent/vehicles/interface.py",
     "uav_agent/vehicles/sim.py",

@@ -59,7 +59,7 @@ def test_each_state_goes_to_every_edge_with_its_own_offset():
     # edge 0's clock is 100 s ahead, edge 1's 50 s behind: each offset is measured on its own link
     core.on_datagram(a.sync_reply(0.02, 0.03, 100.025), 0.03, edge=0)
     core.on_datagram(b.sync_reply(0.02, 0.03, -49.975), 0.03, edge=1)
-    assert core.links[0].offset == pytest.approx(100.0) and core.links[1].offset == pytest.approx(-50.0)
+    assert core.peers[0].offset == pytest.approx(100.0) and core.peers[1].offset == pytest.approx(-50.0)
     out, _ = core.step(0.04)
     states = {i: wire.Opener(KEY, wire.UAV_TO_EDGE).open(d) for i, d in out if d[3:]}
     offsets = {i: m.body.get("offset") for i, m in states.items() if m.type == wire.STATE}
@@ -71,21 +71,21 @@ def test_freshest_command_of_any_edge_is_applied_and_rows_name_the_edge():
     a, b = FakeEdge(core, 10), FakeEdge(core, 20)
     for e, i in ((a, 0), (b, 1)):
         core.on_datagram(e.welcome(0.01), 0.01, edge=i)
-    assert [lk.epoch for lk in core.links] == [10, 20]  # one session per edge, each with its own epoch
+    assert [lk.epoch for lk in core.peers] == [10, 20]  # one session per edge, each with its own epoch
     # both edges send cmd_seq 1 (their own counters): neither is a duplicate of the other
     core.on_datagram(a.command(0.03, t_capture=0.02), 0.03, edge=0)
     core.on_datagram(b.command(0.035, t_capture=0.025), 0.035, edge=1)
-    assert core.stats["commands_duplicate"] == 0 and core.cmd.link == 1
+    assert core.stats["commands_duplicate"] == 0 and core.cmd.edge == 1
     # edge 0's next command answers an older state than edge 1's: not applied
     core.on_datagram(a.command(0.04, t_capture=0.022), 0.04, edge=0)
-    assert core.cmd.link == 1 and core.stats["commands_not_freshest"] == 1
+    assert core.cmd.edge == 1 and core.stats["commands_not_freshest"] == 1
     _, row = core.step(0.04)
     assert row["mode"] == "edge" and row["edge"] == 1 and row["u_source"] == "mpc"
     # edge 0 answers a newer state: it drives
     core.on_datagram(a.command(0.06, t_capture=0.05), 0.06, edge=0)
     _, row = core.step(0.06)
-    assert row["edge"] == 0 and core.links[0].counters["ticks_driven"] == 1
-    assert core.links[1].counters["ticks_driven"] == 1
+    assert row["edge"] == 0 and core.peers[0].counters["ticks_driven"] == 1
+    assert core.peers[1].counters["ticks_driven"] == 1
     s = core.summary()["edges"]
     assert [e["commands_adopted"] for e in s] == [2, 1]
 
@@ -245,8 +245,8 @@ async def test_shell_rebinds_the_socket_of_a_silent_edge(tmp_path):
     assert st["switches_to_onboard"] == 0 and res.core.mode == "edge"
     rebinds = [e for e in events if e["event"] == "rebind"]
     assert len(rebinds) >= 2 and {e["edge"] for e in rebinds} == {f"{hole_addr[0]}:{hole_addr[1]}"}
-    assert st["rebinds"] == len(rebinds) == res.core.links[1].counters["rebinds"]
-    assert res.core.links[0].counters["rebinds"] == 0
+    assert st["rebinds"] == len(rebinds) == res.core.peers[1].counters["rebinds"]
+    assert res.core.peers[0].counters["rebinds"] == 0
     assert len(set(seen)) == len(rebinds) + 1  # each rebind: a fresh source port at the silent edge
     assert all(e["from"] != e["to"] for e in rebinds)
     assert json.loads(json.dumps(rebinds)) == rebinds  # the events are the JSON lines uav fly prints

@@ -204,7 +204,7 @@ FAKE = textwrap.dedent("""
     def opt(flag):
         return args[args.index(flag) + 1]
     def stats(*_):
-        print(json.dumps({"event": "stats", "service": name, "datagrams_rx": 5, "solve_p50_ms": 3.0}), flush=True)
+        print(json.dumps({"event": "stats", "service": name, "datagrams_rx": 5, "solve_ms_p50": 3.0}), flush=True)
         sys.exit(0)
     if name in ("edge", "relay"):
         if mode == f"{name}-fails":
@@ -280,7 +280,7 @@ async def test_run_happy_path(tmp_path, fake_cli):
     run = tmp_path / "run"
     assert s["ok"] is True, s["errors"]
     assert set(s["counters"]) == {"edge", "relay", "uav"}
-    assert s["counters"]["edge"]["datagrams_rx"] == 5 and s["mpc"]["solve_p50_ms"] == 3.0
+    assert s["counters"]["edge"]["datagrams_rx"] == 5 and s["mpc"]["solve_ms_p50"] == 3.0
     assert all(e == {"code": 0, "killed": False} for e in s["exits"].values())
     assert [sw["to"] for sw in s["switches"]] == ["onboard", "edge"]
     assert s["time_onboard_s"] == pytest.approx(0.5, abs=0.06)

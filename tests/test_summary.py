@@ -163,7 +163,7 @@ def test_summarize_synthetic_run():
         mission="circle",
         duration_s=30.0,
         seed=1,
-        counters={"edge": {"event": "stats", "solve_p50_ms": 4.0, "solve_p99_ms": 9.0}},
+        counters={"edge": {"event": "stats", "solve_ms_p50": 4.0, "solve_ms_p99": 9.0}},
     )
     json.dumps(s)  # serialisable
     assert s["switches_to_onboard"] == 2 and s["switches_to_edge"] == 2
@@ -178,7 +178,7 @@ def test_summarize_synthetic_run():
         (10.0, pytest.approx(0.2)),
         (20.0, pytest.approx(0.2)),
     ]
-    assert s["mpc"] == {"solve_p50_ms": 4.0, "solve_p99_ms": 9.0, "solve_max_ms": None}
+    assert s["mpc"] == {"solve_ms_p50": 4.0, "solve_ms_p99": 9.0, "solve_ms_max": None}
     assert s["latency"]["l_d_p50_ms"] == pytest.approx(10.0)
     assert s["error_estimate"]["first_cross_t"] == pytest.approx(10.2) and E_TH_M == 0.15
     assert s["ok"] is True and s["profile"] == "paper-sinr" and s["seed"] == 1

@@ -26,14 +26,8 @@ from waiting import until
 
 from uav_agent.agent import AgentConfig
 from uav_agent.pid import PositionPid
-from uav_agent.vehicles.drivers import (
-    MavlinkDriver,
-    VehicleSpec,
-    parse_vehicle,
-    thrust_axis,
-    thrust_command,
-    thrust_from_command,
-)
+from uav_agent.vehicles.conventions import thrust_axis, thrust_command, thrust_from_command
+from uav_agent.vehicles.drivers import MavlinkDriver, VehicleSpec, parse_vehicle
 from uav_agent.vehicles.mavlink import (
     HEADING_NED,
     TYPE_MASK_ATTITUDE_THRUST,

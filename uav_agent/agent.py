@@ -9,7 +9,7 @@ drive the same :class:`AgentCore`:
   control tick runs the switch and applies an input.
 
 Redundant edges (``AgentConfig.edges`` > 1, ``uav fly --edge A --edge B``): each edge is an
-:class:`~uav_agent.links.EdgeLink` with its own session, epoch, anti-replay window, KPI monitor and clock
+:class:`~uav_agent.peers.EdgePeer` with its own session, epoch, anti-replay window, KPI monitor and clock
 offset; every state goes to every edge; the freshest valid command of any edge (the one answering the newest
 state) is applied, and the switch sees the best of the edges' KPIs (each KPI the best over the edges), so the
 UAV goes onboard only when no edge is good. Each telemetry row says which edge drove the tick (``edge``).
@@ -29,11 +29,11 @@ from typing import Any
 
 import numpy as np
 
+from uav_agent.fallback import Fallback
 from uav_agent.kpi import FRESH, STALE, STALE_BOUND_S, KpiMonitor
-from uav_agent.links import EdgeLink
+from uav_agent.peers import EdgePeer
 from uav_agent.pid import PositionPid
 from uav_agent.plan import PlanTracker
-from uav_agent.planner import FallbackPlanner
 from uav_agent.sinr import SILENT_TIMEOUT_S, SinrMonitor
 from uav_agent.switch import DEFAULT_POLICY, EDGE, ONBOARD, KpiView, default_fallback, make_policy
 from uav_agent.vehicles.interface import VehicleIO
@@ -125,7 +125,7 @@ class _Cmd:
     t_arrival: float
     t_capture: float
     cmd_seq: int
-    link: int = 0  # the edge it came from
+    edge: int = 0  # the edge it came from
     applied: bool = False
 
 
@@ -164,8 +164,8 @@ class AgentCore:
             raise ValueError(f"edges: at least one edge, got {cfg.edges}")
         self.sealer = wire.Sealer(key, cfg.uav_id, epoch if epoch is not None else wire.epoch_at(now))
         self.stats = Stats("uav", COUNTERS)
-        self.links = [
-            EdgeLink(
+        self.peers = [
+            EdgePeer(
                 i,
                 wire.Opener(key, wire.EDGE_TO_UAV),
                 KpiMonitor(cfg.t_exec, latency=cfg.latency, stale_bound=cfg.stale_bound),
@@ -178,19 +178,19 @@ class AgentCore:
         self.t_start = now
         self.sinr = SinrMonitor(cfg.sinr_enabled, cfg.sinr_timeout, start=now)
         self.policy = make_policy(cfg.policy, **cfg.policy_opts)
-        self.planner = FallbackPlanner(cfg.mission, cfg.fallback or default_fallback(cfg.policy, cfg.mission))
+        self.fallback = Fallback(cfg.mission, cfg.fallback or default_fallback(cfg.policy, cfg.mission))
         self.pid = PositionPid(p=cfg.vehicle)
         self.t0 = now if cfg.start_at is None else cfg.start_at
         self.vehicle: VehicleIO = vehicle if vehicle is not None else sim_vehicle(cfg, now)
         self.x_meas: Vec = hover_state(cfg.mission.reference(0.0).p)  # until the first measurement
         # the flight starts onboard: the fallback target applies until the edge engages (hold: hover at the start)
-        self.planner.engage(0.0, self.x_meas[:3])
+        self.fallback.engage(0.0, self.x_meas[:3])
         self.t_sim = now
         # the newest command's plan and what it predicts (uav_agent.plan); it keeps ~8 s of the states sent
         self.plans = PlanTracker(cfg.vehicle, sent=400 * cfg.edges)
         self._plan_t: float | None = None  # when the newest plan arrived
         self._plan_capture: float | None = None  # the capture time of the state the newest plan answers
-        self._plan_link = 0  # the edge the newest plan came from
+        self._plan_edge = 0  # the edge the newest plan came from
         self._plan_unapplied = False  # the newest plan's first input is not applied yet
         self.commands: list[CommandRecord] | None = [] if record_commands else None
         self.sync_rtts: list[tuple[float, float]] = []  # (t, rtt) of each time-sync sample, with record_commands
@@ -208,17 +208,17 @@ class AgentCore:
     @property
     def kpi(self) -> KpiMonitor:
         """The active edge's KPI monitor (Eq. 8-10)."""
-        return self.links[self.active].kpi
+        return self.peers[self.active].kpi
 
     @property
     def offset(self) -> float | None:
         """The active edge's time-sync estimate, its clock - the agent's clock."""
-        return self.links[self.active].offset
+        return self.peers[self.active].offset
 
     @property
     def session_open(self) -> bool:
         """Whether any edge has a session open."""
-        return any(lk.session_open for lk in self.links)
+        return any(peer.session_open for peer in self.peers)
 
     # -- time --------------------------------------------------------------------------------------
     def mission_time(self, now: float) -> float:
@@ -231,107 +231,107 @@ class AgentCore:
     def on_datagram(self, data: bytes, now: float, edge: int = 0) -> None:
         """One datagram from edge ``edge`` (never raises; rejects are counted)."""
         self.stats.inc("datagrams_rx")
-        if not 0 <= edge < len(self.links):
+        if not 0 <= edge < len(self.peers):
             self.stats.inc("rejected_unknown_edge")
             return
-        link = self.links[edge]
+        peer = self.peers[edge]
         try:
-            msg = link.opener.open(data)
+            msg = peer.opener.open(data)
         except wire.Rejected as exc:
             self.stats.inc(f"rejected_{exc.reason}")
             return
         self.stats.inc("accepted")
-        link.last_rx = now
+        peer.last_rx = now
         if msg.type == wire.COMMAND:
             self.stats.inc("command_bytes_rx", len(data))
-            self._on_command(link, msg, now)
+            self._on_command(peer, msg, now)
         elif msg.type == wire.TIME_SYNC:
             b = msg.body
-            if "t2" in b and "t3" in b and self._adopt_edge(link, msg.epoch):
+            if "t2" in b and "t3" in b and self._adopt_edge(peer, msg.epoch):
                 self.stats.inc("time_sync_rx")
-                sample = link.sync.add(b["t1"], b["t2"], b["t3"], now)
+                sample = peer.sync.add(b["t1"], b["t2"], b["t3"], now)
                 if sample is not None:
                     if self.commands is not None and edge == 0:
                         self.sync_rtts.append((now, sample.rtt))
-                    link.offset = link.sync.offset(now)
+                    peer.offset = peer.sync.offset(now)
                     if now - b["t1"] <= self.cfg.stale_bound:
-                        link.last_link_ok = now  # a fast round trip: link and edge alive
+                        peer.last_link_ok = now  # a fast round trip: link and edge alive
         elif msg.type == wire.WELCOME:
             if msg.body["echo"] != self.sealer.epoch:
                 self.stats.inc("commands_wrong_echo")
                 return
             self.stats.inc("welcomes_rx")
-            self._adopt_edge(link, msg.epoch)
-            link.session_open = True
+            self._adopt_edge(peer, msg.epoch)
+            peer.session_open = True
             rate = msg.body.get("rate_hz")
             if rate and rate > 0:
-                link.kpi.t_exec = 1.0 / rate
+                peer.kpi.t_exec = 1.0 / rate
         elif msg.type == wire.BYE:
             self.stats.inc("byes_rx")
-            if msg.epoch == link.epoch:
-                link.session_open = False
-                link.next_hello = now
+            if msg.epoch == peer.epoch:
+                peer.session_open = False
+                peer.next_hello = now
 
-    def _adopt_edge(self, link: EdgeLink, epoch: int) -> bool:
+    def _adopt_edge(self, peer: EdgePeer, epoch: int) -> bool:
         """Track the edge's incarnation; a newer epoch is a new session (k starts over). False if older."""
-        adopted = link.adopt(epoch)
+        adopted = peer.adopt(epoch)
         if adopted is None:  # a new incarnation: its predecessor's command is void
             self.stats.inc("edge_sessions")
-            if self.cmd is not None and self.cmd.link == link.index:
+            if self.cmd is not None and self.cmd.edge == peer.index:
                 self.cmd = None
             return True
         return adopted
 
-    def _on_command(self, link: EdgeLink, msg: wire.Message, now: float) -> None:
+    def _on_command(self, peer: EdgePeer, msg: wire.Message, now: float) -> None:
         self.stats.inc("commands_rx")
-        link.counters["commands_rx"] += 1
+        peer.counters["commands_rx"] += 1
         b = msg.body
         if b["echo"] != self.sealer.epoch:
             self.stats.inc("commands_wrong_echo")
             return
-        if not self._adopt_edge(link, msg.epoch):
+        if not self._adopt_edge(peer, msg.epoch):
             self.stats.inc("commands_old_epoch")
             return
-        link.session_open = True
+        peer.session_open = True
         speed = self._kpi_speed(now)
-        verdict, sample = link.kpi.on_command(now, b, speed, link.offset)
+        verdict, sample = peer.kpi.on_command(now, b, speed, peer.offset)
         if self.commands is not None:
             self.commands.append(CommandRecord(now, verdict, b["status"], b["solve_ms"], now - b["t_capture"]))
         if verdict != FRESH:
             self.stats.inc(f"commands_{verdict}")
         else:
-            link.counters["commands_fresh"] += 1
-        link.tick_verdict = verdict
+            peer.counters["commands_fresh"] += 1
+        peer.tick_verdict = verdict
         if sample is not None:
-            link.tick_sample = sample
+            peer.tick_sample = sample
         if verdict in (FRESH, STALE):
-            self._new_plan(link, b, now)
+            self._new_plan(peer, b, now)
         # edge-only is the system without an onboard controller: nothing else can fly, so it applies
         # late (stale) commands too, as an offboard-only UAV would.
         if verdict == FRESH or (verdict == STALE and not self.has_onboard):
             c = self.cmd
-            if c is not None and c.link != link.index and b["t_capture"] < c.t_capture:
+            if c is not None and c.edge != peer.index and b["t_capture"] < c.t_capture:
                 self.stats.inc("commands_not_freshest")  # another edge answered a newer state
                 return
             if c is not None and not c.applied:
                 self.stats.inc("commands_superseded")
-            self.cmd = _Cmd(np.array(b["u"]), b.get("plan"), now, b["t_capture"], b["cmd_seq"], link.index)
-            link.counters["commands_adopted"] += 1
-            self.active = link.index
+            self.cmd = _Cmd(np.array(b["u"]), b.get("plan"), now, b["t_capture"], b["cmd_seq"], peer.index)
+            peer.counters["commands_adopted"] += 1
+            self.active = peer.index
             self._fresh_rx = True
 
-    def _new_plan(self, link: EdgeLink, b: dict[str, Any], now: float) -> None:
+    def _new_plan(self, peer: EdgePeer, b: dict[str, Any], now: float) -> None:
         """A fresh or late command: its plan (time-indexed from its stamps) and the trajectory it predicts,
         unless another edge's plan answers a newer state."""
-        if self._plan_capture is not None and b["t_capture"] < self._plan_capture and link.index != self._plan_link:
+        if self._plan_capture is not None and b["t_capture"] < self._plan_capture and peer.index != self._plan_edge:
             return
         rows = b.get("plan") or [b["u"]]
         t_plan = b.get("t_mission")
         if t_plan is None:  # an edge that does not stamp the plan: it starts where the command answers
             t_plan = b["t_capture"] - self.t0
-        plan = self.plans.on_command(b["state_seq"], float(t_plan), rows, b["cmd_seq"], link.kpi.t_exec)
+        plan = self.plans.on_command(b["state_seq"], float(t_plan), rows, b["cmd_seq"], peer.kpi.t_exec)
         if plan is not None:
-            self._plan_t, self._plan_capture, self._plan_link = now, b["t_capture"], link.index
+            self._plan_t, self._plan_capture, self._plan_edge = now, b["t_capture"], peer.index
             self._plan_unapplied = True
 
     def _kpi_speed(self, now: float) -> float:
@@ -367,28 +367,28 @@ class AgentCore:
         if x is not None:
             self.x_meas = x
             packed = wire.pack_state(self.x_meas)
-        for link in self.links:
+        for peer in self.peers:
             if x is not None:  # to every edge, each with its own clock offset (edges may run on other hosts)
                 body: dict[str, Any] = {"x": packed, "t_capture": now, "t_mission": t}
-                if link.offset is not None:
-                    body["offset"] = link.offset
+                if peer.offset is not None:
+                    body["offset"] = peer.offset
                 datagram = self.sealer.seal(wire.STATE, body, now)
                 self.plans.state_sent(self.sealer.seq, t, self.x_meas)
-                out.append((link.index, datagram))
+                out.append((peer.index, datagram))
                 self.stats.inc("states_tx")
                 self.stats.inc("state_bytes_tx", len(datagram))
-            if link.kpi.since_valid(now) > self.cfg.reopen_after and link.session_open:
-                link.session_open = False  # presumed lost: keep trying to reopen it
-            if not link.session_open and now >= link.next_hello:
-                link.next_hello = now + self.cfg.hello_period
+            if peer.kpi.since_valid(now) > self.cfg.reopen_after and peer.session_open:
+                peer.session_open = False  # presumed lost: keep trying to reopen it
+            if not peer.session_open and now >= peer.next_hello:
+                peer.next_hello = now + self.cfg.hello_period
                 hello: dict[str, Any] = {"mission": self.cfg.mission.spec()}
                 if self.cfg.rate_hz:
                     hello["rate_hz"] = self.cfg.rate_hz
-                out.append((link.index, self.sealer.seal(wire.HELLO, hello, now)))
+                out.append((peer.index, self.sealer.seal(wire.HELLO, hello, now)))
                 self.stats.inc("hellos_tx")
-            if now >= link.next_sync:
-                link.next_sync = now + self.cfg.time_sync_period
-                out.append((link.index, self.sealer.seal(wire.TIME_SYNC, {"t1": now}, now)))
+            if now >= peer.next_sync:
+                peer.next_sync = now + self.cfg.time_sync_period
+                out.append((peer.index, self.sealer.seal(wire.TIME_SYNC, {"t1": now}, now)))
                 self.stats.inc("time_sync_tx")
         row = None
         if now >= self._next_control:
@@ -399,12 +399,12 @@ class AgentCore:
 
     def silent_for(self, edge: int, now: float) -> float:
         """Seconds without an authenticated datagram from edge ``edge`` (since the start if none yet)."""
-        return self.links[edge].since_rx(now, self.t_start)
+        return self.peers[edge].since_rx(now, self.t_start)
 
     def kpi_view(self, now: float) -> KpiView:
         """What the switch sees: each link KPI the best over the edges (one edge: exactly its KPIs), so the
         switch opens only when no edge is good; the SINR (one modem) and the newest plan."""
-        kpis = [lk.kpi for lk in self.links]
+        kpis = [peer.kpi for peer in self.peers]
         heard = [k for k in kpis if k.last_valid_t is not None]  # e_pending is 0 for an edge never heard
         plan = self.plans.plan
         t = self.mission_time(now)
@@ -419,7 +419,7 @@ class AgentCore:
             sinr_db=self.sinr.current(now),
             sinr_status=self.sinr.status(now),
             fresh_rx=self._fresh_rx,
-            since_link_ok=min(lk.since_link_ok(now) for lk in self.links),
+            since_link_ok=min(peer.since_link_ok(now) for peer in self.peers),
             since_plan=math.inf if self._plan_t is None else now - self._plan_t,
             plan_deviation=None if plan is None else plan.deviation(t, self.x_meas),
             plan_remaining=0.0 if plan is None else plan.remaining(t),
@@ -432,22 +432,22 @@ class AgentCore:
         if decision.mode != self.mode:
             if decision.mode == ONBOARD:
                 self.stats.inc("switches_to_onboard")
-                self.planner.engage(t, self.x_meas[:3])
+                self.fallback.engage(t, self.x_meas[:3])
             else:
-                self.planner.release()
+                self.fallback.release()
                 self.stats.inc("edge_engagements" if decision.reason == Reason.ENGAGED else "switches_to_edge")
         self.mode, self.reason = decision.mode, decision.reason
         ref = self.cfg.mission.reference(t)  # computed once per tick: the PID's target on the edge, and the log's
-        target = self.planner.reference(t) if self.mode == ONBOARD else ref
+        target = self.fallback.reference(t) if self.mode == ONBOARD else ref
         u_pid = self.pid.update(period, self.x_meas, target)  # hot standby: runs every tick
         u_target, source = u_pid, Source.PID
         driver: int | None = None
         if self.mode == EDGE:
             u_target, source = self._plan_input(t, u_pid) if self.flies_plan else self._edge_input(now, u_pid)
             if source in (Source.MPC, Source.PLAN):
-                driver = self._plan_link if self.flies_plan else (self.cmd.link if self.cmd is not None else None)
+                driver = self._plan_edge if self.flies_plan else (self.cmd.edge if self.cmd is not None else None)
                 if driver is not None:
-                    self.links[driver].counters["ticks_driven"] += 1
+                    self.peers[driver].counters["ticks_driven"] += 1
         family_changed = source.onboard != self.source.onboard
         if family_changed:
             self._slewing = True
@@ -514,7 +514,7 @@ class AgentCore:
             c.applied = True
             self.stats.inc("commands_applied")
             return c.u, Source.MPC
-        t_exec = self.links[c.link].kpi.t_exec
+        t_exec = self.peers[c.edge].kpi.t_exec
         if age < HOLD_PERIODS * t_exec:
             return c.u, Source.MPC  # still within its own period (+ jitter margin; the tick is faster than commands)
         if c.plan and now - c.t_capture <= plan_age_limit:
@@ -527,7 +527,7 @@ class AgentCore:
         self, now: float, t: float, view: KpiView, ref: Reference, target: Reference, source: Source, driver: int | None
     ) -> dict[str, Any]:
         x = self.vehicle.truth()
-        active = self.links[self.active]
+        active = self.peers[self.active]
         s = active.tick_sample
         row = {
             "t": t,
@@ -565,8 +565,8 @@ class AgentCore:
         row.update(l_c=None, l_d=None, l_loop=None, k=None, e_c=None, e_d=None, e=None, cmd_seq=None)
         if s is not None:
             row.update(l_c=s.l_c, l_d=s.l_d, l_loop=s.l_loop, k=s.k, e_c=s.e_c, e_d=s.e_d, e=s.e, cmd_seq=s.cmd_seq)
-        for lk in self.links:
-            lk.tick_sample, lk.tick_verdict = None, None
+        for peer in self.peers:
+            peer.tick_sample, peer.tick_verdict = None, None
         self.last_row = row
         self.rows += 1
         return row
@@ -579,7 +579,7 @@ class AgentCore:
             "policy": self.cfg.policy,
             "uav_id": self.cfg.uav_id,
             "epoch": self.sealer.epoch,
-            "edges": [lk.summary() for lk in self.links],
+            "edges": [peer.summary() for peer in self.peers],
         }
 
 

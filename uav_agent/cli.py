@@ -14,7 +14,7 @@ from typing import TYPE_CHECKING, Any
 import typer
 
 from uav_agent.kpi import STALE_BOUND_S
-from uav_agent.links import MAX_EDGES, REBIND_AFTER_S
+from uav_agent.peers import MAX_EDGES, REBIND_AFTER_S
 from uav_agent.sinr import SILENT_TIMEOUT_S
 from uav_agent.switch import DEFAULT_POLICY
 from uav_agent.vehicles.sim import PLANTS, VICON_ATT_STD, VICON_POS_STD, VICON_VEL_STD
@@ -282,8 +282,8 @@ def fly(
     """Fly a mission: stream state to the edge, apply its commands, switch to the onboard PID when the KPIs
     say so. Emits a ready JSON line on start and the stats JSON line on exit (stderr)."""
     from uav_agent.agent import KPI_SPEEDS, AgentConfig
+    from uav_agent.fallback import FALLBACKS
     from uav_agent.kpi import LATENCIES
-    from uav_agent.planner import TARGETS
     from uav_agent.switch import POLICIES
 
     setup_logging(log_level)
@@ -302,7 +302,7 @@ def fly(
         flags.fail("--mission", str(exc))
     flags.choice(policy, "--policy", POLICIES)
     if fallback is not None:
-        flags.choice(fallback, "--fallback", TARGETS)
+        flags.choice(fallback, "--fallback", FALLBACKS)
     flags.choice(latency, "--latency", LATENCIES)
     flags.choice(kpi_speed, "--kpi-speed", KPI_SPEEDS)
     if not 0 < len(uav_id) <= 64:

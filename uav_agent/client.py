@@ -22,7 +22,7 @@ from dataclasses import dataclass, field
 from typing import Any, Protocol, TextIO
 
 from uav_agent.agent import AgentConfig, AgentCore
-from uav_agent.links import REBIND_AFTER_S
+from uav_agent.peers import REBIND_AFTER_S
 from uav_agent.telemetry import CsvLog
 from uav_agent.vehicles.drivers import Driver, VehicleSpec, make_driver
 from uavedge.model import hover_state
@@ -277,7 +277,7 @@ async def _fly_with(
     core = AgentCore(
         cfg, key, clock.now(), vehicle=driver.vehicle if driver is not None else None, record_commands=record_commands
     )
-    for link, (host, port) in zip(core.links, shell.edges, strict=True):
+    for link, (host, port) in zip(core.peers, shell.edges, strict=True):
         link.name = f"{host}:{port}"
     if on_core is not None:
         on_core(core)
@@ -295,7 +295,7 @@ async def _fly_with(
                 lambda: _Datagrams(lambda d: core.on_sinr(d, clock.now())), local_addr=("127.0.0.1", shell.kpi_port)
             )
         local = sockets.port(0)
-        names = [lk.name for lk in core.links]
+        names = [lk.name for lk in core.peers]
         info: dict[str, Any] = {
             "event": "ready",
             "service": "uav",
@@ -333,11 +333,11 @@ async def _fly_with(
                         rebound[i] = now
                         old, new = await sockets.rebind(i)
                         core.stats.inc("rebinds")
-                        core.links[i].counters["rebinds"] += 1
+                        core.peers[i].counters["rebinds"] += 1
                         event = {
                             "event": "rebind",
                             "service": "uav",
-                            "edge": core.links[i].name,
+                            "edge": core.peers[i].name,
                             "silent_s": round(silent, 3),
                             "from": f"{old[0]}:{old[1]}" if old else None,
                             "to": f"{new[0]}:{new[1]}" if new else None,

@@ -135,7 +135,7 @@ class Driver:
 
 
 class _Datagrams(asyncio.DatagramProtocol):
-    def __init__(self, link: UdpLink) -> None:
+    def __init__(self, link: UdpTransport) -> None:
         self.link = link
 
     def datagram_received(self, data: bytes, addr: Any) -> None:
@@ -146,7 +146,7 @@ class _Datagrams(asyncio.DatagramProtocol):
         log.debug("mavlink socket error: %s", exc)
 
 
-class UdpLink:
+class UdpTransport:
     """MAVLink over UDP as pymavlink's mavutil understands an endpoint: ``udpin:HOST:PORT`` binds there and
     answers whoever sent the last datagram that ``on_datagram`` accepted (returned True for: a good message,
     so a stray or forged datagram cannot redirect the stream; nothing goes out before the peer has spoken);
@@ -160,7 +160,7 @@ class UdpLink:
         self.peer: Any = None
         self.stats: Counter[str] = Counter(datagrams_rx=0, datagrams_tx=0, send_dropped=0, send_errors=0)
 
-    async def open(self) -> UdpLink:
+    async def open(self) -> UdpTransport:
         loop = asyncio.get_running_loop()
         ep = self.endpoint
         if ep.mode == "udpin":
@@ -213,7 +213,7 @@ class UdpLink:
 
 class MavlinkDriver(Driver):
     """``--vehicle mavlink:ENDPOINT``: a :class:`~uav_agent.vehicles.mavlink.MavlinkVehicle` behind a
-    :class:`UdpLink`."""
+    :class:`UdpTransport`."""
 
     def __init__(self, spec: VehicleSpec, now: Callable[[], float], x0: Vec, sensor_rate: float, clock_offset: float):
         from uav_agent.vehicles.mavlink import MavlinkVehicle, parse_endpoint
@@ -229,7 +229,7 @@ class MavlinkDriver(Driver):
             clock_offset=clock_offset,
             odometry_rate=sensor_rate,
         )
-        self.link = UdpLink(parse_endpoint(spec.address), lambda d: self.vehicle.receive(d, self.now()))
+        self.link = UdpTransport(parse_endpoint(spec.address), lambda d: self.vehicle.receive(d, self.now()))
         self._blocked: str | None = ""
 
     async def start(self) -> None:
@@ -389,7 +389,7 @@ __all__ = [
     "CrazyflieDriver",
     "Driver",
     "MavlinkDriver",
-    "UdpLink",
+    "UdpTransport",
     "VehicleError",
     "VehicleSpec",
     "make_driver",

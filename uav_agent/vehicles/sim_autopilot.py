@@ -19,7 +19,7 @@ frames of :mod:`uav_agent.vehicles.mavlink` and a :class:`~uav_agent.vehicles.ma
   (PX4's COM_OF_LOSS_T, 1 s by default), and before the first one, the vehicle holds its position with the
   onboard PID (:class:`uav_agent.pid.PositionPid`), as the autopilots' failsafe would.
 
-:func:`run_sim_autopilot` is the asyncio shell: one :class:`uav_agent.vehicles.drivers.UdpLink`, a ticker at the
+:func:`run_sim_autopilot` is the asyncio shell: one :class:`uav_agent.vehicles.drivers.UdpTransport`, a ticker at the
 sensor rate, clean stop on SIGTERM/SIGINT with a ``{"event": "stats", "service": "sim-autopilot", ...}`` line.
 """
 
@@ -39,7 +39,7 @@ import numpy as np
 from uav_agent.agent import AgentConfig, sim_vehicle
 from uav_agent.pid import PositionPid
 from uav_agent.vehicles.conventions import thrust_from_command
-from uav_agent.vehicles.drivers import UdpLink
+from uav_agent.vehicles.drivers import UdpTransport
 from uav_agent.vehicles.mavlink import (
     GUIDED_OPTIONS_PARAM,
     GUIDED_THRUST_AS_THRUST,
@@ -305,7 +305,7 @@ async def run_sim_autopilot(
         by_signal = True
         stop.set()
 
-    link = UdpLink(endpoint, lambda d: core.receive(d, clock()))
+    link = UdpTransport(endpoint, lambda d: core.receive(d, clock()))
     with contextlib.ExitStack() as stack:
         if install_signals:
             stack.enter_context(on_stop_signals(on_signal))

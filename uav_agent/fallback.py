@@ -15,7 +15,7 @@ from uavedge.arrays import ArrayLike
 from uavedge.missions import Hover, Mission, Reference, Waypoints
 from uavedge.params import P_HOME
 
-TARGETS = ("continue", "home", "hold")
+FALLBACKS = ("continue", "home", "hold")
 
 
 def _point(p: ArrayLike) -> tuple[float, float, float]:
@@ -23,12 +23,12 @@ def _point(p: ArrayLike) -> tuple[float, float, float]:
     return x, y, z
 
 
-class FallbackPlanner:
+class Fallback:
     def __init__(
         self, mission: Mission, target: str = "continue", home: ArrayLike = P_HOME, speed: float = 0.5
     ) -> None:
-        if target not in TARGETS:
-            raise ValueError(f"--fallback: choose one of {', '.join(TARGETS)}")
+        if target not in FALLBACKS:
+            raise ValueError(f"--fallback: choose one of {', '.join(FALLBACKS)}")
         self.mission = mission
         self.target = target
         self.home = _point(home)

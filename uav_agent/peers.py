@@ -1,5 +1,5 @@
 """One edge as the agent sees it (sans-IO): its session, incarnation, anti-replay window, KPI monitor (Eq. 8-10)
-and clock offset. ``uav fly --edge A --edge B`` gives the agent one :class:`EdgeLink` per edge; each state goes
+and clock offset. ``uav fly --edge A --edge B`` gives the agent one :class:`EdgePeer` per edge; each state goes
 to every edge, the KPIs are kept per edge, and the freshest valid command of any edge is applied
 (:class:`uav_agent.agent.AgentCore`).
 """
@@ -16,11 +16,11 @@ from uavedge.clock import TimeSyncFilter
 
 MAX_EDGES = 8  # uav fly --edge, at most this many
 REBIND_AFTER_S = 2.0  # an edge silent this long gets a fresh source port (uav fly --rebind-after)
-LINK_COUNTERS = ("commands_rx", "commands_fresh", "commands_adopted", "ticks_driven", "sessions", "rebinds")
+PEER_COUNTERS = ("commands_rx", "commands_fresh", "commands_adopted", "ticks_driven", "sessions", "rebinds")
 
 
 @dataclass
-class EdgeLink:
+class EdgePeer:
     """The agent's state for one edge. ``name`` is how the logs call it (its address)."""
 
     index: int
@@ -37,7 +37,7 @@ class EdgeLink:
     next_sync: float = 0.0
     tick_sample: KpiSample | None = None  # the newest KPI sample since the previous control tick
     tick_verdict: str | None = None
-    counters: Counter[str] = field(default_factory=lambda: Counter(dict.fromkeys(LINK_COUNTERS, 0)))
+    counters: Counter[str] = field(default_factory=lambda: Counter(dict.fromkeys(PEER_COUNTERS, 0)))
 
     def adopt(self, epoch: int) -> bool | None:
         """Track the edge incarnation: True for the current one, None for a newer one (a new session: k starts
