@@ -5,17 +5,23 @@ Importing this module must not import CasADi (the UAV image has none): the comma
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import sys
+from collections.abc import Collection, Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 import typer
 
-from edge_service.control import SOLVERS
-from edge_service.estimator import METHODS
 from uavedge import flags
+from uavedge.configs import ConfigError, from_json, to_json
 from uavedge.params import MPC_DT_S, MPC_HORIZON
+
+if TYPE_CHECKING:
+    from edge_service.server import EdgeConfig
+    from uavedge.keys import Keyring
 
 app = typer.Typer(
     no_args_is_help=True,
@@ -31,6 +37,7 @@ SOLVER_HELP = (
 
 @app.command("serve")
 def serve_command(
+    ctx: typer.Context,
     bind: str = typer.Option("127.0.0.1:9000", "--bind", help="UDP HOST:PORT to listen on (port 0: ephemeral)."),
     key_file: str | None = typer.Option(
         None, "--key-file", help="Key file: a shared key or a fleet secret (or set UAVEDGE_KEY)."
@@ -78,6 +85,15 @@ def serve_command(
         "paper's Eq. 3-6.",
     ),
     no_plan: bool = typer.Option(False, "--no-plan", help="Do not send the planned input sequence."),
+    config: Path | None = typer.Option(
+        None,
+        "--config",
+        help="The edge's whole config as JSON (what --print-config writes; what `scenario run` hands its edge): the "
+        "config flags then stay unset; --bind, --key-file and --workers still apply.",
+    ),
+    print_config: bool = typer.Option(
+        False, "--print-config", help="Print the edge's config as one JSON line and exit without serving."
+    ),
     log_level: str = typer.Option("WARNING", "--log-level", help="Logging level (stderr)."),
 ) -> None:
     """Serve NMPC commands to UAV agents over authenticated UDP until SIGTERM/SIGINT.
@@ -87,59 +103,108 @@ def serve_command(
 
     --key-file takes a shared key or a fleet secret (`uavedge keygen --fleet`); with a fleet secret each UAV
     flies with its own key, derived for its uav_id (`uavedge keygen --uav ID --from FLEET`), which speaks for
-    that uav_id only.
+    that uav_id only. The flags become one config (--print-config shows it, --config takes it back).
     """
+    from edge_service.supervisor import available_cpus
     from uavedge.keys import KeyError_, load_keyring
-    from uavedge.runtime import run
     from uavedge.stats import setup_logging
 
-    host_port = flags.hostport_flag(bind, "--bind")
-    assert host_port is not None
-    host, port = host_port
-    flags.choice(solver, "--solver", SOLVERS)
-    flags.in_range(horizon, "--horizon", 2, 200)
-    flags.in_range(rate, "--rate", 1.0, 100.0, "Hz")
-    flags.positive(idle_timeout, "--idle-timeout")
+    cfg = edge_config(ctx.params, given_flags(ctx))
+    if print_config:
+        typer.echo(json.dumps(to_json(cfg), sort_keys=True))
+        raise typer.Exit(0)
     flags.in_range(workers, "--workers", 0, 256)
-    flags.in_range(threads, "--threads", 0, 64)
-    flags.in_range(max_sessions, "--max-sessions", 1, 100_000)
-    flags.in_range(hello_rate, "--hello-rate", 0.01, 10_000.0, "Hz")
-    flags.in_range(hello_burst, "--hello-burst", 1, 100_000)
-    flags.choice(estimator, "--estimator", METHODS)
-    flags.in_range(lookahead, "--lookahead", 0.0, 1.0, "s")
     try:
         keyring = load_keyring(key_file)
     except KeyError_ as exc:
         flags.fail("--key-file", str(exc))
-    allowed = _allow_list(allow) if allow is not None else None
     setup_logging(log_level)
+    raise typer.Exit(_serve(cfg, keyring, workers or available_cpus(), key_file, bind, log_level))
 
-    from edge_service.server import EdgeConfig, serve
-    from edge_service.supervisor import available_cpus, supervise
 
-    cfg = EdgeConfig(
-        host=host,
-        port=port,
-        solver=solver,
-        horizon=horizon,
-        rate_hz=rate,
-        idle_timeout_s=idle_timeout,
-        threads=threads,
-        estimator=estimator,
-        lookahead_s=lookahead,
-        send_plan=not no_plan,
-        max_sessions=max_sessions,
-        hello_rate_hz=hello_rate,
-        hello_burst=hello_burst,
-        allow=allowed,
-    )
-    n_workers = workers or available_cpus()
+# ``edge serve``'s flags that describe the edge (its config); --bind, --key-file, --workers and --log-level place it
+CONFIG_PARAMS = frozenset(
+    ("solver", "horizon", "rate", "idle_timeout", "threads", "max_sessions", "hello_rate", "hello_burst", "allow")
+    + ("estimator", "lookahead", "no_plan")
+)
+FLAGS = {  # a config field -> its flag
+    "rate_hz": "--rate",
+    "idle_timeout_s": "--idle-timeout",
+    "lookahead_s": "--lookahead",
+    "send_plan": "--no-plan",
+    "hello_rate_hz": "--hello-rate",
+    "host": "--bind",
+    "port": "--bind",
+}
+
+
+def given_flags(ctx: typer.Context) -> set[str]:
+    """The parameters given on the command line (or in the environment), not left at their defaults."""
+    given = {"COMMANDLINE", "ENVIRONMENT"}
+    return {name for name in ctx.params if getattr(ctx.get_parameter_source(name), "name", None) in given}
+
+
+def edge_config(p: dict[str, Any], given: Collection[str] = ()) -> EdgeConfig:
+    """``edge serve``'s parameters ``p`` as the edge's config, checked once (each complaint names its flag). With
+    ``--config FILE`` the config is the file's and a config flag beside it is refused; --bind still places it."""
+    from edge_service.server import EdgeConfig
+
+    host_port = flags.hostport_flag(p["bind"], "--bind")
+    assert host_port is not None
+    if p["config"] is not None:
+        clash = sorted(set(given) & CONFIG_PARAMS)
+        if clash:
+            flags.fail("--" + clash[0].replace("_", "-"), "goes in the --config file, not beside it")
+        try:
+            data = json.loads(Path(p["config"]).read_text(encoding="utf-8"))
+            cfg = from_json(data, EdgeConfig)
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+            flags.fail("--config", f"{p['config']}: not a readable JSON edge config: {exc}")
+        except ConfigError as exc:
+            flags.fail("--config", f"{p['config']}: {exc}")
+        return dataclasses.replace(cfg, host=host_port[0], port=host_port[1])
+    try:
+        return EdgeConfig(
+            host=host_port[0],
+            port=host_port[1],
+            solver=p["solver"],
+            horizon=p["horizon"],
+            rate_hz=p["rate"],
+            idle_timeout_s=p["idle_timeout"],
+            threads=p["threads"],
+            estimator=p["estimator"],
+            lookahead_s=p["lookahead"],
+            send_plan=not p["no_plan"],
+            max_sessions=p["max_sessions"],
+            hello_rate_hz=p["hello_rate"],
+            hello_burst=p["hello_burst"],
+            allow=_allow_list(p["allow"]) if p["allow"] is not None else None,
+        )
+    except ConfigError as exc:
+        flags.fail(FLAGS.get(exc.field, "--" + exc.field.replace("_", "-")), exc.message)
+
+
+def config_from_argv(argv: Sequence[str]) -> tuple[EdgeConfig, set[str]]:
+    """``edge serve`` ARGV as the edge's config, exactly as ``edge serve`` builds it (a scenario's edge flags), and
+    the flags given; a typer.TyperException (a usage error naming the flag) if they cannot be used."""
+    command = typer.main.get_command(app)
+    command = getattr(command, "commands", {}).get("serve", command)  # a one-command app is that command
+    with command.make_context("serve", list(argv)) as ctx:
+        given = given_flags(ctx)
+        return edge_config(ctx.params, given), given
+
+
+def _serve(cfg: EdgeConfig, keyring: Keyring, n_workers: int, key_file: str | None, bind: str, log_level: str) -> int:
+    """Serve ``cfg`` with one process or ``n_workers`` under a supervisor; the exit code."""
+    from edge_service.server import serve
+    from edge_service.supervisor import supervise
+    from uavedge.runtime import run
 
     def ready(bound: tuple[str, int], pids: list[int]) -> None:
         h, p = bound
         shown = f"[{h}]:{p}" if ":" in h else f"{h}:{p}"
-        event = {"event": "ready", "service": "edge", "bind": shown, "solver": solver, "horizon": horizon}
-        event.update(rate_hz=rate, workers=n_workers, pids=pids, fleet_keys=keyring.fleet)
+        event = {"event": "ready", "service": "edge", "bind": shown, "solver": cfg.solver, "horizon": cfg.horizon}
+        event.update(rate_hz=cfg.rate_hz, workers=n_workers, pids=pids, fleet_keys=keyring.fleet)
         sys.stderr.write(json.dumps(event) + "\n")
         sys.stderr.flush()
 
@@ -147,14 +212,13 @@ def serve_command(
         if n_workers == 1:
             server = run(serve(keyring, cfg, lambda bound: ready(bound, [os.getpid()])))
             server.stats.emit(**server.stats_extra(), workers=1)
-            return
+            return 0
         stats = run(supervise(cfg, n_workers, key_file, ready, log_level=log_level))
     except OSError as exc:
         flags.fail("--bind", f"cannot listen on {bind}: {exc.strerror or exc}")
     sys.stderr.write(json.dumps(stats) + "\n")
     sys.stderr.flush()
-    if "error" in stats:
-        raise typer.Exit(1)
+    return 1 if "error" in stats else 0
 
 
 def _allow_list(path: str) -> frozenset[str]:

@@ -30,7 +30,8 @@ from typing import Any
 
 import numpy as np
 
-from edge_service.control import Controller, ControllerFactory, Solution, horizon_refs
+from edge_service.control import SOLVERS, Controller, ControllerFactory, Solution, horizon_refs
+from edge_service.estimator import METHODS
 from edge_service.session import (
     Admission,
     AdmissionConfig,
@@ -44,6 +45,7 @@ from edge_service.session import (
     cold_start_state,
 )
 from uavedge.arrays import Addr
+from uavedge.configs import ConfigError, check_choice, check_positive, check_range
 from uavedge.keys import Keyring
 from uavedge.params import CRAZYFLIE, MPC_DT_S, MPC_HORIZON, VehicleParams
 from uavedge.stats import Stats
@@ -51,6 +53,7 @@ from uavedge.wire import (
     BYE,
     COMMAND,
     HELLO,
+    MAX_UAV_ID_LEN,
     STATE,
     STATUS_FAILED,
     STATUS_OK,
@@ -124,6 +127,22 @@ class CoreConfig:
     hello_rate_hz: float = 2.0  # hellos per second per source address, after a burst of
     hello_burst: int = 5
     allow: frozenset[str] | None = None  # the uav_ids allowed a session (None: any)
+
+    def __post_init__(self) -> None:
+        """Each setting checked once (a ConfigError names the field; ``edge serve`` maps it to its flag)."""
+        check_choice(self.solver, "solver", SOLVERS)
+        check_range(self.horizon, "horizon", 2, 200)
+        check_range(self.rate_hz, "rate_hz", 1.0, 100.0, "Hz")
+        check_positive(self.idle_timeout_s, "idle_timeout_s")
+        check_choice(self.estimator, "estimator", METHODS)
+        check_range(self.lookahead_s, "lookahead_s", 0.0, 1.0, "s")
+        check_positive(self.max_state_age_s, "max_state_age_s")
+        check_range(self.max_sessions, "max_sessions", 1, 100_000)
+        check_range(self.hello_rate_hz, "hello_rate_hz", 0.01, 10_000.0, "Hz")
+        check_range(self.hello_burst, "hello_burst", 1, 100_000)
+        for uav_id in self.allow or ():
+            if not 0 < len(uav_id) <= MAX_UAV_ID_LEN or any(c.isspace() for c in uav_id):
+                raise ConfigError("allow", f"not a uav_id (1-{MAX_UAV_ID_LEN} characters, no spaces): {uav_id!r}")
 
     def admission(self) -> AdmissionConfig:
         return AdmissionConfig(self.max_sessions, self.hello_rate_hz, self.hello_burst, self.allow)

@@ -35,6 +35,7 @@ from edge_service.builds import shared_build
 from edge_service.control import Controller, ControllerFactory, Solution
 from edge_service.core import CoreConfig, EdgeCore, Job, Send, SetupJob, SolveJob
 from uavedge.arrays import Addr
+from uavedge.configs import check_range
 from uavedge.keys import Keyring
 from uavedge.runtime import on_stop_signals
 from uavedge.stats import RateLimitedLog
@@ -52,6 +53,11 @@ class EdgeConfig(CoreConfig):
     host: str = "127.0.0.1"
     port: int = 0
     threads: int = 0  # solver threads, 0: AUTO_THREADS
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        check_range(self.port, "port", 0, 65535)
+        check_range(self.threads, "threads", 0, 64)
 
 
 def _run_setup(job: SetupJob, factory: ControllerFactory) -> tuple[Controller, Solution, float]:

@@ -46,6 +46,7 @@ from typing import Any
 
 from edge_service import steering
 from edge_service.server import EdgeConfig
+from uavedge.events import parse_event
 from uavedge.runtime import on_stop_signals
 
 log = logging.getLogger("uavedge.edge.supervisor")
@@ -282,11 +283,10 @@ class Supervisor:
 
     async def _read(self, i: int, inc: _Incarnation, reader: asyncio.StreamReader) -> None:
         while line := await reader.readline():
-            try:
-                event = json.loads(line)
-            except ValueError:
+            event = parse_event(line)
+            if event is None:
                 continue
-            kind = event.get("event")
+            kind = event["event"]
             if kind == "ready":
                 inc.ready = True
                 self._ready[i].set()

@@ -96,7 +96,8 @@ BENCH_SECONDS = {"circle": 30.0, "figure8": 30.0, "obstacles": 55.0}  # obstacle
 def bench_mpc(solvers: list[str], horizon: int, seconds: float | None, mission_name: str = "circle") -> dict[str, Any]:
     from edge_service.builds import controller_factory
     from edge_service.control import FAST, REFERENCE
-    from uavedge.missions import keepout_depth, load_mission
+    from uavedge.mission_file import load_mission
+    from uavedge.missions import keepout_depth
 
     mission = load_mission(mission_name)
     seconds = seconds if seconds is not None else BENCH_SECONDS.get(mission_name, 30.0)
@@ -135,7 +136,7 @@ def bench_mpc(solvers: list[str], horizon: int, seconds: float | None, mission_n
     return out
 
 
-def format_mpc(r: dict) -> str:
+def format_mpc(r: dict[str, Any]) -> str:
     lines = [
         f"closed-loop {r['mission']}, N = {r['horizon']}, {r['seconds']:.0f} s, load avg {r['load_avg'][0]:.2f} "
         f"on {r['cpus']} CPUs (times exclude the cold start)",
@@ -176,8 +177,8 @@ async def _drive(
 ) -> dict[str, Any]:
     """M real agents (the agent's own UDP shell and core) against the edge on 127.0.0.1:``port``; with ``pids``,
     the CPU those processes spend in the measurement window too."""
-    from uav_agent.agent import AgentConfig
     from uav_agent.client import run_agent
+    from uav_agent.config import AgentConfig
     from uavedge.missions import by_name
 
     rate = 1.0 / MPC_DT_S
@@ -313,7 +314,7 @@ def bench_edge(
     warmup: float = 2.0,
     workers: int = 1,
     threads: int | None = None,
-) -> dict:
+) -> dict[str, Any]:
     """One run: a fresh `uavedge edge serve --workers W` subprocess, M clients, ``seconds`` measured after
     ``warmup``. The edge's CPU per command is measured from /proc over the measurement window (every edge
     process: the supervisor and its workers, all threads) against the commands the clients received in it; the
@@ -376,7 +377,7 @@ def bench_edge(
 
 def compare_workers(
     uavs: int, seconds: float, solver: str, horizon: int, workers: list[int], threads: int | None = None
-) -> dict:
+) -> dict[str, Any]:
     """The same fleet against ``edge serve --workers W`` for each W, one after the other, in this invocation."""
     runs = [bench_edge(uavs, seconds, solver, horizon, workers=w, threads=threads) for w in workers]
     return {"uavs": uavs, "compare_workers": workers, "runs": runs}
@@ -384,14 +385,14 @@ def compare_workers(
 
 def find_max_uavs(
     seconds: float, solver: str, horizon: int, max_uavs: int, workers: int = 1, threads: int | None = None
-) -> dict:
+) -> dict[str, Any]:
     """Largest M with < 1% missed deadlines: grow by doubling from 20 (or shrink), then bisect."""
-    runs: dict[int, dict] = {}
+    runs: dict[int, dict[str, Any]] = {}
 
     def ok(m: int) -> bool:
         if m not in runs:
             runs[m] = bench_edge(m, seconds, solver, horizon, workers=workers, threads=threads)
-        return runs[m]["meets_target"]
+        return bool(runs[m]["meets_target"])
 
     lo, hi = 0, None
     m = min(20, max_uavs)
@@ -424,7 +425,7 @@ def find_max_uavs(
     }
 
 
-def format_edge(r: dict) -> str:
+def format_edge(r: dict[str, Any]) -> str:
     runs = r.get("runs", [r])
     lines = [
         f"{'W':>3} {'UAVs':>5} {'cmd/s':>8} {'missed':>8} {'solve p50':>10} {'solve p99':>10} {'lat p50':>8} "
@@ -474,11 +475,11 @@ def bench_lab(
 ) -> dict[str, Any]:
     """The virtual-time lab's speed: one whole run (its wall time and CPU time against the mission's length,
     in this process, on one core), then the same small sweep at each ``jobs``, side by side."""
+    from experiments.config import run_config
     from experiments.lab import run_virtual
-    from experiments.runner import RunConfig
-    from experiments.sweep import RunSpec, run_sweep
+    from experiments.sweep import run_sweep, specs_for
 
-    cfg = RunConfig(profile=profile, policy=policy, seed=1, plots=False)
+    cfg = run_config(profile, policy=policy, seed=1, plots=False)
     w0, c0 = time.perf_counter(), time.process_time()
     s = run_virtual(cfg, write=False)
     wall, cpu = time.perf_counter() - w0, time.process_time() - c0
@@ -496,7 +497,7 @@ def bench_lab(
         "cpus": os.cpu_count(),
         "load_avg": list(os.getloadavg()),
     }
-    specs = [RunSpec("blackout", "resilient", "circle", seed) for seed in range(1, sweep_runs + 1)]
+    specs = specs_for(["blackout"], ["resilient"], ["circle"], sweep_runs)
     for j in jobs:
         r = run_sweep(specs, jobs=j)
         out["sweep"].append({"jobs": j, "runs": len(specs), "wall_s": r["wall_s"], "runs_per_s": r["runs_per_s"]})

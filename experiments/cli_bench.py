@@ -33,7 +33,7 @@ def bench_mpc_command(
     as_json: bool = typer.Option(False, "--json", help="Print one JSON object instead of a table."),
 ) -> None:
     """Solve times (median, p99, max) and tracking RMSE of each solver, same closed loop, same process."""
-    from uavedge.missions import load_mission
+    from uavedge.mission_file import load_mission
 
     flags.in_range(horizon, "--horizon", 2, 200)
     try:

@@ -6,13 +6,17 @@ import json
 import os
 import time
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import typer
 
 from netem_profiles.profile import Profile
 from uav_agent.peers import MAX_EDGES
 from uavedge import flags
+from uavedge.configs import ConfigError
+
+if TYPE_CHECKING:
+    from experiments.config import RunConfig
 
 app = typer.Typer(no_args_is_help=True, add_completion=False, pretty_exceptions_enable=False)
 
@@ -32,7 +36,7 @@ def _check_common(
 ) -> None:
     from uav_agent.fallback import FALLBACKS
     from uav_agent.switch import POLICIES
-    from uavedge.missions import load_mission
+    from uavedge.mission_file import load_mission
 
     try:
         load_mission(mission)
@@ -83,18 +87,6 @@ def _check_plant(plant: str) -> str:
     return flags.choice(plant, "--plant", PLANTS)
 
 
-def _extra_args(wind: str | None, gust: float | None, agent_arg: list[str]) -> tuple[str, ...]:
-    """Agent flags that come after the plant's own (so --gust overrides the plant's gusts)."""
-    out: list[str] = []
-    if wind is not None:
-        out += ["--wind", wind]
-    if gust is not None:
-        out += ["--gust", f"{flags.positive(gust, '--gust', allow_zero=True):g}"]
-    for a in agent_arg:
-        out += a.split()
-    return tuple(out)
-
-
 _PLANT = typer.Option(
     "realistic",
     "--plant",
@@ -112,6 +104,9 @@ _EDGES = typer.Option(
     "--edges",
     help="Redundant edges, each with its own link (the profile's, own random streams): the agent sends each "
     "state to each and applies the freshest command (uav fly --edge A --edge B). Virtual time only.",
+)
+_POLICY_FILE = typer.Option(
+    None, "--policy-file", help="A policy file (TOML: name and [parameters], as `scenario tune` writes it)."
 )
 _KILL_EDGE = typer.Option(
     [], "--kill-edge", help="I@T: edge I (0-based) dies for good at mission second T (SIGKILL). Virtual; repeatable."
@@ -170,6 +165,7 @@ def run_command(
     solve_time: str = _SOLVE_TIME,
     edges: int = _EDGES,
     kill_edge: list[str] = _KILL_EDGE,
+    policy_file: Path | None = _POLICY_FILE,
 ) -> None:
     """Fly one scenario: edge serve, netem relay and uav fly as separate processes over loopback UDP (or, with
     --virtual, the same parts in virtual time).
@@ -177,16 +173,16 @@ def run_command(
     Writes telemetry.csv, the three logs, summary.json and plots/ to the run folder and prints a summary.
     Exits 0 if every process exited cleanly, 1 if not, 130 if interrupted.
     """
-    from experiments.runner import RunConfig, run_sync, summary_table
+    from experiments.runner import run_sync, summary_table
 
     _check_common(mission, duration, [policy], fallback)
-    st = _solve_time(solve_time)
-    _profile_or_exit(profile)
     flags.positive(start_delay, "--start-delay", allow_zero=True)
     n_edges, kills = _edges_flags(edges, kill_edge, virtual)
-    cfg = RunConfig(
-        profile=profile,
+    cfg = _run_config(
+        profile,
+        virtual=virtual,
         policy=policy,
+        policy_file=policy_file,
         mission=mission,
         duration_s=duration,
         seed=seed,
@@ -196,29 +192,48 @@ def run_command(
         start_delay_s=start_delay,
         plots=not no_plots,
         plant=_check_plant(plant),
-        agent_args=_extra_args(wind, gust, agent_arg),
-        edge_args=tuple(w for a in edge_arg for w in a.split()),
+        wind=wind,
+        gust=gust,
+        agent_args=_split(agent_arg),
+        edge_args=_split(edge_arg),
         edges=n_edges,
         kill_edges=kills,
+        solve_time=_solve_time(solve_time),
     )
-    if virtual:
-        summary = _run_virtual(cfg, st, quiet)
-    else:
-        summary = run_sync(cfg, progress=not quiet)
+    summary = _run_virtual(cfg, quiet) if virtual else run_sync(cfg, progress=not quiet)
     typer.echo(summary_table(summary))
     if summary.get("interrupted"):
         raise typer.Exit(130)
     raise typer.Exit(0 if summary.get("ok") else 1)
 
 
-def _run_virtual(cfg: Any, solve_time: float | str, quiet: bool) -> dict[str, Any]:
+def _split(args: list[str]) -> tuple[str, ...]:
+    """Quoted repeatable flags ('--dwell 2') as one argv."""
+    return tuple(w for a in args for w in a.split())
+
+
+def _run_config(profile: str, *, virtual: bool, **kw: Any) -> RunConfig:
+    """:func:`experiments.config.run_config`, its complaints as usage errors naming the flag."""
+    from experiments.config import run_config
+    from netem_profiles.profile import ProfileError
+
+    try:
+        return run_config(profile, virtual=virtual, **kw)
+    except ProfileError as exc:
+        flags.fail("PROFILE", str(exc))
+    except typer.TyperException as exc:
+        hint = getattr(exc, "param_hint", None)
+        flags.fail(hint if isinstance(hint, str) else "--agent-arg/--edge-arg", exc.format_message())
+    except ConfigError as exc:
+        flags.fail("--" + exc.field.replace("_", "-"), exc.message)
+
+
+def _run_virtual(cfg: RunConfig, quiet: bool) -> dict[str, Any]:
     from experiments.lab import run_virtual
     from experiments.progress import Display, ProgressTracker
 
-    if cfg.agent_args or cfg.edge_args:
-        flags.fail("--virtual", "--agent-arg, --edge-arg, --wind and --gust are not available in virtual time yet")
     display = Display(not quiet)
-    tracker = ProgressTracker(cfg.duration_s or _profile_or_exit(cfg.profile).duration_s)
+    tracker = ProgressTracker(cfg.duration_s)
     rows = [0]
 
     def progress(row: dict[str, Any]) -> None:
@@ -227,7 +242,7 @@ def _run_virtual(cfg: Any, solve_time: float | str, quiet: bool) -> dict[str, An
             tracker.last = {k: str(v) for k, v in row.items()}
             display.show(tracker.line(), time.monotonic())
 
-    summary = run_virtual(cfg, solve_time=solve_time, progress=progress)
+    summary = run_virtual(cfg, progress=progress)
     display.done()
     return summary
 
@@ -316,34 +331,22 @@ def compare_command(
     for p in profile:
         _profile_or_exit(p, "--profile")
     out_dir = out or Path("runs") / f"{time.strftime('%Y%m%d-%H%M%S')}-compare"
+    kw: dict[str, Any] = {
+        "duration_s": duration,
+        "mission": mission,
+        "solver": solver,
+        "plant": _check_plant(plant),
+        "wind": wind,
+        "gust": gust,
+        "agent_args": _split(agent_arg),
+        "edge_args": _split(edge_arg),
+    }
+    combos = combinations(list(profile), list(policy), names)
+    _run_config(combos[0][0], virtual=virtual, policy=combos[0][1], **kw)  # every flag checked before a run starts
     if virtual:
-        _compare_virtual(
-            combinations(list(profile), list(policy), names),
-            seeds,
-            out_dir,
-            mission,
-            duration,
-            _check_plant(plant),
-            _solve_time(solve_time),
-            jobs,
-            quiet,
-            wind,
-            gust,
-            agent_arg,
-            edge_arg,
-        )
+        _compare_virtual(combos, seeds, out_dir, jobs, quiet, solve_time=_solve_time(solve_time), **kw)
     rows = run_compare(
-        combinations(list(profile), list(policy), names),
-        seeds,
-        out_dir,
-        duration_s=duration,
-        mission=mission,
-        solver=solver,
-        progress=not quiet,
-        plant=_check_plant(plant),
-        agent_args=_extra_args(wind, gust, agent_arg),
-        edge_args=tuple(w for a in edge_arg for w in a.split()),
-        on_result=lambda s: typer.echo(summary_table(s) + "\n"),
+        combos, seeds, out_dir, progress=not quiet, on_result=lambda s: typer.echo(summary_table(s) + "\n"), **kw
     )
     typer.echo(to_markdown(rows))
     typer.echo(f"tables: {out_dir / 'compare.md'}, {out_dir / 'compare.csv'}")
@@ -351,24 +354,13 @@ def compare_command(
 
 
 def _compare_virtual(
-    combos: list[tuple[str, str]],
-    seeds: int,
-    out_dir: Path,
-    mission: str,
-    duration: float | None,
-    plant: str,
-    solve_time: float | str,
-    jobs: int,
-    quiet: bool,
-    *unsupported: Any,
+    combos: list[tuple[str, str]], seeds: int, out_dir: Path, jobs: int, quiet: bool, **kw: Any
 ) -> None:
     from experiments.progress import Display
-    from experiments.sweep import RunSpec, run_sweep, to_markdown, write_outputs
+    from experiments.sweep import run_sweep, to_markdown, write_outputs
 
-    if any(unsupported):
-        flags.fail("--virtual", "--wind, --gust, --agent-arg and --edge-arg are not available in virtual time yet")
     specs = [
-        RunSpec(p, q, mission, s, duration_s=duration, plant=plant, solve_time=solve_time)
+        _run_config(p, virtual=True, policy=q, seed=s, plots=False, **kw)
         for p, q in combos
         for s in range(1, seeds + 1)
     ]
@@ -418,9 +410,14 @@ def summarize_command(
     """Write summary.json for a run whose services were started by something else (docker compose): the same
     summary and target checks as `scenario run`, from the telemetry and the services' logs. Exits 0 if ok."""
     from experiments.results import collect_service_logs, write_run_summary
+    from uavedge.mission_file import load_mission
 
     prof = _profile_or_exit(profile, "--profile")
     flags.positive(duration, "--duration")
+    try:
+        mission_obj = load_mission(mission)
+    except ValueError as exc:
+        flags.fail("--mission", str(exc))
     exit_codes, counters, errors = collect_service_logs(run_dir, exits, COMPOSE_SERVICES)
     summary = write_run_summary(
         run_dir,
@@ -428,6 +425,7 @@ def summarize_command(
         profile_name=profile,
         policy=policy,
         mission=mission,
+        mission_obj=mission_obj,
         duration=duration,
         seed=seed,
         counters=counters,
@@ -470,6 +468,13 @@ def sweep_command(
     quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
     edges: int = _EDGES,
     kill_edge: list[str] = _KILL_EDGE,
+    policy_file: list[Path] = typer.Option(
+        [], "--policy-file", help="A policy file to fly beside the --policy ones (repeatable; its name is its label)."
+    ),
+    wind: str | None = _WIND,
+    gust: float | None = _GUST,
+    agent_arg: list[str] = _AGENT_ARG,
+    edge_arg: list[str] = _EDGE_ARG,
 ) -> None:
     """Every profile x policy x mission for N seeds in virtual time, in parallel: the mean and 95 % bootstrap
     confidence interval of each metric per combination, and the share of runs that met the targets.
@@ -490,18 +495,24 @@ def sweep_command(
         flags.fail("--scheduler", f"expected tcp://HOST:PORT, got {scheduler!r}")
     st = _solve_time(solve_time)
     n_edges, kills = _edges_flags(edges, kill_edge)
-    specs = specs_for(
-        list(profile),
-        list(policy),
-        list(mission),
-        seeds,
-        duration_s=duration,
-        plant=_check_plant(plant),
-        solve_time=st,
-        fallback=fallback,
-        edges=n_edges,
-        kill_edges=kills,
-    )
+    kw: dict[str, Any] = {
+        "duration_s": duration,
+        "plant": _check_plant(plant),
+        "solve_time": st,
+        "fallback": fallback,
+        "edges": n_edges,
+        "kill_edges": kills,
+        "wind": wind,
+        "gust": gust,
+        "agent_args": _split(agent_arg),
+        "edge_args": _split(edge_arg),
+    }
+    policies = list(policy) + [str(f) for f in policy_file]
+    _run_config(profile[0], virtual=True, policy=policies[0], mission=mission[0], **kw)  # usage errors first
+    try:
+        specs = specs_for(list(profile), policies, list(mission), seeds, **kw)
+    except ConfigError as exc:
+        flags.fail("--policy-file", str(exc))
     n_jobs = jobs or os.cpu_count() or 1
     display = Display(not quiet)
     t0 = time.monotonic()

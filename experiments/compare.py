@@ -10,7 +10,7 @@ from __future__ import annotations
 import csv
 import io
 import math
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from pathlib import Path
 from typing import Any
 
@@ -166,35 +166,20 @@ def run_compare(
     seeds: int,
     out_dir: str | Path,
     *,
-    duration_s: float | None = None,
-    mission: str = "circle",
-    solver: str | None = None,
     progress: bool = True,
-    on_result=None,
-    plant: str = "realistic",
-    agent_args: tuple[str, ...] = (),
-    edge_args: tuple[str, ...] = (),
+    on_result: Callable[[dict[str, Any]], None] | None = None,
+    **flags: Any,
 ) -> list[dict[str, Any]]:
     """Run every (profile, policy) for seeds 1..N one after another, rewriting the tables after each run."""
-    from experiments.runner import RunConfig, run_sync
+    from experiments.config import run_config
+    from experiments.runner import run_sync
 
     out = Path(out_dir)
     rows: list[dict[str, Any]] = []
     for prof, pol in combos:
         for seed in range(1, seeds + 1):
             run_dir = out / f"{Path(prof).stem}-{pol}-s{seed}"
-            cfg = RunConfig(
-                profile=prof,
-                policy=pol,
-                mission=mission,
-                duration_s=duration_s,
-                seed=seed,
-                out_dir=run_dir,
-                solver=solver,
-                plant=plant,
-                agent_args=tuple(agent_args),
-                edge_args=tuple(edge_args),
-            )
+            cfg = run_config(prof, policy=pol, seed=seed, out_dir=run_dir, **flags)
             summary = run_sync(cfg, progress=progress)
             rows.append(row_from_summary(summary))
             write_tables(rows, out)

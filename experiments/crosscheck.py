@@ -59,29 +59,20 @@ def run_crosscheck(
     on_run: Callable[[str, int, dict[str, Any]], None] | None = None,
 ) -> dict[str, Any]:
     """K real runs then K virtual runs of seeds 1..K (each into ``out_dir/{real,virtual}-sN``)."""
+    from experiments.config import run_config
     from experiments.lab import run_virtual
-    from experiments.runner import RunConfig, run_sync
+    from experiments.runner import run_sync
 
     real, virtual = [], []
     for seed in range(1, seeds + 1):
-
-        def cfg(kind: str, seed: int = seed) -> RunConfig:
-            return RunConfig(
-                profile=profile,
-                policy=policy,
-                mission=mission,
-                duration_s=duration_s,
-                seed=seed,
-                plant=plant,
-                plots=False,
-                out_dir=out_dir / f"{kind}-s{seed}",
-            )
-
-        s = run_sync(cfg("real"), progress=progress)
+        cfg = run_config(
+            profile, policy=policy, mission=mission, duration_s=duration_s, seed=seed, plant=plant, plots=False
+        )
+        s = run_sync(cfg.replace(out_dir=out_dir / f"real-s{seed}"), progress=progress)
         real.append({"seed": seed, "ok": s["ok"], **metrics_of(s)})
         if on_run is not None:
             on_run("real", seed, s)
-        v = run_virtual(cfg("virtual"), solve_time=solve_time)
+        v = run_virtual(cfg.replace(out_dir=out_dir / f"virtual-s{seed}", solve_time=solve_time))
         virtual.append({"seed": seed, "ok": v["ok"], **metrics_of(v)})
         if on_run is not None:
             on_run("virtual", seed, v)

@@ -14,8 +14,10 @@ and ``sinr_db(t)``.
 
 from __future__ import annotations
 
+import dataclasses
 import heapq
 import itertools
+import json
 import math
 import random
 import time
@@ -29,8 +31,10 @@ import numpy as np
 from edge_service.builds import controller_factory
 from edge_service.control import ControllerFactory
 from edge_service.core import CoreConfig, EdgeCore, Job, SetupJob
+from experiments.config import RunConfig, SolveTime, default_out_dir
 from netem_profiles.engine import Verdict
-from uav_agent.agent import AgentConfig, AgentCore
+from uav_agent.agent import AgentCore
+from uav_agent.config import AgentConfig
 from uavedge import modem_feed
 from uavedge.arrays import Vec
 from uavedge.telemetry import Mode, Reason
@@ -38,8 +42,8 @@ from uavedge.telemetry import Mode, Reason
 
 class Link(Protocol):
     """Both directions of one UAV's link, at profile time ``t`` (seconds; negative before the origin): the
-    verdict's departures (empty: lost), and the SINR the modem feed reports. The real one is
-    :class:`netem_profiles.link.ProfileLink` (the relay's semantics); :class:`PhaseLink` is a unit-test model."""
+    verdict's departures (empty: lost), and the SINR the modem feed reports. The one implementation is
+    :class:`netem_profiles.link.ProfileLink` (the relay's semantics, from a profile)."""
 
     def uplink(self, t: float, size: int) -> Verdict: ...
 
@@ -48,90 +52,12 @@ class Link(Protocol):
     def sinr_db(self, t: float) -> float | None: ...
 
 
-@dataclass(frozen=True)
-class Phase:
-    """Link conditions from ``start`` to ``end`` (profile seconds). Delays in seconds, loss in [0, 1].
-    ``up_ramp`` grows the uplink delay by that many seconds per second after ``start`` (a filling queue),
-    capped at ``up_cap``."""
+def nominal_link(seed: int | str = 0) -> Link:
+    """The shipped ``nominal`` profile's link."""
+    from netem_profiles.link import ProfileLink
+    from netem_profiles.profile import load_profile
 
-    start: float = 0.0
-    end: float = math.inf
-    up_delay: float = 0.004
-    down_delay: float = 0.004
-    up_jitter: float = 0.001
-    down_jitter: float = 0.001
-    up_loss: float = 0.0
-    down_loss: float = 0.0
-    sinr_db: float | None = 20.0
-    up_ramp: float = 0.0
-    up_cap: float = 0.84
-
-
-@dataclass
-class PhaseLink:
-    """A simple seeded link of phases (a unit-test model; profiles have netem's exact semantics)."""
-
-    default: Phase = field(default_factory=Phase)
-    phases: list[Phase] = field(default_factory=list)
-    seed: int = 0
-
-    def __post_init__(self) -> None:
-        self.rng = random.Random(self.seed)
-
-    def at(self, t: float) -> Phase:
-        for ph in self.phases:
-            if ph.start <= t < ph.end:
-                return ph
-        return self.default
-
-    def uplink(self, t: float, size: int) -> Verdict:
-        ph = self.at(t)
-        if self.rng.random() < ph.up_loss:
-            return Verdict([], "loss")
-        ramp = min(ph.up_ramp * (t - ph.start), ph.up_cap) if ph.up_ramp else 0.0
-        return Verdict([t + max(0.0, ph.up_delay + ramp + self.rng.gauss(0.0, ph.up_jitter))])
-
-    def downlink(self, t: float, size: int) -> Verdict:
-        ph = self.at(t)
-        if self.rng.random() < ph.down_loss:
-            return Verdict([], "loss")
-        return Verdict([t + max(0.0, ph.down_delay + self.rng.gauss(0.0, ph.down_jitter))])
-
-    def sinr_db(self, t: float) -> float | None:
-        return self.at(t).sinr_db
-
-
-def nominal() -> PhaseLink:
-    return PhaseLink()
-
-
-def blackout(start: float = 10.0, end: float = 13.0) -> PhaseLink:
-    return PhaseLink(phases=[Phase(start, end, up_loss=1.0, down_loss=1.0)])
-
-
-def sinr_dips(
-    dips: tuple[tuple[float, float], ...] = ((10.0, 14.0), (24.0, 28.0), (38.0, 42.0)), low: float = 2.0
-) -> PhaseLink:
-    return PhaseLink(phases=[Phase(a, b, sinr_db=low) for a, b in dips])
-
-
-def congestion(start: float = 18.5, end: float = 38.5) -> PhaseLink:
-    """Like the paper-latency profile: uplink queue builds 0.2 s/s to 0.84 s, some loss; downlink degrades."""
-    return PhaseLink(
-        phases=[Phase(start, end, up_ramp=0.2, up_loss=0.03, down_delay=0.06, down_jitter=0.04, down_loss=0.05)]
-    )
-
-
-def flapping(start: float = 10.0, end: float = 40.0, on: float = 0.6, off: float = 0.6) -> PhaseLink:
-    """Blackouts of ``on`` seconds every ``on + off`` seconds (bursty loss)."""
-    phases, s = [], start
-    while s < end:
-        phases.append(Phase(s, s + on, up_loss=1.0, down_loss=1.0))
-        s += on + off
-    return PhaseLink(phases=phases)
-
-
-SolveTime = float | str  # seconds, or "measured" (the solve's CPU time)
+    return ProfileLink(load_profile("nominal"), seed)
 
 
 @dataclass
@@ -170,14 +96,26 @@ class _Edge:
 
 @dataclass
 class _Lab:
-    """The event loop of one virtual run."""
+    """The event loop of one virtual run: a heap of (virtual time, order, kind, data) events, one handler per
+    kind (:meth:`run`). Virtual time ``s`` is seconds from the start; the agent's clock is ``s + agent_offset``,
+    the edges' ``s + edge_offset``, mission (and profile) time ``s - warmup``."""
 
     agent: AgentCore
+    edges: list[_Edge]
+    key: bytes
+    edge_cfg: CoreConfig
+    factory: ControllerFactory
     warmup: float
     agent_offset: float
     edge_offset: float
+    solve_s: SolveTime
+    setup_s: float
+    edge_stalls: tuple[tuple[float, float], ...]
+    on_row: Callable[[dict[str, Any]], None] | None
+    sinr_link: Link
     events: list[tuple[float, int, str, Any]] = field(default_factory=list)
     order: Any = field(default_factory=itertools.count)
+    rows: list[dict[str, Any]] = field(default_factory=list)
 
     def push(self, s: float, kind: str, data: Any = None) -> None:
         heapq.heappush(self.events, (s, next(self.order), kind, data))
@@ -191,6 +129,118 @@ class _Lab:
         t = s - self.warmup
         for dep in edge.link.downlink(t, len(data)).departures:
             self.push(max(dep + self.warmup, s), "to_agent", (edge.index, data))
+
+    def run(self, end: float) -> None:
+        """Every event up to virtual time ``end``, in time order (ties in the order they were pushed)."""
+        handlers: dict[str, Callable[[float, Any], None]] = {
+            "agent": self._agent,
+            "to_edge": self._to_edge,
+            "edge_wake": self._edge_wake,
+            "setup_done": self._edge_result,
+            "solved": self._edge_result,
+            "to_agent": self._to_agent,
+            "sinr": self._sinr,
+        }
+        while self.events:
+            s, _, kind, data = heapq.heappop(self.events)
+            if s > end + 1e-9:
+                break
+            self._life(s)
+            handlers[kind](s, (kind, data) if kind in ("setup_done", "solved") else data)
+
+    # -- the edges: their life, their wakeups, their jobs ---------------------------------------------------
+    def _life(self, s: float) -> None:
+        """Kill an edge entering its dead window, restart one leaving it (a new process: new epoch, no session)."""
+        t_m = s - self.warmup
+        for e in self.edges:
+            if e.down is None:
+                continue
+            dead = e.down[0] <= t_m < e.down[1]
+            if e.core is not None and dead:
+                e.last_stats = e.core.stats.as_dict(**e.core.stats_extra())
+                e.core, e.generation, e.wake = None, e.generation + 1, None
+            elif e.core is None and not dead:
+                e.core = EdgeCore(self.key, self.edge_cfg, now=s + self.edge_offset)
+
+    def _schedule(self, e: _Edge, s: float) -> None:
+        if e.core is None:
+            return
+        w = e.core.next_wakeup()
+        if w is None:
+            return
+        ws = max(s, w - self.edge_offset)
+        if e.wake is None or ws < e.wake - 1e-12:
+            e.wake = ws
+            self.push(ws, "edge_wake", (e.index, e.generation))
+
+    def _jobs(self, e: _Edge, s: float, jobs: list[Job]) -> None:
+        for job in jobs:
+            if isinstance(job, SetupJob):
+                controller_obj, _ = job.run(self.factory)
+                self.push(s + self.setup_s, "setup_done", (e.index, e.generation, job, controller_obj))
+                continue
+            t0 = time.process_time()
+            sol = job.run()
+            cpu = time.process_time() - t0
+            dt = cpu if self.solve_s == "measured" else float(self.solve_s)
+            t_m = s - self.warmup
+            for a, b in self.edge_stalls:
+                if a <= t_m < b:
+                    dt = max(dt, b - t_m)
+            self.push(s + dt, "solved", (e.index, e.generation, job, sol, dt * 1e3))
+
+    # -- the handlers ---------------------------------------------------------------------------------------
+    def _agent(self, s: float, _: Any) -> None:
+        agent, now = self.agent, s + self.agent_offset
+        if agent.done(now):  # the flight is over: the agent says bye and stops, as its shell does
+            for e in self.edges:
+                self.up(e, s, agent.bye(now))
+            return
+        out, row = agent.step(now)
+        for i, d in out:
+            self.up(self.edges[i], s, d)
+        if row is not None and row["t"] >= 0:
+            self.rows.append(row)
+            if self.on_row is not None:
+                self.on_row(row)
+        cfg = agent.cfg
+        self.push(s + 1.0 / max(cfg.sensor_rate, cfg.control_rate), "agent")
+
+    def _to_edge(self, s: float, data: tuple[int, bytes]) -> None:
+        e = self.edges[data[0]]
+        if e.core is not None:
+            for send in e.core.on_datagram(data[1], "uav", s + self.edge_offset):
+                self.down(e, s, send.data)
+            self._schedule(e, s)
+
+    def _edge_wake(self, s: float, data: tuple[int, int]) -> None:
+        e = self.edges[data[0]]
+        if e.core is not None and data[1] == e.generation:
+            e.wake = None
+            self._jobs(e, s, e.core.due(s + self.edge_offset))
+            self._schedule(e, s)
+
+    def _edge_result(self, s: float, event: tuple[str, Any]) -> None:
+        kind, (i, gen, job, *rest) = event
+        e = self.edges[i]
+        if e.core is None or gen != e.generation:
+            return  # a dead or restarted process's result: lost with it
+        if kind == "setup_done":
+            sends = e.core.on_setup(job, rest[0], s + self.edge_offset)
+        else:
+            sends = e.core.on_solution(job, rest[0], rest[1], s + self.edge_offset)
+        for send in sends:
+            self.down(e, s, send.data)
+        self._schedule(e, s)
+
+    def _to_agent(self, s: float, data: tuple[int, bytes]) -> None:
+        self.agent.on_datagram(data[1], s + self.agent_offset, edge=data[0])
+
+    def _sinr(self, s: float, _: Any) -> None:
+        if self.agent.cfg.sinr_enabled:
+            sinr = self.sinr_link.sinr_db(s - self.warmup)
+            self.agent.on_sinr(modem_feed.encode(sinr, s), s + self.agent_offset)
+        self.push(s + modem_feed.FEED_PERIOD_S, "sinr")
 
 
 def simulate(
@@ -229,115 +279,37 @@ def simulate(
     """
     n = max(1, cfg.edges)
     if links is None:
-        links = [link or nominal()]
+        links = [link or nominal_link()]
     if len(links) != n:
         raise ValueError(f"{n} edges need {n} links, got {len(links)}")
     down = dict(edges_down or {})
     if edge_down is not None:
         down[0] = edge_down
-    factory = controller or controller_factory()
     ecfg = edge_cfg or CoreConfig()
-    cfg.clock_offset = agent_offset
-    cfg.start_at = warmup + agent_offset
+    cfg = dataclasses.replace(cfg, clock_offset=agent_offset, start_at=warmup + agent_offset)
     agent = AgentCore(cfg, key, now=agent_offset)
-    lab = _Lab(agent, warmup, agent_offset, edge_offset)
     edges = [_Edge(i, lk, EdgeCore(key, ecfg, now=edge_offset), down.get(i)) for i, lk in enumerate(links)]
-    period = 1.0 / max(cfg.sensor_rate, cfg.control_rate)
+    lab = _Lab(
+        agent,
+        edges,
+        key,
+        ecfg,
+        controller or controller_factory(),
+        warmup,
+        agent_offset,
+        edge_offset,
+        solve_s,
+        setup_s,
+        edge_stalls,
+        on_row,
+        links[0],
+    )
     lab.push(agent_phase, "agent")
     lab.push(feed_phase, "sinr")
-    end = warmup + cfg.duration
-    rows: list[dict[str, Any]] = []
-
-    def edge_time(s: float) -> float:
-        return s + edge_offset
-
-    def schedule_edge(e: _Edge, s: float) -> None:
-        if e.core is None:
-            return
-        w = e.core.next_wakeup()
-        if w is None:
-            return
-        ws = max(s, w - edge_offset)
-        if e.wake is None or ws < e.wake - 1e-12:
-            e.wake = ws
-            lab.push(ws, "edge_wake", (e.index, e.generation))
-
-    def run_jobs(e: _Edge, s: float, jobs: list[Job]) -> None:
-        for job in jobs:
-            if isinstance(job, SetupJob):
-                controller_obj, _ = job.run(factory)
-                lab.push(s + setup_s, "setup_done", (e.index, e.generation, job, controller_obj))
-                continue
-            t0 = time.process_time()
-            sol = job.run()
-            cpu = time.process_time() - t0
-            dt = cpu if solve_s == "measured" else float(solve_s)
-            t_m = s - warmup
-            for a, b in edge_stalls:
-                if a <= t_m < b:
-                    dt = max(dt, b - t_m)
-            lab.push(s + dt, "solved", (e.index, e.generation, job, sol, dt * 1e3))
-
-    while lab.events:
-        s, _, kind, data = heapq.heappop(lab.events)
-        if s > end + 1e-9:
-            break
-        t_m = s - warmup
-        for e in edges:
-            if e.down is None:
-                continue
-            dead = e.down[0] <= t_m < e.down[1]
-            if e.core is not None and dead:
-                e.last_stats = e.core.stats.as_dict(**e.core.stats_extra())
-                e.core, e.generation, e.wake = None, e.generation + 1, None
-            elif e.core is None and not dead:
-                e.core = EdgeCore(key, ecfg, now=edge_time(s))  # a restarted edge: new epoch, no session
-        if kind == "agent":
-            if agent.done(s + agent_offset):  # the flight is over: the agent says bye and stops, as its shell does
-                for e in edges:
-                    lab.up(e, s, agent.bye(s + agent_offset))
-                continue
-            out, row = agent.step(s + agent_offset)
-            for i, d in out:
-                lab.up(edges[i], s, d)
-            if row is not None and row["t"] >= 0:
-                rows.append(row)
-                if on_row is not None:
-                    on_row(row)
-            lab.push(s + period, "agent")
-        elif kind == "to_edge":
-            e = edges[data[0]]
-            if e.core is not None:
-                for send in e.core.on_datagram(data[1], "uav", edge_time(s)):
-                    lab.down(e, s, send.data)
-                schedule_edge(e, s)
-        elif kind == "edge_wake":
-            e = edges[data[0]]
-            if e.core is not None and data[1] == e.generation:
-                e.wake = None
-                run_jobs(e, s, e.core.due(edge_time(s)))
-                schedule_edge(e, s)
-        elif kind in ("setup_done", "solved"):
-            i, gen, job, *rest = data
-            e = edges[i]
-            if e.core is None or gen != e.generation:
-                continue
-            if kind == "setup_done":
-                sends = e.core.on_setup(job, rest[0], edge_time(s))
-            else:
-                sends = e.core.on_solution(job, rest[0], rest[1], edge_time(s))
-            for send in sends:
-                lab.down(e, s, send.data)
-            schedule_edge(e, s)
-        elif kind == "to_agent":
-            agent.on_datagram(data[1], s + agent_offset, edge=data[0])
-        elif kind == "sinr":
-            if cfg.sinr_enabled:
-                agent.on_sinr(modem_feed.encode(links[0].sinr_db(t_m), s), s + agent_offset)
-            lab.push(s + modem_feed.FEED_PERIOD_S, "sinr")
+    lab.run(warmup + cfg.duration)
     first = edges[0].core
     edge_stats = first.stats.as_dict(**first.stats_extra()) if first is not None else edges[0].last_stats
-    return SimResult(rows, agent.stats.as_dict(), agent, edge_stats, links[0])
+    return SimResult(lab.rows, agent.stats.as_dict(), agent, edge_stats, links[0])
 
 
 # ------------------------------------------------------------------------------------------------------------
@@ -346,64 +318,26 @@ def simulate(
 
 VIRTUAL_EPOCH = 1_767_225_600.0  # mission clocks start here (2026-01-01T00:00:00Z): unix_t stays reproducible
 WARMUP_S = 2.0  # before mission t = 0 the agent hovers, says hello, is welcomed (the runner gives it ~4 s)
-DEFAULT_SOLVE_S = 0.00125  # `uavedge bench mpc`: the rti solver's median on the 2-core CI machine, 1.23 ms
-
-
-def agent_config_for(
-    profile_name: str, policy: str, mission: str, duration: float, seed: int, fallback: str | None, plant: str
-) -> AgentConfig:
-    """The agent a scenario run flies (the flags `experiments.runner.uav_argv` gives `uav fly`): the mission by
-    name, the policy and fallback, the plant's mismatch and gusts, Vicon-like noise, the SINR feed on."""
-    from uav_agent.vehicles.sim import PLANTS, Wind, mismatched
-    from uavedge.missions import load_mission
-    from uavedge.params import CRAZYFLIE
-
-    pl = PLANTS[plant]
-    return AgentConfig(
-        mission=load_mission(mission),
-        policy=policy,
-        fallback=fallback,
-        duration=duration,
-        seed=seed,
-        sinr_enabled=True,
-        plant=mismatched(CRAZYFLIE, pl.mismatch) if pl.mismatch else None,
-        wind=Wind(gust_std=pl.gust_std) if pl.gust_std > 0 else None,
-    )
 
 
 def run_virtual(
-    cfg: Any,
-    *,
-    solve_time: SolveTime = DEFAULT_SOLVE_S,
-    write: bool = True,
-    progress: Callable[[dict[str, Any]], None] | None = None,
+    cfg: RunConfig, *, write: bool = True, progress: Callable[[dict[str, Any]], None] | None = None
 ) -> dict[str, Any]:
-    """Fly ``cfg`` (an :class:`experiments.runner.RunConfig`) in virtual time: the real agent core, the real
-    edge core with the real NMPC, the profile's real link (:class:`netem_profiles.link.ProfileLink`, the relay's
-    semantics and seeds), one virtual clock. Writes the run folder as `scenario run` does (telemetry.csv,
-    summary.json with ``"clock": "virtual"``, plots) unless ``write`` is False; returns the summary."""
-    from experiments.impairments import load_profile
-    from experiments.results import write_run_summary
-    from experiments.runner import default_out_dir
-    from experiments.summary import telemetry_from_rows
+    """Fly ``cfg`` in virtual time: the real agent core and the real edge core built from ``cfg.agent`` and
+    ``cfg.edge`` (the very configs a real-time run hands its processes), the real NMPC, the profile's real link
+    (:class:`netem_profiles.link.ProfileLink`, the relay's semantics and seeds), one virtual clock. Writes the run
+    folder as `scenario run` does (config.json, telemetry.csv, summary.json with ``"clock": "virtual"``, plots)
+    unless ``write`` is False; returns the summary."""
     from netem_profiles.link import ProfileLink
     from uav_agent.telemetry import CsvLog
 
-    if cfg.agent_args or cfg.edge_args:
-        raise ValueError("--virtual: --agent-arg/--edge-arg are not supported in virtual time yet")
-    profile = load_profile(cfg.profile)
-    duration = float(cfg.duration_s if cfg.duration_s is not None else profile.duration_s)
-    agent_cfg = agent_config_for(cfg.profile, cfg.policy, cfg.mission, duration, cfg.seed, cfg.fallback, cfg.plant)
-    agent_cfg.edges = cfg.edges
-    profile_links = [ProfileLink(profile, cfg.seed, i) for i in range(cfg.edges)]  # one per edge, own streams
-    link = profile_links[0]
-    for i, _ in cfg.kill_edges:
-        if not 0 <= i < cfg.edges:
-            raise ValueError(f"--kill-edge: edge {i} of {cfg.edges} (0..{cfg.edges - 1})")
+    agent_cfg = cfg.agent
+    profile_links = [ProfileLink(cfg.loaded_profile, cfg.seed, i) for i in range(cfg.edges)]  # own streams each
     run_dir = Path(cfg.out_dir) if cfg.out_dir else default_out_dir(cfg.profile, cfg.policy)
     stream = None
     if write:
         run_dir.mkdir(parents=True, exist_ok=True)
+        (run_dir / "config.json").write_text(json.dumps(cfg.to_json(), indent=1, sort_keys=True) + "\n")
         stream = open(run_dir / "telemetry.csv", "w", newline="")  # noqa: SIM115 - closed below
     csv_log = CsvLog(stream) if stream is not None else None
 
@@ -419,12 +353,12 @@ def run_virtual(
     try:
         res = simulate(
             agent_cfg,
-            link,
             key=b"virtual-lab-key-".ljust(32, b"."),
-            controller=controller_factory(cfg.solver or "rti"),
-            agent_offset=VIRTUAL_EPOCH - WARMUP_S,
+            controller=controller_factory(cfg.edge.solver, cfg.edge.horizon),
+            edge_cfg=cfg.edge,
+            agent_offset=VIRTUAL_EPOCH - WARMUP_S + agent_cfg.clock_offset,
             edge_offset=VIRTUAL_EPOCH - WARMUP_S,
-            solve_s=solve_time,
+            solve_s=cfg.solve_time,
             warmup=WARMUP_S,
             on_row=on_row,
             agent_phase=agent_phase,
@@ -435,20 +369,28 @@ def run_virtual(
     finally:
         if stream is not None:
             stream.close()
+    return _virtual_summary(cfg, res, profile_links[0], run_dir, write)
+
+
+def _virtual_summary(cfg: RunConfig, res: SimResult, link: Any, run_dir: Path, write: bool) -> dict[str, Any]:
+    """The run's summary, as `scenario run` writes it, from a virtual run's rows and counters."""
+    from experiments.results import write_run_summary
+    from experiments.summary import telemetry_from_rows
+
     ok_exit = {"code": 0, "killed": False}
     core = res.agent
     counters = {
         "edge": {"event": "stats", **res.edge_stats},
         "relay": {"event": "stats", "service": "relay", **link.stats.as_dict()},
-        "uav": core.stats.as_dict(policy=agent_cfg.policy, uav_id=agent_cfg.uav_id, rows=len(res.rows), mode=core.mode),
+        "uav": core.stats.as_dict(policy=cfg.policy, uav_id=cfg.agent.uav_id, rows=len(res.rows), mode=core.mode),
     }
-    extra = {
+    extra: dict[str, Any] = {
         "clock": "virtual",
-        "solve_time": solve_time,
+        "solve_time": cfg.solve_time,
         "fallback": cfg.fallback,
         "plant": cfg.plant,
-        "agent_args": [],
-        "edge_args": [],
+        "agent_args": list(cfg.agent_args),
+        "edge_args": list(cfg.edge_args),
         "interrupted": False,
     }
     if cfg.edges > 1 or cfg.kill_edges:
@@ -457,16 +399,17 @@ def run_virtual(
     staged = []
     if len(killed) == cfg.edges:  # every edge dies: from the last death on, no edge is left
         t_dead = max(killed.values())
-        if t_dead < duration:
-            staged.append({"t_start": t_dead, "t_end": duration, "kind": "edge", "label": "every edge down"})
+        if t_dead < cfg.duration_s:
+            staged.append({"t_start": t_dead, "t_end": cfg.duration_s, "kind": "edge", "label": "every edge down"})
     return write_run_summary(
         run_dir,
         impairments=staged,
-        profile=profile,
+        profile=cfg.loaded_profile,
         profile_name=cfg.profile,
         policy=cfg.policy,
         mission=cfg.mission,
-        duration=duration,
+        mission_obj=cfg.agent.mission,
+        duration=cfg.duration_s,
         seed=cfg.seed,
         counters=counters,
         exits={"edge": ok_exit, "relay": ok_exit, "uav": ok_exit},

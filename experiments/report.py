@@ -17,13 +17,14 @@ from typing import Any
 import numpy as np
 
 from experiments.summary import ONBOARD, Telemetry, read_telemetry
-from uavedge.missions import KeepOut, load_mission
+from uavedge.mission_file import load_mission
+from uavedge.missions import KeepOut, from_spec
 from uavedge.params import E_TH_M, S_TH_DB
 
 PLOTS = ("fig3_xyz.png", "fig4_top.png", "fig5_ec_lc.png", "fig6_ed_ld.png", "fig7_error.png", "sinr.png", "plan.png")
 
 
-def _plt():
+def _plt() -> Any:
     import matplotlib
 
     matplotlib.use("Agg", force=True)
@@ -53,7 +54,7 @@ def _onboard_spans(t: np.ndarray, mode: np.ndarray) -> list[tuple[float, float]]
     return spans
 
 
-def _shade(ax, spans) -> None:
+def _shade(ax: Any, spans: list[tuple[float, float]]) -> None:
     for i, (a, b) in enumerate(spans):
         ax.axvspan(a, b, color="tab:red", alpha=0.12, lw=0, label="onboard" if i == 0 else None)
 
@@ -87,8 +88,10 @@ def fig3_xyz(tel: Telemetry, path: Path, meta: dict[str, Any]) -> Path:
 
 
 def _zones(meta: dict[str, Any]) -> tuple[KeepOut, ...]:
-    """The keep-out zones of the run's mission (by name or spec file), if any."""
+    """The keep-out zones of the run's mission (from the spec its summary holds; an older summary's name), if any."""
     try:
+        if meta.get("mission_spec"):
+            return from_spec(meta["mission_spec"]).zones
         return load_mission(str(meta.get("mission") or "")).zones
     except ValueError:
         return ()
@@ -148,7 +151,7 @@ def _threshold_plot(
     tel: Telemetry,
     path: Path,
     meta: dict[str, Any],
-    series,
+    series: list[tuple[str, str, float, str]],
     threshold: tuple[float, str],
     ylabel: str,
     title: str,

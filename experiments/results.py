@@ -14,6 +14,7 @@ from experiments.catalog import check_targets
 from experiments.impairments import profile_impairments
 from experiments.summary import Telemetry, last_stats, parse_telemetry, read_telemetry, summarize, write_summary
 from netem_profiles.profile import Profile
+from uavedge.missions import Mission
 
 
 def write_run_summary(
@@ -23,6 +24,7 @@ def write_run_summary(
     profile_name: str,
     policy: str,
     mission: str,
+    mission_obj: Mission | None,
     duration: float,
     seed: int | None,
     counters: dict[str, Any],
@@ -51,7 +53,8 @@ def write_run_summary(
         tel,
         profile=profile_name,
         policy=policy,
-        mission=mission,
+        mission=mission_obj,
+        mission_name=mission,
         duration_s=duration,
         seed=seed,
         impairments=sorted(

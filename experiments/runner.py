@@ -21,22 +21,17 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import json
-import os
-import signal
 import socket
-import sys
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from experiments.impairments import load_profile
+from experiments.children import Child
+from experiments.config import RunConfig, default_out_dir
 from experiments.progress import Display, ProgressTracker
 from experiments.results import write_run_summary
-from netem_profiles.profile import Profile
-from uav_agent.switch import DEFAULT_POLICY
-from uav_agent.vehicles.sim import DEFAULT_PLANT
+from uavedge.configs import to_json
 from uavedge.keys import write_key
 from uavedge.runtime import on_stop_signals
 from uavedge.runtime import run as run_loop
@@ -49,48 +44,22 @@ CHILDREN = ("edge", "relay", "uav")
 # ------------------------------------------------------------------------------------------------
 
 
-@dataclass
-class RunConfig:
-    profile: str
-    policy: str = DEFAULT_POLICY
-    mission: str = "circle"
-    duration_s: float | None = None  # None: the profile's duration
-    seed: int = 1
-    out_dir: Path | None = None
-    solver: str | None = None
-    fallback: str | None = None
-    start_delay_s: float = 5.0
-    ready_timeout_s: float = 90.0
-    stop_timeout_s: float = 10.0
-    plots: bool = True
-    python: str = field(default_factory=lambda: sys.executable)
-    cli: tuple[str, ...] | None = None  # the command prefix; default ``python -m experiments.cli`` (tests fake it)
-    plant: str = DEFAULT_PLANT  # the simulated vehicle (uav_agent.vehicles.sim.PLANTS)
-    agent_args: tuple[str, ...] = ()  # extra `uav fly` flags, e.g. ("--gust", "0.3"); they override the plant's
-    edge_args: tuple[str, ...] = ()  # extra `edge serve` flags
-    edges: int = 1  # redundant edges (virtual time only, for now): uav fly --edge A --edge B
-    kill_edges: tuple[tuple[int, float], ...] = ()  # (edge index, mission second it dies for good); virtual
-
-
-def default_out_dir(profile: str, policy: str, root: str | Path = "runs") -> Path:
-    stamp = time.strftime("%Y%m%d-%H%M%S")
-    base = Path(root) / f"{stamp}-{Path(profile).stem}-{policy}"
-    p, n = base, 1
-    while p.exists():
-        n += 1
-        p = base.with_name(f"{base.name}-{n}")
-    return p
-
-
 def _cli(cfg: RunConfig) -> list[str]:
     return list(cfg.cli) if cfg.cli else [cfg.python, "-m", "experiments.cli"]
 
 
-def edge_argv(cfg: RunConfig, bind: str, key: Path) -> list[str]:
-    argv = _cli(cfg) + ["edge", "serve", "--bind", bind, "--key-file", str(key)]
-    if cfg.solver:
-        argv += ["--solver", cfg.solver]
-    return argv + list(cfg.edge_args)
+def write_configs(cfg: RunConfig, run_dir: Path) -> tuple[Path, Path]:
+    """The run's description in its folder: ``config.json`` (the whole run), ``agent.json`` and ``edge.json``
+    (what ``uav fly --config`` and ``edge serve --config`` are handed)."""
+    agent, edge = run_dir / "agent.json", run_dir / "edge.json"
+    (run_dir / "config.json").write_text(json.dumps(cfg.to_json(), indent=1, sort_keys=True) + "\n")
+    agent.write_text(json.dumps(cfg.agent.to_json(), indent=1, sort_keys=True) + "\n")
+    edge.write_text(json.dumps(to_json(cfg.edge), indent=1, sort_keys=True) + "\n")
+    return agent, edge
+
+
+def edge_argv(cfg: RunConfig, bind: str, key: Path, config: Path) -> list[str]:
+    return _cli(cfg) + ["edge", "serve", "--config", str(config), "--bind", bind, "--key-file", str(key)]
 
 
 def relay_argv(cfg: RunConfig, listen: str, edge: str, kpi_to: str, t0: float) -> list[str]:
@@ -112,10 +81,13 @@ def relay_argv(cfg: RunConfig, listen: str, edge: str, kpi_to: str, t0: float) -
     ]
 
 
-def uav_argv(cfg: RunConfig, edge: str, kpi_port: int, t0: float, duration: float, log: Path, key: Path) -> list[str]:
-    argv = _cli(cfg) + [
+def uav_argv(cfg: RunConfig, edge: str, kpi_port: int, t0: float, log: Path, key: Path, config: Path) -> list[str]:
+    """``uav fly`` with the run's agent config and where this run places it."""
+    return _cli(cfg) + [
         "uav",
         "fly",
+        "--config",
+        str(config),
         "--edge",
         edge,
         "--bind",
@@ -124,124 +96,19 @@ def uav_argv(cfg: RunConfig, edge: str, kpi_port: int, t0: float, duration: floa
         str(key),
         "--kpi-port",
         str(kpi_port),
-        "--mission",
-        cfg.mission,
-        "--policy",
-        cfg.policy,
-        "--duration",
-        f"{duration:g}",
         "--log",
         str(log),
-        "--seed",
-        str(cfg.seed),
         "--start-at",
         f"{t0:.6f}",
     ]
-    if cfg.fallback:
-        argv += ["--fallback", cfg.fallback]
-    return argv + ["--plant", cfg.plant] + list(cfg.agent_args)
 
 
 def free_udp_port() -> int:
     """A UDP port on 127.0.0.1 that was free a moment ago."""
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
         s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-class Child:
-    """One child process: its merged stdout/stderr copied line by line to ``log_path``, JSON events parsed."""
-
-    def __init__(self, name: str, argv: list[str], log_path: Path, on_event=None) -> None:
-        self.name, self.argv, self.log_path = name, argv, log_path
-        self.on_event = on_event  # called with (name, event dict) for each JSON line
-        self.proc: asyncio.subprocess.Process | None = None
-        self.ready = asyncio.Event()
-        self.ready_info: dict[str, Any] = {}
-        self.stats: dict[str, Any] | None = None
-        self.killed = False
-        self.stopped_by_us = False
-        self._pump: asyncio.Task | None = None
-
-    async def start(self) -> None:
-        env = dict(os.environ, PYTHONUNBUFFERED="1")
-        self.proc = await asyncio.create_subprocess_exec(
-            *self.argv,
-            stdin=asyncio.subprocess.DEVNULL,
-            stdout=asyncio.subprocess.PIPE,
-            stderr=asyncio.subprocess.STDOUT,
-            env=env,
-            start_new_session=True,
-        )
-        self._pump = asyncio.create_task(self._copy(), name=f"pump-{self.name}")
-
-    async def _copy(self) -> None:
-        assert self.proc is not None and self.proc.stdout is not None
-        with open(self.log_path, "ab") as log:
-            log.write(("# " + " ".join(self.argv) + "\n").encode())
-            while True:
-                try:
-                    line = await self.proc.stdout.readline()
-                except (ValueError, asyncio.LimitOverrunError):  # an over-long line: skip it
-                    continue
-                if not line:
-                    break
-                log.write(line)
-                log.flush()
-                self._event(line)
-
-    def _event(self, raw: bytes) -> None:
-        text = raw.decode(errors="replace").strip()
-        if not text.startswith("{"):
-            return
-        try:
-            obj = json.loads(text)
-        except ValueError:
-            return
-        if not isinstance(obj, dict):
-            return
-        if self.on_event is not None:
-            self.on_event(self.name, obj)
-        if obj.get("event") in ("ready", "listening"):  # the relay says "listening"
-            self.ready_info = obj
-            self.ready.set()
-        elif obj.get("event") == "stats":
-            self.stats = obj
-
-    @property
-    def returncode(self) -> int | None:
-        return None if self.proc is None else self.proc.returncode
-
-    async def wait(self) -> int:
-        assert self.proc is not None
-        rc = await self.proc.wait()
-        if self._pump is not None:
-            with contextlib.suppress(asyncio.TimeoutError):
-                await asyncio.wait_for(asyncio.shield(self._pump), 5.0)
-        return rc
-
-    async def stop(self, timeout: float) -> int | None:
-        """SIGTERM, wait ``timeout``, then SIGKILL. Returns the exit code."""
-        if self.proc is None:
-            return None
-        if self.proc.returncode is None:
-            self.stopped_by_us = True
-            with contextlib.suppress(ProcessLookupError):
-                self.proc.send_signal(signal.SIGTERM)
-            try:
-                await asyncio.wait_for(self.proc.wait(), timeout)
-            except TimeoutError:
-                self.killed = True
-                with contextlib.suppress(ProcessLookupError):
-                    self.proc.kill()
-        return await self.wait()
-
-    def log_tail(self, n: int = 5) -> str:
-        try:
-            lines = self.log_path.read_text(errors="replace").splitlines()
-        except OSError:
-            return ""
-        return " | ".join(line.strip() for line in lines[-n:] if line.strip())
+        port: int = s.getsockname()[1]
+        return port
 
 
 class ChildFailed(Exception):
@@ -279,16 +146,17 @@ async def _wait_ready(child: Child, timeout: float, stop_event: asyncio.Event) -
 
 
 async def run_scenario(
-    cfg: RunConfig, *, progress: bool = True, stop_event: asyncio.Event | None = None, on_event=None
+    cfg: RunConfig,
+    *,
+    progress: bool = True,
+    stop_event: asyncio.Event | None = None,
+    on_event: Callable[[str, dict[str, Any]], None] | None = None,
 ) -> dict[str, Any]:
     """Run one scenario through the three real processes; returns (and writes) the summary.
 
     Setting ``stop_event`` stops the run (as Ctrl-C does); ``on_event(child, event)`` sees every JSON line.
     """
-    profile = load_profile(cfg.profile)  # raises ProfileError with a message for a bad name
-    duration = float(cfg.duration_s if cfg.duration_s is not None else profile.duration_s)
-    if duration <= 0:
-        raise ValueError("--duration: must be > 0")
+    duration = cfg.duration_s
     run_dir = Path(cfg.out_dir) if cfg.out_dir else default_out_dir(cfg.profile, cfg.policy)
     run_dir.mkdir(parents=True, exist_ok=True)
     key = write_key(run_dir / "key.hex", overwrite=True)
@@ -305,7 +173,7 @@ async def run_scenario(
         await _fly(cfg, run_dir, key, tel_path, duration, display, stop_event, errors, children, tracker, on_event)
     if stop_event.is_set():
         errors.append("interrupted (Ctrl-C or SIGTERM): every child stopped")
-    return finish_run(run_dir, cfg, profile, duration, children, errors, display, interrupted=stop_event.is_set())
+    return finish_run(run_dir, cfg, children, errors, display, interrupted=stop_event.is_set())
 
 
 async def _fly(
@@ -322,11 +190,14 @@ async def _fly(
     on_event: Callable[[str, dict[str, Any]], None] | None,
 ) -> None:
     """Start the three children in order, supervise the flight, stop them (agent first, so it says bye)."""
+    agent_json, edge_json = write_configs(cfg, run_dir)
     try:
         edge_addr = f"127.0.0.1:{free_udp_port()}"
         relay_addr = f"127.0.0.1:{free_udp_port()}"
         kpi_port = free_udp_port()
-        edge = children["edge"] = Child("edge", edge_argv(cfg, edge_addr, key), run_dir / "edge.log", on_event)
+        edge = children["edge"] = Child(
+            "edge", edge_argv(cfg, edge_addr, key, edge_json), run_dir / "edge.log", on_event
+        )
         await edge.start()
         display.note(
             f"run {run_dir}: {cfg.profile} / {cfg.policy} / {cfg.mission}, {duration:g} s, "
@@ -347,7 +218,7 @@ async def _fly(
         await relay.start()
         await _wait_ready(relay, max(0.5, t0 - time.time() - 2.0), stop_event)  # the agent's hello retries
         uav = children["uav"] = Child(
-            "uav", uav_argv(cfg, relay_addr, kpi_port, t0, duration, tel_path, key), run_dir / "uav.log", on_event
+            "uav", uav_argv(cfg, relay_addr, kpi_port, t0, tel_path, key, agent_json), run_dir / "uav.log", on_event
         )
         await uav.start()
         display.note(f"relay on {relay_addr}, agent flying from T0 = {t0:.3f} (in {t0 - time.time():.1f} s)")
@@ -410,8 +281,6 @@ async def _supervise(
 def finish_run(
     run_dir: Path,
     cfg: RunConfig,
-    profile: Profile,
-    duration: float,
     children: dict[str, Child],
     errors: list[str],
     display: Display | None = None,
@@ -441,11 +310,12 @@ def finish_run(
     }
     return write_run_summary(
         run_dir,
-        profile=profile,
+        profile=cfg.loaded_profile,
         profile_name=cfg.profile,
         policy=cfg.policy,
         mission=cfg.mission,
-        duration=duration,
+        mission_obj=cfg.agent.mission,
+        duration=cfg.duration_s,
         seed=cfg.seed,
         counters=counters,
         exits=exits,

@@ -30,17 +30,16 @@ import asyncio
 import contextlib
 import json
 import os
-import signal
 import statistics
 import sys
 import time
 import tomllib
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import typer
 
+from experiments.children import Child
 from uavedge import flags
 from uavedge.runtime import on_stop_signals
 
@@ -139,59 +138,6 @@ def looped_profile(name: str, seconds: float, out: Path) -> Path:
     return path
 
 
-# --------------------------------------------------------------------------------------------------
-# child processes
-# --------------------------------------------------------------------------------------------------
-@dataclass
-class Child:
-    role: str
-    proc: asyncio.subprocess.Process
-    log: Path
-    events: dict[str, dict[str, Any]] = field(default_factory=dict)
-    task: asyncio.Task[None] | None = None
-
-    @classmethod
-    async def start(cls, role: str, argv: list[str], log: Path) -> Child:
-        proc = await asyncio.create_subprocess_exec(
-            *argv, stderr=asyncio.subprocess.PIPE, stdin=asyncio.subprocess.DEVNULL
-        )
-        child = cls(role, proc, log)
-        child.task = asyncio.ensure_future(child._pump())
-        return child
-
-    async def _pump(self) -> None:
-        assert self.proc.stderr is not None
-        with self.log.open("w") as fh:
-            while line := await self.proc.stderr.readline():
-                text = line.decode(errors="replace")
-                fh.write(text)
-                fh.flush()
-                with contextlib.suppress(ValueError, AttributeError):
-                    obj = json.loads(text)
-                    self.events[obj.get("event", "?")] = obj
-
-    async def wait_event(self, name: str, timeout: float) -> dict[str, Any]:
-        deadline = time.monotonic() + timeout
-        while name not in self.events:
-            if self.proc.returncode is not None or time.monotonic() > deadline:
-                raise RuntimeError(f"{self.role}: no {name!r} line (exit {self.proc.returncode}); see {self.log}")
-            await asyncio.sleep(0.05)
-        return self.events[name]
-
-    async def stop(self, timeout: float = 30.0) -> int:
-        if self.proc.returncode is None:
-            with contextlib.suppress(ProcessLookupError):
-                self.proc.send_signal(signal.SIGTERM)
-        try:
-            rc = await asyncio.wait_for(self.proc.wait(), timeout)
-        except TimeoutError:
-            self.proc.kill()
-            rc = await self.proc.wait()
-        if self.task is not None:
-            await asyncio.wait_for(self.task, 10)
-        return rc
-
-
 def _uavedge() -> list[str]:
     return [sys.executable, "-m", "experiments.cli"]
 
@@ -219,7 +165,11 @@ async def soak(
     key = write_key(out / "soak.key", overwrite=True)
     prof = looped_profile(profile, seconds + 30.0, out)
     t0 = time.time() + 4.0  # the profile's origin and the mission's t = 0 (the fleet waits for it)
-    say = (lambda m: print(m, file=sys.stderr, flush=True)) if progress else (lambda m: None)
+
+    def say(message: str) -> None:
+        if progress:
+            print(message, file=sys.stderr, flush=True)
+
     kids: dict[str, Child] = {}
     report: dict[str, Any] = {"minutes": minutes, "uavs": uavs, "profile": profile, "warmup_s": warmup}
     report["rebind_after"] = rebind_after
@@ -227,13 +177,13 @@ async def soak(
     try:
         edge_argv = _uavedge() + ["edge", "serve", "--bind", "127.0.0.1:0", "--key-file", str(key)]
         edge_argv += ["--workers", str(workers), "--max-sessions", str(uavs + 8)]
-        kids["edge"] = await Child.start("edge", edge_argv, out / "edge.log")
+        kids["edge"] = await Child("edge", edge_argv, out / "edge.log").start()
         ready = await kids["edge"].wait_event("ready", READY_TIMEOUT_S)
         edge_port = int(ready["bind"].rsplit(":", 1)[1])
-        worker_pids = [p for p in ready.get("pids", []) if p != kids["edge"].proc.pid]
+        worker_pids = [p for p in ready.get("pids", []) if p != kids["edge"].pid]
         relay_argv = _uavedge() + ["netem", "relay", "--profile", str(prof), "--listen", "127.0.0.1:0"]
         relay_argv += ["--edge", f"127.0.0.1:{edge_port}", "--seed", "1", "--start-at", f"{t0:.6f}"]
-        kids["relay"] = await Child.start("relay", relay_argv, out / "relay.log")
+        kids["relay"] = await Child("relay", relay_argv, out / "relay.log").start()
         listening = await kids["relay"].wait_event("listening", READY_TIMEOUT_S)
         relay_port = int(listening["listen"].rsplit(":", 1)[1])
         fleet_argv = [sys.executable, "-m", "experiments.soak", "fleet", "--edge", f"127.0.0.1:{relay_port}"]
@@ -241,24 +191,24 @@ async def soak(
         fleet_argv += ["--start-at", f"{t0:.6f}"]
         if rebind_after is not None:
             fleet_argv += ["--rebind-after", f"{rebind_after:g}"]
-        kids["fleet"] = await Child.start("fleet", fleet_argv, out / "fleet.log")
+        kids["fleet"] = await Child("fleet", fleet_argv, out / "fleet.log").start()
         await kids["fleet"].wait_event("ready", READY_TIMEOUT_S)
-        say(f"soak: {uavs} UAVs for {minutes:g} min through {profile} (edge pid {kids['edge'].proc.pid}, "
+        say(f"soak: {uavs} UAVs for {minutes:g} min through {profile} (edge pid {kids['edge'].pid}, "
             f"workers {worker_pids or 'in-process'}); sampling every {sample_s:g} s; logs in {out}")  # fmt: skip
-        roles = {"edge": kids["edge"].proc.pid, "relay": kids["relay"].proc.pid, "fleet": kids["fleet"].proc.pid}
+        roles = {"edge": kids["edge"].pid, "relay": kids["relay"].pid, "fleet": kids["fleet"].pid}
         roles.update({f"edge-worker-{i}": p for i, p in enumerate(worker_pids)})
         died: list[str] = []
         next_t = time.time()
         last_say = 0.0
-        while kids["fleet"].proc.returncode is None:
+        while kids["fleet"].returncode is None:
             now = time.time()
             row: dict[str, Any] = {"t": round(now - t0, 2)}
             for role, pid in roles.items():
                 row[role] = {"rss_kb": rss_kb(pid), "fds": fd_count(pid)}
             for role in ("edge", "relay"):
-                if kids[role].proc.returncode is not None and role not in died:
+                if kids[role].returncode is not None and role not in died:
                     died.append(role)
-            workers_now = sorted(children(kids["edge"].proc.pid)) if worker_pids else []
+            workers_now = sorted(children(kids["edge"].pid)) if worker_pids else []
             if workers_now != sorted(worker_pids) and "edge-worker" not in died:
                 died.append("edge-worker")
             samples.append(row)
@@ -268,15 +218,15 @@ async def soak(
                     now - t0, ", ".join(f"{r} {(row[r]['rss_kb'] or 0) / 1024:.1f}" for r in roles)))  # fmt: skip
             next_t += sample_s
             with contextlib.suppress(TimeoutError):
-                await asyncio.wait_for(kids["fleet"].proc.wait(), max(0.0, next_t - time.time()))
-        rc_fleet = await kids["fleet"].stop()
+                await asyncio.wait_for(kids["fleet"].wait(), max(0.0, next_t - time.time()))
+        rc_fleet = await kids["fleet"].stop(30.0)
         await asyncio.sleep(1.0)  # quiet: nothing in flight any more
-        rc_edge = await kids["edge"].stop()
+        rc_edge = await kids["edge"].stop(30.0)
         await asyncio.sleep(0.5)  # the edge's last byes reach the relay
-        rc_relay = await kids["relay"].stop()
+        rc_relay = await kids["relay"].stop(30.0)
     finally:
         for k in kids.values():
-            if k.proc.returncode is None:
+            if k.returncode is None:
                 with contextlib.suppress(Exception):
                     await k.stop(10.0)
     report.update(_checks(samples, roles, warmup, kids, died, {"edge": rc_edge, "relay": rc_relay, "fleet": rc_fleet}))
@@ -291,7 +241,7 @@ def _checks(
     warmup: float,
     kids: dict[str, Child],
     died: list[str],
-    rcs: dict[str, int],
+    rcs: dict[str, int | None],
 ) -> dict[str, Any]:
     failures: list[str] = []
     after = [s for s in samples if s["t"] >= warmup]
@@ -432,8 +382,8 @@ class _ModeCount:
 async def fly_fleet(
     edge: tuple[str, int], uavs: int, seconds: float, key: bytes, start_at: float, rebind_after: float | None = None
 ) -> dict[str, Any]:
-    from uav_agent.agent import AgentConfig
     from uav_agent.client import run_agent
+    from uav_agent.config import AgentConfig
     from uavedge.missions import by_name
 
     stop = asyncio.Event()

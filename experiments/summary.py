@@ -24,6 +24,7 @@ import numpy as np
 
 from experiments.telemetry import Telemetry
 from uavedge import missions
+from uavedge.events import last_event
 from uavedge.params import E_TH_M, KEEPOUT_MARGIN_M, S_TH_DB
 from uavedge.telemetry import ALL_COLUMNS, COLUMNS, TEXT_COLUMNS, Mode, format_cell, parse_number
 
@@ -107,7 +108,8 @@ def tracking_error(tel: Telemetry, mission: missions.Mission | None) -> np.ndarr
 
 def _finite(x: np.ndarray) -> np.ndarray:
     x = np.asarray(x, dtype=float)
-    return x[np.isfinite(x)]
+    out: np.ndarray = x[np.isfinite(x)]
+    return out
 
 
 def _pct(x: np.ndarray, q: float, scale: float = 1.0) -> float | None:
@@ -209,27 +211,7 @@ def onset_delays(
 
 def last_stats(log_text: str) -> dict[str, Any] | None:
     """The last ``{"event": "stats", ...}`` JSON line of a service's stderr log."""
-    found = None
-    for line in log_text.splitlines():
-        line = line.strip()
-        if not (line.startswith("{") and '"stats"' in line):
-            continue
-        try:
-            obj = json.loads(line)
-        except ValueError:
-            continue
-        if isinstance(obj, dict) and obj.get("event") == "stats":
-            found = obj
-    return found
-
-
-def _mission(name: str | None) -> missions.Mission | None:
-    if not name:
-        return None
-    try:
-        return missions.load_mission(name)
-    except ValueError:
-        return None
+    return last_event(log_text, "stats")
 
 
 def _row_durations(t: np.ndarray) -> np.ndarray:
@@ -305,7 +287,8 @@ def summarize(
     *,
     profile: str = "",
     policy: str = "",
-    mission: str = "circle",
+    mission: missions.Mission | None = None,
+    mission_name: str = "",
     duration_s: float | None = None,
     seed: int | None = None,
     impairments: list[dict[str, Any]] | None = None,
@@ -324,7 +307,7 @@ def summarize(
     else:
         tel = tel.select(tel["t"] >= 0.0)
     t, mode, reason = tel["t"], tel["mode"], tel["reason"]
-    m = _mission(mission)
+    m = mission
     err = tracking_error(tel, m)
     lead_in = m.lead_in_s if m is not None else 0.0
     feasible = None
@@ -341,7 +324,8 @@ def summarize(
     summary: dict[str, Any] = {
         "profile": profile,
         "policy": policy,
-        "mission": mission,
+        "mission": mission_name,
+        "mission_spec": mission.spec() if mission is not None else None,
         "duration_s": duration_s if duration_s is not None else (round(float(t[-1]), 3) if len(t) else 0.0),
         "seed": seed,
         "rows": len(tel),

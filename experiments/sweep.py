@@ -20,12 +20,12 @@ import os
 import time
 from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import ProcessPoolExecutor, as_completed
-from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from experiments.config import RunConfig, run_config
 from experiments.summary import FLAP_WINDOW_S, flaps
 
 METRICS = (
@@ -44,24 +44,25 @@ BOOTSTRAP_RESAMPLES = 2000
 BOOTSTRAP_SEED = 20261214
 
 
-@dataclass(frozen=True)
-class RunSpec:
-    """One virtual run of a sweep."""
+def group_of(cfg: RunConfig) -> tuple[str, str, str]:
+    """The group a run belongs to: (profile, policy, mission) as named for the log."""
+    return (cfg.profile, cfg.policy, cfg.mission)
 
-    profile: str
-    policy: str
-    mission: str
-    seed: int
-    duration_s: float | None = None
-    plant: str = "realistic"
-    solve_time: float | str = 0.00125
-    fallback: str | None = None
-    edges: int = 1
-    kill_edges: tuple[tuple[int, float], ...] = ()
 
-    @property
-    def group(self) -> tuple[str, str, str]:
-        return (self.profile, self.policy, self.mission)
+def run_keys(cfg: RunConfig) -> dict[str, Any]:
+    """What a sweep's row says of its run."""
+    return {
+        "profile": cfg.profile,
+        "policy": cfg.policy,
+        "mission": cfg.mission,
+        "seed": cfg.seed,
+        "duration_s": cfg.duration_s,
+        "plant": cfg.plant,
+        "solve_time": cfg.solve_time,
+        "fallback": cfg.fallback,
+        "edges": cfg.edges,
+        "kill_edges": [list(k) for k in cfg.kill_edges],
+    }
 
 
 def metrics_of(summary: dict[str, Any]) -> dict[str, float | None]:
@@ -81,27 +82,14 @@ def metrics_of(summary: dict[str, Any]) -> dict[str, float | None]:
     }
 
 
-def run_one(spec: RunSpec) -> dict[str, Any]:
+def run_one(cfg: RunConfig) -> dict[str, Any]:
     """One virtual run (in a worker process): its metrics, whether it met its targets, or its error."""
     from experiments.lab import run_virtual
-    from experiments.runner import RunConfig
 
-    out: dict[str, Any] = {**asdict(spec), "ok": False, "error": None, "passed": False, "checks_missed": []}
+    out: dict[str, Any] = {**run_keys(cfg), "ok": False, "error": None, "passed": False, "checks_missed": []}
     t0 = time.perf_counter()
     try:
-        cfg = RunConfig(
-            profile=spec.profile,
-            policy=spec.policy,
-            mission=spec.mission,
-            duration_s=spec.duration_s,
-            seed=spec.seed,
-            plant=spec.plant,
-            fallback=spec.fallback,
-            plots=False,
-            edges=spec.edges,
-            kill_edges=spec.kill_edges,
-        )
-        s = run_virtual(cfg, solve_time=spec.solve_time, write=False)
+        s = run_virtual(cfg.replace(plots=False), write=False)
     except Exception as exc:  # a failed run is reported with its seed, never dropped
         out["error"] = f"{type(exc).__name__}: {exc}"
         out.update(dict.fromkeys((*METRICS, *MISSION_METRICS)))
@@ -173,13 +161,20 @@ def group_runs(runs: list[dict[str, Any]]) -> list[dict[str, Any]]:
 # ------------------------------------------------------------------------------------------------------------
 
 
-def specs_for(profiles: list[str], policies: list[str], missions: list[str], seeds: int, **kw: Any) -> list[RunSpec]:
-    return [
-        RunSpec(p, q, m, s, **kw) for p in profiles for q in policies for m in missions for s in range(1, seeds + 1)
-    ]
+def specs_for(profiles: list[str], policies: list[str], missions: list[str], seeds: int, **kw: Any) -> list[RunConfig]:
+    """Every profile x policy x mission for seeds 1..N, each a virtual run built by :func:`run_config` (``kw``: its
+    other flags). A policy that ends in ``.toml`` is a policy file."""
+    out = []
+    for p in profiles:
+        for q in policies:
+            which: dict[str, Any] = {"policy_file": q} if q.endswith(".toml") else {"policy": q}
+            for m in missions:
+                for s in range(1, seeds + 1):
+                    out.append(run_config(p, mission=m, seed=s, virtual=True, plots=False, **which, **kw))
+    return out
 
 
-def _local(specs: list[RunSpec], jobs: int) -> Iterator[dict[str, Any]]:
+def _local(specs: list[RunConfig], jobs: int) -> Iterator[dict[str, Any]]:
     if jobs <= 1:
         for spec in specs:
             yield run_one(spec)
@@ -190,7 +185,7 @@ def _local(specs: list[RunSpec], jobs: int) -> Iterator[dict[str, Any]]:
             yield f.result()
 
 
-def _dask(specs: list[RunSpec], scheduler: str) -> Iterator[dict[str, Any]]:
+def _dask(specs: list[RunConfig], scheduler: str) -> Iterator[dict[str, Any]]:
     try:
         from distributed import Client
         from distributed import as_completed as dask_completed
@@ -203,7 +198,7 @@ def _dask(specs: list[RunSpec], scheduler: str) -> Iterator[dict[str, Any]]:
 
 
 def run_sweep(
-    specs: list[RunSpec],
+    specs: list[RunConfig],
     *,
     jobs: int = 1,
     scheduler: str | None = None,

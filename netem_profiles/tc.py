@@ -25,6 +25,7 @@ import socket
 import sys
 import time
 from dataclasses import dataclass
+from typing import Any
 
 from netem_profiles.errors import ProfileError
 from netem_profiles.profile import Profile
@@ -83,7 +84,7 @@ def dry_run_text(profile: Profile, dev: str, link: str) -> str:
     return "\n".join(lines) + "\n"
 
 
-async def _run_cmd(step: TcStep) -> dict:
+async def _run_cmd(step: TcStep) -> dict[str, Any]:
     proc = await asyncio.create_subprocess_exec(
         *step.argv, stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.PIPE
     )

@@ -15,7 +15,8 @@ import sys
 
 import pytest
 
-from experiments.runner import RunConfig, run_scenario
+from experiments.config import run_config
+from experiments.runner import run_scenario
 
 pytestmark = pytest.mark.slow
 
@@ -39,8 +40,8 @@ def need_commands():
 
 
 async def _fly(tmp_path, profile, policy, duration):
-    cfg = RunConfig(
-        profile=profile,
+    cfg = run_config(
+        profile,
         policy=policy,
         mission="circle",
         duration_s=duration,

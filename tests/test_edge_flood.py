@@ -16,8 +16,8 @@ pytest.importorskip("casadi")
 
 from waiting import json_event
 
-from uav_agent.agent import AgentConfig
 from uav_agent.client import run_agent
+from uav_agent.config import AgentConfig
 from uavedge.keys import load_key, write_key
 from uavedge.missions import by_name
 from uavedge.wire import Sealer

@@ -137,8 +137,8 @@ async def test_two_workers_one_port_one_ready_and_one_stats_line(tmp_path):
 @pytest.mark.slow
 async def test_a_killed_worker_is_restarted_and_its_uav_flies_on_the_edge_again(tmp_path):
     pytest.importorskip("casadi")
-    from uav_agent.agent import AgentConfig
     from uav_agent.client import run_agent
+    from uav_agent.config import AgentConfig
     from uavedge.missions import Hover
 
     key_file = write_key(tmp_path / "k.key")

@@ -1,6 +1,7 @@
 """SINR from the modem KPI feed: missing, null, non-numeric values and a silent feed."""
 
-from uav_agent.agent import AgentConfig, AgentCore
+from uav_agent.agent import AgentCore
+from uav_agent.config import AgentConfig
 from uav_agent.sinr import LOW, OK, SILENT, UNKNOWN, SinrMonitor
 from uavedge import modem_feed
 

@@ -11,14 +11,14 @@ pytest.importorskip("casadi")
 from typer.testing import CliRunner
 
 from experiments.cli import app
+from experiments.config import run_config
 from experiments.lab import run_virtual
-from experiments.runner import RunConfig
 from experiments.sweep import (
-    RunSpec,
     bootstrap_ci,
     flaps,
     run_one,
     run_sweep,
+    specs_for,
     summarize_group,
     to_markdown,
     write_outputs,
@@ -28,8 +28,13 @@ DURATION = 12.0  # blackout's outage is 10-13 s: a short run still sees its onse
 
 
 def _cfg(tmp_path, name, **kw):
-    base = {"profile": "blackout", "policy": "resilient", "duration_s": DURATION, "seed": 3, "plots": False}
-    return RunConfig(out_dir=tmp_path / name, **{**base, **kw})
+    base = {"policy": "resilient", "duration_s": DURATION, "seed": 3, "plots": False}
+    return run_config("blackout", out_dir=tmp_path / name, **{**base, **kw})
+
+
+def _broken(seed):
+    """A run that fails while it flies (a solve time that is no number)."""
+    return specs_for(["blackout"], ["timeout"], ["circle"], 1, duration_s=2.0)[0].replace(seed=seed, solve_time="soon")
 
 
 def test_same_seed_same_flags_byte_identical_telemetry(tmp_path):
@@ -57,7 +62,7 @@ def test_the_virtual_run_is_the_scenario_run(tmp_path):
 
 
 def test_measured_solve_time_charges_the_solves(tmp_path):
-    s = run_virtual(_cfg(tmp_path, "m", duration_s=4.0), solve_time="measured")
+    s = run_virtual(_cfg(tmp_path, "m", duration_s=4.0, solve_time="measured"))
     assert s["ok"] and s["solve_time"] == "measured"
     assert s["counters"]["edge"]["solve_ms_p50"] != pytest.approx(1.25)  # not the fixed default
 
@@ -82,8 +87,8 @@ def test_bootstrap_ci_brackets_the_mean_and_is_reproducible():
 
 
 def test_a_failed_run_is_reported_with_its_seed():
-    r = run_one(RunSpec("blackout", "resilient", "no-such-mission", 9, duration_s=2.0))
-    assert r["seed"] == 9 and r["error"] and "mission" in r["error"] and r["rmse_m"] is None
+    r = run_one(_broken(9))
+    assert r["seed"] == 9 and r["error"] and "ValueError" in r["error"] and r["rmse_m"] is None
 
 
 def _run(mission, **metrics):
@@ -107,8 +112,8 @@ def test_zone_and_route_metrics_are_summarized_where_the_mission_has_them():
 
 
 def test_sweep_groups_and_outputs(tmp_path):
-    specs = [RunSpec("blackout", p, "circle", s, duration_s=DURATION) for p in ("resilient", "timeout") for s in (1, 2)]
-    specs.append(RunSpec("blackout", "timeout", "no-such-mission", 5, duration_s=2.0))
+    specs = specs_for(["blackout"], ["resilient", "timeout"], ["circle"], 2, duration_s=DURATION)
+    specs.append(_broken(5))
     seen = []
     result = run_sweep(specs, jobs=2, on_run=lambda r, done, total: seen.append((done, total)))
     assert seen[-1] == (5, 5) and result["runs_per_s"] > 0
@@ -127,7 +132,7 @@ def test_sweep_groups_and_outputs(tmp_path):
     ):
         m = g["metrics"][name]
         assert set(m) >= {"mean", "ci95", "median"} and m["ci95"][0] <= m["mean"] <= m["ci95"][1]
-    assert groups[("timeout", "no-such-mission")]["failed"][0]["seed"] == 5
+    assert groups[("timeout", "circle")]["failed"][0]["seed"] == 5
     # resilient goes onboard within 0.3 s, the 1 s timeout near 1 s
     assert (
         g["metrics"]["onset_to_switch_s"]["ci95"][1]
@@ -143,7 +148,7 @@ def test_sweep_groups_and_outputs(tmp_path):
 
 def test_sweep_on_a_dask_cluster():
     distributed = pytest.importorskip("distributed")
-    specs = [RunSpec("blackout", "resilient", "circle", s, duration_s=3.0) for s in (1, 2)]
+    specs = specs_for(["blackout"], ["resilient"], ["circle"], 2, duration_s=3.0)
     with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as c:
         result = run_sweep(specs, scheduler=c.scheduler_address)
     assert len(result["runs"]) == 2 and all(r["error"] is None for r in result["runs"])

@@ -7,6 +7,7 @@ import json
 import pkgutil
 import subprocess
 import sys
+import tomllib
 from pathlib import Path
 
 import pytest
@@ -16,26 +17,15 @@ import uavedge
 ROOT = Path(__file__).resolve().parents[1]
 SERVICES = ("edge_service", "uav_agent", "netem_profiles", "experiments", "casadi")
 KERNEL = sorted(f"uavedge.{m.name}" for m in pkgutil.iter_modules(uavedge.__path__))
-SANS_IO_CORES = (
-    "uavedge/clock.py",
-    "uavedge/model.py",
-    "uavedge/missions.py",
-    "uavedge/telemetry.py",
-    "uav_agent/agent.py",
-    "uav_agent/switch.py",
-    "uav_agent/kpi.py",
-    "uav_agent/pid.py",
-    "uav_agent/fallback.py",
-    "uav_agent/sinr.py",
-    "uav_agent/vehicles/interface.py",
-    "uav_agent/vehicles/sim.py",
-    "edge_service/control.py",
-    "edge_service/core.py",
-    "edge_service/session.py",
-    "edge_service/estimator.py",
-    "edge_service/mpc.py",
-    "netem_profiles/engine.py",
-)
+def _sans_io_cores():
+    """The one list of sans-IO cores: the import contract's in pyproject.toml."""
+    contracts = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["importlinter"]["contracts"]
+    (contract,) = [c for c in contracts if "asyncio" in c.get("forbidden_modules", ())]
+    return tuple(str(Path(*m.split("."))) + ".py" for m in contract["source_modules"])
+
+
+SANS_IO_CORES = _sans_io_cores()
+FILE_IO = {"read_text", "read_bytes", "write_text", "write_bytes"}
 CLOCKS = {"time", "monotonic", "perf_counter", "process_time", "time_ns", "monotonic_ns", "perf_counter_ns"}
 
 
@@ -81,4 +71,8 @@ def test_a_sans_io_core_imports_no_io_and_reads_no_clock(path):
         problems += [f"line {node.lineno}: imports {n}" for n in names if n in ("asyncio", "socket", "time")]
         if isinstance(node, ast.Attribute) and node.attr in CLOCKS and getattr(node.value, "id", "") == "time":
             problems.append(f"line {node.lineno}: reads time.{node.attr}")
+        if isinstance(node, ast.Call) and getattr(node.func, "id", "") == "open":
+            problems.append(f"line {node.lineno}: opens a file")
+        if isinstance(node, ast.Attribute) and node.attr in FILE_IO:
+            problems.append(f"line {node.lineno}: {node.attr}")
     assert not problems, f"{path}: " + "; ".join(problems)

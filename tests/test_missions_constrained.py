@@ -8,7 +8,8 @@ import pytest
 
 from experiments.summary import keepout_metrics, route_progress, summarize, telemetry_from_rows
 from uavedge import missions
-from uavedge.missions import Figure8, KeepOut, Waypoints, from_spec, keepout_depth, limits_used, load_mission
+from uavedge.mission_file import load_mission
+from uavedge.missions import Figure8, KeepOut, Waypoints, from_spec, keepout_depth, limits_used
 from uavedge.params import KEEPOUT_MARGIN_M
 
 
@@ -133,7 +134,7 @@ def test_summary_tracks_only_where_the_reference_is_feasible(tmp_path):
     inside = keepout_depth(m.zones, ref) > -KEEPOUT_MARGIN_M  # where the reference is inside the MPC's margin
     flown[inside, 1] += 0.9  # round the zone, 0.9 m off the reference
     rows = [{"t": ti, "px": p[0], "py": p[1], "pz": p[2], "mode": "edge", "reason": "ok"} for ti, p in zip(t, flown)]
-    s = summarize(telemetry_from_rows(rows), mission=str(spec))
+    s = summarize(telemetry_from_rows(rows), mission=m)
     tr = s["tracking"]
     assert tr["keepout_violation_s"] == 0.0 and tr["route_progress"] == 1.0
     assert tr["max_error_m"] == 0.0  # the detour where the reference is infeasible is not a tracking error

@@ -3,6 +3,7 @@ the plan flown through gaps in virtual time."""
 
 import math
 
+import links as L
 import numpy as np
 import pytest
 from typer.testing import CliRunner
@@ -127,26 +128,21 @@ pytest.importorskip("casadi")
 
 def _sim(policy, link, duration=20.0):
     from experiments import lab
-    from uav_agent.agent import AgentConfig
+    from uav_agent.config import AgentConfig
 
     cfg = AgentConfig(policy=policy, duration=duration, sinr_enabled=True, physics_hz=200, seed=1)
     return lab.simulate(cfg, link)
 
 
 def test_a_short_outage_is_flown_on_the_plan_not_handed_to_the_pid():
-    from experiments import lab
-
-    gap = lab.PhaseLink(phases=[lab.Phase(10.0, 10.6, up_loss=1.0, down_loss=1.0)])
-    plan = _sim("plan", gap, 14.0)
+    plan = _sim("plan", L.blackout(10.0, 10.6), 14.0)
     assert plan.switch_times("onboard") == [] and plan.stats["ticks_plan"] > 25
-    resilient = _sim("resilient", gap, 14.0)
+    resilient = _sim("resilient", L.blackout(10.0, 10.6), 14.0)
     assert len(resilient.switch_times("onboard")) == 1  # its deadline of 3 command periods trips
 
 
 def test_a_long_outage_goes_onboard_before_the_plan_runs_out():
-    from experiments import lab
-
-    r = _sim("plan", lab.blackout(10.0, 14.0), 20.0)
+    r = _sim("plan", L.blackout(10.0, 14.0), 20.0)
     (t_on,) = r.switch_times("onboard")
     assert 10.0 < t_on < 12.0  # the plan has 2 s: onboard before it runs out
     on = next(row for row in r.rows if row["t"] >= t_on)

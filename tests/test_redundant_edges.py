@@ -11,7 +11,8 @@ import numpy as np
 import pytest
 from waiting import json_event
 
-from uav_agent.agent import AgentConfig, AgentCore
+from uav_agent.agent import AgentCore
+from uav_agent.config import AgentConfig
 from uavedge import wire
 
 KEY = b"k" * 32
@@ -138,10 +139,10 @@ def test_scenario_flags_for_edges_are_checked():
 
 def test_virtual_run_with_a_killed_edge_is_checked_on_redundancy(tmp_path):
     pytest.importorskip("casadi")
+    from experiments.config import run_config
     from experiments.lab import run_virtual
-    from experiments.runner import RunConfig
 
-    cfg = RunConfig(profile="nominal", policy="resilient", duration_s=12.0, edges=2, kill_edges=((0, 4.0), (1, 8.0)))
+    cfg = run_config("nominal", policy="resilient", duration_s=12.0, edges=2, kill_edges=((0, 4.0), (1, 8.0)))
     s = run_virtual(cfg, write=False)
     assert s["edges"] == 2 and set(s["ticks_by_edge"]) == {"0", "1"}
     (down,) = [w for w in s["impairments"] if w["kind"] == "edge"]
@@ -161,13 +162,14 @@ def test_virtual_run_with_a_killed_edge_is_checked_on_redundancy(tmp_path):
 
 def _fly(policy, edges_down, seed=3, duration=12.0):
     pytest.importorskip("casadi")
+    import links as L
+
     from edge_service.builds import controller_factory
     from experiments import lab
-    from experiments.lab import agent_config_for
+    from experiments.config import run_config
 
-    cfg = agent_config_for("nominal", policy, "circle", duration, seed, None, "realistic")
-    cfg.edges = 2
-    links = [lab.nominal(), lab.PhaseLink(seed=1)]
+    cfg = run_config("nominal", policy=policy, duration_s=duration, seed=seed, edges=2).agent
+    links = [L.nominal(), L.nominal(seed=1)]
     return lab.simulate(
         cfg,
         links=links,

@@ -15,9 +15,10 @@ from typer.testing import CliRunner
 from experiments.catalog import SCENARIOS, check_targets
 from experiments.cli import app
 from experiments.compare import row_from_summary, to_csv, to_markdown, write_tables
+from experiments.config import run_config
 from experiments.impairments import load_profile, profile_impairments
 from experiments.progress import ProgressTracker
-from experiments.runner import RunConfig, relay_argv, run_scenario, summary_table, uav_argv
+from experiments.runner import relay_argv, run_scenario, summary_table, uav_argv
 from experiments.summary import format_telemetry
 
 # ------------------------------------------------------------------------------------------------
@@ -132,14 +133,15 @@ def test_progress_tracker_follows_a_growing_file():
 
 
 def test_relay_and_agent_share_one_origin(tmp_path):
-    cfg = RunConfig(profile="paper-latency", policy="paper", seed=7)
+    cfg = run_config("paper-latency", policy="paper", seed=7)
     t0 = 1_700_000_000.123456
     r = relay_argv(cfg, "127.0.0.1:2", "127.0.0.1:1", "127.0.0.1:3", t0)
-    u = uav_argv(cfg, "127.0.0.1:2", 3, t0, 60.0, tmp_path / "t.csv", tmp_path / "k")
+    u = uav_argv(cfg, "127.0.0.1:2", 3, t0, tmp_path / "t.csv", tmp_path / "k", tmp_path / "agent.json")
     assert r[r.index("--start-at") + 1] == u[u.index("--start-at") + 1] == "1700000000.123456"
     assert u[u.index("--edge") + 1] == r[r.index("--listen") + 1]
     assert r[r.index("--kpi-to") + 1].endswith(":" + u[u.index("--kpi-port") + 1])
-    assert u[u.index("--policy") + 1] == "paper" and r[r.index("--seed") + 1] == "7"
+    assert u[u.index("--config") + 1] == str(tmp_path / "agent.json") and r[r.index("--seed") + 1] == "7"
+    assert cfg.agent.policy.name == "paper" and cfg.agent.seed == 7 and cfg.agent.sinr_enabled
 
 
 def test_compare_tables(tmp_path):
@@ -218,7 +220,7 @@ FAKE = textwrap.dedent("""
         while True:
             time.sleep(0.05)
     # the agent: hover telemetry from the start time, written at once
-    t0, dur = float(opt("--start-at")), float(opt("--duration"))
+    t0, dur = float(opt("--start-at")), json.load(open(opt("--config")))["duration"]
     while time.time() < t0:
         time.sleep(0.02)
     if mode == "uav-long":
@@ -247,7 +249,6 @@ def fake_cli(tmp_path):
 
 def _cfg(tmp_path, fake_cli, **kw):
     base = {
-        "profile": "nominal",
         "policy": "resilient",
         "mission": "hover",
         "duration_s": 3.0,
@@ -259,7 +260,7 @@ def _cfg(tmp_path, fake_cli, **kw):
         "cli": fake_cli,
     }
     base.update(kw)
-    return RunConfig(**base)
+    return run_config("nominal", **base)
 
 
 async def _run(cfg, mode="", stop=None, on_event=None):
@@ -362,20 +363,10 @@ async def test_run_interrupted_in_flight_stops_every_child(tmp_path, fake_cli):
     assert set(s["counters"]) == {"edge", "relay", "uav"}  # each wrote its stats line on SIGTERM
 
 
-def test_plant_flags_come_before_the_users_agent_flags(tmp_path):
-    from experiments.runner import RunConfig, uav_argv
-
-    real = uav_argv(
-        RunConfig(profile="nominal", agent_args=("--gust", "0")),
-        "127.0.0.1:1",
-        2,
-        0.0,
-        1.0,
-        tmp_path / "t.csv",
-        tmp_path / "k",
-    )
-    assert real[-4:] == ["--plant", "realistic", "--gust", "0"]  # the user's --gust comes last, so it wins
-    ideal = uav_argv(
-        RunConfig(profile="nominal", plant="ideal"), "127.0.0.1:1", 2, 0.0, 1.0, tmp_path / "t.csv", tmp_path / "k"
-    )
-    assert ideal[-2:] == ["--plant", "ideal"] and "--gust" not in ideal
+def test_the_users_agent_flags_override_the_plants():
+    realistic = run_config("nominal").agent
+    assert realistic.wind is not None and realistic.wind.gust_std == 0.3 and realistic.plant is not None
+    calm = run_config("nominal", agent_args=("--gust", "0")).agent  # the user's --gust comes last, so it wins
+    assert calm.wind is None and calm.plant == realistic.plant
+    ideal = run_config("nominal", plant="ideal").agent
+    assert ideal.plant is None and ideal.wind is None

@@ -6,10 +6,12 @@ import pytest
 
 pytest.importorskip("casadi")
 
+import links as L
+
 from edge_service.builds import controller_factory
 from edge_service.control import Solution, hover_solution
 from experiments import lab as H
-from uav_agent.agent import AgentConfig
+from uav_agent.config import AgentConfig
 
 
 class Flaky:
@@ -36,7 +38,7 @@ def reason_at(r, t):
 
 @pytest.mark.parametrize("policy", ["resilient", "paper"])
 def test_nominal_no_switch_and_tracks(policy):
-    r = sim(policy, H.nominal(), 20)
+    r = sim(policy, L.nominal(), 20)
     assert r.switch_times("onboard") == [] and r.switch_times("edge") == []
     assert all(row["mode"] == "edge" for row in r.rows)
     t, err = r.column("t"), r.column("error_m")
@@ -45,23 +47,23 @@ def test_nominal_no_switch_and_tracks(policy):
 
 
 def test_blackout_resilient_fast_timeout_slow_paper_never():
-    res = sim("resilient", H.blackout(10, 13), 20)
+    res = sim("resilient", L.blackout(10, 13), 20)
     on = res.switch_times("onboard")
     assert len(on) == 1 and 10.0 < on[0] <= 10.2 and reason_at(res, on[0]) == "deadline"
     back = res.switch_times("edge")
     assert len(back) == 1 and 13.0 < back[0] < 16.0
     t, err = res.column("t"), res.column("error_m")
     assert err[t > 6].max() <= 0.5
-    tmo = sim("timeout", H.blackout(10, 13), 20)
+    tmo = sim("timeout", L.blackout(10, 13), 20)
     assert tmo.switch_times("onboard")[0] > on[0] + 0.7
-    paper = sim("paper", H.blackout(10, 13), 20)
+    paper = sim("paper", L.blackout(10, 13), 20)
     assert paper.switch_times("onboard") == []  # see PaperSwitch: the frozen window never trips
 
 
 @pytest.mark.parametrize("policy", ["resilient", "paper"])
 def test_sinr_dips_three_switches_each_within_half_a_second(policy):
     dips = ((8.0, 12.0), (18.0, 22.0), (28.0, 32.0))
-    r = sim(policy, H.sinr_dips(dips), 36)
+    r = sim(policy, L.sinr_dips(dips), 36)
     on, back = r.switch_times("onboard"), r.switch_times("edge")
     assert len(on) == 3 and len(back) == 3
     for (a, b), t_on, t_back in zip(dips, on, back):
@@ -69,12 +71,11 @@ def test_sinr_dips_three_switches_each_within_half_a_second(policy):
 
 
 def test_congestion_trips_both_and_returns_after():
-    link = H.congestion(10.0, 25.0)
-    res = sim("resilient", link, 32)
+    res = sim("resilient", L.congestion(10.0, 25.0), 32)
     on = res.switch_times("onboard")
     assert len(on) == 1 and 10.0 < on[0] <= 11.2
     assert len(res.switch_times("edge")) == 1 and res.switch_times("edge")[0] > 25.0
-    paper = sim("paper", link, 32)
+    paper = sim("paper", L.congestion(10.0, 25.0), 32)
     on = paper.switch_times("onboard")
     assert len(on) == 1 and 10.0 < on[0] <= 15.0 and reason_at(paper, on[0]) == "error"
     assert len(paper.switch_times("edge")) == 1 and paper.switch_times("edge")[0] > 25.0
@@ -84,13 +85,13 @@ def test_congestion_trips_both_and_returns_after():
 
 
 def test_flapping_link_resilient_backs_off():
-    r = sim("resilient", H.flapping(10, 25, on=0.4, off=1.1), 30)
+    r = sim("resilient", L.flapping(10, 25, on=0.4, off=1.1), 30)
     assert 1 <= len(r.switch_times("onboard")) <= 3
     assert r.rows[-1]["mode"] == "edge"
 
 
 def test_edge_restart_new_session_and_clock_offsets():
-    r = sim("resilient", H.nominal(), 16, edge_down=(6.0, 8.0), agent_offset=-7200.0, edge_offset=5.0e5)
+    r = sim("resilient", L.nominal(), 16, edge_down=(6.0, 8.0), agent_offset=-7200.0, edge_offset=5.0e5)
     assert r.stats["edge_sessions"] == 2
     assert len(r.switch_times("onboard")) == 1 and len(r.switch_times("edge")) == 1
     assert r.stats["commands_out_of_order"] == 0 and r.stats["rejected_replay"] == 0
@@ -101,7 +102,7 @@ def test_edge_restart_new_session_and_clock_offsets():
 def test_failed_solves_are_skipped_not_applied():
     cfg = AgentConfig(duration=10, physics_hz=200, seed=1)
     mpc = controller_factory()
-    r = H.simulate(cfg, H.nominal(), controller=lambda period, zones: Flaky(mpc(period, zones), 4))
+    r = H.simulate(cfg, L.nominal(), controller=lambda period, zones: Flaky(mpc(period, zones), 4))
     assert r.stats["commands_failed"] > 20
     assert r.switch_times("onboard") == []
     ks = r.column("k")
@@ -113,8 +114,8 @@ def test_busy_edge_skipping_ticks_is_bridged_not_a_switch():
     the last command prove it alive, so resilient keeps the edge (plan/PID bridge); a real outage of the
     same length trips it."""
     stalls = ((5.0, 5.25), (9.0, 9.25), (13.0, 13.25))
-    r = sim("resilient", H.nominal(), 16, edge_stalls=stalls)
+    r = sim("resilient", L.nominal(), 16, edge_stalls=stalls)
     assert r.switch_times("onboard") == []
     assert r.stats["ticks_pid_fill"] > 0
-    dead = H.PhaseLink(phases=[H.Phase(a, b, up_loss=1.0, down_loss=1.0) for a, b in stalls])
+    dead = L.outages(stalls)
     assert len(sim("resilient", dead, 16).switch_times("onboard")) == 3

@@ -20,6 +20,7 @@ from experiments.summary import (
     windows_below,
 )
 from uavedge import missions
+from uavedge.missions import by_name
 from uavedge.params import E_TH_M, S_TH_DB
 
 DT = 0.05
@@ -160,7 +161,8 @@ def test_summarize_synthetic_run():
         tel,
         profile="paper-sinr",
         policy="resilient",
-        mission="circle",
+        mission=by_name("circle"),
+        mission_name="circle",
         duration_s=30.0,
         seed=1,
         counters={"edge": {"event": "stats", "solve_ms_p50": 4.0, "solve_ms_p99": 9.0}},
@@ -188,16 +190,16 @@ def test_summarize_uses_mission_reference_not_logged_ref():
     rows = synth_rows(duration=12.0, dips=())
     for r in rows:  # a wrong logged reference must not fool the metric
         r["ref_x"] = 99.0
-    s = summarize(parse_telemetry(format_telemetry(rows)), mission="circle", duration_s=12.0)
+    s = summarize(parse_telemetry(format_telemetry(rows)), mission=by_name("circle"), duration_s=12.0)
     assert s["tracking"]["max_error_m"] == pytest.approx(0.02, abs=1e-6)
-    s2 = summarize(parse_telemetry(format_telemetry(rows)), mission="", duration_s=12.0)
+    s2 = summarize(parse_telemetry(format_telemetry(rows)), mission=None, duration_s=12.0)
     assert s2["tracking"]["max_error_m"] > 90
 
 
 def test_summarize_drops_rows_outside_mission():
     rows = synth_rows(duration=12.0, dips=())
     rows.insert(0, dict(rows[0], t=-1.0, mode="onboard"))
-    s = summarize(parse_telemetry(format_telemetry(rows)), mission="circle", duration_s=10.0)
+    s = summarize(parse_telemetry(format_telemetry(rows)), mission=by_name("circle"), duration_s=10.0)
     assert s["switches"] == [] and s["initial_mode"] == "edge"
     assert s["rows"] == 201
 

@@ -252,8 +252,10 @@ def test_rtt_baseline_trips_on_latency():
 def test_fixed_policies_and_factory():
     assert FixedSwitch(EDGE).update(0, KpiView(0)).mode == EDGE
     assert make_policy("onboard-only").update(0, KpiView(0)).mode == ONBOARD
-    assert make_policy("resilient", deadline=0.5, threshold=3).deadline == 0.5
-    with pytest.raises(ValueError, match="--policy"):
+    assert make_policy("resilient", deadline=0.5).deadline == 0.5
+    with pytest.raises(ValueError, match="threshold"):
+        make_policy("resilient", threshold=3)  # an option resilient has not is refused by name
+    with pytest.raises(ValueError, match="unknown policy 'bogus'"):
         make_policy("bogus")
     assert default_fallback("paper") == "home" and default_fallback("resilient") == "continue"
     from uavedge.missions import by_name

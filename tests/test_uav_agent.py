@@ -5,7 +5,8 @@ import io
 import numpy as np
 import pytest
 
-from uav_agent.agent import SLEW, AgentConfig, AgentCore
+from uav_agent.agent import SLEW, AgentCore
+from uav_agent.config import AgentConfig
 from uav_agent.telemetry import ALL_COLUMNS, COLUMNS, CsvLog, read_csv
 from uavedge import wire
 

@@ -17,8 +17,8 @@ pytest.importorskip("casadi")
 from waiting import json_event, until
 
 from edge_service.server import EdgeConfig, EdgeServer
-from uav_agent.agent import AgentConfig
 from uav_agent.client import run_agent
+from uav_agent.config import AgentConfig
 from uav_agent.telemetry import COLUMNS, read_csv
 from uavedge import modem_feed
 from uavedge.keys import write_key

@@ -19,12 +19,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from uavedge.missions import by_name
+
 pytest.importorskip("pymavlink")
 
 from pymavlink.dialects.v20 import common as mav2
 from waiting import until
 
-from uav_agent.agent import AgentConfig
+from uav_agent.config import AgentConfig
 from uav_agent.pid import PositionPid
 from uav_agent.vehicles.conventions import thrust_axis, thrust_command, thrust_from_command
 from uav_agent.vehicles.drivers import MavlinkDriver, VehicleSpec, parse_vehicle
@@ -614,9 +616,9 @@ async def test_a_nominal_flight_through_mavlink_meets_the_simulator_targets(tmp_
     assert ap_stats["setpoints_applied"] == ap_stats["setpoints_rx"]
     assert ap_stats["mav_malformed"] == ap_stats["setpoints_rejected"] == ap_stats["failsafe_holds"] == 0
     assert ap_stats["signal"] is True
-    summary = summarize(read_telemetry(csv), mission="circle", duration_s=30.0)
+    summary = summarize(read_telemetry(csv), mission=by_name("circle"), duration_s=30.0)
     assert summary["switches_to_onboard"] == 0 and summary["tracking"]["rmse_m"] <= 0.05
-    from_mcap = summarize(read_telemetry(mcap), mission="circle", duration_s=30.0)
+    from_mcap = summarize(read_telemetry(mcap), mission=by_name("circle"), duration_s=30.0)
     assert from_mcap["rows"] == summary["rows"] == stats["rows"]
     assert from_mcap["tracking"]["rmse_m"] == pytest.approx(summary["tracking"]["rmse_m"], abs=1e-5)
     print(

@@ -2,8 +2,9 @@
 child process's stream. Nothing sleeps to shape a scenario; each wait has a timeout that names what it waited for."""
 
 import asyncio
-import json
 import time
+
+from uavedge.events import parse_event
 
 
 async def until(cond, timeout, what):
@@ -21,9 +22,6 @@ async def json_event(stream, want, timeout=20.0):
         line = await asyncio.wait_for(stream.readline(), timeout)
         if not line:
             raise AssertionError(f"stream ended before a {want!r} line")
-        try:
-            obj = json.loads(line)
-        except ValueError:
-            continue
-        if obj.get("event") == want:
+        obj = parse_event(line)
+        if obj is not None and obj["event"] == want:
             return obj

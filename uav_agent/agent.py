@@ -24,25 +24,25 @@ input's source goes through a slew-rate limiter (bumpless transfer both ways).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
+from uav_agent.config import AgentConfig
 from uav_agent.fallback import Fallback
-from uav_agent.kpi import FRESH, STALE, STALE_BOUND_S, KpiMonitor
+from uav_agent.kpi import FRESH, STALE, KpiMonitor
 from uav_agent.peers import EdgePeer
 from uav_agent.pid import PositionPid
 from uav_agent.plan import PlanTracker
-from uav_agent.sinr import SILENT_TIMEOUT_S, SinrMonitor
-from uav_agent.switch import DEFAULT_POLICY, EDGE, ONBOARD, KpiView, default_fallback, make_policy
+from uav_agent.sinr import SinrMonitor
+from uav_agent.switch import EDGE, ONBOARD, KpiView
 from uav_agent.vehicles.interface import VehicleIO
-from uav_agent.vehicles.sim import VICON_ATT_STD, VICON_POS_STD, VICON_VEL_STD, Odometry, SimVehicle, Vehicle, Wind
+from uav_agent.vehicles.sim import Odometry, SimVehicle, Vehicle
 from uavedge import modem_feed, wire
 from uavedge.arrays import Vec
-from uavedge.missions import Circle, Mission, Reference
+from uavedge.missions import Reference
 from uavedge.model import hover_state
-from uavedge.params import CRAZYFLIE, MPC_DT_S, VehicleParams
 from uavedge.stats import Stats
 from uavedge.telemetry import Reason, Source
 
@@ -80,42 +80,8 @@ COUNTERS = (
     "rebinds",
 )
 
-KPI_SPEEDS = ("measured", "reference", "max")  # v of Eq. 8-9, see AgentCore._kpi_speed
 HOLD_PERIODS = 1.5  # a command covers its own period plus half a period of arrival jitter
 SLEW = (40.0, 3.0, 3.0)  # bumpless-transfer rate limits: thrust m/s^2 per s, roll and pitch rad/s
-
-
-@dataclass
-class AgentConfig:
-    uav_id: str = "uav1"
-    mission: Mission = field(default_factory=Circle)
-    policy: str = DEFAULT_POLICY
-    policy_opts: dict[str, Any] = field(default_factory=dict)
-    fallback: str | None = None  # None: default_fallback(policy, mission)
-    duration: float = 60.0  # mission seconds, then stop
-    start_at: float | None = None  # mission t = 0 at this time on the agent's clock (None: at start)
-    clock_offset: float = 0.0  # the agent's clock = unix time + clock_offset
-    sensor_rate: float = 50.0
-    control_rate: float = 50.0
-    latency: str = "loop"
-    kpi_speed: str = "max"  # v of Eq. 8-9: measured | reference | max (see _kpi_speed)
-    stale_bound: float = STALE_BOUND_S
-    t_exec: float = MPC_DT_S
-    sinr_enabled: bool = False
-    sinr_timeout: float = SILENT_TIMEOUT_S
-    hello_period: float = 1.0
-    time_sync_period: float = 0.1  # 10 Hz: time sync and the link's liveness evidence
-    reopen_after: float = 1.0  # no command for this long: the session is presumed lost, say hello
-    rate_hz: float | None = None  # command rate asked for in hello
-    wind: Wind | None = None
-    pos_noise: float = VICON_POS_STD
-    vel_noise: float = VICON_VEL_STD
-    att_noise: float = VICON_ATT_STD
-    seed: int | None = None
-    vehicle: VehicleParams = CRAZYFLIE  # what the onboard PID and the input bounds assume (the model)
-    plant: VehicleParams | None = None  # the simulated vehicle's true parameters (None: exactly the model)
-    physics_hz: float = 400.0
-    edges: int = 1  # redundant edges (uav fly --edge A --edge B): each state goes to each
 
 
 @dataclass
@@ -177,8 +143,8 @@ class AgentCore:
         self.active = 0  # the edge whose command was adopted last
         self.t_start = now
         self.sinr = SinrMonitor(cfg.sinr_enabled, cfg.sinr_timeout, start=now)
-        self.policy = make_policy(cfg.policy, **cfg.policy_opts)
-        self.fallback = Fallback(cfg.mission, cfg.fallback or default_fallback(cfg.policy, cfg.mission))
+        self.policy = cfg.policy.build()
+        self.fallback = Fallback(cfg.mission, cfg.fallback_target)
         self.pid = PositionPid(p=cfg.vehicle)
         self.t0 = now if cfg.start_at is None else cfg.start_at
         self.vehicle: VehicleIO = vehicle if vehicle is not None else sim_vehicle(cfg, now)
@@ -475,7 +441,7 @@ class AgentCore:
     def flies_plan(self) -> bool:
         """The ``plan`` policy flies the edge's plan through gaps, time-indexed, for as long as it judges it
         trustworthy (plan deviation and plan remaining), instead of the PID after the stale bound."""
-        return self.cfg.policy == "plan"
+        return self.cfg.policy.flies_plan
 
     def _plan_input(self, t: float, u_pid: Vec) -> tuple[Vec, Source]:
         """The newest plan's input for mission time ``t`` (the first input of a new plan counts as the command
@@ -493,7 +459,7 @@ class AgentCore:
     @property
     def has_onboard(self) -> bool:
         """False for the ``edge-only`` baseline: no onboard controller, not even to fill gaps."""
-        return self.cfg.policy != "edge-only"
+        return self.cfg.policy.has_onboard
 
     def _edge_input(self, now: float, u_pid: Vec) -> tuple[Vec, Source]:
         """The newest command over its own period, then its plan, then a gap filler; never a re-applied command.
@@ -576,7 +542,7 @@ class AgentCore:
 
     def summary(self) -> dict[str, Any]:
         return {
-            "policy": self.cfg.policy,
+            "policy": self.cfg.policy.name,
             "uav_id": self.cfg.uav_id,
             "epoch": self.sealer.epoch,
             "edges": [peer.summary() for peer in self.peers],

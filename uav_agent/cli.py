@@ -8,6 +8,8 @@ import dataclasses
 import json
 import sys
 import time
+from collections.abc import Collection, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -16,17 +18,21 @@ import typer
 from uav_agent.kpi import STALE_BOUND_S
 from uav_agent.peers import MAX_EDGES, REBIND_AFTER_S
 from uav_agent.sinr import SILENT_TIMEOUT_S
-from uav_agent.switch import DEFAULT_POLICY
+from uav_agent.switch import DEFAULT_POLICY, POLICIES
 from uav_agent.vehicles.sim import PLANTS, VICON_ATT_STD, VICON_POS_STD, VICON_VEL_STD
 from uavedge import flags
+from uavedge.configs import ConfigError
 from uavedge.keys import KeyError_, load_key
-from uavedge.missions import MISSIONS, load_mission
+from uavedge.mission_file import load_mission
+from uavedge.missions import MISSIONS
+from uavedge.params import MPC_DT_S
 from uavedge.runtime import run
 from uavedge.stats import setup_logging
 
 if TYPE_CHECKING:
-    from uav_agent.agent import AgentConfig
     from uav_agent.client import TelemetrySink
+    from uav_agent.config import AgentConfig
+    from uav_agent.switch import PolicySpec
     from uav_agent.vehicles.drivers import VehicleSpec
     from uav_agent.vehicles.sim import Wind
     from uavedge.params import VehicleParams
@@ -130,8 +136,200 @@ def _plant_flags(
     return wind_obj, (mismatched(CRAZYFLIE, mismatch) if mismatch else None)
 
 
+# ``uav fly``'s flags that describe the agent (its config); the others place it (its shell). --start-at is when
+# the mission starts, set by whoever launches the agent, so it may go beside --config.
+CONFIG_PARAMS = frozenset(
+    (
+        "mission", "policy", "policy_file", "policy_opt", "fallback", "duration", "uav_id", "clock_offset", "seed",
+        "sensor_rate", "control_rate", "latency", "kpi_speed", "stale_bound", "deadline", "dwell", "timeout",
+        "rtt_threshold", "plan_deviation", "plan_margin", "sinr_timeout", "rate_hz", "wind", "plant", "gust",
+        "plant_mismatch", "noise",
+    )
+)  # fmt: skip
+POLICY_FLAGS = {  # a policy option's own flag -> the option
+    "deadline": "deadline",
+    "dwell": "dwell",
+    "timeout": "timeout",
+    "rtt_threshold": "threshold",
+    "plan_deviation": "plan_deviation",
+    "plan_margin": "plan_margin",
+}
+
+
+def _option_value(text: str) -> float | bool:
+    low = text.strip().lower()
+    if low in ("true", "false"):
+        return low == "true"
+    try:
+        return float(text)
+    except ValueError:
+        flags.fail("--policy-opt", f"expected NAME=VALUE with a number or true/false, got {text!r}")
+
+
+def _policy(p: dict[str, Any], given: Collection[str]) -> PolicySpec:
+    """``--policy`` / ``--policy-file``, with the options of ``--policy-opt NAME=VALUE`` and of the options' own
+    flags (``--dwell`` ...): one :class:`~uav_agent.switch.PolicySpec`; an option the policy lacks is refused by
+    the flag that gave it."""
+    from uav_agent.config import load_policy_file
+    from uav_agent.switch import PolicyError, PolicySpec, option_types
+
+    base = None
+    if p["policy_file"] is not None:
+        try:
+            base = load_policy_file(p["policy_file"])
+        except ConfigError as exc:
+            flags.fail("--policy-file", exc.message)
+        if "policy" in given and p["policy"] != base.name:
+            flags.fail("--policy", f"the policy file is {base.name!r}; give one of --policy and --policy-file")
+    name = base.name if base is not None else p["policy"]
+    flags.choice(name, "--policy", POLICIES)
+    options: dict[str, Any] = dict(base.options) if base is not None else {}
+    known = option_types(PolicySpec(name).kind)
+    for param, option in POLICY_FLAGS.items():
+        if p[param] is not None:
+            flag = "--" + param.replace("_", "-")
+            if option not in known:
+                flags.fail(flag, f"{name} has no option {option!r} (its options: {', '.join(known) or 'none'})")
+            options[option] = p[param]
+    for item in p["policy_opt"] or ():
+        key, sep, value = item.partition("=")
+        if not sep or key.strip() not in known:
+            flags.fail("--policy-opt", f"{item!r}: {name}'s options are {', '.join(known) or 'none'} (NAME=VALUE)")
+        options[key.strip()] = _option_value(value)
+    try:
+        return PolicySpec(name, options)
+    except PolicyError as exc:
+        own = {o: "--" + f.replace("_", "-") for f, o in POLICY_FLAGS.items() if p[f] is not None}
+        flags.fail(own.get(exc.option or "", "--policy-opt" if p["policy_opt"] else "--policy"), str(exc))
+
+
+def agent_config(p: dict[str, Any], given: Collection[str] = ()) -> AgentConfig:
+    """``uav fly``'s parameters ``p`` as the agent's config, checked once (each complaint names its flag). With
+    ``--config FILE`` the config is the file's (JSON, as ``--print-config`` writes it) and a config flag beside it
+    is refused rather than silently ignored; ``given``: the flags given on the command line."""
+    from uav_agent.config import AgentConfig, flag_of
+
+    if p["config"] is not None:
+        clash = sorted(set(given) & CONFIG_PARAMS)
+        if clash:
+            flags.fail("--" + clash[0].replace("_", "-"), "goes in the --config file, not beside it")
+        cfg = _read_config(p["config"])
+        return cfg if p["start_at"] is None else cfg.replace(start_at=p["start_at"])
+    try:
+        mission = load_mission(p["mission"])
+    except ValueError as exc:
+        flags.fail("--mission", str(exc))
+    wind, plant = _plant_flags(p["plant"], p["gust"], p["plant_mismatch"], p["wind"])
+    noise = p["noise"]
+    try:
+        return AgentConfig(
+            uav_id=p["uav_id"],
+            mission=mission,
+            policy=_policy(p, given),
+            fallback=p["fallback"],
+            duration=p["duration"],
+            start_at=p["start_at"],
+            clock_offset=p["clock_offset"],
+            sensor_rate=p["sensor_rate"],
+            control_rate=p["control_rate"],
+            latency=p["latency"],
+            kpi_speed=p["kpi_speed"],
+            stale_bound=p["stale_bound"],
+            sinr_enabled=p["kpi_port"] is not None,
+            sinr_timeout=p["sinr_timeout"],
+            rate_hz=p["rate_hz"],
+            t_exec=1.0 / p["rate_hz"] if p["rate_hz"] else MPC_DT_S,
+            wind=wind,
+            pos_noise=VICON_POS_STD if noise else 0.0,
+            vel_noise=VICON_VEL_STD if noise else 0.0,
+            att_noise=VICON_ATT_STD if noise else 0.0,
+            plant=plant,
+            seed=p["seed"],
+            edges=max(1, len(p["edge"] or ())),
+        )
+    except ConfigError as exc:
+        flags.fail(flag_of(exc.field), exc.message)
+
+
+def _read_config(path: Path) -> AgentConfig:
+    from uav_agent.config import AgentConfig
+
+    try:
+        data = json.loads(Path(path).read_text(encoding="utf-8"))
+        return AgentConfig.from_json(data)
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        flags.fail("--config", f"{path}: not a readable JSON agent config: {exc}")
+    except ConfigError as exc:
+        flags.fail("--config", f"{path}: {exc}")
+
+
+@dataclass
+class Shell:
+    """What places the agent, beside its config: the edges, the key, its sockets, its logs, the vehicle."""
+
+    edges: list[tuple[str, int]]
+    key: bytes
+    bind: tuple[str, int] | None
+    kpi_port: int | None
+    logs: list[Path]
+    vehicle: VehicleSpec
+    rebind_after: float
+
+
+def fly_shell(p: dict[str, Any], cfg: AgentConfig) -> Shell:
+    """``uav fly``'s placement flags, checked (each complaint names its flag)."""
+    edges = [flags.hostport_flag(e, "--edge") for e in p["edge"]]
+    if len(set(edges)) != len(edges):
+        flags.fail("--edge", "the same edge given twice")
+    if len(edges) > MAX_EDGES:
+        flags.fail("--edge", f"at most {MAX_EDGES} edges, got {len(edges)}")
+    if len(edges) != cfg.edges:
+        flags.fail("--edge", f"the config flies {cfg.edges} edge(s), got {len(edges)} --edge")
+    if p["kpi_port"] is not None:
+        flags.in_range(p["kpi_port"], "--kpi-port", 0, 65535)
+    elif cfg.sinr_enabled:
+        flags.fail("--kpi-port", "the config listens to a modem SINR feed: give its port")
+    logs = list(p["log_files"] or [])
+    for path in logs:
+        _log_format(path)
+    if sum(str(lp) == "-" for lp in logs) > 1:
+        flags.fail("--log", "'-' (stdout) given more than once")
+    if cfg.start_at is not None and cfg.start_at - time.time() > 3600.0:
+        flags.fail("--start-at", "more than an hour in the future")
+    try:
+        key = load_key(p["key_file"])
+    except KeyError_ as exc:
+        flags.fail("--key-file", str(exc))
+    return Shell(
+        edges=[a for a in edges if a is not None],
+        key=key,
+        bind=flags.hostport_flag(p["bind"], "--bind"),
+        kpi_port=p["kpi_port"],
+        logs=logs,
+        vehicle=_vehicle_spec(p["vehicle"], p["autopilot"], p["hover_thrust"], p["signing_key"]),
+        rebind_after=flags.positive(p["rebind_after"], "--rebind-after", allow_zero=True),
+    )
+
+
+def given_flags(ctx: typer.Context) -> set[str]:
+    """The parameters given on the command line (or in the environment), not left at their defaults."""
+    given = {"COMMANDLINE", "ENVIRONMENT"}
+    return {name for name in ctx.params if getattr(ctx.get_parameter_source(name), "name", None) in given}
+
+
+def config_from_argv(argv: Sequence[str]) -> tuple[AgentConfig, set[str]]:
+    """``uav fly`` ARGV as the agent's config, exactly as ``uav fly`` builds it (a scenario's agent flags), and the
+    flags given; a typer.TyperException (a usage error naming the flag) if they cannot be used."""
+    command = typer.main.get_command(app)
+    command = getattr(command, "commands", {}).get("fly", command)  # a one-command app is that command
+    with command.make_context("fly", list(argv)) as ctx:
+        given = given_flags(ctx)
+        return agent_config(ctx.params, given), given
+
+
 @app.command("fly")
 def fly(
+    ctx: typer.Context,
     edge: list[str] = typer.Option(
         ...,
         "--edge",
@@ -277,104 +475,36 @@ def fly(
         "constants x(1+F), drag x(1+2F); 0 = exactly the model (default: the plant's).",
     ),
     noise: bool = typer.Option(True, "--noise/--no-noise", help="Vicon-like odometry noise (2 mm, 5 mm/s)."),
+    policy_file: Path | None = typer.Option(
+        None,
+        "--policy-file",
+        help="A policy file (TOML: name and [parameters], as `scenario tune` writes it) instead of --policy.",
+    ),
+    policy_opt: list[str] | None = typer.Option(
+        None,
+        "--policy-opt",
+        help="A policy option NAME=VALUE (repeatable), e.g. --policy-opt dwell=2; unknown options are refused.",
+    ),
+    config: Path | None = typer.Option(
+        None,
+        "--config",
+        help="The agent's whole config as JSON (what --print-config writes; what `scenario run` hands its agent): "
+        "the config flags then stay unset; the placement flags (--edge, --key-file, --log, ...) still apply.",
+    ),
+    print_config: bool = typer.Option(
+        False, "--print-config", help="Print the agent's config as one JSON line and exit without flying."
+    ),
     log_level: str = typer.Option("WARNING", "--log-level", help="Logging level (stderr)."),
 ) -> None:
     """Fly a mission: stream state to the edge, apply its commands, switch to the onboard PID when the KPIs
-    say so. Emits a ready JSON line on start and the stats JSON line on exit (stderr)."""
-    from uav_agent.agent import KPI_SPEEDS, AgentConfig
-    from uav_agent.fallback import FALLBACKS
-    from uav_agent.kpi import LATENCIES
-    from uav_agent.switch import POLICIES
-
+    say so. Emits a ready JSON line on start and the stats JSON line on exit (stderr). The flags become one
+    config (``--print-config`` shows it, ``--config`` takes it back) and a placement; then the agent flies."""
     setup_logging(log_level)
-    edge_addrs = [flags.hostport_flag(e, "--edge") for e in edge]
-    if len(set(edge_addrs)) != len(edge_addrs):
-        flags.fail("--edge", "the same edge given twice")
-    if len(edge_addrs) > MAX_EDGES:
-        flags.fail("--edge", f"at most {MAX_EDGES} edges, got {len(edge_addrs)}")
-    flags.positive(rebind_after, "--rebind-after", allow_zero=True)
-    bind_addr = flags.hostport_flag(bind, "--bind")
-    if kpi_port is not None:
-        flags.in_range(kpi_port, "--kpi-port", 0, 65535)
-    try:
-        mission_obj = load_mission(mission)
-    except ValueError as exc:
-        flags.fail("--mission", str(exc))
-    flags.choice(policy, "--policy", POLICIES)
-    if fallback is not None:
-        flags.choice(fallback, "--fallback", FALLBACKS)
-    flags.choice(latency, "--latency", LATENCIES)
-    flags.choice(kpi_speed, "--kpi-speed", KPI_SPEEDS)
-    if not 0 < len(uav_id) <= 64:
-        flags.fail("--uav-id", "must be 1 to 64 characters")
-    flags.positive(duration, "--duration")
-    flags.positive(stale_bound, "--stale-bound")
-    flags.positive(sinr_timeout, "--sinr-timeout")
-    wind_obj, plant_params = _plant_flags(plant, gust, plant_mismatch, wind)
-    for name, val in (
-        ("--deadline", deadline),
-        ("--timeout", timeout),
-        ("--rtt-threshold", rtt_threshold),
-        ("--rate", rate_hz),
-        ("--plan-deviation", plan_deviation),
-    ):
-        if val is not None:
-            flags.positive(val, name)
-    if plan_margin is not None:
-        flags.in_range(plan_margin, "--plan-margin", 0.0, 10.0, "s")
-    if dwell is not None:
-        flags.positive(dwell, "--dwell", allow_zero=True)
-    flags.in_range(sensor_rate, "--sensor-rate", 1, 1000, "Hz")
-    flags.in_range(control_rate, "--control-rate", 1, 1000, "Hz")
-    logs = list(log_files or [])
-    for path in logs:
-        _log_format(path)
-    if sum(str(p) == "-" for p in logs) > 1:
-        flags.fail("--log", "'-' (stdout) given more than once")
-    spec = _vehicle_spec(vehicle, autopilot, hover_thrust, signing_key)
-    try:
-        key = load_key(key_file)
-    except KeyError_ as exc:
-        flags.fail("--key-file", str(exc))
-    if start_at is not None and start_at - time.time() > 3600:
-        flags.fail("--start-at", "more than an hour in the future")
-    opts = {
-        "deadline": deadline,
-        "dwell": dwell,
-        "timeout": timeout,
-        "threshold": rtt_threshold,
-        "plan_deviation": plan_deviation,
-        "plan_margin": plan_margin,
-    }
-    cfg = AgentConfig(
-        uav_id=uav_id,
-        mission=mission_obj,
-        policy=policy,
-        policy_opts=opts,
-        fallback=fallback,
-        duration=duration,
-        start_at=start_at,
-        clock_offset=clock_offset,
-        sensor_rate=sensor_rate,
-        control_rate=control_rate,
-        latency=latency,
-        kpi_speed=kpi_speed,
-        stale_bound=stale_bound,
-        sinr_enabled=kpi_port is not None,
-        sinr_timeout=sinr_timeout,
-        rate_hz=rate_hz,
-        wind=wind_obj,
-        pos_noise=VICON_POS_STD if noise else 0.0,
-        vel_noise=VICON_VEL_STD if noise else 0.0,
-        att_noise=VICON_ATT_STD if noise else 0.0,
-        plant=plant_params,
-        seed=seed,
-        edges=len(edge_addrs),
-    )
-    if rate_hz:
-        cfg.t_exec = 1.0 / rate_hz
-    addrs = [a for a in edge_addrs if a is not None]
-    raise typer.Exit(_run(cfg, key, addrs, bind_addr, kpi_port, logs, spec, rebind_after))
+    cfg = agent_config(ctx.params, given_flags(ctx))
+    if print_config:
+        typer.echo(json.dumps(cfg.to_json(), sort_keys=True))
+        raise typer.Exit(0)
+    raise typer.Exit(_run(cfg, fly_shell(ctx.params, cfg)))
 
 
 def _open_logs(stack: contextlib.ExitStack, paths: list[Path]) -> list[TelemetrySink]:
@@ -396,16 +526,7 @@ def _open_logs(stack: contextlib.ExitStack, paths: list[Path]) -> list[Telemetry
     return sinks
 
 
-def _run(
-    cfg: AgentConfig,
-    key: bytes,
-    edge_addrs: list[tuple[str, int]],
-    bind_addr: tuple[str, int] | None,
-    kpi_port: int | None,
-    log_files: list[Path],
-    spec: VehicleSpec,
-    rebind_after: float,
-) -> int:
+def _run(cfg: AgentConfig, shell: Shell) -> int:
     from uav_agent.client import run_agent
     from uav_agent.vehicles.drivers import VehicleError
 
@@ -415,7 +536,7 @@ def _run(
 
     with contextlib.ExitStack() as stack:
         try:
-            sinks = _open_logs(stack, log_files)
+            sinks = _open_logs(stack, shell.logs)
         except OSError as exc:
             typer.echo(f"error: --log: cannot open: {exc}", err=True)
             return 1
@@ -423,14 +544,14 @@ def _run(
             result = run(
                 run_agent(
                     cfg,
-                    key,
-                    edge_addrs,
-                    bind=bind_addr,
-                    kpi_port=kpi_port,
+                    shell.key,
+                    shell.edges,
+                    bind=shell.bind,
+                    kpi_port=shell.kpi_port,
                     logs=sinks,
                     ready=ready,
-                    vehicle=spec,
-                    rebind_after=rebind_after,
+                    vehicle=shell.vehicle,
+                    rebind_after=shell.rebind_after,
                     on_event=ready,
                 )
             )
@@ -445,7 +566,7 @@ def _run(
     if result.vehicle_stats:
         extra["vehicle_stats"] = result.vehicle_stats
     core.stats.emit(
-        policy=cfg.policy,
+        policy=cfg.policy.name,
         uav_id=cfg.uav_id,
         epoch=core.sealer.epoch,
         rows=result.rows,
@@ -515,7 +636,7 @@ def sim_autopilot(
     """Our simulated vehicle behind a MAVLink endpoint, as a PX4 or ArduPilot autopilot: HEARTBEAT at 1 Hz,
     odometry in NED at --rate, SET_ATTITUDE_TARGET applied, parameters answered. Runs until SIGTERM/SIGINT;
     a ready JSON line on start, the stats JSON line (setpoints_rx, ...) on exit (stderr)."""
-    from uav_agent.agent import AgentConfig
+    from uav_agent.config import AgentConfig
     from uav_agent.vehicles.drivers import missing_extra
     from uav_agent.vehicles.mavlink import parse_endpoint
     from uav_agent.vehicles.sim_autopilot import ODOMETRY_FORMS, build, run_sim_autopilot

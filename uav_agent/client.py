@@ -21,7 +21,8 @@ from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Protocol, TextIO
 
-from uav_agent.agent import AgentConfig, AgentCore
+from uav_agent.agent import AgentCore
+from uav_agent.config import AgentConfig
 from uav_agent.peers import REBIND_AFTER_S
 from uav_agent.telemetry import CsvLog
 from uav_agent.vehicles.drivers import Driver, VehicleSpec, make_driver
@@ -302,7 +303,7 @@ async def _fly_with(
             "bind": f"{local[0]}:{local[1]}",
             "edge": names[0],
             "epoch": core.sealer.epoch,
-            "policy": cfg.policy,
+            "policy": str(cfg.policy),
             **(driver.info() if driver is not None else {"vehicle": str(spec)}),
         }
         if len(names) > 1:

@@ -26,8 +26,10 @@ out the return dwell), ``recovered`` (back to the edge), ``policy`` (fixed-mode 
 
 from __future__ import annotations
 
+import inspect
 import math
-from dataclasses import dataclass
+import typing
+from dataclasses import dataclass, field
 from typing import Any
 
 from uav_agent import sinr as sinr_mod
@@ -36,7 +38,6 @@ from uavedge.params import E_TH_M, MPC_DT_S, S_TH_DB
 from uavedge.telemetry import Mode, Reason
 
 EDGE, ONBOARD = Mode.EDGE, Mode.ONBOARD
-POLICIES = ("plan", "resilient", "paper", "timeout", "rtt", "edge-only", "onboard-only")
 DEFAULT_POLICY = "plan"  # it bridges what its plan bridges and trips on what the gap does to the flight
 
 
@@ -66,6 +67,22 @@ class Decision:
     reason: Reason
 
 
+class PolicyError(ValueError):
+    """A policy name, option or policy file that cannot be used; the message names the field, ``option`` the
+    option at fault (if one is)."""
+
+    def __init__(self, message: str, option: str | None = None) -> None:
+        super().__init__(message)
+        self.option = option
+
+
+def _require(policy: str, **rules: tuple[bool, str]) -> None:
+    """A PolicyError naming the first option whose rule (holds, what it must be) does not hold."""
+    for option, (holds, what) in rules.items():
+        if not holds:
+            raise PolicyError(f"{policy}: {option} must be {what}", option)
+
+
 def _sinr_bad(k: KpiView, threshold: float) -> Reason | None:
     """``sinr``/``sinr_silent`` if the SINR switch must open against ``threshold``, else None."""
     if k.sinr_status == sinr_mod.SILENT:
@@ -76,7 +93,16 @@ def _sinr_bad(k: KpiView, threshold: float) -> Reason | None:
 
 
 class Policy:
+    """A switch: ``update(now, kpis) -> Decision``. Its keyword arguments are its options (typed by their
+    annotations, defaults as given): :class:`PolicySpec` reads them from the signature, so an option is declared
+    once, here. What the agent must know of a policy is declared by its class: ``flies_plan`` (it flies the
+    edge's plan through gaps), ``has_onboard`` (an onboard controller exists to fill gaps or take over) and
+    ``fallback`` (its default onboard target; a mission with keep-out zones holds instead)."""
+
     name = "policy"
+    flies_plan = False
+    has_onboard = True
+    fallback = "continue"
 
     def __init__(self) -> None:
         self.mode = ONBOARD
@@ -97,6 +123,7 @@ class PaperSwitch(Policy):
     """The paper's two-level switch (Sec. II-B.3): error switch in series with the SINR switch."""
 
     name = "paper"
+    fallback = "home"  # the paper's Fig. 4: onboard, the PID flies to p_home and hovers
 
     def __init__(self, e_th: float = E_TH_M, s_th: float = S_TH_DB) -> None:
         super().__init__()
@@ -176,8 +203,13 @@ class ResilientSwitch(HysteresisPolicy):
         compute_deadline: float = 8 * MPC_DT_S,
     ) -> None:
         super().__init__()
-        if not (0 < e_return <= e_th) or s_return < s_th or deadline <= 0 or dwell < 0:
-            raise ValueError("resilient: need 0 < e_return <= e_th, s_return >= s_th, deadline > 0, dwell >= 0")
+        _require(
+            self.name,
+            e_return=(0 < e_return <= e_th, "in (0, e_th]"),
+            s_return=(s_return >= s_th, ">= s_th"),
+            deadline=(deadline > 0, "> 0 s"),
+            dwell=(dwell >= 0, ">= 0 s"),
+        )
         self.e_th, self.e_return, self.s_th, self.s_return = e_th, e_return, s_th, s_return
         self.deadline, self.base_dwell, self.max_dwell, self.flap_window = deadline, dwell, max_dwell, flap_window
         self.compute_deadline = max(compute_deadline, deadline)
@@ -234,6 +266,7 @@ class PlanSwitch(HysteresisPolicy):
     outage undoes a return within a second through the plan's horizon."""
 
     name = "plan"
+    flies_plan = True
 
     def __init__(
         self,
@@ -250,10 +283,14 @@ class PlanSwitch(HysteresisPolicy):
         deadline: float = 3 * MPC_DT_S,
     ) -> None:
         super().__init__()
-        if not (0 < e_return <= e_th) or s_return < s_th or plan_deviation <= 0 or plan_margin < 0 or dwell < 0:
-            raise ValueError(
-                "plan: need 0 < e_return <= e_th, s_return >= s_th, plan_deviation > 0, plan_margin >= 0, dwell >= 0"
-            )
+        _require(
+            self.name,
+            e_return=(0 < e_return <= e_th, "in (0, e_th]"),
+            s_return=(s_return >= s_th, ">= s_th"),
+            plan_deviation=(plan_deviation > 0, "> 0 m"),
+            plan_margin=(0 <= plan_margin <= 10, "between 0 and 10 s"),
+            dwell=(dwell >= 0, ">= 0 s"),
+        )
         self.e_th, self.e_return, self.s_th, self.s_return = e_th, e_return, s_th, s_return
         self.bound, self.margin, self.reserve = plan_deviation, plan_margin, return_reserve
         self.base_dwell, self.max_dwell, self.flap_window, self.deadline = dwell, max_dwell, flap_window, deadline
@@ -328,42 +365,146 @@ class RttSwitch(Policy):
 
 
 class FixedSwitch(Policy):
-    def __init__(self, mode: Mode) -> None:
+    """A fixed-mode baseline (``edge-only``, ``onboard-only``): the same decision at every tick."""
+
+    fixed_mode: Mode = EDGE
+
+    def __init__(self, mode: Mode | None = None) -> None:
         super().__init__()
-        self.name = "edge-only" if mode == EDGE else "onboard-only"
-        self.mode = mode
-        self.engaged = mode == EDGE
+        self.mode = self.fixed_mode if mode is None else mode
+        self.engaged = self.mode == EDGE
 
     def update(self, now: float, k: KpiView) -> Decision:
         return Decision(self.mode, Reason.POLICY)
 
 
-def make_policy(name: str, **opts: Any) -> Policy:
-    """A policy by name (``--policy``); ``opts`` override its defaults (unknown ones are ignored)."""
-    import inspect
+class EdgeOnly(FixedSwitch):
+    """The system without an onboard controller: the edge's commands, however late, and its plan; nothing else."""
 
-    classes: dict[str, type[Policy]] = {
-        "resilient": ResilientSwitch,
-        "plan": PlanSwitch,
-        "paper": PaperSwitch,
-        "timeout": TimeoutSwitch,
-        "rtt": RttSwitch,
-    }
-    if name in classes:
-        cls = classes[name]
-        allowed = inspect.signature(cls).parameters
-        return cls(**{k: v for k, v in opts.items() if k in allowed and v is not None})
-    if name == "edge-only":
-        return FixedSwitch(EDGE)
-    if name == "onboard-only":
-        return FixedSwitch(ONBOARD)
-    raise ValueError(f"--policy: unknown policy {name!r}; choose one of {', '.join(POLICIES)}")
+    name = "edge-only"
+    fixed_mode = EDGE
+    has_onboard = False
+
+
+class OnboardOnly(FixedSwitch):
+    """The onboard PID alone, the edge never in the loop."""
+
+    name = "onboard-only"
+    fixed_mode = ONBOARD
+
+
+SWITCHES: dict[str, type[Policy]] = {
+    cls.name: cls for cls in (PlanSwitch, ResilientSwitch, PaperSwitch, TimeoutSwitch, RttSwitch, EdgeOnly, OnboardOnly)
+}
+POLICIES = tuple(SWITCHES)
+
+
+OptionValue = float | int | bool
+
+
+@dataclass(frozen=True)
+class PolicySpec:
+    """A switch policy resolved once, from its name (``--policy``) or a policy file: its kind and every option
+    with its value (the defaults of the switch's signature, overridden by what was given, each checked against
+    its annotated type; an unknown option is refused by name). The agent builds a fresh switch from it
+    (:meth:`build`) and asks it what the policy is (:attr:`flies_plan`, :attr:`has_onboard`,
+    :meth:`default_fallback`). ``PolicySpec("plan", {"dwell": 2.0})`` resolves as it constructs."""
+
+    name: str = DEFAULT_POLICY
+    options: dict[str, OptionValue] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        kind = SWITCHES.get(self.name)
+        if kind is None:
+            raise PolicyError(f"policy: unknown policy {self.name!r}; choose one of {', '.join(POLICIES)}")
+        known = option_types(kind)
+        resolved: dict[str, OptionValue] = dict(option_defaults(kind))
+        for key, value in self.options.items():
+            if key not in known:
+                raise PolicyError(
+                    f"policy option {key!r}: {self.name} has no such option; its options: "
+                    + (", ".join(known) if known else "none"),
+                    key,
+                )
+            resolved[key] = _typed(self.name, key, value, known[key])
+        object.__setattr__(self, "options", dict(sorted(resolved.items())))
+        self.build()  # the switch's own checks (ranges, orderings) run once, here: a PolicyError names the option
+
+    @property
+    def kind(self) -> type[Policy]:
+        return SWITCHES[self.name]
+
+    @property
+    def flies_plan(self) -> bool:
+        return self.kind.flies_plan
+
+    @property
+    def has_onboard(self) -> bool:
+        return self.kind.has_onboard
+
+    def default_fallback(self, mission: Mission | None = None) -> str:
+        """``hold`` for a mission with keep-out zones (the onboard PID knows nothing of them: it hovers where the
+        switch happened, the paper's safe hover, rather than fly the reference through a zone); else the policy's
+        own (``home`` for the paper's switch, reproducing Fig. 4; ``continue`` otherwise)."""
+        if mission is not None and mission.zones:
+            return "hold"
+        return self.kind.fallback
+
+    def build(self) -> Policy:
+        """A fresh switch (its own state) with these options."""
+        if issubclass(self.kind, FixedSwitch):
+            return self.kind()
+        return self.kind(**self.options)
+
+    def changed(self) -> dict[str, OptionValue]:
+        """The options that differ from the switch's defaults (for the log)."""
+        defaults = option_defaults(self.kind)
+        return {k: v for k, v in self.options.items() if defaults.get(k) != v}
+
+    def __str__(self) -> str:
+        extra = ", ".join(f"{k}={v:g}" if not isinstance(v, bool) else f"{k}={v}" for k, v in self.changed().items())
+        return f"{self.name}({extra})" if extra else self.name
+
+
+def option_types(kind: type[Policy]) -> dict[str, type]:
+    """The options of a switch (its keyword arguments) and their types, from its signature."""
+    if issubclass(kind, FixedSwitch):
+        return {}
+    hints = typing.get_type_hints(kind.__init__)
+    out: dict[str, type] = {}
+    for name in inspect.signature(kind.__init__).parameters:
+        if name == "self":
+            continue
+        hint = hints.get(name, float)
+        out[name] = hint if hint in (float, int, bool) else float
+    return out
+
+
+def option_defaults(kind: type[Policy]) -> dict[str, OptionValue]:
+    if issubclass(kind, FixedSwitch):
+        return {}
+    params = inspect.signature(kind.__init__).parameters
+    return {k: p.default for k, p in params.items() if k != "self" and p.default is not inspect.Parameter.empty}
+
+
+def _typed(policy: str, key: str, value: object, kind: type) -> OptionValue:
+    """``value`` as the option's type (an int is a float; a bool is neither), else a PolicyError naming it."""
+    if kind is bool:
+        if isinstance(value, bool):
+            return value
+    elif isinstance(value, int | float) and not isinstance(value, bool) and math.isfinite(value):
+        if kind is float:
+            return float(value)
+        if float(value).is_integer():
+            return int(value)
+    raise PolicyError(f"policy option {key!r} of {policy}: expected {kind.__name__}, got {value!r}", key)
+
+
+def make_policy(name: str, **opts: Any) -> Policy:
+    """A fresh switch by name with ``opts`` (None values: the default); a PolicyError for what does not apply."""
+    return PolicySpec(name, {k: v for k, v in opts.items() if v is not None}).build()
 
 
 def default_fallback(policy: str, mission: Mission | None = None) -> str:
-    """``hold`` for a mission with keep-out zones (the onboard PID knows nothing of them: it hovers where the switch
-    happened, the paper's safe hover, rather than fly the reference through a zone); ``home`` for the paper policy
-    (reproduces Fig. 4); ``continue`` otherwise."""
-    if mission is not None and mission.zones:
-        return "hold"
-    return "home" if policy == "paper" else "continue"
+    """The default fallback of the policy ``policy`` (see :meth:`PolicySpec.default_fallback`)."""
+    return PolicySpec(policy).default_fallback(mission)

@@ -36,7 +36,8 @@ from typing import Any
 
 import numpy as np
 
-from uav_agent.agent import AgentConfig, sim_vehicle
+from uav_agent.agent import sim_vehicle
+from uav_agent.config import AgentConfig
 from uav_agent.pid import PositionPid
 from uav_agent.vehicles.conventions import thrust_from_command
 from uav_agent.vehicles.drivers import UdpTransport
