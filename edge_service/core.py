@@ -53,6 +53,7 @@ from uavedge.wire import (
     BYE,
     COMMAND,
     HELLO,
+    MAX_PLAN_ROWS,
     MAX_UAV_ID_LEN,
     STATE,
     STATUS_FAILED,
@@ -131,7 +132,7 @@ class CoreConfig:
     def __post_init__(self) -> None:
         """Each setting checked once (a ConfigError names the field; ``edge serve`` maps it to its flag)."""
         check_choice(self.solver, "solver", SOLVERS)
-        check_range(self.horizon, "horizon", 2, 200)
+        check_range(self.horizon, "horizon", 2, MAX_PLAN_ROWS)  # a command carries the whole plan
         check_range(self.rate_hz, "rate_hz", 1.0, 100.0, "Hz")
         check_positive(self.idle_timeout_s, "idle_timeout_s")
         check_choice(self.estimator, "estimator", METHODS)

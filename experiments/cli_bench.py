@@ -9,6 +9,7 @@ import typer
 from edge_service.control import SOLVERS
 from uavedge import flags
 from uavedge.params import MPC_HORIZON
+from uavedge.wire import MAX_PLAN_ROWS
 
 app = typer.Typer(
     no_args_is_help=True, add_completion=False, help="Benchmarks that print their figures (and JSON with --json)."
@@ -35,7 +36,7 @@ def bench_mpc_command(
     """Solve times (median, p99, max) and tracking RMSE of each solver, same closed loop, same process."""
     from uavedge.mission_file import load_mission
 
-    flags.in_range(horizon, "--horizon", 2, 200)
+    flags.in_range(horizon, "--horizon", 2, MAX_PLAN_ROWS)
     try:
         m = load_mission(mission)
     except ValueError as exc:
@@ -73,7 +74,7 @@ def bench_edge_command(
     flags.in_range(uavs, "--uavs", 1, 500)
     flags.positive(seconds, "--seconds")
     flags.choice(solver, "--solver", SOLVERS)
-    flags.in_range(horizon, "--horizon", 2, 200)
+    flags.in_range(horizon, "--horizon", 2, MAX_PLAN_ROWS)
     flags.in_range(max_uavs, "--max-uavs", 1, 500)
     flags.in_range(workers, "--workers", 1, 64)
     if threads is not None:

@@ -1,8 +1,10 @@
-"""End to end: short real runs through the real edge, relay and agent processes over loopback UDP.
+"""End to end: the shipped scenarios, shortened, asserted on their summary.json.
 
-Each test flies a shortened scenario with :func:`experiments.runner.run_scenario` (the same code as
-`uavedge scenario run`) and asserts on its summary.json. A broken command line fails them (it is checked
-first, with the command's own error), never skips them.
+One flies for real, through the real edge, relay and agent processes over loopback UDP
+(:func:`experiments.runner.run_scenario`, the code of `uavedge scenario run`): what only real time shows, the
+processes, the relay's loss and a switch through real sockets. The others are about control and switching, so
+they fly the same configs in virtual time (:func:`experiments.lab.run_virtual`, `scenario run --virtual`) on the
+same cores. A broken command line fails the real one (it is checked first, with the command's own error).
 """
 
 from __future__ import annotations
@@ -57,8 +59,20 @@ async def _fly(tmp_path, profile, policy, duration):
     return summary
 
 
-async def test_nominal_no_switch_and_tight_tracking(tmp_path, need_commands):
-    s = await _fly(tmp_path, "nominal", "resilient", 15.0)
+def _virtual(tmp_path, profile, policy, duration):
+    pytest.importorskip("casadi")
+    from experiments.lab import run_virtual
+
+    out = tmp_path / f"{profile}-{policy}"
+    summary = run_virtual(run_config(profile, policy=policy, duration_s=duration, seed=1, out_dir=out, plots=False))
+    on_disk = json.loads((out / "summary.json").read_text())
+    assert on_disk["switches"] == summary["switches"] and on_disk["clock"] == "virtual"
+    assert summary["ok"], summary["errors"]
+    return summary
+
+
+def test_nominal_no_switch_and_tight_tracking(tmp_path):
+    s = _virtual(tmp_path, "nominal", "resilient", 15.0)
     assert s["switches"] == [], s["switches"]
     assert s["initial_mode"] == "edge"
     assert s["tracking"]["rmse_m"] is not None and s["tracking"]["rmse_m"] <= 0.05, s["tracking"]
@@ -74,8 +88,8 @@ async def test_blackout_goes_onboard_fast_and_stays_bounded(tmp_path, need_comma
     assert s["tracking"]["max_error_m"] <= 0.5, s["tracking"]
 
 
-async def test_paper_sinr_switches_on_each_dip(tmp_path, need_commands):
-    s = await _fly(tmp_path, "paper-sinr", "resilient", 30.0)
+def test_paper_sinr_switches_on_each_dip(tmp_path):
+    s = _virtual(tmp_path, "paper-sinr", "resilient", 30.0)
     dips = s["impairments"]
     assert [d["t_start"] for d in dips] == [10, 24]
     for d in dips:

@@ -17,6 +17,8 @@ import uavedge
 ROOT = Path(__file__).resolve().parents[1]
 SERVICES = ("edge_service", "uav_agent", "netem_profiles", "experiments", "casadi")
 KERNEL = sorted(f"uavedge.{m.name}" for m in pkgutil.iter_modules(uavedge.__path__))
+
+
 def _sans_io_cores():
     """The one list of sans-IO cores: the import contract's in pyproject.toml."""
     contracts = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["importlinter"]["contracts"]

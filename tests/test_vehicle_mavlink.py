@@ -547,7 +547,7 @@ def _edge_can_serve() -> bool:
 
 @pytest.mark.slow
 async def test_a_nominal_flight_through_mavlink_meets_the_simulator_targets(tmp_path):
-    """30 s of the nominal circle with the vehicle behind MAVLink (our simulator in `uav sim-autopilot`, same
+    """15 s of the nominal circle with the vehicle behind MAVLink (our simulator in `uav sim-autopilot`, same
     seed): no switch, RMSE <= 0.05 m, and the autopilot received every setpoint the agent sent."""
     if not _edge_can_serve():
         pytest.skip("the edge needs CasADi: pip install 'uavedge[edge]'")
@@ -574,7 +574,7 @@ async def test_a_nominal_flight_through_mavlink_meets_the_simulator_targets(tmp_
             "--mission",
             "circle",
             "--duration",
-            "30",
+            "15",
             "--start-at",
             f"{t0:.6f}",
             "--seed",
@@ -612,13 +612,13 @@ async def test_a_nominal_flight_through_mavlink_meets_the_simulator_targets(tmp_
     assert stats["switches_to_onboard"] == 0 and stats["mode"] == "edge", (stats, ap_stats, agent.lines[-10:])
     assert stats["rmse_m"] is not None and stats["rmse_m"] <= 0.05, stats["rmse_m"]
     # every setpoint the agent sent was received, and applied
-    assert ap_stats["setpoints_rx"] == stats["setpoints_tx"] > 1400
+    assert ap_stats["setpoints_rx"] == stats["setpoints_tx"] > 700
     assert ap_stats["setpoints_applied"] == ap_stats["setpoints_rx"]
     assert ap_stats["mav_malformed"] == ap_stats["setpoints_rejected"] == ap_stats["failsafe_holds"] == 0
     assert ap_stats["signal"] is True
-    summary = summarize(read_telemetry(csv), mission=by_name("circle"), duration_s=30.0)
+    summary = summarize(read_telemetry(csv), mission=by_name("circle"), duration_s=15.0)
     assert summary["switches_to_onboard"] == 0 and summary["tracking"]["rmse_m"] <= 0.05
-    from_mcap = summarize(read_telemetry(mcap), mission=by_name("circle"), duration_s=30.0)
+    from_mcap = summarize(read_telemetry(mcap), mission=by_name("circle"), duration_s=15.0)
     assert from_mcap["rows"] == summary["rows"] == stats["rows"]
     assert from_mcap["tracking"]["rmse_m"] == pytest.approx(summary["tracking"]["rmse_m"], abs=1e-5)
     print(

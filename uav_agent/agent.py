@@ -1,6 +1,6 @@
-"""The UAV agent core, sans-IO: the vehicle, the KPI monitor, the switch, the PID and the planner, tied
-together. The asyncio shell (:mod:`uav_agent.client`) and the virtual-time harness (:mod:`uav_agent.harness`)
-drive the same :class:`AgentCore`:
+"""The UAV agent core, sans-IO: the vehicle, the KPI monitor, the switch, the PID and the fallback target, tied
+together, built from one :class:`~uav_agent.config.AgentConfig`. The asyncio shell (:mod:`uav_agent.client`)
+and the virtual-time lab (:mod:`experiments.lab`) drive the same :class:`AgentCore`:
 
 * ``on_datagram(data, now, edge=0)``: a datagram from edge ``edge`` (welcome, command, time_sync reply, bye);
 * ``on_sinr(datagram, now)``: a modem feed datagram;
