@@ -25,6 +25,7 @@ from typing import Any
 
 import numpy as np
 
+from experiments import regret
 from experiments.config import RunConfig, run_config
 from experiments.summary import FLAP_WINDOW_S, flaps
 
@@ -150,10 +151,24 @@ def summarize_group(runs: list[dict[str, Any]]) -> dict[str, Any]:
 
 
 def group_runs(runs: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """One summary per (profile, policy, mission), each with its regret in its cell (:mod:`experiments.regret`)
+    where more than one policy flew that cell; each run gets its paired regret (against the best run of its seed)."""
     by: dict[tuple[str, str, str], list[dict[str, Any]]] = {}
     for r in runs:
         by.setdefault((r["profile"], r["policy"], r["mission"]), []).append(r)
-    return [summarize_group(sorted(v, key=lambda r: r["seed"])) for v in by.values()]
+    groups = [summarize_group(sorted(v, key=lambda r: r["seed"])) for v in by.values()]
+    policies_per_cell: dict[tuple[str, str], set[str]] = {}
+    for g in groups:
+        policies_per_cell.setdefault((g["profile"], g["mission"]), set()).add(g["policy"])
+    regrets = regret.regret(runs)
+    for g in groups:
+        if len(policies_per_cell[(g["profile"], g["mission"])]) > 1:
+            g["regret"] = regrets.get((g["profile"], g["policy"], g["mission"]), {})
+    for metric in regret.REGRET_METRICS:
+        paired = regret.paired(runs, metric)
+        for r in runs:
+            r[f"{metric}_regret"] = paired.get((r["profile"], r["policy"], r["mission"], r["seed"]))
+    return groups
 
 
 # ------------------------------------------------------------------------------------------------------------
@@ -230,7 +245,11 @@ def run_sweep(
 # outputs
 # ------------------------------------------------------------------------------------------------------------
 
-RUN_COLUMNS = ("profile", "policy", "mission", "seed", "ok", "passed", *METRICS, *MISSION_METRICS, "error", "wall_s")
+RUN_COLUMNS = (
+    *("profile", "policy", "mission", "seed", "ok", "passed", *METRICS, *MISSION_METRICS),
+    *(f"{m}_regret" for m in regret.REGRET_METRICS),
+    *("error", "wall_s"),
+)
 LABELS = {
     "rmse_m": "RMSE (m)",
     "p95_error_m": "p95 err (m)",
@@ -347,10 +366,17 @@ def write_outputs(result: dict[str, Any], out_dir: Path, plots: bool = True) -> 
     paths = {"json": out_dir / "sweep.json", "csv": out_dir / "sweep.csv", "md": out_dir / "sweep.md"}
     paths["json"].write_text(json.dumps(result, indent=1) + "\n")
     paths["csv"].write_text(to_csv(result))
-    paths["md"].write_text("# Sweep (virtual time)\n\n" + to_markdown(result))
+    regret_md = regret.to_markdown(result["groups"])
+    paths["md"].write_text(
+        "# Sweep (virtual time)\n\n"
+        + to_markdown(result)
+        + ("\n## Regret per cell\n\n" + regret_md if regret_md else "")
+    )
     if plots:
         try:
             plot_distributions(result, out_dir / "plots")
+            if regret_md:
+                regret.plot_heatmap(result["groups"], out_dir / "plots" / "regret.png")
         except Exception as exc:  # a plot failure must not lose the tables
             result.setdefault("errors", []).append(f"plots: {type(exc).__name__}: {exc}")
     return paths
