@@ -14,9 +14,9 @@ from typing import Protocol
 import numpy as np
 
 from uavedge.arrays import ArrayLike, Vec
-from uavedge.missions import KeepOut, Mission
+from uavedge.missions import KeepOut, Mission, routed_references
 from uavedge.model import tilt_for
-from uavedge.params import CRAZYFLIE, KEEPOUT_MARGIN_M, MPC_DT_S, MPC_HORIZON, VehicleParams
+from uavedge.params import CRAZYFLIE, MPC_DT_S, MPC_HORIZON, VehicleParams
 
 SOLVERS = ("rti", "ipopt")  # the NMPC's solver paths (edge_service.mpc): the real-time one and the reference
 FAST, REFERENCE = SOLVERS
@@ -73,31 +73,6 @@ def feedforward_input(a_ref: ArrayLike, v_ref: ArrayLike, p: VehicleParams = CRA
     return out
 
 
-def around_zones(pos: Vec, vel: Vec, zones: tuple[KeepOut, ...], margin: float = KEEPOUT_MARGIN_M) -> Vec:
-    """The edge's plan around keep-out zones: each reference point inside a zone (inflated by ``margin``) moves
-    across its direction of travel onto the zone's boundary, so a straight leg through a zone becomes the arc
-    around it (on the leg's own side of the centre; a leg through the centre goes round on its left). The MPC's
-    soft constraints then hold the UAV on that arc, and its linearisation starts where the optimum is."""
-    out = np.array(pos, dtype=float)
-    speed = np.hypot(vel[:, 0], vel[:, 1])
-    moving = speed > 1e-6
-    d = np.zeros((len(pos), 2))
-    d[moving] = vel[moving, :2] / speed[moving, None]
-    n = np.column_stack([-d[:, 1], d[:, 0]])  # left of the travel
-    for z in zones:
-        R = z.radius + margin
-        rel = out[:, :2] - (z.x, z.y)
-        inside = moving & (np.hypot(rel[:, 0], rel[:, 1]) < R)
-        if not inside.any():
-            continue  # (a point at rest inside a zone is not bent: the constraints still push the UAV out)
-        s_along = np.einsum("ij,ij->i", rel, d)
-        side = np.where(np.einsum("ij,ij->i", rel, n) >= -1e-9, 1.0, -1.0)
-        h = side * np.sqrt(np.maximum(R * R - s_along * s_along, 0.0))
-        bent = np.array((z.x, z.y)) + s_along[:, None] * d + h[:, None] * n
-        out[inside, :2] = bent[inside]
-    return out
-
-
 def nearest_zones(pos: Vec, zones: tuple[KeepOut, ...]) -> Vec:
     """For each position, the zone whose boundary is nearest (rows: centre x, y and radius): the one each stage
     of the MPC keeps out of (one soft constraint per stage, whatever the mission's number of zones)."""
@@ -114,16 +89,10 @@ def horizon_refs(
 
     x_d = [p_ref, v_ref, phi_ff, theta_ff] with the feed-forward attitude (the steady attitude of u_d),
     u_d = :func:`feedforward_inputs` of a_ref. With keep-out zones the positions are bent around them
-    (:func:`around_zones`) and the velocities and accelerations follow the bent path (finite differences).
+    (:func:`uavedge.missions.routed_references`, the path the onboard fallback flies too).
     """
     times = t_m + dt * np.arange(0, horizon + 2)  # one point on each side, for the differences
-    pos, vel, acc = mission.references(times)
-    if mission.zones:
-        bent = around_zones(pos, vel, mission.zones)
-        if not np.array_equal(bent, pos):
-            pos = bent
-            vel = np.gradient(pos, dt, axis=0)
-            acc = np.gradient(vel, dt, axis=0)
+    pos, vel, acc = routed_references(mission, times, dt)
     pos, vel, acc = pos[1:-1], vel[1:-1], acc[1:-1]
     u_d = feedforward_inputs(acc, vel, p)
     x_d = np.column_stack([pos, vel, p.k_phi * u_d[:, 1], p.k_theta * u_d[:, 2]])

@@ -24,7 +24,7 @@ import numpy as np
 
 from uavedge.arrays import ArrayLike, Vec
 from uavedge.model import tilt_for
-from uavedge.params import CRAZYFLIE, P_HOME, VehicleParams
+from uavedge.params import CRAZYFLIE, KEEPOUT_MARGIN_M, P_HOME, VehicleParams
 
 
 @dataclass(frozen=True)
@@ -346,6 +346,47 @@ OBSTACLE_ROUTE = ((0.0, 4.0, 0.8), (4.0, 4.0, 0.8), (4.0, 7.0, 0.8), (0.0, 7.0, 
 OBSTACLE_ZONES = (KeepOut(2.0, 4.0, 0.5), KeepOut(4.0, 5.5, 0.5), KeepOut(2.0, 7.0, 0.5))
 MISSIONS = ("hover", "circle", "waypoints", "figure8", "obstacles")
 LIMIT_MARGIN = 0.9  # a reference may use at most 90 % of the tilt and thrust limits
+
+
+def around_zones(pos: Vec, vel: Vec, zones: tuple[KeepOut, ...], margin: float = KEEPOUT_MARGIN_M) -> Vec:
+    """The path around keep-out zones (the edge's plan and the onboard fallback's): each reference point inside a
+    zone (inflated by ``margin``) moves across its direction of travel onto the zone's boundary, so a straight leg
+    through a zone becomes the arc around it (on the leg's own side of the centre; a leg through the centre goes
+    round on its left). The MPC's soft constraints then hold the UAV on that arc, and its linearisation starts
+    where the optimum is; the onboard PID tracks the same arc behind its safety filter."""
+    out = np.array(pos, dtype=float)
+    speed = np.hypot(vel[:, 0], vel[:, 1])
+    moving = speed > 1e-6
+    d = np.zeros((len(pos), 2))
+    d[moving] = vel[moving, :2] / speed[moving, None]
+    n = np.column_stack([-d[:, 1], d[:, 0]])  # left of the travel
+    for z in zones:
+        R = z.radius + margin
+        rel = out[:, :2] - (z.x, z.y)
+        inside = moving & (np.hypot(rel[:, 0], rel[:, 1]) < R)
+        if not inside.any():
+            continue  # (a point at rest inside a zone is not bent: the constraints still push the UAV out)
+        s_along = np.einsum("ij,ij->i", rel, d)
+        side = np.where(np.einsum("ij,ij->i", rel, n) >= -1e-9, 1.0, -1.0)
+        h = side * np.sqrt(np.maximum(R * R - s_along * s_along, 0.0))
+        bent = np.array((z.x, z.y)) + s_along[:, None] * d + h[:, None] * n
+        out[inside, :2] = bent[inside]
+    return out
+
+
+def routed_references(mission: Mission, times: ArrayLike, dt: float) -> tuple[Vec, Vec, Vec]:
+    """The mission's references at ``times`` (equally spaced by ``dt``), bent around its keep-out zones
+    (:func:`around_zones`), the velocities and accelerations then following the bent path (finite differences;
+    the first and last points have one-sided ones). The path the edge's MPC is given (its horizon's references)
+    and the one the onboard fallback flies with ``continue``, defined once."""
+    pos, vel, acc = mission.references(times)
+    if mission.zones:
+        bent = around_zones(pos, vel, mission.zones)
+        if not np.array_equal(bent, pos):
+            pos = bent
+            vel = np.gradient(pos, dt, axis=0)
+            acc = np.gradient(vel, dt, axis=0)
+    return pos, vel, acc
 
 
 MAX_COORD_M = 1e4  # a mission spans at most 10 km from the origin
