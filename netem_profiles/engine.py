@@ -28,6 +28,12 @@ virtual constant-bit-rate source of ``bulk_packet_bytes`` packets at ``uplink_bu
 queue (``limit`` and ``rate``), with the base delay and no random draws, so it does not perturb the random
 streams of the real packets. Control packets therefore queue behind it exactly as in a congested cell,
 without loading the host (or the loopback) with megabits of junk. The tc sidecar really sends it instead.
+
+The engine's work is proportional to the packets it carries, never to the time elapsed divided by the bulk
+interval: bulk packet ``k`` of a rate arrives at ``origin + k * interval`` (no accumulated float error, and time
+always moves), and while the queue is full every bulk arrival until its head departs is dropped and counted at once
+(``bulk_dropped_limit``), in closed form. The bulk rate is bounded (:data:`netem_profiles.bounds.BULK_KBIT`, checked
+when a profile is parsed and again by :meth:`ImpairmentEngine.set_bulk`), so the packets carried are too.
 """
 
 from __future__ import annotations
@@ -38,6 +44,7 @@ import random
 from dataclasses import dataclass
 from statistics import NormalDist
 
+from netem_profiles import bounds
 from netem_profiles.spec import NetemSpec
 
 NETEM_DIST_SCALE = 8192  # iproute2 tables store value * 8192 in an s16
@@ -106,10 +113,69 @@ class EngineStats:
     reordered: int = 0
     bulk_sent: int = 0
     bulk_dropped_limit: int = 0
+    dropped_cap: int = 0  # Mahimahi: packets an `infinite` queue refused at its byte cap (bounds.QUEUE_BYTES)
     max_held: int = 0
 
     def as_dict(self) -> dict[str, int]:
         return dict(self.__dict__)
+
+
+def check_bulk_kbit(kbit: float) -> float:
+    """``kbit`` as a float within :data:`netem_profiles.bounds.BULK_KBIT` (None or 0: off), else a ``ValueError``."""
+    value = float(kbit or 0.0)
+    problem = bounds.BULK_KBIT.problem(value)
+    if problem is not None:
+        raise ValueError(f"uplink_bulk_kbit: {problem}")
+    return value
+
+
+class _BulkClock:
+    """The arrival times of a constant-bit-rate source: packet ``k`` at ``origin + k * interval``."""
+
+    __slots__ = ("interval", "k", "kbit", "origin")
+
+    def __init__(self) -> None:
+        self.kbit = 0.0
+        self.origin = math.inf
+        self.interval = math.inf
+        self.k = 0
+
+    def start(self, kbit: float, now: float, packet_bytes: int) -> None:
+        self.kbit = kbit
+        self.origin = now if kbit > 0 else math.inf
+        self.interval = packet_bytes * 8.0 / (kbit * 1000.0) if kbit > 0 else math.inf
+        self.k = 0
+
+    def time(self, k: int) -> float:
+        return self.origin + k * self.interval if k else self.origin
+
+    def next_time(self) -> float:
+        return self.time(self.k)
+
+    def first_at_or_after(self, t: float) -> int:
+        """The smallest packet index >= ``k`` that arrives at or after ``t``."""
+        if t == math.inf:
+            return 2**62
+        guess = max(self.k, math.ceil((t - self.origin) / self.interval))
+        while guess > self.k and self.time(guess - 1) >= t:
+            guess -= 1
+        while self.time(guess) < t:
+            guess += 1
+        return guess
+
+    def first_after(self, t: float) -> int:
+        """The smallest packet index >= ``k`` that arrives after ``t``."""
+        guess = max(self.k, math.floor((t - self.origin) / self.interval) + 1)
+        while guess > self.k and self.time(guess - 1) > t:
+            guess -= 1
+        while self.time(guess) <= t:
+            guess += 1
+        return guess
+
+    def arrivals_before(self, until: float, now: float) -> int:
+        """How many packets from ``k`` on arrive before ``until`` and at or before ``now`` (at least 1: packet
+        ``k`` itself, which the caller found due and refused)."""
+        return max(1, min(self.first_at_or_after(until), self.first_after(now)) - self.k)
 
 
 @dataclass
@@ -134,8 +200,7 @@ class ImpairmentEngine:
         self._last_tfifo = -math.inf  # latest time_to_send among delayed (tfifo) packets
         self._counter = 0  # reorder gap counter
         self._clg_state = TX_IN_GAP
-        self._bulk_kbit = 0.0
-        self._bulk_next = math.inf
+        self._bulk = _BulkClock()
         self.spec = spec
         self._crs = self._make_crs(spec)
         if bulk_kbit:
@@ -170,13 +235,13 @@ class ImpairmentEngine:
             self._clg_state = TX_IN_GAP
 
     def set_bulk(self, kbit: float, now: float) -> None:
-        """Start/stop/change the virtual bulk source (kbit/s) from ``now`` on."""
-        kbit = max(0.0, float(kbit or 0.0))
-        if kbit == self._bulk_kbit:
+        """Start/stop/change the virtual bulk source (kbit/s) from ``now`` on (a ``ValueError`` beyond
+        :data:`netem_profiles.bounds.BULK_KBIT`)."""
+        kbit = check_bulk_kbit(kbit)
+        if kbit == self._bulk.kbit:
             return
         self._advance_bulk(now)
-        self._bulk_kbit = kbit
-        self._bulk_next = now if kbit > 0 else math.inf
+        self._bulk.start(kbit, now, self.bulk_packet_bytes)
 
     def held(self, now: float) -> int:
         """Packets (real and bulk) still held at ``now``."""
@@ -191,20 +256,20 @@ class ImpairmentEngine:
             heapq.heappop(held)
 
     def _advance_bulk(self, now: float) -> None:
-        if self._bulk_next > now:
-            return
-        interval = self.bulk_packet_bytes * 8.0 / (self._bulk_kbit * 1000.0)
-        t = self._bulk_next
-        while t <= now:
+        """Every bulk packet that arrives up to ``now``: each one the queue takes is scheduled; while it is full,
+        the arrivals until its head departs are dropped and counted at once."""
+        bulk = self._bulk
+        while (t := bulk.next_time()) <= now:
             self._release(t)
             if len(self._held) >= self.spec.limit:
-                self.stats.bulk_dropped_limit += 1
+                n = bulk.arrivals_before(self._held[0], now)  # the queue is full until its head leaves
+                self.stats.bulk_dropped_limit += n
+                bulk.k += n
             else:
                 dep = self._schedule(t, self.spec.delay_s, self.bulk_packet_bytes)
                 heapq.heappush(self._held, dep)
                 self.stats.bulk_sent += 1
-            t += interval
-        self._bulk_next = t
+                bulk.k += 1
 
     def _packet_time(self, size: int) -> float:
         s = self.spec

@@ -31,8 +31,12 @@ sidecar's 1400-byte datagrams on the wire) plus the tun header.
 
 **Queues** (``--uplink-queue=... --uplink-queue-args=...``): ``infinite`` (mm-link's default) or ``droptail`` with
 ``packets=N`` and/or ``bytes=N``: a packet is accepted if the queue (packets waiting, not the one in transit) with
-it stays within every limit given, else dropped on arrival. ``drophead``, ``codel`` and ``pie`` are refused: they
-drop packets after they were accepted, which a departure decided at arrival (this engine's contract) cannot say.
+it stays within every limit given, else dropped on arrival. No queue here is really infinite: one without a byte
+limit holds at most :data:`netem_profiles.bounds.INFINITE_QUEUE_BYTES` (64 MiB, 45 s of a 12 Mbit/s trace), and
+what it refuses at that cap is dropped and counted (``dropped_cap``, besides ``dropped_limit`` or
+``bulk_dropped_limit``), so bulk traffic above a trace's capacity cannot grow memory without limit. ``drophead``,
+``codel`` and ``pie`` are refused: they drop packets after they were accepted, which a departure decided at arrival
+(this engine's contract) cannot say.
 
 **Delay** (``mm-delay D``, a whole number of milliseconds): ``mm-delay D mm-link UP DOWN`` puts the delay outside
 the link, so the uplink goes through the link and then the delay, the downlink through the delay and then the
@@ -53,7 +57,8 @@ import re
 from collections import deque
 from dataclasses import dataclass
 
-from netem_profiles.engine import EngineStats, Verdict
+from netem_profiles import bounds
+from netem_profiles.engine import EngineStats, Verdict, _BulkClock, check_bulk_kbit
 from netem_profiles.errors import ProfileError, TraceError
 
 PACKET_SIZE = 1504  # bytes per delivery opportunity: link_queue.hh (1500-byte MTU + 4-byte tun header)
@@ -62,7 +67,7 @@ TUN_HEADER = 4
 IPV4_HEADER = 20
 UDP_HEADER = 8
 MAX_FRAGMENT_PAYLOAD = MTU - IPV4_HEADER  # 1480, a multiple of 8 as IPv4 fragment offsets need
-MAX_TRACE_MS = 10**12  # 31 years: refuse absurd values before they become float trouble
+MAX_TRACE_MS = int(bounds.TRACE_MS.hi)  # refuse absurd values before they become float trouble
 QUEUE_KINDS = ("infinite", "droptail")
 REFUSED_QUEUES = ("drophead", "codel", "pie")
 _DIGITS = re.compile(r"[0-9]+")
@@ -119,7 +124,7 @@ def parse_trace(text: str, source: str = "trace") -> MahimahiTrace:
         token = line.strip()
         if not _DIGITS.fullmatch(token):
             raise TraceError(f"{source}: line {n}: expected a non-negative integer millisecond, got {line[:40]!r}")
-        if len(token) > 13:
+        if len(token) > len(str(MAX_TRACE_MS)):
             raise TraceError(f"{source}: line {n}: {token[:20]}... ms is beyond {MAX_TRACE_MS} ms")
         ms = int(token)
         if ms > MAX_TRACE_MS:
@@ -154,8 +159,18 @@ class QueueSpec:
         return self.kind if self.kind == "infinite" else f"{self.kind} {self.args()}"
 
     def admits(self, packets: int, nbytes: int) -> bool:
-        """``DroppingPacketQueue::good_with``: within every limit given."""
-        return (not self.packets or packets <= self.packets) and (not self.bytes or nbytes <= self.bytes)
+        """``DroppingPacketQueue::good_with``: within every limit given, and within the byte cap
+        (:data:`netem_profiles.bounds.INFINITE_QUEUE_BYTES`) when no byte limit is given."""
+        return self.refusal(packets, nbytes) is None
+
+    def refusal(self, packets: int, nbytes: int) -> str | None:
+        """Why a queue holding ``packets`` packets of ``nbytes`` bytes (the newcomer included) is refused: ``"limit"``
+        (a limit given), ``"cap"`` (no byte limit given, beyond the cap), or None (admitted)."""
+        if (self.packets and packets > self.packets) or (self.bytes and nbytes > self.bytes):
+            return "limit"
+        if not self.bytes and nbytes > bounds.INFINITE_QUEUE_BYTES:
+            return "cap"
+        return None
 
 
 def parse_queue(kind: object, args: object, where: str) -> QueueSpec:
@@ -183,8 +198,11 @@ def parse_queue(kind: object, args: object, where: str) -> QueueSpec:
             raise ProfileError(f"{where}: queue args: expected NAME=NUMBER with NAME packets or bytes, got {part!r}")
         if name in limits:
             raise ProfileError(f"{where}: queue args: {name!r} given twice")
-        if not _DIGITS.fullmatch(value) or len(value) > 12 or int(value) == 0:
-            raise ProfileError(f"{where}: queue args: {name}: expected a positive integer, got {value!r}")
+        if not _DIGITS.fullmatch(value) or int(value[:20]) == 0:
+            raise ProfileError(f"{where}: queue args: {name}: expected a positive integer, got {value[:40]!r}")
+        bound = bounds.QUEUE_PACKETS if name == "packets" else bounds.QUEUE_BYTES
+        if len(value) > 20 or not bound.contains(int(value)):
+            raise ProfileError(f"{where}: queue args: {name}: must be {bound.describe()}, got {value[:40]}")
         limits[name] = int(value)
     if kind == "infinite" and limits:
         raise ProfileError(f"{where}: queue args {args!r} given for an infinite queue (use droptail)")
@@ -242,8 +260,7 @@ class MahimahiLink:
         self._queued_bytes = 0
         self._in_link: deque[int] = deque()  # ms of the last byte of every accepted packet not yet delivered
         self._last_ms: int | None = None
-        self._bulk_kbit = 0.0
-        self._bulk_next = math.inf
+        self._bulk = _BulkClock()
 
     # ------------------------------------------------------------------ the schedule
     def opportunity_ms(self, k: int) -> int:
@@ -269,7 +286,10 @@ class MahimahiLink:
         in_link = self._in_link
         while in_link and in_link[0] <= ms:
             in_link.popleft()
-        if not self.queue.admits(len(queued) + 1, self._queued_bytes + nbytes):
+        refusal = self.queue.refusal(len(queued) + 1, self._queued_bytes + nbytes)
+        if refusal is not None:
+            if refusal == "cap":
+                self.stats.dropped_cap += 1
             return None
         cur = self._cursor
         if cur is not None and self.opportunity_ms(cur) > ms:  # the link is still busy with earlier packets
@@ -296,29 +316,42 @@ class MahimahiLink:
         return done_ms
 
     def _advance_bulk(self, now: float) -> None:
-        if self._bulk_next > now:
-            return
-        interval = self.bulk_packet_bytes * 8.0 / (self._bulk_kbit * 1000.0)
+        """Every bulk packet that arrives up to ``now`` enters the link queue; while the queue refuses them, the
+        arrivals until its head leaves (or, with nothing queued, all of them) are dropped and counted at once."""
+        bulk = self._bulk
         size = self.bulk_packet_bytes + TUN_HEADER
-        t = self._bulk_next
-        while t <= now:
-            if self._arrive(to_ms(t), size) is None:
-                self.stats.bulk_dropped_limit += 1
-            else:
+        while (t := bulk.next_time()) <= now:
+            cap_before = self.stats.dropped_cap
+            if self._arrive(to_ms(t), size) is not None:
                 self.stats.bulk_sent += 1
-            t += interval
-        self._bulk_next = t
+                bulk.k += 1
+                continue
+            # refused: nothing changes until the head of the queue leaves, in the millisecond of its first byte
+            # (with nothing queued, never: the packet alone is beyond the byte limit)
+            if self._queued:
+                head_ms = self._queued[0][0]
+                n = bulk.arrivals_before(head_ms / 1000.0 - _EPS_MS / 1000.0, now)
+                while to_ms(bulk.time(bulk.k + n)) < head_ms and bulk.time(bulk.k + n) <= now:
+                    n += 1  # float noise at the millisecond boundary, either way
+                while n > 1 and to_ms(bulk.time(bulk.k + n - 1)) >= head_ms:
+                    n -= 1
+            else:
+                n = bulk.arrivals_before(math.inf, now)
+            self.stats.bulk_dropped_limit += n
+            if self.stats.dropped_cap > cap_before:
+                self.stats.dropped_cap += n - 1
+            bulk.k += n
 
     def set_bulk(self, kbit: float, now: float) -> None:
-        """Start/stop/change the virtual bulk source (kbit/s) into the link queue from ``now`` on."""
-        kbit = max(0.0, float(kbit or 0.0))
-        if kbit == self._bulk_kbit:
+        """Start/stop/change the virtual bulk source (kbit/s) into the link queue from ``now`` on (a ``ValueError``
+        beyond :data:`netem_profiles.bounds.BULK_KBIT`)."""
+        kbit = check_bulk_kbit(kbit)
+        if kbit == self._bulk.kbit:
             return
         if kbit and self.delay_first:
             raise ValueError("the bulk source enters the link directly: a link with the delay first has none")
         self._advance_bulk(now)
-        self._bulk_kbit = kbit
-        self._bulk_next = now if kbit > 0 else math.inf
+        self._bulk.start(kbit, now, self.bulk_packet_bytes)
 
     def held(self, now: float) -> int:
         """Packets (real and bulk) accepted by the link and not yet delivered at ``now``."""

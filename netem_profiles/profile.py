@@ -58,6 +58,8 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
+from netem_profiles import bounds
+from netem_profiles.bounds import MAX_TEXT_BYTES, Bound
 from netem_profiles.errors import ProfileError, TraceError
 from netem_profiles.mahimahi import MahimahiConfig, MahimahiTrace, parse_queue, parse_trace
 from netem_profiles.radio import Radio, parse_radio
@@ -75,7 +77,6 @@ MAHIMAHI_FIELDS = {
     "downlink_queue",
     "downlink_queue_args",
 }
-MAX_TEXT_BYTES = 64 * 1024 * 1024  # a profile, CSV trace or Mahimahi trace larger than this is refused
 
 __all__ = [
     "PhaseState",
@@ -120,12 +121,16 @@ def _is_finite_number(value: object) -> bool:
         return False
 
 
-def _num(value: object, where: str, key: str, *, minimum: float | None = None) -> float:
+def _num(value: object, where: str, key: str, bound: Bound) -> float:
+    """A number within ``bound`` (:mod:`netem_profiles.bounds`), else a :class:`ProfileError` naming the field."""
+    if isinstance(value, int) and not isinstance(value, bool) and abs(value) > 10**30:
+        raise ProfileError(f"{where}: field {key!r}: must be {bound.describe()}, got a huge number")
     if not _is_finite_number(value):
         raise ProfileError(f"{where}: field {key!r}: expected a number, got {value!r}")
     assert isinstance(value, (int, float))
-    if minimum is not None and value < minimum:
-        raise ProfileError(f"{where}: field {key!r}: must be >= {minimum:g}, got {value!r}")
+    problem = bound.problem(value)
+    if problem is not None:
+        raise ProfileError(f"{where}: field {key!r}: {problem}")
     return float(value)
 
 
@@ -141,9 +146,9 @@ def _state_fields(table: dict[str, Any], where: str) -> dict[str, Any]:
             except SpecError as exc:
                 raise ProfileError(f"{where}: field {key!r}: {exc}") from None
     if "sinr_db" in table:
-        out["sinr_db"] = _num(table["sinr_db"], where, "sinr_db")
+        out["sinr_db"] = _num(table["sinr_db"], where, "sinr_db", bounds.SINR_DB)
     if "uplink_bulk_kbit" in table:
-        out["uplink_bulk_kbit"] = _num(table["uplink_bulk_kbit"], where, "uplink_bulk_kbit", minimum=0)
+        out["uplink_bulk_kbit"] = _num(table["uplink_bulk_kbit"], where, "uplink_bulk_kbit", bounds.BULK_KBIT)
     return out
 
 
@@ -331,10 +336,10 @@ def _parse_mahimahi(table: dict[str, Any], source: str, base_dir: Path | None) -
     if traces["uplink"] is None and traces["downlink"] is None:
         raise ProfileError(f"{where}: field 'uplink': give an uplink and/or a downlink Mahimahi trace")
     delay = table.get("delay_ms", 0)
-    if isinstance(delay, bool) or not isinstance(delay, int) or not 0 <= delay <= 3_600_000:
+    if isinstance(delay, bool) or not isinstance(delay, int) or not bounds.MM_DELAY_MS.contains(delay):
         raise ProfileError(
-            f"{where}: field 'delay_ms': expected a whole number of milliseconds in 0..3600000 (as mm-delay), "
-            f"got {delay!r}"
+            f"{where}: field 'delay_ms': expected a whole number of milliseconds {bounds.MM_DELAY_MS.describe()} "
+            f"(as mm-delay), got {delay!r}"
         )
     queues = {
         d: parse_queue(table.get(f"{d}_queue"), table.get(f"{d}_queue_args"), f"{where}: field '{d}_queue'")
@@ -368,9 +373,7 @@ def parse_profile(data: dict[str, Any], source: str, base_dir: Path | None = Non
             raise ProfileError(f"{source}: field {key!r}: required, a non-empty string")
     if "duration_s" not in data:
         raise ProfileError(f"{source}: field 'duration_s': required")
-    duration = _num(data["duration_s"], source, "duration_s")
-    if duration <= 0:
-        raise ProfileError(f"{source}: field 'duration_s': must be > 0, got {data['duration_s']!r}")
+    duration = _num(data["duration_s"], source, "duration_s", bounds.DURATION_S)
     radio = None
     if "radio" in data:
         if not isinstance(data["radio"], dict):
@@ -432,8 +435,8 @@ def parse_profile(data: dict[str, Any], source: str, base_dir: Path | None = Non
             for key in ("start_s", "end_s"):
                 if key not in ph:
                     raise ProfileError(f"{here}: field {key!r}: required")
-            start = _num(ph["start_s"], here, "start_s", minimum=0)
-            end = _num(ph["end_s"], here, "end_s")
+            start = _num(ph["start_s"], here, "start_s", Bound(0.0, duration, "s"))
+            end = _num(ph["end_s"], here, "end_s", Bound(-math.inf, math.inf))
             if end <= start:
                 raise ProfileError(f"{here}: field 'end_s': must be after start_s ({start:g}), got {end:g}")
             if end > duration:

@@ -24,6 +24,7 @@ import math
 from dataclasses import dataclass
 from typing import Any
 
+from netem_profiles import bounds
 from netem_profiles.errors import ProfileError
 from netem_profiles.spec import NetemSpec
 
@@ -103,8 +104,10 @@ def parse_radio(table: dict[str, Any], where: str) -> Radio:
             if not _finite(v):
                 raise ProfileError(f"{where}: [radio]: field {key!r}: expected a finite number, got {v!r}")
             kw[key] = float(v)
-    if kw.get("bandwidth_mhz", 1.0) <= 0:
-        raise ProfileError(f"{where}: [radio]: field 'bandwidth_mhz': must be > 0")
+    if not bounds.BANDWIDTH_MHZ.contains(kw.get("bandwidth_mhz", 20.0)):
+        raise ProfileError(f"{where}: [radio]: field 'bandwidth_mhz': must be {bounds.BANDWIDTH_MHZ.describe()}")
+    if not bounds.SINR_DB.contains(kw.get("outage_sinr_db", 0.0)):
+        raise ProfileError(f"{where}: [radio]: field 'outage_sinr_db': must be {bounds.SINR_DB.describe()}")
     if not 0 < kw.get("share", 1.0) <= 1:
         raise ProfileError(f"{where}: [radio]: field 'share': must be in (0, 1]")
     if not 0 <= kw.get("overhead", 0.0) < 1:
@@ -116,8 +119,16 @@ def parse_radio(table: dict[str, Any], where: str) -> Radio:
         kw["links"] = tuple(links)
     if "cqi_sinr_thresholds_db" in table:
         th = table["cqi_sinr_thresholds_db"]
-        if not isinstance(th, list) or len(th) != 15 or not all(_finite(x) for x in th) or list(th) != sorted(th):
-            raise ProfileError(f"{where}: [radio]: field 'cqi_sinr_thresholds_db': expected 15 increasing numbers")
+        if (
+            not isinstance(th, list)
+            or len(th) != 15
+            or not all(_finite(x) and bounds.SINR_DB.contains(x) for x in th)
+            or list(th) != sorted(th)
+        ):
+            raise ProfileError(
+                f"{where}: [radio]: field 'cqi_sinr_thresholds_db': expected 15 increasing numbers "
+                f"{bounds.SINR_DB.describe()}"
+            )
         kw["cqi_sinr_thresholds_db"] = tuple(float(x) for x in th)
         kw.setdefault("outage_sinr_db", float(th[0]))
     return Radio(**kw)

@@ -15,7 +15,9 @@ bits/s (``kbit``, ``mbit``, ``gbit``, ``kibit`` ...; ``bps``/``kbps``/``mbps`` a
 percentage may be written ``25%`` or ``25``. Defaults are iproute2's: ``limit 1000``; for ``loss state``
 ``p31 = 1 - p13, p32 = 0, p23 = 1, p14 = 0``; for ``loss gemodel`` ``r = 1 - p, 1-h = 1, 1-k = 0``;
 ``reorder`` needs a ``delay`` and sets ``gap 1`` unless told; ``distribution`` needs delay and jitter.
-``slot`` is not supported (rejected with a message).
+``slot`` is not supported (rejected with a message). Every number is checked against its bound in
+:mod:`netem_profiles.bounds` (delay and jitter at most an hour, rate at most 1 Tbit/s, ``limit`` at most 10^6
+packets, ...; tc itself allows more), the error naming the keyword.
 
 :func:`render_args` writes a spec back in canonical form, restating every parameter because
 ``tc qdisc replace ... netem`` keeps (rate, reorder, corrupt, correlation) or resets (loss model) what it
@@ -28,6 +30,9 @@ import math
 import re
 from dataclasses import dataclass, field, replace
 from typing import Any
+
+from netem_profiles import bounds
+from netem_profiles.bounds import Bound
 
 DISTRIBUTIONS = ("uniform", "normal", "pareto", "paretonormal")
 DEFAULT_LIMIT = 1000
@@ -69,8 +74,6 @@ _RATE_UNITS = {
     "gibps": 8 * 1024.0**3,
     "tibps": 8 * 1024.0**4,
 }
-MAX_TIME_S = 2**63 / 1e9  # iproute2 and the kernel hold netem times as signed 64-bit nanoseconds
-MAX_RATE_BPS = 8.0 * 2**64  # and rates as 64-bit bytes per second
 _NUM = re.compile(r"^([+-]?(?:\d+\.?\d*|\.\d+)(?:[eE][+-]?\d+)?)([a-zA-Z%]*)$")
 
 
@@ -123,6 +126,12 @@ def _split_num(tok: str, what: str) -> tuple[float, str]:
     return value, m.group(2).lower()
 
 
+def _check(bound: Bound, value: float, what: str, tok: str) -> None:
+    problem = bound.problem(value)
+    if problem is not None:
+        raise SpecError(f"{what}: {tok!r}: {problem}")
+
+
 def parse_time(tok: str, what: str = "time") -> float:
     value, unit = _split_num(tok, what)
     if unit not in _TIME_UNITS:
@@ -130,8 +139,7 @@ def parse_time(tok: str, what: str = "time") -> float:
     if value < 0:
         raise SpecError(f"{what}: must not be negative, got {tok!r}")
     seconds = value * _TIME_UNITS[unit]
-    if seconds > MAX_TIME_S:
-        raise SpecError(f"{what}: {tok!r} is too large (tc holds at most {MAX_TIME_S:.3g} s)")
+    _check(bounds.DELAY_S, seconds, what, tok)
     return seconds
 
 
@@ -139,7 +147,7 @@ def parse_percent(tok: str, what: str = "percent") -> float:
     value, unit = _split_num(tok, what)
     if unit not in ("", "%"):
         raise SpecError(f"{what}: expected a percentage like 25%, got {tok!r}")
-    if not 0.0 <= value <= 100.0:
+    if not bounds.PERCENT.contains(value):
         raise SpecError(f"{what}: {tok!r} is outside 0-100%")
     return value / 100.0
 
@@ -151,8 +159,7 @@ def parse_rate(tok: str, what: str = "rate") -> float:
     if value < 0:
         raise SpecError(f"{what}: must not be negative, got {tok!r}")
     bps = round(value * _RATE_UNITS[unit], 3)
-    if bps > MAX_RATE_BPS:
-        raise SpecError(f"{what}: {tok!r} is too large (tc holds at most {MAX_RATE_BPS:.3g} bit/s)")
+    _check(bounds.RATE_BPS, bps, what, tok)
     return bps
 
 
@@ -160,13 +167,14 @@ def _is_number(tok: str | None) -> bool:
     return tok is not None and bool(_NUM.match(tok)) and tok[0] in "+-.0123456789"
 
 
-def _int(tok: str, what: str, minimum: int = 0) -> int:
+def _int(tok: str, what: str, bound: Bound) -> int:
+    if len(tok) > 24:  # also keeps int() away from its 4300-digit limit
+        raise SpecError(f"{what}: {tok[:24]}...: must be {bound.describe()}")
     try:
         v = int(tok)
     except ValueError:
         raise SpecError(f"{what}: expected an integer, got {tok!r}") from None
-    if v < minimum:
-        raise SpecError(f"{what}: must be >= {minimum}, got {v}")
+    _check(bound, v, what, tok)
     return v
 
 
@@ -242,7 +250,7 @@ def parse_netem(text: str) -> NetemSpec:
             if peek_num():
                 kw[f"{word}_corr"] = parse_percent(nxt(f"{word} correlation"), f"{word} correlation")
         elif word == "gap":
-            kw["gap"] = _int(nxt("gap"), "gap")
+            kw["gap"] = _int(nxt("gap"), "gap", bounds.GAP)
         elif word == "ecn":
             kw["ecn"] = True
         elif word == "rate":
@@ -254,11 +262,15 @@ def parse_netem(text: str) -> NetemSpec:
             ):
                 if not (i + 1 < len(toks) and re.match(r"^[+-]?\d+$", toks[i + 1])):
                     break
-                kw[key] = _int(nxt(f"rate {name}"), f"rate {name}", minimum=-(2**31) if "overhead" in key else 0)
+                kw[key] = _int(
+                    nxt(f"rate {name}"),
+                    f"rate {name}",
+                    bounds.OVERHEAD_BYTES if "overhead" in key else bounds.CELL_SIZE_BYTES,
+                )
             if not kw["rate_bps"]:  # rate 0 is no rate limit: its per-packet overheads mean nothing (tc drops them)
                 kw.update(packet_overhead=0, cell_size=0, cell_overhead=0)
         elif word == "limit":
-            kw["limit"] = _int(nxt("limit"), "limit", minimum=1)
+            kw["limit"] = _int(nxt("limit"), "limit", bounds.LIMIT_PACKETS)
         elif word == "slot":
             raise SpecError("slot: not supported by this project (neither the relay nor the profiles use it)")
         else:

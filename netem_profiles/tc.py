@@ -9,7 +9,10 @@ the profile the qdisc is deleted (``tc qdisc del dev IFACE root``).
 
 When the runner shares the UAV's network namespace (compose sidecar) it also publishes the profile's SINR on
 the modem KPI feed and really sends the UAV's bulk uplink traffic (UDP, 1400-byte datagrams, to a discard
-target given by ``--bulk-to``) so that the kernel's rate-limited queue fills as in the paper.
+target given by ``--bulk-to``) so that the kernel's rate-limited queue fills as in the paper. The sender is paced
+by :class:`BulkPacer` (a token bucket): every 10 ms it sends the rate's share of the time elapsed, at most
+:data:`BULK_BURST_S` of it at once, so a stalled event loop never makes it send a backlog in one tight loop (what a
+stall missed is skipped and counted); the rate itself is bounded (:data:`netem_profiles.bounds.BULK_KBIT`).
 
 tc netem has no trace-driven delivery: a link that the profile's ``[mahimahi]`` table drives by a Mahimahi trace is
 refused (:func:`check_tc_link`, a :class:`ProfileError` naming the field and pointing to the relay).
@@ -26,12 +29,52 @@ import sys
 import time
 from dataclasses import dataclass
 
+from netem_profiles.engine import check_bulk_kbit
 from netem_profiles.errors import ProfileError
 from netem_profiles.profile import Profile
 from netem_profiles.spec import render_args
 from uavedge.modem_feed import FEED_PERIOD_S, encode
 
 BULK_PACKET_BYTES = 1400
+BULK_TICK_S = 0.01  # the bulk sender's pacing period (event-loop timers are coarse)
+BULK_BURST_S = 0.05  # at most this much of the rate is sent at one wake-up
+
+
+class BulkPacer:
+    """How many bulk datagrams are due at each wake-up of the sender (sans-IO: every call takes ``now``).
+
+    A token bucket filled at the rate (``kbit`` / 8 / ``packet_bytes`` datagrams per second) and holding at most
+    :data:`BULK_BURST_S` of it (at least one datagram): a late wake-up sends at most that, and what a longer stall
+    would have sent is dropped from the bucket and counted (``skipped``). A new rate starts with one datagram due.
+    """
+
+    def __init__(self, packet_bytes: int = BULK_PACKET_BYTES, burst_s: float = BULK_BURST_S) -> None:
+        self.packet_bytes = packet_bytes
+        self.burst_s = burst_s
+        self.kbit = 0.0
+        self.tokens = 0.0
+        self.last = 0.0
+        self.sent = 0
+        self.skipped = 0
+
+    def due(self, kbit: float, now: float) -> int:
+        """The datagrams to send now at ``kbit`` (0: none); counts them as sent."""
+        kbit = check_bulk_kbit(kbit)
+        if kbit != self.kbit:
+            self.kbit, self.tokens, self.last = kbit, 1.0 if kbit > 0 else 0.0, now
+        if kbit <= 0:
+            return 0
+        rate = kbit * 1000.0 / (8.0 * self.packet_bytes)
+        cap = max(1.0, rate * self.burst_s)
+        self.tokens += max(0.0, now - self.last) * rate
+        self.last = now
+        if self.tokens > cap:
+            self.skipped += int(self.tokens - cap)
+            self.tokens = cap
+        n = int(self.tokens)
+        self.tokens -= n
+        self.sent += n
+        return n
 
 
 @dataclass(frozen=True)
@@ -123,22 +166,21 @@ async def _bulk(profile: Profile, origin: float, addr: tuple[str, int], stop: as
     fam = socket.AF_INET6 if ":" in addr[0] else socket.AF_INET
     tr, _ = await loop.create_datagram_endpoint(asyncio.DatagramProtocol, remote_addr=addr, family=fam)
     payload = bytes(BULK_PACKET_BYTES - 28)  # IP + UDP headers make it 1400 bytes on the wire
-    cur, t0, sent = 0.0, loop.time(), 0
+    pacer = BulkPacer()
     try:
         while not stop.is_set():
             kbit = profile.at(time.time() - origin).uplink_bulk_kbit
-            if kbit != cur:
-                cur, t0, sent = kbit, loop.time(), 0
-            if kbit > 0:  # send what the rate allows so far (10 ms pacing: event-loop timers are coarse)
-                target = int((loop.time() - t0) * kbit * 1000 / (8 * BULK_PACKET_BYTES)) + 1
-                while sent < target:
-                    with contextlib.suppress(OSError):
-                        tr.sendto(payload)
-                    sent += 1
-            if not await _wait_until(time.time(), 0.01 if kbit > 0 else 0.05, stop):
+            for _ in range(pacer.due(kbit, loop.time())):
+                with contextlib.suppress(OSError):
+                    tr.sendto(payload)
+            if not await _wait_until(time.time(), BULK_TICK_S if kbit > 0 else 0.05, stop):
                 return
     finally:
         tr.close()
+        if pacer.sent or pacer.skipped:
+            print(
+                json.dumps({"event": "bulk", "sent": pacer.sent, "skipped": pacer.skipped}), file=sys.stderr, flush=True
+            )
 
 
 async def run_apply(

@@ -33,10 +33,20 @@ from datetime import datetime
 from pathlib import Path
 from typing import Any
 
+from netem_profiles import bounds
+from netem_profiles.bounds import Bound
 from netem_profiles.errors import TraceError
 from netem_profiles.mahimahi import MahimahiTrace, QueueSpec, parse_trace
 
 REQUIRED = ("Timestamp", "SNR", "PINGAVG", "PINGLOSS", "DL_bitrate", "UL_bitrate")
+# each column's bound (netem_profiles.bounds), in the column's unit: a round trip is twice a one-way delay
+COLUMN_BOUNDS = {
+    "SNR": bounds.SINR_DB,
+    "PINGAVG": Bound(0.0, 2 * 1000.0 * bounds.DELAY_S.hi, "ms"),
+    "PINGLOSS": bounds.PERCENT,
+    "DL_bitrate": Bound(0.0, bounds.RATE_BPS.hi / 1000.0, "kbit/s"),
+    "UL_bitrate": Bound(0.0, bounds.RATE_BPS.hi / 1000.0, "kbit/s"),
+}
 DEFAULT_MAHIMAHI_SINR_DB = 20.0  # a Mahimahi trace has no radio KPI: report a healthy cell unless told
 MIN_MAHIMAHI_DURATION_S = 60.0
 
@@ -111,6 +121,9 @@ def _read_uccmisl(text: str, source: str) -> list[dict[str, Any]]:
             cell = row.get(col)
             v = _val(cell if isinstance(cell, str) else None)
             if v is not None:
+                problem = COLUMN_BOUNDS[col].problem(v)
+                if problem is not None:
+                    raise TraceError(f"{source}: row {n}: field {col!r}: {problem}")
                 slot[key] = v
     if not per_sec:
         raise TraceError(f"{source}: no rows")
@@ -157,6 +170,11 @@ def import_uccmisl(
     if duration_s is not None:
         end = min(end, duration_s)
         samples = [s for s in samples if s["t_s"] < end]
+    if not bounds.DURATION_S.contains(end):
+        raise TraceError(
+            f"{csv_path}: the trace lasts {end:g} s: a profile's duration_s must be {bounds.DURATION_S.describe()} "
+            "(give --duration)"
+        )
     rows: list[dict[str, str]] = []
     prev = None
     for s in samples:
@@ -229,12 +247,14 @@ def import_mahimahi(
     """
     out_toml = Path(out_toml)
     up, down = read_mahimahi(uplink), read_mahimahi(downlink)
-    if isinstance(delay_ms, bool) or not isinstance(delay_ms, int) or delay_ms < 0:
-        raise TraceError(f"--delay-ms: expected a whole number of milliseconds >= 0, got {delay_ms!r}")
+    if isinstance(delay_ms, bool) or not isinstance(delay_ms, int) or not bounds.MM_DELAY_MS.contains(delay_ms):
+        raise TraceError(
+            f"--delay-ms: expected a whole number of milliseconds {bounds.MM_DELAY_MS.describe()}, got {delay_ms!r}"
+        )
     if duration_s is None:
         duration_s = max(MIN_MAHIMAHI_DURATION_S, math.ceil(max(up.period_ms, down.period_ms) / 1000.0))
-    if not (math.isfinite(duration_s) and duration_s > 0):
-        raise TraceError(f"--duration: must be > 0, got {duration_s!r}")
+    if not bounds.DURATION_S.contains(duration_s):
+        raise TraceError(f"--duration: must be {bounds.DURATION_S.describe()}, got {duration_s!r}")
     name = name or out_toml.stem
     out_toml.parent.mkdir(parents=True, exist_ok=True)
     copies = []

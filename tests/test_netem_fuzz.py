@@ -25,7 +25,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as hs
 
-from netem_profiles import NetemSpec, Profile, ProfileError, ProfileLink, SpecError, load_profile, parse_netem
+from netem_profiles import NetemSpec, Profile, ProfileError, ProfileLink, SpecError, bounds, load_profile, parse_netem
 from netem_profiles.errors import TraceError
 from netem_profiles.mahimahi import MahimahiTrace, QueueSpec, parse_queue, parse_trace
 from netem_profiles.profile import STATE_FIELDS, parse_profile, parse_trace_csv
@@ -47,6 +47,7 @@ NETEM_WORDS = [
     "inf", "distribution", "uniform", "normal", "pareto", "paretonormal", "zipf", "loss", "random", "state",
     "gemodel", "5%", "0%", "duplicate", "corrupt", "reorder", "gap", "3", "0", "ecn", "rate", "1mbit", "1mbps",
     "20", "48", "-5", "limit", "slot", "%", "ms", "x", "", "+2", ".5", "1e-3", "99999999999999999999",
+    "1000000000000", "4294967296", "2147483648", "3601s", "1tbit", "2tbit", "1000000",
 ]  # fmt: skip
 
 
@@ -55,6 +56,10 @@ def _check_spec(spec: NetemSpec) -> None:
         value = getattr(spec, name)
         assert math.isfinite(value) and value >= 0, (name, value)
     assert all(0 <= p <= 1 for p in spec.loss_params) and spec.limit >= 1
+    # within the bounds (netem_profiles/bounds.py), which are what keeps the engines' work and memory bounded
+    assert bounds.DELAY_S.contains(spec.delay_s) and bounds.DELAY_S.contains(spec.jitter_s)
+    assert bounds.RATE_BPS.contains(spec.rate_bps) and bounds.LIMIT_PACKETS.contains(spec.limit)
+    assert bounds.GAP.contains(spec.gap) and bounds.CELL_SIZE_BYTES.contains(spec.cell_size)
 
 
 @FUZZ
@@ -92,8 +97,9 @@ VALUES = hs.recursive(
 )
 STATE_KEYS = [*STATE_FIELDS, "sinr"]
 STATE_VALUES = hs.one_of(
-    hs.sampled_from(["delay 4ms 1ms", "loss 100%", "rate 1mbit limit 5", "delay 5ms wobble"]),
+    hs.sampled_from(["delay 4ms 1ms", "loss 100%", "rate 1mbit limit 5", "delay 5ms wobble", "limit 1000000000000"]),
     hs.floats(-10, 5000),
+    hs.sampled_from([1e12, 1e16, 10**400, -(10**400)]),
     VALUES,
 )
 RADIO_KEYS = ["bandwidth_mhz", "share", "overhead", "outage_sinr_db", "links", "cqi_sinr_thresholds_db", "colour"]
@@ -136,8 +142,8 @@ def _check_profile(prof: Profile) -> None:
         assert seg.end_s > seg.start_s
         _check_spec(seg.state.uplink)
         _check_spec(seg.state.downlink)
-        assert seg.state.sinr_db is None or math.isfinite(seg.state.sinr_db)
-        assert math.isfinite(seg.state.uplink_bulk_kbit) and seg.state.uplink_bulk_kbit >= 0
+        assert seg.state.sinr_db is None or bounds.SINR_DB.contains(seg.state.sinr_db)
+        assert bounds.BULK_KBIT.contains(seg.state.uplink_bulk_kbit)
     link = ProfileLink(prof, 0)
     for t in (-1.0, 0.0, prof.duration_s / 2, prof.duration_s + 1):
         for v in (link.uplink(t, 100), link.downlink(t, 100)):
@@ -161,6 +167,8 @@ TOML_LINES = [
     "duration_s = 1e400", "[default]", "[[phase]]", "[radio]", "[mahimahi]", "[phase]", 'uplink = "delay 4ms 1ms"',
     'downlink = "delay 60ms 40ms distribution normal loss 5%"', 'uplink = "rate 2mbit limit 5"', "sinr_db = 2",
     "sinr_db = inf", 'sinr_db = "low"', "uplink_bulk_kbit = 4000", "uplink_bulk_kbit = -1", "start_s = 1",
+    "uplink_bulk_kbit = 1e12", "uplink_bulk_kbit = 1e16", 'uplink = "rate 2mbit limit 1000000000000"',
+    "sinr_db = 1e300", "duration_s = 1e12", "uplink_bulk_kbit = 99999999999999999999999",
     "end_s = 2", "start_s = 5", "end_s = 40", "bandwidth_mhz = 20", "share = 0.1", "share = 0", "links = [1]",
     'links = ["downlink"]', 'uplink = "c.up"', "delay_ms = 4", 'uplink_queue = "droptail"',
     'uplink_queue_args = "packets=5"', 'trace = "t.csv"', "name = [", "x = 1 = 2", "a = [[[[[[[[[[1]]]]]]]]]]",
