@@ -27,8 +27,11 @@ from uav_agent.links import REBIND_AFTER_S
 from uav_agent.telemetry import CsvLog
 from uavedge.model import hover_state
 from uavedge.runtime import on_stop_signals
+from uavedge.stats import RateLimitedLog
 
 log = logging.getLogger("uav_agent")
+# at most one line per kind every 5 s: a flood of bad datagrams must not become a flood of log lines
+_limited = RateLimitedLog(log, 5.0)
 
 
 class AgentClock:
@@ -49,11 +52,21 @@ class _Datagrams(asyncio.DatagramProtocol):
     def datagram_received(self, data: bytes, addr: Any) -> None:
         try:
             self.handler(data)
-        except Exception:  # never let one datagram stop the agent
-            log.exception("datagram handler failed")
+        except Exception as exc:  # never let one datagram stop the agent (nor log a traceback for each)
+            _limited.warning("handler", "datagram handler failed: %s: %s", type(exc).__name__, exc, exc_info=True)
 
     def error_received(self, exc: Exception) -> None:  # ICMP port unreachable while the edge is down
         log.debug("socket error: %s", exc)
+
+
+def _on_feed(core: AgentCore, datagram: bytes, now: float) -> None:
+    """A modem feed datagram to the core, which counts a malformed one (``sinr_malformed``); logged rate-limited."""
+    before = core.stats["sinr_malformed"]
+    core.on_sinr(datagram, now)
+    if core.stats["sinr_malformed"] > before:
+        _limited.warning(
+            "feed", "malformed modem feed datagram (%d so far): %r", core.stats["sinr_malformed"], datagram[:32]
+        )
 
 
 class TelemetrySink(Protocol):
@@ -292,7 +305,7 @@ async def _fly_with(
             await sockets.open(i, first=True)
         if shell.kpi_port is not None:
             feed_transport, _ = await loop.create_datagram_endpoint(
-                lambda: _Datagrams(lambda d: core.on_sinr(d, clock.now())), local_addr=("127.0.0.1", shell.kpi_port)
+                lambda: _Datagrams(lambda d: _on_feed(core, d, clock.now())), local_addr=("127.0.0.1", shell.kpi_port)
             )
         local = sockets.port(0)
         names = [lk.name for lk in core.links]

@@ -361,6 +361,8 @@ def _number(value: Any, field_name: str, lo: float, hi: float) -> float:
         raise ValueError(f"mission: {field_name} must be a number")
     try:
         v = float(value)
+    except OverflowError:  # an integer too large for a float: out of range, as 1e309 is
+        v = math.inf
     except (TypeError, ValueError):
         raise ValueError(f"mission: {field_name} must be a number") from None
     if not math.isfinite(v) or not lo <= v <= hi:
@@ -507,7 +509,7 @@ def load_mission(name_or_path: str) -> Mission:
             raise ValueError(f"{path}: larger than 1 MiB, not a mission spec")
         text = path.read_text(encoding="utf-8")
         data = json.loads(text) if path.suffix.lower() == ".json" else tomllib.loads(text)
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError, tomllib.TOMLDecodeError, RecursionError) as exc:
+    except (OSError, ValueError, RecursionError) as exc:  # ValueError: JSON/TOML/UTF-8 errors, 4300+ digit numbers
         raise ValueError(f"{path}: not a readable {path.suffix[1:].upper()} mission spec: {exc}") from None
     try:
         return from_spec(data)

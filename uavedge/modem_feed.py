@@ -5,8 +5,9 @@ One UDP datagram per report, UTF-8 JSON text, for example::
     {"sinr_db": 12.5, "t": 1765590000.25, "source": "relay"}
 
 Real modems are polled about 4 times a second and sometimes report nothing, so ``sinr_db``
-may be missing, ``null``, ``"-"`` or non-numeric; :func:`decode` turns all of those into ``None``
-and never raises on what arrives from the network.
+may be missing, ``null``, ``"-"``, non-numeric or beyond a float (``1e999``, 400 digits); :func:`decode`
+turns all of those into ``None``. Whatever arrives from the network, it raises only ``ValueError`` (a
+datagram that is not a feed report: not JSON, nested too deeply, not an object, too large).
 """
 
 from __future__ import annotations
@@ -33,8 +34,10 @@ def decode(datagram: bytes) -> float | None:
         raise ValueError("feed datagram too large")
     try:
         obj = json.loads(datagram.decode("utf-8"))
-    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+    except ValueError as exc:  # UnicodeDecodeError, JSONDecodeError, an integer beyond int's 4300 digits
         raise ValueError(f"feed datagram is not JSON: {exc}") from None
+    except RecursionError:  # "[[[[..." nested deeper than the interpreter's stack
+        raise ValueError("feed datagram is not JSON: nested too deeply") from None
     if not isinstance(obj, dict):
         raise ValueError("feed datagram is not a JSON object")
     value = obj.get("sinr_db")
@@ -42,6 +45,6 @@ def decode(datagram: bytes) -> float | None:
         return None
     try:
         value = float(value)
-    except (TypeError, ValueError):
+    except (TypeError, ValueError, OverflowError):  # OverflowError: an integer too large for a float
         return None
     return value if math.isfinite(value) else None

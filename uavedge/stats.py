@@ -52,7 +52,9 @@ class RateLimitedLog:
         self._last: dict[str, float] = {}
         self._suppressed: Counter[str] = Counter()
 
-    def warning(self, key: str, msg: str, *args: Any) -> None:
+    def warning(self, key: str, msg: str, *args: Any, exc_info: bool = False) -> None:
+        """Log ``msg % args`` (with the traceback of the exception being handled if ``exc_info``), unless ``key``
+        was logged less than ``interval`` seconds ago."""
         now = time.monotonic()
         last = self._last.get(key)
         if last is not None and now - last < self.interval:
@@ -61,7 +63,7 @@ class RateLimitedLog:
         self._last[key] = now
         n = self._suppressed.pop(key, 0)
         suffix = f" ({n} similar suppressed)" if n else ""
-        self.logger.warning(msg + suffix, *args)
+        self.logger.warning(msg + suffix, *args, exc_info=exc_info)
 
 
 def setup_logging(level: str = "INFO") -> None:
