@@ -14,6 +14,8 @@ from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
+from uavedge import atomic
+
 COLUMNS = (
     "profile",
     "policy",
@@ -142,8 +144,8 @@ def write_tables(rows: list[dict[str, Any]], out_dir: str | Path, stem: str = "c
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     md, cs = out / f"{stem}.md", out / f"{stem}.csv"
-    md.write_text("# Policy comparison\n\n" + to_markdown(rows))
-    cs.write_text(to_csv(rows))
+    atomic.write_text(md, "# Policy comparison\n\n" + to_markdown(rows))
+    atomic.write_text(cs, to_csv(rows))
     return md, cs
 
 

@@ -7,7 +7,6 @@ switch within 60 ms, RMSE and max error within 15 %.
 
 from __future__ import annotations
 
-import json
 import math
 from collections.abc import Callable
 from pathlib import Path
@@ -16,6 +15,7 @@ from typing import Any
 import numpy as np
 
 from experiments.sweep import LABELS, METRICS, metrics_of
+from uavedge import atomic
 
 ABS_BOUND_S = {"onset_to_switch_s": 0.060}
 REL_BOUND = {"rmse_m": 0.15, "max_error_m": 0.15}
@@ -95,8 +95,8 @@ def run_crosscheck(
         "metrics": compare(real, virtual),
     }
     out_dir.mkdir(parents=True, exist_ok=True)
-    (out_dir / "crosscheck.json").write_text(json.dumps(result, indent=1) + "\n")
-    (out_dir / "crosscheck.md").write_text(to_markdown(result))
+    atomic.write_json(out_dir / "crosscheck.json", result, indent=1)
+    atomic.write_text(out_dir / "crosscheck.md", to_markdown(result))
     return result
 
 

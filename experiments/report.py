@@ -17,6 +17,7 @@ from typing import Any
 import numpy as np
 
 from experiments.summary import ONBOARD, Telemetry, read_telemetry
+from uavedge import atomic
 from uavedge.missions import KeepOut, load_mission
 from uavedge.params import E_TH_M, S_TH_DB
 
@@ -58,6 +59,12 @@ def _shade(ax, spans) -> None:
         ax.axvspan(a, b, color="tab:red", alpha=0.12, lw=0, label="onboard" if i == 0 else None)
 
 
+def _save(fig: Any, path: Path) -> None:
+    """A PNG, atomically (:mod:`uavedge.atomic`): a plot is replaced whole or not at all."""
+    with atomic.replace_file(path, binary=True) as fh:
+        fig.savefig(fh, format="png", dpi=110)
+
+
 def _title(meta: dict[str, Any], what: str) -> str:
     bits = [str(meta[k]) for k in ("profile", "policy") if meta.get(k)]
     return f"{what} ({', '.join(bits)})" if bits else what
@@ -81,7 +88,7 @@ def fig3_xyz(tel: Telemetry, path: Path, meta: dict[str, Any]) -> Path:
     axes[3].set_xlabel("t (s)")
     axes[0].set_title(_title(meta, "Fig. 3: trajectory in 3 axes and switching signal"))
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    _save(fig, path)
     plt.close(fig)
     return path
 
@@ -117,7 +124,7 @@ def fig4_top(tel: Telemetry, path: Path, meta: dict[str, Any]) -> Path:
     ax.legend(fontsize=8)
     ax.set_title(_title(meta, "Fig. 4: top view"))
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    _save(fig, path)
     plt.close(fig)
     return path
 
@@ -139,7 +146,7 @@ def _err_lat(tel: Telemetry, path: Path, meta: dict[str, Any], e: str, lat: str,
     ax.grid(alpha=0.3)
     ax.set_title(_title(meta, title))
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    _save(fig, path)
     plt.close(fig)
     return path
 
@@ -168,7 +175,7 @@ def _threshold_plot(
     ax.legend(fontsize=8, loc=legend_loc)
     ax.set_title(_title(meta, title))
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    _save(fig, path)
     plt.close(fig)
     return path
 
@@ -224,7 +231,7 @@ def plan_plot(tel: Telemetry, path: Path, meta: dict[str, Any]) -> Path:
     ax.legend(lines[0] + lines2[0], lines[1] + lines2[1], fontsize=8, loc="upper right")
     ax.set_title(_title(meta, "The plan's KPIs"))
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    _save(fig, path)
     plt.close(fig)
     return path
 

@@ -41,7 +41,7 @@ from typing import Any
 
 import typer
 
-from uavedge import flags
+from uavedge import atomic, flags
 from uavedge.runtime import on_stop_signals
 
 GROWTH_LIMIT = 0.05
@@ -134,7 +134,7 @@ def looped_profile(name: str, seconds: float, out: Path) -> Path:
                 lines.append(f"{kk} = {_toml_value(vv)}")
         k += 1
     path = out / f"{src.stem}-soak.toml"
-    path.write_text("\n".join(lines) + "\n")
+    atomic.write_text(path, "\n".join(lines) + "\n")
     load_profile(path)
     return path
 
@@ -281,7 +281,7 @@ async def soak(
                     await k.stop(10.0)
     report.update(_checks(samples, roles, warmup, kids, died, {"edge": rc_edge, "relay": rc_relay, "fleet": rc_fleet}))
     report["samples"] = samples
-    (out / "soak.json").write_text(json.dumps(report, indent=1))
+    atomic.write_json(out / "soak.json", report, indent=1)
     return report
 
 

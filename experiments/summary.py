@@ -22,7 +22,7 @@ from typing import Any
 
 import numpy as np
 
-from uavedge import missions
+from uavedge import atomic, missions
 from uavedge.params import E_TH_M, KEEPOUT_MARGIN_M, S_TH_DB
 from uavedge.telemetry import ALL_COLUMNS, COLUMNS, TEXT_COLUMNS, Mode, format_cell, parse_number
 
@@ -397,9 +397,8 @@ def summarize(
 
 
 def write_summary(summary: dict[str, Any], path: str | Path) -> Path:
-    p = Path(path)
-    p.write_text(json.dumps(summary, indent=2, sort_keys=False) + "\n")
-    return p
+    """Write ``summary.json`` atomically (:mod:`uavedge.atomic`): a reader never sees half of it."""
+    return atomic.write_json(path, summary, indent=2)
 
 
 def format_telemetry(rows: Iterable[dict[str, Any]], extra: tuple[str, ...] = ()) -> str:

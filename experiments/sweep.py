@@ -15,7 +15,6 @@ from __future__ import annotations
 import csv
 import io
 import itertools
-import json
 import math
 import os
 import time
@@ -27,6 +26,7 @@ from typing import Any
 
 import numpy as np
 
+from uavedge import atomic
 from uavedge.telemetry import Mode
 
 METRICS = (
@@ -352,7 +352,8 @@ def plot_distributions(result: dict[str, Any], out_dir: Path) -> list[Path]:
         fig.suptitle(f"{LABELS[name]} over {max(g['n'] for g in groups)} seeds per combination", fontsize=10)
         fig.tight_layout()
         p = out_dir / f"{name}.png"
-        fig.savefig(p, dpi=100)
+        with atomic.replace_file(p, binary=True) as fh:
+            fig.savefig(fh, format="png", dpi=100)
         plt.close(fig)
         paths.append(p)
     return paths
@@ -361,9 +362,9 @@ def plot_distributions(result: dict[str, Any], out_dir: Path) -> list[Path]:
 def write_outputs(result: dict[str, Any], out_dir: Path, plots: bool = True) -> dict[str, Path]:
     out_dir.mkdir(parents=True, exist_ok=True)
     paths = {"json": out_dir / "sweep.json", "csv": out_dir / "sweep.csv", "md": out_dir / "sweep.md"}
-    paths["json"].write_text(json.dumps(result, indent=1) + "\n")
-    paths["csv"].write_text(to_csv(result))
-    paths["md"].write_text("# Sweep (virtual time)\n\n" + to_markdown(result))
+    atomic.write_json(paths["json"], result, indent=1)
+    atomic.write_text(paths["csv"], to_csv(result))
+    atomic.write_text(paths["md"], "# Sweep (virtual time)\n\n" + to_markdown(result))
     if plots:
         try:
             plot_distributions(result, out_dir / "plots")

@@ -28,7 +28,6 @@ from __future__ import annotations
 import csv
 import io
 import math
-import shutil
 from datetime import datetime
 from pathlib import Path
 from typing import Any
@@ -37,6 +36,7 @@ from netem_profiles import bounds
 from netem_profiles.bounds import Bound
 from netem_profiles.errors import TraceError
 from netem_profiles.mahimahi import MahimahiTrace, QueueSpec, parse_trace
+from uavedge import atomic
 
 REQUIRED = ("Timestamp", "SNR", "PINGAVG", "PINGLOSS", "DL_bitrate", "UL_bitrate")
 # each column's bound (netem_profiles.bounds), in the column's unit: a round trip is twice a one-way delay
@@ -191,7 +191,7 @@ def import_uccmisl(
     name = name or out_toml.stem
     out_csv = out_toml.with_suffix(".csv")
     out_toml.parent.mkdir(parents=True, exist_ok=True)
-    with out_csv.open("w", newline="", encoding="utf-8") as fh:
+    with atomic.replace_file(out_csv, newline="") as fh:
         w = csv.DictWriter(fh, fieldnames=["t_s", "uplink", "downlink", "sinr_db"])
         w.writeheader()
         w.writerows(rows)
@@ -201,7 +201,8 @@ def import_uccmisl(
         f"Trace replay of {csv_path.name} (uccmisl 5G format): SNR as sinr_db, ping RTT/2 "
         "as one-way delay, ping loss split over both directions"
     )
-    out_toml.write_text(
+    atomic.write_text(
+        out_toml,
         f"name = {toml_string(name)}\n"
         f"description = {toml_string(description)}\n"
         f"duration_s = {end:g}\n"
@@ -210,7 +211,6 @@ def import_uccmisl(
         f"uplink = {toml_string(first['uplink'])}\n"
         f"downlink = {toml_string(first['downlink'])}\n"
         f"{sinr_line}",
-        encoding="utf-8",
     )
     return out_toml, out_csv
 
@@ -262,7 +262,7 @@ def import_mahimahi(
         dst = out_toml.with_suffix(suffix)
         try:
             if not (dst.exists() and dst.samefile(src)):
-                shutil.copyfile(src, dst)
+                atomic.write_bytes(dst, Path(src).read_bytes())
         except OSError as exc:
             raise TraceError(f"{dst}: cannot write: {exc.strerror or exc}") from None
         copies.append(dst)
@@ -291,5 +291,5 @@ def import_mahimahi(
         lines.append(f"{direction}_queue = {toml_string(q.kind)}")
         if q.args():
             lines.append(f"{direction}_queue_args = {toml_string(q.args())}")
-    out_toml.write_text("\n".join(lines) + "\n", encoding="utf-8")
+    atomic.write_text(out_toml, "\n".join(lines) + "\n")
     return out_toml, copies[0], copies[1]
