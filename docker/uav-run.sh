@@ -16,7 +16,9 @@ if [ -z "${DURATION:-}" ]; then   # default: the whole profile
 fi
 
 mkdir -p "$RUN_DIR"
-rm -f "$RUN_DIR/telemetry.csv" "$RUN_DIR/summary.json" "$RUN_DIR/uav.log" "$SHARED/flight-done"
+# summary.json is kept until `scenario summarize` replaces it atomically (uavedge/atomic.py): a stop leaves the
+# old summary or the new one, never none or a cut one
+rm -f "$RUN_DIR/telemetry.csv" "$RUN_DIR/uav.log" "$SHARED/flight-done"
 start_at=$(python3 -c 'import sys, time; print(f"{time.time() + float(sys.argv[1]):.3f}")' "$START_DELAY")
 echo "$start_at" >"$SHARED/start_at.tmp" && mv "$SHARED/start_at.tmp" "$SHARED/start_at"
 say "profile $PROFILE, $MISSION for $DURATION s from unix $start_at, policy $POLICY; outputs in $RUN_DIR"
