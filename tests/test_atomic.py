@@ -118,17 +118,18 @@ def _writes(path: Path) -> list[tuple[int, str]]:
         f = node.func
         name = f.attr if isinstance(f, ast.Attribute) else f.id if isinstance(f, ast.Name) else ""
         owner = f.value.id if isinstance(f, ast.Attribute) and isinstance(f.value, ast.Name) else ""
-        hit = False
-        if name in ("write_text", "write_bytes") and owner != "atomic":
-            hit = True
-        elif name == "dump" and owner == "json":
-            hit = True
+        if name in ("write_text", "write_bytes"):
+            hit = owner != "atomic"
+        elif name == "dump":
+            hit = owner == "json"
         elif name == "savefig":
             hit = not any(k.arg == "format" for k in node.keywords)  # a handle from atomic.replace_file
         elif name == "open":
             modes = [a.value for a in node.args if isinstance(a, ast.Constant) and isinstance(a.value, str)]
             modes += [k.value.value for k in node.keywords if k.arg == "mode" and isinstance(k.value, ast.Constant)]
             hit = any(set(m) & set("wax") for m in modes)
+        else:
+            hit = False
         if hit:
             out.append((node.lineno, ast.get_source_segment(path.read_text(), node) or name))
     return out
