@@ -386,13 +386,16 @@ def _compare_virtual(
 
 
 def report_command(
-    run_dir: Path = typer.Argument(..., help="A run folder (with telemetry.csv), as written by `scenario run`."),
+    run_dir: Path = typer.Argument(
+        ..., help="A run folder (with telemetry.csv), as written by `scenario run`; or a telemetry .csv/.mcap file."
+    ),
 ) -> None:
-    """Regenerate the plots of a run folder: Fig. 3-7 of the paper and SINR against s_th."""
-    from experiments.report import report_run
+    """Regenerate the plots of a run folder: Fig. 3-7 of the paper and SINR against s_th (the first line says
+    what telemetry was read: rows, time span, rows cut short by a crash)."""
+    from experiments.report import describe_telemetry, report_run
 
     try:
-        paths = report_run(run_dir)
+        paths = report_run(run_dir, on_read=lambda p, tel: typer.echo(describe_telemetry(p, tel)))
     except FileNotFoundError as exc:
         typer.echo(f"error: RUN_DIR: {exc}", err=True)
         raise typer.Exit(2) from None

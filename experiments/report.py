@@ -11,6 +11,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -253,22 +254,40 @@ def make_plots(tel: Telemetry, out_dir: str | Path, meta: dict[str, Any] | None 
     ]
 
 
-def report_run(run_dir: str | Path) -> list[Path]:
+def report_run(run_dir: str | Path, on_read: Callable[[Path, Telemetry], object] | None = None) -> list[Path]:
     """Regenerate ``run_dir/plots/`` from ``run_dir/telemetry.csv``, else ``run_dir/telemetry.mcap`` (labels
-    from summary.json if present)."""
+    from summary.json if present). ``run_dir`` may also be a telemetry file (``uav fly --log F.csv|F.mcap``, cut
+    short by a crash or not): its plots go to ``F-csv-plots/`` (``F-mcap-plots/``) beside it. ``on_read`` sees the
+    telemetry read (its path and rows)."""
     import json
 
     run = Path(run_dir)
-    tel_path = run / "telemetry.csv"
-    if not tel_path.is_file() and (run / "telemetry.mcap").is_file():
-        tel_path = run / "telemetry.mcap"
-    if not tel_path.is_file():
-        raise FileNotFoundError(f"{tel_path} not found: is {run} a run folder (from `uavedge scenario run`)?")
+    if run.is_file() and run.suffix.lower() in (".csv", ".mcap"):
+        tel_path, plots, summary = run, run.with_name(f"{run.stem}-{run.suffix[1:].lower()}-plots"), None
+    else:
+        tel_path = run / "telemetry.csv"
+        if not tel_path.is_file() and (run / "telemetry.mcap").is_file():
+            tel_path = run / "telemetry.mcap"
+        if not tel_path.is_file():
+            raise FileNotFoundError(
+                f"{tel_path} not found: is {run} a run folder (from `uavedge scenario run`) or a .csv/.mcap log?"
+            )
+        plots, summary = run / "plots", run / "summary.json"
     meta: dict[str, Any] = {}
-    summary = run / "summary.json"
-    if summary.is_file():
+    if summary is not None and summary.is_file():
         try:
             meta = json.loads(summary.read_text())
         except ValueError:
             meta = {}
-    return make_plots(read_telemetry(tel_path), run / "plots", meta)
+    tel = read_telemetry(tel_path)
+    if on_read is not None:
+        on_read(tel_path, tel)
+    return make_plots(tel, plots, meta)
+
+
+def describe_telemetry(path: Path, tel: Telemetry) -> str:
+    """One line: the rows read, their mission-time span, and the rows dropped as cut."""
+    t = tel["t"]
+    span = f", t = {float(t[0]):.2f} .. {float(t[-1]):.2f} s" if len(t) else ""
+    cut = f", {tel.dropped_rows} row(s) cut short dropped" if tel.dropped_rows else ""
+    return f"telemetry {path}: {len(tel)} rows{span}{cut}"

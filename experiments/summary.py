@@ -36,6 +36,7 @@ class Telemetry:
     """Columns of a telemetry log: floats (NaN where unknown) and the text columns ``mode``/``reason``."""
 
     cols: dict[str, np.ndarray]
+    dropped_rows: int = 0  # rows of the file not read: a last row cut short (a killed agent), rows of wrong width
 
     def __len__(self) -> int:
         return len(self.cols.get("t", ()))
@@ -57,27 +58,38 @@ class Telemetry:
         return bool(np.isfinite(col).any())
 
     def select(self, mask: np.ndarray) -> Telemetry:
-        return Telemetry({k: v[mask] for k, v in self.cols.items()})
+        return Telemetry({k: v[mask] for k, v in self.cols.items()}, self.dropped_rows)
 
 
 def parse_telemetry(text: str) -> Telemetry:
-    """Parse a telemetry CSV (header line first). Unparseable numbers become NaN; short rows are padded."""
+    """Parse a telemetry CSV (header line first). Unparseable numbers become NaN.
+
+    A file that does not end with a newline was cut mid-row (the agent killed while it wrote): that last row is
+    dropped, never padded (a number cut short would read as another number). Any other row with fewer or more cells
+    than the header is dropped too. ``dropped_rows`` counts them."""
+    cut = bool(text) and not text.endswith(("\n", "\r"))
+    if cut:
+        text = text[: text.rfind("\n") + 1] if "\n" in text else ""
     reader = csv.reader(io.StringIO(text))
     try:
         header = [h.strip() for h in next(reader)]
     except StopIteration:
         return Telemetry(
-            {name: np.array([], dtype=object if name in TEXT_COLUMNS else float) for name in TELEMETRY_COLUMNS}
+            {name: np.array([], dtype=object if name in TEXT_COLUMNS else float) for name in TELEMETRY_COLUMNS},
+            int(cut),
         )
     rows = [r for r in reader if r and any(c.strip() for c in r)]
+    whole = [r for r in rows if len(r) == len(header)]
+    dropped = len(rows) - len(whole) + int(cut)
+    rows = whole
     cols: dict[str, np.ndarray] = {}
     for j, name in enumerate(header):
-        cells = [r[j] if j < len(r) else "" for r in rows]
+        cells = [r[j] for r in rows]
         if name in TEXT_COLUMNS:
             cols[name] = np.array([c.strip() for c in cells], dtype=object)
         else:
             cols[name] = np.array([parse_number(c) for c in cells], dtype=float)
-    tel = Telemetry(cols)
+    tel = Telemetry(cols, dropped)
     if "t" in cols:  # drop rows without a mission time, keep time order
         keep = np.isfinite(cols["t"])
         tel = tel.select(keep)

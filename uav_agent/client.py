@@ -24,7 +24,7 @@ from typing import Any, Protocol, TextIO
 from uav_agent.agent import AgentConfig, AgentCore
 from uav_agent.drivers import Driver, VehicleSpec, make_driver
 from uav_agent.links import REBIND_AFTER_S
-from uav_agent.telemetry import CsvLog
+from uav_agent.telemetry import FLUSH_PERIOD_S, CsvLog
 from uavedge.model import hover_state
 from uavedge.runtime import on_stop_signals
 from uavedge.stats import RateLimitedLog
@@ -330,6 +330,7 @@ async def _fly_with(
         next_t = loop.time()
         n_rows = 0
         rebound = [clock.now()] * len(resolved)  # when each socket was (re)bound
+        flushed = loop.time()  # the logs are flushed by time, so a crash loses at most FLUSH_PERIOD_S of rows
         while not shell.stop.is_set():
             now = clock.now()
             if core.done(now):
@@ -364,8 +365,10 @@ async def _fly_with(
                 n_rows += 1
                 for sink in sinks:
                     sink.write(row)
-                    if n_rows % 50 == 0:
-                        sink.flush()
+            if sinks and loop.time() - flushed >= FLUSH_PERIOD_S:
+                flushed = loop.time()
+                for sink in sinks:
+                    sink.flush()
             next_t += period
             delay = next_t - loop.time()
             if delay < -0.5:  # fell far behind (suspended?): do not burst to catch up

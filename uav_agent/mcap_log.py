@@ -1,5 +1,10 @@
 """MCAP telemetry (``uav fly --log run.mcap``): the same rows as the CSV, as Foxglove-ready channels.
 
+Crash-safe: every :meth:`McapLog.flush` (the agent's shell calls it at least every 0.5 s,
+:data:`uav_agent.telemetry.FLUSH_PERIOD_S`) closes the chunk in progress and writes it, so a SIGKILL loses at most
+that; a file cut short (no summary section) is read as far as it goes
+(:func:`experiments.mcap_telemetry.read_mcap`, or mcap's own ``NonSeekingReader``).
+
 One message per telemetry row on every channel, JSON-encoded with a JSON schema; the log time (and publish
 time) of each is the row's ``unix_t`` in ns, its sequence number the row's index, so a reader joins the
 channels back into rows (:func:`experiments.mcap_telemetry.read_mcap`). The layout, :data:`CHANNELS`, is the
@@ -24,6 +29,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import IO, Any
 
+from uav_agent.telemetry import sync_stream
 from uavedge.telemetry import ALL_COLUMNS, TEXT_COLUMNS
 
 FRAME_ID = "world"
@@ -233,6 +239,8 @@ class McapLog:
     def __init__(self, stream: IO[bytes], metadata: Mapping[str, str] | None = None) -> None:
         from mcap.writer import Writer
 
+        if not callable(getattr(Writer, "flush", None)):  # an install older than pyproject allows
+            raise RuntimeError("MCAP telemetry needs mcap >= 1.5 (Writer.flush closes a chunk): pip install -U mcap")
         self.stream = stream
         self.writer = Writer(stream, compression=_compression())
         self.writer.start(profile="", library=LIBRARY)
@@ -257,10 +265,11 @@ class McapLog:
         self.rows += 1
 
     def flush(self) -> None:
-        """Write the chunk so far (a crash loses at most what came after the last flush)."""
-        flush = getattr(self.writer, "flush", None)  # mcap >= 1.2
-        if not self._closed and flush is not None:
-            flush()
+        """Close the chunk so far and write it to the file and the disk (``Writer.flush``, public since mcap 1.5,
+        the version pyproject requires), so a crash loses at most what came after the last flush."""
+        if not self._closed:
+            self.writer.flush()
+            sync_stream(self.stream)
 
     def close(self) -> None:
         if not self._closed:
