@@ -14,6 +14,8 @@ from typing import Any
 import typer
 
 from netem_profiles.profile import Profile, ProfileError, list_profiles, load_profile
+from netem_profiles.sources import MAX_SOURCES, SOURCE_IDLE_S
+from uavedge import flags
 from uavedge.netaddr import hostport_flag
 
 app = typer.Typer(
@@ -131,6 +133,15 @@ def relay_command(
         "start_s is relative to it); before it the "
         "profile's default state applies. Default: launch.",
     ),
+    source_idle: float = typer.Option(
+        SOURCE_IDLE_S,
+        "--source-idle",
+        help="Seconds without a datagram (either way) after which a UAV source address is forgotten and its "
+        f"upstream socket closed (a rebound UAV's old port); at most {MAX_SOURCES} sources are held.",
+    ),
+    report_every: float | None = typer.Option(
+        None, "--report-every", help='Print the source table\'s size as a {"event": "sources"} line every S seconds.'
+    ),
 ) -> None:
     """Userspace UDP relay applying PROFILE: UAV-to-edge datagrams get the uplink impairments, edge-to-UAV the
     downlink ones (netem semantics). Payload-agnostic. Stops cleanly on SIGTERM/SIGINT and prints a JSON
@@ -142,9 +153,22 @@ def relay_command(
     edge_a = hostport_flag(edge, "--edge")
     kpi_a = hostport_flag(kpi_to, "--kpi-to")
     assert listen_a is not None and edge_a is not None  # required options
+    flags.in_range(source_idle, "--source-idle", 0.1, 86400.0, "s")
+    if report_every is not None:
+        flags.in_range(report_every, "--report-every", 0.1, 3600.0, "s")
     try:
         _run_with_signals(
-            lambda stop: run_relay(prof, listen_a, edge_a, kpi_to=kpi_a, seed=seed, start_at=start_at, stop_event=stop)
+            lambda stop: run_relay(
+                prof,
+                listen_a,
+                edge_a,
+                kpi_to=kpi_a,
+                seed=seed,
+                start_at=start_at,
+                stop_event=stop,
+                source_idle_s=source_idle,
+                report_every=report_every,
+            )
         )
     except OSError as exc:
         typer.echo(f"relay: cannot bind --listen {listen}: {exc}", err=True)
