@@ -19,6 +19,15 @@ It fails (exit 1) when, after the warm-up,
   just said bye; 30 per UAV whose bye was lost; and 25 per rebind, when a UAV moves to a fresh source port,
   ``uav fly --rebind-after``: what was on its way to the old one).
 
+* the relay's table of UAV sources grew beyond the live UAVs: every ``{"event": "sources"}`` line the relay prints
+  each second after the warm-up must hold at most one source per UAV plus one per rebind of the last
+  ``source_idle + 2`` seconds (a rebound UAV's old port is forgotten ``SOURCE_IDLE_S`` after its last datagram), it
+  must have seen exactly one source per UAV and per rebind, and refused none. The relay's open fds are judged less
+  its sources (one upstream socket each), which come and go with the rebinds.
+
+The UAVs rebind (``--rebind-after``, a fresh source port after that long without a datagram from the edge; the CI
+soak takes 0.3 s so that bursty-loss's longer bursts make tens of rebinds in two minutes).
+
 The shutdown is ordered so that the counts can be exact: the fleet lands (each UAV says bye), one second of quiet,
 then the edge stops (its last byes reach the relay), then the relay. It writes ``soak.json`` (every sample and
 every check) and prints a short table.
@@ -46,6 +55,8 @@ from uavedge.runtime import on_stop_signals
 
 GROWTH_LIMIT = 0.05
 READY_TIMEOUT_S = 120.0
+SOURCE_IDLE_S = 5.0  # the relay's --source-idle in the soak
+SOURCES_EVERY_S = 1.0  # the relay's --report-every
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, help="A leak-watching soak of edge, relay and fleet.")
 
@@ -148,6 +159,7 @@ class Child:
     proc: asyncio.subprocess.Process
     log: Path
     events: dict[str, dict[str, Any]] = field(default_factory=dict)
+    sources: list[dict[str, Any]] = field(default_factory=list)  # every {"event": "sources"} line (the relay's)
     task: asyncio.Task[None] | None = None
 
     @classmethod
@@ -169,6 +181,8 @@ class Child:
                 with contextlib.suppress(ValueError, AttributeError):
                     obj = json.loads(text)
                     self.events[obj.get("event", "?")] = obj
+                    if obj.get("event") == "sources":
+                        self.sources.append(obj)
 
     async def wait_event(self, name: str, timeout: float) -> dict[str, Any]:
         deadline = time.monotonic() + timeout
@@ -233,6 +247,7 @@ async def soak(
         worker_pids = [p for p in ready.get("pids", []) if p != kids["edge"].proc.pid]
         relay_argv = _uavedge() + ["netem", "relay", "--profile", str(prof), "--listen", "127.0.0.1:0"]
         relay_argv += ["--edge", f"127.0.0.1:{edge_port}", "--seed", "1", "--start-at", f"{t0:.6f}"]
+        relay_argv += ["--source-idle", f"{SOURCE_IDLE_S:g}", "--report-every", f"{SOURCES_EVERY_S:g}"]
         kids["relay"] = await Child.start("relay", relay_argv, out / "relay.log")
         listening = await kids["relay"].wait_event("listening", READY_TIMEOUT_S)
         relay_port = int(listening["listen"].rsplit(":", 1)[1])
@@ -255,6 +270,9 @@ async def soak(
             row: dict[str, Any] = {"t": round(now - t0, 2)}
             for role, pid in roles.items():
                 row[role] = {"rss_kb": rss_kb(pid), "fds": fd_count(pid)}
+            if kids["relay"].sources and row["relay"]["fds"] is not None:  # its sockets less its UAV sources'
+                row["relay"]["sources"] = kids["relay"].sources[-1]["table"]
+                row["relay"]["fds_less_sources"] = row["relay"]["fds"] - row["relay"]["sources"]
             for role in ("edge", "relay"):
                 if kids[role].proc.returncode is not None and role not in died:
                     died.append(role)
@@ -280,6 +298,7 @@ async def soak(
                 with contextlib.suppress(Exception):
                     await k.stop(10.0)
     report.update(_checks(samples, roles, warmup, kids, died, {"edge": rc_edge, "relay": rc_relay, "fleet": rc_fleet}))
+    report["relay_sources"] = kids["relay"].sources
     report["samples"] = samples
     atomic.write_json(out / "soak.json", report, indent=1)
     return report
@@ -299,7 +318,9 @@ def _checks(
     procs: dict[str, Any] = {}
     for role in roles:
         entry: dict[str, Any] = {"pid": roles[role]}
-        for metric in ("rss_kb", "fds"):
+        # the relay opens a socket per UAV source and closes it when the source is forgotten: its fds are judged less
+        # its sources (which _sources_check judges)
+        for metric in ("rss_kb", "fds_less_sources" if role == "relay" else "fds"):
             vals = [s[role][metric] for s in after if s.get(role, {}).get(metric) is not None]
             if len(vals) < 2:
                 failures.append(f"{role}: too few {metric} samples after the warm-up ({len(vals)})")
@@ -338,6 +359,7 @@ def _checks(
         + err,
         "edge_worker_restarts": edge.get("worker_restarts", 0),
     }
+    sources = _sources_check(kids["relay"].sources, relay, fleet, warmup, failures)
     if not edge or not relay or not fleet:
         failures.append(f"missing stats lines: edge {bool(edge)}, relay {bool(relay)}, fleet {bool(fleet)}")
     else:
@@ -366,7 +388,10 @@ def _checks(
         "datagrams": acct,
         "edge": {k: edge.get(k) for k in ("commands_tx", "sessions_opened", "workers", "cpu_ms_per_command")},
         "fleet": {k: fleet.get(k) for k in ("edge_share_min", "edge_share_mean", "commands_applied", "rebinds")},
-        "relay": {k: relay.get(k) for k in ("uavs", "rejected_sources", "dropped_loss")},
+        "relay": {
+            k: relay.get(k) for k in ("uavs", "rejected_sources", "dropped_loss", "sources_max", "sources_forgotten")
+        },
+        "sources": sources,
         "samples_after_warmup": len(after),
     }
 
@@ -378,7 +403,7 @@ def format_report(r: dict[str, Any]) -> str:
         f"{'process':<15} {'pid':>7} {'RSS MB start':>13} {'RSS MB end':>11} {'growth':>8} {'fds':>9} {'growth':>8}",
     ]
     for role, e in r["processes"].items():
-        rss, fds = e.get("rss_kb"), e.get("fds")
+        rss, fds = e.get("rss_kb"), e.get("fds") or e.get("fds_less_sources")  # the relay's: less its sources
         if not rss or not fds:
             lines.append(f"{role:<15} {e['pid']:>7} (no samples)")
             continue
@@ -386,6 +411,7 @@ def format_report(r: dict[str, Any]) -> str:
         lines.append(
             f"{role:<15} {e['pid']:>7} {rss['baseline'] / 1024:>13.1f} {rss['final'] / 1024:>11.1f} "
             f"{100 * rss['growth']:>7.2f}% {fd_span:>9} {100 * fds['growth']:>7.2f}%"
+            + (" (fds less its UAV sources)" if "fds_less_sources" in e else "")
         )
     d = r["datagrams"]
     lines.append(
@@ -403,12 +429,53 @@ def format_report(r: dict[str, Any]) -> str:
             f"{r['edge']['cpu_ms_per_command']} ms CPU per command"
         )
     rl = r.get("relay") or {}
+    src = r.get("sources") or {}
     lines.append(
-        f"relay: {rl.get('uavs')} source addresses (UAV sockets) seen, {rl.get('rejected_sources')} datagrams from "
-        f"sources beyond its table refused; the UAVs rebound their sockets {f.get('rebinds')} times"
+        f"relay: {rl.get('uavs')} source addresses (UAV sockets) seen, {rl.get('sources_forgotten')} forgotten, "
+        f"{rl.get('rejected_sources')} datagrams from sources beyond its table refused; the UAVs rebound their sockets "
+        f"{f.get('rebinds')} times; after the warm-up the table held at most {src.get('table_max')} sources "
+        f"(allowed at that moment: {src.get('allowed_at_max')}, the live UAVs and the rebinds of the last "
+        f"{SOURCE_IDLE_S + 2 * SOURCES_EVERY_S:g} s)"
     )
     lines.append("OK" if r["ok"] else "FAILED: " + "; ".join(r["failures"]))
     return "\n".join(lines)
+
+
+def _sources_check(
+    events: list[dict[str, Any]], relay: dict[str, Any], fleet: dict[str, Any], warmup: float, failures: list[str]
+) -> dict[str, Any]:
+    """The relay's source table against the live UAVs: after the warm-up, each sample holds at most one source per UAV
+    and one per rebind of the last ``SOURCE_IDLE_S + 2 * SOURCES_EVERY_S`` seconds; one source seen per UAV and per
+    rebind; none refused. Appends to ``failures``; returns the figures."""
+    uavs = len(fleet.get("per_uav", []))
+    rebind_t = sorted(fleet.get("rebind_t", []))
+    window = SOURCE_IDLE_S + 2 * SOURCES_EVERY_S
+    worst: dict[str, Any] = {"table_max": None, "allowed_at_max": None, "t": None}
+    over = []
+    for ev in events:
+        if ev.get("t", -1.0) < warmup:
+            continue
+        t = float(ev["t"])
+        recent = sum(1 for r in rebind_t if t - window < r <= t)
+        allowed = uavs + recent
+        if worst["table_max"] is None or ev["table"] > worst["table_max"]:
+            worst = {"table_max": ev["table"], "allowed_at_max": allowed, "t": t}
+        if ev["table"] > allowed:
+            over.append(f"t = {t:g} s: {ev['table']} > {allowed}")
+    if relay and fleet:
+        if not events:
+            failures.append("relay: no sources lines (--report-every)")
+        if over:
+            failures.append(f"relay: its source table held more than the live UAVs and recent rebinds: {over[:3]}")
+        expected = uavs + int(fleet.get("rebinds", 0))
+        if relay.get("uavs") != expected:
+            failures.append(
+                f"relay: saw {relay.get('uavs')} sources, expected {expected} ({uavs} UAVs + {fleet.get('rebinds')} "
+                "rebinds): a live source was forgotten, or a rebind not seen"
+            )
+        if relay.get("rejected_sources"):
+            failures.append(f"relay: refused {relay['rejected_sources']} datagrams of sources beyond its table")
+    return {**worst, "window_s": window, "rebinds": len(rebind_t), "samples": sum(ev["t"] >= warmup for ev in events)}
 
 
 # --------------------------------------------------------------------------------------------------
@@ -454,13 +521,22 @@ async def fly_fleet(
     ]
     print(json.dumps({"event": "ready", "service": "fleet", "uavs": uavs}), file=sys.stderr, flush=True)
     extra: dict[str, Any] = {} if rebind_after is None else {"rebind_after": rebind_after}
+    rebind_t: list[float] = []  # mission time of every rebind (the relay's sources are judged against them)
+
+    def on_event(event: dict[str, Any]) -> None:
+        if event.get("event") == "rebind":
+            rebind_t.append(round(time.time() - start_at, 3))
+
     with on_stop_signals(stop.set):
         results = await asyncio.gather(
             *(
-                run_agent(c, key, edge, bind=("127.0.0.1", 0), install_signals=False, stop=stop, logs=[s], **extra)
+                run_agent(
+                    c, key, edge, bind=("127.0.0.1", 0), install_signals=False, stop=stop, logs=[s],
+                    on_event=on_event, **extra,
+                )
                 for c, s in zip(cfgs, sinks)
             )
-        )
+        )  # fmt: skip
     total: dict[str, Any] = {"event": "stats", "service": "fleet", "per_uav": []}
     for res, sink in zip(results, sinks):
         st = dict(res.core.stats.counters)
@@ -469,6 +545,7 @@ async def fly_fleet(
         total["per_uav"].append({"uav_id": res.core.cfg.uav_id, "edge_share": sink.edge / max(1, sink.rows)})
     shares = [u["edge_share"] for u in total["per_uav"]]
     total.update(edge_share_min=round(min(shares), 4), edge_share_mean=round(sum(shares) / len(shares), 4))
+    total["rebind_t"] = sorted(rebind_t)
     return total
 
 

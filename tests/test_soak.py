@@ -26,11 +26,16 @@ def _soak(*args, timeout=600):
 @pytest.mark.slow
 def test_a_two_minute_soak_finds_no_leak_no_death_and_no_uncounted_datagram(tmp_path):
     pytest.importorskip("casadi")
-    # --rebind-after 0: the UAVs keep their source ports. A rebind (after 2 s of silence) is a new source to the
-    # relay, whose table of sources never shrinks (a relay that expires idle sources can drop the flag)
-    r = _soak("--minutes", "2", "--uavs", "5", "--sample", "2", "--rebind-after", "0", "--out", str(tmp_path), "--json")
+    # rebinding on, and often: after 0.3 s without a datagram from the edge (bursty-loss's longer bursts), each UAV
+    # moves to a fresh source port, a new source to the relay, which forgets the old one after 5 s of idleness
+    args = ("--minutes", "2", "--uavs", "5", "--sample", "2", "--rebind-after", "0.3", "--out", str(tmp_path))
+    r = _soak(*args, "--json")
     report = json.loads(r.stdout.strip().splitlines()[-1])
     assert r.returncode == 0 and report["ok"], (report.get("failures"), r.stderr[-3000:])
+    src, relay = report["sources"], report["relay"]
+    assert report["fleet"]["rebinds"] >= 5 and relay["uavs"] == 5 + report["fleet"]["rebinds"]  # rebinds happened
+    assert relay["sources_forgotten"] > 0 and relay["rejected_sources"] == 0  # old ports forgotten, none refused
+    assert src["samples"] >= 60 and src["table_max"] <= src["allowed_at_max"]
     assert {"edge", "relay", "fleet"} <= set(report["processes"])
     d = report["datagrams"]
     assert d["edge_datagrams_rx"] > 5 * 50 * 60  # five UAVs' states for two minutes, less the bursts
