@@ -137,7 +137,7 @@ def test_a_file_cut_short_is_read_as_far_as_it_was_flushed(tmp_path):
     log = McapLog(buf)
     for r in rows[:40]:
         log.write(r)
-    log.flush()  # the agent flushes every 50 rows
+    log.flush()  # the agent flushes every 0.5 s
     for r in rows[40:]:
         log.write(r)  # ... then it is killed: no summary, the last chunk unwritten
     cut = tmp_path / "cut.mcap"
