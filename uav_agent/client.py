@@ -79,6 +79,14 @@ class TelemetrySink(Protocol):
     def flush(self) -> None: ...
 
 
+def _sync(sinks: Sequence[TelemetrySink]) -> None:
+    """fsync every log that can (``sync``), in a worker thread: a disk's fsync must not stall the control loop."""
+    for sink in sinks:
+        sync = getattr(sink, "sync", None)
+        if sync is not None:
+            sync()
+
+
 @dataclass
 class RunResult:
     core: AgentCore
@@ -300,6 +308,7 @@ async def _fly_with(
     sockets = _Sockets(core, clock, resolved, shell.bind)
     sinks = shell.sinks
     feed_transport = None
+    syncing: asyncio.Future[None] | None = None  # the fsync of the logs in progress, off the event loop
     try:
         for i in range(len(resolved)):
             await sockets.open(i, first=True)
@@ -369,6 +378,8 @@ async def _fly_with(
                 flushed = loop.time()
                 for sink in sinks:
                     sink.flush()
+                if syncing is None or syncing.done():
+                    syncing = loop.run_in_executor(None, _sync, sinks)
             next_t += period
             delay = next_t - loop.time()
             if delay < -0.5:  # fell far behind (suspended?): do not burst to catch up
@@ -384,6 +395,10 @@ async def _fly_with(
     finally:
         for sink in sinks:
             sink.flush()
+        if syncing is not None:
+            with contextlib.suppress(Exception):
+                await syncing
+        _sync(sinks)
         sockets.close()
         if feed_transport is not None:
             feed_transport.close()

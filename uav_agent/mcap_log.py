@@ -29,7 +29,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import IO, Any
 
-from uav_agent.telemetry import sync_stream
+from uav_agent.telemetry import fsync_stream
 from uavedge.telemetry import ALL_COLUMNS, TEXT_COLUMNS
 
 FRAME_ID = "world"
@@ -265,11 +265,14 @@ class McapLog:
         self.rows += 1
 
     def flush(self) -> None:
-        """Close the chunk so far and write it to the file and the disk (``Writer.flush``, public since mcap 1.5,
-        the version pyproject requires), so a crash loses at most what came after the last flush."""
+        """Close the chunk so far and write it to the file (``Writer.flush``, public since mcap 1.5, the version
+        pyproject requires), so a crash loses at most what came after the last flush."""
         if not self._closed:
             self.writer.flush()
-            sync_stream(self.stream)
+
+    def sync(self) -> None:
+        """What was flushed, to the disk (the shell calls it off its event loop)."""
+        fsync_stream(self.stream)
 
     def close(self) -> None:
         if not self._closed:
