@@ -17,7 +17,6 @@ from __future__ import annotations
 import dataclasses
 import heapq
 import itertools
-import json
 import math
 import random
 import time
@@ -35,7 +34,7 @@ from experiments.config import RunConfig, SolveTime, default_out_dir
 from netem_profiles.engine import Verdict
 from uav_agent.agent import AgentCore
 from uav_agent.config import AgentConfig
-from uavedge import modem_feed
+from uavedge import atomic, modem_feed
 from uavedge.arrays import Vec
 from uavedge.telemetry import Mode, Reason
 
@@ -337,7 +336,7 @@ def run_virtual(
     stream = None
     if write:
         run_dir.mkdir(parents=True, exist_ok=True)
-        (run_dir / "config.json").write_text(json.dumps(cfg.to_json(), indent=1, sort_keys=True) + "\n")
+        atomic.write_json(run_dir / "config.json", cfg.to_json(), indent=1)
         stream = open(run_dir / "telemetry.csv", "w", newline="")  # noqa: SIM115 - closed below
     csv_log = CsvLog(stream) if stream is not None else None
 

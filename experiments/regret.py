@@ -15,6 +15,8 @@ from typing import Any
 
 import numpy as np
 
+from uavedge import atomic
+
 REGRET_METRICS = ("rmse_m", "max_error_m")
 RESAMPLES = 2000
 SEED = 20261217
@@ -207,6 +209,7 @@ def plot_heatmap(groups: list[dict[str, Any]], path: Any) -> Any:
     ax.set_title("regret: worse of RMSE and max error, x the best policy in the cell", fontsize=9)
     fig.colorbar(im, ax=ax, label="log2 regret", shrink=0.8)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    with atomic.replace_file(path, binary=True) as fh:
+        fig.savefig(fh, format="png", dpi=110)
     plt.close(fig)
     return path

@@ -11,12 +11,14 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from experiments.summary import ONBOARD, Telemetry, read_telemetry
+from uavedge import atomic
 from uavedge.mission_file import load_mission
 from uavedge.missions import KeepOut, from_spec
 from uavedge.params import E_TH_M, S_TH_DB
@@ -59,6 +61,12 @@ def _shade(ax: Any, spans: list[tuple[float, float]]) -> None:
         ax.axvspan(a, b, color="tab:red", alpha=0.12, lw=0, label="onboard" if i == 0 else None)
 
 
+def _save(fig: Any, path: Path) -> None:
+    """A PNG, atomically (:mod:`uavedge.atomic`): a plot is replaced whole or not at all."""
+    with atomic.replace_file(path, binary=True) as fh:
+        fig.savefig(fh, format="png", dpi=110)
+
+
 def _title(meta: dict[str, Any], what: str) -> str:
     bits = [str(meta[k]) for k in ("profile", "policy") if meta.get(k)]
     return f"{what} ({', '.join(bits)})" if bits else what
@@ -82,7 +90,7 @@ def fig3_xyz(tel: Telemetry, path: Path, meta: dict[str, Any]) -> Path:
     axes[3].set_xlabel("t (s)")
     axes[0].set_title(_title(meta, "Fig. 3: trajectory in 3 axes and switching signal"))
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    _save(fig, path)
     plt.close(fig)
     return path
 
@@ -120,7 +128,7 @@ def fig4_top(tel: Telemetry, path: Path, meta: dict[str, Any]) -> Path:
     ax.legend(fontsize=8)
     ax.set_title(_title(meta, "Fig. 4: top view"))
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    _save(fig, path)
     plt.close(fig)
     return path
 
@@ -142,7 +150,7 @@ def _err_lat(tel: Telemetry, path: Path, meta: dict[str, Any], e: str, lat: str,
     ax.grid(alpha=0.3)
     ax.set_title(_title(meta, title))
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    _save(fig, path)
     plt.close(fig)
     return path
 
@@ -171,7 +179,7 @@ def _threshold_plot(
     ax.legend(fontsize=8, loc=legend_loc)
     ax.set_title(_title(meta, title))
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    _save(fig, path)
     plt.close(fig)
     return path
 
@@ -227,7 +235,7 @@ def plan_plot(tel: Telemetry, path: Path, meta: dict[str, Any]) -> Path:
     ax.legend(lines[0] + lines2[0], lines[1] + lines2[1], fontsize=8, loc="upper right")
     ax.set_title(_title(meta, "The plan's KPIs"))
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    _save(fig, path)
     plt.close(fig)
     return path
 
@@ -249,22 +257,40 @@ def make_plots(tel: Telemetry, out_dir: str | Path, meta: dict[str, Any] | None 
     ]
 
 
-def report_run(run_dir: str | Path) -> list[Path]:
+def report_run(run_dir: str | Path, on_read: Callable[[Path, Telemetry], object] | None = None) -> list[Path]:
     """Regenerate ``run_dir/plots/`` from ``run_dir/telemetry.csv``, else ``run_dir/telemetry.mcap`` (labels
-    from summary.json if present)."""
+    from summary.json if present). ``run_dir`` may also be a telemetry file (``uav fly --log F.csv|F.mcap``, cut
+    short by a crash or not): its plots go to ``F-csv-plots/`` (``F-mcap-plots/``) beside it. ``on_read`` sees the
+    telemetry read (its path and rows)."""
     import json
 
     run = Path(run_dir)
-    tel_path = run / "telemetry.csv"
-    if not tel_path.is_file() and (run / "telemetry.mcap").is_file():
-        tel_path = run / "telemetry.mcap"
-    if not tel_path.is_file():
-        raise FileNotFoundError(f"{tel_path} not found: is {run} a run folder (from `uavedge scenario run`)?")
+    if run.is_file() and run.suffix.lower() in (".csv", ".mcap"):
+        tel_path, plots, summary = run, run.with_name(f"{run.stem}-{run.suffix[1:].lower()}-plots"), None
+    else:
+        tel_path = run / "telemetry.csv"
+        if not tel_path.is_file() and (run / "telemetry.mcap").is_file():
+            tel_path = run / "telemetry.mcap"
+        if not tel_path.is_file():
+            raise FileNotFoundError(
+                f"{tel_path} not found: is {run} a run folder (from `uavedge scenario run`) or a .csv/.mcap log?"
+            )
+        plots, summary = run / "plots", run / "summary.json"
     meta: dict[str, Any] = {}
-    summary = run / "summary.json"
-    if summary.is_file():
+    if summary is not None and summary.is_file():
         try:
             meta = json.loads(summary.read_text())
         except ValueError:
             meta = {}
-    return make_plots(read_telemetry(tel_path), run / "plots", meta)
+    tel = read_telemetry(tel_path)
+    if on_read is not None:
+        on_read(tel_path, tel)
+    return make_plots(tel, plots, meta)
+
+
+def describe_telemetry(path: Path, tel: Telemetry) -> str:
+    """One line: the rows read, their mission-time span, and the rows dropped as cut."""
+    t = tel["t"]
+    span = f", t = {float(t[0]):.2f} .. {float(t[-1]):.2f} s" if len(t) else ""
+    cut = f", {tel.dropped_rows} row(s) cut short dropped" if tel.dropped_rows else ""
+    return f"telemetry {path}: {len(tel)} rows{span}{cut}"

@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import json
 import socket
 import time
 from collections.abc import Callable
@@ -31,6 +30,7 @@ from experiments.children import Child
 from experiments.config import RunConfig, default_out_dir
 from experiments.progress import Display, ProgressTracker
 from experiments.results import write_run_summary
+from uavedge import atomic
 from uavedge.configs import to_json
 from uavedge.keys import write_key
 from uavedge.runtime import on_stop_signals
@@ -52,9 +52,9 @@ def write_configs(cfg: RunConfig, run_dir: Path) -> tuple[Path, Path]:
     """The run's description in its folder: ``config.json`` (the whole run), ``agent.json`` and ``edge.json``
     (what ``uav fly --config`` and ``edge serve --config`` are handed)."""
     agent, edge = run_dir / "agent.json", run_dir / "edge.json"
-    (run_dir / "config.json").write_text(json.dumps(cfg.to_json(), indent=1, sort_keys=True) + "\n")
-    agent.write_text(json.dumps(cfg.agent.to_json(), indent=1, sort_keys=True) + "\n")
-    edge.write_text(json.dumps(to_json(cfg.edge), indent=1, sort_keys=True) + "\n")
+    atomic.write_json(run_dir / "config.json", cfg.to_json(), indent=1)
+    atomic.write_json(agent, cfg.agent.to_json(), indent=1)
+    atomic.write_json(edge, to_json(cfg.edge), indent=1)
     return agent, edge
 
 

@@ -14,7 +14,6 @@ from __future__ import annotations
 import csv
 import io
 import itertools
-import json
 import math
 from collections.abc import Iterable
 from pathlib import Path
@@ -23,7 +22,7 @@ from typing import Any
 import numpy as np
 
 from experiments.telemetry import Telemetry
-from uavedge import missions
+from uavedge import atomic, missions
 from uavedge.events import last_event
 from uavedge.params import E_TH_M, KEEPOUT_MARGIN_M, S_TH_DB
 from uavedge.telemetry import ALL_COLUMNS, COLUMNS, TEXT_COLUMNS, Mode, format_cell, parse_number
@@ -35,23 +34,34 @@ FLAP_WINDOW_S = 1.0  # a return to the edge undone by a trip within this long is
 
 
 def parse_telemetry(text: str) -> Telemetry:
-    """Parse a telemetry CSV (header line first). Unparseable numbers become NaN; short rows are padded."""
+    """Parse a telemetry CSV (header line first). Unparseable numbers become NaN.
+
+    A file that does not end with a newline was cut mid-row (the agent killed while it wrote): that last row is
+    dropped, never padded (a number cut short would read as another number). Any other row with fewer or more cells
+    than the header is dropped too. ``dropped_rows`` counts them."""
+    cut = bool(text) and not text.endswith(("\n", "\r"))
+    if cut:
+        text = text[: text.rfind("\n") + 1] if "\n" in text else ""
     reader = csv.reader(io.StringIO(text))
     try:
         header = [h.strip() for h in next(reader)]
     except StopIteration:
         return Telemetry(
-            {name: np.array([], dtype=object if name in TEXT_COLUMNS else float) for name in TELEMETRY_COLUMNS}
+            {name: np.array([], dtype=object if name in TEXT_COLUMNS else float) for name in TELEMETRY_COLUMNS},
+            int(cut),
         )
     rows = [r for r in reader if r and any(c.strip() for c in r)]
+    whole = [r for r in rows if len(r) == len(header)]
+    dropped = len(rows) - len(whole) + int(cut)
+    rows = whole
     cols: dict[str, np.ndarray] = {}
     for j, name in enumerate(header):
-        cells = [r[j] if j < len(r) else "" for r in rows]
+        cells = [r[j] for r in rows]
         if name in TEXT_COLUMNS:
             cols[name] = np.array([c.strip() for c in cells], dtype=object)
         else:
             cols[name] = np.array([parse_number(c) for c in cells], dtype=float)
-    tel = Telemetry(cols)
+    tel = Telemetry(cols, dropped)
     if "t" in cols:  # drop rows without a mission time, keep time order
         keep = np.isfinite(cols["t"])
         tel = tel.select(keep)
@@ -363,9 +373,8 @@ def summarize(
 
 
 def write_summary(summary: dict[str, Any], path: str | Path) -> Path:
-    p = Path(path)
-    p.write_text(json.dumps(summary, indent=2, sort_keys=False) + "\n")
-    return p
+    """Write ``summary.json`` atomically (:mod:`uavedge.atomic`): a reader never sees half of it."""
+    return atomic.write_json(path, summary, indent=2)
 
 
 def format_telemetry(rows: Iterable[dict[str, Any]], extra: tuple[str, ...] = ()) -> str:

@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import csv
 import io
-import json
 import math
 import os
 import time
@@ -28,6 +27,7 @@ import numpy as np
 from experiments import regret
 from experiments.config import RunConfig, run_config
 from experiments.summary import FLAP_WINDOW_S, flaps
+from uavedge import atomic
 
 METRICS = (
     "rmse_m",
@@ -355,7 +355,8 @@ def plot_distributions(result: dict[str, Any], out_dir: Path) -> list[Path]:
         fig.suptitle(f"{LABELS[name]} over {max(g['n'] for g in groups)} seeds per combination", fontsize=10)
         fig.tight_layout()
         p = out_dir / f"{name}.png"
-        fig.savefig(p, dpi=100)
+        with atomic.replace_file(p, binary=True) as fh:
+            fig.savefig(fh, format="png", dpi=100)
         plt.close(fig)
         paths.append(p)
     return paths
@@ -364,13 +365,14 @@ def plot_distributions(result: dict[str, Any], out_dir: Path) -> list[Path]:
 def write_outputs(result: dict[str, Any], out_dir: Path, plots: bool = True) -> dict[str, Path]:
     out_dir.mkdir(parents=True, exist_ok=True)
     paths = {"json": out_dir / "sweep.json", "csv": out_dir / "sweep.csv", "md": out_dir / "sweep.md"}
-    paths["json"].write_text(json.dumps(result, indent=1) + "\n")
-    paths["csv"].write_text(to_csv(result))
+    atomic.write_json(paths["json"], result, indent=1)
+    atomic.write_text(paths["csv"], to_csv(result))
     regret_md = regret.to_markdown(result["groups"])
-    paths["md"].write_text(
+    atomic.write_text(
+        paths["md"],
         "# Sweep (virtual time)\n\n"
         + to_markdown(result)
-        + ("\n## Regret per cell\n\n" + regret_md if regret_md else "")
+        + ("\n## Regret per cell\n\n" + regret_md if regret_md else ""),
     )
     if plots:
         try:

@@ -16,6 +16,7 @@ class Telemetry:
     """Columns of a telemetry log: floats (NaN where unknown) and the text columns ``mode``/``reason``."""
 
     cols: dict[str, np.ndarray]
+    dropped_rows: int = 0  # rows of the file not read: a last row cut short (a killed agent), rows of wrong width
 
     def __len__(self) -> int:
         return len(self.cols.get("t", ()))
@@ -37,4 +38,4 @@ class Telemetry:
         return bool(np.isfinite(col).any())
 
     def select(self, mask: np.ndarray) -> Telemetry:
-        return Telemetry({k: v[mask] for k, v in self.cols.items()})
+        return Telemetry({k: v[mask] for k, v in self.cols.items()}, self.dropped_rows)

@@ -28,15 +28,25 @@ from __future__ import annotations
 import csv
 import io
 import math
-import shutil
 from datetime import datetime
 from pathlib import Path
 from typing import Any
 
+from netem_profiles import bounds
+from netem_profiles.bounds import Bound
 from netem_profiles.errors import TraceError
 from netem_profiles.mahimahi import MahimahiTrace, QueueSpec, parse_trace
+from uavedge import atomic
 
 REQUIRED = ("Timestamp", "SNR", "PINGAVG", "PINGLOSS", "DL_bitrate", "UL_bitrate")
+# each column's bound (netem_profiles.bounds), in the column's unit: a round trip is twice a one-way delay
+COLUMN_BOUNDS = {
+    "SNR": bounds.SINR_DB,
+    "PINGAVG": Bound(0.0, 2 * 1000.0 * bounds.DELAY_S.hi, "ms"),
+    "PINGLOSS": bounds.PERCENT,
+    "DL_bitrate": Bound(0.0, bounds.RATE_BPS.hi / 1000.0, "kbit/s"),
+    "UL_bitrate": Bound(0.0, bounds.RATE_BPS.hi / 1000.0, "kbit/s"),
+}
 DEFAULT_MAHIMAHI_SINR_DB = 20.0  # a Mahimahi trace has no radio KPI: report a healthy cell unless told
 MIN_MAHIMAHI_DURATION_S = 60.0
 
@@ -111,6 +121,9 @@ def _read_uccmisl(text: str, source: str) -> list[dict[str, Any]]:
             cell = row.get(col)
             v = _val(cell if isinstance(cell, str) else None)
             if v is not None:
+                problem = COLUMN_BOUNDS[col].problem(v)
+                if problem is not None:
+                    raise TraceError(f"{source}: row {n}: field {col!r}: {problem}")
                 slot[key] = v
     if not per_sec:
         raise TraceError(f"{source}: no rows")
@@ -157,6 +170,11 @@ def import_uccmisl(
     if duration_s is not None:
         end = min(end, duration_s)
         samples = [s for s in samples if s["t_s"] < end]
+    if not bounds.DURATION_S.contains(end):
+        raise TraceError(
+            f"{csv_path}: the trace lasts {end:g} s: a profile's duration_s must be {bounds.DURATION_S.describe()} "
+            "(give --duration)"
+        )
     rows: list[dict[str, str]] = []
     prev = None
     for s in samples:
@@ -173,7 +191,7 @@ def import_uccmisl(
     name = name or out_toml.stem
     out_csv = out_toml.with_suffix(".csv")
     out_toml.parent.mkdir(parents=True, exist_ok=True)
-    with out_csv.open("w", newline="", encoding="utf-8") as fh:
+    with atomic.replace_file(out_csv, newline="") as fh:
         w = csv.DictWriter(fh, fieldnames=["t_s", "uplink", "downlink", "sinr_db"])
         w.writeheader()
         w.writerows(rows)
@@ -183,7 +201,8 @@ def import_uccmisl(
         f"Trace replay of {csv_path.name} (uccmisl 5G format): SNR as sinr_db, ping RTT/2 "
         "as one-way delay, ping loss split over both directions"
     )
-    out_toml.write_text(
+    atomic.write_text(
+        out_toml,
         f"name = {toml_string(name)}\n"
         f"description = {toml_string(description)}\n"
         f"duration_s = {end:g}\n"
@@ -192,7 +211,6 @@ def import_uccmisl(
         f"uplink = {toml_string(first['uplink'])}\n"
         f"downlink = {toml_string(first['downlink'])}\n"
         f"{sinr_line}",
-        encoding="utf-8",
     )
     return out_toml, out_csv
 
@@ -229,12 +247,14 @@ def import_mahimahi(
     """
     out_toml = Path(out_toml)
     up, down = read_mahimahi(uplink), read_mahimahi(downlink)
-    if isinstance(delay_ms, bool) or not isinstance(delay_ms, int) or delay_ms < 0:
-        raise TraceError(f"--delay-ms: expected a whole number of milliseconds >= 0, got {delay_ms!r}")
+    if isinstance(delay_ms, bool) or not isinstance(delay_ms, int) or not bounds.MM_DELAY_MS.contains(delay_ms):
+        raise TraceError(
+            f"--delay-ms: expected a whole number of milliseconds {bounds.MM_DELAY_MS.describe()}, got {delay_ms!r}"
+        )
     if duration_s is None:
         duration_s = max(MIN_MAHIMAHI_DURATION_S, math.ceil(max(up.period_ms, down.period_ms) / 1000.0))
-    if not (math.isfinite(duration_s) and duration_s > 0):
-        raise TraceError(f"--duration: must be > 0, got {duration_s!r}")
+    if not bounds.DURATION_S.contains(duration_s):
+        raise TraceError(f"--duration: must be {bounds.DURATION_S.describe()}, got {duration_s!r}")
     name = name or out_toml.stem
     out_toml.parent.mkdir(parents=True, exist_ok=True)
     copies = []
@@ -242,7 +262,7 @@ def import_mahimahi(
         dst = out_toml.with_suffix(suffix)
         try:
             if not (dst.exists() and dst.samefile(src)):
-                shutil.copyfile(src, dst)
+                atomic.write_bytes(dst, Path(src).read_bytes())
         except OSError as exc:
             raise TraceError(f"{dst}: cannot write: {exc.strerror or exc}") from None
         copies.append(dst)
@@ -271,5 +291,5 @@ def import_mahimahi(
         lines.append(f"{direction}_queue = {toml_string(q.kind)}")
         if q.args():
             lines.append(f"{direction}_queue_args = {toml_string(q.args())}")
-    out_toml.write_text("\n".join(lines) + "\n", encoding="utf-8")
+    atomic.write_text(out_toml, "\n".join(lines) + "\n")
     return out_toml, copies[0], copies[1]

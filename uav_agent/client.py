@@ -24,12 +24,15 @@ from typing import Any, Protocol, TextIO
 from uav_agent.agent import AgentCore
 from uav_agent.config import AgentConfig
 from uav_agent.peers import REBIND_AFTER_S
-from uav_agent.telemetry import CsvLog
+from uav_agent.telemetry import FLUSH_PERIOD_S, CsvLog
 from uav_agent.vehicles.drivers import Driver, VehicleSpec, make_driver
 from uavedge.model import hover_state
 from uavedge.runtime import on_stop_signals
+from uavedge.stats import RateLimitedLog
 
 log = logging.getLogger("uav_agent")
+# at most one line per kind every 5 s: a flood of bad datagrams must not become a flood of log lines
+_limited = RateLimitedLog(log, 5.0)
 
 
 class AgentClock:
@@ -50,11 +53,21 @@ class _Datagrams(asyncio.DatagramProtocol):
     def datagram_received(self, data: bytes, addr: Any) -> None:
         try:
             self.handler(data)
-        except Exception:  # never let one datagram stop the agent
-            log.exception("datagram handler failed")
+        except Exception as exc:  # never let one datagram stop the agent (nor log a traceback for each)
+            _limited.warning("handler", "datagram handler failed: %s: %s", type(exc).__name__, exc, exc_info=True)
 
     def error_received(self, exc: Exception) -> None:  # ICMP port unreachable while the edge is down
         log.debug("socket error: %s", exc)
+
+
+def _on_feed(core: AgentCore, datagram: bytes, now: float) -> None:
+    """A modem feed datagram to the core, which counts a malformed one (``sinr_malformed``); logged rate-limited."""
+    before = core.stats["sinr_malformed"]
+    core.on_sinr(datagram, now)
+    if core.stats["sinr_malformed"] > before:
+        _limited.warning(
+            "feed", "malformed modem feed datagram (%d so far): %r", core.stats["sinr_malformed"], datagram[:32]
+        )
 
 
 class TelemetrySink(Protocol):
@@ -65,6 +78,14 @@ class TelemetrySink(Protocol):
     def write(self, row: Mapping[str, Any]) -> None: ...
 
     def flush(self) -> None: ...
+
+
+def _sync(sinks: Sequence[TelemetrySink]) -> None:
+    """fsync every log that can (``sync``), in a worker thread: a disk's fsync must not stall the control loop."""
+    for sink in sinks:
+        sync = getattr(sink, "sync", None)
+        if sync is not None:
+            sync()
 
 
 @dataclass
@@ -288,12 +309,13 @@ async def _fly_with(
     sockets = _Sockets(core, clock, resolved, shell.bind)
     sinks = shell.sinks
     feed_transport = None
+    syncing: asyncio.Future[None] | None = None  # the fsync of the logs in progress, off the event loop
     try:
         for i in range(len(resolved)):
             await sockets.open(i, first=True)
         if shell.kpi_port is not None:
             feed_transport, _ = await loop.create_datagram_endpoint(
-                lambda: _Datagrams(lambda d: core.on_sinr(d, clock.now())), local_addr=("127.0.0.1", shell.kpi_port)
+                lambda: _Datagrams(lambda d: _on_feed(core, d, clock.now())), local_addr=("127.0.0.1", shell.kpi_port)
             )
         local = sockets.port(0)
         names = [lk.name for lk in core.peers]
@@ -318,6 +340,7 @@ async def _fly_with(
         next_t = loop.time()
         n_rows = 0
         rebound = [clock.now()] * len(resolved)  # when each socket was (re)bound
+        flushed = loop.time()  # the logs are flushed by time, so a crash loses at most FLUSH_PERIOD_S of rows
         while not shell.stop.is_set():
             now = clock.now()
             if core.done(now):
@@ -352,8 +375,12 @@ async def _fly_with(
                 n_rows += 1
                 for sink in sinks:
                     sink.write(row)
-                    if n_rows % 50 == 0:
-                        sink.flush()
+            if sinks and loop.time() - flushed >= FLUSH_PERIOD_S:
+                flushed = loop.time()
+                for sink in sinks:
+                    sink.flush()
+                if syncing is None or syncing.done():
+                    syncing = loop.run_in_executor(None, _sync, sinks)
             next_t += period
             delay = next_t - loop.time()
             if delay < -0.5:  # fell far behind (suspended?): do not burst to catch up
@@ -369,6 +396,10 @@ async def _fly_with(
     finally:
         for sink in sinks:
             sink.flush()
+        if syncing is not None:
+            with contextlib.suppress(Exception):
+                await syncing
+        _sync(sinks)
         sockets.close()
         if feed_transport is not None:
             feed_transport.close()

@@ -29,7 +29,7 @@ def load_mission(name_or_path: str) -> Mission:
             raise ValueError(f"{path}: larger than 1 MiB, not a mission spec")
         text = path.read_text(encoding="utf-8")
         data = json.loads(text) if path.suffix.lower() == ".json" else tomllib.loads(text)
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError, tomllib.TOMLDecodeError, RecursionError) as exc:
+    except (OSError, ValueError, RecursionError) as exc:  # ValueError: JSON/TOML/UTF-8 errors, 4300+ digit numbers
         raise ValueError(f"{path}: not a readable {path.suffix[1:].upper()} mission spec: {exc}") from None
     try:
         return from_spec(data)

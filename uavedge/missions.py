@@ -399,6 +399,8 @@ def _number(value: Any, field_name: str, lo: float, hi: float) -> float:
         raise ValueError(f"mission: {field_name} must be a number")
     try:
         v = float(value)
+    except OverflowError:  # an integer too large for a float: out of range, as 1e309 is
+        v = math.inf
     except (TypeError, ValueError):
         raise ValueError(f"mission: {field_name} must be a number") from None
     if not math.isfinite(v) or not lo <= v <= hi:
