@@ -33,7 +33,8 @@ def test_the_agent_config_round_trips_through_json_with_its_mission_and_policy()
     back = AgentConfig.from_json(data)
     assert back == cfg and back.to_json() == data
     assert back.mission.zones and back.policy.name == "resilient" and back.wind.mean == (1.0, 0.0, 0.0)
-    assert back.wind.gust_std == 0.5 and back.sinr_enabled and back.fallback_target == "hold"
+    assert back.wind.gust_std == 0.5 and back.sinr_enabled and back.fallback_target == "continue"
+    assert back.replace(safety_filter=False).fallback_target == "hold"
 
 
 @pytest.mark.parametrize(

@@ -260,7 +260,8 @@ def test_fixed_policies_and_factory():
     assert default_fallback("paper") == "home" and default_fallback("resilient") == "continue"
     from uavedge.missions import by_name
 
-    assert default_fallback("resilient", by_name("obstacles")) == "hold"  # the PID knows nothing of the zones
+    assert default_fallback("resilient", by_name("obstacles")) == "continue"  # the safety filter keeps it out
+    assert default_fallback("resilient", by_name("obstacles"), safety_filter=False) == "hold"  # the bare PID
     assert default_fallback("paper", by_name("circle")) == "home"
     with pytest.raises(ValueError):
         ResilientSwitch(e_return=0.2)  # above e_th

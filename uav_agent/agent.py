@@ -35,6 +35,7 @@ from uav_agent.kpi import FRESH, STALE, KpiMonitor
 from uav_agent.peers import EdgePeer
 from uav_agent.pid import PositionPid
 from uav_agent.plan import PlanTracker
+from uav_agent.safety import KeepOutFilter
 from uav_agent.sinr import SinrMonitor
 from uav_agent.switch import EDGE, ONBOARD, KpiView
 from uav_agent.vehicles.interface import VehicleIO
@@ -75,6 +76,7 @@ COUNTERS = (
     "ticks_onboard",
     "ticks_plan",
     "ticks_pid_fill",
+    "ticks_safety_filter",
     "state_bytes_tx",
     "command_bytes_rx",
     "rebinds",
@@ -145,7 +147,8 @@ class AgentCore:
         self.sinr = SinrMonitor(cfg.sinr_enabled, cfg.sinr_timeout, start=now)
         self.policy = cfg.policy.build()
         self.fallback = Fallback(cfg.mission, cfg.fallback_target)
-        self.pid = PositionPid(p=cfg.vehicle)
+        zones = cfg.mission.zones if cfg.safety_filter else ()
+        self.pid = PositionPid(p=cfg.vehicle, safety=KeepOutFilter(zones, p=cfg.vehicle) if zones else None)
         self.t0 = now if cfg.start_at is None else cfg.start_at
         self.vehicle: VehicleIO = vehicle if vehicle is not None else sim_vehicle(cfg, now)
         self.x_meas: Vec = hover_state(cfg.mission.reference(0.0).p)  # until the first measurement
@@ -403,9 +406,11 @@ class AgentCore:
                 self.fallback.release()
                 self.stats.inc("edge_engagements" if decision.reason == Reason.ENGAGED else "switches_to_edge")
         self.mode, self.reason = decision.mode, decision.reason
-        ref = self.cfg.mission.reference(t)  # computed once per tick: the PID's target on the edge, and the log's
-        target = self.fallback.reference(t) if self.mode == ONBOARD else ref
+        ref = self.cfg.mission.reference(t)  # computed once per tick: the log's
+        target = self.fallback.reference(t) if self.mode == ONBOARD else self.fallback.route(t)
         u_pid = self.pid.update(period, self.x_meas, target)  # hot standby: runs every tick
+        if self.pid.filtered:
+            self.stats.inc("ticks_safety_filter")
         u_target, source = u_pid, Source.PID
         driver: int | None = None
         if self.mode == EDGE:

@@ -143,7 +143,7 @@ CONFIG_PARAMS = frozenset(
         "mission", "policy", "policy_file", "policy_opt", "fallback", "duration", "uav_id", "clock_offset", "seed",
         "sensor_rate", "control_rate", "latency", "kpi_speed", "stale_bound", "deadline", "dwell", "timeout",
         "rtt_threshold", "plan_deviation", "plan_margin", "sinr_timeout", "rate_hz", "wind", "plant", "gust",
-        "plant_mismatch", "noise",
+        "plant_mismatch", "noise", "safety_filter",
     )
 )  # fmt: skip
 POLICY_FLAGS = {  # a policy option's own flag -> the option
@@ -246,6 +246,7 @@ def agent_config(p: dict[str, Any], given: Collection[str] = ()) -> AgentConfig:
             plant=plant,
             seed=p["seed"],
             edges=max(1, len(p["edge"] or ())),
+            safety_filter=p["safety_filter"],
         )
     except ConfigError as exc:
         flags.fail(flag_of(exc.field), exc.message)
@@ -475,6 +476,12 @@ def fly(
         "constants x(1+F), drag x(1+2F); 0 = exactly the model (default: the plant's).",
     ),
     noise: bool = typer.Option(True, "--noise/--no-noise", help="Vicon-like odometry noise (2 mm, 5 mm/s)."),
+    safety_filter: bool = typer.Option(
+        True,
+        "--safety-filter/--no-safety-filter",
+        help="Keep the onboard PID out of the mission's keep-out zones with a control barrier function on its "
+        "commanded acceleration (no effect without zones).",
+    ),
     policy_file: Path | None = typer.Option(
         None,
         "--policy-file",

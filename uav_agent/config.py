@@ -74,6 +74,7 @@ class AgentConfig:
     plant: VehicleParams | None = None  # the simulated vehicle's true parameters (None: exactly the model)
     physics_hz: float = PHYSICS_HZ
     edges: int = 1  # redundant edges (uav fly --edge A --edge B): each state goes to each
+    safety_filter: bool = True  # the onboard PID keeps out of the mission's keep-out zones (uav_agent.safety)
 
     def __post_init__(self) -> None:
         if isinstance(self.policy, str):  # a name: the policy with its default options
@@ -104,7 +105,7 @@ class AgentConfig:
     @property
     def fallback_target(self) -> str:
         """The onboard target: ``fallback``, or the policy's default for this mission."""
-        return self.fallback or self.policy.default_fallback(self.mission)
+        return self.fallback or self.policy.default_fallback(self.mission, self.safety_filter)
 
     def to_json(self) -> dict[str, Any]:
         out: dict[str, Any] = configs.to_json(self)

@@ -12,10 +12,11 @@ from __future__ import annotations
 import numpy as np
 
 from uavedge.arrays import ArrayLike
-from uavedge.missions import Hover, Mission, Reference, Waypoints
-from uavedge.params import P_HOME
+from uavedge.missions import Hover, Mission, Reference, Waypoints, routed_references
+from uavedge.params import MPC_DT_S, P_HOME
 
 FALLBACKS = ("continue", "home", "hold")
+ROUTE_DT_S = MPC_DT_S  # the differences of the routed reference: the edge's own step
 
 
 def _point(p: ArrayLike) -> tuple[float, float, float]:
@@ -51,7 +52,16 @@ class Fallback:
         self._plan = None
 
     def reference(self, t: float) -> Reference:
-        """The onboard target at mission time ``t`` (the mission's while not engaged)."""
+        """The onboard target at mission time ``t`` (the mission's route while not engaged)."""
         if self._plan is None:
-            return self.mission.reference(t)
+            return self.route(t)
         return self._plan.reference(t - self._t0)
+
+    def route(self, t: float) -> Reference:
+        """The mission's reference at ``t``, around its keep-out zones as the edge's MPC is given it
+        (:func:`uavedge.missions.routed_references`): what ``continue`` flies, and the hot-standby PID's target."""
+        if not self.mission.zones:
+            return self.mission.reference(t)
+        times = t + ROUTE_DT_S * np.arange(-2.0, 3.0)  # central differences at the middle point
+        pos, vel, acc = routed_references(self.mission, times, ROUTE_DT_S)
+        return Reference(pos[2], vel[2], acc[2])

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -24,6 +25,9 @@ from uavedge.arrays import Vec
 from uavedge.missions import Reference
 from uavedge.model import tilt_for
 from uavedge.params import CRAZYFLIE, VehicleParams
+
+if TYPE_CHECKING:
+    from uav_agent.safety import KeepOutFilter
 
 
 @dataclass(frozen=True)
@@ -42,9 +46,13 @@ DEFAULT_GAINS = PidGains()
 class PositionPid:
     """Eq. 7 PID. :meth:`update(dt, x, ref)` returns the saturated u = [T, phi_ref, theta_ref]."""
 
-    def __init__(self, gains: PidGains = DEFAULT_GAINS, p: VehicleParams = CRAZYFLIE) -> None:
+    def __init__(
+        self, gains: PidGains = DEFAULT_GAINS, p: VehicleParams = CRAZYFLIE, safety: KeepOutFilter | None = None
+    ) -> None:
         self.g = gains
         self.p = p
+        self.safety = safety  # the keep-out CBF on the commanded acceleration (uav_agent.safety), if any
+        self.filtered = False  # the safety filter changed the last command
         self.kp = np.array(gains.kp)
         self.ki = np.array(gains.ki)
         self.kd = np.array(gains.kd)
@@ -75,13 +83,17 @@ class PositionPid:
         drag = np.array([self.p.a_x, self.p.a_y, self.p.a_z]) * vel
         acc_unsat = a_ref + drag + self.kp * e + self.kd * (v_ref - vel)
         acc = acc_unsat + self.integral
+        self.filtered = False
+        if self.safety is not None:  # the achieved acceleration is the command less the drag the model compensates
+            a_safe, self.filtered = self.safety.filter(pos, vel, acc[:2] - drag[:2])
+            acc[:2] = a_safe + drag[:2]
         u_raw = self._to_input(acc, x)
         u = np.clip(u_raw, self.p.u_min, self.p.u_max)  # Eq. 7
         sat = u != u_raw
         self.saturated = bool(sat.any())
         # conditional integration: freeze the axis whose controlling input (x: pitch, y: roll, z: thrust)
         # is saturated, so the integral cannot wind up while the output is pinned at u_th
-        axis_sat = np.array([sat[2], sat[1], sat[0]])
+        axis_sat = np.array([sat[2] or self.filtered, sat[1] or self.filtered, sat[0]])  # nor against the filter
         if dt > 0:
             self.integral = np.clip(self.integral + np.where(axis_sat, 0.0, self.ki * e * dt), -self.i_max, self.i_max)
         return u

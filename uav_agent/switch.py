@@ -442,11 +442,11 @@ class PolicySpec:
     def has_onboard(self) -> bool:
         return self.kind.has_onboard
 
-    def default_fallback(self, mission: Mission | None = None) -> str:
-        """``hold`` for a mission with keep-out zones (the onboard PID knows nothing of them: it hovers where the
-        switch happened, the paper's safe hover, rather than fly the reference through a zone); else the policy's
-        own (``home`` for the paper's switch, reproducing Fig. 4; ``continue`` otherwise)."""
-        if mission is not None and mission.zones:
+    def default_fallback(self, mission: Mission | None = None, safety_filter: bool = True) -> str:
+        """The policy's own (``home`` for the paper's switch, reproducing Fig. 4; ``continue`` otherwise). A mission
+        with keep-out zones flown without the onboard safety filter (:mod:`uav_agent.safety`) holds instead: the
+        bare PID would fly the route through a zone, so it hovers where the switch happened."""
+        if mission is not None and mission.zones and not safety_filter:
             return "hold"
         return self.kind.fallback
 
@@ -505,6 +505,6 @@ def make_policy(name: str, **opts: Any) -> Policy:
     return PolicySpec(name, {k: v for k, v in opts.items() if v is not None}).build()
 
 
-def default_fallback(policy: str, mission: Mission | None = None) -> str:
+def default_fallback(policy: str, mission: Mission | None = None, safety_filter: bool = True) -> str:
     """The default fallback of the policy ``policy`` (see :meth:`PolicySpec.default_fallback`)."""
-    return PolicySpec(policy).default_fallback(mission)
+    return PolicySpec(policy).default_fallback(mission, safety_filter)
