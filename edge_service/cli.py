@@ -159,7 +159,7 @@ def serve_command(
 
 def _allow_list(path: str) -> frozenset[str]:
     """The uav_ids of an --allow file: one per line, blank lines and '#' comments ignored."""
-    from uavedge.wire import MAX_UAV_ID_LEN
+    from uavedge.wire import MAX_UAV_ID_LEN, uav_id_problem
 
     try:
         text = Path(path).read_text(encoding="utf-8")
@@ -170,7 +170,7 @@ def _allow_list(path: str) -> frozenset[str]:
         line = raw.split("#", 1)[0].strip()
         if not line:
             continue
-        if len(line) > MAX_UAV_ID_LEN or any(c.isspace() for c in line):
-            flags.fail("--allow", f"{path}:{n}: not a uav_id (1-{MAX_UAV_ID_LEN} characters, no spaces): {line!r}")
+        if uav_id_problem(line) is not None or any(c.isspace() for c in line):
+            flags.fail("--allow", f"{path}:{n}: not a uav_id (1-{MAX_UAV_ID_LEN} bytes of UTF-8, no spaces): {line!r}")
         ids.add(line)
     return frozenset(ids)

@@ -5,15 +5,16 @@ whose source port changes (its conntrack-proof rebind, ``uav fly --rebind-after`
 a relay that opens a new flow) would land on another worker, where it has no session, and the two workers'
 edge epochs would make it refuse one of them. So the supervisor attaches a classic BPF program to the group
 (``SO_ATTACH_REUSEPORT_CBPF``) that picks the socket from the datagram itself: it reads the uav_id from the
-header of our wire format (:mod:`uavedge.wire`: ``b"UE" | version | msgpack [type, uav_id, ...]``) and returns
-a hash of its last (up to) four bytes modulo W. Every message of a UAV (hello, state, time sync, bye) carries
-its uav_id at the same place after the type string, so they all reach the same worker.
+fixed header of our wire format (:mod:`uavedge.wire`: ``b"UE" | version | n | uav_id (n bytes) | ...``) and
+returns a hash of its last (up to) four bytes modulo W. Every message of a UAV (hello, state, time sync, bye)
+carries its uav_id at that offset, so they all reach the same worker.
 
-The program never reads past the datagram (a short or foreign one makes classic BPF return 0, i.e. the first
-worker, which drops and counts it), and a datagram that does not start with ``UE`` gets an out-of-range index,
-so the kernel falls back to its 4-tuple hash. :func:`worker_for` is the same function in Python, for tests and
-for the docs. Linux only (3.9+ for the group, 4.5+ for the program); elsewhere :func:`attach` says it could not,
-and the 4-tuple hash stays.
+The program never reads past the datagram (a short one makes classic BPF return 0, i.e. the first worker, which
+drops and counts it); a datagram that does not start with ``UE``, of another wire version, or whose length
+byte is 0 or beyond :data:`~uavedge.wire.MAX_UAV_ID_LEN` gets an out-of-range index, so the kernel falls back
+to its 4-tuple hash (the worker it picks refuses and counts it). :func:`worker_for` is the same function in
+Python, for tests and for the docs. Linux only (3.9+ for the group, 4.5+ for the program); elsewhere
+:func:`attach` says it could not, and the 4-tuple hash stays.
 """
 
 from __future__ import annotations
@@ -22,6 +23,8 @@ import ctypes
 import socket
 import struct
 
+from uavedge import wire
+
 SO_ATTACH_REUSEPORT_CBPF = 51  # asm-generic/socket.h; the same on x86-64 and arm64
 HASH_BYTES = 4
 HASH_MUL = 31
@@ -29,11 +32,11 @@ FALLBACK = 0xFFFFFFFF  # an index beyond the group: the kernel's own 4-tuple has
 
 # classic BPF opcodes (linux/filter.h)
 _LDB_ABS, _LDB_IND, _LD_MEM, _LDX_MEM, _ST = 0x30, 0x50, 0x60, 0x61, 0x02
-_AND_K, _ADD_K, _SUB_K, _MUL_K, _MOD_K, _ADD_X = 0x54, 0x04, 0x14, 0x24, 0x94, 0x0C
+_ADD_K, _SUB_K, _MUL_K, _MOD_K, _ADD_X = 0x04, 0x14, 0x24, 0x94, 0x0C
 _JEQ_K, _JGT_K, _JA = 0x15, 0x25, 0x05
-_TAX, _TXA, _RET_K, _RET_A = 0x07, 0x87, 0x06, 0x16
-# scratch memory: M[0] = uav_id length, M[1] = its first byte, M[2] = the hash, M[3] = a byte, M[4] = its last byte
-_LEN, _START, _HASH, _BYTE, _LAST = range(5)
+_TAX, _RET_K, _RET_A = 0x07, 0x06, 0x16
+# scratch memory: M[0] = the uav_id's length, M[1] = the hash, M[2] = a byte, M[3] = the offset of its last byte
+_LEN, _HASH, _BYTE, _LAST = range(4)
 
 
 def worker_for(uav_id: str, workers: int) -> int:
@@ -51,29 +54,16 @@ def program(workers: int) -> list[tuple[int, int, int, int]]:
         raise ValueError("workers must be 1 to 65535")
     code: list[tuple[object, object, object, object]] = [
         (_LDB_ABS, 0, 0, 0),
-        (_JEQ_K, 0, "fallback", ord("U")),
-        (_LDB_ABS, 0, 0, 4),  # the type: a fixstr header (0xa0 | length)
-        (_AND_K, 0, 0, 0x1F),
-        (_TAX, 0, 0, 0),  # X = the type's length
-        (_LDB_IND, 0, 0, 5),  # the uav_id's header: fixstr (0xa0 | length) or str8 (0xd9, length)
-        (_JEQ_K, "str8", 0, 0xD9),
-        (_AND_K, 0, 0, 0x1F),
+        (_JEQ_K, 0, "fallback", wire.MAGIC[0]),
+        (_LDB_ABS, 0, 0, 1),
+        (_JEQ_K, 0, "fallback", wire.MAGIC[1]),
+        (_LDB_ABS, 0, 0, len(wire.MAGIC)),
+        (_JEQ_K, 0, "fallback", wire.VERSION),
+        (_LDB_ABS, 0, 0, wire.ID_LEN_OFFSET),  # n, the uav_id's length
+        (_JEQ_K, "fallback", 0, 0),
+        (_JGT_K, "fallback", 0, wire.MAX_UAV_ID_LEN),
         (_ST, 0, 0, _LEN),
-        (_TXA, 0, 0, 0),
-        (_ADD_K, 0, 0, 6),
-        (_ST, 0, 0, _START),
-        (_JA, 0, 0, "hash"),  # to the label
-        ("str8", 0, 0, 0),  # a label
-        (_LDB_IND, 0, 0, 6),
-        (_ST, 0, 0, _LEN),
-        (_TXA, 0, 0, 0),
-        (_ADD_K, 0, 0, 7),
-        (_ST, 0, 0, _START),
-        ("hash", 0, 0, 0),
-        (_LD_MEM, 0, 0, _START),
-        (_LDX_MEM, 0, 0, _LEN),
-        (_ADD_X, 0, 0, 0),
-        (_SUB_K, 0, 0, 1),
+        (_ADD_K, 0, 0, wire.ID_OFFSET - 1),  # the offset of its last byte
         (_ST, 0, 0, _LAST),
         (_TAX, 0, 0, 0),
         (_LDB_IND, 0, 0, 0),

@@ -50,19 +50,14 @@ def keygen_command(
     fleet secret over its uav_id), which authenticates that uav_id only."""
     from uavedge import flags
     from uavedge.keys import KeyError_, write_fleet_secret, write_key, write_uav_key
-    from uavedge.wire import MAX_UAV_ID_LEN
+    from uavedge.wire import uav_id_problem
 
     if fleet and (uav is not None or from_file is not None):
         flags.fail("--fleet", "writes a new fleet secret; derive a UAV's key with --uav ID --from FLEET instead")
     if (uav is None) != (from_file is None):
         flags.fail("--uav" if uav is None else "--from", "--uav ID and --from FLEET go together")
-    if uav is not None and not 0 < len(uav) <= MAX_UAV_ID_LEN:
-        flags.fail("--uav", f"must be 1 to {MAX_UAV_ID_LEN} characters")
-    if uav is not None:
-        try:
-            uav.encode("utf-8")
-        except UnicodeEncodeError:
-            flags.fail("--uav", "must be valid UTF-8")
+    if uav is not None and (problem := uav_id_problem(uav)) is not None:
+        flags.fail("--uav", problem)
     try:
         if fleet:
             p, what = write_fleet_secret(path, overwrite=force), "fleet secret (for the edge only)"

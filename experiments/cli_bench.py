@@ -1,4 +1,4 @@
-"""``uavedge bench mpc|edge|lab``: benchmarks that print their figures (and JSON with --json)."""
+"""``uavedge bench mpc|edge|lab|wire``: benchmarks that print their figures (and JSON with --json)."""
 
 from __future__ import annotations
 
@@ -119,3 +119,19 @@ def bench_lab_command(
         flags.in_range(j, "--jobs", 1, 256)
     result = bench_lab(profile, policy, sweep_runs, tuple(jobs))
     typer.echo(json.dumps(result) if as_json else format_lab(result))
+
+
+@app.command("wire")
+def bench_wire_command(
+    datagrams: int = typer.Option(2000, "--datagrams", help="Forged datagrams per round (state-sized; 8 KB: a tenth)."),
+    rounds: int = typer.Option(7, "--rounds", help="Interleaved rounds (before, after, ...); the median is reported."),
+    as_json: bool = typer.Option(False, "--json", help="Print one JSON object instead of a table."),
+) -> None:
+    """What a forged datagram costs an edge with a fleet secret: wire version 2's order (decode, derive and cache,
+    then the tag; the baseline, as on main before issue 20) against version 3's (the tag first), same process."""
+    from experiments.bench_wire import bench_wire, format_wire
+
+    flags.in_range(datagrams, "--datagrams", 100, 1_000_000)
+    flags.in_range(rounds, "--rounds", 1, 1000)
+    result = bench_wire(datagrams, rounds)
+    typer.echo(json.dumps(result) if as_json else format_wire(result))

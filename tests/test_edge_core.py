@@ -270,6 +270,30 @@ def test_with_a_fleet_secret_a_uav_key_speaks_for_its_own_id_only():
     assert welcome.type == "welcome" and welcome.uav_id == "uav-a"
 
 
+def test_forged_and_old_version_datagrams_are_counted_and_leave_the_key_cache_alone():
+    """Issue 20, finding 4, at the edge: forged datagrams claiming fresh ids are `rejected_auth` and never cached;
+    a version 2 datagram (the uav_id inside msgpack) is `rejected_version`."""
+    import hashlib
+    import hmac
+    import os
+
+    import msgpack
+
+    from uavedge.keys import FleetKeys
+
+    ring = FleetKeys(bytes(range(32)), cache=16)
+    core = EdgeCore(ring, now=0.0)
+    a = Sealer(ring.key_for("uav-a"), "uav-a")
+    core.on_datagram(a.seal("hello", HOVER, 0.0), ADDR, 0.0)
+    for i in range(500):
+        raw = f"forged-{i}".encode()
+        core.on_datagram(b"UE\x03" + bytes([len(raw)]) + raw + os.urandom(200), ADDR, 0.1)
+    head = b"UE\x02" + msgpack.packb(["bye", "uav-a", a.epoch, 99, 0.0, {}])
+    core.on_datagram(head + hmac.new(ring.key_for("uav-a"), head, hashlib.sha256).digest()[:16], ADDR, 0.2)
+    assert core.stats["rejected_auth"] == 500 and core.stats["rejected_version"] == 1
+    assert core.stats["accepted"] == 1 and core.stats["rejected_malformed"] == 0 and len(ring) == 1
+
+
 def test_a_flood_from_many_sources_fills_the_cap_and_a_real_uav_gets_in_at_its_next_hello():
     core = EdgeCore(KEY, CoreConfig(max_sessions=32, rate_hz=20.0), now=0.0)
     for i in range(3000):  # 300 source addresses, 10 hellos each, within 0.3 s

@@ -143,7 +143,8 @@ async def test_the_timer_expires_an_idle_session():
 async def test_socket_garbage_counted_and_service_alive():
     async with Running(factory=lambda c, p, z: Hover()) as r:
         c = await probe(r.port)
-        for data in (b"UE", b"UE" + bytes([VERSION]) + b"\x00" * 40, b"\xff" * 9000, bytes(100), b"UE\x01" + bytes(40)):
+        v = bytes([VERSION])
+        for data in (b"UE", b"UE" + v + b"\x01u" + bytes(40), b"\xff" * 9000, bytes(100), b"UE\x02" + bytes(40)):
             c.transport.sendto(data)
         c.transport.sendto(Sealer(b"x" * 32, "evil").seal("hello", hello(), 0.0))
         c.send("time_sync", {"t1": 1.0})

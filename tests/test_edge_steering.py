@@ -6,7 +6,6 @@ import socket
 import sys
 import time
 
-import msgpack
 import pytest
 
 from edge_service import steering
@@ -15,6 +14,7 @@ from uavedge import wire
 
 KEY = b"k" * 32
 IDS = ["uav1", "uav2", "uav3", "uav10", "uav-7", "a", "bb", "x" * 40, "drone-ünï", "fleet/42"]
+IDS.append("y" * wire.MAX_UAV_ID_LEN)
 
 
 def test_the_python_twin_spreads_a_fleet_over_the_workers():
@@ -65,9 +65,7 @@ def test_every_message_of_a_uav_reaches_its_worker_from_any_source_port(workers)
         where: dict[str, set[int]] = {}
         for i, datagrams in enumerate(got):
             for d in datagrams:
-                head = d[wire.HEADER_BYTES : -wire.TAG_BYTES]
-                uid = msgpack.unpackb(head)[1]
-                where.setdefault(uid, set()).add(i)
+                where.setdefault(wire.claimed_uav_id(d), set()).add(i)
         assert sum(len(d) for d in got) == len(IDS) * 4 * 3
         assert where == {uid: {steering.worker_for(uid, workers)} for uid in IDS}
     finally:
@@ -81,7 +79,10 @@ def test_foreign_and_short_datagrams_are_still_delivered_once():
     try:
         assert steering.attach(socks[0], 2)
         port = socks[0].getsockname()[1]
-        junk = [b"", b"U", b"UE", b"UE\x02\x96", b"not ours at all", b"\xff" * 100]
+        v3 = bytes([wire.VERSION])
+        old = b"UE\x02\x96\xa5state\xa4uav1" + bytes(20)  # version 2: the uav_id inside the msgpack array
+        junk = [b"", b"U", b"UE", b"UE" + v3, b"UE" + v3 + b"\x00" + bytes(20), b"UE" + v3 + b"\xff" + bytes(300)]
+        junk += [b"UE" + v3 + b"\x08uav", old, b"not ours at all", b"\xff" * 100]
         with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as c:
             for d in junk:
                 c.sendto(d, ("127.0.0.1", port))

@@ -47,9 +47,11 @@ def test_each_uav_has_its_own_key_and_the_cache_is_bounded():
     assert len(a) == 32 and a != b and a == hkdf_sha256(secret, info=b"uavedge uav key" + b"uav-a")
     assert derive_uav_key(bytes(32), "uav-a") != a  # another fleet, another key
     ring = FleetKeys(secret, cache=8)
-    assert ring.key_for("uav-a") == a and ring.key_for("uav-a") == a and ring.derived == 1
+    assert ring.key_for("uav-a") == a and ring.key_for("uav-a") == a and ring.derived == 2  # derived, not kept
+    ring.authenticated("uav-a", a)  # kept once a datagram proved it
+    assert ring.key_for("uav-a") == a and ring.derived == 2 and len(ring) == 1
     for i in range(100):
-        ring.key_for(f"u{i}")
+        ring.authenticated(f"u{i}", ring.key_for(f"u{i}"))
     assert len(ring) == 8 and ring.key_for("uav-b") == b
     assert SharedKey(b"k" * 32).key_for("anyone") == b"k" * 32
 
@@ -104,6 +106,7 @@ def test_keygen_cli_fleet_and_uav(tmp_path):
         (["--from", "fleet.key", "x.key"], "--uav"),
         (["--fleet", "--uav", "u", "--from", "fleet.key", "x.key"], "--fleet"),
         (["--uav", "u" * 65, "--from", "fleet.key", "x.key"], "--uav"),
+        (["--uav", "é" * 33, "--from", "fleet.key", "x.key"], "--uav"),  # 66 bytes of UTF-8
         (["--uav", "u", "--from", "plain.key", "x.key"], "--from"),
         (["--uav", "u", "--from", "missing.key", "x.key"], "--from"),
     ):

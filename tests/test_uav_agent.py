@@ -102,7 +102,7 @@ def test_wrong_echo_replay_forgery_and_garbage_rejected():
     core.on_datagram(forged, 1.03)
     for junk in (
         b"",
-        b"UE" + bytes([wire.VERSION]) + b"garbage" + b"\x00" * 16,
+        b"UE" + bytes([wire.VERSION, 4]) + b"edge" + b"garbage" + b"\x00" * 16,
         b"\x00" * 9000,
         b"UE\x09" + b"\x00" * 20,
     ):

@@ -168,12 +168,15 @@ def test_oversized_rejected():
         Sealer(KEY, "u").seal("command", {**BODIES["command"], "plan": [[1.0, 2.0, 3.0]] * 400}, 0.0)
 
 
-def _signed(payload_obj) -> bytes:
+def _signed(uav_id, payload_obj, key=KEY, version=wire.VERSION) -> bytes:
+    """A correctly tagged datagram around any payload (msgpack of ``payload_obj``, or raw bytes)."""
     import hashlib
     import hmac
 
-    head = b"UE" + bytes([wire.VERSION]) + msgpack.packb(payload_obj, use_bin_type=True)
-    return head + hmac.new(KEY, head, hashlib.sha256).digest()[:TAG_BYTES]
+    raw = uav_id.encode() if isinstance(uav_id, str) else uav_id
+    payload = payload_obj if isinstance(payload_obj, bytes) else msgpack.packb(payload_obj, use_bin_type=True)
+    head = b"UE" + bytes([version, len(raw)]) + raw + payload
+    return head + hmac.new(key, head, hashlib.sha256).digest()[:TAG_BYTES]
 
 
 @pytest.mark.parametrize(
@@ -190,32 +193,47 @@ def _signed(payload_obj) -> bytes:
 )
 def test_signed_but_invalid_state_is_malformed(body):
     with pytest.raises(Rejected) as e:
-        Opener(KEY, UAV_TO_EDGE).open(_signed(["state", "u", 1, 1, 0.0, body]))
+        Opener(KEY, UAV_TO_EDGE).open(_signed("u", ["state", 1, 1, 0.0, body]))
     assert e.value.reason == "malformed"
 
 
 @pytest.mark.parametrize(
-    "header",
+    "uav_id, payload",
     [
-        ["state", "", 1, 1, 0.0],
-        ["state", "u" * 65, 1, 1, 0.0],
-        ["state", "u", -1, 1, 0.0],
-        ["state", "u", 1, 1.5, 0.0],
-        ["state", "u", 1, 1, "t"],
-        ["state", 7, 1, 1, 0.0],
+        ("u", ["state", -1, 1, 0.0]),
+        ("u", ["state", 1, 1.5, 0.0]),
+        ("u", ["state", 1, 1, "t"]),
+        ("u", ["state", 1, 1]),  # 4 elements with the body
+        ("u", ["state", "u", 1, 1, 0.0]),  # version 2's array, uav_id inside
+        (b"", ["state", 1, 1, 0.0]),  # no uav_id
+        (b"u" * (wire.MAX_UAV_ID_LEN + 1), ["state", 1, 1, 0.0]),  # too long
+        (b"\xff\xfe", ["state", 1, 1, 0.0]),  # not UTF-8
     ],
 )
-def test_signed_bad_header_is_malformed(header):
+def test_signed_bad_header_is_malformed(uav_id, payload):
     with pytest.raises(Rejected) as e:
-        Opener(KEY, UAV_TO_EDGE).open(_signed([*header, BODIES["state"]]))
+        Opener(KEY, UAV_TO_EDGE).open(_signed(uav_id, [*payload, BODIES["state"]]))
     assert e.value.reason == "malformed"
+
+
+def test_the_uav_id_travels_in_the_header_and_is_bounded_in_bytes():
+    data = Sealer(KEY, "drone-ünï", epoch=1).seal("bye", {}, 0.0)
+    assert data[:5] == b"UE" + bytes([wire.VERSION, 11]) + b"d" and wire.claimed_uav_id(data) == "drone-ünï"
+    longest = "é" * (wire.MAX_UAV_ID_LEN // 2)  # 64 bytes of UTF-8
+    assert Opener(KEY, UAV_TO_EDGE).open(Sealer(KEY, longest).seal("bye", {}, 0.0)).uav_id == longest
+    for bad in ("", longest + "x", "\udc80"):
+        assert wire.uav_id_problem(bad) is not None
+        with pytest.raises(ValueError, match="uav_id"):
+            Sealer(KEY, bad).seal("bye", {}, 0.0)
+    assert wire.uav_id_problem("uav1") is None
+    assert [wire.claimed_uav_id(d) for d in (b"", b"UE", data[:6], b"XX" + data[2:])] == [None] * 4
 
 
 def test_invalid_datagram_does_not_burn_its_sequence_number():
     o = Opener(KEY, UAV_TO_EDGE)
     with pytest.raises(Rejected):
-        o.open(_signed(["state", "u", 1, 1, 0.0, {"x": [0.0]}]))
-    assert o.open(_signed(["state", "u", 1, 1, 0.0, BODIES["state"]])).seq == 1
+        o.open(_signed("u", ["state", 1, 1, 0.0, {"x": [0.0]}]))
+    assert o.open(_signed("u", ["state", 1, 1, 0.0, BODIES["state"]])).seq == 1
 
 
 @settings(max_examples=300, deadline=None)
@@ -254,7 +272,7 @@ json_like = st.recursive(
 def test_signed_random_structures_never_crash(mtype, epoch, seq, body):
     """Correctly signed but arbitrary content: accepted only if it fits the schema, else a known reject."""
     try:
-        m = Opener(KEY, UAV_TO_EDGE).open(_signed([mtype, "u", epoch, seq, 0.0, body]))
+        m = Opener(KEY, UAV_TO_EDGE).open(_signed("u", [mtype, epoch, seq, 0.0, body]))
     except Rejected as e:
         assert e.reason in REJECT_REASONS
     else:
@@ -297,6 +315,94 @@ def test_fleet_mode_rejects_every_bit_flip(pos, bit):
     with pytest.raises(Rejected) as e:
         Opener(FLEET, UAV_TO_EDGE).open(bytes(data))
     assert e.value.reason in ("auth", "malformed", "version")
+
+
+# Issue 20, finding 4: with a fleet secret, nothing but the fixed header is read before the tag is checked, and
+# only ids that authenticated are cached. (On main at b8ae20a the whole msgpack payload was decoded first, and
+# every claimed id's key derived and cached: forged datagrams were `malformed` and flushed the cache.)
+def _forged(rng, size):
+    uav_id = rng.randbytes(rng.randint(1, wire.MAX_UAV_ID_LEN)).hex()[: wire.MAX_UAV_ID_LEN]
+    raw = uav_id.encode()
+    head = b"UE" + bytes([wire.VERSION, len(raw)]) + raw
+    return head + rng.randbytes(max(1, size - len(head) - TAG_BYTES)) + rng.randbytes(TAG_BYTES)
+
+
+def test_a_forged_datagram_is_refused_before_msgpack_sees_a_byte(monkeypatch):
+    import random
+
+    calls = []
+    real = wire.msgpack.unpackb
+    monkeypatch.setattr(wire.msgpack, "unpackb", lambda *a, **k: calls.append(1) or real(*a, **k))
+    ring = keys.FleetKeys(bytes(range(100, 132)))
+    edge_in, rng = Opener(ring, UAV_TO_EDGE), random.Random(4)
+    for size in (40, 160, 1500, MAX_DATAGRAM):
+        for _ in range(50):
+            with pytest.raises(Rejected) as e:
+                edge_in.open(_forged(rng, size))
+            assert e.value.reason == "auth"
+    assert calls == [] and len(ring) == 0  # never decoded, nothing kept
+    assert edge_in.open(Sealer(ring.key_for("uav-a"), "uav-a").seal("bye", {}, 0.0)).uav_id == "uav-a"
+    assert calls == [1] and len(ring) == 1
+
+
+def test_random_ids_never_push_the_fleet_keys_out_of_the_cache():
+    import random
+
+    ring = keys.FleetKeys(bytes(range(100, 132)), cache=8)
+    edge_in, rng = Opener(ring, UAV_TO_EDGE), random.Random(5)
+    fleet = {f"uav-{i}": Sealer(ring.key_for(f"uav-{i}"), f"uav-{i}", epoch=1) for i in range(4)}
+    for s in fleet.values():
+        edge_in.open(s.seal("bye", {}, 0.0))
+    derived = ring.derived
+    for _ in range(10_000):  # a flood of forged datagrams, each claiming a fresh id
+        with pytest.raises(Rejected):
+            edge_in.open(_forged(rng, 120))
+    assert len(ring) == 4 and ring.derived == derived + 10_000  # one derivation each, none kept
+    for s in fleet.values():  # the fleet's keys are still cached: no derivation for them
+        edge_in.open(s.seal("bye", {}, 1.0))
+    assert ring.derived == derived + 10_000
+
+
+@pytest.mark.parametrize("version", [1, 2])
+def test_old_wire_versions_are_refused_as_version(version):
+    """A datagram as versions 1 and 2 built it (the uav_id inside the msgpack array), correctly tagged."""
+    import hashlib
+    import hmac
+
+    payload = msgpack.packb(["state", "u", 1, 1, 0.0, BODIES["state"]], use_bin_type=True)
+    head = b"UE" + bytes([version]) + payload
+    old = head + hmac.new(KEY, head, hashlib.sha256).digest()[:TAG_BYTES]
+    for ring in (KEY, keys.FleetKeys(bytes(range(100, 132)))):
+        with pytest.raises(Rejected) as e:
+            Opener(ring, UAV_TO_EDGE).open(old)
+        assert e.value.reason == "version"
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.binary(max_size=600))
+def test_fleet_mode_garbage_is_rejected_with_a_known_reason(data):
+    with pytest.raises(Rejected) as e:
+        Opener(FLEET, UAV_TO_EDGE).open(data)
+    assert e.value.reason in REJECT_REASONS
+
+
+@settings(max_examples=300, deadline=None)
+@given(
+    st.text(min_size=1, max_size=wire.MAX_UAV_ID_LEN).filter(lambda u: wire.uav_id_problem(u) is None),
+    st.sampled_from(sorted(wire.TYPES) + ["nope", ""]),
+    json_like,
+    json_like,
+    json_like | st.binary(max_size=40),
+)
+def test_fleet_mode_signed_random_structures_never_crash(uav_id, mtype, epoch, seq, body):
+    """Tagged with the claimed id's own derived key, arbitrary content: accepted only if it fits the schema."""
+    payload = body if isinstance(body, bytes) else [mtype, epoch, seq, 0.0, body]
+    try:
+        m = Opener(FLEET, UAV_TO_EDGE).open(_signed(uav_id, payload, key=FLEET.key_for(uav_id)))
+    except Rejected as e:
+        assert e.reason in REJECT_REASONS and e.reason != "auth"
+    else:
+        assert m.uav_id == uav_id and m.type in UAV_TO_EDGE and isinstance(m.body, dict)
 
 
 def _bye(uav_id, epoch, seq):

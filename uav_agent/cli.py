@@ -23,6 +23,7 @@ from uavedge.keys import KeyError_, load_key
 from uavedge.missions import MISSIONS, load_mission
 from uavedge.runtime import run
 from uavedge.stats import setup_logging
+from uavedge.wire import uav_id_problem
 
 if TYPE_CHECKING:
     from uav_agent.agent import AgentConfig
@@ -209,7 +210,7 @@ def fly(
         help="mavlink: sign every message with this MAVLink 2 secret and accept only signed ones (a key file of "
         "64 hex characters; `uavedge keygen PATH` writes one).",
     ),
-    uav_id: str = typer.Option("uav1", "--uav-id", help="This UAV's id (1-64 characters)."),
+    uav_id: str = typer.Option("uav1", "--uav-id", help="This UAV's id (1-64 bytes of UTF-8)."),
     start_at: float | None = typer.Option(
         None,
         "--start-at",
@@ -305,8 +306,8 @@ def fly(
         flags.choice(fallback, "--fallback", TARGETS)
     flags.choice(latency, "--latency", LATENCIES)
     flags.choice(kpi_speed, "--kpi-speed", KPI_SPEEDS)
-    if not 0 < len(uav_id) <= 64:
-        flags.fail("--uav-id", "must be 1 to 64 characters")
+    if (problem := uav_id_problem(uav_id)) is not None:
+        flags.fail("--uav-id", problem)
     flags.positive(duration, "--duration")
     flags.positive(stale_bound, "--stale-bound")
     flags.positive(sinr_timeout, "--sinr-timeout")

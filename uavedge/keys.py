@@ -11,9 +11,10 @@ Two kinds of key file, both text, both written with mode 0600 by ``uavedge keyge
 
       key(uav_id) = HKDF-SHA256(ikm = fleet secret, salt = "", info = b"uavedge uav key" + uav_id, L = 32)
 
-  (RFC 5869). The edge derives the key of the uav_id each datagram claims and checks the tag with it, so a
-  UAV's key authenticates only its own uav_id: a datagram sealed with UAV A's key that claims to be UAV B
-  fails the tag check (``rejected_auth``). The edge seals what it sends a UAV with that UAV's key.
+  (RFC 5869). The edge derives the key of the uav_id each datagram's header claims and checks the tag with it
+  before it decodes anything else, so a UAV's key authenticates only its own uav_id: a datagram sealed with
+  UAV A's key that claims to be UAV B fails the tag check (``rejected_auth``), and only the keys of ids that
+  authenticated are cached. The edge seals what it sends a UAV with that UAV's key.
 
 The key comes from ``--key-file`` or from the ``UAVEDGE_KEY`` environment variable (hex of a shared key, or
 ``@path`` to either kind of file). :func:`load_keyring` reads either kind; :func:`load_key` a shared key only
@@ -94,10 +95,17 @@ class SharedKey:
     def key_for(self, uav_id: str) -> bytes:
         return self.key
 
+    def authenticated(self, uav_id: str, key: bytes) -> None:
+        """A datagram of ``uav_id`` passed its tag check (nothing to remember with one key)."""
+
 
 class FleetKeys:
-    """Per-UAV keys derived from a fleet secret; the derived keys are cached (at most ``cache`` of them, least
-    recently used dropped first). HKDF's extract step is done once; a derivation is one HMAC."""
+    """Per-UAV keys derived from a fleet secret. HKDF's extract step is done once; a derivation is one HMAC.
+
+    The derived keys of ids that *authenticated* are cached (at most ``cache`` of them, least recently used
+    dropped first): :meth:`key_for` derives a key it does not hold without keeping it, and the receiver calls
+    :meth:`authenticated` once a datagram's tag proved it right. So datagrams that claim random ids, however
+    many, cost a derivation each and never push the fleet's keys out of the cache."""
 
     fleet = True
 
@@ -110,16 +118,21 @@ class FleetKeys:
         self.derived = 0  # derivations done (cache misses)
 
     def key_for(self, uav_id: str) -> bytes:
+        """``uav_id``'s key: from the cache, or derived (and not kept: see :meth:`authenticated`)."""
         key = self._cache.get(uav_id)
         if key is not None:
-            self._cache.move_to_end(uav_id)
             return key
-        key = hkdf_expand(self._prk, uav_key_info(uav_id), KEY_BYTES)
         self.derived += 1
+        return hkdf_expand(self._prk, uav_key_info(uav_id), KEY_BYTES)
+
+    def authenticated(self, uav_id: str, key: bytes) -> None:
+        """A datagram of ``uav_id`` passed its tag check under ``key``: keep the key (the most recently used)."""
+        if uav_id in self._cache:
+            self._cache.move_to_end(uav_id)
+            return
         self._cache[uav_id] = key
         if len(self._cache) > self._cap:
             self._cache.popitem(last=False)
-        return key
 
     def __len__(self) -> int:
         return len(self._cache)

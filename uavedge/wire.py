@@ -2,12 +2,18 @@
 
 Datagram layout (bytes)::
 
-    b"UE" | version (1 byte) | msgpack [type, uav_id, epoch, seq, ts, body] | tag (16 bytes)
+    b"UE" | version (1 byte, 3) | n (1 byte) | uav_id (n bytes, UTF-8) | msgpack [type, epoch, seq, ts, body] | tag (16)
 
 * ``tag`` = HMAC-SHA256(key, everything before the tag), truncated to 128 bits (MAVLink 2 signing truncates
   to 48 bits; 128 keeps forgery out of reach for any link lifetime). ``key`` is the shared key, or, with a
   fleet secret (:mod:`uavedge.keys`), the key derived for the datagram's uav_id (in both directions), so a
   UAV's key speaks for its own uav_id only.
+* The uav_id sits at a fixed offset, length-prefixed (1 to :data:`MAX_UAV_ID_LEN` bytes), so a receiver finds
+  the key and checks the tag before msgpack sees a byte: a forged datagram costs one key derivation and one
+  HMAC, whatever it claims and whatever its payload, and leaves nothing behind (the edge's cache of derived
+  keys holds only ids that authenticated). The edge's steering program (:mod:`edge_service.steering`) reads
+  the uav_id at the same offset. Versions 1 and 2 (the uav_id inside the msgpack array) are refused as
+  ``version``.
 * ``epoch`` names one incarnation of the sender (a service restart picks a new one); ``seq`` counts the
   sender's datagrams within it. Receivers keep a sliding anti-replay window per (uav_id, epoch), as IPsec
   does (RFC 4303 3.4.3), so a replayed or far-too-old datagram is rejected while a restarted peer, with a
@@ -43,16 +49,17 @@ from uavedge.keys import Keyring, as_keyring
 from uavedge.params import NU, NX
 
 MAGIC = b"UE"
-VERSION = 2  # 2: the compact state and plan (float32 and int16 bins)
+VERSION = 3  # 2: the compact state and plan (float32 and int16 bins); 3: the uav_id in the header, before msgpack
 TAG_BYTES = 16
-HEADER_BYTES = len(MAGIC) + 1
+ID_LEN_OFFSET = len(MAGIC) + 1  # the uav_id's length byte ...
+ID_OFFSET = ID_LEN_OFFSET + 1  # ... and its first byte
 MAX_DATAGRAM = 8192
 REPLAY_WINDOW = 1024  # sequence numbers remembered per (uav_id, epoch)
 EPOCHS_PER_PEER = 4  # older incarnations' windows kept (late datagrams of a restarted peer)
 MAX_PEERS = 4096  # uav_ids with windows (the most recently heard); see ReplayState
 MAX_TOMBSTONES = 65536  # uav_ids beyond those with their newest epoch and sequence number
 FLOOR_BUCKETS = 65536  # epoch floors for the uav_ids forgotten beyond those
-MAX_UAV_ID_LEN = 64
+MAX_UAV_ID_LEN = 64  # bytes of UTF-8
 
 # Message types and the direction each travels.
 HELLO, WELCOME, STATE, COMMAND, TIME_SYNC, BYE = "hello", "welcome", "state", "command", "time_sync", "bye"
@@ -221,6 +228,46 @@ def _check_body(mtype: str, body: Any) -> dict[str, Any]:
     return out
 
 
+def uav_id_problem(uav_id: str) -> str | None:
+    """Why ``uav_id`` cannot travel in a datagram's header (None: it can): 1 to :data:`MAX_UAV_ID_LEN` bytes
+    of UTF-8. The flags that take an id (``--uav-id``, ``--uav``, ``--allow``) check with this."""
+    try:
+        n = len(uav_id.encode("utf-8"))
+    except UnicodeEncodeError:
+        return "must be valid UTF-8"
+    return None if 0 < n <= MAX_UAV_ID_LEN else f"must be 1 to {MAX_UAV_ID_LEN} bytes of UTF-8 (has {n})"
+
+
+def header(uav_id: str) -> bytes:
+    """The datagram's header for ``uav_id``: magic, version, the id's length and the id (ValueError if it
+    cannot travel)."""
+    problem = uav_id_problem(uav_id)
+    if problem is not None:
+        raise ValueError(f"uav_id {uav_id!r}: {problem}")
+    raw = uav_id.encode("utf-8")
+    return MAGIC + bytes([VERSION, len(raw)]) + raw
+
+
+def claimed_uav_id(data: bytes) -> str | None:
+    """The uav_id a datagram's header claims (not yet authenticated), or None if it has no valid one (or no
+    room for a payload and a tag after it)."""
+    found = _claimed(data)
+    return found[0] if found is not None else None
+
+
+def _claimed(data: bytes) -> tuple[str, int] | None:
+    """(the claimed uav_id, where the payload starts), or None."""
+    if len(data) <= ID_OFFSET or data[:2] != MAGIC or data[2] != VERSION:
+        return None
+    start = ID_OFFSET + data[ID_LEN_OFFSET]
+    if not ID_OFFSET < start <= ID_OFFSET + MAX_UAV_ID_LEN or len(data) < start + 1 + TAG_BYTES:
+        return None
+    try:
+        return data[ID_OFFSET:start].decode("utf-8"), start
+    except UnicodeDecodeError:
+        return None
+
+
 def epoch_at(t: float) -> int:
     """A fresh sender incarnation started at time ``t`` (seconds): its milliseconds in the high bits,
     randomness in the low 16. Growing across restarts of one host (so a session layer may prefer the newest),
@@ -249,10 +296,11 @@ class Sealer:
         """One datagram. The edge passes ``uav_id`` per session; a UAV's sealer has its own."""
         if mtype not in TYPES:
             raise ValueError(f"unknown message type {mtype!r}")
-        self.seq += 1
         who = uav_id or self.uav_id
-        payload = msgpack.packb([mtype, who, self.epoch, self.seq, float(ts), body], use_bin_type=True)
-        head = MAGIC + bytes([VERSION]) + bytes(payload)
+        prefix = header(who)
+        self.seq += 1
+        payload = msgpack.packb([mtype, self.epoch, self.seq, float(ts), body], use_bin_type=True)
+        head = prefix + bytes(payload)
         data = head + hmac.new(self._keys.key_for(who), head, hashlib.sha256).digest()[:TAG_BYTES]
         if len(data) > MAX_DATAGRAM:
             raise ValueError(f"{mtype} datagram of {len(data)} bytes exceeds {MAX_DATAGRAM}")
@@ -390,8 +438,9 @@ class Opener:
     committed to the replay window only after the whole datagram has been validated.
 
     ``key``: the key (bytes), or a keyring (:mod:`uavedge.keys`). With a fleet secret the tag is checked with
-    the key of the uav_id the datagram claims (its header is decoded first, to read it), so a datagram that
-    claims another UAV's id fails as ``auth``. The replay state is bounded (:class:`ReplayState`).
+    the key of the uav_id the header claims, so a datagram that claims another UAV's id fails as ``auth``; the
+    keyring keeps the derived key only once the tag is good. Nothing but the fixed header is read before the
+    tag is checked. The replay state is bounded (:class:`ReplayState`).
     """
 
     def __init__(self, key: bytes | Keyring, accept: frozenset[str], replay: ReplayState | None = None) -> None:
@@ -402,27 +451,29 @@ class Opener:
     def open(self, data: bytes) -> Message:
         if len(data) > MAX_DATAGRAM:
             raise Rejected("oversized", f"{len(data)} bytes")
-        if len(data) < HEADER_BYTES + TAG_BYTES + 1 or data[:2] != MAGIC:
+        if len(data) < ID_OFFSET + 1 + 1 + TAG_BYTES or data[:2] != MAGIC:
             raise Rejected("malformed", "not a uavedge datagram")
         if data[2] != VERSION:
             raise Rejected("version", f"version {data[2]}, this build speaks {VERSION}")
-        head, tag = data[:-TAG_BYTES], data[-TAG_BYTES:]
-        if self._keys.fleet:  # the key depends on the claimed uav_id: decode first, authenticate before any use
-            obj = _unpack(head)
-            claimed = obj[1] if isinstance(obj, list) and len(obj) == 6 else None
-            if not isinstance(claimed, str) or not 0 < len(claimed) <= MAX_UAV_ID_LEN:
-                raise Rejected("malformed", "uav_id")
-            _authenticate(self._keys.key_for(claimed), head, tag)
-        else:
-            _authenticate(self._keys.key_for(""), head, tag)
-            obj = _unpack(head)
-        if not isinstance(obj, list) or len(obj) != 6:
-            raise Rejected("malformed", "header is not a 6-element array")
-        mtype, uav_id, epoch, seq, ts, body = obj
+        found = _claimed(data)
+        if found is None:
+            raise Rejected("malformed", "uav_id")
+        uav_id, start = found
+        view = memoryview(data)
+        key = self._keys.key_for(uav_id)  # with a fleet secret: derived, and kept only once the tag is good
+        tag = hmac.new(key, view[:-TAG_BYTES], hashlib.sha256).digest()[:TAG_BYTES]
+        if not hmac.compare_digest(tag, view[-TAG_BYTES:]):
+            raise Rejected("auth", "bad tag")
+        self._keys.authenticated(uav_id, key)
+        try:  # only now does msgpack see the payload
+            obj = msgpack.unpackb(view[start:-TAG_BYTES], raw=False, strict_map_key=True)
+        except Exception as exc:  # msgpack raises several types on garbage; all mean malformed
+            raise Rejected("malformed", f"msgpack: {type(exc).__name__}") from None
+        if not isinstance(obj, list) or len(obj) != 5:
+            raise Rejected("malformed", "payload is not a 5-element array")
+        mtype, epoch, seq, ts, body = obj
         if not isinstance(mtype, str) or mtype not in self._accept:
             raise Rejected("type", f"type {mtype!r} not accepted here")
-        if not isinstance(uav_id, str) or not 0 < len(uav_id) <= MAX_UAV_ID_LEN:
-            raise Rejected("malformed", "uav_id")
         try:
             epoch, seq, ts = _int(epoch), _int(seq), _num(ts)
         except ValueError as exc:
@@ -435,15 +486,3 @@ class Opener:
             raise Rejected("replay", f"{uav_id} epoch {epoch} seq {seq}")
         self.replay.commit(uav_id, epoch, window, seq)
         return Message(mtype, uav_id, epoch, seq, ts, clean)
-
-
-def _authenticate(key: bytes, head: bytes, tag: bytes) -> None:
-    if not hmac.compare_digest(hmac.new(key, head, hashlib.sha256).digest()[:TAG_BYTES], tag):
-        raise Rejected("auth", "bad tag")
-
-
-def _unpack(head: bytes) -> Any:
-    try:
-        return msgpack.unpackb(head[HEADER_BYTES:], raw=False, strict_map_key=True)
-    except Exception as exc:  # msgpack raises several types on garbage; all mean malformed
-        raise Rejected("malformed", f"msgpack: {type(exc).__name__}") from None
