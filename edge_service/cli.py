@@ -52,6 +52,11 @@ def serve_command(
     threads: int = typer.Option(
         0, "--threads", help="Solver threads per process (0: 2, one per shared NMPC build: without and with zones)."
     ),
+    worker_timeout: float = typer.Option(
+        2.0,
+        "--worker-timeout",
+        help="With --workers > 1: a worker whose event loop has not beaten for this many s is killed and restarted.",
+    ),
     max_sessions: int = typer.Option(
         32,
         "--max-sessions",
@@ -114,7 +119,7 @@ def serve_command(
     allowed = _allow_list(allow) if allow is not None else None
     setup_logging(log_level)
 
-    from edge_service.server import EdgeConfig, serve
+    from edge_service.server import ConfigError, EdgeConfig, serve
     from edge_service.supervisor import available_cpus, supervise
 
     cfg = EdgeConfig(
@@ -132,7 +137,12 @@ def serve_command(
         hello_rate_hz=hello_rate,
         hello_burst=hello_burst,
         allow=allowed,
+        worker_timeout_s=worker_timeout,
     )
+    try:
+        cfg.check()
+    except ConfigError as exc:
+        flags.fail(exc.flag, str(exc))
     n_workers = workers or available_cpus()
 
     def ready(bound: tuple[str, int], pids: list[int]) -> None:

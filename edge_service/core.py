@@ -108,6 +108,14 @@ SKIP_COUNTERS = {
 }
 
 
+class ConfigError(ValueError):
+    """A setting out of range; ``flag`` names the ``edge serve`` flag that sets it."""
+
+    def __init__(self, flag: str, message: str) -> None:
+        super().__init__(message)
+        self.flag = flag
+
+
 @dataclass
 class CoreConfig:
     """The protocol's settings (the server's :class:`~edge_service.server.EdgeConfig` adds its sockets)."""
@@ -127,6 +135,10 @@ class CoreConfig:
 
     def admission(self) -> AdmissionConfig:
         return AdmissionConfig(self.max_sessions, self.hello_rate_hz, self.hello_burst, self.allow)
+
+    def check(self) -> None:
+        """Raise :class:`ConfigError` naming the flag of a setting out of range (the settings added since the
+        CLI's own checks; those move here as the CLI slims)."""
 
 
 class SolveTimes:
@@ -430,4 +442,4 @@ class EdgeCore:
         return out
 
 
-__all__ = ["COUNTERS", "CoreConfig", "EdgeCore", "Job", "Send", "SetupJob", "SolveJob", "TickSkipped"]
+__all__ = ["COUNTERS", "ConfigError", "CoreConfig", "EdgeCore", "Job", "Send", "SetupJob", "SolveJob", "TickSkipped"]

@@ -22,6 +22,7 @@ import asyncio
 import contextlib
 import functools
 import logging
+import math
 import socket
 import sys
 import threading
@@ -32,7 +33,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from edge_service.control import Controller, ControllerFactory, Solution
-from edge_service.core import CoreConfig, EdgeCore, Job, Send, SetupJob, SolveJob
+from edge_service.core import ConfigError, CoreConfig, EdgeCore, Job, Send, SetupJob, SolveJob
 from uavedge.arrays import Addr
 from uavedge.keys import Keyring
 from uavedge.params import MPC_DT_S
@@ -43,6 +44,7 @@ log = logging.getLogger("uavedge.edge")
 
 
 AUTO_THREADS = 2  # --threads 0: one solver thread per shared build (missions without and with keep-out zones)
+WORKER_TIMEOUT_S = 2.0  # edge_service.supervisor: the liveness bound of a worker's event loop
 
 
 @dataclass
@@ -52,6 +54,17 @@ class EdgeConfig(CoreConfig):
     host: str = "127.0.0.1"
     port: int = 0
     threads: int = 0  # solver threads, 0: AUTO_THREADS
+    worker_timeout_s: float = WORKER_TIMEOUT_S  # `--workers W`: a worker silent this long is killed and restarted
+
+    def check(self) -> None:
+        super().check()
+        if not (math.isfinite(self.worker_timeout_s) and 0.5 <= self.worker_timeout_s <= 600):
+            raise ConfigError("--worker-timeout", f"must be between 0.5 and 600 s, got {self.worker_timeout_s}")
+
+    @property
+    def heartbeat_s(self) -> float:
+        """A worker's heartbeat period: eight beats per timeout, so only eight missed in a row kill it."""
+        return self.worker_timeout_s / 8
 
 
 ServerFactory = Callable[[EdgeConfig, float, int], Controller]
@@ -260,10 +273,13 @@ async def serve(
     sock: socket.socket | None = None,
     snapshot: Callable[[dict[str, Any]], None] | None = None,
     snapshot_period_s: float = 1.0,
+    heartbeat: Callable[[], None] | None = None,
 ) -> EdgeServer:
     """Run an edge server until SIGTERM/SIGINT (or ``stop``); returns the server (its stats are final).
     ``sock``: listen on this bound socket. ``snapshot``: called every ``snapshot_period_s`` with the stats so far
-    (a supervisor keeps the newest, in case the process dies)."""
+    (a supervisor keeps the newest, in case the process dies). ``heartbeat``: called every ``cfg.heartbeat_s``
+    from a timer of the event loop (never from a solver thread: a long solve does not stop it, a blocked loop
+    does), once the server is ready; a supervisor kills a worker whose beats stop."""
     stop = stop or asyncio.Event()
     # Solver threads run some Python (warm-start shift, references) holding the GIL; a short switch interval
     # hands it back to the event loop within 1 ms instead of 5, so datagrams and time-sync replies wait less.
@@ -274,13 +290,22 @@ async def serve(
         await server.warm_up()
         if ready is not None:
             ready(bound)
-        ticker = asyncio.ensure_future(_snapshots(server, snapshot, snapshot_period_s, stop)) if snapshot else None
+        tickers = [asyncio.ensure_future(_snapshots(server, snapshot, snapshot_period_s, stop))] if snapshot else []
+        if heartbeat is not None:
+            tickers.append(asyncio.ensure_future(_every(heartbeat, cfg.heartbeat_s, stop)))
         try:
             await server.run(stop)
         finally:
-            if ticker is not None:
+            for ticker in tickers:
                 ticker.cancel()
     return server
+
+
+async def _every(call: Callable[[], None], period_s: float, stop: asyncio.Event) -> None:
+    while not stop.is_set():
+        call()
+        with contextlib.suppress(TimeoutError):
+            await asyncio.wait_for(stop.wait(), period_s)
 
 
 async def _snapshots(

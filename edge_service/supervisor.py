@@ -19,12 +19,22 @@ A worker that exits while the edge runs is restarted after a back-off (0.25 s, d
 0.25 s after 30 s of life), counted ``worker_restarts``. A worker that exits before it was ever ready stops the
 edge with an error (a bad flag, a port, CasADi missing: restarting would not help).
 
-Workers report over a pipe: ready, a stats snapshot every second, their final stats. The supervisor prints ONE
-ready line once every worker is ready (``workers``, ``pids``) and, on exit, ONE stats line: every counter summed
-over the workers' incarnations (a dead incarnation's newest snapshot counts; ``workers_lost`` says how many
-died without final stats), ``sessions`` summed, ``cpu_s`` and ``cpu_ms_per_command`` over all workers' CPU
-time, the solve-time percentiles of the worst worker, and ``per_worker``. SIGTERM or SIGINT is forwarded to
-every worker; the supervisor waits for them (SIGKILL after ``stop_grace_s``) and then prints its stats.
+Liveness (as gunicorn's arbiter): each worker beats on its report pipe from a timer of its event loop, eight
+times per ``--worker-timeout`` (2 s by default). A worker whose beats stop for longer than that, once it was
+ready (a hung event loop: a deadlock, a C call that never returns, a stopped process) is killed with SIGKILL and
+restarted like a dead one, counted ``workers_killed_silent``; its UAVs return as after a crash. The beats come
+from the event loop, never from a solver thread, so a long solve (in the thread pool) does not stop them. A
+CPU-starved machine delays the supervisor as much as its workers, so silence is counted on the supervisor's own
+clock in steps of at most two check periods (:class:`Liveness`): a supervisor that was itself descheduled for
+seconds does not find its workers silent when it wakes; only beats missing while the supervisor ran count.
+
+Workers report over a pipe: ready, heartbeats, a stats snapshot every second, their final stats. The supervisor
+prints ONE ready line once every worker is ready (``workers``, ``pids``) and, on exit, ONE stats line: every
+counter summed over the workers' incarnations (a dead incarnation's newest snapshot counts; ``workers_lost``
+says how many died without final stats), ``sessions`` summed, ``cpu_s`` and ``cpu_ms_per_command`` over all
+workers' CPU time, the solve-time percentiles of the worst worker, and ``per_worker``. SIGTERM or SIGINT is
+forwarded to every worker; the supervisor waits for them (SIGKILL after ``stop_grace_s``) and then prints its
+stats.
 """
 
 from __future__ import annotations
@@ -51,6 +61,7 @@ from uavedge.runtime import on_stop_signals
 log = logging.getLogger("uavedge.edge.supervisor")
 
 BACKOFF_MIN_S, BACKOFF_MAX_S, BACKOFF_RESET_S = 0.25, 8.0, 30.0
+CHECK_S = 0.1  # how often the supervisor looks at its workers' heartbeats
 READY_TIMEOUT_S = 180.0
 NOT_SUMMED = {"event", "service", "solver", "horizon", "pid", "solve_ms_median", "solve_ms_p99", "solve_ms_max"}
 
@@ -123,6 +134,43 @@ def aggregate(parts: list[dict[str, Any]]) -> dict[str, Any]:
     return out
 
 
+class Liveness:
+    """Which workers have been silent for longer than ``timeout_s`` (sans-IO: the caller passes ``now``).
+
+    :meth:`watch` a slot once its worker is ready, :meth:`beat` on each of its reports, :meth:`forget` it when it
+    exits; :meth:`check` every ``check_s`` returns the slots to kill. Silence grows by the time since the previous
+    check, but by at most ``2 * check_s`` per check: a supervisor that was not scheduled for a while (a loaded
+    machine, a stop) wakes with its workers' beats still unread in their pipes, and must read them before it
+    judges; silence counts only the time the supervisor was running to see beats."""
+
+    def __init__(self, timeout_s: float, check_s: float = CHECK_S) -> None:
+        self.timeout_s, self.check_s = timeout_s, check_s
+        self.silent: dict[int, float] = {}
+        self._last: float | None = None
+
+    def watch(self, slot: int) -> None:
+        self.silent[slot] = 0.0
+
+    def beat(self, slot: int) -> None:
+        if slot in self.silent:
+            self.silent[slot] = 0.0
+
+    def forget(self, slot: int) -> None:
+        self.silent.pop(slot, None)
+
+    def check(self, now: float) -> list[int]:
+        step = 0.0 if self._last is None else min(max(0.0, now - self._last), 2 * self.check_s)
+        self._last = now
+        late = []
+        for slot in self.silent:
+            self.silent[slot] += step
+            if self.silent[slot] > self.timeout_s:
+                late.append(slot)
+        for slot in late:
+            del self.silent[slot]
+        return late
+
+
 @dataclasses.dataclass
 class _Incarnation:
     pid: int
@@ -130,6 +178,7 @@ class _Incarnation:
     last: dict[str, Any] | None = None  # newest snapshot
     final: dict[str, Any] | None = None  # the stats it wrote on its way out
     ready: bool = False
+    killed_silent: bool = False  # killed by the liveness check
 
 
 class Supervisor:
@@ -152,6 +201,8 @@ class Supervisor:
         self.procs: list[asyncio.subprocess.Process | None] = [None] * workers
         self.incarnations: list[list[_Incarnation]] = [[] for _ in range(workers)]
         self.restarts = 0
+        self.killed_silent = 0
+        self.liveness = Liveness(cfg.worker_timeout_s)
         self.steering = "4-tuple"
         self.failed: str | None = None
         self.stopping = False
@@ -181,6 +232,7 @@ class Supervisor:
             self.bind()
         assert self.bound is not None
         loops = [asyncio.ensure_future(self._keep(i)) for i in range(self.n)]
+        watchdog = asyncio.ensure_future(self._watch())
         try:
             all_ready: asyncio.Future[Any] = asyncio.ensure_future(asyncio.gather(*(e.wait() for e in self._ready)))
             stopped: asyncio.Future[Any] = asyncio.ensure_future(self._stop.wait())
@@ -195,6 +247,7 @@ class Supervisor:
             stopped.cancel()
         finally:
             self.stopping = True
+            watchdog.cancel()
             await self._terminate()
             await asyncio.wait(loops, timeout=10.0)  # each slot reads its worker's last report to the end
             for t in loops:
@@ -220,6 +273,24 @@ class Supervisor:
         if pending:
             await asyncio.wait(pending, timeout=5.0)
 
+    async def _watch(self) -> None:
+        """Every CHECK_S: kill (SIGKILL) each ready worker silent for longer than the timeout; its slot's
+        :meth:`_keep` then restarts it as it would a dead one."""
+        loop = asyncio.get_running_loop()
+        while not self.stopping:
+            await asyncio.sleep(self.liveness.check_s)
+            for i in self.liveness.check(loop.time()):
+                proc = self.procs[i]
+                if proc is None or proc.returncode is not None or self.stopping:
+                    continue
+                self.killed_silent += 1
+                self.incarnations[i][-1].killed_silent = True
+                log.warning(
+                    "edge worker %d (pid %d) silent for more than %.1f s: killed", i, proc.pid, self.liveness.timeout_s
+                )
+                with contextlib.suppress(ProcessLookupError):
+                    proc.kill()
+
     # -- one worker slot --------------------------------------------------------------------------
     async def _keep(self, i: int) -> None:
         """Worker slot ``i``: start it, read its reports, restart it when it dies (with back-off)."""
@@ -231,6 +302,7 @@ class Supervisor:
                 with contextlib.suppress(ProcessLookupError):
                     proc.send_signal(signal.SIGTERM)
             await self._read(i, inc, reports)
+            self.liveness.forget(i)
             rc = await proc.wait()
             if self.stopping:
                 return
@@ -242,9 +314,11 @@ class Supervisor:
                 return
             self.restarts += 1
             backoff = BACKOFF_MIN_S if lived >= BACKOFF_RESET_S else backoff
-            log.warning("edge worker %d (pid %d) exited with code %s; restarting in %.2f s", i, inc.pid, rc, backoff)
+            # a worker killed for its silence has been out of service for the timeout already: that counts
+            wait = max(0.0, backoff - self.liveness.timeout_s) if inc.killed_silent else backoff
+            log.warning("edge worker %d (pid %d) exited with code %s; restarting in %.2f s", i, inc.pid, rc, wait)
             with contextlib.suppress(TimeoutError):
-                await asyncio.wait_for(self._stop.wait(), backoff)
+                await asyncio.wait_for(self._stop.wait(), wait)
             backoff = min(2 * backoff, BACKOFF_MAX_S)
 
     async def _spawn(self, i: int) -> tuple[_Incarnation, asyncio.subprocess.Process, asyncio.StreamReader]:
@@ -282,6 +356,7 @@ class Supervisor:
 
     async def _read(self, i: int, inc: _Incarnation, reader: asyncio.StreamReader) -> None:
         while line := await reader.readline():
+            self.liveness.beat(i)  # any report is a sign of life; "beat" lines say nothing else
             try:
                 event = json.loads(line)
             except ValueError:
@@ -289,6 +364,7 @@ class Supervisor:
             kind = event.get("event")
             if kind == "ready":
                 inc.ready = True
+                self.liveness.watch(i)
                 self._ready[i].set()
             elif kind == "snapshot":
                 inc.last = event
@@ -321,6 +397,7 @@ class Supervisor:
             workers=self.n,
             steering=self.steering,
             worker_restarts=self.restarts,
+            workers_killed_silent=self.killed_silent,
             workers_lost=lost,
             supervisor_cpu_s=round(time.process_time() - self._cpu0, 3),
             per_worker=per_worker,
@@ -358,4 +435,4 @@ async def supervise(
         return await sup.run(ready)
 
 
-__all__ = ["Supervisor", "aggregate", "available_cpus", "bind_group", "supervise"]
+__all__ = ["Liveness", "Supervisor", "aggregate", "available_cpus", "bind_group", "supervise"]

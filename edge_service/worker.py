@@ -2,8 +2,9 @@
 
 It reads one JSON line of configuration on stdin (its socket's and its report pipe's file descriptors, the key
 file, the edge's settings), serves on the inherited socket (:func:`edge_service.server.serve`), and writes JSON
-lines to the report pipe: ``ready``, a ``snapshot`` of its stats every second, and its final ``stats``. Its stderr
-is the supervisor's (logs go straight through). It stops on SIGTERM/SIGINT, and when its stdin reaches EOF
+lines to the report pipe: ``ready``, a ``beat`` eight times per ``--worker-timeout`` (from a timer of its event
+loop), a ``snapshot`` of its stats every second, and its final ``stats``. Its stderr is the supervisor's (logs
+go straight through). It stops on SIGTERM/SIGINT, and when its stdin reaches EOF
 (the supervisor is gone), so a worker never outlives its supervisor.
 """
 
@@ -57,7 +58,10 @@ async def _main(spec: dict[str, Any]) -> int:
     def snapshot(stats: dict[str, Any]) -> None:
         send({**stats, "event": "snapshot", "pid": os.getpid()})
 
-    server = await serve(ring, cfg, ready, stop, sock=sock, snapshot=snapshot)
+    def beat() -> None:  # from the event loop's timer (edge_service.supervisor kills a worker whose beats stop)
+        send({"event": "beat"})
+
+    server = await serve(ring, cfg, ready, stop, sock=sock, snapshot=snapshot, heartbeat=beat)
     send({**server.stats.as_dict(**server.stats_extra()), "pid": os.getpid()})
     return 0
 

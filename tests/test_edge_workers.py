@@ -17,7 +17,7 @@ import pytest
 from waiting import until
 
 from edge_service.server import EdgeConfig
-from edge_service.supervisor import Supervisor, aggregate, available_cpus, bind_group
+from edge_service.supervisor import Liveness, Supervisor, aggregate, available_cpus, bind_group
 from uavedge.keys import load_key, load_keyring, write_fleet_secret, write_key, write_uav_key
 from uavedge.missions import by_name
 from uavedge.params import P_HOME
@@ -170,6 +170,99 @@ async def test_a_killed_worker_is_restarted_and_its_uav_flies_on_the_edge_again(
     assert stats["sessions_opened"] >= 1  # at least the new worker's (a killed one's last snapshot may be lost)
 
 
+# Issue 20, finding 8: a worker whose event loop stops beating is killed and restarted. (On main at b8ae20a a
+# SIGSTOPped worker kept its UAVs forever: the supervisor only restarted workers that exited.)
+@pytest.mark.slow
+async def test_a_stopped_worker_is_killed_and_restarted_and_its_uav_returns_to_the_edge(tmp_path):
+    pytest.importorskip("casadi")
+    from edge_service.steering import worker_for
+    from uav_agent.agent import AgentConfig
+    from uav_agent.client import run_agent
+    from uavedge.missions import Hover
+
+    key_file = write_key(tmp_path / "k.key")
+    key = load_key(key_file)
+    async with Edge("--key-file", str(key_file), "--workers", "2") as edge:
+        stop, cores = asyncio.Event(), []
+        cfg = AgentConfig(uav_id="uav1", mission=Hover(), duration=60.0, seed=1)
+        agent = asyncio.ensure_future(
+            run_agent(
+                cfg, key, ("127.0.0.1", edge.port), bind=("127.0.0.1", 0), install_signals=False, stop=stop,
+                on_core=cores.append,
+            )
+        )  # fmt: skip
+        await until(lambda: cores and cores[0].stats["commands_applied"] >= 40, 30, "40 commands applied")
+        core = cores[0]
+        hung = edge.ready["pids"][worker_for("uav1", 2)]  # the worker the UAV is steered to
+        other = next(p for p in edge.ready["pids"] if p != hung)
+        os.kill(hung, signal.SIGSTOP)
+        t_stop = time.monotonic()
+        try:
+            await until(lambda: hung not in _children(edge.proc.pid), 10, "the stopped worker killed")
+            await until(lambda: len(_children(edge.proc.pid)) == 2, 10, "its replacement")
+            t_restart = time.monotonic() - t_stop
+            applied = core.stats["commands_applied"]
+            await until(lambda: core.stats["edge_sessions"] == 2, 20, "the new worker's session")
+            t_session = time.monotonic() - t_stop
+            await until(
+                lambda: core.stats["edge_sessions"] == 2 and core.mode == "edge"
+                and core.stats["commands_applied"] >= applied + 5,
+                20, "the UAV back on the edge",
+            )  # fmt: skip
+            t_back = time.monotonic() - t_stop
+        finally:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(hung, signal.SIGCONT)
+        print(
+            f"worker killed and restarted {t_restart:.2f} s after its SIGSTOP; the new worker's session after "
+            f"{t_session:.2f} s, the UAV in edge mode again (after its switch's return dwell) after {t_back:.2f} s"
+        )
+        assert other in _children(edge.proc.pid)  # the other worker untouched
+        stop.set()
+        res = await asyncio.wait_for(agent, 10)
+        assert await edge.stop() == 0
+    [stats] = edge.events("stats")
+    assert t_restart <= 3.0 and t_back <= 5.0
+    assert stats["workers_killed_silent"] == 1 and stats["worker_restarts"] == 1 and stats["workers_lost"] == 1
+    assert res.core.stats["rejected_replay"] == 0
+
+
+@pytest.mark.slow
+async def test_a_long_solve_a_loaded_machine_and_a_stalled_supervisor_kill_no_worker(tmp_path):
+    """The beats come from the workers' event loops, and silence is counted on the supervisor's clock: an ipopt
+    build and cold start of 200 steps around keep-out zones (seconds, in a solver thread), two CPU hogs on the
+    (2-core) machine and the supervisor itself stopped for 3 s must not look like a hung worker. (With silence
+    counted as the plain time since the last beat, the stall alone had both workers killed.)"""
+    pytest.importorskip("casadi")
+    key_file = write_key(tmp_path / "k.key")
+    key = load_key(key_file)
+    hogs = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(2)]
+    args = ("--workers", "2", "--solver", "ipopt", "--horizon", "200", "--idle-timeout", "60")
+    try:
+        async with Edge("--key-file", str(key_file), *args) as edge:
+            p = await _probe(key, "uav-zones", edge.port)
+            t_hello = time.monotonic()
+            p.send("hello", {"mission": by_name("obstacles").spec()})
+            await asyncio.sleep(0.5)  # let the setup start: the supervisor stops while it runs
+            os.kill(edge.proc.pid, signal.SIGSTOP)
+            try:
+                await asyncio.sleep(3.0)  # what is tested is a stall of this length
+            finally:
+                os.kill(edge.proc.pid, signal.SIGCONT)
+            await p.expect("welcome")
+            setup_s = time.monotonic() - t_hello
+            await asyncio.sleep(1.0)  # the supervisor's checks after it woke
+            assert await edge.stop() == 0
+    finally:
+        for h in hogs:
+            h.kill()
+            h.wait()
+    [stats] = edge.events("stats")
+    print(f"setup (build and cold start) {setup_s:.1f} s; killed {stats['workers_killed_silent']}")
+    assert setup_s > 2.0  # longer than the liveness bound: a long job indeed
+    assert stats["workers_killed_silent"] == 0 and stats["worker_restarts"] == 0 and stats["workers_lost"] == 0
+
+
 @pytest.mark.slow
 async def test_per_uav_keys_end_to_end(tmp_path):
     """A fleet secret at the edge, a derived key per UAV: `uav fly` flies with its own key; a datagram sealed
@@ -229,6 +322,8 @@ def _serve(*args, tmp_path):
         (["--hello-rate", "0"], "--hello-rate"),
         (["--hello-burst", "0"], "--hello-burst"),
         (["--allow", "/nonexistent/allow.txt"], "--allow"),
+        (["--worker-timeout", "0.1"], "--worker-timeout"),
+        (["--worker-timeout", "nan"], "--worker-timeout"),
     ],
 )
 def test_new_flags_are_checked_by_name(tmp_path, args, flag):
@@ -252,6 +347,27 @@ async def test_a_worker_that_never_gets_ready_stops_the_edge_with_an_error(tmp_p
     sup = Supervisor(cfg, 2, str(write_key(tmp_path / "k")), python="/bin/false")
     stats = await asyncio.wait_for(sup.run(), TIMEOUT)
     assert "before it was ready" in stats["error"] and stats["worker_restarts"] == 0
+
+
+def test_liveness_counts_silence_on_the_supervisors_clock():
+    live = Liveness(timeout_s=2.0, check_s=0.25)  # binary fractions: the sums below are exact
+    assert live.check(0.0) == []
+    live.watch(0)
+    live.watch(1)
+    t = 0.0
+    for _ in range(8):  # 2.0 s: worker 0 beats, worker 1 is silent but not for more than its bound
+        t += 0.25
+        live.beat(0)
+        assert live.check(t) == []
+    t += 0.25
+    assert live.check(t) == [1] and 1 not in live.silent  # reported once
+    live.watch(1)  # its replacement, ready
+    t += 10.0  # the supervisor was not scheduled for 10 s: at most two check periods count
+    assert live.check(t) == [] and live.silent == {0: 1.0, 1: 0.5}
+    live.beat(1)
+    live.forget(0)
+    live.beat(0)  # a beat of a slot not watched (not ready yet, or gone) is ignored
+    assert live.silent == {1: 0.0}
 
 
 def test_the_socket_group_shares_an_ephemeral_port_and_sums_add_up():
