@@ -64,9 +64,26 @@ def serve_command(
         "the place of a session that never sent a state.",
     ),
     hello_rate: float = typer.Option(
-        2.0, "--hello-rate", help="Hellos per second per source address (token bucket; a UAV sends at most 1/s)."
+        2.0,
+        "--hello-rate",
+        help="Hellos per second per source address, IPv4 address or IPv6 /64, any port (token bucket; a UAV sends "
+        "at most 1/s).",
     ),
-    hello_burst: int = typer.Option(5, "--hello-burst", help="The token bucket's size (hellos at once)."),
+    hello_burst: int = typer.Option(
+        5, "--hello-burst", help="The token bucket's size (hellos at once; a fleet behind one NAT: its size)."
+    ),
+    hello_budget: float = typer.Option(
+        20.0,
+        "--hello-budget",
+        help="Hellos per second per process, on top of the per-address buckets (a flood from many addresses); "
+        "a hello whose uav_id has just sent states is not charged.",
+    ),
+    max_sessions_per_address: int = typer.Option(
+        0,
+        "--max-sessions-per-address",
+        help="Sessions per source address per process at most (0: half of --max-sessions; a fleet behind one "
+        "carrier NAT or relay address: raise it, up to --max-sessions).",
+    ),
     allow: str | None = typer.Option(
         None, "--allow", help="File of the uav_ids allowed a session, one per line ('#' comments); default: any."
     ),
@@ -138,6 +155,8 @@ def serve_command(
         hello_burst=hello_burst,
         allow=allowed,
         worker_timeout_s=worker_timeout,
+        hello_budget_hz=hello_budget,
+        max_sessions_per_address=max_sessions_per_address,
     )
     try:
         cfg.check()

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import heapq
 import itertools
+import math
 from collections import deque
 from dataclasses import dataclass, field
 from typing import Any
@@ -72,6 +73,8 @@ COUNTERS = (
     "hello_bad_mission",
     "hello_not_allowed",
     "hello_rate_limited",
+    "hello_over_budget",
+    "hello_rejected_address_cap",
     "hello_rejected_cap",
     "sessions_opened",
     "sessions_preempted",
@@ -129,16 +132,33 @@ class CoreConfig:
     max_state_age_s: float = 1.0
     send_plan: bool = True
     max_sessions: int = 32  # admission (edge_service.session.Admission): sessions at most
-    hello_rate_hz: float = 2.0  # hellos per second per source address, after a burst of
+    hello_rate_hz: float = 2.0  # hellos per second per source address (IPv4 address, IPv6 /64), after a burst of
     hello_burst: int = 5
     allow: frozenset[str] | None = None  # the uav_ids allowed a session (None: any)
+    hello_budget_hz: float = 20.0  # hellos per second for the process, on top of the per-address buckets
+    max_sessions_per_address: int = 0  # sessions per source address at most (0: half of max_sessions)
 
     def admission(self) -> AdmissionConfig:
-        return AdmissionConfig(self.max_sessions, self.hello_rate_hz, self.hello_burst, self.allow)
+        return AdmissionConfig(
+            self.max_sessions,
+            self.hello_rate_hz,
+            self.hello_burst,
+            self.allow,
+            hello_budget_hz=self.hello_budget_hz,
+            max_sessions_per_address=self.max_sessions_per_address,
+        )
 
     def check(self) -> None:
         """Raise :class:`ConfigError` naming the flag of a setting out of range (the settings added since the
         CLI's own checks; those move here as the CLI slims)."""
+        if not (math.isfinite(self.hello_budget_hz) and 0.1 <= self.hello_budget_hz <= 1e6):
+            raise ConfigError("--hello-budget", f"must be between 0.1 and 1e6 hellos/s, got {self.hello_budget_hz}")
+        if not 0 <= self.max_sessions_per_address <= self.max_sessions:
+            raise ConfigError(
+                "--max-sessions-per-address",
+                f"must be between 0 (half of --max-sessions) and --max-sessions ({self.max_sessions}), "
+                f"got {self.max_sessions_per_address}",
+            )
 
 
 class SolveTimes:
@@ -272,6 +292,8 @@ class EdgeCore:
     def _on_state(self, msg: Message, addr: Addr, now: float) -> None:
         self.stats.inc("states_rx")
         s = self.table.get(msg.uav_id)
+        if s is None or s.epoch != msg.epoch:  # a UAV flying without a session here (yet): its hello is not a flood's
+            self.admission.saw_state(msg.uav_id, now)
         if s is None:
             self.stats.inc("states_no_session")
             return
@@ -296,10 +318,11 @@ class EdgeCore:
             if s.ready:
                 return [self._seal(WELCOME, s.welcome_body(self.cfg.solver), s.uav_id, addr, now)]
             return []
-        room = self.admission.room(self.table, now) if decision == Hello.OPEN else None
-        if room == Admit.CAP:
-            self.stats.inc(Admit.CAP.value)
-            self.errors.append(f"hello from {msg.uav_id} ({addr}): {len(self.table)} sessions, the cap")
+        room = self.admission.room(self.table, msg, addr, now) if decision == Hello.OPEN else None
+        if isinstance(room, Admit):
+            self.stats.inc(room.value)
+            what = "its address's share" if room == Admit.ADDRESS_CAP else "the cap"
+            self.errors.append(f"hello from {msg.uav_id} ({addr}): {len(self.table)} sessions, {what}")
             return []
         try:
             s = self.table.open(msg, addr, now)
@@ -431,6 +454,8 @@ class EdgeCore:
             "replay_tombstones": replay.tombstones,
             "replay_evicted": replay.evicted,
             "hello_sources": len(self.admission.rate),
+            "hello_budget_hz": self.cfg.hello_budget_hz,
+            "max_sessions_per_address": self.admission.cfg.per_address_cap,
         }
         if len(self.solve_ms):
             arr = self.solve_ms.values()

@@ -8,16 +8,34 @@ Hello handling: a hello whose epoch is newer than the session's replaces the ses
 with the same epoch is a repeat (the UAV resends hello every second until welcomed) and is answered with
 another welcome; an older epoch is ignored.
 
-Admission (:class:`Admission`), before any of that, so that one key holder cannot starve the fleet: an optional
-allow-list of uav_ids; a token bucket of hellos per source address (a UAV says hello once a second at most, a
-flood from one source gets its burst and no more); and a cap on sessions, at which a new session may only take
-the place of the oldest one that never sent a state (a hello nobody followed up: a flood's), never of a UAV
-that is flying.
+Admission (:class:`Admission`), before any of that, so that one key holder cannot starve the fleet, in this order:
+
+1. an optional allow-list of uav_ids;
+2. a token bucket of hellos per **source address** (:func:`source_of`: an IPv4 address, an IPv6 /64; never the
+   port, which any sender picks at will): a UAV says hello once a second at most, a flood from one address gets
+   its burst and no more, whatever ports it uses;
+3. a **budget of hellos per second** for the whole process, on top (a flood from many addresses), which a hello
+   skips if its uav_id sent states just before it (:meth:`Admission.saw_state`: a UAV sends states from its first
+   step, before and with its hello; a flood of hellos does not);
+4. a cap on sessions per source address, and the cap on sessions: at either, a new session may only take the
+   place of the oldest session (of that address, or of any) that never sent a state (a hello nobody followed
+   up: a flood's): one at least ``preempt_after_s`` old, or any such session if the newcomer itself sends states
+   and the other's uav_id never did. A UAV that is flying (one that sent a state) is never evicted.
+
+A per-address cap and a carrier NAT: behind a carrier-grade NAT (or a relay, or a compose network's gateway) many
+real UAVs share one address, so the per-address limits are theirs together. The defaults keep them for a small
+NATed fleet and still stop one address from taking every place: a burst of 5 hellos then 2 a second per
+address, and at most half of a process's sessions per address (``max_sessions_per_address`` 0). A fleet behind
+one NAT address raises both (``edge serve --hello-burst``, ``--max-sessions-per-address``, up to
+``--max-sessions``); an edge on the operator's network, where each UAV has its own address, can lower the cap to
+1 or 2. With a fleet secret a key speaks for one uav_id only, so one stolen key holds one session whatever the
+caps.
 """
 
 from __future__ import annotations
 
-from collections import OrderedDict
+import ipaddress
+from collections import Counter, OrderedDict
 from dataclasses import dataclass, field
 from enum import StrEnum
 
@@ -91,6 +109,7 @@ class Session:
     rate_hz: float
     estimator: Estimator
     controller: Controller | None = None
+    source: str = ""  # the source address its hello came from (source_of), for the per-address cap
     created: float = 0.0
     last_seen: float = 0.0
     ready: bool = False  # cold start done, welcome sent
@@ -193,6 +212,7 @@ class SessionTable:
         self.estimator_method = estimator_method
         self.lookahead_s = lookahead_s
         self.sessions: dict[str, Session] = {}
+        self.per_source: Counter[str] = Counter()  # sessions by the source address of their hello
 
     def __len__(self) -> int:
         return len(self.sessions)
@@ -218,6 +238,7 @@ class SessionTable:
         old = self.sessions.get(msg.uav_id)
         if old is not None:
             old.closed = True
+            self._uncount(old)
         s = Session(
             msg.uav_id,
             msg.epoch,
@@ -227,15 +248,23 @@ class SessionTable:
             Estimator(self.params, self.estimator_method, self.lookahead_s),
             created=now,
             last_seen=now,
+            source=source_of(addr),
         )
         self.sessions[msg.uav_id] = s
+        self.per_source[s.source] += 1
         return s
 
     def close(self, uav_id: str) -> Session | None:
         s = self.sessions.pop(uav_id, None)
         if s is not None:
             s.closed = True
+            self._uncount(s)
         return s
+
+    def _uncount(self, s: Session) -> None:
+        self.per_source[s.source] -= 1
+        if self.per_source[s.source] <= 0:
+            del self.per_source[s.source]
 
     def expired(self, now: float, idle_timeout_s: float) -> list[str]:
         return [k for k, s in self.sessions.items() if s.expired(now, idle_timeout_s)]
@@ -247,29 +276,65 @@ class Admit(StrEnum):
     OK = "ok"
     NOT_ALLOWED = "hello_not_allowed"  # its uav_id is not on the allow-list
     RATE_LIMITED = "hello_rate_limited"  # its source address said hello too often
+    BUDGET = "hello_over_budget"  # the process's hellos per second were spent (a flood from many addresses)
+    ADDRESS_CAP = "hello_rejected_address_cap"  # its source address holds its share of sessions, all flying
     CAP = "hello_rejected_cap"  # the table is full of sessions that all sent states
 
 
+def source_of(addr: Addr) -> str:
+    """The source a hello limit counts: the IPv4 address (also mapped into IPv6), or the IPv6 address's /64 (one
+    subscriber's prefix, within which a host picks addresses at will). Never the port."""
+    host = addr[0] if isinstance(addr, tuple) else addr
+    try:
+        ip = ipaddress.ip_address(str(host).split("%", 1)[0])
+    except ValueError:
+        return str(host)
+    if isinstance(ip, ipaddress.IPv6Address):
+        if ip.ipv4_mapped is not None:
+            return str(ip.ipv4_mapped)
+        return str(ipaddress.IPv6Network((int(ip) >> 64 << 64, 64)))
+    return str(ip)
+
+
 class HelloRateLimit:
-    """A token bucket of hellos per source address (sans-IO): ``burst`` at once, then ``rate_hz`` per second. At
-    most ``max_sources`` buckets (least recently used dropped: such a source starts again with a full bucket)."""
+    """A token bucket of hellos per source address (:func:`source_of`; sans-IO): ``burst`` at once, then
+    ``rate_hz`` per second. At most ``max_sources`` buckets (least recently used dropped: such a source starts
+    again with a full bucket)."""
 
     def __init__(self, rate_hz: float, burst: int, max_sources: int = 4096) -> None:
         self.rate_hz, self.burst, self.max_sources = float(rate_hz), max(1, int(burst)), max(1, max_sources)
-        self._buckets: OrderedDict[object, tuple[float, float]] = OrderedDict()  # source -> (tokens, at)
+        self._buckets: OrderedDict[str, tuple[float, float]] = OrderedDict()  # source -> (tokens, at)
 
     def __len__(self) -> int:
         return len(self._buckets)
 
-    def allow(self, addr: Addr, now: float) -> bool:
-        key = tuple(addr[:2]) if isinstance(addr, tuple) else addr
-        tokens, at = self._buckets.pop(key, (float(self.burst), now))
+    def allow(self, source: str, now: float) -> bool:
+        tokens, at = self._buckets.pop(source, (float(self.burst), now))
         tokens = min(float(self.burst), tokens + max(0.0, now - at) * self.rate_hz)
         ok = tokens >= 1.0
-        self._buckets[key] = (tokens - 1.0 if ok else tokens, now)
+        self._buckets[source] = (tokens - 1.0 if ok else tokens, now)
         if len(self._buckets) > self.max_sources:
             self._buckets.popitem(last=False)
         return ok
+
+
+class TokenBucket:
+    """One token bucket (sans-IO): ``rate_hz`` tokens a second, at most ``burst`` held (full at the start)."""
+
+    def __init__(self, rate_hz: float, burst: float) -> None:
+        self.rate_hz, self.burst = float(rate_hz), max(1.0, float(burst))
+        self.tokens = self.burst
+        self._at: float | None = None
+
+    def take(self, now: float) -> bool:
+        """Take a token at ``now``, if there is one."""
+        if self._at is not None:
+            self.tokens = min(self.burst, self.tokens + max(0.0, now - self._at) * self.rate_hz)
+        self._at = now
+        if self.tokens >= 1.0:
+            self.tokens -= 1.0
+            return True
+        return False
 
 
 @dataclass(frozen=True)
@@ -280,6 +345,14 @@ class AdmissionConfig:
     allow: frozenset[str] | None = None  # None: every uav_id
     preempt_after_s: float = 1.0  # a session this old without a state may give its place to a new one (a UAV
     # sends states at the sensor rate from its first step, so a real one has sent 50 by then)
+    hello_budget_hz: float = 20.0  # hellos per second for the process (burst: as many), after the per-address ones
+    max_sessions_per_address: int = 0  # 0: half of max_sessions (at least 1)
+    flying_memory_s: float = 2.0  # a uav_id that sent a state this recently is flying (for its hello)
+    max_flying: int = 4096  # uav_ids remembered as flying without a session (least recently heard dropped)
+
+    @property
+    def per_address_cap(self) -> int:
+        return self.max_sessions_per_address or max(1, self.max_sessions // 2)
 
 
 class Admission:
@@ -288,21 +361,57 @@ class Admission:
     def __init__(self, cfg: AdmissionConfig) -> None:
         self.cfg = cfg
         self.rate = HelloRateLimit(cfg.hello_rate_hz, cfg.hello_burst)
+        self.budget = TokenBucket(cfg.hello_budget_hz, cfg.hello_budget_hz)
+        self._flying: OrderedDict[str, float] = OrderedDict()  # uav_id -> when it last sent a state, no session
+
+    def saw_state(self, uav_id: str, now: float) -> None:
+        """An authenticated state of ``uav_id`` that no current session took (none yet, or of another epoch)."""
+        self._flying.pop(uav_id, None)
+        self._flying[uav_id] = now
+        if len(self._flying) > self.cfg.max_flying:
+            self._flying.popitem(last=False)
+
+    def flying(self, uav_id: str, now: float) -> bool:
+        """Whether ``uav_id`` sent a state (that no session took) within ``flying_memory_s``."""
+        t = self._flying.get(uav_id)
+        return t is not None and now - t <= self.cfg.flying_memory_s
 
     def screen(self, msg: Message, addr: Addr, now: float) -> Admit:
-        """Before the hello is classified: the allow-list, then the source's rate."""
+        """Before the hello is classified: the allow-list, the source address's rate, the process's budget."""
         if self.cfg.allow is not None and msg.uav_id not in self.cfg.allow:
             return Admit.NOT_ALLOWED
-        if not self.rate.allow(addr, now):
+        if not self.rate.allow(source_of(addr), now):
             return Admit.RATE_LIMITED
+        if not self.budget.take(now) and not self.flying(msg.uav_id, now):
+            return Admit.BUDGET
         return Admit.OK
 
-    def room(self, table: SessionTable, now: float) -> Session | Admit | None:
-        """Room for a new session: None (there is), the session to pre-empt for it, or :attr:`Admit.CAP`."""
+    def room(self, table: SessionTable, msg: Message, addr: Addr, now: float) -> Session | Admit | None:
+        """Room for a new session: None (there is), the session to pre-empt for it, or why not
+        (:attr:`Admit.ADDRESS_CAP`, :attr:`Admit.CAP`)."""
+        newcomer_flies = self.flying(msg.uav_id, now)
+        source = source_of(addr)
+        if table.per_source[source] >= self.cfg.per_address_cap:
+            mine = [s for s in table.sessions.values() if s.source == source]
+            victim = self._victim(mine, newcomer_flies, now)
+            if victim is None:
+                return Admit.ADDRESS_CAP
+            return victim
         if len(table) < self.cfg.max_sessions:
             return None
-        idle = [s for s in table.sessions.values() if s.state is None and now - s.created >= self.cfg.preempt_after_s]
-        return min(idle, key=lambda s: s.created) if idle else Admit.CAP
+        victim = self._victim(list(table.sessions.values()), newcomer_flies, now)
+        return victim if victim is not None else Admit.CAP
+
+    def _victim(self, sessions: list[Session], newcomer_flies: bool, now: float) -> Session | None:
+        """The oldest session that may give way: it never sent a state and is ``preempt_after_s`` old, or (for a
+        newcomer that sends states) it never sent a state and its uav_id has not either."""
+        idle = [
+            s
+            for s in sessions
+            if s.state is None
+            and (now - s.created >= self.cfg.preempt_after_s or (newcomer_flies and not self.flying(s.uav_id, now)))
+        ]
+        return min(idle, key=lambda s: s.created) if idle else None
 
 
 def cold_start_state(mission: Mission) -> Vec:
@@ -325,5 +434,7 @@ __all__ = [
     "SkipReason",
     "SolveJob",
     "TickSkipped",
+    "TokenBucket",
     "cold_start_state",
+    "source_of",
 ]

@@ -283,6 +283,8 @@ def _edge_argv(
     exe = str(Path(sys.executable).with_name("uavedge"))
     argv = [exe, "edge", "serve", "--bind", "127.0.0.1:0", "--key-file", str(key_file), "--solver", solver]
     argv += ["--horizon", str(horizon), "--workers", str(workers), "--max-sessions", str(max_sessions)]
+    # the bench's fleet shares one loopback address, as a fleet behind one carrier NAT does: its per-address limits
+    argv += ["--hello-burst", str(max_sessions), "--max-sessions-per-address", str(max_sessions)]
     return argv + (["--threads", str(threads)] if threads is not None else [])
 
 

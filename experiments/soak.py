@@ -227,6 +227,7 @@ async def soak(
     try:
         edge_argv = _uavedge() + ["edge", "serve", "--bind", "127.0.0.1:0", "--key-file", str(key)]
         edge_argv += ["--workers", str(workers), "--max-sessions", str(uavs + 8)]
+        edge_argv += ["--hello-burst", str(uavs + 8), "--max-sessions-per-address", str(uavs + 8)]  # one relay address
         kids["edge"] = await Child.start("edge", edge_argv, out / "edge.log")
         ready = await kids["edge"].wait_event("ready", READY_TIMEOUT_S)
         edge_port = int(ready["bind"].rsplit(":", 1)[1])

@@ -7,7 +7,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from edge_service.control import Solution, hover_solution
-from edge_service.core import CoreConfig, EdgeCore, SetupJob, SolveJob
+from edge_service.core import ConfigError, CoreConfig, EdgeCore, SetupJob, SolveJob
 from edge_service.session import SkipReason
 from uavedge.missions import by_name
 from uavedge.params import CRAZYFLIE, P_HOME
@@ -234,7 +234,7 @@ def test_only_allowed_ids_get_a_session():
 
 
 def test_the_cap_refuses_and_only_sessions_that_never_sent_a_state_give_way():
-    core = EdgeCore(KEY, CoreConfig(max_sessions=2, rate_hz=20.0), now=0.0)
+    core = EdgeCore(KEY, CoreConfig(max_sessions=2, max_sessions_per_address=2, rate_hz=20.0), now=0.0)
     flying, idle = uav("flying"), uav("idle")
     welcomed(core, flying)
     welcomed(core, idle)
@@ -294,14 +294,101 @@ def test_forged_and_old_version_datagrams_are_counted_and_leave_the_key_cache_al
     assert core.stats["accepted"] == 1 and core.stats["rejected_malformed"] == 0 and len(ring) == 1
 
 
-def test_a_flood_from_many_sources_fills_the_cap_and_a_real_uav_gets_in_at_its_next_hello():
-    core = EdgeCore(KEY, CoreConfig(max_sessions=32, rate_hz=20.0), now=0.0)
-    for i in range(3000):  # 300 source addresses, 10 hellos each, within 0.3 s
+def hello_accounting(st):
+    """Every hello has one fate."""
+    fates = ("hello_not_allowed", "hello_rate_limited", "hello_over_budget", "hello_rejected_address_cap",
+             "hello_rejected_cap", "hello_bad_mission", "hello_ignored", "hello_repeat", "sessions_opened",
+             "sessions_replaced")  # fmt: skip
+    return sum(st[k] for k in fates) == st["hello_rx"]
+
+
+def flying_hello(core, u, addr, now):
+    """What a UAV sends at its first step: a state, then its hello."""
+    core.on_datagram(u.seal("state", state_body(now), now), addr, now)
+    core.on_datagram(u.seal("hello", HOVER, now), addr, now)
+
+
+# Issue 20, finding 5: admission per source address, not per (host, port); a budget per second on top; a cap per
+# address. (On main at b8ae20a a flood that changed its source port got a fresh bucket on every port.)
+def test_a_flood_that_changes_its_source_port_gets_one_address_burst():
+    core = EdgeCore(KEY, CoreConfig(hello_rate_hz=2.0, hello_burst=5, max_sessions=100), now=0.0)
+    for i in range(3000):  # one address, a fresh port for every hello, within 0.3 s
         t = i * 1e-4
-        core.on_datagram(uav(f"flood-{i}").seal("hello", HOVER, t), (f"10.1.{i % 300 // 250}.{i % 250}", 9), t)
-    assert len(core.table) == 32 and core.stats["hello_rejected_cap"] + core.stats["hello_rate_limited"] == 2968
-    real, addr = uav("real"), ("10.9.9.9", 4000)
-    core.on_datagram(real.seal("hello", HOVER, 0.3), addr, 0.3)
-    assert core.table.get("real") is None  # the flood's sessions are too young to give way yet ...
-    core.on_datagram(real.seal("hello", HOVER, 1.3), addr, 1.3)  # ... its next hello, a second later
-    assert core.table.get("real") is not None and len(core.table) == 32 and core.stats["sessions_preempted"] == 1
+        core.on_datagram(uav(f"flood-{i}").seal("hello", HOVER, t), ("10.0.0.7", 10000 + i), t)
+    assert core.stats["sessions_opened"] == 5 and core.stats["hello_rate_limited"] == 2995
+    assert len(core.admission.rate) == 1 and hello_accounting(core.stats)
+
+
+def test_ipv6_sources_are_their_64_and_mapped_ipv4_is_ipv4():
+    from edge_service.session import source_of
+
+    assert source_of(("2001:db8:1:2::1", 5, 0, 0)) == source_of(("2001:db8:1:2:ffff::9", 6, 0, 0))
+    assert source_of(("2001:db8:1:2::1", 5, 0, 0)) == "2001:db8:1:2::/64"
+    assert source_of(("2001:db8:1:3::1", 5, 0, 0)) != source_of(("2001:db8:1:2::1", 5, 0, 0))
+    assert source_of(("fe80::1%eth0", 5, 0, 2)) == "fe80::/64"
+    assert source_of(("::ffff:10.0.0.7", 5, 0, 0)) == source_of(("10.0.0.7", 9)) == "10.0.0.7"
+    core = EdgeCore(KEY, CoreConfig(hello_burst=5, max_sessions=100), now=0.0)
+    for i in range(20):  # twenty addresses of one /64: one bucket
+        core.on_datagram(uav(f"v6-{i}").seal("hello", HOVER, 0.0), (f"2001:db8:1:2::{i + 1:x}", 4000, 0, 0), 0.0)
+    assert core.stats["sessions_opened"] == 5 and core.stats["hello_rate_limited"] == 15
+
+
+def test_a_flood_from_many_addresses_meets_the_budget_and_a_flying_uav_still_gets_in_at_once():
+    core = EdgeCore(KEY, CoreConfig(max_sessions=32, hello_budget_hz=20.0, rate_hz=20.0), now=0.0)
+    for i in range(3000):  # 3,000 addresses, one hello each, within 0.3 s
+        t = i * 1e-4
+        core.on_datagram(uav(f"flood-{i}").seal("hello", HOVER, t), (f"10.1.{i // 250}.{i % 250}", 9), t)
+    st = core.stats
+    assert st["hello_rate_limited"] == 0 and st["sessions_opened"] == 25  # 20 at once, then 20/s for 0.2999 s
+    assert st["hello_over_budget"] == 3000 - 25 and len(core.table) == 25 and hello_accounting(st)
+    core.on_datagram(uav("hello-only").seal("hello", HOVER, 0.3), ("10.9.9.8", 4000), 0.3)
+    assert core.table.get("hello-only") is None and st["hello_over_budget"] == 2976  # the budget is spent ...
+    flying_hello(core, uav("real"), ("10.9.9.9", 4000), 0.3)
+    assert core.table.get("real") is not None and st["hello_over_budget"] == 2976  # ... but not for a flying UAV
+    assert hello_accounting(st)
+
+
+def test_a_full_table_of_young_flood_sessions_gives_way_to_a_flying_uav_and_a_flying_uav_to_nobody():
+    core = EdgeCore(KEY, CoreConfig(max_sessions=32, hello_budget_hz=1e6, rate_hz=20.0), now=0.0)
+    for i in range(3000):  # a budget this big does not stop the flood: the cap does
+        t = i * 1e-4
+        core.on_datagram(uav(f"flood-{i}").seal("hello", HOVER, t), (f"10.1.{i // 250}.{i % 250}", 9), t)
+    assert len(core.table) == 32 and core.stats["hello_rejected_cap"] == 2968
+    core.on_datagram(uav("hello-only").seal("hello", HOVER, 0.3), ("10.9.9.8", 4000), 0.3)
+    assert core.table.get("hello-only") is None  # the flood's sessions are too young to give way to a hello ...
+    fliers = [uav(f"fly-{k}") for k in range(32)]
+    for k, f in enumerate(fliers):  # ... but each gives way to a UAV that sends states
+        flying_hello(core, f, (f"10.7.0.{k}", 1), 0.31)
+    assert all(core.table.get(f.uav_id) is not None for f in fliers) and core.stats["sessions_preempted"] == 32
+    flying_hello(core, uav("late"), ("10.9.9.10", 4000), 0.32)  # none of those, though none sent a state since
+    assert core.table.get("late") is None and core.stats["hello_rejected_cap"] == 2970 and hello_accounting(core.stats)
+
+
+def test_sessions_per_address_are_capped_and_an_address_only_preempts_its_own():
+    core = EdgeCore(KEY, CoreConfig(max_sessions=8, max_sessions_per_address=3, hello_burst=50), now=0.0)
+    nat, u = "192.0.2.1", {f"nat-{i}": uav(f"nat-{i}") for i in range(10)}
+    for i in range(5):  # five UAVs behind one NAT address, each its own port: three places
+        core.on_datagram(u[f"nat-{i}"].seal("hello", HOVER, 0.0), (nat, 1000 + i), 0.0)
+    assert len(core.table) == 3 and core.stats["hello_rejected_address_cap"] == 2
+    assert core.table.per_source[nat] == 3 and core.stats_extra()["max_sessions_per_address"] == 3
+    core.on_datagram(uav("elsewhere").seal("hello", HOVER, 0.0), ("198.51.100.7", 1), 0.0)
+    assert core.table.get("elsewhere") is not None  # other addresses are not held back
+    core.on_datagram(u["nat-0"].seal("state", state_body(0.1), 0.1), (nat, 1000), 0.1)  # nat-0 flies
+    core.on_datagram(u["nat-8"].seal("hello", HOVER, 2.0), (nat, 1008), 2.0)  # a second on: the oldest idle one
+    assert core.table.get("nat-8") is not None and core.table.get("nat-1") is None and core.table.get("nat-0")
+    assert core.stats["sessions_preempted"] == 1 and core.table.get("elsewhere") is not None  # never another's
+    for i in (0, 2, 8):
+        core.on_datagram(u[f"nat-{i}"].seal("state", state_body(2.1), 2.1), (nat, 1000 + i), 2.1)
+    core.on_datagram(u["nat-9"].seal("hello", HOVER, 4.0), (nat, 1009), 4.0)
+    assert core.table.get("nat-9") is None and core.stats["hello_rejected_address_cap"] == 3  # all three fly
+    assert core.table.per_source[nat] == 3 and hello_accounting(core.stats)
+    core.on_datagram(u["nat-2"].seal("bye", {}, 4.1), (nat, 1002), 4.1)
+    assert core.table.per_source[nat] == 2
+    default = EdgeCore(KEY, CoreConfig(max_sessions=32), now=0.0)
+    assert default.admission.cfg.per_address_cap == 16  # 0: half of the table
+    with pytest.raises(ConfigError) as e:
+        CoreConfig(max_sessions=4, max_sessions_per_address=5).check()
+    assert e.value.flag == "--max-sessions-per-address"
+    with pytest.raises(ConfigError) as e:
+        CoreConfig(hello_budget_hz=0.0).check()
+    assert e.value.flag == "--hello-budget"

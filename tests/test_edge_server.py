@@ -56,9 +56,10 @@ def state():
     return {"x": pack_state([*P_HOME, 0, 0, 0, 0, 0]), "t_capture": time.time(), "t_mission": 0.0, "offset": 0.0}
 
 
-async def probe(port, uav_id="uav-1"):
+async def probe(port, uav_id="uav-1", host="127.0.0.1"):
+    """A UAV's socket, from ``host`` (a loopback address of its own, as each UAV has its own address)."""
     _, p = await asyncio.get_running_loop().create_datagram_endpoint(
-        lambda: Probe(uav_id), remote_addr=("127.0.0.1", port)
+        lambda: Probe(uav_id), local_addr=(host, 0), remote_addr=("127.0.0.1", port)
     )
     return p
 
@@ -185,7 +186,7 @@ async def test_sessions_share_one_nmpc_build_and_its_lock_keeps_concurrent_solve
     async with Running(EdgeConfig(port=0, horizon=20, threads=4)) as r:
         await r.server.warm_up()
         builds = dict(srv._BUILDS)
-        probes = [await probe(r.port, f"uav-{i}") for i in range(6)]
+        probes = [await probe(r.port, f"uav-{i}", f"127.0.0.{10 + i}") for i in range(6)]
         for p in probes:
             p.send("hello", hello())
         for p in probes:

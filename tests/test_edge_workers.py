@@ -91,9 +91,10 @@ class Probe(asyncio.DatagramProtocol):
         return await asyncio.wait_for(get(), TIMEOUT)
 
 
-async def _probe(key, uav_id, port):
+async def _probe(key, uav_id, port, host="127.0.0.1"):
+    """A UAV's socket, from ``host`` (a loopback address of its own, as each UAV has its own address)."""
     _, p = await asyncio.get_running_loop().create_datagram_endpoint(
-        lambda: Probe(key, uav_id), remote_addr=("127.0.0.1", port)
+        lambda: Probe(key, uav_id), local_addr=(host, 0), remote_addr=("127.0.0.1", port)
     )
     return p
 
@@ -112,7 +113,7 @@ async def test_two_workers_one_port_one_ready_and_one_stats_line(tmp_path):
     async with Edge("--key-file", str(key_file), "--workers", "2", "--horizon", "20") as edge:
         assert edge.ready["workers"] == 2 and len(set(edge.ready["pids"])) == 2
         assert _children(edge.proc.pid) == sorted(edge.ready["pids"])
-        probes = [await _probe(key, f"uav-{i:02d}", edge.port) for i in range(24)]  # 24 source addresses
+        probes = [await _probe(key, f"uav-{i:02d}", edge.port, f"127.0.0.{10 + i}") for i in range(24)]  # 24 UAVs
         for p in probes:
             p.send("hello", {"mission": by_name("hover").spec()})
         for p in probes:
@@ -323,6 +324,9 @@ def _serve(*args, tmp_path):
         (["--hello-burst", "0"], "--hello-burst"),
         (["--allow", "/nonexistent/allow.txt"], "--allow"),
         (["--worker-timeout", "0.1"], "--worker-timeout"),
+        (["--hello-budget", "0"], "--hello-budget"),
+        (["--max-sessions-per-address", "33"], "--max-sessions-per-address"),
+        (["--max-sessions-per-address", "-1"], "--max-sessions-per-address"),
         (["--worker-timeout", "nan"], "--worker-timeout"),
     ],
 )
