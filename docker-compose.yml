@@ -39,13 +39,17 @@ x-alive: &alive
   retries: 3
 
 services:
-  # One-shot: a fresh key for this run, into the shared volume (and no state left from an earlier run).
+  # One-shot: a fresh key for this run, into the shared volume, given to the services' user (uid 10001, the
+  # images' USER) with mode 0400, and the shared volume and this run's folder handed to that user (and no
+  # state left from an earlier run). The only service that runs as root, and it has no network; every other
+  # runs as the images' user (the tc sidecars with NET_ADMIN, through tc's file capability).
   keygen:
     <<: *uav-image
     command: ["/opt/uavedge/docker/keygen.sh"]
+    user: "0:0"
     network_mode: none
-    volumes:
-      - shared:/shared
+    environment: *run-env
+    volumes: *run-volumes
 
   edge:
     image: ${UAVEDGE_IMAGE_PREFIX:-uavedge}-edge:${UAVEDGE_TAG:-latest}

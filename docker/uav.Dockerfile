@@ -23,7 +23,17 @@ FROM ${BASE}
 LABEL org.uavedge.image=uav
 RUN command -v tc >/dev/null 2>&1 || { apt-get update && apt-get install -y --no-install-recommends iproute2 \
     && rm -rf /var/lib/apt/lists/*; }
+# The services run as uavedge, uid/gid 10001, as the edge's do. The tc sidecars too: tc carries the file
+# capability cap_net_admin (what `setcap cap_net_admin+ep` writes: the security.capability xattr, revision 2,
+# effective), which a process gets only where the container's bounding set has NET_ADMIN (cap_add in compose).
+RUN groupadd --system --gid 10001 uavedge \
+ && useradd --system --uid 10001 --gid 10001 --no-create-home --home-dir /nonexistent --shell /usr/sbin/nologin \
+        uavedge \
+ && mkdir -p /shared /runs && chown 10001:10001 /shared /runs \
+ && python3 -c "import os, shutil, struct; os.setxattr(os.path.realpath(shutil.which('tc')), \
+        'security.capability', struct.pack('<5I', 0x02000001, 1 << 12, 0, 0, 0))"
 COPY --from=build /opt/uavedge /opt/uavedge
 COPY docker/*.sh docker/*.py /opt/uavedge/docker/
-ENV PATH=/opt/uavedge/bin:$PATH PYTHONUNBUFFERED=1 PYTHONDONTWRITEBYTECODE=1
+ENV PATH=/opt/uavedge/bin:$PATH PYTHONUNBUFFERED=1 PYTHONDONTWRITEBYTECODE=1 HOME=/tmp
+USER 10001:10001
 CMD ["uavedge", "--help"]

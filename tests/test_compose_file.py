@@ -176,6 +176,87 @@ def test_images_come_from_the_repo_dockerfiles_and_uav_side_has_no_casadi():
     assert "uavedge[edge]" in (DOCKER / "edge.Dockerfile").read_text()
 
 
+# Issue 20, finding 9: the images run as a non-root user, the uid Kubernetes forces; compose gives it the key
+# (mode 0400). (On main at b8ae20a the images had no USER: every container ran as root.)
+SERVICE_UID = 10001
+
+
+def _final_stage(dockerfile: Path) -> str:
+    text = dockerfile.read_text().replace("\\\n", " ")
+    return text[text.rindex("\nFROM ") :]
+
+
+def test_the_images_run_as_the_uid_kubernetes_forces():
+    deployment = _load(ROOT / "deploy" / "k8s" / "base" / "edge" / "deployment.yaml")
+    pod = deployment["spec"]["template"]["spec"]["securityContext"]
+    assert (pod["runAsUser"], pod["runAsGroup"]) == (SERVICE_UID, SERVICE_UID)
+    for df in ("edge", "uav"):
+        final = _final_stage(DOCKER / f"{df}.Dockerfile")
+        users = re.findall(r"^USER\s+(\S+)\s*$", final, re.M)
+        assert users == [f"{SERVICE_UID}:{SERVICE_UID}"], f"{df}: USER {users} (numeric, so runAsNonRoot can check it)"
+        assert re.search(rf"groupadd .*--gid {SERVICE_UID} uavedge", final), df
+        assert re.search(rf"useradd .*--uid {SERVICE_UID} --gid {SERVICE_UID} .*uavedge", final), df
+        assert re.search(rf"chown {SERVICE_UID}:{SERVICE_UID} /shared /runs", final), df
+        after = final[final.index("USER ") :]
+        assert not re.search(r"^RUN ", after, re.M), f"{df}: nothing runs as root after USER"
+
+
+def test_the_tc_sidecars_get_net_admin_from_tc_s_file_capability():
+    """A non-root tc needs CAP_NET_ADMIN: the uav image writes the xattr `setcap cap_net_admin+ep` would."""
+    final = _final_stage(DOCKER / "uav.Dockerfile")
+    m = re.search(r"os\.setxattr\(os\.path\.realpath\(shutil\.which\('tc'\)\),\s*'security\.capability',\s*"
+                  r"struct\.pack\('<5I', (0x[0-9a-f]+), 1 << (\d+), 0, 0, 0\)\)", final)  # fmt: skip
+    assert m, "uav.Dockerfile sets no file capability on tc"
+    vfs_cap_revision_2, vfs_cap_flags_effective, cap_net_admin = 0x02000000, 0x000001, 12  # linux/capability.h
+    assert int(m.group(1), 16) == vfs_cap_revision_2 | vfs_cap_flags_effective and int(m.group(2)) == cap_net_admin
+    for mode, files in MODES.items():
+        for name, svc in _active(_config(*files)).items():
+            if name.startswith("netem-"):
+                assert svc.get("cap_add") == ["NET_ADMIN"] and "user" not in svc, (mode, name)
+
+
+@pytest.mark.parametrize("mode", MODES)
+def test_only_the_keygen_one_shot_runs_as_root_and_it_has_no_network(mode):
+    for name, svc in _config(*MODES[mode])["services"].items():
+        if name == "keygen":
+            assert svc["user"] == "0:0" and svc["network_mode"] == "none" and not svc.get("cap_add"), mode
+            assert svc["command"] == [IN_IMAGE + "keygen.sh"]
+        else:
+            assert "user" not in svc, f"{mode}: {name} overrides the images' user"
+
+
+def test_keygen_gives_the_key_to_the_services_user_with_mode_0400(tmp_path):
+    """docker/keygen.sh as compose runs it (as root: the key and the run folder handed to the user), or, where
+    the test is not root, as the user itself (the key, mode 0400); twice, as a second `compose up` does."""
+    import pwd
+
+    as_root = os.geteuid() == 0
+    user = pwd.getpwnam("nobody") if as_root else pwd.getpwuid(os.geteuid())
+    env = {
+        **os.environ,
+        "PATH": f"{Path(sys.executable).parent}:{os.environ['PATH']}",
+        "SHARED": str(tmp_path / "shared"),
+        "RUNS_DIR": str(tmp_path / "runs"),
+        "PROFILE": "nominal",
+        "UAVEDGE_USER": user.pw_name,
+    }
+    env.pop("RUN", None)
+    (tmp_path / "shared" / "running").mkdir(parents=True)  # an earlier run's state
+    keys_seen = []
+    for _ in range(2):
+        res = subprocess.run(["bash", str(DOCKER / "keygen.sh")], env=env, capture_output=True, text=True, timeout=60)
+        assert res.returncode == 0, res.stderr
+        key = tmp_path / "shared" / "uav.key"
+        st = key.stat()
+        assert stat.S_IMODE(st.st_mode) == 0o400 and st.st_uid == user.pw_uid, res.stderr
+        keys_seen.append(key.read_text())
+        assert not (tmp_path / "shared" / "running").exists()
+        run_dir = tmp_path / "runs" / "compose-nominal"
+        if as_root:
+            assert (tmp_path / "shared").stat().st_uid == user.pw_uid and run_dir.stat().st_uid == user.pw_uid
+    assert keys_seen[0] != keys_seen[1]  # a fresh key every run
+
+
 def test_every_helper_the_compose_files_name_is_in_docker():
     named = set()
     for p in COMPOSE_FILES:
