@@ -22,8 +22,8 @@ FROM ${BASE}
 LABEL org.uavedge.image=edge
 # The service runs as uavedge, uid/gid 10001 (what deploy/k8s forces; numeric in USER, so that Kubernetes'
 # runAsNonRoot can check it). It writes nothing but the shared volume and the runs folder that compose hands it.
-RUN groupadd --system --gid 10001 uavedge \
- && useradd --system --uid 10001 --gid 10001 --no-create-home --home-dir /nonexistent --shell /usr/sbin/nologin \
+RUN groupadd --gid 10001 uavedge \
+ && useradd --uid 10001 --gid 10001 --no-create-home --home-dir /nonexistent --shell /usr/sbin/nologin \
         uavedge \
  && mkdir -p /shared /runs && chown 10001:10001 /shared /runs
 COPY --from=build /opt/uavedge /opt/uavedge

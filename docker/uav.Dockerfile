@@ -26,8 +26,8 @@ RUN command -v tc >/dev/null 2>&1 || { apt-get update && apt-get install -y --no
 # The services run as uavedge, uid/gid 10001, as the edge's do. The tc sidecars too: tc carries the file
 # capability cap_net_admin (what `setcap cap_net_admin+ep` writes: the security.capability xattr, revision 2,
 # effective), which a process gets only where the container's bounding set has NET_ADMIN (cap_add in compose).
-RUN groupadd --system --gid 10001 uavedge \
- && useradd --system --uid 10001 --gid 10001 --no-create-home --home-dir /nonexistent --shell /usr/sbin/nologin \
+RUN groupadd --gid 10001 uavedge \
+ && useradd --uid 10001 --gid 10001 --no-create-home --home-dir /nonexistent --shell /usr/sbin/nologin \
         uavedge \
  && mkdir -p /shared /runs && chown 10001:10001 /shared /runs \
  && python3 -c "import os, shutil, struct; os.setxattr(os.path.realpath(shutil.which('tc')), \
