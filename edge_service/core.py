@@ -103,6 +103,8 @@ COUNTERS = (
     "no_l_u",
 )
 EPS = 1e-9  # a tick due at t fires at now >= t - EPS (float sums of periods)
+SETUPS_IN_FLIGHT = 2  # cold starts handed out at once; sessions whose UAV has not shown that it flies get one
+# of them at most, so a newcomer that flies never queues behind a hello flood's cold starts
 SKIP_COUNTERS = {
     SkipReason.BUSY: "ticks_skipped_busy",
     SkipReason.NO_STATE: "ticks_no_state",
@@ -242,6 +244,8 @@ class EdgeCore:
         self.skipped: deque[TickSkipped] = deque(maxlen=1000)  # the newest skipped ticks, for inspection
         self.errors: deque[str] = deque(maxlen=100)  # the newest rejected hellos and failures, for the log
         self._pending: list[Session] = []  # sessions waiting for their setup job
+        self._setting_up: list[Session] = []  # sessions whose setup job is out (at most SETUPS_IN_FLIGHT)
+        self._now = now  # the newest time given to the core (for next_wakeup, which takes none)
         self._ticks: list[_Tick] = []
         self._order = itertools.count()
         self._next_sweep: float | None = None
@@ -259,6 +263,7 @@ class EdgeCore:
         """One datagram from ``addr`` at ``now`` (edge clock); returns the replies. Never raises: a rejected
         datagram is counted by its reason."""
         self.stats.inc("datagrams_rx")
+        self._now = now
         try:
             msg = self.opener.open(data)
         except Rejected as rej:
@@ -349,7 +354,7 @@ class EdgeCore:
     # -- time -----------------------------------------------------------------------------------------
     def next_wakeup(self) -> float | None:
         """The earliest time at which :meth:`due` has something to do (``-inf``: now), or None."""
-        if self._pending:
+        if self._startable(self._now) is not None:
             return float("-inf")
         times = [t for t in (self._next_sweep, self._ticks[0].t if self._ticks else None) if t is not None]
         return min(times) if times else None
@@ -359,12 +364,12 @@ class EdgeCore:
         session at most once per call); expired sessions are closed. Skipped ticks are counted and kept in
         :attr:`skipped`."""
         jobs: list[Job] = []
+        self._now = now
         if self._next_sweep is not None and now + EPS >= self._next_sweep:
             self._next_sweep = now + self.sweep_period_s
             for uav_id in self.table.expired(now, self.cfg.idle_timeout_s):
                 self._close(uav_id, "sessions_expired")
-        pending, self._pending = self._pending, []
-        jobs.extend(SetupJob(s) for s in pending if not s.closed)
+        jobs.extend(SetupJob(s) for s in self._next_setups(now))
         fired: list[_Tick] = []
         while self._ticks and self._ticks[0].t <= now + EPS:
             entry = heapq.heappop(self._ticks)
@@ -390,6 +395,34 @@ class EdgeCore:
             heapq.heappush(self._ticks, _Tick(t_next, next(self._order), entry.session))
         return jobs
 
+    def _flies(self, s: Session, now: float) -> bool:
+        return s.state is not None or self.admission.flying(s.uav_id, now)
+
+    def _startable(self, now: float) -> Session | None:
+        """The session whose cold start may start now, if any: those whose UAV flies first, then the oldest; at
+        most SETUPS_IN_FLIGHT out at once, one of them at most for sessions that have not shown that they fly."""
+        if not self._pending or len(self._setting_up) >= SETUPS_IN_FLIGHT:
+            return None
+        live = [s for s in self._pending if not s.closed]
+        if not live:
+            return None
+        s = min(live, key=lambda s: (not self._flies(s, now), s.created))
+        idle = sum(1 for x in self._setting_up if not self._flies(x, now))
+        return s if self._flies(s, now) or idle < SETUPS_IN_FLIGHT - 1 else None
+
+    def _next_setups(self, now: float) -> list[Session]:
+        self._pending = [s for s in self._pending if not s.closed]
+        out: list[Session] = []
+        while (s := self._startable(now)) is not None:
+            self._pending.remove(s)
+            self._setting_up.append(s)
+            out.append(s)
+        return out
+
+    def _setup_done(self, s: Session) -> None:
+        if s in self._setting_up:
+            self._setting_up.remove(s)
+
     # -- job results ------------------------------------------------------------------------------------
     def _current(self, s: Session) -> bool:
         return not s.closed and self.table.get(s.uav_id) is s
@@ -397,6 +430,8 @@ class EdgeCore:
     def on_setup(self, job: SetupJob, controller: Controller, now: float) -> list[Send]:
         """A session's controller is built and cold-started: welcome it, start its ticks."""
         s = job.session
+        self._now = now
+        self._setup_done(s)
         if not self._current(s):
             return []
         s.controller = controller
@@ -429,6 +464,7 @@ class EdgeCore:
         s = job.session
         self.errors.append(f"session {s.uav_id}: {type(job).__name__} failed: {error}")
         if isinstance(job, SetupJob):
+            self._setup_done(s)
             if self._current(s):
                 self.table.close(s.uav_id)
         else:
@@ -454,6 +490,7 @@ class EdgeCore:
             "replay_tombstones": replay.tombstones,
             "replay_evicted": replay.evicted,
             "hello_sources": len(self.admission.rate),
+            "setups_waiting": len(self._pending),
             "hello_budget_hz": self.cfg.hello_budget_hz,
             "max_sessions_per_address": self.admission.cfg.per_address_cap,
         }

@@ -364,6 +364,26 @@ def test_a_full_table_of_young_flood_sessions_gives_way_to_a_flying_uav_and_a_fl
     assert core.table.get("late") is None and core.stats["hello_rejected_cap"] == 2970 and hello_accounting(core.stats)
 
 
+def test_a_flying_uav_s_cold_start_never_queues_behind_a_flood_s():
+    core = EdgeCore(KEY, CoreConfig(max_sessions=64, hello_budget_hz=1e6, rate_hz=20.0), now=0.0)
+    for i in range(30):  # thirty sessions nobody flies, waiting for their cold starts
+        core.on_datagram(uav(f"flood-{i}").seal("hello", HOVER, 0.0), (f"10.1.0.{i}", 9), 0.0)
+    first = core.due(0.0)
+    assert [j.session.uav_id for j in first] == ["flood-0"]  # one cold start out for them, no more
+    assert core.due(0.01) == [] and core.next_wakeup() != float("-inf")  # (the shell does not spin on them)
+    real = uav("real")
+    flying_hello(core, real, ("10.9.9.9", 4000), 0.02)
+    assert core.next_wakeup() == float("-inf")
+    [setup] = core.due(0.02)
+    assert setup.session.uav_id == "real"  # at once, ahead of 29 waiting: the other place is kept for it
+    controller, _ = setup.run(lambda period, zones: Stub())
+    assert [m.type for m in opened(core.on_setup(setup, controller, 0.05))] == ["welcome"]
+    assert core.stats_extra()["setups_waiting"] == 29
+    flood_setup = first[0]
+    core.on_setup(flood_setup, flood_setup.run(lambda period, zones: Stub())[0], 0.1)
+    assert [j.session.uav_id for j in core.due(0.1)] == ["flood-1"]  # the next, one at a time
+
+
 def test_sessions_per_address_are_capped_and_an_address_only_preempts_its_own():
     core = EdgeCore(KEY, CoreConfig(max_sessions=8, max_sessions_per_address=3, hello_burst=50), now=0.0)
     nat, u = "192.0.2.1", {f"nat-{i}": uav(f"nat-{i}") for i in range(10)}
