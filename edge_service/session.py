@@ -22,6 +22,9 @@ Admission (:class:`Admission`), before any of that, so that one key holder canno
    up: a flood's): one at least ``preempt_after_s`` old, or any such session if the newcomer itself sends states
    and the other's uav_id never did. A UAV that is flying (one that sent a state) is never evicted.
 
+The cold starts of the sessions admitted (:class:`edge_service.core.EdgeCore`) go to those whose UAV flies
+first, with one of the two handed out at once kept for them, so a real UAV never queues behind a flood's.
+
 A per-address cap and a carrier NAT: behind a carrier-grade NAT (or a relay, or a compose network's gateway) many
 real UAVs share one address, so the per-address limits are theirs together. The defaults keep them for a small
 NATed fleet and still stop one address from taking every place: a burst of 5 hellos then 2 a second per
