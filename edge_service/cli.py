@@ -59,6 +59,11 @@ def serve_command(
     threads: int = typer.Option(
         0, "--threads", help="Solver threads per process (0: 2, one per shared NMPC build: without and with zones)."
     ),
+    worker_timeout: float = typer.Option(
+        2.0,
+        "--worker-timeout",
+        help="With --workers > 1: a worker whose event loop has not beaten for this many s is killed and restarted.",
+    ),
     max_sessions: int = typer.Option(
         32,
         "--max-sessions",
@@ -66,9 +71,26 @@ def serve_command(
         "the place of a session that never sent a state.",
     ),
     hello_rate: float = typer.Option(
-        2.0, "--hello-rate", help="Hellos per second per source address (token bucket; a UAV sends at most 1/s)."
+        2.0,
+        "--hello-rate",
+        help="Hellos per second per source address, IPv4 address or IPv6 /64, any port (token bucket; a UAV sends "
+        "at most 1/s).",
     ),
-    hello_burst: int = typer.Option(5, "--hello-burst", help="The token bucket's size (hellos at once)."),
+    hello_burst: int = typer.Option(
+        5, "--hello-burst", help="The token bucket's size (hellos at once; a fleet behind one NAT: its size)."
+    ),
+    hello_budget: float = typer.Option(
+        20.0,
+        "--hello-budget",
+        help="Hellos per second per process, on top of the per-address buckets (a flood from many addresses); "
+        "a hello whose uav_id has just sent states is not charged.",
+    ),
+    max_sessions_per_address: int = typer.Option(
+        0,
+        "--max-sessions-per-address",
+        help="Sessions per source address per process at most (0: half of --max-sessions; a fleet behind one "
+        "carrier NAT or relay address: raise it, up to --max-sessions).",
+    ),
     allow: str | None = typer.Option(
         None, "--allow", help="File of the uav_ids allowed a session, one per line ('#' comments); default: any."
     ),
@@ -125,7 +147,7 @@ def serve_command(
 # ``edge serve``'s flags that describe the edge (its config); --bind, --key-file, --workers and --log-level place it
 CONFIG_PARAMS = frozenset(
     ("solver", "horizon", "rate", "idle_timeout", "threads", "max_sessions", "hello_rate", "hello_burst", "allow")
-    + ("estimator", "lookahead", "no_plan")
+    + ("estimator", "lookahead", "no_plan", "worker_timeout", "hello_budget", "max_sessions_per_address")
 )
 FLAGS = {  # a config field -> its flag
     "rate_hz": "--rate",
@@ -133,6 +155,8 @@ FLAGS = {  # a config field -> its flag
     "lookahead_s": "--lookahead",
     "send_plan": "--no-plan",
     "hello_rate_hz": "--hello-rate",
+    "hello_budget_hz": "--hello-budget",
+    "worker_timeout_s": "--worker-timeout",
     "host": "--bind",
     "port": "--bind",
 }
@@ -179,6 +203,9 @@ def edge_config(p: dict[str, Any], given: Collection[str] = ()) -> EdgeConfig:
             hello_rate_hz=p["hello_rate"],
             hello_burst=p["hello_burst"],
             allow=_allow_list(p["allow"]) if p["allow"] is not None else None,
+            worker_timeout_s=p["worker_timeout"],
+            hello_budget_hz=p["hello_budget"],
+            max_sessions_per_address=p["max_sessions_per_address"],
         )
     except ConfigError as exc:
         flags.fail(FLAGS.get(exc.field, "--" + exc.field.replace("_", "-")), exc.message)
@@ -223,7 +250,7 @@ def _serve(cfg: EdgeConfig, keyring: Keyring, n_workers: int, key_file: str | No
 
 def _allow_list(path: str) -> frozenset[str]:
     """The uav_ids of an --allow file: one per line, blank lines and '#' comments ignored."""
-    from uavedge.wire import MAX_UAV_ID_LEN
+    from uavedge.wire import MAX_UAV_ID_LEN, uav_id_problem
 
     try:
         text = Path(path).read_text(encoding="utf-8")
@@ -234,7 +261,7 @@ def _allow_list(path: str) -> frozenset[str]:
         line = raw.split("#", 1)[0].strip()
         if not line:
             continue
-        if len(line) > MAX_UAV_ID_LEN or any(c.isspace() for c in line):
-            flags.fail("--allow", f"{path}:{n}: not a uav_id (1-{MAX_UAV_ID_LEN} characters, no spaces): {line!r}")
+        if uav_id_problem(line) is not None or any(c.isspace() for c in line):
+            flags.fail("--allow", f"{path}:{n}: not a uav_id (1-{MAX_UAV_ID_LEN} bytes of UTF-8, no spaces): {line!r}")
         ids.add(line)
     return frozenset(ids)

@@ -54,7 +54,6 @@ from uavedge.wire import (
     COMMAND,
     HELLO,
     MAX_PLAN_ROWS,
-    MAX_UAV_ID_LEN,
     STATE,
     STATUS_FAILED,
     STATUS_OK,
@@ -67,6 +66,7 @@ from uavedge.wire import (
     Rejected,
     Sealer,
     epoch_at,
+    uav_id_problem,
 )
 
 COUNTERS = (
@@ -76,6 +76,8 @@ COUNTERS = (
     "hello_bad_mission",
     "hello_not_allowed",
     "hello_rate_limited",
+    "hello_over_budget",
+    "hello_rejected_address_cap",
     "hello_rejected_cap",
     "sessions_opened",
     "sessions_preempted",
@@ -104,6 +106,8 @@ COUNTERS = (
     "no_l_u",
 )
 EPS = 1e-9  # a tick due at t fires at now >= t - EPS (float sums of periods)
+SETUPS_IN_FLIGHT = 2  # cold starts handed out at once; sessions whose UAV has not shown that it flies get one
+# of them at most, so a newcomer that flies never queues behind a hello flood's cold starts
 SKIP_COUNTERS = {
     SkipReason.BUSY: "ticks_skipped_busy",
     SkipReason.NO_STATE: "ticks_no_state",
@@ -125,9 +129,11 @@ class CoreConfig:
     max_state_age_s: float = 1.0
     send_plan: bool = True
     max_sessions: int = 32  # admission (edge_service.session.Admission): sessions at most
-    hello_rate_hz: float = 2.0  # hellos per second per source address, after a burst of
+    hello_rate_hz: float = 2.0  # hellos per second per source address (IPv4 address, IPv6 /64), after a burst of
     hello_burst: int = 5
     allow: frozenset[str] | None = None  # the uav_ids allowed a session (None: any)
+    hello_budget_hz: float = 20.0  # hellos per second for the process, on top of the per-address buckets
+    max_sessions_per_address: int = 0  # sessions per source address at most (0: half of max_sessions)
 
     def __post_init__(self) -> None:
         """Each setting checked once (a ConfigError names the field; ``edge serve`` maps it to its flag)."""
@@ -141,12 +147,27 @@ class CoreConfig:
         check_range(self.max_sessions, "max_sessions", 1, 100_000)
         check_range(self.hello_rate_hz, "hello_rate_hz", 0.01, 10_000.0, "Hz")
         check_range(self.hello_burst, "hello_burst", 1, 100_000)
+        check_range(self.hello_budget_hz, "hello_budget_hz", 0.1, 1e6, "hellos/s")
+        if not 0 <= self.max_sessions_per_address <= self.max_sessions:
+            raise ConfigError(
+                "max_sessions_per_address",
+                f"must be between 0 (half of --max-sessions) and --max-sessions ({self.max_sessions}), "
+                f"got {self.max_sessions_per_address}",
+            )
         for uav_id in self.allow or ():
-            if not 0 < len(uav_id) <= MAX_UAV_ID_LEN or any(c.isspace() for c in uav_id):
-                raise ConfigError("allow", f"not a uav_id (1-{MAX_UAV_ID_LEN} characters, no spaces): {uav_id!r}")
+            problem = uav_id_problem(uav_id)
+            if problem is not None:
+                raise ConfigError("allow", f"{uav_id!r}: {problem}")
 
     def admission(self) -> AdmissionConfig:
-        return AdmissionConfig(self.max_sessions, self.hello_rate_hz, self.hello_burst, self.allow)
+        return AdmissionConfig(
+            self.max_sessions,
+            self.hello_rate_hz,
+            self.hello_burst,
+            self.allow,
+            hello_budget_hz=self.hello_budget_hz,
+            max_sessions_per_address=self.max_sessions_per_address,
+        )
 
 
 class SolveTimes:
@@ -230,6 +251,8 @@ class EdgeCore:
         self.skipped: deque[TickSkipped] = deque(maxlen=1000)  # the newest skipped ticks, for inspection
         self.errors: deque[str] = deque(maxlen=100)  # the newest rejected hellos and failures, for the log
         self._pending: list[Session] = []  # sessions waiting for their setup job
+        self._setting_up: list[Session] = []  # sessions whose setup job is out (at most SETUPS_IN_FLIGHT)
+        self._now = now  # the newest time given to the core (for next_wakeup, which takes none)
         self._ticks: list[_Tick] = []
         self._order = itertools.count()
         self._next_sweep: float | None = None
@@ -247,6 +270,7 @@ class EdgeCore:
         """One datagram from ``addr`` at ``now`` (edge clock); returns the replies. Never raises: a rejected
         datagram is counted by its reason."""
         self.stats.inc("datagrams_rx")
+        self._now = now
         try:
             msg = self.opener.open(data)
         except Rejected as rej:
@@ -280,6 +304,8 @@ class EdgeCore:
     def _on_state(self, msg: Message, addr: Addr, now: float) -> None:
         self.stats.inc("states_rx")
         s = self.table.get(msg.uav_id)
+        if s is None or s.epoch != msg.epoch:  # a UAV flying without a session here (yet): its hello is not a flood's
+            self.admission.saw_state(msg.uav_id, now)
         if s is None:
             self.stats.inc("states_no_session")
             return
@@ -304,10 +330,11 @@ class EdgeCore:
             if s.ready:
                 return [self._seal(WELCOME, s.welcome_body(self.cfg.solver), s.uav_id, addr, now)]
             return []
-        room = self.admission.room(self.table, now) if decision == Hello.OPEN else None
-        if room == Admit.CAP:
-            self.stats.inc(Admit.CAP.value)
-            self.errors.append(f"hello from {msg.uav_id} ({addr}): {len(self.table)} sessions, the cap")
+        room = self.admission.room(self.table, msg, addr, now) if decision == Hello.OPEN else None
+        if isinstance(room, Admit):
+            self.stats.inc(room.value)
+            what = "its address's share" if room == Admit.ADDRESS_CAP else "the cap"
+            self.errors.append(f"hello from {msg.uav_id} ({addr}): {len(self.table)} sessions, {what}")
             return []
         try:
             s = self.table.open(msg, addr, now)
@@ -334,7 +361,7 @@ class EdgeCore:
     # -- time -----------------------------------------------------------------------------------------
     def next_wakeup(self) -> float | None:
         """The earliest time at which :meth:`due` has something to do (``-inf``: now), or None."""
-        if self._pending:
+        if self._startable(self._now) is not None:
             return float("-inf")
         times = [t for t in (self._next_sweep, self._ticks[0].t if self._ticks else None) if t is not None]
         return min(times) if times else None
@@ -344,12 +371,12 @@ class EdgeCore:
         session at most once per call); expired sessions are closed. Skipped ticks are counted and kept in
         :attr:`skipped`."""
         jobs: list[Job] = []
+        self._now = now
         if self._next_sweep is not None and now + EPS >= self._next_sweep:
             self._next_sweep = now + self.sweep_period_s
             for uav_id in self.table.expired(now, self.cfg.idle_timeout_s):
                 self._close(uav_id, "sessions_expired")
-        pending, self._pending = self._pending, []
-        jobs.extend(SetupJob(s) for s in pending if not s.closed)
+        jobs.extend(SetupJob(s) for s in self._next_setups(now))
         fired: list[_Tick] = []
         while self._ticks and self._ticks[0].t <= now + EPS:
             entry = heapq.heappop(self._ticks)
@@ -375,6 +402,34 @@ class EdgeCore:
             heapq.heappush(self._ticks, _Tick(t_next, next(self._order), entry.session))
         return jobs
 
+    def _flies(self, s: Session, now: float) -> bool:
+        return s.state is not None or self.admission.flying(s.uav_id, now)
+
+    def _startable(self, now: float) -> Session | None:
+        """The session whose cold start may start now, if any: those whose UAV flies first, then the oldest; at
+        most SETUPS_IN_FLIGHT out at once, one of them at most for sessions that have not shown that they fly."""
+        if not self._pending or len(self._setting_up) >= SETUPS_IN_FLIGHT:
+            return None
+        live = [s for s in self._pending if not s.closed]
+        if not live:
+            return None
+        s = min(live, key=lambda s: (not self._flies(s, now), s.created))
+        idle = sum(1 for x in self._setting_up if not self._flies(x, now))
+        return s if self._flies(s, now) or idle < SETUPS_IN_FLIGHT - 1 else None
+
+    def _next_setups(self, now: float) -> list[Session]:
+        self._pending = [s for s in self._pending if not s.closed]
+        out: list[Session] = []
+        while (s := self._startable(now)) is not None:
+            self._pending.remove(s)
+            self._setting_up.append(s)
+            out.append(s)
+        return out
+
+    def _setup_done(self, s: Session) -> None:
+        if s in self._setting_up:
+            self._setting_up.remove(s)
+
     # -- job results ------------------------------------------------------------------------------------
     def _current(self, s: Session) -> bool:
         return not s.closed and self.table.get(s.uav_id) is s
@@ -382,6 +437,8 @@ class EdgeCore:
     def on_setup(self, job: SetupJob, controller: Controller, now: float) -> list[Send]:
         """A session's controller is built and cold-started: welcome it, start its ticks."""
         s = job.session
+        self._now = now
+        self._setup_done(s)
         if not self._current(s):
             return []
         s.controller = controller
@@ -414,6 +471,7 @@ class EdgeCore:
         s = job.session
         self.errors.append(f"session {s.uav_id}: {type(job).__name__} failed: {error}")
         if isinstance(job, SetupJob):
+            self._setup_done(s)
             if self._current(s):
                 self.table.close(s.uav_id)
         else:
@@ -439,6 +497,9 @@ class EdgeCore:
             "replay_tombstones": replay.tombstones,
             "replay_evicted": replay.evicted,
             "hello_sources": len(self.admission.rate),
+            "setups_waiting": len(self._pending),
+            "hello_budget_hz": self.cfg.hello_budget_hz,
+            "max_sessions_per_address": self.admission.cfg.per_address_cap,
         }
         if len(self.solve_ms):
             arr = self.solve_ms.values()

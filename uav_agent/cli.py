@@ -408,7 +408,7 @@ def fly(
         help="mavlink: sign every message with this MAVLink 2 secret and accept only signed ones (a key file of "
         "64 hex characters; `uavedge keygen PATH` writes one).",
     ),
-    uav_id: str = typer.Option("uav1", "--uav-id", help="This UAV's id (1-64 characters)."),
+    uav_id: str = typer.Option("uav1", "--uav-id", help="This UAV's id (1-64 bytes of UTF-8)."),
     start_at: float | None = typer.Option(
         None,
         "--start-at",

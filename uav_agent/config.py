@@ -26,7 +26,7 @@ from uavedge import configs
 from uavedge.configs import ConfigError, check_choice, check_positive, check_range
 from uavedge.missions import Circle, Mission
 from uavedge.params import CRAZYFLIE, MPC_DT_S, VehicleParams
-from uavedge.wire import MAX_UAV_ID_LEN
+from uavedge.wire import uav_id_problem
 
 KPI_SPEEDS = ("measured", "reference", "max")  # v of Eq. 8-9, see AgentCore._kpi_speed
 RATE_LIMITS_HZ = (1.0, 1000.0)  # sensor and control rates
@@ -79,8 +79,9 @@ class AgentConfig:
     def __post_init__(self) -> None:
         if isinstance(self.policy, str):  # a name: the policy with its default options
             self.policy = resolve_policy(self.policy)
-        if not 0 < len(self.uav_id) <= MAX_UAV_ID_LEN:
-            raise ConfigError("uav_id", f"must be 1 to {MAX_UAV_ID_LEN} characters")
+        problem = uav_id_problem(self.uav_id)
+        if problem is not None:
+            raise ConfigError("uav_id", problem)
         if self.fallback is not None:
             check_choice(self.fallback, "fallback", FALLBACKS)
         check_positive(self.duration, "duration")
