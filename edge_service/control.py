@@ -18,8 +18,12 @@ from uavedge.missions import KeepOut, Mission
 from uavedge.model import tilt_for
 from uavedge.params import CRAZYFLIE, KEEPOUT_MARGIN_M, MPC_DT_S, MPC_HORIZON, VehicleParams
 
-SOLVERS = ("rti", "ipopt")  # the NMPC's solver paths (edge_service.mpc): the real-time one and the reference
-FAST, REFERENCE = SOLVERS
+# The NMPC's solver paths (edge_service.mpc): the real-time one (compiled), the reference (ipopt), the real-time
+# iteration on CasADi's SX virtual machine (the baseline every speed figure is measured against), and the compiled
+# step with a primal-only warm start (the other QP path bench mpc measures side by side).
+SOLVERS = ("rti", "ipopt", "rti-sx", "rti-primal")
+FAST, REFERENCE, BASELINE, PRIMAL = SOLVERS
+RTI_SOLVERS = (FAST, BASELINE, PRIMAL)  # one Gauss-Newton SQP step per sample
 
 
 @dataclass(frozen=True)

@@ -14,7 +14,15 @@ Solver names (``SOLVERS``):
 * ``"rti"`` (the real-time path, default): SQP real-time iteration. One Gauss-Newton SQP step per sample
   (the cost is linear least squares, so its Hessian is exact and constant; the dynamics are linearised at the
   shifted previous solution), the QP solved by HPIPM (a Riccati-based interior point method for OCP-structured
-  QPs that ships with CasADi). A cold start iterates the same step to convergence.
+  QPs that ships with CasADi). A cold start iterates the same step to convergence. The whole step is compiled C
+  (:mod:`edge_service.codegen`: CasADi-generated QP data, HPIPM called directly with its workspace kept across
+  solves, warm-started from the shifted previous solution and its duals); where it cannot be compiled (no C
+  compiler and nothing cached) it falls back to the ``"rti-sx"`` path and says so (``backend`` = ``"sx"``).
+* ``"rti-sx"`` (the baseline): the same iteration with the QP data evaluated by CasADi's SX virtual machine and
+  the QP solved through CasADi's ``conic`` interface: the path before the compiled one, kept as the baseline of
+  every speed figure.
+* ``"rti-primal"``: the compiled step with a primal-only warm start (the QP path ``bench mpc`` measures beside
+  the default).
 * ``"ipopt"`` (the reference path): the full NLP solved to convergence by ipopt, warm-started from the
   shifted previous solution.
 
@@ -23,16 +31,23 @@ This module imports CasADi; only the edge service imports it (lazily, from ``ser
 
 from __future__ import annotations
 
+import logging
+from collections.abc import Callable
 from contextlib import AbstractContextManager, nullcontext
+from pathlib import Path
 from types import SimpleNamespace
 from typing import Any
 
 import casadi as ca
 import numpy as np
 
+from edge_service import codegen
 from edge_service.control import (
+    BASELINE,
     FAST,
+    PRIMAL,
     REFERENCE,
+    RTI_SOLVERS,
     SOLVERS,
     ControllerFactory,
     Refs,
@@ -60,6 +75,11 @@ from uavedge.params import (
 
 CASADI_OPS = SimpleNamespace(sin=ca.sin, cos=ca.cos, vertcat=ca.vertcat)
 NA = NX + NU  # augmented state x_aug = [x; u_prev]
+COMPILED, SX = "compiled", "sx"  # CompiledNmpc.backend: the compiled C step, or CasADi's SX virtual machine
+QP_TOL = 1e-5  # HPIPM's residual tolerances on both RTI paths (see CompiledNmpc._build_rti)
+QP_ITER_MAX = 50
+log = logging.getLogger("uavedge.edge")
+_FALLBACK_LOGGED: set[str] = set()
 
 
 class _Ocp:
@@ -207,6 +227,7 @@ class CompiledNmpc:
         weights: MpcWeights = DEFAULT_WEIGHTS,
         params: VehicleParams = CRAZYFLIE,
         zones: int = 0,
+        cache: Path | None = None,
     ) -> None:
         if solver not in SOLVERS:
             raise ValueError(f"--solver: unknown solver {solver!r}; choose one of {', '.join(SOLVERS)}")
@@ -215,10 +236,29 @@ class CompiledNmpc:
         self.solver, self.horizon, self.dt, self.params = solver, horizon, dt, params
         self.zones = zones
         self.ocp = _Ocp(horizon, dt, weights, params, zones)
-        if solver == "rti":
-            self._build_rti()
-        else:
+        self.backend = SX
+        self.fallback_reason: str | None = None  # why a compiled solver runs on the SX path
+        self.step: Any = None  # the compiled step (casadi.external), for backend == COMPILED
+        self.dual_warm = solver == FAST  # the compiled step also warm-starts HPIPM's duals
+        if solver in (FAST, PRIMAL):
+            try:
+                self.built: codegen.Built | None = codegen.build_rti(self.ocp, cache)
+                self.step = self.built.function
+                self.backend = COMPILED
+            except codegen.Unavailable as exc:
+                self.built = None
+                self.fallback_reason = str(exc)
+                if self.fallback_reason not in _FALLBACK_LOGGED:  # one line per process and reason
+                    _FALLBACK_LOGGED.add(self.fallback_reason)
+                    log.warning(
+                        "mpc backend sx: the compiled RTI step is not available (%s); solving on CasADi's SX "
+                        "virtual machine instead (slower)",
+                        exc,
+                    )
+        if solver not in RTI_SOLVERS:
             self._build_ipopt()
+        elif self.backend == SX:
+            self._build_rti()
 
     def controller(self, guard: AbstractContextManager[Any] | None = None, cold_iterations: int = 20) -> Controller:
         """A session's controller on this build: its own warm start, no build."""
@@ -246,13 +286,13 @@ class CompiledNmpc:
             # residual tolerances 1e-5 (the default's 1e-8 buys nothing a 20 Hz loop can use: the closed-loop
             # tracking is the same to 1 %, measured by bench mpc) save an interior-point iteration or two
             "hpipm": {
-                "iter_max": 50,
+                "iter_max": QP_ITER_MAX,
                 "mode": "speed_abs",
                 "warm_start": 1,
-                "res_g_max": 1e-5,
-                "res_b_max": 1e-5,
-                "res_d_max": 1e-5,
-                "res_m_max": 1e-5,
+                "res_g_max": QP_TOL,
+                "res_b_max": QP_TOL,
+                "res_d_max": QP_TOL,
+                "res_m_max": QP_TOL,
             },
         }
         self.qp = ca.conic("qp", "hpipm", {"h": H.sparsity(), "a": A.sparsity()}, opts)
@@ -304,11 +344,18 @@ class Controller:
         self._w: Vec | None = None
         self._lam_g: Vec | None = None
         self._lam_x: Vec | None = None
+        self._dual: Vec | None = None  # the compiled step's HPIPM duals, for its next warm start
+        self._call: _CompiledCall | None = None
+        self.backend = c.backend
+        # With a clock (the caller's, e.g. a benchmark's time.perf_counter), each solve records where its time went:
+        # ``last_split`` = (QP data ms, QP solve ms), summed over its SQP iterations. Without one nothing is timed.
+        self.profile_clock: Callable[[], float] | None = None
+        self.last_split: tuple[float, float] | None = None
 
     # -------------------------------------------------------------------------------------------
     def reset(self) -> None:
         """Forget the warm start (the next solve is a cold start)."""
-        self._w = self._lam_g = self._lam_x = None
+        self._w = self._lam_g = self._lam_x = self._dual = None
 
     @property
     def warm(self) -> bool:
@@ -327,15 +374,19 @@ class Controller:
         xa0 = np.concatenate([np.asarray(x0, float).ravel(), np.asarray(u_prev, float).ravel()])
         par = self.ocp.params(refs)
         cold = self._w is None
-        w = self.ocp.initial_guess(xa0, refs) if self._w is None else self.ocp.shift(self._w)
-        w[:NA] = xa0
-        lbw, ubw = self.ocp.bounds(xa0)
+        self.last_split = None
         w_out: Vec | None
         try:
-            if self.solver == "rti":
-                w_out, ok, iters = self._rti(w, par, lbw, ubw, self.cold_iterations if cold else 1)
+            if self.backend == COMPILED:
+                w_out, ok, iters = self._rti_compiled(xa0, par, refs)
             else:
-                w_out, ok, iters = self._ipopt(w, par, lbw, ubw, cold)
+                w = self.ocp.initial_guess(xa0, refs) if self._w is None else self.ocp.shift(self._w)
+                w[:NA] = xa0
+                lbw, ubw = self.ocp.bounds(xa0)
+                if self.solver in RTI_SOLVERS:
+                    w_out, ok, iters = self._rti(w, par, lbw, ubw, self.cold_iterations if cold else 1)
+                else:
+                    w_out, ok, iters = self._ipopt(w, par, lbw, ubw, cold)
         except Exception:  # a solver crash must not take the service down
             w_out, ok, iters = None, False, 0
         if not ok or w_out is None or not np.all(np.isfinite(w_out)):
@@ -348,12 +399,20 @@ class Controller:
     def _rti(self, w: Vec, par: Vec, lbw: Vec, ubw: Vec, iterations: int) -> tuple[Vec, bool, int]:
         ok = True
         c = self.compiled
+        clock = self.profile_clock
+        data_ms = qp_ms = 0.0
         for i in range(iterations):
+            t0 = clock() if clock else 0.0
             H, g, A, b_dm = c.qp_data(w, par)
             b = np.asarray(b_dm).ravel()
+            t1 = clock() if clock else 0.0
             # the dynamics' gaps are equalities; the keep-out rows are J w >= J w_bar - h(w_bar)
             uba = np.where(c.is_gap, b, np.inf)
             sol = c.qp(h=H, g=g, a=A, lba=b, uba=uba, lbx=lbw, ubx=ubw, x0=w)
+            if clock:
+                t2 = clock()
+                data_ms, qp_ms = data_ms + 1e3 * (t1 - t0), qp_ms + 1e3 * (t2 - t1)
+                self.last_split = (data_ms, qp_ms)
             ok = bool(c.qp.stats().get("success", False))  # memory 0's: the guard makes it this call's
             w_new = np.asarray(sol["x"]).ravel()
             if not ok:
@@ -363,6 +422,54 @@ class Controller:
             if iterations > 1 and step < 1e-7:
                 return w, True, i + 1
         return w, ok, iterations
+
+    def _rti_compiled(self, xa0: Vec, par: Vec, refs: Refs) -> tuple[Vec | None, bool, int]:
+        """The compiled step (:mod:`edge_service.codegen`): a warm start shifts the previous solution in C and
+        (``rti``) starts HPIPM from the previous duals too; a cold start iterates from the initial guess."""
+        call = self._call
+        if call is None:
+            call = self._call = _CompiledCall(self.compiled.step)
+        cold = self._w is None
+        call.x0[:] = xa0
+        call.par[:] = par
+        dual_warm = self.compiled.dual_warm
+        if cold:
+            call.w[:] = self.ocp.initial_guess(xa0, refs)
+            iterations, shift, mode = self.cold_iterations, 0.0, 0.0
+        else:
+            assert self._w is not None
+            call.w[:] = self._w
+            iterations, shift = 1, 1.0
+            mode = 2.0 if dual_warm and self._dual is not None else 0.0
+            if mode:
+                assert self._dual is not None
+                call.dual_in[:] = self._dual
+        profile = 1.0 if self.profile_clock else 0.0
+        data_ms = qp_ms = 0.0
+        done = 0
+        for i in range(iterations):
+            call.cfg[:] = (QP_TOL, QP_ITER_MAX, profile, mode, shift)
+            if call() != 0:
+                return None, False, i + 1
+            done = i + 1
+            if profile:
+                data_ms, qp_ms = data_ms + call.info[3], qp_ms + call.info[4]
+                self.last_split = (data_ms, qp_ms)
+            if call.info[0] != 0:  # HPIPM's status: 0 is success (as the sx path's conic reports it)
+                return None, False, done
+            if iterations > 1:
+                if shift == 0.0:
+                    call.w[:NA] = xa0
+                step = float(np.max(np.abs(call.w_out - call.w)))
+                call.w[:] = call.w_out
+                shift = 0.0
+                if dual_warm:
+                    call.dual_in[:] = call.dual_out
+                    mode = 1.0  # the same problem, linearised anew: its duals as they are
+                if step < 1e-7:
+                    break
+        self._dual = call.dual_out.copy() if dual_warm else None
+        return call.w_out.copy(), True, done
 
     def _ipopt(self, w: Vec, par: Vec, lbw: Vec, ubw: Vec, cold: bool) -> tuple[Vec, bool, int]:
         args: dict[str, Any] = {"x0": w, "p": par, "lbx": lbw, "ubx": ubw, "lbg": self.ocp.lbg, "ubg": self.ocp.ubg}
@@ -375,6 +482,29 @@ class Controller:
         self._lam_g = np.asarray(sol["lam_g"]).ravel()
         self._lam_x = np.asarray(sol["lam_x"]).ravel()
         return np.asarray(sol["x"]).ravel(), ok, int(st.get("iter_count", 0))
+
+
+class _CompiledCall:
+    """One controller's handle on the compiled step: its own CasADi memory (so its own HPIPM workspace; calls on
+    two handles are independent) and the arrays the step reads and writes, bound once through CasADi's
+    ``FunctionBuffer`` (a call converts nothing: about 4 us of overhead instead of about 300 us)."""
+
+    def __init__(self, step: Any) -> None:
+        def vec(i: int, out: bool = False) -> Vec:
+            sp = step.sparsity_out(i) if out else step.sparsity_in(i)
+            return np.zeros(sp.numel())
+
+        self.w, self.x0, self.par, self.cfg, self.dual_in = (vec(i) for i in range(5))
+        self.w_out, self.info, self.dual_out = (vec(i, out=True) for i in range(3))
+        self._buf, self._trigger = step.buffer()
+        for i, a in enumerate((self.w, self.x0, self.par, self.cfg, self.dual_in)):
+            self._buf.set_arg(i, a.data)
+        for i, a in enumerate((self.w_out, self.info, self.dual_out)):
+            self._buf.set_res(i, a.data)
+
+    def __call__(self) -> int:
+        self._trigger()
+        return int(self._buf.ret())
 
 
 def shared_factory(solver: str = FAST, horizon: int = MPC_HORIZON) -> ControllerFactory:
@@ -393,10 +523,14 @@ def shared_factory(solver: str = FAST, horizon: int = MPC_HORIZON) -> Controller
 
 
 __all__ = [
+    "BASELINE",
     "CASADI_OPS",
+    "COMPILED",
     "FAST",
+    "PRIMAL",
     "REFERENCE",
     "SOLVERS",
+    "SX",
     "CompiledNmpc",
     "Controller",
     "Refs",
