@@ -24,8 +24,9 @@ app = typer.Typer(
 )
 
 SOLVER_HELP = (
-    "NMPC solver: 'rti' (real-time path: one Gauss-Newton SQP iteration per sample, QP by HPIPM) "
-    "or 'ipopt' (reference: full NLP solve)."
+    "NMPC solver: 'rti' (real-time path: one Gauss-Newton SQP iteration per sample as compiled C, QP by HPIPM; "
+    "without a C compiler or cache it runs as 'rti-sx' and says so), 'rti-sx' (the same on CasADi's SX virtual "
+    "machine and conic interface), 'rti-primal' (compiled, primal-only warm start) or 'ipopt' (reference: full NLP)."
 )
 
 

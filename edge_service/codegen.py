@@ -315,7 +315,8 @@ def build_rti(ocp: Any, cache: Path | None = None, libdir: Path | None = None) -
         layout = Path(tmp) / "layout.h"
         layout.write_text(gen.layout)
         h = hashlib.sha256()
-        for part in (src.read_text(), gen.layout, GLUE.read_text(), " ".join(CFLAGS), ca.CasadiMeta.version(), str(run_libdir)):
+        version = ca.CasadiMeta.version()
+        for part in (src.read_text(), gen.layout, GLUE.read_text(), " ".join(CFLAGS), version, str(run_libdir)):
             h.update(part.encode())
             h.update(b"\0")
         key = h.hexdigest()[:24]

@@ -71,6 +71,16 @@ def shared_build(solver: str, horizon: int, zones: int) -> tuple[Any, threading.
         return found
 
 
+def mpc_backend(solver: str, horizon: int) -> str | None:
+    """How this process's NMPC builds for (solver, horizon) solve: "compiled" (the compiled C step), "sx" (CasADi's
+    SX virtual machine: the rti-sx or ipopt path, or the fallback where no compiler was found), both joined by "+"
+    if the builds differ; None before any build (or with a test's stub factory)."""
+    with _BUILD_LOCK:
+        found = {getattr(b, "backend", None) for (s, h, _), (b, _) in _BUILDS.items() if (s, h) == (solver, horizon)}
+    found.discard(None)
+    return "+".join(sorted(str(b) for b in found)) or None
+
+
 def default_controller_factory(cfg: EdgeConfig, period_s: float, zones: int) -> Controller:
     """A session's NMPC on the shared build: its own warm start, no build."""
     compiled, lock = shared_build(cfg.solver, cfg.horizon, zones)
@@ -169,6 +179,9 @@ class EdgeServer(asyncio.DatagramProtocol):
         out = self.core.stats_extra()
         out["cpu_s"] = round(time.process_time() - self._cpu0, 3)
         out["threads"] = self._pool._max_workers
+        backend = mpc_backend(self.cfg.solver, self.cfg.horizon) if self.factory is default_controller_factory else None
+        if backend is not None:
+            out["mpc_backend"] = backend
         if self._cpu_first is not None and self.stats["commands_tx"] > self._cpu_first[1]:
             # process CPU time (all threads: decoding, estimator, references, solves) per command sent, since the
             # newest session was welcomed (so cold starts are left out); the window's CPU and commands too, so a

@@ -47,11 +47,18 @@ DEADLINE_TARGET = 0.01  # < 1% missed deadlines
 # bench mpc
 # --------------------------------------------------------------------------------------------------
 def closed_loop(
-    controller: Controller, mission: Mission, duration: float, x0: ArrayLike | None = None, sim_step: float = 0.005
+    controller: Controller,
+    mission: Mission,
+    duration: float,
+    x0: ArrayLike | None = None,
+    sim_step: float = 0.005,
+    profile: bool = False,
 ) -> dict[str, Any]:
     """Fly ``mission`` for ``duration`` s with ``controller`` and no network (plant: :func:`uavedge.model.integrate`,
-    exactly the model), one solve per dt, each timed here. Returns times, states, references, solve times (ms) and
-    whether each solve was usable; used by ``bench mpc`` and the tests."""
+    exactly the model), one solve per dt, each timed here (wall clock, and the thread's CPU time). Returns times,
+    states, references, solve times (ms) and whether each solve was usable; used by ``bench mpc`` and the tests.
+    ``profile``: hand the controller this clock so that it splits each solve into QP data and QP solve (``split_ms``,
+    N x 2; NaN where it could not)."""
     from edge_service.control import horizon_refs
     from uavedge.model import hover_state, integrate
 
@@ -60,13 +67,20 @@ def closed_loop(
     x = np.array(x0, float) if x0 is not None else hover_state(mission.reference(0.0).p)
     u_prev = np.array(p.u_hover)
     n = round(duration / dt)
-    ts, xs, refs_p, solve_ms, oks = [], [], [], [], []
+    if profile:
+        controller.profile_clock = time.perf_counter  # type: ignore[attr-defined]
+    ts, xs, refs_p, solve_ms, cpu_ms, split, oks = [], [], [], [], [], [], []
     for i in range(n):
         t = i * dt
         refs = horizon_refs(mission, t, controller.horizon, dt, p)
-        t0 = time.perf_counter()
+        c0, t0 = time.thread_time(), time.perf_counter()
         sol = controller.solve(x, u_prev, refs)
-        solve_ms.append((time.perf_counter() - t0) * 1e3)
+        t1, c1 = time.perf_counter(), time.thread_time()
+        solve_ms.append((t1 - t0) * 1e3)
+        cpu_ms.append((c1 - c0) * 1e3)
+        if profile:
+            got = getattr(controller, "last_split", None)
+            split.append(got if got is not None else (np.nan, np.nan))
         u = sol.u if sol.ok else u_prev
         ts.append(t)
         xs.append(x.copy())
@@ -74,11 +88,15 @@ def closed_loop(
         oks.append(sol.ok)
         x = integrate(x, u, dt, sim_step, p)
         u_prev = u
+    if profile:
+        controller.profile_clock = None  # type: ignore[attr-defined]
     return {
         "t": np.array(ts),
         "x": np.array(xs),
         "ref": np.array(refs_p),
         "solve_ms": np.array(solve_ms),
+        "cpu_ms": np.array(cpu_ms),
+        "split_ms": np.array(split) if profile else None,
         "ok": np.array(oks),
     }
 
@@ -94,7 +112,12 @@ BENCH_SECONDS = {"circle": 30.0, "figure8": 30.0, "obstacles": 55.0}  # obstacle
 
 
 def bench_mpc(solvers: list[str], horizon: int, seconds: float | None, mission_name: str = "circle") -> dict[str, Any]:
-    from edge_service.control import FAST, REFERENCE
+    """Each solver flies the same closed loop, one after the other in this process. Per solver: wall-clock solve
+    times (median, p99, max) and the thread's CPU time per solve (less disturbed by other load on the machine),
+    where the time goes (QP data, QP solve, the rest: Python around them), tracking RMSE, keep-out depth, and the
+    backend that ran (``compiled`` or ``sx``). Then the p99 ratios of every solver against ``rti-sx`` (the baseline)
+    and ``ipopt`` (the reference), and the RMSE differences against ipopt's, all from this one run."""
+    from edge_service.control import BASELINE, FAST, REFERENCE
     from edge_service.mpc import Controller as Nmpc
     from uavedge.missions import keepout_depth, load_mission
 
@@ -104,6 +127,7 @@ def bench_mpc(solvers: list[str], horizon: int, seconds: float | None, mission_n
         "solvers": {},
         "fast": FAST,
         "reference": REFERENCE,
+        "baseline": BASELINE,
         "horizon": horizon,
         "seconds": seconds,
         "mission": mission_name,
@@ -111,50 +135,95 @@ def bench_mpc(solvers: list[str], horizon: int, seconds: float | None, mission_n
         "cpus": os.cpu_count(),
         "load_avg": list(os.getloadavg()),
     }
+
+    def ms(v: np.ndarray, q: float) -> float | None:
+        v = v[np.isfinite(v)]
+        return round(float(np.percentile(v, q)), 4) if len(v) else None
+
     for name in solvers:
         c = Nmpc(name, horizon=horizon, zones=1 if mission.zones else 0)
-        run = closed_loop(c, mission, seconds)
+        run = closed_loop(c, mission, seconds, profile=True)
         t = run["solve_ms"][1:]
+        cpu = run["cpu_ms"][1:]
+        split = run["split_ms"][1:]
         depth = keepout_depth(mission.zones, run["x"][:, :3])
-        out["solvers"][name] = {
+        entry: dict[str, Any] = {
+            "backend": c.backend,
             "keepout_max_depth_m": round(max(0.0, float(depth.max())), 4) if mission.zones else None,
             "median_ms": round(float(np.median(t)), 3),
             "p99_ms": round(float(np.percentile(t, 99)), 3),
             "max_ms": round(float(t.max()), 3),
+            "cpu_median_ms": round(float(np.median(cpu)), 3),
+            "cpu_p99_ms": round(float(np.percentile(cpu, 99)), 3),
             "rmse_m": round(tracking_rmse(run, mission.lead_in_s), 6),
             "cold_ms": round(float(run["solve_ms"][0]), 3),
             "solves": len(t),
             "failed": int((~run["ok"]).sum()),
             "overrun": int((t > MPC_DT_S * 1e3).sum()),
         }
+        if name != REFERENCE:  # where an RTI step's time goes (wall clock, per solve): median and p99 of each part
+            other = t - split[:, 0] - split[:, 1]
+            entry["split_ms"] = {
+                "qp_data": {"median": ms(split[:, 0], 50), "p99": ms(split[:, 0], 99)},
+                "qp_solve": {"median": ms(split[:, 1], 50), "p99": ms(split[:, 1], 99)},
+                "other": {"median": ms(other, 50), "p99": ms(other, 99)},
+            }
+        out["solvers"][name] = entry
     s = out["solvers"]
     if FAST in s and REFERENCE in s:
         out["p99_speedup"] = round(s[REFERENCE]["p99_ms"] / max(s[FAST]["p99_ms"], 1e-9), 2)
         ref = max(s[REFERENCE]["rmse_m"], 1e-12)
         out["rmse_rel_diff"] = round(abs(s[FAST]["rmse_m"] - s[REFERENCE]["rmse_m"]) / ref, 4)
+    for name, e in s.items():  # ratios of this run's p99s (wall and CPU): < 1 is faster than the other path
+        for other in (BASELINE, REFERENCE):
+            if other in s and other != name:
+                e[f"p99_ratio_vs_{other}"] = round(e["p99_ms"] / max(s[other]["p99_ms"], 1e-9), 3)
+                e[f"cpu_p99_ratio_vs_{other}"] = round(e["cpu_p99_ms"] / max(s[other]["cpu_p99_ms"], 1e-9), 3)
+        if REFERENCE in s and name != REFERENCE:
+            e["rmse_rel_diff_vs_ipopt"] = round(
+                abs(e["rmse_m"] - s[REFERENCE]["rmse_m"]) / max(s[REFERENCE]["rmse_m"], 1e-12), 4
+            )
     return out
 
 
 def format_mpc(r: dict) -> str:
     lines = [
         f"closed-loop {r['mission']}, N = {r['horizon']}, {r['seconds']:.0f} s, load avg {r['load_avg'][0]:.2f} "
-        f"on {r['cpus']} CPUs (times exclude the cold start)",
-        f"{'solver':<8} {'median ms':>10} {'p99 ms':>8} {'max ms':>8} {'cold ms':>8} {'RMSE m':>10} "
-        f"{'overrun':>8} {'failed':>7}",
+        f"on {r['cpus']} CPUs (times exclude the cold start; CPU = the solving thread's CPU time)",
+        f"{'solver':<11} {'backend':<9} {'median ms':>10} {'p99 ms':>8} {'max ms':>8} {'CPU p50':>8} {'CPU p99':>8} "
+        f"{'cold ms':>8} {'RMSE m':>10} {'overrun':>8} {'failed':>7}",
     ]
     for name, s in r["solvers"].items():
         lines.append(
-            f"{name:<8} {s['median_ms']:>10.3f} {s['p99_ms']:>8.3f} {s['max_ms']:>8.3f} "
+            f"{name:<11} {s.get('backend', '-'):<9} {s['median_ms']:>10.3f} {s['p99_ms']:>8.3f} {s['max_ms']:>8.3f} "
+            f"{s.get('cpu_median_ms', 0):>8.3f} {s.get('cpu_p99_ms', 0):>8.3f} "
             f"{s['cold_ms']:>8.2f} {s['rmse_m']:>10.6f} {s['overrun']:>8d} {s['failed']:>7d}"
         )
+    split = {n: s["split_ms"] for n, s in r["solvers"].items() if s.get("split_ms")}
+    if split:
+        lines.append("where a solve's time goes (median / p99 ms): QP data, QP solve, the rest (Python around them)")
+        for name, sp in split.items():
+
+            def f(part: dict) -> str:
+                med, p99 = part["median"], part["p99"]
+                return "-" if med is None else f"{med:.3f} / {p99:.3f}"
+
+            lines.append(f"  {name:<11} {f(sp['qp_data']):>17} {f(sp['qp_solve']):>17} {f(sp['other']):>17}")
     for name, sv in r["solvers"].items():
         if sv.get("keepout_max_depth_m") is not None:
             lines.append(f"{name}: deepest keep-out penetration {sv['keepout_max_depth_m']:.4f} m ({r['zones']} zones)")
-    if "p99_speedup" in r:
-        lines.append(
-            f"p99 speed-up {r['fast']} vs {r['reference']}: {r['p99_speedup']}x; "
-            f"RMSE difference {100 * r['rmse_rel_diff']:.2f}%"
-        )
+    base, ref = r.get("baseline", "rti-sx"), r["reference"]
+    for name, sv in r["solvers"].items():
+        parts = []
+        for other in (base, ref):
+            if f"p99_ratio_vs_{other}" in sv:
+                parts.append(
+                    f"p99 {sv[f'p99_ratio_vs_{other}']:.3f}x {other}'s (CPU {sv[f'cpu_p99_ratio_vs_{other}']:.3f}x)"
+                )
+        if "rmse_rel_diff_vs_ipopt" in sv:
+            parts.append(f"RMSE {100 * sv['rmse_rel_diff_vs_ipopt']:.2f}% from ipopt's")
+        if parts:
+            lines.append(f"{name}: " + "; ".join(parts))
     return "\n".join(lines)
 
 
@@ -287,6 +356,7 @@ def _edge_argv(
 
 
 EDGE_FIELDS = (
+    "mpc_backend",
     "ticks",
     "ticks_skipped_busy",
     "commands_tx",
@@ -371,15 +441,65 @@ def bench_edge(
         )
         if stats:
             result["edge"] = {k: stats.get(k) for k in EDGE_FIELDS}
+            result["mpc_backend"] = stats.get("mpc_backend")
         return result
 
 
-def compare_workers(
-    uavs: int, seconds: float, solver: str, horizon: int, workers: list[int], threads: int | None = None
+REPEATED = (
+    "commands_per_s",
+    "missed_deadline_share",
+    "solve_ms_p50",
+    "solve_ms_p99",
+    "latency_ms_p50",
+    "latency_ms_p99",
+    "time_sync_rtt_ms_p99",
+    "edge_cpu_ms_per_command",
+    "uavs_per_core",
+)
+
+
+def repeat_edge(
+    uavs: int,
+    seconds: float,
+    solver: str,
+    horizon: int,
+    repeat: int,
+    workers: int = 1,
+    threads: int | None = None,
 ) -> dict:
-    """The same fleet against ``edge serve --workers W`` for each W, one after the other, in this invocation."""
-    runs = [bench_edge(uavs, seconds, solver, horizon, workers=w, threads=threads) for w in workers]
-    return {"uavs": uavs, "compare_workers": workers, "runs": runs}
+    """The same configuration ``repeat`` times (a fresh edge each time, one after the other): every run, and for
+    each figure its median and spread (min, max) over the runs. The summary row is the medians (never the best
+    run); it meets the target if the median missed-deadline share does."""
+    runs = [bench_edge(uavs, seconds, solver, horizon, workers=workers, threads=threads) for _ in range(repeat)]
+    summary: dict[str, Any] = {}
+    for k in REPEATED:
+        vals = [r[k] for r in runs if r.get(k) is not None]
+        if vals:
+            summary[k] = {"median": round(float(np.median(vals)), 5), "min": min(vals), "max": max(vals)}
+    row = {k: v for k, v in runs[-1].items() if k not in REPEATED and k != "edge"}
+    row.update({k: v["median"] for k, v in summary.items()})
+    row["meets_target"] = bool(row["missed_deadline_share"] < DEADLINE_TARGET)
+    row["repeat"] = repeat
+    row["mpc_backend"] = (runs[-1].get("edge") or {}).get("mpc_backend")
+    return {**row, "runs": runs, "over_repeats": summary}
+
+
+def compare_workers(
+    uavs: int,
+    seconds: float,
+    solver: str,
+    horizon: int,
+    workers: list[int],
+    threads: int | None = None,
+    repeat: int = 1,
+) -> dict:
+    """The same fleet against ``edge serve --workers W`` for each W, one after the other, in this invocation
+    (each ``repeat`` times: then each W's row is the medians, :func:`repeat_edge`)."""
+    if repeat > 1:
+        rows = [repeat_edge(uavs, seconds, solver, horizon, repeat, workers=w, threads=threads) for w in workers]
+    else:
+        rows = [bench_edge(uavs, seconds, solver, horizon, workers=w, threads=threads) for w in workers]
+    return {"uavs": uavs, "compare_workers": workers, "runs": rows}
 
 
 def find_max_uavs(
@@ -425,6 +545,13 @@ def find_max_uavs(
 
 
 def format_edge(r: dict) -> str:
+    if "over_repeats" in r:  # repeat_edge: every run, then the medians over them
+        lines = [f"{r['repeat']} runs of the same configuration (a fresh edge each):", format_edge({"runs": r["runs"]})]
+        lines.append(f"median over the {r['repeat']} runs (min - max):")
+        for k, v in r["over_repeats"].items():
+            lines.append(f"  {k:<26} {v['median']:>10g}   ({v['min']:g} - {v['max']:g})")
+        lines.append(f"  meets the target (median missed deadlines < 1%): {'yes' if r['meets_target'] else 'no'}")
+        return "\n".join(lines)
     runs = r.get("runs", [r])
     lines = [
         f"{'W':>3} {'UAVs':>5} {'cmd/s':>8} {'missed':>8} {'solve p50':>10} {'solve p99':>10} {'lat p50':>8} "

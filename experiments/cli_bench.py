@@ -15,8 +15,9 @@ app = typer.Typer(
 )
 
 SOLVER_HELP = (
-    "NMPC solver: 'rti' (real-time path: one Gauss-Newton SQP iteration per sample, QP by HPIPM) "
-    "or 'ipopt' (reference: full NLP solve)."
+    "NMPC solver: 'rti' (real-time path: one Gauss-Newton SQP iteration per sample as compiled C, QP by HPIPM), "
+    "'rti-sx' (the same on CasADi's SX virtual machine and conic interface: the baseline), 'rti-primal' (compiled, "
+    "primal-only warm start) or 'ipopt' (reference: full NLP solve)."
 )
 
 
@@ -26,7 +27,9 @@ def bench_mpc_command(
     seconds: float | None = typer.Option(
         None, "--seconds", help="Closed-loop duration (s of simulated time; default 30, obstacles 55: its whole route)."
     ),
-    solvers: str = typer.Option("rti,ipopt", "--solvers", help="Comma-separated solver names to compare."),
+    solvers: str = typer.Option(
+        "rti,rti-primal,rti-sx,ipopt", "--solvers", help="Comma-separated solver names to compare (same run)."
+    ),
     mission: str = typer.Option(
         "circle", "--mission", help="circle, figure8 (most of the tilt authority), obstacles (keep-out zones), ..."
     ),
@@ -65,6 +68,9 @@ def bench_edge_command(
     ),
     threads: int | None = typer.Option(None, "--threads", help="`edge serve --threads`: solver threads per process."),
     find_max: bool = typer.Option(False, "--find-max", help="Search the largest M with < 1% missed deadlines."),
+    repeat: int = typer.Option(
+        1, "--repeat", help="Run the configuration R times (a fresh edge each): the median and spread over them."
+    ),
     max_uavs: int = typer.Option(64, "--max-uavs", help="Upper bound of the --find-max search."),
     as_json: bool = typer.Option(False, "--json", help="Print one JSON object instead of a table."),
 ) -> None:
@@ -76,6 +82,7 @@ def bench_edge_command(
     flags.in_range(horizon, "--horizon", 2, 200)
     flags.in_range(max_uavs, "--max-uavs", 1, 500)
     flags.in_range(workers, "--workers", 1, 64)
+    flags.in_range(repeat, "--repeat", 1, 100)
     if threads is not None:
         flags.in_range(threads, "--threads", 0, 64)
     compare: list[int] = []
@@ -90,13 +97,17 @@ def bench_edge_command(
             flags.in_range(w, "--compare-workers", 1, 64)
         if find_max:
             flags.fail("--compare-workers", "use --find-max with --workers W, one W per invocation")
-    from experiments.bench import bench_edge, find_max_uavs, format_edge
+    if find_max and repeat > 1:
+        flags.fail("--repeat", "not with --find-max (each step of the search is one run)")
+    from experiments.bench import bench_edge, find_max_uavs, format_edge, repeat_edge
     from experiments.bench import compare_workers as compare_runs
 
     if compare:
-        result = compare_runs(uavs, seconds, solver, horizon, compare, threads)
+        result = compare_runs(uavs, seconds, solver, horizon, compare, threads, repeat=repeat)
     elif find_max:
         result = find_max_uavs(seconds, solver, horizon, max_uavs, workers, threads)
+    elif repeat > 1:
+        result = repeat_edge(uavs, seconds, solver, horizon, repeat, workers=workers, threads=threads)
     else:
         result = bench_edge(uavs, seconds, solver, horizon, workers=workers, threads=threads)
     typer.echo(json.dumps(result) if as_json else format_edge(result))

@@ -10,6 +10,7 @@ from typing import Any
 
 import typer
 
+from experiments.solve_time import DEFAULT_SOLVE_S
 from netem_profiles.profile import Profile
 from uav_agent.links import MAX_EDGES
 from uavedge import flags
@@ -70,10 +71,11 @@ _VIRTUAL = typer.Option(
     'clock, no sockets, no sleeping (seconds instead of minutes; summary.json says "clock": "virtual").',
 )
 _SOLVE_TIME = typer.Option(
-    "0.00125",
+    str(DEFAULT_SOLVE_S),
     "--solve-time",
-    help="With --virtual: the virtual seconds a solve takes (default 0.00125, the rti solver's bench median), "
-    "or 'measured' to charge each solve's measured CPU time (not reproducible to the bit).",
+    help="With --virtual: the virtual seconds a solve takes (default: the rti solver's median in the committed "
+    "docs/lab/bench/mpc-circle.json, experiments/solve_time.py), or 'measured' to charge each solve's measured CPU "
+    "time (not reproducible to the bit).",
 )
 
 

@@ -15,6 +15,7 @@ from typing import Any
 
 import numpy as np
 
+from experiments.solve_time import DEFAULT_SOLVE_S
 from experiments.sweep import LABELS, METRICS, metrics_of
 
 ABS_BOUND_S = {"onset_to_switch_s": 0.060}
@@ -54,7 +55,7 @@ def run_crosscheck(
     mission: str = "circle",
     duration_s: float | None = None,
     plant: str = "realistic",
-    solve_time: float | str = 0.00125,
+    solve_time: float | str = DEFAULT_SOLVE_S,
     progress: bool = True,
     on_run: Callable[[str, int, dict[str, Any]], None] | None = None,
 ) -> dict[str, Any]:

@@ -28,6 +28,7 @@ import numpy as np
 
 from edge_service.control import Controller, ControllerFactory
 from edge_service.core import CoreConfig, EdgeCore, Job, SetupJob
+from experiments.solve_time import DEFAULT_SOLVE_S  # the default solver's committed bench median
 from netem_profiles.engine import Verdict
 from uav_agent.agent import AgentConfig, AgentCore
 from uavedge import modem_feed
@@ -355,7 +356,6 @@ def simulate(
 
 VIRTUAL_EPOCH = 1_767_225_600.0  # mission clocks start here (2026-01-01T00:00:00Z): unix_t stays reproducible
 WARMUP_S = 2.0  # before mission t = 0 the agent hovers, says hello, is welcomed (the runner gives it ~4 s)
-DEFAULT_SOLVE_S = 0.00125  # `uavedge bench mpc`: the rti solver's median on the 2-core CI machine, 1.23 ms
 
 
 def agent_config_for(

@@ -27,6 +27,7 @@ from typing import Any
 
 import numpy as np
 
+from experiments.solve_time import DEFAULT_SOLVE_S
 from uavedge.telemetry import Mode
 
 METRICS = (
@@ -56,7 +57,7 @@ class RunSpec:
     seed: int
     duration_s: float | None = None
     plant: str = "realistic"
-    solve_time: float | str = 0.00125
+    solve_time: float | str = DEFAULT_SOLVE_S
     fallback: str | None = None
     edges: int = 1
     kill_edges: tuple[tuple[int, float], ...] = ()
