@@ -10,7 +10,7 @@ calls HPIPM. The shared object is cached under :func:`cache_dir` (``$UAVEDGE_CAC
 ``$XDG_CACHE_HOME/uavedge``, else ``~/.cache/uavedge``) in a file named by a hash of everything that changes the
 code: the generated C (so the model, weights, horizon, zone count and parameter layout), ``rti_hpipm.c``, the
 compiler flags, the CasADi version and the folder of the HPIPM libraries it links. A second build of the same OCP
-generates the C again (milliseconds), finds the file and compiles nothing (:data:`COMPILES` counts the compiler
+generates the C again (milliseconds), finds the file and compiles nothing (:data:`compiles` counts the compiler
 runs). Looking an entry up needs no compiler, so an image can ship a cache built elsewhere
 (``uavedge edge build-cache``).
 
@@ -41,7 +41,7 @@ import numpy as np
 GLUE = Path(__file__).with_name("rti_hpipm.c")
 CFLAGS = ("-O2", "-fPIC", "-shared", "-std=c99", "-D_POSIX_C_SOURCE=199309L")
 ENTRY = "uavedge_rti"  # the external function rti_hpipm.c exports
-COMPILES = 0  # compiler runs in this process (a test counts them)
+compiles = 0  # compiler runs in this process (a test counts them)
 
 
 class Unavailable(RuntimeError):
@@ -301,7 +301,7 @@ def build_rti(ocp: Any, cache: Path | None = None, libdir: Path | None = None) -
     """The compiled RTI step of ``ocp``: from the cache, or generated, compiled and cached now. ``libdir``: the
     folder the shared object finds HPIPM in at run time (default: this casadi's; an image build gives the image's).
     Raises :class:`Unavailable` if it is not cached and cannot be compiled, or the OCP does not fit."""
-    global COMPILES
+    global compiles
     cache = cache or cache_dir()
     here = casadi_dir()
     run_libdir = libdir or here
@@ -333,7 +333,7 @@ def build_rti(ocp: Any, cache: Path | None = None, libdir: Path | None = None) -
             with _locked(cache / ".lock"):
                 if not path.exists():  # another process may have built it while this one waited
                     _compile(cc, [src, GLUE], layout, here, run_libdir, path)
-                    COMPILES += 1
+                    compiles += 1
                     compiled = True
     function = ca.external(ENTRY, str(path))
     return Built(function, path, key, compiled)

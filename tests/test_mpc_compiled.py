@@ -109,19 +109,19 @@ def test_compiled_closed_loop_tracks_like_rti_sx():
 @needs_cc
 def test_cache_is_reused_and_keyed(tmp_path):
     cache = tmp_path / "cache"
-    n0 = codegen.COMPILES
+    n0 = codegen.compiles
     first = CompiledNmpc("rti", horizon=7, cache=cache)
     assert first.backend == COMPILED and first.built is not None and first.built.compiled
-    assert codegen.COMPILES == n0 + 1
+    assert codegen.compiles == n0 + 1
     again = CompiledNmpc("rti", horizon=7, cache=cache)  # same code: found, not compiled
     assert again.built is not None and not again.built.compiled and again.built.path == first.built.path
-    assert codegen.COMPILES == n0 + 1
+    assert codegen.compiles == n0 + 1
     other_n = CompiledNmpc("rti", horizon=8, cache=cache)
     heavier = dataclasses.replace(DEFAULT_WEIGHTS, q_x=tuple(2 * q for q in DEFAULT_WEIGHTS.q_x))
     other_w = CompiledNmpc("rti", horizon=7, weights=heavier, cache=cache)
     zoned = CompiledNmpc("rti", horizon=7, zones=1, cache=cache)
     keys = {b.built.key for b in (first, other_n, other_w, zoned)}
-    assert len(keys) == 4 and codegen.COMPILES == n0 + 4
+    assert len(keys) == 4 and codegen.compiles == n0 + 4
     assert sorted(p.name for p in cache.glob("rti-*.so")) == sorted(f"rti-{k}.so" for k in keys)
     # the cached object serves a solve
     c = first.controller()
