@@ -22,5 +22,9 @@ FROM ${BASE}
 LABEL org.uavedge.image=edge
 COPY --from=build /opt/uavedge /opt/uavedge
 COPY docker/*.sh docker/*.py /opt/uavedge/docker/
-ENV PATH=/opt/uavedge/bin:$PATH PYTHONUNBUFFERED=1 PYTHONDONTWRITEBYTECODE=1
+# The NMPC's compiled RTI step, built on the host by scripts/build-images (`uavedge edge build-cache --casadi-dir
+# /opt/uavedge/lib/python3.11/site-packages/casadi`): the image has no C compiler. An empty folder means the edge
+# runs on CasADi's SX path and says so ("mpc_backend": "sx").
+COPY build/mpc-cache/ /opt/uavedge/cache/mpc/
+ENV PATH=/opt/uavedge/bin:$PATH PYTHONUNBUFFERED=1 PYTHONDONTWRITEBYTECODE=1 UAVEDGE_CACHE_DIR=/opt/uavedge/cache/mpc
 CMD ["uavedge", "edge", "serve", "--help"]

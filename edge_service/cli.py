@@ -158,6 +158,40 @@ def serve_command(
         raise typer.Exit(1)
 
 
+@app.command("build-cache")
+def build_cache_command(
+    cache_dir: str | None = typer.Option(
+        None, "--dir", help="The cache folder (default: $UAVEDGE_CACHE_DIR, else $XDG_CACHE_HOME/uavedge)."
+    ),
+    casadi_dir: str | None = typer.Option(
+        None,
+        "--casadi-dir",
+        help="Where the edge that loads the cache finds casadi (its HPIPM libraries) at run time, if not where "
+        "this one has it: an image's path, when its cache is built on the host.",
+    ),
+    horizon: list[int] = typer.Option([MPC_HORIZON], "--horizon", help="Horizons to build (repeat)."),
+) -> None:
+    """Compile the NMPC's RTI step ahead of time (for missions without and with keep-out zones) into the cache, so
+    an edge without a C compiler (the edge image) loads it instead of falling back to the SX path. Prints one JSON
+    line per entry."""
+    for n in horizon:
+        flags.in_range(n, "--horizon", 2, 200)
+    from edge_service import codegen
+    from edge_service.mpc import _Ocp
+    from uavedge.params import CRAZYFLIE, DEFAULT_WEIGHTS
+
+    folder = Path(cache_dir) if cache_dir else codegen.cache_dir()
+    libdir = Path(casadi_dir) if casadi_dir else None
+    for n in horizon:
+        for zones in (0, 1):
+            try:
+                built = codegen.build_rti(_Ocp(n, MPC_DT_S, DEFAULT_WEIGHTS, CRAZYFLIE, zones), folder, libdir)
+            except codegen.Unavailable as exc:
+                flags.fail("--dir", f"cannot build the compiled step (N = {n}, zones = {zones}): {exc}")
+            entry = {"horizon": n, "zones": zones, "path": str(built.path), "compiled": built.compiled}
+            sys.stdout.write(json.dumps(entry) + "\n")
+
+
 def _allow_list(path: str) -> frozenset[str]:
     """The uav_ids of an --allow file: one per line, blank lines and '#' comments ignored."""
     from uavedge.wire import MAX_UAV_ID_LEN

@@ -189,6 +189,38 @@ async def test_serve_without_a_compiler_falls_back_and_says_so(tmp_path):
 
 
 @needs_cc
+async def test_a_cache_built_elsewhere_serves_without_a_compiler(tmp_path):
+    """What the edge image does: `uavedge edge build-cache` fills a folder (on a machine with a compiler); an edge
+    with no compiler and that folder as its cache runs the compiled step."""
+    cache = tmp_path / "shipped"
+    r = subprocess.run(
+        [
+            UAVEDGE,
+            "edge",
+            "build-cache",
+            "--dir",
+            str(cache),
+            "--horizon",
+            "10",
+            "--casadi-dir",
+            str(codegen.casadi_dir()),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert r.returncode == 0, r.stderr
+    entries = [json.loads(line) for line in r.stdout.splitlines()]
+    assert [(e["horizon"], e["zones"]) for e in entries] == [(10, 0), (10, 1)]
+    env = _hidden_compiler_env(tmp_path)
+    env["UAVEDGE_CACHE_DIR"] = str(cache)
+    key = write_key(tmp_path / "k.key")
+    argv = [UAVEDGE, "edge", "serve", "--bind", "127.0.0.1:0", "--key-file", str(key), "--workers", "1"]
+    stats, log = await _serve_stats([*argv, "--horizon", "10"], env)
+    assert stats["mpc_backend"] == "compiled" and "mpc backend sx" not in log
+
+
+@needs_cc
 async def test_serve_reports_the_compiled_backend_and_rti_sx(tmp_path):
     key = write_key(tmp_path / "k.key")
     argv = [UAVEDGE, "edge", "serve", "--bind", "127.0.0.1:0", "--key-file", str(key), "--workers", "1"]
