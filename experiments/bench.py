@@ -471,6 +471,12 @@ def repeat_edge(
     each figure its median and spread (min, max) over the runs. The summary row is the medians (never the best
     run); it meets the target if the median missed-deadline share does."""
     runs = [bench_edge(uavs, seconds, solver, horizon, workers=workers, threads=threads) for _ in range(repeat)]
+    return _summarise(runs)
+
+
+def _summarise(runs: list[dict]) -> dict:
+    """One row from repeated runs of one configuration: the medians (never the best run), with every run and each
+    figure's median, min and max under ``over_repeats``."""
     summary: dict[str, Any] = {}
     for k in REPEATED:
         vals = [r[k] for r in runs if r.get(k) is not None]
@@ -479,9 +485,35 @@ def repeat_edge(
     row = {k: v for k, v in runs[-1].items() if k not in REPEATED and k != "edge"}
     row.update({k: v["median"] for k, v in summary.items()})
     row["meets_target"] = bool(row["missed_deadline_share"] < DEADLINE_TARGET)
-    row["repeat"] = repeat
+    row["repeat"] = len(runs)
     row["mpc_backend"] = (runs[-1].get("edge") or {}).get("mpc_backend")
     return {**row, "runs": runs, "over_repeats": summary}
+
+
+def compare_solvers(
+    uavs: int,
+    seconds: float,
+    solvers: list[str],
+    horizon: int,
+    repeat: int = 1,
+    workers: int = 1,
+    threads: int | None = None,
+) -> dict:
+    """The same fleet against each solver's edge, ``repeat`` times, interleaved (run 1 of every solver, then run 2,
+    ...) so that every solver sees the same spells of machine load; per solver the medians over its runs, and each
+    solver's median edge CPU per command against the last solver's (the baseline, e.g. rti-sx), from this one run."""
+    per: dict[str, list[dict]] = {s: [] for s in solvers}
+    for _ in range(repeat):
+        for s in solvers:
+            per[s].append(bench_edge(uavs, seconds, s, horizon, workers=workers, threads=threads))
+    rows = [_summarise(per[s]) for s in solvers]
+    out: dict[str, Any] = {"uavs": uavs, "compare_solvers": solvers, "repeat": repeat, "runs": rows}
+    base = rows[-1].get("edge_cpu_ms_per_command")
+    if base:
+        out["edge_cpu_ratio_vs_" + solvers[-1]] = {
+            r["solver"]: round(r["edge_cpu_ms_per_command"] / base, 3) for r in rows if r.get("edge_cpu_ms_per_command")
+        }
+    return out
 
 
 def compare_workers(
@@ -554,14 +586,14 @@ def format_edge(r: dict) -> str:
         return "\n".join(lines)
     runs = r.get("runs", [r])
     lines = [
-        f"{'W':>3} {'UAVs':>5} {'cmd/s':>8} {'missed':>8} {'solve p50':>10} {'solve p99':>10} {'lat p50':>8} "
-        f"{'lat p99':>8} {'sync RTT p99':>13} {'CPU ms/cmd':>11} {'UAVs/core':>10} {'ok':>4}"
+        f"{'solver':<11} {'W':>3} {'UAVs':>5} {'cmd/s':>8} {'missed':>8} {'solve p50':>10} {'solve p99':>10} "
+        f"{'lat p50':>8} {'lat p99':>8} {'sync RTT p99':>13} {'CPU ms/cmd':>11} {'UAVs/core':>10} {'ok':>4}"
     ]
     for x in runs:
         cpu = x.get("edge_cpu_ms_per_command")
         per_core = x.get("uavs_per_core")
         lines.append(
-            f"{x.get('workers', 1):>3d} {x['uavs']:>5d} {x['commands_per_s']:>8.1f} "
+            f"{x['solver']:<11} {x.get('workers', 1):>3d} {x['uavs']:>5d} {x['commands_per_s']:>8.1f} "
             f"{100 * x['missed_deadline_share']:>7.2f}% "
             f"{x['solve_ms_p50'] or 0:>10.3f} {x['solve_ms_p99'] or 0:>10.3f} "
             f"{x['latency_ms_p50'] or 0:>8.2f} {x['latency_ms_p99'] or 0:>8.2f} "
@@ -585,8 +617,14 @@ def format_edge(r: dict) -> str:
             )
     if "max_uavs" in r:
         lines.append(f"largest M with {r['target']} (W = {r.get('workers', 1)}): {r['max_uavs']}")
+    if "compare_solvers" in r:
+        lines.append(f"each row: one solver, medians over {r['repeat']} interleaved runs")
+        for k, v in r.items():
+            if k.startswith("edge_cpu_ratio_vs_"):
+                ratios = ", ".join(f"{s} {x:.3f}x" for s, x in v.items())
+                lines.append(f"edge CPU per command against {k.removeprefix('edge_cpu_ratio_vs_')}'s: {ratios}")
     lines.append(
-        f"(solver {runs[0]['solver']}, N = {runs[0]['horizon']}, load avg {runs[-1]['load_avg'][0]:.2f} "
+        f"(N = {runs[0]['horizon']}, load avg {runs[-1]['load_avg'][0]:.2f} "
         f"on {runs[-1]['cpus']} CPUs, the clients sharing them; W = edge worker processes; deadline = a 50 ms "
         f"slot without a usable command; times in ms)"
     )

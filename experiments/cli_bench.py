@@ -68,6 +68,12 @@ def bench_edge_command(
     ),
     threads: int | None = typer.Option(None, "--threads", help="`edge serve --threads`: solver threads per process."),
     find_max: bool = typer.Option(False, "--find-max", help="Search the largest M with < 1% missed deadlines."),
+    compare_solvers: str | None = typer.Option(
+        None,
+        "--compare-solvers",
+        help="Comma-separated solvers (rti,rti-sx): the same fleet against each, runs interleaved; the last is "
+        "the baseline of the CPU ratios.",
+    ),
     repeat: int = typer.Option(
         1, "--repeat", help="Run the configuration R times (a fresh edge each): the median and spread over them."
     ),
@@ -97,12 +103,24 @@ def bench_edge_command(
             flags.in_range(w, "--compare-workers", 1, 64)
         if find_max:
             flags.fail("--compare-workers", "use --find-max with --workers W, one W per invocation")
+    solvers: list[str] = []
+    if compare_solvers is not None:
+        solvers = [x.strip() for x in compare_solvers.split(",") if x.strip()]
+        if len(solvers) < 2:
+            flags.fail("--compare-solvers", "give at least two solvers")
+        for x in solvers:
+            flags.choice(x, "--compare-solvers", SOLVERS)
+        if find_max or compare:
+            flags.fail("--compare-solvers", "not with --find-max or --compare-workers")
     if find_max and repeat > 1:
         flags.fail("--repeat", "not with --find-max (each step of the search is one run)")
     from experiments.bench import bench_edge, find_max_uavs, format_edge, repeat_edge
+    from experiments.bench import compare_solvers as compare_solver_runs
     from experiments.bench import compare_workers as compare_runs
 
-    if compare:
+    if solvers:
+        result = compare_solver_runs(uavs, seconds, solvers, horizon, repeat, workers=workers, threads=threads)
+    elif compare:
         result = compare_runs(uavs, seconds, solver, horizon, compare, threads, repeat=repeat)
     elif find_max:
         result = find_max_uavs(seconds, solver, horizon, max_uavs, workers, threads)
