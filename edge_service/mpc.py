@@ -207,16 +207,21 @@ class _Ocp:
 
 
 class CompiledNmpc:
-    """The compiled part of the NMPC (Eq. 2): the OCP and its CasADi functions (the QP data and HPIPM for
-    ``rti``, the ipopt NLP for ``ipopt``), built once and shared by every session's :class:`Controller`, which
-    keeps only its own warm start. Building one takes ~60-100 ms (measured, N = 40); a session then costs no
-    build at all.
+    """The compiled part of the NMPC (Eq. 2): the OCP and its CasADi functions (the compiled step for ``rti`` and
+    ``rti-primal``, the QP data and HPIPM's conic for ``rti-sx``, the ipopt NLP for ``ipopt``), built once and shared
+    by every session's :class:`Controller`, which keeps only its own warm start. Building one takes ~60-100 ms
+    (measured, N = 40; the compiled step ~0.5 s when cached, a few seconds more the first time, when it compiles);
+    a session then costs no build at all. ``backend`` says what runs: ``"compiled"`` or ``"sx"`` (and
+    ``fallback_reason`` why a compiled solver runs on the SX path: no compiler, a failed compile).
 
-    Not safe to call from two threads at once: concurrent calls of one HPIPM conic or of one ipopt nlpsol crash
-    the process (measured with CasADi 3.8.2: a segmentation fault or glibc's "malloc(): unaligned tcache chunk"
-    within 100 concurrent solves, in every run), although CasADi checks out separate memory per call. So the
-    controllers sharing one are given one ``guard`` (a lock, from the caller: this module never touches a
-    thread), held around each solve. Building is not thread-safe either (the caller serialises builds).
+    Not safe to call from two threads at once on the SX path: concurrent calls of one HPIPM conic or of one ipopt
+    nlpsol crash the process (measured with CasADi 3.8.2: a segmentation fault or glibc's "malloc(): unaligned
+    tcache chunk" within 100 concurrent solves, in every run), although CasADi checks out separate memory per call.
+    So the controllers sharing one are given one ``guard`` (a lock, from the caller: this module never touches a
+    thread), held around each solve. The compiled step is reentrant (each controller holds its own CasADi memory,
+    so its own HPIPM workspace; the C code's only shared state, its pool of workspaces, is behind a mutex; tested
+    with two controllers in two threads and no lock), but the guard is kept for every backend: threads add no
+    throughput here (see :mod:`edge_service.server`). Building is not thread-safe (the caller serialises builds).
     """
 
     def __init__(
