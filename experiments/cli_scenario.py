@@ -11,6 +11,7 @@ from typing import Any
 import typer
 
 from experiments.solve_time import DEFAULT_SOLVE_S
+from experiments.solve_time import SOURCE as SOLVE_TIME_SOURCE
 from netem_profiles.profile import Profile
 from uav_agent.links import MAX_EDGES
 from uavedge import flags
@@ -74,7 +75,7 @@ _SOLVE_TIME = typer.Option(
     str(DEFAULT_SOLVE_S),
     "--solve-time",
     help="With --virtual: the virtual seconds a solve takes (default: the rti solver's median in the committed "
-    "docs/lab/bench/mpc-circle.json, experiments/solve_time.py), or 'measured' to charge each solve's measured CPU "
+    f"docs/lab/bench/mpc-circle.json; now {SOLVE_TIME_SOURCE}), or 'measured' to charge each solve's measured CPU "
     "time (not reproducible to the bit).",
 )
 

@@ -127,3 +127,20 @@ def test_bench_edge_worker_flags_are_validated():
     ):
         r = subprocess.run([UAVEDGE, "bench", "edge", *args], capture_output=True, text=True, timeout=60)
         assert r.returncode == 2 and flag in r.stderr, (args, r.stderr)
+
+
+def test_the_labs_solve_time_is_the_committed_bench_median(tmp_path):
+    """The lab's default solve time is read from one committed `bench mpc --json` result (the default solver's
+    median), or is 'measured' with the reason where that file is absent or unreadable."""
+    from experiments import solve_time
+
+    good = tmp_path / "mpc.json"
+    good.write_text(json.dumps({"fast": "rti", "solvers": {"rti": {"median_ms": 0.4}, "ipopt": {"median_ms": 5.0}}}))
+    assert solve_time.bench_solve_time(good)[0] == pytest.approx(0.0004)
+    assert solve_time.bench_solve_time(tmp_path / "absent.json")[0] == "measured"
+    bad = tmp_path / "bad.json"
+    bad.write_text("")
+    value, why = solve_time.bench_solve_time(bad)
+    assert value == "measured" and "bad.json" in why
+    committed = json.loads(solve_time.BENCH_FILE.read_text())
+    assert solve_time.DEFAULT_SOLVE_S == pytest.approx(committed["solvers"][committed["fast"]]["median_ms"] / 1e3)
