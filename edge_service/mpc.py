@@ -107,6 +107,7 @@ class _Ocp:
         # w = [xa_0, u_0, xa_1, u_1, ..., xa_N]  (HPIPM's ordering); u_k = [T, phi_ref, theta_ref, (slack)]
         self.ix = [k * stride for k in range(N + 1)]
         self.iu = [k * stride + NA for k in range(N)]
+        self._plan_idx = np.array(self.iu)[:, None] + np.arange(NU)[None, :]  # w[...] -> u_0..u_{N-1} (N x NU)
         w = ca.SX.sym("w", self.nw)
         # [x_d (N x 8) row-major, u_d (N x 3) row-major, each stage's zone (N x 3: cx, cy, r) row-major]
         self.npar = N * (NX + NU) + (3 * N if zones else 0)
@@ -200,7 +201,8 @@ class _Ocp:
         return out
 
     def plan(self, w: Vec) -> Vec:
-        return np.array([w[i : i + NU] for i in self.iu])
+        out: Vec = w[self._plan_idx]
+        return out
 
     def slacks(self, w: Vec) -> Vec:
         return np.array([w[i + NU] for i in self.iu]) if self.ns else np.zeros(0)

@@ -88,6 +88,8 @@ static void* xcalloc(size_t n) {
   return p;
 }
 
+static void bound_set(int k, const double* v, int upper, rti_mem* m);
+
 static rti_mem* mem_new(void) {
   rti_mem* m = (rti_mem*)xcalloc(sizeof(rti_mem));
   int nx[N_ + 1], nu[N_ + 1], nbx[N_ + 1], nbu[N_ + 1], ng[N_ + 1], ns[N_ + 1], k, i;
@@ -124,7 +126,26 @@ static rti_mem* mem_new(void) {
   for (i = 0; i < NU_; ++i) m->idxbu[i] = i;
   d_ocp_qp_set_idxbx(0, m->idxbx0, &m->qp);
   d_ocp_qp_set_idxbxe(0, m->idxbx0, &m->qp);
-  for (k = 0; k < N_; ++k) d_ocp_qp_set_idxbu(k, m->idxbu, &m->qp);
+  for (k = 0; k <= N_; ++k) { /* what does not change from one solve to the next: set once */
+    d_ocp_qp_set_Q(k, (double*)hess_Q[k], &m->qp);
+    if (k == N_) break;
+    d_ocp_qp_set_idxbu(k, m->idxbu, &m->qp);
+    d_ocp_qp_set_S(k, (double*)hess_S[k], &m->qp);
+    d_ocp_qp_set_R(k, (double*)hess_R[k], &m->qp);
+    bound_set(k, bound_lbu[k], 0, m);
+    bound_set(k, bound_ubu[k], 1, m);
+#if NG_ > 0
+    {
+      double ug[NG_], gmask[NG_];
+      for (i = 0; i < NG_; ++i) {
+        ug[i] = 0.0;
+        gmask[i] = 0.0; /* h(x) >= lg only */
+      }
+      d_ocp_qp_set_ug(k, ug, &m->qp);
+      d_ocp_qp_set_ug_mask(k, gmask, &m->qp);
+    }
+#endif
+  }
   for (i = 0; i < N_OUT; ++i) m->out[i] = (double*)xcalloc(sizeof(double) * out_size[i]);
   {
     casadi_int a2 = 0, r2 = 0, iw2 = 0, w2 = 0;
@@ -315,28 +336,16 @@ static int rti_step(rti_mem* m, const double* w_in, const double* x0, const doub
       d_ocp_qp_set_A(k, o[O_A] + k * NX_ * NX_, &m->qp);
       d_ocp_qp_set_B(k, o[O_B] + k * NX_ * NU_, &m->qp);
       d_ocp_qp_set_b(k, o[O_b] + k * NX_, &m->qp);
-      d_ocp_qp_set_S(k, (double*)hess_S[k], &m->qp);
-      d_ocp_qp_set_R(k, (double*)hess_R[k], &m->qp);
       d_ocp_qp_set_r(k, o[O_r] + k * NU_, &m->qp);
-      bound_set(k, bound_lbu[k], 0, m);
-      bound_set(k, bound_ubu[k], 1, m);
 #if NG_ > 0
       {
-        double ug[NG_], gmask[NG_];
-        for (i = 0; i < NG_; ++i) {
-          ug[i] = 0.0;
-          gmask[i] = 0.0; /* h(x) >= 0 only */
-        }
         d_ocp_qp_set_C(k, o[O_C] + k * NG_ * NX_, &m->qp);
         d_ocp_qp_set_D(k, o[O_D] + k * NG_ * NU_, &m->qp);
         d_ocp_qp_set_lg(k, o[O_lg] + k * NG_, &m->qp);
-        d_ocp_qp_set_ug(k, ug, &m->qp);
-        d_ocp_qp_set_ug_mask(k, gmask, &m->qp);
       }
 #endif
       d_ocp_qp_sol_set_u(k, (double*)w + IU(k), &m->sol);
     }
-    d_ocp_qp_set_Q(k, (double*)hess_Q[k], &m->qp);
     d_ocp_qp_set_q(k, o[O_q] + k * NX_, &m->qp);
     d_ocp_qp_sol_set_x(k, (double*)w + IX(k), &m->sol);
   }

@@ -143,4 +143,5 @@ def test_the_labs_solve_time_is_the_committed_bench_median(tmp_path):
     value, why = solve_time.bench_solve_time(bad)
     assert value == "measured" and "bad.json" in why
     committed = json.loads(solve_time.BENCH_FILE.read_text())
-    assert solve_time.DEFAULT_SOLVE_S == pytest.approx(committed["solvers"][committed["fast"]]["median_ms"] / 1e3)
+    default_s = solve_time.DEFAULT_SOLVE_S
+    assert default_s == pytest.approx(committed["solvers"][committed["fast"]]["median_ms"] / 1e3)
