@@ -80,6 +80,12 @@ _SOLVE_TIME = typer.Option(
 )
 
 
+def _check_solver(solver: str | None) -> str | None:
+    from edge_service.control import SOLVERS  # CasADi-free
+
+    return None if solver is None else flags.choice(solver, "--solver", SOLVERS)
+
+
 def _check_plant(plant: str) -> str:
     from uav_agent.sim import PLANTS
 
@@ -194,7 +200,7 @@ def run_command(
         duration_s=duration,
         seed=seed,
         out_dir=out,
-        solver=solver,
+        solver=_check_solver(solver),
         fallback=fallback,
         start_delay_s=start_delay,
         plots=not no_plots,
@@ -341,7 +347,7 @@ def compare_command(
         out_dir,
         duration_s=duration,
         mission=mission,
-        solver=solver,
+        solver=_check_solver(solver),
         progress=not quiet,
         plant=_check_plant(plant),
         agent_args=_extra_args(wind, gust, agent_arg),

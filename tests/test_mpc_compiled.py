@@ -276,6 +276,7 @@ def test_rti_sx_is_a_solver_everywhere(tmp_path):
         [UAVEDGE, "bench", "edge", "--solver", "nope"],
         [UAVEDGE, "edge", "serve", "--solver", "nope"],
         [UAVEDGE, "bench", "mpc", "--solvers", "rti-sx,nope"],
+        [UAVEDGE, "scenario", "run", "paper-latency", "--virtual", "--solver", "nope"],
     ):
         bad = subprocess.run(argv, capture_output=True, text=True, timeout=60)
         assert bad.returncode == 2 and "rti-sx" in bad.stderr, bad.stderr
