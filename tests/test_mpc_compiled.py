@@ -67,9 +67,10 @@ def test_compiled_controller_gives_the_rti_sx_plans(monkeypatch):
 @pytest.mark.parametrize("mission_name, zones, atol", [("figure8", 0, 1e-6), ("obstacles", 1, 1e-5)])
 def test_compiled_step_solves_the_rti_sx_qp(monkeypatch, mission_name, zones, atol):
     """One SQP step from the same point (every 10th of a closed loop's linearisation points, flown by rti-sx):
-    the compiled step's QP solution is the sx path's, with tight tolerances on both, to 1e-6 (with zones to 1e-5: the
-    conic holds x_0 by two bounds lb = ub, which an interior point method meets to about 1e-6; the compiled step
-    declares it an equality.)"""
+    the compiled step's QP solution is the sx path's, with tight tolerances on both, to 1e-6. With zones to 1e-5:
+    the exact penalty on the slacks makes that QP badly conditioned, and two interior point runs that both meet
+    1e-10 residuals stop at feasible points whose objectives agree to ~1e-10 relative and whose variables differ by
+    up to ~1e-5 (measured; HPIPM holds x_0 as an equality here, the conic as two bounds lb = ub)."""
     monkeypatch.setattr(mpc, "QP_TOL", 1e-10)
     monkeypatch.setattr(mpc, "QP_ITER_MAX", 200)
     m = by_name(mission_name)
@@ -280,3 +281,60 @@ def test_rti_sx_is_a_solver_everywhere(tmp_path):
     ):
         bad = subprocess.run(argv, capture_output=True, text=True, timeout=60)
         assert bad.returncode == 2 and "rti-sx" in bad.stderr, bad.stderr
+
+
+@needs_cc
+@pytest.mark.parametrize("zones, atol", [(0, 1e-6), (1, 1e-4)])
+def test_a_parameter_every_stage_reads_flows_through(tmp_path, zones, atol):
+    """The compiled step takes the OCP's parameters whatever they hold: here a 3-vector read by every stage's
+    dynamics (an acceleration bias, as a disturbance estimate would be), appended to ``par`` after the per-stage
+    zones. Its QP solution is CasADi's conic's on the same OCP (with zones to 1e-4 from this cold guess: the badly
+    conditioned zone QP, see above), and the bias moves it."""
+    import casadi as ca
+
+    from edge_service.mpc import NA, _Ocp
+    from uavedge.params import MPC_DT_S
+
+    base = _Ocp(8, MPC_DT_S, DEFAULT_WEIGHTS, CRAZYFLIE, zones=zones)
+    d = ca.SX.sym("d", 3)
+    rows = []
+    per = NA + zones
+    for k in range(base.N):
+        gk = base.g[k * per : (k + 1) * per]
+        rows.append(ca.vertcat(gk[:3], gk[3:6] + MPC_DT_S * d, gk[6:]))
+    ocp = type("Ocp", (), {})()
+    for name in ("w", "cost", "is_gap", "lbg", "ubg", "lbw", "ubw", "ix", "iu", "N", "nu", "nw", "nz"):
+        setattr(ocp, name, getattr(base, name))
+    ocp.par, ocp.g = ca.vertcat(base.par, d), ca.vertcat(*rows)
+    built = codegen.build_rti(ocp, tmp_path / "cache")
+    call = mpc._CompiledCall(built.function)
+
+    H, grad = ca.hessian(ocp.cost, ocp.w)
+    g_lin = ca.substitute(grad - ca.mtimes(H, ocp.w), ocp.w, ca.DM.zeros(ocp.nw))
+    A = ca.jacobian(ocp.g, ocp.w)
+    qp_data = ca.Function("qp_data", [ocp.w, ocp.par], [H, g_lin, A, ca.mtimes(A, ocp.w) - ocp.g])
+    opts = {
+        "error_on_fail": False,
+        "inf": 1e3,
+        "hpipm": {"iter_max": 200, "res_g_max": 1e-10, "res_b_max": 1e-10, "res_d_max": 1e-10, "res_m_max": 1e-10},
+    }
+    conic = ca.conic("qp", "hpipm", {"h": H.sparsity(), "a": A.sparsity()}, opts)
+    m = by_name("obstacles" if zones else "figure8")
+    refs = horizon_refs(m, 6.0, ocp.N)
+    xa0 = np.concatenate([m.reference(6.0).p, m.reference(6.0).v, [0, 0], CRAZYFLIE.u_hover])
+    w = base.initial_guess(xa0, refs)
+    solutions = []
+    for bias in ((0.0, 0.0, 0.0), (0.3, -0.2, 0.1)):
+        par = np.concatenate([base.params(refs), bias])
+        Hn, gn, An, bn = qp_data(w, par)
+        b = np.asarray(bn).ravel()
+        lbw, ubw = base.bounds(xa0)
+        want = np.asarray(
+            conic(h=Hn, g=gn, a=An, lba=b, uba=np.where(ocp.is_gap, b, np.inf), lbx=lbw, ubx=ubw, x0=w)["x"]
+        ).ravel()
+        call.w[:], call.x0[:], call.par[:] = w, xa0, par
+        call.cfg[:] = (1e-10, 200, 0, 0, 0)
+        assert call() == 0 and call.info[0] == 0
+        np.testing.assert_allclose(call.w_out, want, atol=atol, rtol=0)
+        solutions.append(call.w_out.copy())
+    assert np.abs(solutions[1] - solutions[0]).max() > 1e-3
