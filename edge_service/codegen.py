@@ -50,7 +50,8 @@ class Unavailable(RuntimeError):
 
 @dataclass(frozen=True)
 class Built:
-    function: Any  # the casadi.external Function: (w, par, cfg) -> (w_new, info)
+    function: Any  # the casadi.external Function (w, x0, par, cfg, dual) -> (w_new, info, dual); None if built
+    # for another casadi folder (``libdir``) than this process's
     path: Path  # the shared object
     key: str
     compiled: bool  # True if this call ran the compiler (False: the cache had it)
@@ -335,7 +336,8 @@ def build_rti(ocp: Any, cache: Path | None = None, libdir: Path | None = None) -
                     _compile(cc, [src, GLUE], layout, here, run_libdir, path)
                     compiles += 1
                     compiled = True
-    function = ca.external(ENTRY, str(path))
+    # an object built for another machine's casadi (an image's) is not loaded here: its HPIPM is not where it looks
+    function = ca.external(ENTRY, str(path)) if Path(run_libdir).resolve() == here else None
     return Built(function, path, key, compiled)
 
 
