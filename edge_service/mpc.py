@@ -464,9 +464,7 @@ class Controller:
                 self.last_split = (data_ms, qp_ms)
             if call.info[0] != 0:  # HPIPM's status: 0 is success (as the sx path's conic reports it)
                 return None, False, done
-            if iterations > 1:
-                if shift == 0.0:
-                    call.w[:NA] = xa0
+            if iterations > 1:  # a cold start: iterate from this solution (x_0 is the estimate in both)
                 step = float(np.max(np.abs(call.w_out - call.w)))
                 call.w[:] = call.w_out
                 shift = 0.0
