@@ -36,6 +36,16 @@ def shared_build(solver: str, horizon: int, zones: int) -> tuple[CompiledNmpc, t
         return found
 
 
+def mpc_backend(solver: str, horizon: int) -> str | None:
+    """How this process's NMPC builds for (solver, horizon) solve: "compiled" (the compiled C step), "sx" (CasADi's
+    SX virtual machine: the rti-sx or ipopt path, or the fallback where no compiler was found), both joined by "+"
+    if the builds differ; None before any build."""
+    with _BUILD_LOCK:
+        found = {getattr(b, "backend", None) for (s, h, _), (b, _) in _BUILDS.items() if (s, h) == (solver, horizon)}
+    found.discard(None)
+    return "+".join(sorted(str(b) for b in found)) or None
+
+
 def controller_factory(solver: str = FAST, horizon: int = MPC_HORIZON) -> ControllerFactory:
     """Controllers on this process's shared builds: each session its own warm start, one lock per build."""
 

@@ -30,8 +30,9 @@ app = typer.Typer(
 )
 
 SOLVER_HELP = (
-    "NMPC solver: 'rti' (real-time path: one Gauss-Newton SQP iteration per sample, QP by HPIPM) "
-    "or 'ipopt' (reference: full NLP solve)."
+    "NMPC solver: 'rti' (real-time path: one Gauss-Newton SQP iteration per sample as compiled C, QP by HPIPM; "
+    "without a C compiler or cache it runs as 'rti-sx' and says so), 'rti-sx' (the same on CasADi's SX virtual "
+    "machine and conic interface), 'rti-primal' (compiled, primal-only warm start) or 'ipopt' (reference: full NLP)."
 )
 
 
@@ -246,6 +247,40 @@ def _serve(cfg: EdgeConfig, keyring: Keyring, n_workers: int, key_file: str | No
     sys.stderr.write(json.dumps(stats) + "\n")
     sys.stderr.flush()
     return 1 if "error" in stats else 0
+
+
+@app.command("build-cache")
+def build_cache_command(
+    cache_dir: str | None = typer.Option(
+        None, "--dir", help="The cache folder (default: $UAVEDGE_CACHE_DIR, else $XDG_CACHE_HOME/uavedge)."
+    ),
+    casadi_dir: str | None = typer.Option(
+        None,
+        "--casadi-dir",
+        help="Where the edge that loads the cache finds casadi (its HPIPM libraries) at run time, if not where "
+        "this one has it: an image's path, when its cache is built on the host.",
+    ),
+    horizon: list[int] = typer.Option([MPC_HORIZON], "--horizon", help="Horizons to build (repeat)."),
+) -> None:
+    """Compile the NMPC's RTI step ahead of time (for missions without and with keep-out zones) into the cache, so
+    an edge without a C compiler (the edge image) loads it instead of falling back to the SX path. Prints one JSON
+    line per entry."""
+    for n in horizon:
+        flags.in_range(n, "--horizon", 2, 200)
+    from edge_service import codegen
+    from edge_service.mpc import _Ocp
+    from uavedge.params import CRAZYFLIE, DEFAULT_WEIGHTS
+
+    folder = Path(cache_dir) if cache_dir else codegen.cache_dir()
+    libdir = Path(casadi_dir) if casadi_dir else None
+    for n in horizon:
+        for zones in (0, 1):
+            try:
+                built = codegen.build_rti(_Ocp(n, MPC_DT_S, DEFAULT_WEIGHTS, CRAZYFLIE, zones), folder, libdir)
+            except codegen.Unavailable as exc:
+                flags.fail("--dir", f"cannot build the compiled step (N = {n}, zones = {zones}): {exc}")
+            entry = {"horizon": n, "zones": zones, "path": str(built.path), "compiled": built.compiled}
+            sys.stdout.write(json.dumps(entry) + "\n")
 
 
 def _allow_list(path: str) -> frozenset[str]:

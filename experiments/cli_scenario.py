@@ -10,6 +10,8 @@ from typing import TYPE_CHECKING, Any
 
 import typer
 
+from experiments.solve_time import DEFAULT_SOLVE_S
+from experiments.solve_time import SOURCE as SOLVE_TIME_SOURCE
 from netem_profiles.profile import Profile
 from uav_agent.peers import MAX_EDGES
 from uavedge import flags
@@ -74,11 +76,18 @@ _VIRTUAL = typer.Option(
     'clock, no sockets, no sleeping (seconds instead of minutes; summary.json says "clock": "virtual").',
 )
 _SOLVE_TIME = typer.Option(
-    "0.00125",
+    str(DEFAULT_SOLVE_S),
     "--solve-time",
-    help="With --virtual: the virtual seconds a solve takes (default 0.00125, the rti solver's bench median), "
-    "or 'measured' to charge each solve's measured CPU time (not reproducible to the bit).",
+    help="With --virtual: the virtual seconds a solve takes (default: the rti solver's median in the committed "
+    f"docs/lab/bench/mpc-circle.json; now {SOLVE_TIME_SOURCE}), or 'measured' to charge each solve's measured CPU "
+    "time (not reproducible to the bit).",
 )
+
+
+def _check_solver(solver: str | None) -> str | None:
+    from edge_service.control import SOLVERS  # CasADi-free
+
+    return None if solver is None else flags.choice(solver, "--solver", SOLVERS)
 
 
 def _check_plant(plant: str) -> str:
@@ -187,7 +196,7 @@ def run_command(
         duration_s=duration,
         seed=seed,
         out_dir=out,
-        solver=solver,
+        solver=_check_solver(solver),
         fallback=fallback,
         start_delay_s=start_delay,
         plots=not no_plots,
@@ -334,7 +343,7 @@ def compare_command(
     kw: dict[str, Any] = {
         "duration_s": duration,
         "mission": mission,
-        "solver": solver,
+        "solver": _check_solver(solver),
         "plant": _check_plant(plant),
         "wind": wind,
         "gust": gust,

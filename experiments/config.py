@@ -22,13 +22,13 @@ from typing import Any
 
 from edge_service.server import EdgeConfig
 from experiments.impairments import load_profile
+from experiments.solve_time import DEFAULT_SOLVE_S  # the default solver's committed bench median
 from netem_profiles.profile import Profile
 from uav_agent.config import AgentConfig
 from uav_agent.switch import DEFAULT_POLICY
 from uav_agent.vehicles.sim import DEFAULT_PLANT
 from uavedge import configs
 
-DEFAULT_SOLVE_S = 0.00125  # `uavedge bench mpc`: the rti solver's median on the 2-core CI machine, 1.23 ms
 SolveTime = float | str  # seconds, or "measured" (the solve's CPU time)
 
 # ``uav fly`` flags that place an agent (sockets, files, a real vehicle) or start it: none of them has a meaning

@@ -14,6 +14,7 @@ from typing import Any
 
 import numpy as np
 
+from experiments.solve_time import DEFAULT_SOLVE_S
 from experiments.sweep import LABELS, METRICS, metrics_of
 from uavedge import atomic
 
@@ -54,7 +55,7 @@ def run_crosscheck(
     mission: str = "circle",
     duration_s: float | None = None,
     plant: str = "realistic",
-    solve_time: float | str = 0.00125,
+    solve_time: float | str = DEFAULT_SOLVE_S,
     progress: bool = True,
     on_run: Callable[[str, int, dict[str, Any]], None] | None = None,
 ) -> dict[str, Any]:

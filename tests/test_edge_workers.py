@@ -177,8 +177,8 @@ async def test_a_killed_worker_is_restarted_and_its_uav_flies_on_the_edge_again(
 async def test_a_stopped_worker_is_killed_and_restarted_and_its_uav_returns_to_the_edge(tmp_path):
     pytest.importorskip("casadi")
     from edge_service.steering import worker_for
-    from uav_agent.config import AgentConfig
     from uav_agent.client import run_agent
+    from uav_agent.config import AgentConfig
     from uavedge.missions import Hover
 
     key_file = write_key(tmp_path / "k.key")
