@@ -13,6 +13,7 @@ from typing import Any
 
 import typer
 
+from netem_profiles.constants import DIRECTIONS
 from netem_profiles.profile import Profile, ProfileError, list_profiles, load_profile
 from netem_profiles.sources import MAX_SOURCES, SOURCE_IDLE_S
 from uavedge import flags
@@ -205,7 +206,7 @@ def apply_command(
     every parameter) at its start, cleared at the end. Needs CAP_NET_ADMIN and the sch_netem module."""
     from netem_profiles.tc import check_tc_link, dry_run_text, run_apply
 
-    if link not in ("uplink", "downlink"):
+    if link not in DIRECTIONS:
         raise typer.BadParameter(f"expected uplink or downlink, got {link!r}", param_hint="--link")
     prof = _profile(profile)
     try:

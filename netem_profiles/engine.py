@@ -45,6 +45,7 @@ from dataclasses import dataclass
 from statistics import NormalDist
 
 from netem_profiles import bounds
+from netem_profiles.constants import BULK_PACKET_BYTES
 from netem_profiles.spec import NetemSpec
 
 NETEM_DIST_SCALE = 8192  # iproute2 tables store value * 8192 in an s16
@@ -191,7 +192,12 @@ class ImpairmentEngine:
     """One direction of one link (netem qdisc instance). Sans-IO: every method takes ``now``."""
 
     def __init__(
-        self, spec: NetemSpec, seed: int | str | None = None, *, bulk_kbit: float = 0.0, bulk_packet_bytes: int = 1400
+        self,
+        spec: NetemSpec,
+        seed: int | str | None = None,
+        *,
+        bulk_kbit: float = 0.0,
+        bulk_packet_bytes: int = BULK_PACKET_BYTES,
     ) -> None:
         self.rng = random.Random(seed)
         self.stats = EngineStats()

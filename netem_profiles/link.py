@@ -36,11 +36,9 @@ import bisect
 from dataclasses import dataclass, field
 from typing import Protocol
 
+from netem_profiles.constants import BULK_PACKET_BYTES
 from netem_profiles.engine import EngineStats, ImpairmentEngine, Verdict
 from netem_profiles.profile import PhaseState, Profile
-
-BULK_PACKET_BYTES = 1400  # the modelled bulk packets (the tc sidecar really sends 1400-byte IP packets)
-DIRECTIONS = ("uplink", "downlink")
 
 
 class DirectionEngine(Protocol):

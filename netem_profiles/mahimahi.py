@@ -58,6 +58,7 @@ from collections import deque
 from dataclasses import dataclass
 
 from netem_profiles import bounds
+from netem_profiles.constants import BULK_PACKET_BYTES, DIRECTIONS
 from netem_profiles.engine import EngineStats, Verdict, _BulkClock, check_bulk_kbit
 from netem_profiles.errors import ProfileError, TraceError
 
@@ -241,7 +242,7 @@ class MahimahiLink:
         delay_ms: int = 0,
         *,
         delay_first: bool = False,
-        bulk_packet_bytes: int = 1400,
+        bulk_packet_bytes: int = BULK_PACKET_BYTES,
     ) -> None:
         if delay_ms < 0:
             raise ValueError(f"delay_ms must be >= 0, got {delay_ms}")
@@ -401,7 +402,7 @@ class MahimahiConfig:
 
     def directions(self) -> tuple[str, ...]:
         """The directions driven by a trace."""
-        return tuple(d for d in ("uplink", "downlink") if self.trace(d) is not None)
+        return tuple(d for d in DIRECTIONS if self.trace(d) is not None)
 
     def describe(self, direction: str) -> str:
         """One line for ``netem show``."""
@@ -410,7 +411,7 @@ class MahimahiConfig:
             return ""
         return f"mahimahi trace {tr.describe()}, mm-delay {self.delay_ms} ms, queue {self.queue(direction).describe()}"
 
-    def engine(self, direction: str, *, bulk_packet_bytes: int = 1400) -> MahimahiLink:
+    def engine(self, direction: str, *, bulk_packet_bytes: int = BULK_PACKET_BYTES) -> MahimahiLink:
         """The engine of one trace-driven direction (the downlink has the delay before the link)."""
         tr = self.trace(direction)
         if tr is None:

@@ -60,6 +60,7 @@ from typing import Any
 
 from netem_profiles import bounds
 from netem_profiles.bounds import MAX_TEXT_BYTES, Bound
+from netem_profiles.constants import DIRECTIONS
 from netem_profiles.errors import ProfileError, TraceError
 from netem_profiles.mahimahi import MahimahiConfig, MahimahiTrace, parse_queue, parse_trace
 from netem_profiles.radio import Radio, parse_radio
@@ -137,7 +138,7 @@ def _num(value: object, where: str, key: str, bound: Bound) -> float:
 def _state_fields(table: dict[str, Any], where: str) -> dict[str, Any]:
     """Validate the state fields present in ``table``; returns parsed values."""
     out: dict[str, Any] = {}
-    for key in ("uplink", "downlink"):
+    for key in DIRECTIONS:
         if key in table:
             if not isinstance(table[key], str):
                 raise ProfileError(f"{where}: field {key!r}: expected a netem string, got {table[key]!r}")
@@ -343,7 +344,7 @@ def _parse_mahimahi(table: dict[str, Any], source: str, base_dir: Path | None) -
         )
     queues = {
         d: parse_queue(table.get(f"{d}_queue"), table.get(f"{d}_queue_args"), f"{where}: field '{d}_queue'")
-        for d in ("uplink", "downlink")
+        for d in DIRECTIONS
     }
     return MahimahiConfig(traces["uplink"], traces["downlink"], delay, queues["uplink"], queues["downlink"])
 
@@ -359,8 +360,8 @@ def _no_netem_on_traces(table: dict[str, Any], where: str, mahimahi: MahimahiCon
             )
 
 
-def parse_profile(data: dict[str, Any], source: str, base_dir: Path | None = None) -> Profile:
-    """Validate a profile given as a TOML-decoded dict (``source`` names it in messages)."""
+def _header(data: Any, source: str) -> float:
+    """The top-level fields checked; the profile's duration."""
     if not isinstance(data, dict):
         raise ProfileError(f"{source}: expected a table of fields, got {type(data).__name__}")
     unknown = set(data) - TOP_FIELDS
@@ -373,7 +374,11 @@ def parse_profile(data: dict[str, Any], source: str, base_dir: Path | None = Non
             raise ProfileError(f"{source}: field {key!r}: required, a non-empty string")
     if "duration_s" not in data:
         raise ProfileError(f"{source}: field 'duration_s': required")
-    duration = _num(data["duration_s"], source, "duration_s", bounds.DURATION_S)
+    return _num(data["duration_s"], source, "duration_s", bounds.DURATION_S)
+
+
+def _links(data: dict[str, Any], source: str, base_dir: Path | None) -> tuple[Radio | None, MahimahiConfig | None]:
+    """The ``[radio]`` model and the ``[mahimahi]`` traces, each optional, and never both on one direction."""
     radio = None
     if "radio" in data:
         if not isinstance(data["radio"], dict):
@@ -387,12 +392,17 @@ def parse_profile(data: dict[str, Any], source: str, base_dir: Path | None = Non
         if radio is not None:
             driven = [d for d in radio.links if d in mahimahi.directions()]
             if driven:
-                netem = [d for d in ("uplink", "downlink") if d not in mahimahi.directions()]
+                netem = [d for d in DIRECTIONS if d not in mahimahi.directions()]
                 raise ProfileError(
                     f"{source}: [radio]: field 'links': the {driven[0]} is driven by the Mahimahi trace "
                     f"[mahimahi].{driven[0]} (the trace is its capacity); "
                     + (f"set links = {netem!r}" if netem else "remove [radio]")
                 )
+    return radio, mahimahi
+
+
+def _default(data: dict[str, Any], source: str, mahimahi: MahimahiConfig | None) -> dict[str, Any]:
+    """The ``[default]`` table's fields, checked."""
     default_tbl = data.get("default", {})
     if not isinstance(default_tbl, dict):
         raise ProfileError(f"{source}: field 'default': expected a table [default]")
@@ -401,53 +411,69 @@ def parse_profile(data: dict[str, Any], source: str, base_dir: Path | None = Non
     if unknown:
         raise ProfileError(f"{where}: field {sorted(unknown)[0]!r}: unknown (known: {', '.join(STATE_FIELDS)})")
     _no_netem_on_traces(default_tbl, where, mahimahi)
-    base = _state_fields(default_tbl, where)
-    default = _resolve(base, {}, radio, "default")
+    return _state_fields(default_tbl, where)
 
-    raw_phases: list[tuple[float, float, str, dict[str, Any]]] = []
+
+def _phase_tables(data: dict[str, Any], source: str, duration: float) -> list[tuple[float, float, str, dict[str, Any]]]:
+    """The ``[[phase]]`` tables as (start, end, where, table), checked and in time order, none overlapping."""
+    phases = data.get("phase", [])
+    if not isinstance(phases, list):
+        raise ProfileError(f"{source}: field 'phase': expected [[phase]] tables")
+    raw: list[tuple[float, float, str, dict[str, Any]]] = []
+    for n, ph in enumerate(phases, start=1):
+        label = f"phase {n}"
+        if isinstance(ph, dict) and isinstance(ph.get("name"), str):
+            label += f" ({ph['name']!r})"
+        here = f"{source}: {label}"
+        if not isinstance(ph, dict):
+            raise ProfileError(f"{here}: expected a table")
+        unknown = set(ph) - PHASE_FIELDS
+        if unknown:
+            raise ProfileError(
+                f"{here}: field {sorted(unknown)[0]!r}: unknown (known: {', '.join(sorted(PHASE_FIELDS))})"
+            )
+        for key in ("start_s", "end_s"):
+            if key not in ph:
+                raise ProfileError(f"{here}: field {key!r}: required")
+        start = _num(ph["start_s"], here, "start_s", Bound(0.0, duration, "s"))
+        end = _num(ph["end_s"], here, "end_s", Bound(-math.inf, math.inf))
+        if end <= start:
+            raise ProfileError(f"{here}: field 'end_s': must be after start_s ({start:g}), got {end:g}")
+        if end > duration:
+            raise ProfileError(f"{here}: field 'end_s': {end:g} is after duration_s ({duration:g})")
+        raw.append((start, end, here, ph))
+    raw.sort(key=lambda p: p[0])
+    for (_s0, e0, h0, _), (s1, _e1, h1, _) in itertools.pairwise(raw):
+        if s1 < e0:
+            raise ProfileError(f"{h1}: field 'start_s': {s1:g} overlaps {h0.split(': ', 1)[1]} (which ends at {e0:g})")
+    return raw
+
+
+def _trace_tables(
+    data: dict[str, Any], source: str, base_dir: Path | None, duration: float
+) -> list[tuple[float, float, str, dict[str, Any]]]:
+    """The rows of the profile's trace CSV as phases (start, end, where, table)."""
+    trace = data["trace"]
+    if "phase" in data:
+        raise ProfileError(f"{source}: field 'trace': give either [[phase]] tables or a trace, not both")
+    if not isinstance(trace, str):
+        raise ProfileError(f"{source}: field 'trace': expected a CSV file name")
+    csv_path = Path(trace)
+    if not csv_path.is_absolute():
+        csv_path = (base_dir or Path.cwd()) / csv_path
+    return list(_read_trace(csv_path, source, duration))
+
+
+def parse_profile(data: dict[str, Any], source: str, base_dir: Path | None = None) -> Profile:
+    """Validate a profile given as a TOML-decoded dict (``source`` names it in messages)."""
+    duration = _header(data, source)
+    radio, mahimahi = _links(data, source, base_dir)
+    base = _default(data, source, mahimahi)
     trace = data.get("trace")
     if trace is not None:
-        if "phase" in data:
-            raise ProfileError(f"{source}: field 'trace': give either [[phase]] tables or a trace, not both")
-        if not isinstance(trace, str):
-            raise ProfileError(f"{source}: field 'trace': expected a CSV file name")
-        csv_path = Path(trace)
-        if not csv_path.is_absolute():
-            csv_path = (base_dir or Path.cwd()) / csv_path
-        for start, end, here, table in _read_trace(csv_path, source, duration):
-            raw_phases.append((start, end, here, table))
+        raw_phases = _trace_tables(data, source, base_dir, duration)
     else:
-        phases = data.get("phase", [])
-        if not isinstance(phases, list):
-            raise ProfileError(f"{source}: field 'phase': expected [[phase]] tables")
-        for n, ph in enumerate(phases, start=1):
-            label = f"phase {n}"
-            if isinstance(ph, dict) and isinstance(ph.get("name"), str):
-                label += f" ({ph['name']!r})"
-            here = f"{source}: {label}"
-            if not isinstance(ph, dict):
-                raise ProfileError(f"{here}: expected a table")
-            unknown = set(ph) - PHASE_FIELDS
-            if unknown:
-                raise ProfileError(
-                    f"{here}: field {sorted(unknown)[0]!r}: unknown (known: {', '.join(sorted(PHASE_FIELDS))})"
-                )
-            for key in ("start_s", "end_s"):
-                if key not in ph:
-                    raise ProfileError(f"{here}: field {key!r}: required")
-            start = _num(ph["start_s"], here, "start_s", Bound(0.0, duration, "s"))
-            end = _num(ph["end_s"], here, "end_s", Bound(-math.inf, math.inf))
-            if end <= start:
-                raise ProfileError(f"{here}: field 'end_s': must be after start_s ({start:g}), got {end:g}")
-            if end > duration:
-                raise ProfileError(f"{here}: field 'end_s': {end:g} is after duration_s ({duration:g})")
-            raw_phases.append((start, end, here, ph))
-        raw_phases.sort(key=lambda p: p[0])
-        for (_s0, e0, h0, _), (s1, _e1, h1, _) in itertools.pairwise(raw_phases):
-            if s1 < e0:
-                raise ProfileError(
-                    f"{h1}: field 'start_s': {s1:g} overlaps {h0.split(': ', 1)[1]} (which ends at {e0:g})"
-                )
+        raw_phases = _phase_tables(data, source, duration)
     resolved: list[tuple[float, float, PhaseState]] = []
     for start, end, here, table in raw_phases:
         _no_netem_on_traces(table, here, mahimahi)
@@ -460,7 +486,7 @@ def parse_profile(data: dict[str, Any], source: str, base_dir: Path | None = Non
         name=data["name"],
         description=" ".join(data["description"].split()),
         duration_s=duration,
-        default=default,
+        default=_resolve(base, {}, radio, "default"),
         phases=resolved,
         radio=radio,
         source=source,

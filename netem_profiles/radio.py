@@ -25,6 +25,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from netem_profiles import bounds
+from netem_profiles.constants import DIRECTIONS
 from netem_profiles.errors import ProfileError
 from netem_profiles.spec import NetemSpec
 
@@ -56,7 +57,7 @@ class Radio:
     share: float = 1.0
     overhead: float = 0.14
     outage_sinr_db: float = CQI_SINR_THRESHOLDS_DB[0]
-    links: tuple[str, ...] = ("uplink", "downlink")
+    links: tuple[str, ...] = DIRECTIONS
     cqi_sinr_thresholds_db: tuple[float, ...] = CQI_SINR_THRESHOLDS_DB
 
     def cqi(self, sinr_db: float) -> int:
@@ -114,7 +115,7 @@ def parse_radio(table: dict[str, Any], where: str) -> Radio:
         raise ProfileError(f"{where}: [radio]: field 'overhead': must be in [0, 1)")
     if "links" in table:
         links = table["links"]
-        if not isinstance(links, list) or not links or any(x not in ("uplink", "downlink") for x in links):
+        if not isinstance(links, list) or not links or any(x not in DIRECTIONS for x in links):
             raise ProfileError(f"{where}: [radio]: field 'links': expected a list of 'uplink'/'downlink'")
         kw["links"] = tuple(links)
     if "cqi_sinr_thresholds_db" in table:

@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import math
 import re
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from typing import Any
 
@@ -178,6 +179,120 @@ def _int(tok: str, what: str, bound: Bound) -> int:
     return v
 
 
+class _Tokens:
+    """A cursor over netem's argument words: ``word`` is the current one, :meth:`value` takes the next."""
+
+    def __init__(self, toks: list[str]) -> None:
+        self.toks, self.i = toks, 0
+
+    @property
+    def word(self) -> str:
+        return self.toks[self.i]
+
+    def value(self, what: str) -> str:
+        self.i += 1
+        if self.i >= len(self.toks):
+            raise SpecError(f"{what}: missing value")
+        return self.toks[self.i]
+
+    def number_next(self) -> bool:
+        return self.i + 1 < len(self.toks) and _is_number(self.toks[self.i + 1])
+
+    def integer_next(self) -> bool:
+        return self.i + 1 < len(self.toks) and re.match(r"^[+-]?\d+$", self.toks[self.i + 1]) is not None
+
+    def percent(self, what: str) -> float:
+        return parse_percent(self.value(what), what)
+
+
+def _parse_delay(t: _Tokens, kw: dict[str, Any]) -> None:
+    kw["delay_s"] = parse_time(t.value("delay"), "delay")
+    if t.number_next():
+        kw["jitter_s"] = parse_time(t.value("delay jitter"), "delay jitter")
+        if t.number_next():
+            kw["delay_corr"] = t.percent("delay correlation")
+
+
+def _parse_distribution(t: _Tokens, kw: dict[str, Any]) -> None:
+    d = t.value("distribution")
+    if d not in DISTRIBUTIONS:
+        raise SpecError(f"distribution: unknown {d!r} (use one of {', '.join(DISTRIBUTIONS)})")
+    kw["distribution"] = None if d == "uniform" else d
+    kw["_dist_named"] = d
+
+
+def _parse_more(t: _Tokens, vals: list[float], kind: str, names: tuple[str, ...]) -> tuple[float, ...]:
+    """A loss model's optional parameters after its first: each of ``names`` while numbers follow."""
+    for k, name in enumerate(names, start=1):
+        if not t.number_next():
+            break
+        vals[k] = t.percent(f"loss {kind} {name}")
+    return tuple(vals)
+
+
+def _parse_loss(t: _Tokens, kw: dict[str, Any]) -> None:
+    sub = t.value("loss")
+    if sub == "random" or _is_number(sub):
+        if sub == "random":
+            sub = t.value("loss random")
+        kw["loss_model"], kw["loss"] = "random", parse_percent(sub, "loss")
+        if t.number_next():
+            kw["loss_corr"] = t.percent("loss correlation")
+    elif sub == "state":
+        p13 = t.percent("loss state p13")
+        kw["loss_model"] = "state"
+        kw["loss_params"] = _parse_more(t, [p13, 1.0 - p13, 0.0, 1.0, 0.0], "state", ("p31", "p32", "p23", "p14"))
+    elif sub == "gemodel":
+        p = t.percent("loss gemodel p")
+        kw["loss_model"] = "gemodel"
+        kw["loss_params"] = _parse_more(t, [p, 1.0 - p, 1.0, 0.0], "gemodel", ("r", "1-h", "1-k"))
+    else:
+        raise SpecError(f"loss: expected a percentage, 'random', 'state' or 'gemodel', got {sub!r}")
+
+
+def _parse_percent_corr(t: _Tokens, kw: dict[str, Any]) -> None:
+    """``duplicate``, ``corrupt``, ``reorder``: a percentage and an optional correlation."""
+    word = t.word
+    kw[word] = t.percent(word)
+    if t.number_next():
+        kw[f"{word}_corr"] = t.percent(f"{word} correlation")
+
+
+def _parse_rate(t: _Tokens, kw: dict[str, Any]) -> None:
+    kw["rate_bps"] = parse_rate(t.value("rate"), "rate")
+    for name, key in (
+        ("packet overhead", "packet_overhead"),
+        ("cell size", "cell_size"),
+        ("cell overhead", "cell_overhead"),
+    ):
+        if not t.integer_next():
+            break
+        bound = bounds.OVERHEAD_BYTES if "overhead" in key else bounds.CELL_SIZE_BYTES
+        kw[key] = _int(t.value(f"rate {name}"), f"rate {name}", bound)
+    if not kw["rate_bps"]:  # rate 0 is no rate limit: its per-packet overheads mean nothing (tc drops them)
+        kw.update(packet_overhead=0, cell_size=0, cell_overhead=0)
+
+
+def _parse_slot(t: _Tokens, kw: dict[str, Any]) -> None:
+    raise SpecError("slot: not supported by this project (neither the relay nor the profiles use it)")
+
+
+KEYWORDS: dict[str, Callable[[_Tokens, dict[str, Any]], None]] = {
+    "delay": _parse_delay,
+    "latency": _parse_delay,
+    "distribution": _parse_distribution,
+    "loss": _parse_loss,
+    "duplicate": _parse_percent_corr,
+    "corrupt": _parse_percent_corr,
+    "reorder": _parse_percent_corr,
+    "gap": lambda t, kw: kw.update(gap=_int(t.value("gap"), "gap", bounds.GAP)),
+    "ecn": lambda t, kw: kw.update(ecn=True),
+    "rate": _parse_rate,
+    "limit": lambda t, kw: kw.update(limit=_int(t.value("limit"), "limit", bounds.LIMIT_PACKETS)),
+    "slot": _parse_slot,
+}
+
+
 def parse_netem(text: str) -> NetemSpec:
     """Parse netem arguments (``"delay 120ms 30ms 25% distribution normal loss 2%"``)."""
     if not isinstance(text, str):
@@ -187,98 +302,23 @@ def parse_netem(text: str) -> NetemSpec:
         toks = toks[1:]
     kw: dict[str, Any] = {}
     seen: set[str] = set()
-    i = 0
-
-    def nxt(what: str) -> str:
-        nonlocal i
-        i += 1
-        if i >= len(toks):
-            raise SpecError(f"{what}: missing value")
-        return toks[i]
-
-    def peek_num() -> bool:
-        return i + 1 < len(toks) and _is_number(toks[i + 1])
-
-    while i < len(toks):
-        word = toks[i]
+    t = _Tokens(toks)
+    while t.i < len(toks):
+        word = t.word
         if word in seen and word not in ("gap",):
             raise SpecError(f"{word!r} given twice")
         seen.add(word)
-        if word in ("delay", "latency"):
-            kw["delay_s"] = parse_time(nxt("delay"), "delay")
-            if peek_num():
-                kw["jitter_s"] = parse_time(nxt("delay jitter"), "delay jitter")
-                if peek_num():
-                    kw["delay_corr"] = parse_percent(nxt("delay correlation"), "delay correlation")
-        elif word == "distribution":
-            d = nxt("distribution")
-            if d not in DISTRIBUTIONS:
-                raise SpecError(f"distribution: unknown {d!r} (use one of {', '.join(DISTRIBUTIONS)})")
-            kw["distribution"] = None if d == "uniform" else d
-            kw["_dist_named"] = d
-        elif word == "loss":
-            sub = nxt("loss")
-            if sub == "random" or _is_number(sub):
-                if sub == "random":
-                    sub = nxt("loss random")
-                kw["loss_model"] = "random"
-                kw["loss"] = parse_percent(sub, "loss")
-                if peek_num():
-                    kw["loss_corr"] = parse_percent(nxt("loss correlation"), "loss correlation")
-            elif sub == "state":
-                p13 = parse_percent(nxt("loss state p13"), "loss state p13")
-                vals = [p13, 1.0 - p13, 0.0, 1.0, 0.0]
-                for k, name in enumerate(("p31", "p32", "p23", "p14"), start=1):
-                    if not peek_num():
-                        break
-                    vals[k] = parse_percent(nxt(f"loss state {name}"), f"loss state {name}")
-                kw["loss_model"] = "state"
-                kw["loss_params"] = tuple(vals)
-            elif sub == "gemodel":
-                p = parse_percent(nxt("loss gemodel p"), "loss gemodel p")
-                vals = [p, 1.0 - p, 1.0, 0.0]
-                for k, name in enumerate(("r", "1-h", "1-k"), start=1):
-                    if not peek_num():
-                        break
-                    vals[k] = parse_percent(nxt(f"loss gemodel {name}"), f"loss gemodel {name}")
-                kw["loss_model"] = "gemodel"
-                kw["loss_params"] = tuple(vals)
-            else:
-                raise SpecError(f"loss: expected a percentage, 'random', 'state' or 'gemodel', got {sub!r}")
-        elif word in ("duplicate", "corrupt", "reorder"):
-            kw[word] = parse_percent(nxt(word), word)
-            if peek_num():
-                kw[f"{word}_corr"] = parse_percent(nxt(f"{word} correlation"), f"{word} correlation")
-        elif word == "gap":
-            kw["gap"] = _int(nxt("gap"), "gap", bounds.GAP)
-        elif word == "ecn":
-            kw["ecn"] = True
-        elif word == "rate":
-            kw["rate_bps"] = parse_rate(nxt("rate"), "rate")
-            for name, key in (
-                ("packet overhead", "packet_overhead"),
-                ("cell size", "cell_size"),
-                ("cell overhead", "cell_overhead"),
-            ):
-                if not (i + 1 < len(toks) and re.match(r"^[+-]?\d+$", toks[i + 1])):
-                    break
-                kw[key] = _int(
-                    nxt(f"rate {name}"),
-                    f"rate {name}",
-                    bounds.OVERHEAD_BYTES if "overhead" in key else bounds.CELL_SIZE_BYTES,
-                )
-            if not kw["rate_bps"]:  # rate 0 is no rate limit: its per-packet overheads mean nothing (tc drops them)
-                kw.update(packet_overhead=0, cell_size=0, cell_overhead=0)
-        elif word == "limit":
-            kw["limit"] = _int(nxt("limit"), "limit", bounds.LIMIT_PACKETS)
-        elif word == "slot":
-            raise SpecError("slot: not supported by this project (neither the relay nor the profiles use it)")
-        else:
+        parse = KEYWORDS.get(word)
+        if parse is None:
             raise SpecError(f"unknown netem keyword {word!r}")
-        i += 1
-
+        parse(t, kw)
+        t.i += 1
     named = kw.pop("_dist_named", None)
-    spec = NetemSpec(text=" ".join(toks), **kw)
+    return _consistent(NetemSpec(text=" ".join(toks), **kw), named)
+
+
+def _consistent(spec: NetemSpec, named: str | None) -> NetemSpec:
+    """iproute2's checks across keywords, and the gap netem implies."""
     if named is not None and named != "uniform" and (spec.delay_s == 0 or spec.jitter_s == 0):
         raise SpecError(
             "distribution: needs a delay with a jitter (as iproute2: 'distribution specified but "

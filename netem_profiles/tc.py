@@ -30,13 +30,13 @@ import time
 from dataclasses import dataclass
 from typing import Any
 
+from netem_profiles.constants import BULK_PACKET_BYTES, DIRECTIONS
 from netem_profiles.engine import check_bulk_kbit
 from netem_profiles.errors import ProfileError
 from netem_profiles.profile import Profile
 from netem_profiles.spec import render_args
 from uavedge.modem_feed import FEED_PERIOD_S, encode
 
-BULK_PACKET_BYTES = 1400
 BULK_TICK_S = 0.01  # the bulk sender's pacing period (event-loop timers are coarse)
 BULK_BURST_S = 0.05  # at most this much of the rate is sent at one wake-up
 
@@ -101,7 +101,7 @@ def check_tc_link(profile: Profile, link: str) -> None:
 
 def render_timeline(profile: Profile, dev: str, link: str, tc: str = "tc") -> list[TcStep]:
     """The tc commands of ``profile`` for one link (``uplink``/``downlink``) on ``dev``, with their times."""
-    if link not in ("uplink", "downlink"):
+    if link not in DIRECTIONS:
         raise ValueError(f"--link: expected uplink or downlink, got {link!r}")
     check_tc_link(profile, link)
     steps: list[TcStep] = []
