@@ -185,14 +185,23 @@ def generate(ocp: Any) -> Generated:
     q = ca.horzcat(*[g_lin[o.ix[k] : o.ix[k] + nx] for k in range(N + 1)])
     r = ca.horzcat(*[g_lin[o.iu[k] : o.iu[k] + nu] for k in range(N)])
     gradf = ca.Function("uavedge_grad", [par], [ca.densify(q), ca.densify(r)], ["par"], list(GRAD_OUT))
+    layout, defines = _layout(o, Hn, pk, nx, nu, ng)
+    return Generated(stage, gradf, layout, defines)
 
-    def carr(name: str, blocks: list[np.ndarray]) -> str:  # C arrays, column-major like HPIPM's inputs
-        n = max(1, blocks[0].size) if blocks else 1
-        body = ",\n  ".join(
-            "{" + ", ".join(_c_num(v) for v in blk.ravel(order="F")) + "}" if blk.size else "{0}" for blk in blocks
-        )
-        return f"static const double {name}[{len(blocks)}][{n}] = {{\n  {body}}};\n"
 
+def _carr(name: str, blocks: list[np.ndarray]) -> str:
+    """C arrays, column-major like HPIPM's inputs."""
+    n = max(1, blocks[0].size) if blocks else 1
+    body = ",\n  ".join(
+        "{" + ", ".join(_c_num(v) for v in blk.ravel(order="F")) + "}" if blk.size else "{0}" for blk in blocks
+    )
+    return f"static const double {name}[{len(blocks)}][{n}] = {{\n  {body}}};\n"
+
+
+def _layout(o: Any, Hn: np.ndarray, pk: list[list[int]], nx: int, nu: int, ng: int) -> tuple[str, dict[str, int | str]]:
+    """layout.h's text (the dimensions, the constant Hessian blocks, the input bounds, which entries of ``par``
+    each stage reads) and its defines."""
+    N, npk = o.N, len(pk[0])
     Q = [Hn[o.ix[k] : o.ix[k] + nx, o.ix[k] : o.ix[k] + nx] for k in range(N + 1)]
     S = [Hn[o.iu[k] : o.iu[k] + nu, o.ix[k] : o.ix[k] + nx] for k in range(N)]
     R = [Hn[o.iu[k] : o.iu[k] + nu, o.iu[k] : o.iu[k] + nu] for k in range(N)]
@@ -204,7 +213,7 @@ def generate(ocp: Any) -> Generated:
         "UAVEDGE_NU": nu,
         "UAVEDGE_NG": ng,
         "UAVEDGE_NW": o.nw,
-        "UAVEDGE_NPAR": int(par.shape[0]),
+        "UAVEDGE_NPAR": int(o.par.shape[0]),
         "UAVEDGE_NP": npk,
         "UAVEDGE_STAGE": "uavedge_stage",
         "UAVEDGE_STAGE_WORK": "uavedge_stage_work",
@@ -217,9 +226,9 @@ def generate(ocp: Any) -> Generated:
     lines.append(f"static const int stage_par[{N}][{max(1, npk)}] = {{\n  {idx}}};")
     layout = "\n".join(lines) + "\n"
     layout += (
-        carr("hess_Q", Q) + carr("hess_S", S) + carr("hess_R", R) + carr("bound_lbu", lbu) + carr("bound_ubu", ubu)
+        _carr("hess_Q", Q) + _carr("hess_S", S) + _carr("hess_R", R) + _carr("bound_lbu", lbu) + _carr("bound_ubu", ubu)
     )
-    return Generated(stage, gradf, layout, defines)
+    return layout, defines
 
 
 def _c_num(v: float) -> str:

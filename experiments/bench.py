@@ -281,7 +281,16 @@ async def _drive(
         *(run_agent(c, key, ("127.0.0.1", port), install_signals=False, record_commands=True) for c in cfgs)
     )
     await asyncio.wait_for(sampler, 10)
-    period = MPC_DT_S
+    out = _fleet_figures(results, t0, t1, seconds)
+    n_cmds = out.pop("_commands")
+    out["edge_cpu_ms_per_command"] = round(1e3 * (cpu[1] - cpu[0]) / n_cmds, 3) if pids and n_cmds else None
+    return {"uavs": uavs, "seconds": seconds, **out}
+
+
+def _fleet_figures(results: list[Any], t0: float, t1: float, seconds: float) -> dict[str, Any]:
+    """The fleet's figures over the window [t0, t1]: commands and missed deadlines, solve times, latencies, time
+    sync, bytes per datagram and per UAV."""
+    rate, period = 1.0 / MPC_DT_S, MPC_DT_S
     missed = expected = 0
     solve: list[float] = []
     lat: list[float] = []
@@ -313,8 +322,7 @@ async def _drive(
         return None if size is None else round((size + UDP_IP_HEADER_BYTES) * 8 * hz / 1e3, 1)
 
     return {
-        "uavs": uavs,
-        "seconds": seconds,
+        "_commands": n_cmds,
         "commands_per_s": round(n_cmds / seconds, 1),
         "missed_deadline_share": round(missed / max(expected, 1), 5),
         "missed": missed,
@@ -330,7 +338,6 @@ async def _drive(
         "command_bytes": None if cmd_bytes is None else round(cmd_bytes, 1),
         "state_kbit_s_per_uav": kbit_s(state_bytes, rate),
         "command_kbit_s_per_uav": kbit_s(cmd_bytes, rate),
-        "edge_cpu_ms_per_command": round(1e3 * (cpu[1] - cpu[0]) / n_cmds, 3) if pids and n_cmds else None,
     }
 
 

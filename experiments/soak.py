@@ -43,6 +43,7 @@ import statistics
 import sys
 import time
 import tomllib
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -187,60 +188,12 @@ async def soak(
     samples: list[dict[str, Any]] = []
     relay_sources: list[dict[str, Any]] = []  # every {"event": "sources"} line of the relay's
     try:
-        edge_argv = _uavedge() + ["edge", "serve", "--bind", "127.0.0.1:0", "--key-file", str(key)]
-        edge_argv += ["--workers", str(workers), "--max-sessions", str(uavs + 8)]
-        edge_argv += ["--hello-burst", str(uavs + 8), "--max-sessions-per-address", str(uavs + 8)]  # one relay address
-        kids["edge"] = await Child("edge", edge_argv, out / "edge.log").start()
-        ready = await kids["edge"].wait_event("ready", READY_TIMEOUT_S)
-        edge_port = int(ready["bind"].rsplit(":", 1)[1])
-        worker_pids = [p for p in ready.get("pids", []) if p != kids["edge"].pid]
-        relay_argv = _uavedge() + ["netem", "relay", "--profile", str(prof), "--listen", "127.0.0.1:0"]
-        relay_argv += ["--edge", f"127.0.0.1:{edge_port}", "--seed", "1", "--start-at", f"{t0:.6f}"]
-        relay_argv += ["--source-idle", f"{SOURCE_IDLE_S:g}", "--report-every", f"{SOURCES_EVERY_S:g}"]
-
-        def on_relay_event(_: str, event: dict[str, Any]) -> None:
-            if event["event"] == "sources":
-                relay_sources.append(event)
-
-        kids["relay"] = await Child("relay", relay_argv, out / "relay.log", on_relay_event).start()
-        listening = await kids["relay"].wait_event("listening", READY_TIMEOUT_S)
-        relay_port = int(listening["listen"].rsplit(":", 1)[1])
-        fleet_argv = [sys.executable, "-m", "experiments.soak", "fleet", "--edge", f"127.0.0.1:{relay_port}"]
-        fleet_argv += ["--uavs", str(uavs), "--seconds", f"{seconds:g}", "--key-file", str(key)]
-        fleet_argv += ["--start-at", f"{t0:.6f}"]
-        if rebind_after is not None:
-            fleet_argv += ["--rebind-after", f"{rebind_after:g}"]
-        kids["fleet"] = await Child("fleet", fleet_argv, out / "fleet.log").start()
-        await kids["fleet"].wait_event("ready", READY_TIMEOUT_S)
+        worker_pids = await _start(kids, out, key, prof, uavs, workers, seconds, t0, rebind_after, relay_sources)
         say(f"soak: {uavs} UAVs for {minutes:g} min through {profile} (edge pid {kids['edge'].pid}, "
             f"workers {worker_pids or 'in-process'}); sampling every {sample_s:g} s; logs in {out}")  # fmt: skip
         roles = {"edge": kids["edge"].pid, "relay": kids["relay"].pid, "fleet": kids["fleet"].pid}
         roles.update({f"edge-worker-{i}": p for i, p in enumerate(worker_pids)})
-        died: list[str] = []
-        next_t = time.time()
-        last_say = 0.0
-        while kids["fleet"].returncode is None:
-            now = time.time()
-            row: dict[str, Any] = {"t": round(now - t0, 2)}
-            for role, pid in roles.items():
-                row[role] = {"rss_kb": rss_kb(pid), "fds": fd_count(pid)}
-            if relay_sources and row["relay"]["fds"] is not None:  # its sockets less its UAV sources'
-                row["relay"]["sources"] = relay_sources[-1]["table"]
-                row["relay"]["fds_less_sources"] = row["relay"]["fds"] - row["relay"]["sources"]
-            for role in ("edge", "relay"):
-                if kids[role].returncode is not None and role not in died:
-                    died.append(role)
-            workers_now = sorted(children(kids["edge"].pid)) if worker_pids else []
-            if workers_now != sorted(worker_pids) and "edge-worker" not in died:
-                died.append("edge-worker")
-            samples.append(row)
-            if progress and now - last_say >= max(60.0, sample_s):
-                last_say = now
-                say("soak: t = {:.0f} s, RSS MB: {}".format(
-                    now - t0, ", ".join(f"{r} {(row[r]['rss_kb'] or 0) / 1024:.1f}" for r in roles)))  # fmt: skip
-            next_t += sample_s
-            with contextlib.suppress(TimeoutError):
-                await asyncio.wait_for(kids["fleet"].wait(), max(0.0, next_t - time.time()))
+        died = await _sample(kids, roles, worker_pids, relay_sources, samples, t0, sample_s, say if progress else None)
         rc_fleet = await kids["fleet"].stop(30.0)
         await asyncio.sleep(1.0)  # quiet: nothing in flight any more
         rc_edge = await kids["edge"].stop(30.0)
@@ -259,16 +212,90 @@ async def soak(
     return report
 
 
-def _checks(
-    samples: list[dict[str, Any]],
-    roles: dict[str, int],
-    warmup: float,
+async def _start(
     kids: dict[str, Child],
-    died: list[str],
-    rcs: dict[str, int | None],
+    out: Path,
+    key: Path,
+    prof: Path,
+    uavs: int,
+    workers: int,
+    seconds: float,
+    t0: float,
+    rebind_after: float | None,
     relay_sources: list[dict[str, Any]],
+) -> list[int]:
+    """The edge, the relay (its ``sources`` lines into ``relay_sources``) and the fleet, each once the one before
+    is ready; the edge's worker pids."""
+    edge_argv = _uavedge() + ["edge", "serve", "--bind", "127.0.0.1:0", "--key-file", str(key)]
+    edge_argv += ["--workers", str(workers), "--max-sessions", str(uavs + 8)]
+    edge_argv += ["--hello-burst", str(uavs + 8), "--max-sessions-per-address", str(uavs + 8)]  # one relay address
+    kids["edge"] = await Child("edge", edge_argv, out / "edge.log").start()
+    ready = await kids["edge"].wait_event("ready", READY_TIMEOUT_S)
+    edge_port = int(ready["bind"].rsplit(":", 1)[1])
+    relay_argv = _uavedge() + ["netem", "relay", "--profile", str(prof), "--listen", "127.0.0.1:0"]
+    relay_argv += ["--edge", f"127.0.0.1:{edge_port}", "--seed", "1", "--start-at", f"{t0:.6f}"]
+    relay_argv += ["--source-idle", f"{SOURCE_IDLE_S:g}", "--report-every", f"{SOURCES_EVERY_S:g}"]
+
+    def on_relay_event(_: str, event: dict[str, Any]) -> None:
+        if event["event"] == "sources":
+            relay_sources.append(event)
+
+    kids["relay"] = await Child("relay", relay_argv, out / "relay.log", on_relay_event).start()
+    listening = await kids["relay"].wait_event("listening", READY_TIMEOUT_S)
+    relay_port = int(listening["listen"].rsplit(":", 1)[1])
+    fleet_argv = [sys.executable, "-m", "experiments.soak", "fleet", "--edge", f"127.0.0.1:{relay_port}"]
+    fleet_argv += ["--uavs", str(uavs), "--seconds", f"{seconds:g}", "--key-file", str(key)]
+    fleet_argv += ["--start-at", f"{t0:.6f}"]
+    if rebind_after is not None:
+        fleet_argv += ["--rebind-after", f"{rebind_after:g}"]
+    kids["fleet"] = await Child("fleet", fleet_argv, out / "fleet.log").start()
+    await kids["fleet"].wait_event("ready", READY_TIMEOUT_S)
+    return [p for p in ready.get("pids", []) if p != kids["edge"].pid]
+
+
+async def _sample(
+    kids: dict[str, Child],
+    roles: dict[str, int],
+    worker_pids: list[int],
+    relay_sources: list[dict[str, Any]],
+    samples: list[dict[str, Any]],
+    t0: float,
+    sample_s: float,
+    say: Callable[[str], None] | None,
+) -> list[str]:
+    """Every process's memory and open files every ``sample_s`` until the fleet exits; the roles that died."""
+    died: list[str] = []
+    next_t = time.time()
+    last_say = 0.0
+    while kids["fleet"].returncode is None:
+        now = time.time()
+        row: dict[str, Any] = {"t": round(now - t0, 2)}
+        for role, pid in roles.items():
+            row[role] = {"rss_kb": rss_kb(pid), "fds": fd_count(pid)}
+        if relay_sources and row["relay"]["fds"] is not None:  # its sockets less its UAV sources'
+            row["relay"]["sources"] = relay_sources[-1]["table"]
+            row["relay"]["fds_less_sources"] = row["relay"]["fds"] - row["relay"]["sources"]
+        for role in ("edge", "relay"):
+            if kids[role].returncode is not None and role not in died:
+                died.append(role)
+        workers_now = sorted(children(kids["edge"].pid)) if worker_pids else []
+        if workers_now != sorted(worker_pids) and "edge-worker" not in died:
+            died.append("edge-worker")
+        samples.append(row)
+        if say is not None and now - last_say >= max(60.0, sample_s):
+            last_say = now
+            say("soak: t = {:.0f} s, RSS MB: {}".format(
+                now - t0, ", ".join(f"{r} {(row[r]['rss_kb'] or 0) / 1024:.1f}" for r in roles)))  # fmt: skip
+        next_t += sample_s
+        with contextlib.suppress(TimeoutError):
+            await asyncio.wait_for(kids["fleet"].wait(), max(0.0, next_t - time.time()))
+    return died
+
+
+def _growth_checks(
+    samples: list[dict[str, Any]], roles: dict[str, int], warmup: float, failures: list[str]
 ) -> dict[str, Any]:
-    failures: list[str] = []
+    """Each process's memory and open files after the warm-up: their growth (a failure above GROWTH_LIMIT)."""
     after = [s for s in samples if s["t"] >= warmup]
     window = max(3, len(after) // 10)
     procs: dict[str, Any] = {}
@@ -286,6 +313,20 @@ def _checks(
             if g > GROWTH_LIMIT:
                 failures.append(f"{role}: {metric} grew {100 * g:.1f} % after the warm-up ({base:g} -> {final:g})")
         procs[role] = entry
+    return procs
+
+
+def _checks(
+    samples: list[dict[str, Any]],
+    roles: dict[str, int],
+    warmup: float,
+    kids: dict[str, Child],
+    died: list[str],
+    rcs: dict[str, int | None],
+    relay_sources: list[dict[str, Any]],
+) -> dict[str, Any]:
+    failures: list[str] = []
+    procs = _growth_checks(samples, roles, warmup, failures)
     for role in died:
         failures.append(f"{role}: died during the soak")
     for role, rc in rcs.items():
@@ -348,7 +389,7 @@ def _checks(
             k: relay.get(k) for k in ("uavs", "rejected_sources", "dropped_loss", "sources_max", "sources_forgotten")
         },
         "sources": sources,
-        "samples_after_warmup": len(after),
+        "samples_after_warmup": sum(1 for s in samples if s["t"] >= warmup),
     }
 
 
