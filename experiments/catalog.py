@@ -16,7 +16,12 @@ from uavedge.telemetry import Mode
 # The targets' numbers (the paper's experiments, as the project's issues set them).
 NOMINAL_RMSE_M = 0.05  # nominal: tracking RMSE after the lead-in
 SINR_SWITCH_S = 0.5  # paper-sinr: each switch to onboard within this of SINR < s_th
-LATENCY_SWITCH_S = {"paper": 3.0, "resilient": 1.0, "plan": 3.0}  # paper-latency: onboard within this of the congestion
+LATENCY_SWITCH_S = {
+    "paper": 3.0,
+    "resilient": 1.0,
+    "plan": 3.0,
+    "adaptive": 1.0,
+}  # paper-latency: onboard within this of the congestion
 BLACKOUT_SWITCH_S = 0.2  # blackout: resilient onboard within this of the loss
 BLACKOUT_MAX_ERROR_M = 0.5
 EDGE_ONLY_RATIO = 2.0  # paper-latency: edge-only's max error at least this times resilient's (compare tables)
@@ -26,7 +31,16 @@ PLAN_BLACKOUT_MAX_ERROR_M = 0.10  # blackout: plan onboard before its plan runs 
 BURST_ONBOARD_S = 5.0  # bursty-loss: plan spends at most this long onboard (the plan bridges the bursts)
 OBSTACLE_MISSIONS = ("obstacles",)
 HOLE_SWITCH_S = 0.2  # mahimahi-outage: resilient onboard within this of each coverage hole
-EDGES_DOWN_SWITCH_S = {"resilient": BLACKOUT_SWITCH_S, "plan": PLAN_HORIZON_S, "timeout": PX4_TIMEOUT_S + 0.1}
+EDGES_DOWN_SWITCH_S = {
+    "resilient": BLACKOUT_SWITCH_S,
+    "adaptive": BLACKOUT_SWITCH_S,
+    "plan": PLAN_HORIZON_S,
+    "timeout": PX4_TIMEOUT_S + 0.1,
+}
+FIGURE8_RMSE_M = 0.08  # figure8, nominal: the edge's tracking RMSE after the lead-in (the PID's is ~0.5 m)
+NO_REGRET_RATIO = 1.10  # issue 18: the default within 10 % of the best policy of each cell ...
+NO_REGRET_EXCESS_M = 0.005  # ... or within 5 mm of it (RMSE and max error; experiments.regret)
+ANY = "*"  # a target of every profile
 
 
 @dataclass(frozen=True)
@@ -54,7 +68,7 @@ class Target:
     missions: tuple[str, ...] = ("circle",)  # the paper's experiments fly the circle
 
     def applies(self, profile: str | None, policy: str | None, mission: str | None = "circle") -> bool:
-        if profile != self.profile or policy in self.exclude or (mission or "circle") not in self.missions:
+        if self.profile not in (ANY, profile) or policy in self.exclude or (mission or "circle") not in self.missions:
             return False
         return self.policies is None or policy in self.policies
 
@@ -141,6 +155,18 @@ def _bursts_plan(s: Summary) -> list[Check]:
     ]
 
 
+def _no_flaps(s: Summary) -> list[Check]:
+    from experiments.summary import flaps
+
+    n = flaps(s.get("switches", []))
+    return [Check("no flaps (a return undone within 1 s)", n == 0, f"{n} flaps")]
+
+
+def _figure8(s: Summary) -> list[Check]:
+    rmse = s.get("tracking", {}).get("rmse_m")
+    return [Check(f"figure8 rmse <= {FIGURE8_RMSE_M:g} m", rmse is not None and rmse <= FIGURE8_RMSE_M, f"rmse {rmse}")]
+
+
 def _keepout(s: Summary) -> list[Check]:
     tr = s.get("tracking", {})
     depth, progress = tr.get("keepout_max_depth_m"), tr.get("route_progress")
@@ -195,14 +221,14 @@ TARGETS: tuple[Target, ...] = (
     ),
     Target(
         "paper-sinr",
-        ("paper", "resilient", "plan"),
+        ("paper", "resilient", "plan", "adaptive"),
         f"Fig. 3/4: one switch to onboard and one back per SINR dip (3 + 3), each within {SINR_SWITCH_S:g} s of "
         f"SINR < {S_TH_DB:g} dB",
         _sinr,
     ),
     Target(
         "paper-latency",
-        ("paper", "resilient", "plan"),
+        ("paper", "resilient", "plan", "adaptive"),
         "Fig. 5-7: onboard after the 18.5 s congestion (within "
         + ", ".join(f"{v:g} s for {k}" for k, v in LATENCY_SWITCH_S.items())
         + f"), back after it clears, no other switch, windowed e crosses {E_TH_M:g} m",
@@ -210,8 +236,8 @@ TARGETS: tuple[Target, ...] = (
     ),
     Target(
         "blackout",
-        ("resilient",),
-        f"resilient onboard within {BLACKOUT_SWITCH_S:g} s of the loss, max error <= {BLACKOUT_MAX_ERROR_M:g} m",
+        ("resilient", "adaptive"),
+        f"onboard within {BLACKOUT_SWITCH_S:g} s of the loss, max error <= {BLACKOUT_MAX_ERROR_M:g} m",
         _blackout,
     ),
     Target(
@@ -228,19 +254,22 @@ TARGETS: tuple[Target, ...] = (
     ),
     Target(
         "mahimahi-outage",
-        ("resilient",),
-        f"resilient onboard within {HOLE_SWITCH_S:g} s of each 2 s coverage hole of the Mahimahi trace, back before "
-        "the next",
+        ("resilient", "adaptive"),
+        f"onboard within {HOLE_SWITCH_S:g} s of each 2 s coverage hole of the Mahimahi trace, back before the next",
         _holes,
     ),
     Target(
-        "nominal",
-        ("edge-only", "plan", "resilient"),
-        "obstacles: never inside a zone, the route completed",
+        ANY,
+        None,
+        "obstacles: never inside a zone (the MPC's constraints on the edge, the safety filter onboard); under "
+        "nominal the route completed",
         _keepout,
         missions=OBSTACLE_MISSIONS,
     ),
-    Target("blackout", ("plan", "resilient"), "obstacles: never inside a zone", _keepout, missions=OBSTACLE_MISSIONS),
+    Target(
+        "nominal", None, f"figure8: tracking RMSE <= {FIGURE8_RMSE_M:g} m", _figure8, ("onboard-only",), ("figure8",)
+    ),
+    Target(ANY, ("adaptive",), "no flap in any run", _no_flaps, missions=("circle", "figure8", "obstacles")),
 )
 
 

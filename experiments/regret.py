@@ -15,13 +15,12 @@ from typing import Any
 
 import numpy as np
 
+from experiments.catalog import NO_REGRET_EXCESS_M, NO_REGRET_RATIO
 from uavedge import atomic
 
 REGRET_METRICS = ("rmse_m", "max_error_m")
 RESAMPLES = 2000
 SEED = 20261217
-NO_REGRET_RATIO = 1.10  # issue 18: within 10 % of the best ...
-NO_REGRET_EXCESS_M = 0.005  # ... or within 5 mm of it
 
 
 def cells(runs: Iterable[dict[str, Any]]) -> dict[tuple[str, str], dict[str, dict[int, dict[str, Any]]]]:

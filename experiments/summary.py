@@ -24,13 +24,12 @@ import numpy as np
 from experiments.telemetry import Telemetry
 from uavedge import atomic, missions
 from uavedge.events import last_event
-from uavedge.params import E_TH_M, KEEPOUT_MARGIN_M, S_TH_DB
+from uavedge.params import E_TH_M, FLAP_WINDOW_S, KEEPOUT_MARGIN_M, S_TH_DB
 from uavedge.telemetry import ALL_COLUMNS, COLUMNS, TEXT_COLUMNS, Mode, format_cell, parse_number
 
 # The telemetry contract is the kernel's (columns, text columns, modes); extra columns after these are allowed.
 TELEMETRY_COLUMNS = COLUMNS
 ONBOARD, EDGE = Mode.ONBOARD, Mode.EDGE
-FLAP_WINDOW_S = 1.0  # a return to the edge undone by a trip within this long is a flap
 
 
 def parse_telemetry(text: str) -> Telemetry:

@@ -98,7 +98,9 @@ def run_one(cfg: RunConfig) -> dict[str, Any]:
         return out
     out.update(metrics_of(s))
     missed = [c["name"] for c in s.get("checks", []) if not c["passed"]]
+    targets = [c["name"] for c in s.get("checks", []) if c["name"] != "ok"]  # what the catalogue asks of this run
     out.update(ok=bool(s.get("ok")), passed=not missed, checks_missed=missed, wall_s=round(time.perf_counter() - t0, 3))
+    out["targets"] = len(targets)
     out["switch_times"] = [(sw["t"], str(sw["to"]), str(sw["reason"])) for sw in s.get("switches", [])]
     return out
 
@@ -124,7 +126,9 @@ def bootstrap_ci(
 
 
 def summarize_group(runs: list[dict[str, Any]]) -> dict[str, Any]:
-    """n, the metrics (mean, ci95, median, n of runs with a value) and the pass rate of one combination."""
+    """n, the metrics (mean, ci95, median, n of runs with a value) and the pass rate of one combination (None where
+    the catalogue has no target for it: a column that cannot fail says so)."""
+    targeted = bool(runs) and any(r.get("targets") for r in runs)
     good = [r for r in runs if r["error"] is None]
     metrics: dict[str, Any] = {}
     for name in (*METRICS, *MISSION_METRICS):
@@ -146,7 +150,8 @@ def summarize_group(runs: list[dict[str, Any]]) -> dict[str, Any]:
         "n": len(runs),
         "failed": [{"seed": r["seed"], "error": r["error"]} for r in runs if r["error"] is not None],
         "metrics": metrics,
-        "pass_rate": round(sum(1 for r in runs if r["passed"]) / len(runs), 4) if runs else None,
+        # the share of runs that met every target that applies; None where no target applies (only "ok")
+        "pass_rate": round(sum(1 for r in runs if r["passed"]) / len(runs), 4) if targeted else None,
     }
 
 
@@ -286,7 +291,7 @@ def to_markdown(result: dict[str, Any]) -> str:
             else ""
             for m in shown
         ]
-        cells.append("" if g["pass_rate"] is None else f"{100 * g['pass_rate']:.0f} %")
+        cells.append("-" if g["pass_rate"] is None else f"{100 * g['pass_rate']:.0f} %")
         lines.append("| " + " | ".join(cells) + " |")
     failed = [
         f"- {g['profile']} / {g['policy']} / {g['mission']} seed {f['seed']}: {f['error']}"

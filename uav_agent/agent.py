@@ -31,6 +31,7 @@ import numpy as np
 
 from uav_agent.config import AgentConfig
 from uav_agent.fallback import Fallback
+from uav_agent.forecast import forecast
 from uav_agent.kpi import FRESH, STALE, KpiMonitor
 from uav_agent.peers import EdgePeer
 from uav_agent.pid import PositionPid
@@ -147,6 +148,11 @@ class AgentCore:
         self.sinr = SinrMonitor(cfg.sinr_enabled, cfg.sinr_timeout, start=now)
         self.policy = cfg.policy.build()
         self.fallback = Fallback(cfg.mission, cfg.fallback_target)
+        # what going onboard would cost on this mission (uav_agent.forecast), for a policy that weighs it; a
+        # fallback that leaves the route (home, hold) costs the whole error of leaving it: a high stake
+        self.forecast = None
+        if cfg.policy.kind.needs_stake and cfg.fallback_target == "continue":
+            self.forecast = forecast(cfg.mission, cfg.duration, cfg.vehicle, cfg.safety_filter)
         zones = cfg.mission.zones if cfg.safety_filter else ()
         self.pid = PositionPid(p=cfg.vehicle, safety=KeepOutFilter(zones, p=cfg.vehicle) if zones else None)
         self.t0 = now if cfg.start_at is None else cfg.start_at
@@ -392,7 +398,13 @@ class AgentCore:
             since_plan=math.inf if self._plan_t is None else now - self._plan_t,
             plan_deviation=None if plan is None else plan.deviation(t, self.x_meas),
             plan_remaining=0.0 if plan is None else plan.remaining(t),
+            stake=self._stake(t),
         )
+
+    def _stake(self, t: float) -> float:
+        if not self.cfg.policy.kind.needs_stake:
+            return 0.0
+        return math.inf if self.forecast is None else self.forecast.stake(t)
 
     def _control(self, now: float, t: float, period: float) -> dict[str, Any]:
         view = self.kpi_view(now)

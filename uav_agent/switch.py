@@ -34,7 +34,7 @@ from typing import Any
 
 from uav_agent import sinr as sinr_mod
 from uavedge.missions import Mission
-from uavedge.params import E_TH_M, MPC_DT_S, S_TH_DB
+from uavedge.params import E_TH_M, FLAP_WINDOW_S, MPC_DT_S, S_TH_DB
 from uavedge.telemetry import Mode, Reason
 
 EDGE, ONBOARD = Mode.EDGE, Mode.ONBOARD
@@ -59,6 +59,7 @@ class KpiView:
     since_plan: float = math.inf  # time since the newest plan arrived (fresh or late)
     plan_deviation: float | None = None  # |p - the newest plan's prediction at now| (m); None: no plan
     plan_remaining: float = 0.0  # seconds of the newest plan's horizon left at now
+    stake: float = 0.0  # what the next seconds onboard would cost: the onboard forecast's error (m, uav_agent.forecast)
 
 
 @dataclass(frozen=True)
@@ -101,6 +102,7 @@ class Policy:
 
     name = "policy"
     flies_plan = False
+    needs_stake = False  # it reads KpiView.stake (the agent then forecasts the onboard controller's error)
     has_onboard = True
     fallback = "continue"
 
@@ -162,6 +164,10 @@ class HysteresisPolicy(Policy):
     def _good(self, k: KpiView) -> Reason | None:
         raise NotImplementedError
 
+    def _dwell_now(self, k: KpiView) -> float:
+        """How long the return conditions must hold now (the dwell, backed off after flaps)."""
+        return self.dwell
+
     def update(self, now: float, k: KpiView) -> Decision:
         if self.mode == EDGE:
             if self.last_return is not None and now - self.last_return > 2 * self.flap_window:
@@ -181,7 +187,7 @@ class HysteresisPolicy(Policy):
             return self._go(EDGE, Reason.ENGAGED)
         if self.good_since is None:
             self.good_since = now
-        if now - self.good_since >= self.dwell:
+        if now - self.good_since >= self._dwell_now(k):
             self.last_return, self.good_since = now, None
             return self._go(EDGE, Reason.RECOVERED)
         return self._go(ONBOARD, Reason.DWELL)
@@ -324,6 +330,126 @@ class PlanSwitch(HysteresisPolicy):
         return None
 
 
+class AdaptiveSwitch(HysteresisPolicy):
+    """The default: it weighs what going onboard would cost on this part of the mission against what the link
+    shows. The stake (:attr:`KpiView.stake`) is the onboard controller's forecast error over the next seconds
+    (:mod:`uav_agent.forecast`: the PID flying the route on the model).
+
+    * Low stake (the onboard PID would fly these seconds about as well as the edge: the paper's circle): the
+      paper's switch made safe, as ``resilient``: a SINR below s_th, a dead link (no fresh command within the
+      deadline) or the windowed error estimate above e_th trips at once; the return waits for every KPI to hold
+      below its return threshold for a dwell that backs off after flaps. A needless trip costs nothing here, a
+      late one does.
+    * High stake (the edge is much the better controller: the figure8, the bends round keep-out zones): as
+      ``plan``, a gap is flown on the edge's plan for as long as the flight keeps to it (plan deviation, plan
+      remaining) and the windowed error estimate stays below e_th; the SINR trips only below ``s_outage`` (a
+      link about to be lost), since a SINR dip that leaves the link working costs nothing on the edge; and the
+      return is quick (``fast_dwell``, backed off after flaps, on a fresh plan that covers margin + reserve), since
+      every second onboard costs accuracy.
+
+    Either way the return needs a fresh plan with ``plan_margin + return_reserve`` left, so no return is undone by
+    the plan's horizon within a second."""
+
+    name = "adaptive"
+    flies_plan = True
+    needs_stake = True
+
+    def __init__(
+        self,
+        e_th: float = E_TH_M,
+        e_return: float = 0.10,
+        s_th: float = S_TH_DB,
+        s_return: float = 9.0,
+        s_outage: float = -3.0,
+        stake_m: float = 0.06,
+        deadline: float = 3 * MPC_DT_S,
+        compute_deadline: float = 8 * MPC_DT_S,
+        plan_deviation: float = 0.05,
+        plan_margin: float = 0.5,
+        return_reserve: float = 1.0,
+        dwell: float = 1.0,
+        fast_dwell: float = 0.1,
+        max_dwell: float = 16.0,
+        flap_window: float = 3.0,
+    ) -> None:
+        super().__init__()
+        _require(
+            self.name,
+            e_return=(0 < e_return <= e_th, "in (0, e_th]"),
+            s_return=(s_return >= s_th, ">= s_th"),
+            s_outage=(s_outage <= s_th, "<= s_th"),
+            stake_m=(stake_m > 0, "> 0 m"),
+            deadline=(deadline > 0, "> 0 s"),
+            plan_deviation=(plan_deviation > 0, "> 0 m"),
+            plan_margin=(0 <= plan_margin <= 10, "between 0 and 10 s"),
+            dwell=(dwell >= 0, ">= 0 s"),
+            fast_dwell=(0 <= fast_dwell <= dwell, "in [0, dwell]"),
+        )
+        self.e_th, self.e_return, self.s_th, self.s_return, self.s_outage = e_th, e_return, s_th, s_return, s_outage
+        self.stake_m, self.deadline = stake_m, deadline
+        self.compute_deadline = max(compute_deadline, deadline)
+        self.bound, self.margin, self.reserve = plan_deviation, plan_margin, return_reserve
+        self.base_dwell, self.fast_dwell, self.max_dwell, self.flap_window = dwell, fast_dwell, max_dwell, flap_window
+        self.dwell = dwell
+
+    def _high(self, k: KpiView) -> bool:
+        """A high stake, or a return less than a flap window ago: then a gap is bridged by the plan (which had
+        margin + reserve left at the return) rather than tripped at the deadline, and only an outage's SINR
+        trips, so no return is undone within a flap window by a burst the plan can fly through."""
+        just_back = self.last_return is not None and k.now - self.last_return < FLAP_WINDOW_S
+        return k.stake > self.stake_m or just_back
+
+    def _sinr(self, k: KpiView, low: float) -> Reason | None:
+        """The SINR switch against ``low`` at low stake, against ``s_outage`` at high stake."""
+        return _sinr_bad(k, min(low, self.s_outage) if self._high(k) else low)
+
+    def _deadline(self, k: KpiView) -> float:
+        alive = k.since_link_ok < k.since_fresh and k.since_link_ok <= self.deadline  # as resilient's
+        return self.compute_deadline if alive else self.deadline
+
+    def _trip(self, k: KpiView) -> Reason | None:
+        bad = self._sinr(k, self.s_th)
+        if bad:
+            return bad
+        if self._high(k):
+            if k.plan_remaining < self.margin:
+                return Reason.PLAN_EXHAUSTED
+            if k.plan_deviation is not None and k.plan_deviation > self.bound:
+                return Reason.PLAN_DEVIATION
+            if k.e_window is not None and k.e_window > self.e_th:
+                return Reason.ERROR
+            return None
+        if k.since_fresh > self._deadline(k):
+            return Reason.DEADLINE
+        if k.e_pending > self.e_th:
+            return Reason.ERROR
+        for e in (k.e_short, k.e_window):
+            if e is not None and e > self.e_th:
+                return Reason.ERROR
+        return None
+
+    def _good(self, k: KpiView) -> Reason | None:
+        bad = self._sinr(k, self.s_return)
+        if bad:
+            return bad
+        if k.since_plan > self.deadline or k.since_fresh > self.deadline:
+            return Reason.DEADLINE if self.engaged else Reason.NO_SESSION
+        if k.plan_remaining < self.margin + self.reserve:
+            return Reason.PLAN_EXHAUSTED
+        if k.plan_deviation is None or k.plan_deviation >= self.bound / 2:
+            return Reason.PLAN_DEVIATION
+        if not self._high(k):  # at high stake the window still holds the outage's one late sample: the plan judges
+            for e in (k.e_short, k.e_window):
+                if e is not None and e >= self.e_return:
+                    return Reason.ERROR
+        return None
+
+    def _dwell_now(self, k: KpiView) -> float:
+        if k.stake <= self.stake_m:
+            return self.dwell
+        return self.fast_dwell * (self.dwell / self.base_dwell if self.base_dwell > 0 else 1.0)
+
+
 class TimeoutSwitch(Policy):
     """PX4 offboard-loss style: onboard after ``timeout`` s without a command (COM_OF_LOSS_T, default 1.0 s),
     back on the first fresh command. Commands count when received (PX4 stamps setpoints on receipt)."""
@@ -394,7 +520,17 @@ class OnboardOnly(FixedSwitch):
 
 
 SWITCHES: dict[str, type[Policy]] = {
-    cls.name: cls for cls in (PlanSwitch, ResilientSwitch, PaperSwitch, TimeoutSwitch, RttSwitch, EdgeOnly, OnboardOnly)
+    cls.name: cls
+    for cls in (
+        AdaptiveSwitch,
+        PlanSwitch,
+        ResilientSwitch,
+        PaperSwitch,
+        TimeoutSwitch,
+        RttSwitch,
+        EdgeOnly,
+        OnboardOnly,
+    )
 }
 POLICIES = tuple(SWITCHES)
 

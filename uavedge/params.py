@@ -16,6 +16,7 @@ E_TH_M = 0.15  # e_th: error threshold of the error switch, 0.15 m (Sec. III, Fi
 S_TH_DB = 6.0  # s_th: SINR threshold of the SINR switch, 6 dB (Sec. III, Fig. 3)
 WINDOW_SAMPLES = 50  # sliding window of the error estimate e, 50 samples (Sec. III)
 P_HOME = (0.0, 4.0, 0.8)  # p_home = [0, 4, 0.8], the circle's centre (Fig. 4 caption)
+FLAP_WINDOW_S = 1.0  # a return to the edge undone by a trip within this long is a flap (chatter)
 
 # ---------------------------------------------------------------------------------------------
 # Controller timing (Sec. II-A.1 and the LTU group's NMPC code for this model)
