@@ -316,10 +316,12 @@ def test_import_trace_rejects_other_formats(tmp_path):
         import_uccmisl(bad, tmp_path / "x.toml")
 
 
-REAL = Path("/work/shared/traces/uccmisl_5G_Download_Static_B_2020.02.14_13.21.26.csv")
+# the public uccmisl traces live beside the checkout (../shared/traces/ on CI), never in it (GPL-3.0, 1 MB each)
+TRACES = Path(__file__).resolve().parents[2] / "shared" / "traces"
+REAL = TRACES / "uccmisl_5G_Download_Static_B_2020.02.14_13.21.26.csv"
 
 
-@pytest.mark.skipif(not REAL.exists(), reason="public uccmisl trace not available on this machine")
+@pytest.mark.skipif(not REAL.exists(), reason=f"the public uccmisl trace is not beside the checkout ({REAL})")
 def test_import_real_public_trace(tmp_path):
     toml_p, _ = import_uccmisl(REAL, tmp_path / "static.toml", rate_from_bitrate=True)
     p = load_profile(toml_p)
