@@ -38,6 +38,7 @@ class Edge:
 
     async def start(self):
         self.port = (await self.server.start())[1]
+        await self.server.warm_up()  # as `edge serve` does before its ready line: the NMPC is built (compiled) first
         self.task = asyncio.create_task(self.server.run(self.stop_event))
         return self
 

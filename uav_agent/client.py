@@ -295,92 +295,97 @@ async def _fly_with(
     resolved: list[tuple[Any, int]],
     driver: Driver | None,
 ) -> RunResult:
-    loop = asyncio.get_running_loop()
     core = AgentCore(
         cfg, key, clock.now(), vehicle=driver.vehicle if driver is not None else None, record_commands=record_commands
     )
-    for link, (host, port) in zip(core.peers, shell.edges, strict=True):
-        link.name = f"{host}:{port}"
+    for peer, (host, port) in zip(core.peers, shell.edges, strict=True):
+        peer.name = f"{host}:{port}"
     if on_core is not None:
         on_core(core)
-    tracker = _Tracker(cfg.mission.lead_in_s)
     if len(resolved) != len(shell.edges):
         return RunResult(core, 0, False, None, None, vehicle=str(spec))
-    sockets = _Sockets(core, clock, resolved, shell.bind)
-    sinks = shell.sinks
-    feed_transport = None
-    syncing: asyncio.Future[None] | None = None  # the fsync of the logs in progress, off the event loop
+    flight = _Flight(cfg, core, shell, clock, _Sockets(core, clock, resolved, shell.bind), driver, spec)
     try:
-        for i in range(len(resolved)):
-            await sockets.open(i, first=True)
+        await flight.open()
+        await flight.run()
+    finally:
+        await flight.close()
+    return flight.result()
+
+
+class _Flight:
+    """One flight of the shell: the core stepped at the agent's rate, its datagrams sent, a silent edge's socket
+    rebound, its rows logged (flushed by time, synced off the loop), until the mission ends or a stop."""
+
+    def __init__(
+        self,
+        cfg: AgentConfig,
+        core: AgentCore,
+        shell: _Shell,
+        clock: AgentClock,
+        sockets: _Sockets,
+        driver: Driver | None,
+        spec: VehicleSpec,
+    ) -> None:
+        self.cfg, self.core, self.shell, self.clock, self.sockets = cfg, core, shell, clock, sockets
+        self.driver, self.spec = driver, spec
+        self.loop = asyncio.get_running_loop()
+        self.tracker = _Tracker(cfg.mission.lead_in_s)
+        self.feed: asyncio.DatagramTransport | None = None
+        self.syncing: asyncio.Future[None] | None = None  # the fsync of the logs in progress, off the event loop
+        self.rebound = [clock.now()] * len(sockets.addrs)  # when each socket was (re)bound
+        self.n_rows = 0
+
+    async def open(self) -> None:
+        """The sockets (one per edge), the modem feed's, then the ready line."""
+        core, clock, shell = self.core, self.clock, self.shell
+        for i in range(len(self.sockets.addrs)):
+            await self.sockets.open(i, first=True)
         if shell.kpi_port is not None:
-            feed_transport, _ = await loop.create_datagram_endpoint(
+            self.feed, _ = await self.loop.create_datagram_endpoint(
                 lambda: _Datagrams(lambda d: _on_feed(core, d, clock.now())), local_addr=("127.0.0.1", shell.kpi_port)
             )
-        local = sockets.port(0)
-        names = [lk.name for lk in core.peers]
+        local = self.sockets.port(0)
+        names = [peer.name for peer in core.peers]
         info: dict[str, Any] = {
             "event": "ready",
             "service": "uav",
             "bind": f"{local[0]}:{local[1]}",
             "edge": names[0],
             "epoch": core.sealer.epoch,
-            "policy": str(cfg.policy),
-            **(driver.info() if driver is not None else {"vehicle": str(spec)}),
+            "policy": str(self.cfg.policy),
+            **(self.driver.info() if self.driver is not None else {"vehicle": str(self.spec)}),
         }
         if len(names) > 1:
             info["edges"] = names
-        if feed_transport is not None:
-            fl = feed_transport.get_extra_info("sockname")
+        if self.feed is not None:
+            fl = self.feed.get_extra_info("sockname")
             info["kpi"] = f"{fl[0]}:{fl[1]}"
         if shell.ready:
             shell.ready(info)
 
-        period = 1.0 / max(cfg.sensor_rate, cfg.control_rate)
+    async def run(self) -> None:
+        """Step until the mission is done or a stop; then say bye to every edge."""
+        core, clock, loop = self.core, self.clock, self.loop
+        period = 1.0 / max(self.cfg.sensor_rate, self.cfg.control_rate)
         next_t = loop.time()
-        n_rows = 0
-        rebound = [clock.now()] * len(resolved)  # when each socket was (re)bound
         flushed = loop.time()  # the logs are flushed by time, so a crash loses at most FLUSH_PERIOD_S of rows
-        while not shell.stop.is_set():
+        while not self.shell.stop.is_set():
             now = clock.now()
             if core.done(now):
                 break
             out, row = core.step(now)
             for i, d in out:
-                sockets.send(i, d)
-            if driver is not None:
-                driver.flush(now)
-            if shell.rebind_after > 0:
-                for i in range(len(resolved)):
-                    silent = core.silent_for(i, now)
-                    if silent > shell.rebind_after and now - rebound[i] > shell.rebind_after:
-                        rebound[i] = now
-                        old, new = await sockets.rebind(i)
-                        core.stats.inc("rebinds")
-                        core.peers[i].counters["rebinds"] += 1
-                        event = {
-                            "event": "rebind",
-                            "service": "uav",
-                            "edge": core.peers[i].name,
-                            "silent_s": round(silent, 3),
-                            "from": f"{old[0]}:{old[1]}" if old else None,
-                            "to": f"{new[0]}:{new[1]}" if new else None,
-                        }
-                        if shell.on_event is not None:
-                            shell.on_event(event)
-                        else:
-                            log.warning("%s", event)
+                self.sockets.send(i, d)
+            if self.driver is not None:
+                self.driver.flush(now)
+            if self.shell.rebind_after > 0:
+                await self._rebind_silent(now)
             if row is not None and row["t"] >= 0:
-                tracker.add(row)
-                n_rows += 1
-                for sink in sinks:
-                    sink.write(row)
-            if sinks and loop.time() - flushed >= FLUSH_PERIOD_S:
+                self._log(row)
+            if self.shell.sinks and loop.time() - flushed >= FLUSH_PERIOD_S:
                 flushed = loop.time()
-                for sink in sinks:
-                    sink.flush()
-                if syncing is None or syncing.done():
-                    syncing = loop.run_in_executor(None, _sync, sinks)
+                self._flush()
             next_t += period
             delay = next_t - loop.time()
             if delay < -0.5:  # fell far behind (suspended?): do not burst to catch up
@@ -388,28 +393,68 @@ async def _fly_with(
                 delay = 0.0
             if delay > 0:
                 with contextlib.suppress(TimeoutError):
-                    await asyncio.wait_for(shell.stop.wait(), delay)
+                    await asyncio.wait_for(self.shell.stop.wait(), delay)
             else:
                 await asyncio.sleep(0)
-        for i in range(len(resolved)):
-            sockets.send(i, core.bye(clock.now()))
-    finally:
-        for sink in sinks:
+        for i in range(len(self.sockets.addrs)):
+            self.sockets.send(i, core.bye(clock.now()))
+
+    async def _rebind_silent(self, now: float) -> None:
+        """A fresh source port for each edge silent for longer than ``rebind_after`` (announced, counted)."""
+        core, after = self.core, self.shell.rebind_after
+        for i in range(len(self.sockets.addrs)):
+            silent = core.silent_for(i, now)
+            if silent > after and now - self.rebound[i] > after:
+                self.rebound[i] = now
+                old, new = await self.sockets.rebind(i)
+                core.stats.inc("rebinds")
+                core.peers[i].counters["rebinds"] += 1
+                event = {
+                    "event": "rebind",
+                    "service": "uav",
+                    "edge": core.peers[i].name,
+                    "silent_s": round(silent, 3),
+                    "from": f"{old[0]}:{old[1]}" if old else None,
+                    "to": f"{new[0]}:{new[1]}" if new else None,
+                }
+                if self.shell.on_event is not None:
+                    self.shell.on_event(event)
+                else:
+                    log.warning("%s", event)
+
+    def _log(self, row: dict[str, Any]) -> None:
+        self.tracker.add(row)
+        self.n_rows += 1
+        for sink in self.shell.sinks:
+            sink.write(row)
+
+    def _flush(self) -> None:
+        """Every log flushed now (a SIGKILL then loses nothing already written); synced off the loop."""
+        for sink in self.shell.sinks:
             sink.flush()
-        if syncing is not None:
+        if self.syncing is None or self.syncing.done():
+            self.syncing = self.loop.run_in_executor(None, _sync, self.shell.sinks)
+
+    async def close(self) -> None:
+        for sink in self.shell.sinks:
+            sink.flush()
+        if self.syncing is not None:
             with contextlib.suppress(Exception):
-                await syncing
-        _sync(sinks)
-        sockets.close()
-        if feed_transport is not None:
-            feed_transport.close()
-    return RunResult(
-        core,
-        sinks[0].rows if sinks else n_rows,
-        False,
-        tracker.rmse(),
-        tracker.max if tracker.n else None,
-        vehicle=str(spec),
-        setpoints_tx=driver.setpoints_tx if driver is not None else core.stats["ticks"],
-        vehicle_stats=driver.stats() if driver is not None else {},
-    )
+                await self.syncing
+        _sync(self.shell.sinks)
+        self.sockets.close()
+        if self.feed is not None:
+            self.feed.close()
+
+    def result(self) -> RunResult:
+        sinks, driver, core = self.shell.sinks, self.driver, self.core
+        return RunResult(
+            core,
+            sinks[0].rows if sinks else self.n_rows,
+            False,
+            self.tracker.rmse(),
+            self.tracker.max if self.tracker.n else None,
+            vehicle=str(self.spec),
+            setpoints_tx=driver.setpoints_tx if driver is not None else core.stats["ticks"],
+            vehicle_stats=driver.stats() if driver is not None else {},
+        )
