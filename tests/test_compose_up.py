@@ -140,7 +140,9 @@ def test_compose_up_relay_mode_nominal(tmp_path, capsys):
         _step(capsys, f"docker compose up ({DURATION_S} s flight)", t0)
         networks = _run(["docker", "network", "ls", "-q", "--filter", f"label=com.docker.compose.project={project}"])
         assert networks.stdout.strip() == "", "the test must not create any network (host networking only)"
-        assert up.returncode == 0, up_log[-4000:]
+        if up.returncode != 0:  # what each container printed, keygen's included (up shows only the exit code)
+            logs = _run([*base, "logs", "--no-color"], cwd=ROOT, env=env, timeout=60)
+            pytest.fail(f"docker compose up failed:\n{up_log[-2000:]}\ncontainer logs:\n{logs.stdout[-4000:]}")
 
         # 3. the outputs in the mounted runs folder
         run_dir = runs / "nominal"

@@ -125,3 +125,17 @@ def test_the_sans_io_cores_are_the_algorithms_and_the_adapters():
     assert must <= cores, must - cores
     for name in cores:
         assert (ROOT / Path(*name.split("."))).with_suffix(".py").is_file(), name
+
+
+def test_the_wheel_packages_every_package_folder():
+    """pyproject's package list finds every folder with an __init__.py (the images install the wheel: a
+    subpackage left out of it once made every container exit on its first import)."""
+    from setuptools import find_namespace_packages
+
+    find = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]["packages"]["find"]
+    found = set(find_namespace_packages(str(ROOT), include=find["include"]))
+    folders = {
+        ".".join(p.parent.relative_to(ROOT).parts) for pkg in PACKAGES for p in (ROOT / pkg).rglob("__init__.py")
+    }
+    assert folders, "no package found"
+    assert folders <= found, f"left out of the wheel: {sorted(folders - found)}"
