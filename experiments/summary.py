@@ -153,6 +153,65 @@ def tracking_metrics(
     }
 
 
+LAG_WINDOW_S = 10.0  # the windows of the lag behind the reference: the first and the last this long of the flight
+LAG_MOVING_SHARE = 0.1  # a reference moving at less than this share of its top speed carries no timing
+
+
+def reference_lag(t: np.ndarray, pos: np.ndarray, mission: missions.Mission, iterations: int = 8) -> float | None:
+    """The flight's lag behind the reference (s): the time shift tau with which the reference fits the flown
+    positions best, p(t) ~ p_ref(t - tau) in least squares (Gauss-Newton from 0; positive: behind). None where
+    the reference does not move (no timing to measure)."""
+    t = np.asarray(t, dtype=float)
+    pos = np.asarray(pos, dtype=float)
+    if not len(t):
+        return None
+    tau = 0.0
+    for _ in range(iterations):
+        ref, vel, _ = mission.references(t - tau)
+        den = float(np.sum(vel * vel))
+        if den < 1e-9 * len(t):
+            return None
+        step = float(np.sum((pos - ref) * vel)) / den
+        tau -= step
+        if abs(step) < 1e-6:
+            break
+    return tau
+
+
+def lag_metrics(
+    tel: Telemetry, mission: missions.Mission, feasible: np.ndarray | None = None, window_s: float = LAG_WINDOW_S
+) -> dict[str, Any]:
+    """The lag behind the reference (:func:`reference_lag`) over the first ``window_s`` after the lead-in and over
+    the last ``window_s`` in which the reference moves, and its growth (end minus start), in ms: a flight whose
+    commands land later and later behind the times they were meant for shows it, however small its error. Only
+    rows where the reference is feasible count (a mission with keep-out zones); None where the flight is too
+    short for two windows or the reference does not move."""
+    out: dict[str, Any] = {"lag_start_ms": None, "lag_end_ms": None, "lag_growth_ms": None, "lag_window_s": window_s}
+    t = np.asarray(tel["t"], dtype=float)
+    if len(t) < 2:
+        return out
+    pos = np.column_stack([tel["px"], tel["py"], tel["pz"]])
+    ok = np.isfinite(pos).all(axis=1) & (t >= mission.lead_in_s)
+    if feasible is not None:
+        ok &= feasible
+    _, vel, _ = mission.references(t)
+    speed = np.linalg.norm(vel, axis=1)
+    moving = ok & (speed >= LAG_MOVING_SHARE * float(speed[ok].max())) if ok.any() else ok
+    if not moving.any():
+        return out
+    a, b = max(mission.lead_in_s, float(t[moving][0])), float(t[moving][-1])
+    if b - a < 2 * window_s:
+        return out
+    start = reference_lag(t[ok & (t >= a) & (t < a + window_s)], pos[ok & (t >= a) & (t < a + window_s)], mission)
+    end = reference_lag(t[ok & (t > b - window_s) & (t <= b)], pos[ok & (t > b - window_s) & (t <= b)], mission)
+    if start is None or end is None:
+        return out
+    out.update(
+        lag_start_ms=round(1e3 * start, 3), lag_end_ms=round(1e3 * end, 3), lag_growth_ms=round(1e3 * (end - start), 3)
+    )
+    return out
+
+
 def extract_switches(t: np.ndarray, mode: Iterable[str], reason: Iterable[str]) -> list[dict[str, Any]]:
     """The switching signal as events: each row whose mode differs from the previous known mode."""
     out: list[dict[str, Any]] = []
@@ -363,7 +422,11 @@ def summarize(
         "duration_s": duration_s if duration_s is not None else (round(float(t[-1]), 3) if len(t) else 0.0),
         "seed": seed,
         "rows": len(tel),
-        "tracking": {**tracking_metrics(t, err, lead_in, feasible), **(keepout_metrics(tel, m) if m else {})},
+        "tracking": {
+            **tracking_metrics(t, err, lead_in, feasible),
+            **(keepout_metrics(tel, m) if m else {}),
+            **(lag_metrics(tel, m, feasible) if m else {}),
+        },
         "switches": switches,
         "switches_to_onboard": sum(1 for s in switches if s["to"] == ONBOARD),
         "switches_to_edge": sum(1 for s in switches if s["to"] == EDGE),
