@@ -6,7 +6,64 @@ import numpy as np
 import pytest
 
 from experiments.summary import Telemetry, lag_metrics, reference_lag
+from uav_agent.agent import AgentConfig, AgentCore
+from uavedge import wire
 from uavedge.missions import Circle, Figure8, Hover
+from uavedge.params import MPC_DT_S
+
+KEY = b"k" * 32
+
+
+# -- the agent applies a late command's plan on the plan's own clock -------------------------------------------
+def _core(policy):
+    cfg = AgentConfig(policy=policy, pos_noise=0.0, vel_noise=0.0, att_noise=0.0, physics_hz=200)
+    return AgentCore(cfg, KEY, now=0.0)
+
+
+def _command(core, sealer, now, t_mission, plan, seq):
+    body = {
+        "u": list(plan[0]),
+        "cmd_seq": seq,
+        "t_gen": now,
+        "state_seq": 1,
+        "t_capture": core.t0 + t_mission - 0.01,
+        "echo": core.sealer.epoch,
+        "solve_ms": 2.0,
+        "status": "ok",
+        "t_mission": t_mission,
+        "plan": wire.pack_plan(plan),
+    }
+    return sealer.seal(wire.COMMAND, body, now, uav_id=core.cfg.uav_id)
+
+
+@pytest.mark.parametrize("policy", ["edge-only", "resilient", "paper"])
+def test_a_late_command_plays_its_plan_at_the_times_it_was_solved_for(policy):
+    """Each command arrives 35 ms after the mission time it was solved for (``t_mission``): its first input covers
+    what is left of its own stage, then the plan's second input follows on the plan's clock, until the next
+    command; played from the arrival instead, every input would land 35 ms late."""
+    core = _core(policy)
+    edge = wire.Sealer(KEY, "edge", None)
+    core.on_datagram(edge.seal(wire.WELCOME, {"echo": core.sealer.epoch, "rate_hz": 20.0}, 0.01, uav_id="uav1"), 0.01)
+    plan = [[9.81 + 0.1 * j, 0.0, 0.0] for j in range(40)]
+    seq, rows, newest = 0, [], None
+    for i in range(1, 241):  # 5 ms steps to 1.2 s; a command every 50 ms, at 35 ms past each stamp
+        t = i * 0.005
+        if i % 10 == 7 and t <= 1.1:
+            seq += 1
+            newest = round(t - 0.035, 6)
+            core.on_datagram(_command(core, edge, t, newest, plan, seq), t)
+        _, row = core.step(t)
+        if row is not None and t >= 0.5:
+            rows.append((row, newest))
+    assert core.mode == "edge"
+    for row, t_mission in rows:
+        if row["t"] > 1.1 + 0.05:
+            break
+        j = int(np.floor((row["t"] - t_mission) / MPC_DT_S + 1e-9))
+        assert row["thrust"] == pytest.approx(plan[j][0], abs=1e-3), (row["t"], t_mission)
+    sources = {r["u_source"] for r, _ in rows if r["t"] <= 1.1}
+    assert sources == {"mpc", "plan"}  # the second stage of each plan was played, on time
+    assert core.stats["commands_applied"] == core.stats["commands_rx"]
 
 
 # -- the lag metric ------------------------------------------------------------------------------------------
@@ -34,3 +91,25 @@ def test_lag_growth_is_end_minus_start():
     assert growing["lag_growth_ms"] == pytest.approx(44.0, abs=1.0)
     short = lag_metrics(_telemetry(m, lambda t: 0.02 + 0 * t, duration=20.0), m)
     assert short["lag_growth_ms"] is None  # no room for two windows after the lead-in
+
+
+# -- in the lab: a slower loop does not make the lag grow -----------------------------------------------------
+SLOW_SOLVE_S = 0.016  # the edge's solve on a slow, shared machine (loop age ~34 ms, as measured in issue 23)
+
+
+@pytest.mark.parametrize("policy", ["edge-only", "resilient"])
+def test_a_slower_loop_costs_no_growing_lag_on_figure8(tmp_path, policy):
+    """figure8 needs most of the tilt authority: a command applied late cannot be made up, so before the fix a
+    16 ms solve made the lag ratchet up (+22 ms at 6-16 s, +89 ms at 20-30 s) and the RMSE nearly double."""
+    pytest.importorskip("casadi")
+    from experiments.lab import run_virtual
+    from experiments.runner import RunConfig
+
+    def fly(solve_s, name):
+        cfg = RunConfig(profile="nominal", policy=policy, mission="figure8", duration_s=30.0, seed=1, plots=False,
+                        out_dir=tmp_path / name)  # fmt: skip
+        return run_virtual(cfg, solve_time=solve_s, write=False)["tracking"]
+
+    fast, slow = fly(0.00125, "fast"), fly(SLOW_SOLVE_S, "slow")
+    assert abs(slow["lag_growth_ms"]) <= 10.0, slow
+    assert slow["rmse_m"] <= 1.15 * fast["rmse_m"], (slow, fast)

@@ -14,11 +14,18 @@ offset; every state goes to every edge; the freshest valid command of any edge (
 state) is applied, and the switch sees the best of the edges' KPIs (each KPI the best over the edges), so the
 UAV goes onboard only when no edge is good. Each telemetry row says which edge drove the tick (``edge``).
 
-What is applied in ``edge`` mode: a fresh command, over its own period (plus half a period of jitter); then, if
-the command carried
-the MPC's ``plan``, the plan's next inputs while the command's state is younger than the stale bound; then
-the hot-standby PID. A command is never re-applied just because nothing newer came. Every change of the
-input's source goes through a slew-rate limiter (bumpless transfer both ways).
+What is applied in ``edge`` mode: the newest command's plan, time-indexed by the command's own stamp, as the
+edge solved it: input j holds over mission time [t_mission + j dt, t_mission + (j + 1) dt) (dt = ``MPC_DT_S``,
+the MPC's stage), so the command's first input covers its own period and the next inputs follow on time,
+however late the command arrived; the later inputs only while the command's state is younger than the stale
+bound (``edge-only``: the whole plan); then the hot-standby PID. A command without a plan is held over its own
+period (plus half a period of jitter) from its arrival. A command is never re-applied just because nothing
+newer came. Every change of the input's source goes through a slew-rate limiter (bumpless transfer both ways).
+
+Why by the stamp and not by the arrival: the edge solves for the state it estimated at ``t_mission`` (Eq. 3-6
+compensate the uplink only); the solve, the downlink and the wait for the next control tick come after. Played
+from its arrival, every command's input sequence lands that much late, and on a mission that needs most of the
+tilt authority (figure8) the lag cannot be made up again: it ratchets up lobe after lobe (issue 23).
 """
 
 from __future__ import annotations
@@ -127,6 +134,11 @@ class _Cmd:
     cmd_seq: int
     link: int = 0  # the edge it came from
     applied: bool = False
+    t_plan: float = 0.0  # mission time from which the command's first input holds (its ``t_mission`` stamp)
+
+    def stage(self, t: float) -> int:
+        """The plan's input for mission time ``t`` (a command applied before its own start: its first input)."""
+        return max(0, math.floor((t - self.t_plan) / MPC_DT_S + 1e-9))
 
 
 @dataclass(frozen=True)
@@ -315,7 +327,8 @@ class AgentCore:
                 return
             if c is not None and not c.applied:
                 self.stats.inc("commands_superseded")
-            self.cmd = _Cmd(np.array(b["u"]), b.get("plan"), now, b["t_capture"], b["cmd_seq"], link.index)
+            u, plan, t_plan = np.array(b["u"]), b.get("plan"), self._t_plan(b)
+            self.cmd = _Cmd(u, plan, now, b["t_capture"], b["cmd_seq"], link.index, t_plan=t_plan)
             link.counters["commands_adopted"] += 1
             self.active = link.index
             self._fresh_rx = True
@@ -326,13 +339,16 @@ class AgentCore:
         if self._plan_capture is not None and b["t_capture"] < self._plan_capture and link.index != self._plan_link:
             return
         rows = b.get("plan") or [b["u"]]
-        t_plan = b.get("t_mission")
-        if t_plan is None:  # an edge that does not stamp the plan: it starts where the command answers
-            t_plan = b["t_capture"] - self.t0
-        plan = self.plans.on_command(b["state_seq"], float(t_plan), rows, b["cmd_seq"], link.kpi.t_exec)
+        plan = self.plans.on_command(b["state_seq"], self._t_plan(b), rows, b["cmd_seq"], MPC_DT_S)
         if plan is not None:
             self._plan_t, self._plan_capture, self._plan_link = now, b["t_capture"], link.index
             self._plan_unapplied = True
+
+    def _t_plan(self, b: dict[str, Any]) -> float:
+        """Mission time from which a command's plan holds: its ``t_mission`` stamp (the mission time of the state
+        the edge solved from); an edge that does not stamp it: where the command answers, its capture."""
+        t_plan = b.get("t_mission")
+        return float(b["t_capture"] - self.t0 if t_plan is None else t_plan)
 
     def _kpi_speed(self, now: float) -> float:
         """v of Eq. 8-9. ``measured``: |v| from odometry (the paper). ``reference``: the mission's speed
@@ -443,7 +459,7 @@ class AgentCore:
         u_target, source = u_pid, Source.PID
         driver: int | None = None
         if self.mode == EDGE:
-            u_target, source = self._plan_input(t, u_pid) if self.flies_plan else self._edge_input(now, u_pid)
+            u_target, source = self._plan_input(t, u_pid) if self.flies_plan else self._edge_input(now, t, u_pid)
             if source in (Source.MPC, Source.PLAN):
                 driver = self._plan_link if self.flies_plan else (self.cmd.link if self.cmd is not None else None)
                 if driver is not None:
@@ -495,13 +511,16 @@ class AgentCore:
         """False for the ``edge-only`` baseline: no onboard controller, not even to fill gaps."""
         return self.cfg.policy != "edge-only"
 
-    def _edge_input(self, now: float, u_pid: Vec) -> tuple[Vec, Source]:
-        """The newest command over its own period, then its plan, then a gap filler; never a re-applied command.
+    def _edge_input(self, now: float, t: float, u_pid: Vec) -> tuple[Vec, Source]:
+        """The newest command's plan at mission time ``t``, time-indexed by its stamp; then a gap filler; never a
+        re-applied command.
 
-        With an onboard controller, the plan is played while the command's state is younger than the stale
+        The command's first input ("mpc") holds over its own stage; the plan's later inputs ("plan") follow on
+        time. With an onboard controller they are played while the command's state is younger than the stale
         bound and the hot-standby PID fills the gap ("pid_fill"). ``edge-only`` has no onboard controller: it
         plays the whole plan, however old, as the edge meant it, then gives the LLC its neutral setpoint, a
-        level hover input ("hover")."""
+        level hover input ("hover"). A command without a plan holds over its own period (plus half a period of
+        jitter) from its arrival."""
         c = self.cmd
         if self.has_onboard:
             fill, fill_source, plan_age_limit = u_pid, Source.PID_FILL, self.cfg.stale_bound
@@ -509,19 +528,21 @@ class AgentCore:
             fill, fill_source, plan_age_limit = np.array(self.cfg.vehicle.u_hover, dtype=float), Source.HOVER, math.inf
         if c is None:
             return fill, fill_source
-        age = now - c.t_arrival
-        if not c.applied:
+        first = not c.applied
+        if c.plan:
+            j = c.stage(t)
+            if j >= len(c.plan) or (j > 0 and not first and now - c.t_capture > plan_age_limit):
+                return fill, fill_source
+        elif first or now - c.t_arrival < HOLD_PERIODS * self.links[c.link].kpi.t_exec:
+            j = 0  # its own period (+ jitter margin; the tick is faster than commands)
+        else:
+            return fill, fill_source
+        if first:
             c.applied = True
             self.stats.inc("commands_applied")
+        if j == 0 or not c.plan:
             return c.u, Source.MPC
-        t_exec = self.links[c.link].kpi.t_exec
-        if age < HOLD_PERIODS * t_exec:
-            return c.u, Source.MPC  # still within its own period (+ jitter margin; the tick is faster than commands)
-        if c.plan and now - c.t_capture <= plan_age_limit:
-            j = int(age / t_exec)
-            if j < len(c.plan):
-                return np.array(c.plan[j], dtype=float), Source.PLAN
-        return fill, fill_source
+        return np.array(c.plan[j], dtype=float), Source.MPC if first else Source.PLAN
 
     def _row(
         self, now: float, t: float, view: KpiView, ref: Reference, target: Reference, source: Source, driver: int | None
