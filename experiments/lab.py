@@ -7,7 +7,10 @@ Time: one virtual clock ``s`` (seconds from the start). The agent's clock is ``s
 ``s + edge_offset`` (they never agree unless told to); mission (and profile) time is ``s - warmup``.
 
 A solve takes ``solve_s`` virtual seconds (fixed, so runs are reproducible), or its measured CPU time with
-``solve_s="measured"``; the command leaves the edge then. Links are objects with ``uplink(t, size)`` and
+``solve_s="measured"``; the command leaves the edge ``dispatch_s`` later (the real edge's hop of each solve to its
+thread pool and back), and every datagram arrives ``hop_s`` after the link delivers it (the real-time stack's own
+cost: event loops, sockets, the relay's forwarding). :func:`run_virtual` charges both as measured in real
+time (:data:`HOP_S`, :data:`DISPATCH_S`). Links are objects with ``uplink(t, size)`` and
 ``downlink(t, size)`` returning the departure times of a datagram sent at profile time ``t`` (empty: lost),
 and ``sinr_db(t)``.
 """
@@ -188,6 +191,7 @@ class _Lab:
     edge_offset: float
     events: list[tuple[float, int, str, Any]] = field(default_factory=list)
     order: Any = field(default_factory=itertools.count)
+    hop_s: float = 0.0  # each datagram's cost in the real-time stack beyond the link (see HOP_S)
 
     def push(self, s: float, kind: str, data: Any = None) -> None:
         heapq.heappush(self.events, (s, next(self.order), kind, data))
@@ -195,12 +199,12 @@ class _Lab:
     def up(self, edge: _Edge, s: float, data: bytes) -> None:
         t = s - self.warmup
         for dep in edge.link.uplink(t, len(data)).departures:
-            self.push(max(dep + self.warmup, s), "to_edge", (edge.index, data))
+            self.push(max(dep + self.warmup, s) + self.hop_s, "to_edge", (edge.index, data))
 
     def down(self, edge: _Edge, s: float, data: bytes) -> None:
         t = s - self.warmup
         for dep in edge.link.downlink(t, len(data)).departures:
-            self.push(max(dep + self.warmup, s), "to_agent", (edge.index, data))
+            self.push(max(dep + self.warmup, s) + self.hop_s, "to_agent", (edge.index, data))
 
 
 def simulate(
@@ -222,6 +226,8 @@ def simulate(
     feed_phase: float = 0.0,
     links: list[Link] | None = None,
     edges_down: dict[int, tuple[float, float]] | None = None,
+    hop_s: float = 0.0,
+    dispatch_s: float = 0.0,
 ) -> SimResult:
     """Run one mission in virtual time. Mission t = 0 is at virtual ``warmup`` (the agent hovers before).
 
@@ -235,6 +241,7 @@ def simulate(
     skipping ticks).
     Redundant edges: ``links`` gives one link per edge (``cfg.edges`` of them; the SINR feed is the first
     link's), ``edges_down`` the dead window of each edge by index (``edge_down`` is edge 0's).
+    ``hop_s``, ``dispatch_s``: the real-time stack's costs (see the module's docstring); 0: none.
     """
     n = max(1, cfg.edges)
     if links is None:
@@ -249,7 +256,7 @@ def simulate(
     cfg.clock_offset = agent_offset
     cfg.start_at = warmup + agent_offset
     agent = AgentCore(cfg, key, now=agent_offset)
-    lab = _Lab(agent, warmup, agent_offset, edge_offset)
+    lab = _Lab(agent, warmup, agent_offset, edge_offset, hop_s=hop_s)
     edges = [_Edge(i, lk, EdgeCore(key, ecfg, now=edge_offset), down.get(i)) for i, lk in enumerate(links)]
     period = 1.0 / max(cfg.sensor_rate, cfg.control_rate)
     lab.push(agent_phase, "agent")
@@ -285,7 +292,7 @@ def simulate(
             for a, b in edge_stalls:
                 if a <= t_m < b:
                     dt = max(dt, b - t_m)
-            lab.push(s + dt, "solved", (e.index, e.generation, job, sol, dt * 1e3))
+            lab.push(s + dt + dispatch_s, "solved", (e.index, e.generation, job, sol, dt * 1e3))
 
     while lab.events:
         s, _, kind, data = heapq.heappop(lab.events)
@@ -356,6 +363,13 @@ def simulate(
 VIRTUAL_EPOCH = 1_767_225_600.0  # mission clocks start here (2026-01-01T00:00:00Z): unix_t stays reproducible
 WARMUP_S = 2.0  # before mission t = 0 the agent hovers, says hello, is welcomed (the runner gives it ~4 s)
 DEFAULT_SOLVE_S = 0.00125  # `uavedge bench mpc`: the rti solver's median on the 2-core CI machine, 1.23 ms
+# What real time costs beyond the link and the solve, which virtual time would otherwise leave out (issue 23;
+# medians of a traced real run of `nominal` on the project's 2-core machine, edge and agent processes, the relay
+# between): each datagram's trip through its sender's and receiver's event loops, the sockets and the relay's
+# forwarding (uplink 2.0 ms, downlink 1.4 ms beyond netem's delay), and the edge's hop of each solve to its thread
+# pool and back to its event loop (0.36 + 0.31 ms).
+HOP_S = 0.0017
+DISPATCH_S = 0.0007
 
 
 def agent_config_for(
@@ -440,6 +454,8 @@ def run_virtual(
             feed_phase=feed_phase,
             links=list(profile_links),
             edges_down={i: (t, math.inf) for i, t in cfg.kill_edges},
+            hop_s=HOP_S,
+            dispatch_s=DISPATCH_S,
         )
     finally:
         if stream is not None:
@@ -454,6 +470,7 @@ def run_virtual(
     extra = {
         "clock": "virtual",
         "solve_time": solve_time,
+        "host": {"hop_s": HOP_S, "dispatch_s": DISPATCH_S},
         "fallback": cfg.fallback,
         "plant": cfg.plant,
         "agent_args": [],
