@@ -549,7 +549,9 @@ def crosscheck_command(
     profile: str = typer.Argument(..., help="A profile (see `uavedge netem list`)."),
     policy: str = typer.Option("plan", "--policy", help="The agent's switch policy."),
     seeds: int = typer.Option(3, "--seeds", help="Seeds 1..K, each flown for real and in virtual time."),
-    mission: str = typer.Option("circle", "--mission", help="The mission."),
+    mission: list[str] = typer.Option(
+        [], "--mission", help="The mission (default circle); repeat for more: one crosscheck each, one table."
+    ),
     duration: float | None = typer.Option(None, "--duration", help="Mission seconds (default: the profile's)."),
     plant: str = _PLANT,
     solve_time: str = _SOLVE_TIME,
@@ -561,26 +563,43 @@ def crosscheck_command(
 ) -> None:
     """K real-time UDP runs and K virtual runs of the same seeds, side by side: the difference of the medians
     per metric, and whether the lab stays within its fidelity bounds (onset to switch 60 ms, RMSE and max error
-    15 %). The real runs take the profile's duration each."""
-    from experiments.crosscheck import run_crosscheck, to_markdown
+    15 %, lag growth 10 ms), and whether the lag behind the reference grows by more than 10 ms in any real run.
+    The real runs take the profile's duration each. With several missions, each has its crosscheck in
+    <out>/<mission>/ and the table has a row per mission."""
+    from experiments.crosscheck import TABLE_HEADER, run_crosscheck, table_row, to_markdown
 
     _profile_or_exit(profile)
-    _check_common(mission, duration, [policy])
+    missions = list(mission) or ["circle"]
+    for m in missions:
+        _check_common(m, duration, [policy])
+    if len(set(missions)) != len(missions):
+        flags.fail("--mission", "each mission once")
     flags.in_range(seeds, "--seeds", 1, 1000)
     out_dir = out or Path("runs") / f"{time.strftime('%Y%m%d-%H%M%S')}-crosscheck"
-    result = run_crosscheck(
-        profile,
-        policy,
-        seeds,
-        out_dir,
-        mission=mission,
-        duration_s=duration,
-        plant=_check_plant(plant),
-        solve_time=_solve_time(solve_time),
-        progress=not quiet,
-    )
-    typer.echo(json.dumps(result) if as_json else to_markdown(result))
-    if not as_json:
-        typer.echo(f"table: {out_dir / 'crosscheck.md'}")
-    ok = all(r["ok"] for r in result["real"] + result["virtual"])
+    results = [
+        run_crosscheck(
+            profile,
+            policy,
+            seeds,
+            out_dir if len(missions) == 1 else out_dir / Path(m).stem,
+            mission=m,
+            duration_s=duration,
+            plant=_check_plant(plant),
+            solve_time=_solve_time(solve_time),
+            progress=not quiet,
+        )
+        for m in missions
+    ]
+    if len(results) == 1:
+        typer.echo(json.dumps(results[0]) if as_json else to_markdown(results[0]))
+        if not as_json:
+            typer.echo(f"table: {out_dir / 'crosscheck.md'}")
+    else:
+        table = TABLE_HEADER + "\n" + "\n".join(table_row(r) for r in results) + "\n"
+        (out_dir / "crosscheck.json").write_text(json.dumps({"crosschecks": results}, indent=1) + "\n")
+        (out_dir / "crosscheck.md").write_text(table + "\n" + "\n".join(to_markdown(r) for r in results))
+        typer.echo(json.dumps({"crosschecks": results}) if as_json else table)
+        if not as_json:
+            typer.echo(f"tables: {out_dir / 'crosscheck.md'}")
+    ok = all(r["ok"] for res in results for r in res["real"] + res["virtual"])
     raise typer.Exit(0 if ok else 1)

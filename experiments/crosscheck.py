@@ -2,7 +2,10 @@
 real time) and in virtual time, side by side, with the difference of the medians per metric.
 
 Fidelity bounds (the lab is trusted for a metric when its median is within them of the real one): onset to
-switch within 60 ms, RMSE and max error within 15 %.
+switch within 60 ms, RMSE and max error within 15 %, the growth of the lag behind the reference within 10 ms.
+The lag's growth (the lag over the flight's last window minus over its first, from each run's telemetry,
+:func:`experiments.summary.lag_metrics`) has a bound of its own in real time too: no real run's lag may grow by
+more than 10 ms, or its commands land later and later behind the times they were solved for (issue 23).
 """
 
 from __future__ import annotations
@@ -17,8 +20,22 @@ import numpy as np
 
 from experiments.sweep import LABELS, METRICS, metrics_of
 
-ABS_BOUND_S = {"onset_to_switch_s": 0.060}
+ABS_BOUND = {"onset_to_switch_s": (0.060, "60 ms"), "lag_growth_ms": (10.0, "10 ms")}  # |virtual - real|
 REL_BOUND = {"rmse_m": 0.15, "max_error_m": 0.15}
+LAG_GROWTH_BOUND_MS = 10.0  # each real run: |lag at the end - lag at the start|
+LAG_METRICS = ("lag_start_ms", "lag_end_ms", "lag_growth_ms")
+CROSS_METRICS = (*METRICS, "lag_growth_ms")
+LAG_LABELS = {"lag_start_ms": "lag at start (ms)", "lag_end_ms": "lag at end (ms)", "lag_growth_ms": "lag growth (ms)"}
+
+
+def run_metrics(summary: dict[str, Any]) -> dict[str, Any]:
+    """One run's metrics for the crosscheck: the sweep's, and the lag behind the reference (the summary's)."""
+    tr = summary.get("tracking", {})
+    return {**metrics_of(summary), **{name: tr.get(name) for name in LAG_METRICS}}
+
+
+def _label(name: str) -> str:
+    return LAG_LABELS.get(name) or LABELS[name]
 
 
 def _median(vals: list[float | None]) -> float | None:
@@ -27,20 +44,27 @@ def _median(vals: list[float | None]) -> float | None:
 
 
 def compare(real: list[dict[str, Any]], virtual: list[dict[str, Any]]) -> list[dict[str, Any]]:
-    """One row per metric: the medians, their difference, and the verdict against the fidelity bounds."""
+    """One row per metric: the medians, their difference, and the verdict against the fidelity bounds; for the
+    lag's growth also the largest of the real runs' and whether every real run keeps within its bound."""
     out = []
-    for name in METRICS:
+    for name in CROSS_METRICS:
         r = _median([m[name] for m in real])
         v = _median([m[name] for m in virtual])
         diff = None if r is None or v is None else v - r
         rel = None if diff is None or not r else diff / abs(r)
         row: dict[str, Any] = {"metric": name, "real_median": r, "virtual_median": v, "diff": diff, "rel_diff": rel}
-        if name in ABS_BOUND_S:
-            row["bound"] = f"within {1e3 * ABS_BOUND_S[name]:.0f} ms"
-            row["within"] = diff is not None and abs(diff) <= ABS_BOUND_S[name]
+        if name in ABS_BOUND:
+            bound, text = ABS_BOUND[name]
+            row["bound"] = f"within {text}"
+            row["within"] = diff is not None and abs(diff) <= bound
         elif name in REL_BOUND:
             row["bound"] = f"within {100 * REL_BOUND[name]:.0f} %"
             row["within"] = rel is not None and abs(rel) <= REL_BOUND[name]
+        if name == "lag_growth_ms":
+            growths = [abs(float(m[name])) for m in real if m.get(name) is not None]
+            row["real_max_abs"] = max(growths) if growths else None
+            row["real_bound"] = f"every real run within {LAG_GROWTH_BOUND_MS:g} ms"
+            row["real_within"] = bool(growths) and len(growths) == len(real) and max(growths) <= LAG_GROWTH_BOUND_MS
         out.append(row)
     return out
 
@@ -78,11 +102,11 @@ def run_crosscheck(
             )
 
         s = run_sync(cfg("real"), progress=progress)
-        real.append({"seed": seed, "ok": s["ok"], **metrics_of(s)})
+        real.append({"seed": seed, "ok": s["ok"], **run_metrics(s)})
         if on_run is not None:
             on_run("real", seed, s)
         v = run_virtual(cfg("virtual"), solve_time=solve_time)
-        virtual.append({"seed": seed, "ok": v["ok"], **metrics_of(v)})
+        virtual.append({"seed": seed, "ok": v["ok"], **run_metrics(v)})
         if on_run is not None:
             on_run("virtual", seed, v)
     result = {
@@ -90,6 +114,7 @@ def run_crosscheck(
         "policy": policy,
         "mission": mission,
         "seeds": seeds,
+        "solve_time": solve_time,  # the virtual runs'; they charge the real-time stack's costs too (lab.HOP_S, ...)
         "real": real,
         "virtual": virtual,
         "metrics": compare(real, virtual),
@@ -103,6 +128,8 @@ def run_crosscheck(
 def _f(v: float | None, name: str) -> str:
     if v is None:
         return "-"
+    if name in LAG_METRICS:
+        return f"{v:+.1f}"
     return f"{v:.3f}" if name not in ("switches_to_onboard", "switches_to_edge", "flaps") else f"{v:g}"
 
 
@@ -110,15 +137,56 @@ def to_markdown(result: dict[str, Any]) -> str:
     lines = [
         f"# Crosscheck: {result['profile']} / {result['policy']} / {result['mission']}, seeds 1-{result['seeds']}",
         "",
-        "| metric | real (median) | virtual (median) | virtual - real | relative | bound | within |",
-        "|---|---|---|---|---|---|---|",
+        "| mission | metric | real (median) | virtual (median) | virtual - real | relative | bound | within |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     for r in result["metrics"]:
-        rel = "" if r["rel_diff"] is None else f"{100 * r['rel_diff']:+.1f} %"
+        rel = "" if r["rel_diff"] is None or r["metric"] in LAG_METRICS else f"{100 * r['rel_diff']:+.1f} %"
         within = "" if "within" not in r else ("yes" if r["within"] else "NO")
         lines.append(
-            f"| {LABELS[r['metric']]} | {_f(r['real_median'], r['metric'])} | "
+            f"| {result['mission']} | {_label(r['metric'])} | {_f(r['real_median'], r['metric'])} | "
             f"{_f(r['virtual_median'], r['metric'])} | {_f(r['diff'], r['metric'])} | {rel} | "
             f"{r.get('bound', '')} | {within} |"
         )
+    lines += [
+        "",
+        "Per seed (real / virtual):",
+        "",
+        "| seed | RMSE (m) | lag at start (ms) | lag at end (ms) | lag growth (ms) |",
+    ]
+    lines.append("|---|---|---|---|---|")
+    for r, v in zip(result["real"], result["virtual"], strict=False):
+        cells = [f"{_f(r.get(n), n)} / {_f(v.get(n), n)}" for n in ("rmse_m", *LAG_METRICS)]
+        lines.append(f"| {r['seed']} | " + " | ".join(cells) + " |")
+    lag = next((r for r in result["metrics"] if r["metric"] == "lag_growth_ms"), None)
+    if lag is not None and lag.get("real_max_abs") is not None:
+        verdict = "yes" if lag["real_within"] else "NO"
+        lines += [
+            "",
+            f"Lag growth in real time: at most {lag['real_max_abs']:.1f} ms ({lag['real_bound']}: {verdict}).",
+        ]
     return "\n".join(lines) + "\n"
+
+
+def table_row(result: dict[str, Any]) -> str:
+    """One line of a table of crosschecks (the README's): profile, mission, policy, seeds, then real / virtual
+    medians of RMSE, max error and lag growth, the RMSE's relative difference and the worst real lag growth."""
+    m = {r["metric"]: r for r in result["metrics"]}
+
+    def pair(name: str) -> str:
+        r = m[name]
+        return f"{_f(r['real_median'], name)} / {_f(r['virtual_median'], name)}"
+
+    rel = m["rmse_m"]["rel_diff"]
+    worst = m["lag_growth_ms"].get("real_max_abs")
+    return (
+        f"| {result['profile']} | {result['mission']} | {result['policy']} | {result['seeds']} | {pair('rmse_m')} "
+        f"({'-' if rel is None else f'{100 * rel:+.1f} %'}) | {pair('max_error_m')} | {pair('lag_growth_ms')} | "
+        f"{'-' if worst is None else f'{worst:.1f}'} |"
+    )
+
+
+TABLE_HEADER = (
+    "| profile | mission | policy | seeds | RMSE (m), real / virtual | max err (m) | lag growth (ms) | "
+    "worst real lag growth (ms) |\n|---|---|---|---|---|---|---|---|"
+)

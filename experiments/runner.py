@@ -476,6 +476,11 @@ def summary_table(summary: dict[str, Any]) -> str:
             f"max {f(tr.get('max_error_m'))} m (after {f(tr.get('lead_in_s'), 'g')} s lead-in)",
         ),
         (
+            "lag",
+            f"{f(tr.get('lag_start_ms'), '.1f')} ms behind the reference at the start, "
+            f"{f(tr.get('lag_end_ms'), '.1f')} ms at the end: growth {f(tr.get('lag_growth_ms'), '+.1f')} ms",
+        ),
+        (
             "switches",
             f"{summary.get('switches_to_onboard', 0)} to onboard, {summary.get('switches_to_edge', 0)} "
             f"to edge; {f(summary.get('time_onboard_s'), '.2f')} s onboard",
