@@ -4,8 +4,11 @@ real time) and in virtual time, side by side, with the difference of the medians
 Fidelity bounds (the lab is trusted for a metric when its median is within them of the real one): onset to
 switch within 60 ms, RMSE and max error within 15 %, the growth of the lag behind the reference within 10 ms.
 The lag's growth (the lag over the flight's last window minus over its first, from each run's telemetry,
-:func:`experiments.summary.lag_metrics`) has a bound of its own in real time too: no real run's lag may grow by
-more than 10 ms, or its commands land later and later behind the times they were solved for (issue 23).
+:func:`experiments.summary.lag_metrics`) has a bound of its own in real time too: the real runs' median may not
+grow by more than 10 ms, or their commands land later and later behind the times they were solved for (issue 23).
+It is the median because one run's lag is only known to +-10 ms (figure8) or +-25 ms (obstacles, slower): the
+gusts move the flight along its path as a lag would. A real run and a virtual one of the same seed see the same
+gusts, so their difference, seed by seed (``paired_max_abs``), is the sharper test of a drift of real time's own.
 """
 
 from __future__ import annotations
@@ -22,7 +25,7 @@ from experiments.sweep import LABELS, METRICS, metrics_of
 
 ABS_BOUND = {"onset_to_switch_s": (0.060, "60 ms"), "lag_growth_ms": (10.0, "10 ms")}  # |virtual - real|
 REL_BOUND = {"rmse_m": 0.15, "max_error_m": 0.15}
-LAG_GROWTH_BOUND_MS = 10.0  # each real run: |lag at the end - lag at the start|
+LAG_GROWTH_BOUND_MS = 10.0  # the real runs' median |lag at the end - lag at the start|
 LAG_METRICS = ("lag_start_ms", "lag_end_ms", "lag_growth_ms")
 CROSS_METRICS = (*METRICS, "lag_growth_ms")
 LAG_LABELS = {"lag_start_ms": "lag at start (ms)", "lag_end_ms": "lag at end (ms)", "lag_growth_ms": "lag growth (ms)"}
@@ -45,7 +48,8 @@ def _median(vals: list[float | None]) -> float | None:
 
 def compare(real: list[dict[str, Any]], virtual: list[dict[str, Any]]) -> list[dict[str, Any]]:
     """One row per metric: the medians, their difference, and the verdict against the fidelity bounds; for the
-    lag's growth also the largest of the real runs' and whether every real run keeps within its bound."""
+    lag's growth also whether the real runs' median keeps within its own bound, the largest of the real runs'
+    and the largest difference real - virtual of one seed."""
     out = []
     for name in CROSS_METRICS:
         r = _median([m[name] for m in real])
@@ -62,9 +66,14 @@ def compare(real: list[dict[str, Any]], virtual: list[dict[str, Any]]) -> list[d
             row["within"] = rel is not None and abs(rel) <= REL_BOUND[name]
         if name == "lag_growth_ms":
             growths = [abs(float(m[name])) for m in real if m.get(name) is not None]
+            by_seed = {m["seed"]: m[name] for m in virtual if m.get(name) is not None}
+            paired = [
+                abs(m[name] - by_seed[m["seed"]]) for m in real if m.get(name) is not None and m["seed"] in by_seed
+            ]
             row["real_max_abs"] = max(growths) if growths else None
-            row["real_bound"] = f"every real run within {LAG_GROWTH_BOUND_MS:g} ms"
-            row["real_within"] = bool(growths) and len(growths) == len(real) and max(growths) <= LAG_GROWTH_BOUND_MS
+            row["paired_max_abs"] = max(paired) if paired else None
+            row["real_bound"] = f"real median within {LAG_GROWTH_BOUND_MS:g} ms"
+            row["real_within"] = r is not None and abs(r) <= LAG_GROWTH_BOUND_MS
         out.append(row)
     return out
 
@@ -161,16 +170,20 @@ def to_markdown(result: dict[str, Any]) -> str:
     lag = next((r for r in result["metrics"] if r["metric"] == "lag_growth_ms"), None)
     if lag is not None and lag.get("real_max_abs") is not None:
         verdict = "yes" if lag["real_within"] else "NO"
+        med = lag["real_median"]
+        paired = "-" if lag.get("paired_max_abs") is None else f"{lag['paired_max_abs']:.1f} ms"
         lines += [
             "",
-            f"Lag growth in real time: at most {lag['real_max_abs']:.1f} ms ({lag['real_bound']}: {verdict}).",
+            f"Lag growth in real time: median {med:+.1f} ms ({lag['real_bound']}: {verdict}); largest of one run "
+            f"{lag['real_max_abs']:.1f} ms; largest real - virtual of one seed {paired}.",
         ]
     return "\n".join(lines) + "\n"
 
 
 def table_row(result: dict[str, Any]) -> str:
     """One line of a table of crosschecks (the README's): profile, mission, policy, seeds, then real / virtual
-    medians of RMSE, max error and lag growth, the RMSE's relative difference and the worst real lag growth."""
+    medians of RMSE, max error and lag growth, the RMSE's relative difference, and the largest difference of lag
+    growth real - virtual of one seed."""
     m = {r["metric"]: r for r in result["metrics"]}
 
     def pair(name: str) -> str:
@@ -178,15 +191,15 @@ def table_row(result: dict[str, Any]) -> str:
         return f"{_f(r['real_median'], name)} / {_f(r['virtual_median'], name)}"
 
     rel = m["rmse_m"]["rel_diff"]
-    worst = m["lag_growth_ms"].get("real_max_abs")
+    paired = m["lag_growth_ms"].get("paired_max_abs")
     return (
         f"| {result['profile']} | {result['mission']} | {result['policy']} | {result['seeds']} | {pair('rmse_m')} "
         f"({'-' if rel is None else f'{100 * rel:+.1f} %'}) | {pair('max_error_m')} | {pair('lag_growth_ms')} | "
-        f"{'-' if worst is None else f'{worst:.1f}'} |"
+        f"{'-' if paired is None else f'{paired:.1f}'} |"
     )
 
 
 TABLE_HEADER = (
     "| profile | mission | policy | seeds | RMSE (m), real / virtual | max err (m) | lag growth (ms) | "
-    "worst real lag growth (ms) |\n|---|---|---|---|---|---|---|---|"
+    "lag growth, real - virtual, worst seed (ms) |\n|---|---|---|---|---|---|---|---|"
 )

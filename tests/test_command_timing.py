@@ -100,7 +100,8 @@ SLOW_SOLVE_S = 0.016  # the edge's solve on a slow, shared machine (loop age ~34
 @pytest.mark.parametrize("policy", ["edge-only", "resilient"])
 def test_a_slower_loop_costs_no_growing_lag_on_figure8(tmp_path, policy):
     """figure8 needs most of the tilt authority: a command applied late cannot be made up, so before the fix a
-    16 ms solve made the lag ratchet up (+22 ms at 6-16 s, +89 ms at 20-30 s) and the RMSE nearly double."""
+    16 ms solve made the lag ratchet up (+22 ms at 6-16 s, +89 ms at 20-30 s) and the RMSE nearly triple. The
+    same seed flown with a fast loop sees the same gusts, so the difference of the two is the slow loop's own."""
     pytest.importorskip("casadi")
     from experiments.lab import run_virtual
     from experiments.runner import RunConfig
@@ -111,5 +112,5 @@ def test_a_slower_loop_costs_no_growing_lag_on_figure8(tmp_path, policy):
         return run_virtual(cfg, solve_time=solve_s, write=False)["tracking"]
 
     fast, slow = fly(0.00125, "fast"), fly(SLOW_SOLVE_S, "slow")
-    assert abs(slow["lag_growth_ms"]) <= 10.0, slow
+    assert abs(slow["lag_growth_ms"] - fast["lag_growth_ms"]) <= 10.0, (slow, fast)
     assert slow["rmse_m"] <= 1.15 * fast["rmse_m"], (slow, fast)

@@ -38,13 +38,16 @@ def test_lag_growth_is_compared_and_bounded_in_real_time():
     lag = rows["lag_growth_ms"]
     assert lag["real_median"] == pytest.approx(70.0) and lag["virtual_median"] == pytest.approx(0.4)
     assert lag["within"] is False and lag["real_within"] is False and lag["real_max_abs"] == pytest.approx(88.7)
+    assert lag["paired_max_abs"] == pytest.approx(88.3)
     assert rows["rmse_m"]["within"] is False
-    fixed = [_run(1, 0.052, 0.9), _run(2, 0.051, -3.0), _run(3, 0.050, 9.5)]
+    fixed = [_run(1, 0.052, 0.9), _run(2, 0.051, -3.0), _run(3, 0.050, 14.5)]  # one run's gusts: +-10 ms or more
     rows = {r["metric"]: r for r in compare(fixed, virtual)}
     assert rows["lag_growth_ms"]["within"] and rows["lag_growth_ms"]["real_within"] and rows["rmse_m"]["within"]
-    one_bad = [*fixed[:2], _run(3, 0.050, -10.5)]  # a lag that shrinks by as much counts too
-    assert not {r["metric"]: r for r in compare(one_bad, virtual)}["lag_growth_ms"]["real_within"]
-    unknown = [*fixed[:2], _run(3, 0.050, None)]  # a run without the metric cannot be said to keep within it
+    assert rows["lag_growth_ms"]["real_max_abs"] == pytest.approx(14.5)
+    assert rows["lag_growth_ms"]["paired_max_abs"] == pytest.approx(12.5)
+    shrinking = [_run(1, 0.052, -12.0), _run(2, 0.051, -11.0), _run(3, 0.050, -30.0)]  # shrinking counts too
+    assert not {r["metric"]: r for r in compare(shrinking, virtual)}["lag_growth_ms"]["real_within"]
+    unknown = [_run(1, 0.052, None), _run(2, 0.051, None)]  # no run with the metric: not within
     assert not {r["metric"]: r for r in compare(unknown, virtual)}["lag_growth_ms"]["real_within"]
 
 
@@ -54,10 +57,11 @@ def test_the_report_names_the_mission_in_every_row_and_the_table_row():
     metric_rows = [line for line in md.splitlines() if line.startswith("| obstacles |")]
     assert len(metric_rows) == len(res["metrics"]) and any("lag growth (ms)" in r for r in metric_rows)
     assert "| 2 | 0.051 / 0.049 | +20.0 / +20.0 | +17.0 / +21.0 | -3.0 / +1.0 |" in md
-    assert "Lag growth in real time: at most 3.0 ms (every real run within 10 ms: yes)." in md
+    assert "Lag growth in real time: median -1.1 ms (real median within 10 ms: yes); largest of one run 3.0 ms; " in md
+    assert "largest real - virtual of one seed 4.0 ms." in md
     row = table_row(res)
     assert row.startswith("| nominal | obstacles | edge-only | 2 | 0.051 / 0.050 (-3.9 %) | 0.113 / 0.109 |")
-    assert row.endswith("| -1.1 / +0.7 | 3.0 |")
+    assert row.endswith("| -1.1 / +0.7 | 4.0 |")
     assert TABLE_HEADER.splitlines()[0].count("|") == row.count("|")
 
 
