@@ -57,7 +57,9 @@ def compare(real: list[dict[str, Any]], virtual: list[dict[str, Any]]) -> list[d
         diff = None if r is None or v is None else v - r
         rel = None if diff is None or not r else diff / abs(r)
         row: dict[str, Any] = {"metric": name, "real_median": r, "virtual_median": v, "diff": diff, "rel_diff": rel}
-        if name in ABS_BOUND:
+        if r is None and v is None:
+            pass  # neither side has the metric (a flight without an impairment has no onset): nothing to judge
+        elif name in ABS_BOUND:
             bound, text = ABS_BOUND[name]
             row["bound"] = f"within {text}"
             row["within"] = diff is not None and abs(diff) <= bound

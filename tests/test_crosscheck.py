@@ -40,6 +40,7 @@ def test_lag_growth_is_compared_and_bounded_in_real_time():
     assert lag["within"] is False and lag["real_within"] is False and lag["real_max_abs"] == pytest.approx(88.7)
     assert lag["paired_max_abs"] == pytest.approx(88.3)
     assert rows["rmse_m"]["within"] is False
+    assert "within" not in rows["onset_to_switch_s"]  # no impairment on either side: not judged (not a miss)
     fixed = [_run(1, 0.052, 0.9), _run(2, 0.051, -3.0), _run(3, 0.050, 14.5)]  # one run's gusts: +-10 ms or more
     rows = {r["metric"]: r for r in compare(fixed, virtual)}
     assert rows["lag_growth_ms"]["within"] and rows["lag_growth_ms"]["real_within"] and rows["rmse_m"]["within"]
