@@ -47,13 +47,13 @@ def _check_common(
 
 
 def _solve_time(value: str) -> float | str:
-    """--solve-time: seconds a solve takes in virtual time, or 'measured' (its CPU time)."""
-    if value == "measured":
+    """--solve-time: seconds a solve takes in virtual time, 'measured' (its CPU time) or 'wall' (its wall time)."""
+    if value in ("measured", "wall"):
         return value
     try:
         v = float(value)
     except ValueError:
-        flags.fail("--solve-time", f"expected seconds or 'measured', got {value!r}")
+        flags.fail("--solve-time", f"expected seconds, 'measured' or 'wall', got {value!r}")
     return flags.in_range(v, "--solve-time", 0.0, 1.0, "s")
 
 
@@ -73,7 +73,8 @@ _SOLVE_TIME = typer.Option(
     "0.00125",
     "--solve-time",
     help="With --virtual: the virtual seconds a solve takes (default 0.00125, the rti solver's bench median), "
-    "or 'measured' to charge each solve's measured CPU time (not reproducible to the bit).",
+    "'measured' to charge each solve's measured CPU time (a slower machine), or 'wall' its wall time (a loaded "
+    "machine too: the lab is preempted as the real edge is); neither is reproducible to the bit.",
 )
 
 

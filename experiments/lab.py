@@ -7,12 +7,15 @@ Time: one virtual clock ``s`` (seconds from the start). The agent's clock is ``s
 ``s + edge_offset`` (they never agree unless told to); mission (and profile) time is ``s - warmup``.
 
 A solve takes ``solve_s`` virtual seconds (fixed, so runs are reproducible), or its measured CPU time with
-``solve_s="measured"``; the command leaves the edge ``dispatch_s`` later (the real edge's hop of each solve to its
-thread pool and back), and every datagram arrives ``hop_s`` after the link delivers it (the real-time stack's own
-cost: event loops, sockets, the relay's forwarding). :func:`run_virtual` charges both as measured in real
-time (:data:`HOP_S`, :data:`DISPATCH_S`). Links are objects with ``uplink(t, size)`` and
-``downlink(t, size)`` returning the departure times of a datagram sent at profile time ``t`` (empty: lost),
-and ``sinr_db(t)``.
+``solve_s="measured"`` (a slower machine's solves), or its measured wall time with ``solve_s="wall"`` (a loaded
+machine's too: the lab process is preempted as the real edge is, so the lab feels the machine's load as real
+time does; neither is reproducible to the bit). The command leaves the edge ``dispatch_s`` later (the real
+edge's hop of each solve to its thread pool and back), and every datagram arrives ``hop_s`` after the link
+delivers it (the real-time stack's own cost: event loops, sockets, the relay's forwarding); :func:`run_virtual`
+charges both as measured in real time (:data:`HOP_S`, :data:`DISPATCH_S`).
+
+Links are objects with ``uplink(t, size)`` and ``downlink(t, size)`` returning the departure times of a datagram
+sent at profile time ``t`` (empty: lost), and ``sinr_db(t)``.
 """
 
 from __future__ import annotations
@@ -144,7 +147,7 @@ def mpc_factory(solver: str = "rti", horizon: int | None = None) -> ControllerFa
     return build
 
 
-SolveTime = float | str  # seconds, or "measured" (the solve's CPU time)
+SolveTime = float | str  # seconds, "measured" (the solve's CPU time) or "wall" (its wall time)
 
 
 @dataclass
@@ -284,10 +287,10 @@ def simulate(
                 controller_obj, _ = job.run(factory)
                 lab.push(s + setup_s, "setup_done", (e.index, e.generation, job, controller_obj))
                 continue
-            t0 = time.process_time()
+            t0, w0 = time.process_time(), time.perf_counter()
             sol = job.run()
-            cpu = time.process_time() - t0
-            dt = cpu if solve_s == "measured" else float(solve_s)
+            cpu, wall = time.process_time() - t0, time.perf_counter() - w0
+            dt = cpu if solve_s == "measured" else wall if solve_s == "wall" else float(solve_s)
             t_m = s - warmup
             for a, b in edge_stalls:
                 if a <= t_m < b:

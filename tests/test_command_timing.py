@@ -114,3 +114,22 @@ def test_a_slower_loop_costs_no_growing_lag_on_figure8(tmp_path, policy):
     fast, slow = fly(0.00125, "fast"), fly(SLOW_SOLVE_S, "slow")
     assert abs(slow["lag_growth_ms"] - fast["lag_growth_ms"]) <= 10.0, (slow, fast)
     assert slow["rmse_m"] <= 1.15 * fast["rmse_m"], (slow, fast)
+
+
+def test_wall_solve_time_charges_what_the_solves_took(tmp_path):
+    """``solve_time="wall"`` charges each solve's wall time in the lab process (preempted by the machine's other
+    load as the real edge is), ``"measured"`` its CPU time; the fixed default charges neither."""
+    pytest.importorskip("casadi")
+    from experiments.lab import run_virtual
+    from experiments.runner import RunConfig
+
+    def edge(solve_time):
+        cfg = RunConfig(profile="nominal", policy="plan", mission="figure8", duration_s=3.0, seed=1, plots=False,
+                        out_dir=tmp_path / str(solve_time))  # fmt: skip
+        s = run_virtual(cfg, solve_time=solve_time, write=False)
+        assert s["ok"] and s["solve_time"] == solve_time
+        return s["counters"]["edge"]
+
+    wall, fixed = edge("wall"), edge(0.00125)
+    assert fixed["solve_ms_median"] == pytest.approx(1.25) and fixed["solve_ms_max"] == pytest.approx(1.25)
+    assert wall["solve_ms_max"] > wall["solve_ms_median"] > 0 and wall["solve_ms_median"] != pytest.approx(1.25)
