@@ -29,7 +29,8 @@ from uav_agent.switch import DEFAULT_POLICY
 from uav_agent.vehicles.sim import DEFAULT_PLANT
 from uavedge import configs
 
-SolveTime = float | str  # seconds, or "measured" (the solve's CPU time)
+SolveTime = float | str  # seconds, "measured" (the solve's CPU time) or "wall" (its wall time)
+SOLVE_TIME_MODES = ("measured", "wall")
 
 # ``uav fly`` flags that place an agent (sockets, files, a real vehicle) or start it: none of them has a meaning
 # in virtual time, where the lab is the network, the clock and the vehicle.
@@ -62,7 +63,7 @@ class RunConfig:
     mission: str = "circle"  # the mission's name, for the log (the mission itself is agent.mission)
     policy: str = DEFAULT_POLICY  # the policy's label, for the log (the policy itself is agent.policy)
     plant: str = DEFAULT_PLANT  # the simulated vehicle's name, for the log
-    solve_time: SolveTime = DEFAULT_SOLVE_S  # virtual time: seconds a solve takes, or "measured"
+    solve_time: SolveTime = DEFAULT_SOLVE_S  # virtual time: seconds a solve takes, "measured" or "wall"
     kill_edges: tuple[tuple[int, float], ...] = ()  # virtual time: (edge index, mission second it dies for good)
     out_dir: Path | None = None
     plots: bool = True
@@ -79,6 +80,13 @@ class RunConfig:
         if self.profile_obj is None:
             self.profile_obj = load_profile(self.profile)
         configs.check_positive(self.duration_s, "duration_s")
+        if isinstance(self.solve_time, str):
+            if self.solve_time not in SOLVE_TIME_MODES:
+                raise configs.ConfigError(
+                    "solve_time", f"seconds, {' or '.join(SOLVE_TIME_MODES)}, got {self.solve_time!r}"
+                )
+        elif not 0.0 <= self.solve_time <= 1.0:
+            raise configs.ConfigError("solve_time", f"0 to 1 s, got {self.solve_time}")
         for i, t in self.kill_edges:
             if not 0 <= i < self.agent.edges or not t >= 0:
                 raise configs.ConfigError("kill_edges", f"edge {i} of {self.agent.edges} at {t} s")

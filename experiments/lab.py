@@ -7,9 +7,15 @@ Time: one virtual clock ``s`` (seconds from the start). The agent's clock is ``s
 ``s + edge_offset`` (they never agree unless told to); mission (and profile) time is ``s - warmup``.
 
 A solve takes ``solve_s`` virtual seconds (fixed, so runs are reproducible), or its measured CPU time with
-``solve_s="measured"``; the command leaves the edge then. Links are objects with ``uplink(t, size)`` and
-``downlink(t, size)`` returning the departure times of a datagram sent at profile time ``t`` (empty: lost),
-and ``sinr_db(t)``.
+``solve_s="measured"`` (a slower machine's solves), or its measured wall time with ``solve_s="wall"`` (a loaded
+machine's too: the lab process is preempted as the real edge is, so the lab feels the machine's load as real
+time does; neither is reproducible to the bit). The command leaves the edge ``dispatch_s`` later (the real
+edge's hop of each solve to its thread pool and back), and every datagram arrives ``hop_s`` after the link
+delivers it (the real-time stack's own cost: event loops, sockets, the relay's forwarding); :func:`run_virtual`
+charges both as measured in real time (:data:`HOP_S`, :data:`DISPATCH_S`).
+
+Links are objects with ``uplink(t, size)`` and ``downlink(t, size)`` returning the departure times of a datagram
+sent at profile time ``t`` (empty: lost), and ``sinr_db(t)``.
 """
 
 from __future__ import annotations
@@ -115,6 +121,8 @@ class _Lab:
     events: list[tuple[float, int, str, Any]] = field(default_factory=list)
     order: Any = field(default_factory=itertools.count)
     rows: list[dict[str, Any]] = field(default_factory=list)
+    hop_s: float = 0.0  # each datagram's cost in the real-time stack beyond the link (see HOP_S)
+    dispatch_s: float = 0.0  # the edge's hop of a solve to its pool and back (see DISPATCH_S)
 
     def push(self, s: float, kind: str, data: Any = None) -> None:
         heapq.heappush(self.events, (s, next(self.order), kind, data))
@@ -122,12 +130,12 @@ class _Lab:
     def up(self, edge: _Edge, s: float, data: bytes) -> None:
         t = s - self.warmup
         for dep in edge.link.uplink(t, len(data)).departures:
-            self.push(max(dep + self.warmup, s), "to_edge", (edge.index, data))
+            self.push(max(dep + self.warmup, s) + self.hop_s, "to_edge", (edge.index, data))
 
     def down(self, edge: _Edge, s: float, data: bytes) -> None:
         t = s - self.warmup
         for dep in edge.link.downlink(t, len(data)).departures:
-            self.push(max(dep + self.warmup, s), "to_agent", (edge.index, data))
+            self.push(max(dep + self.warmup, s) + self.hop_s, "to_agent", (edge.index, data))
 
     def run(self, end: float) -> None:
         """Every event up to virtual time ``end``, in time order (ties in the order they were pushed)."""
@@ -178,15 +186,15 @@ class _Lab:
                 controller_obj, _ = job.run(self.factory)
                 self.push(s + self.setup_s, "setup_done", (e.index, e.generation, job, controller_obj))
                 continue
-            t0 = time.process_time()
+            t0, w0 = time.process_time(), time.perf_counter()
             sol = job.run()
-            cpu = time.process_time() - t0
-            dt = cpu if self.solve_s == "measured" else float(self.solve_s)
+            cpu, wall = time.process_time() - t0, time.perf_counter() - w0
+            dt = cpu if self.solve_s == "measured" else wall if self.solve_s == "wall" else float(self.solve_s)
             t_m = s - self.warmup
             for a, b in self.edge_stalls:
                 if a <= t_m < b:
                     dt = max(dt, b - t_m)
-            self.push(s + dt, "solved", (e.index, e.generation, job, sol, dt * 1e3))
+            self.push(s + dt + self.dispatch_s, "solved", (e.index, e.generation, job, sol, dt * 1e3))
 
     # -- the handlers ---------------------------------------------------------------------------------------
     def _agent(self, s: float, _: Any) -> None:
@@ -261,6 +269,8 @@ def simulate(
     feed_phase: float = 0.0,
     links: list[Link] | None = None,
     edges_down: dict[int, tuple[float, float]] | None = None,
+    hop_s: float = 0.0,
+    dispatch_s: float = 0.0,
 ) -> SimResult:
     """Run one mission in virtual time. Mission t = 0 is at virtual ``warmup`` (the agent hovers before).
 
@@ -275,6 +285,7 @@ def simulate(
     skipping ticks).
     Redundant edges: ``links`` gives one link per edge (``cfg.edges`` of them; the SINR feed is the first
     link's), ``edges_down`` the dead window of each edge by index (``edge_down`` is edge 0's).
+    ``hop_s``, ``dispatch_s``: the real-time stack's costs (see the module's docstring); 0: none.
     """
     n = max(1, cfg.edges)
     if links is None:
@@ -302,6 +313,8 @@ def simulate(
         edge_stalls,
         on_row,
         links[0],
+        hop_s=hop_s,
+        dispatch_s=dispatch_s,
     )
     lab.push(agent_phase, "agent")
     lab.push(feed_phase, "sinr")
@@ -317,6 +330,13 @@ def simulate(
 
 VIRTUAL_EPOCH = 1_767_225_600.0  # mission clocks start here (2026-01-01T00:00:00Z): unix_t stays reproducible
 WARMUP_S = 2.0  # before mission t = 0 the agent hovers, says hello, is welcomed (the runner gives it ~4 s)
+# What real time costs beyond the link and the solve, which virtual time would otherwise leave out (issue 23;
+# medians of a traced real run of `nominal` on the project's 2-core machine, edge and agent processes, the relay
+# between): each datagram's trip through its sender's and receiver's event loops, the sockets and the relay's
+# forwarding (uplink 2.0 ms, downlink 1.4 ms beyond netem's delay), and the edge's hop of each solve to its thread
+# pool and back to its event loop (0.36 + 0.31 ms).
+HOP_S = 0.0017
+DISPATCH_S = 0.0007
 
 
 def run_virtual(
@@ -364,6 +384,8 @@ def run_virtual(
             feed_phase=feed_phase,
             links=list(profile_links),
             edges_down={i: (t, math.inf) for i, t in cfg.kill_edges},
+            hop_s=HOP_S,
+            dispatch_s=DISPATCH_S,
         )
     finally:
         if stream is not None:
@@ -386,6 +408,7 @@ def _virtual_summary(cfg: RunConfig, res: SimResult, link: Any, run_dir: Path, w
     extra: dict[str, Any] = {
         "clock": "virtual",
         "solve_time": cfg.solve_time,
+        "host": {"hop_s": HOP_S, "dispatch_s": DISPATCH_S},
         "fallback": cfg.fallback,
         "plant": cfg.plant,
         "agent_args": list(cfg.agent_args),

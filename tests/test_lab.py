@@ -33,8 +33,10 @@ def _cfg(tmp_path, name, **kw):
 
 
 def _broken(seed):
-    """A run that fails while it flies (a solve time that is no number)."""
-    return specs_for(["blackout"], ["timeout"], ["circle"], 1, duration_s=2.0)[0].replace(seed=seed, solve_time="soon")
+    """A run that fails in its worker (a solve time that is no number: RunConfig refuses it there)."""
+    cfg = specs_for(["blackout"], ["timeout"], ["circle"], 1, duration_s=2.0)[0].replace(seed=seed)
+    cfg.solve_time = "soon"
+    return cfg
 
 
 def test_same_seed_same_flags_byte_identical_telemetry(tmp_path):
@@ -88,7 +90,7 @@ def test_bootstrap_ci_brackets_the_mean_and_is_reproducible():
 
 def test_a_failed_run_is_reported_with_its_seed():
     r = run_one(_broken(9))
-    assert r["seed"] == 9 and r["error"] and "ValueError" in r["error"] and r["rmse_m"] is None
+    assert r["seed"] == 9 and r["error"] and "solve_time" in r["error"] and r["rmse_m"] is None
 
 
 def _run(mission, **metrics):
