@@ -7,8 +7,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from uavedge.model import NUMPY_OPS, dynamics, hover_state, integrate, rk4_step, saturate
-from uavedge.params import CRAZYFLIE, NU, NX
+from uavedge.model import NUMPY_OPS, dynamics, hover_state, integrate, rk4_floats, rk4_step, saturate
+from uavedge.params import CRAZYFLIE, ND, NU, NX
 
 ca = pytest.importorskip("casadi")
 from edge_service.mpc import CASADI_OPS  # noqa: E402
@@ -77,3 +77,33 @@ def test_rk4_converges_with_order_four():
 def test_saturate_clips_to_bounds():
     u = saturate(np.array([100.0, -1.0, 1.0]))
     np.testing.assert_allclose(u, [CRAZYFLIE.t_max, -CRAZYFLIE.angle_max, CRAZYFLIE.angle_max])
+
+
+disturbances = st.tuples(finite, finite, finite, st.floats(-0.5, 0.5), st.floats(-0.5, 0.5))
+_ds = ca.SX.sym("d", ND)
+F_CA_D = ca.Function("fd", [_xs, _us, _ds], [dynamics(_xs, _us, CRAZYFLIE, CASADI_OPS, _ds)])
+RK4_CA_D = ca.Function("rk4d", [_xs, _us, _ds], [rk4_step(_xs, _us, 0.05, CRAZYFLIE, CASADI_OPS, d=_ds)])
+
+
+@settings(max_examples=100, deadline=None)
+@given(states, inputs, disturbances)
+def test_the_disturbed_model_is_one_model_on_both_sides(x, u, d):
+    """Eq. 1 with its disturbance: the same in numpy, in floats and in CasADi (the MPC's)."""
+    a = dynamics(np.array(x), np.array(u), CRAZYFLIE, NUMPY_OPS, np.array(d))
+    np.testing.assert_allclose(a, np.asarray(F_CA_D(x, u, d)).ravel(), rtol=1e-12, atol=1e-12)
+    b = rk4_step(np.array(x), np.array(u), 0.05, CRAZYFLIE, NUMPY_OPS, np.array(d))
+    np.testing.assert_allclose(b, np.asarray(RK4_CA_D(x, u, d)).ravel(), rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(b, rk4_floats(x, u, 0.05, CRAZYFLIE, d), rtol=1e-12, atol=1e-12)
+
+
+@settings(max_examples=50, deadline=None)
+@given(states, inputs, disturbances)
+def test_what_the_disturbance_does(x, u, d):
+    """d_x..d_z add to the acceleration; d_phi, d_theta scale the attitude loops' rates; d = 0 is the model."""
+    x, u = np.array(x), np.array(u)
+    nominal = dynamics(x, u)
+    np.testing.assert_array_equal(dynamics(x, u, d=np.zeros(ND)), nominal)
+    out = dynamics(x, u, d=np.array(d))
+    np.testing.assert_allclose(out[:3], nominal[:3])
+    np.testing.assert_allclose(out[3:6], nominal[3:6] + np.array(d[:3]), atol=1e-12)
+    np.testing.assert_allclose(out[6:8], nominal[6:8] * (1 + np.array(d[3:])), atol=1e-12)

@@ -14,7 +14,7 @@ import numpy as np
 
 from uavedge.arrays import ArrayLike, Vec
 from uavedge.model import hover_state, rk4_floats, saturate
-from uavedge.params import CRAZYFLIE, NX, VehicleParams
+from uavedge.params import CRAZYFLIE, NX, VICON_ATT_STD, VICON_POS_STD, VICON_VEL_STD, VehicleParams
 
 PHYSICS_HZ = 400.0  # physics substeps per second (>= 200 Hz)
 
@@ -161,15 +161,14 @@ class Vehicle:
         u_t = tuple(float(v) for v in self.u)
         for _ in range(n):
             d = self._wind_accel()
-            # the wind's drag term, constant over the substep
-            x = rk4_floats(x, u_t, h, self.p, None if d is None else (0.0, 0.0, 0.0, *map(float, d), 0.0, 0.0))
+            # the wind's drag term, Eq. 1's acceleration disturbance (d_x, d_y, d_z), constant over the substep
+            x = rk4_floats(x, u_t, h, self.p, None if d is None else (*map(float, d), 0.0, 0.0))
             self.t += h
         self.x = np.array(x, dtype=float)
         return self.x
 
 
-# Vicon-like odometry noise (1 sigma): 2 mm position, 5 mm/s velocity, 0.2 mrad attitude.
-VICON_POS_STD, VICON_VEL_STD, VICON_ATT_STD = 0.002, 0.005, 0.0002
+# Vicon-like odometry noise (1 sigma): 2 mm position, 5 mm/s velocity, 0.2 mrad attitude (uavedge.params).
 
 
 class Odometry:

@@ -67,9 +67,10 @@ class InputHistory:
 
 
 def integrate_through(x: ArrayLike, segments: list[tuple[float, Vec]], max_step: float,
-                      p: VehicleParams = CRAZYFLIE) -> Vec:  # fmt: skip
-    """Eq. 1 integrated from ``x`` through ``segments`` ([(duration, u)], each input held for its duration)."""
+                      p: VehicleParams = CRAZYFLIE, d: ArrayLike | None = None) -> Vec:  # fmt: skip
+    """Eq. 1 integrated from ``x`` through ``segments`` ([(duration, u)], each input held for its duration), with
+    the disturbance ``d`` (None: 0) held throughout."""
     xs: Vec = np.array(x, dtype=float)
     for duration, u in segments:
-        xs = integrate(xs, u, duration, max_step, p)
+        xs = integrate(xs, u, duration, max_step, p, d)
     return xs

@@ -3,6 +3,12 @@
 The dynamics take an ``ops`` namespace that supplies ``sin``, ``cos`` and ``vertcat``: :data:`NUMPY_OPS` here,
 and ``edge_service.mpc`` passes CasADi's. This module never imports CasADi.
 
+Eq. 1 takes an optional disturbance ``d`` (:data:`~uavedge.params.ND` numbers,
+:data:`~uavedge.params.DISTURBANCE_NAMES`): an acceleration bias on each axis and an offset of each attitude
+reference. The simulator's wind is such an acceleration; the edge estimates ``d`` (offset-free
+tracking) and the MPC, the edge's delay compensation and the agent's plan predictor integrate the same Eq. 1
+with it.
+
 It also holds the two facts every controller derives from Eq. 1: the hover state, and the inverse of Eq. 1's
 thrust rotation (:func:`tilt_for`), which maps a wanted specific-thrust vector to the thrust and attitude
 that produce it (the MPC's feed-forward references and the onboard PID both use it).
@@ -25,39 +31,45 @@ NUMPY_OPS = SimpleNamespace(sin=np.sin, cos=np.cos, vertcat=lambda *xs: np.array
 FLOAT_OPS = SimpleNamespace(sin=math.sin, cos=math.cos, vertcat=lambda *xs: xs)
 
 
-def dynamics(x: Any, u: Any, p: VehicleParams = CRAZYFLIE, ops: Any = NUMPY_OPS) -> Any:
-    """Eq. 1: x_dot = f(x, u) with x = [p, v, phi, theta] and u = [T, phi_ref, theta_ref].
+def dynamics(x: Any, u: Any, p: VehicleParams = CRAZYFLIE, ops: Any = NUMPY_OPS, d: Any = None) -> Any:
+    """Eq. 1: x_dot = f(x, u, d) with x = [p, v, phi, theta] and u = [T, phi_ref, theta_ref].
 
     R_{x,y}(theta, phi) [0, 0, T] is the thrust vector rotated by roll phi (about x) then pitch theta
     (about y) with zero yaw, as in the LTU NMPC for this model:
     a_x = T cos(phi) sin(theta), a_y = -T sin(phi), a_z = T cos(phi) cos(theta).
+
+    ``d`` (None: 0) = [d_x, d_y, d_z, d_phi, d_theta] is the disturbance: d_x..d_z (m/s^2) add to the
+    acceleration (wind through the drag, -A (v - w) = -A v + A w; drag and thrust errors), and d_phi, d_theta
+    (rad) offset the attitude references the low-level controller flies, phi_dot = (K_phi (phi_ref + d_phi) -
+    phi) / tau_phi: a loop that does not quite hold what it is asked (a trim error, or, followed as fast as it
+    changes, a loop slower or faster than the model's).
     """
     vx, vy, vz, phi, theta = x[3], x[4], x[5], x[6], x[7]
     thrust, phi_ref, theta_ref = u[0], u[1], u[2]
     cphi = ops.cos(phi)
+    ax = thrust * cphi * ops.sin(theta) - p.a_x * vx
+    ay = -thrust * ops.sin(phi) - p.a_y * vy
+    az = thrust * cphi * ops.cos(theta) - p.g - p.a_z * vz
+    if d is not None:
+        ax, ay, az = ax + d[0], ay + d[1], az + d[2]
+        phi_ref, theta_ref = phi_ref + d[3], theta_ref + d[4]
     return ops.vertcat(
         vx,
         vy,
         vz,
-        thrust * cphi * ops.sin(theta) - p.a_x * vx,
-        -thrust * ops.sin(phi) - p.a_y * vy,
-        thrust * cphi * ops.cos(theta) - p.g - p.a_z * vz,
+        ax,
+        ay,
+        az,
         (p.k_phi * phi_ref - phi) / p.tau_phi,
         (p.k_theta * theta_ref - theta) / p.tau_theta,
     )
 
 
-def rk4_step(
-    x: Any, u: Any, dt: float, p: VehicleParams = CRAZYFLIE, ops: Any = NUMPY_OPS, disturbance: Any = None
-) -> Any:
-    """One classic Runge-Kutta 4 step of Eq. 1 with the input held over ``dt``.
-
-    ``disturbance`` (numpy only): a constant term added to x_dot over the step (the simulator's wind, which
-    enters Eq. 1's linear drag as + A w on the acceleration)."""
+def rk4_step(x: Any, u: Any, dt: float, p: VehicleParams = CRAZYFLIE, ops: Any = NUMPY_OPS, d: Any = None) -> Any:
+    """One classic Runge-Kutta 4 step of Eq. 1 with the input and the disturbance ``d`` held over ``dt``."""
 
     def f(y: Any) -> Any:
-        xd = dynamics(y, u, p, ops)
-        return xd if disturbance is None else xd + disturbance
+        return dynamics(y, u, p, ops, d)
 
     k1 = f(x)
     k2 = f(x + dt / 2 * k1)
@@ -67,13 +79,17 @@ def rk4_step(
 
 
 def rk4_floats(
-    x: tuple[float, ...], u: tuple[float, ...], dt: float, p: VehicleParams = CRAZYFLIE, disturbance: Any = None
+    x: tuple[float, ...],
+    u: tuple[float, ...],
+    dt: float,
+    p: VehicleParams = CRAZYFLIE,
+    d: tuple[float, ...] | None = None,
 ) -> tuple[float, ...]:
     """:func:`rk4_step` over floats: the same :func:`dynamics` (with :data:`FLOAT_OPS`), the same RK4."""
 
     def f(y: tuple[float, ...]) -> tuple[float, ...]:
-        xd: tuple[float, ...] = dynamics(y, u, p, FLOAT_OPS)
-        return xd if disturbance is None else tuple(a + b for a, b in zip(xd, disturbance))
+        xd: tuple[float, ...] = dynamics(y, u, p, FLOAT_OPS, d)
+        return xd
 
     h2 = dt / 2
     k1 = f(x)
@@ -85,16 +101,23 @@ def rk4_floats(
 
 
 def integrate(
-    x: ArrayLike, u: ArrayLike, duration: float, max_step: float = 0.005, p: VehicleParams = CRAZYFLIE
+    x: ArrayLike,
+    u: ArrayLike,
+    duration: float,
+    max_step: float = 0.005,
+    p: VehicleParams = CRAZYFLIE,
+    d: ArrayLike | None = None,
 ) -> Vec:
-    """x after ``duration`` seconds with ``u`` held, in RK4 steps of at most ``max_step``."""
+    """x after ``duration`` seconds with ``u`` (and the disturbance ``d``) held, in RK4 steps of at most
+    ``max_step``."""
     xs = tuple(float(v) for v in np.asarray(x, dtype=float))
     if duration > 0:
         n = max(1, math.ceil(duration / max_step))
         h = duration / n
         uu = tuple(float(v) for v in np.asarray(u, dtype=float))
+        dd = None if d is None else tuple(float(v) for v in np.asarray(d, dtype=float))
         for _ in range(n):
-            xs = rk4_floats(xs, uu, h, p)
+            xs = rk4_floats(xs, uu, h, p, dd)
     return np.array(xs, dtype=float)
 
 

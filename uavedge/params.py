@@ -74,6 +74,45 @@ NU = 3  # u = [T, phi_ref, theta_ref]
 STATE_NAMES = ("px", "py", "pz", "vx", "vy", "vz", "phi", "theta")
 INPUT_NAMES = ("thrust", "roll", "pitch")
 
+# ---------------------------------------------------------------------------------------------
+# Offset-free tracking: Eq. 1's disturbance d (uavedge.model.dynamics), estimated by the edge
+# (edge_service.observer) and held constant through the MPC's horizon
+# ---------------------------------------------------------------------------------------------
+ND = 5  # d = [d_x, d_y, d_z (m/s^2, an acceleration bias), d_phi, d_theta (rad, offsets of the attitude references)]
+DISTURBANCE_NAMES = ("d_x", "d_y", "d_z", "d_phi", "d_theta")
+# Its bounds, from physics: an acceleration bias of at most 0.1 g per axis (a 7 m/s wind through the Crazyflie's
+# drag; 38 % of the horizontal authority g tan(15 deg), so the MPC keeps most of its tilt for the mission), and
+# attitude reference offsets of at most 0.1 rad (5.7 deg: a trim error of a few degrees, and on figure8, whose
+# roll references reach the 15 deg limit, the offset that makes a 20 % slower loop fly as the model's, 0.05 rad).
+D_ACCEL_MAX = 0.1 * 9.81  # m/s^2
+D_ATTITUDE_MAX = 0.1  # rad
+
+
+@dataclass(frozen=True)
+class ObserverTuning:
+    """The edge's disturbance observer (edge_service.observer): a Kalman filter on Eq. 1 augmented with d.
+
+    Process noise intensities (per second): q_p, q_v on position and velocity (what Eq. 1 + d still misses),
+    q_d on the acceleration bias and q_datt on the attitude reference offset (random walks: how fast they may
+    change), q_att on the attitude. A gap of ``reset_after_s`` without a state (an outage) resets the observer:
+    d = 0, the next state starts it again.
+    """
+
+    q_p: float = 1e-6  # m^2/s
+    q_v: float = 1e-4  # (m/s)^2/s
+    q_d: float = 0.05  # (m/s^2)^2/s
+    q_att: float = 1e-7  # rad^2/s
+    q_datt: float = 0.0025  # rad^2/s
+    d_std0: float = 0.2  # m/s^2: the acceleration bias's prior (1 sigma) at a (re)start
+    datt_std0: float = 0.05  # rad: the attitude reference offset's prior
+    reset_after_s: float = 1.0
+
+
+DEFAULT_OBSERVER = ObserverTuning()
+
+# The Vicon-like odometry's noise (1 sigma): what the simulator adds and what the edge's observer assumes.
+VICON_POS_STD, VICON_VEL_STD, VICON_ATT_STD = 0.002, 0.005, 0.0002  # m, m/s, rad
+
 
 @dataclass(frozen=True)
 class MpcWeights:
