@@ -83,10 +83,41 @@ def test_the_plan_travels_compactly_within_its_error_bound():
     }
     data = Sealer(KEY, "edge", epoch=2**62).seal("command", body, 1.7e9, uav_id="uav-1234567890")
     assert len(data) <= 600, len(data)  # a command with its whole plan (N = 40)
+    with_d = {**body, "d": wire.pack_disturbance([0.1, -0.2, 0.3, -0.17, 0.05])}
+    assert len(Sealer(KEY, "edge", epoch=2**62).seal("command", with_d, 1.7e9, uav_id="uav-1")) - len(data) <= 24
     state = {**BODIES["state"], "t_capture": 1.7e9, "offset": 0.0123}
     assert len(Sealer(KEY, "uav-1234567890", epoch=2**62).seal("state", state, 1.7e9)) <= 160  # was 180 (float64)
+    state["u"] = wire.pack_input([12.3, 0.1, -0.1])  # the input it was flown with: 16 bytes more
+    assert len(Sealer(KEY, "uav-1234567890", epoch=2**62).seal("state", state, 1.7e9)) <= 176
     x = rng.uniform(-1e4, 1e4, 8)
     np.testing.assert_allclose(wire._state_vec(wire.pack_state(x)), x, rtol=6e-8)
+
+
+def test_the_offset_free_fields_travel_as_float32_and_are_checked():
+    """The state's ``u`` (the input the vehicle held) and the command's ``d`` (the edge's disturbance estimate):
+    float32 bins, optional; a wrong size, a non-finite value or a d beyond its physical bounds is malformed."""
+    import numpy as np
+
+    u, d = [12.3456789, -0.1234, 0.2345], [0.1, -0.2, 0.3, -0.17, 0.05]
+    m = roundtrip("state", {**BODIES["state"], "u": wire.pack_input(u)}, UAV_TO_EDGE)
+    np.testing.assert_allclose(m.body["u"], u, rtol=6e-8)
+    m = roundtrip("command", {**BODIES["command"], "d": wire.pack_disturbance(d)}, EDGE_TO_UAV)
+    np.testing.assert_allclose(m.body["d"], d, rtol=6e-8)
+    assert "d" not in roundtrip("command", BODIES["command"], EDGE_TO_UAV).body
+    bad = [
+        ("state", "u", bytes(8)),
+        ("state", "u", wire.pack_input([float("inf"), 0, 0])),
+        ("state", "u", [9.81, 0.0, 0.0]),
+        ("command", "d", bytes(16)),
+        ("command", "d", wire.pack_disturbance([float("nan"), 0, 0, 0, 0])),
+        ("command", "d", wire.pack_disturbance([wire.D_BOUNDS[0] * 1.01, 0, 0, 0, 0])),
+        ("command", "d", wire.pack_disturbance([0, 0, 0, 0, -0.6])),
+    ]
+    for mtype, name, value in bad:
+        with pytest.raises(Rejected, match=f"{mtype}.{name}") as e:
+            accept = UAV_TO_EDGE if mtype == "state" else EDGE_TO_UAV
+            roundtrip(mtype, {**BODIES[mtype], name: value}, accept)
+        assert e.value.reason == "malformed"
 
 
 def test_edge_sealer_sets_uav_id_per_message():

@@ -40,7 +40,7 @@ import numpy as np
 
 from uavedge.arrays import ArrayLike
 from uavedge.keys import Keyring, as_keyring
-from uavedge.params import NU, NX
+from uavedge.params import D_ACCEL_MAX, D_ATTITUDE_MAX, ND, NU, NX
 
 MAGIC = b"UE"
 VERSION = 2  # 2: the compact state and plan (float32 and int16 bins)
@@ -125,7 +125,10 @@ def _vec(n: int) -> Callable[[Any], list[float]]:
 PLAN_OFFSET = np.array([20.0, 0.0, 0.0])
 PLAN_STEP = np.array([40.0 / 65534, math.pi / 65534, math.pi / 65534])
 MAX_PLAN_ROWS = 200
-# The state x: little-endian float32, relative error <= 6e-8 (0.6 mm at 10 km, 1e-7 rad).
+# The state x and the input it was flown with, u: little-endian float32, relative error <= 6e-8 (0.6 mm at 10 km,
+# 1e-7 rad).
+# The disturbance d (the command's, offset-free tracking): ND little-endian float32, each within its bound.
+D_BOUNDS = np.array([D_ACCEL_MAX] * 3 + [D_ATTITUDE_MAX] * 2)
 
 
 def pack_plan(rows: ArrayLike) -> bytes:
@@ -139,6 +142,26 @@ def pack_state(x: ArrayLike) -> bytes:
     return np.asarray(x, dtype="<f4").reshape(NX).tobytes()
 
 
+def pack_input(u: ArrayLike) -> bytes:
+    """An input u (NU numbers) as the state's ``u`` bin (float32)."""
+    return np.asarray(u, dtype="<f4").reshape(NU).tobytes()
+
+
+def pack_disturbance(d: ArrayLike) -> bytes:
+    """The disturbance estimate d (ND numbers) as the command's ``d`` bin (float32)."""
+    return np.asarray(d, dtype="<f4").reshape(ND).tobytes()
+
+
+def _disturbance(v: Any) -> list[float]:
+    if not isinstance(v, bytes) or len(v) != 4 * ND:
+        raise ValueError(f"d must be a bin of {ND} float32")
+    d = np.frombuffer(v, dtype="<f4").astype(float)
+    if not np.all(np.abs(d) <= D_BOUNDS * (1 + 1e-6)):  # NaN fails too
+        raise ValueError("beyond its bounds")
+    out: list[float] = d.tolist()
+    return out
+
+
 def _plan(v: Any) -> list[list[float]]:
     if not isinstance(v, bytes) or len(v) % (2 * NU) or len(v) > 2 * NU * MAX_PLAN_ROWS:
         raise ValueError(f"plan must be a bin of at most {MAX_PLAN_ROWS} rows of {NU} int16")
@@ -147,14 +170,21 @@ def _plan(v: Any) -> list[list[float]]:
     return out
 
 
-def _state_vec(v: Any) -> list[float]:
-    if not isinstance(v, bytes) or len(v) != 4 * NX:
-        raise ValueError(f"x must be a bin of {NX} float32")
-    x = np.frombuffer(v, dtype="<f4").astype(float)
-    if not np.all(np.isfinite(x)):
-        raise ValueError("not finite")
-    out: list[float] = x.tolist()
-    return out
+def _floats(n: int, name: str) -> Callable[[Any], list[float]]:
+    def check(v: Any) -> list[float]:
+        if not isinstance(v, bytes) or len(v) != 4 * n:
+            raise ValueError(f"{name} must be a bin of {n} float32")
+        x = np.frombuffer(v, dtype="<f4").astype(float)
+        if not np.all(np.isfinite(x)):
+            raise ValueError("not finite")
+        out: list[float] = x.tolist()
+        return out
+
+    return check
+
+
+_state_vec = _floats(NX, "x")
+_input_vec = _floats(NU, "u")
 
 
 def _status(v: Any) -> str:
@@ -181,7 +211,8 @@ SCHEMAS: dict[str, tuple[dict[str, Any], dict[str, Any]]] = {
     WELCOME: ({"echo": _int}, {"rate_hz": _num, "solver": _str}),
     # offset: the UAV's time-sync estimate (edge clock - UAV clock), so the edge can map t_capture into its
     # own clock for the uplink delay l_u (Eq. 3); absent until the first time-sync sample.
-    STATE: ({"x": _state_vec, "t_capture": _num, "t_mission": _num}, {"offset": _num}),
+    # u: the input the vehicle held up to the capture (whoever gave it), for the edge's disturbance observer.
+    STATE: ({"x": _state_vec, "t_capture": _num, "t_mission": _num}, {"offset": _num, "u": _input_vec}),
     COMMAND: (
         {
             "u": _vec(NU),
@@ -193,7 +224,8 @@ SCHEMAS: dict[str, tuple[dict[str, Any], dict[str, Any]]] = {
             "solve_ms": _num,
             "status": _status,
         },
-        {"plan": _plan, "t_mission": _num},
+        # d: the disturbance the edge estimated and its plan assumes (offset-free tracking; absent when off)
+        {"plan": _plan, "t_mission": _num, "d": _disturbance},
     ),
     TIME_SYNC: ({"t1": _num}, {"t2": _num, "t3": _num}),
     BYE: ({}, {}),
