@@ -24,12 +24,15 @@ FAST, REFERENCE = SOLVERS
 
 @dataclass(frozen=True)
 class Refs:
-    """Horizon references of Eq. 2: ``x_d`` (N x 8) for x_1..x_N and ``u_d`` (N x 3) for u_0..u_{N-1}; and, for a
-    mission with keep-out zones, the zone each stage keeps out of (N x 3: centre x, y and radius)."""
+    """Horizon references of Eq. 2: ``x_d`` (N x 8) for x_1..x_N and ``u_d`` (N x 3) for u_0..u_{N-1}; for a
+    mission with keep-out zones, the zone each stage keeps out of (N x 3: centre x, y and radius); and the
+    disturbance ``d`` (:data:`~uavedge.params.ND`, None: 0) that Eq. 1 carries through the horizon (offset-free
+    tracking: the edge's estimate, :mod:`edge_service.observer`), which ``u_d`` already compensates."""
 
     x_d: Vec
     u_d: Vec
     zones: Vec | None = None
+    d: Vec | None = None
 
 
 @dataclass(frozen=True)
@@ -55,14 +58,21 @@ class Controller(Protocol):
     def solve(self, x0: ArrayLike, u_prev: ArrayLike, refs: Refs) -> Solution: ...
 
 
-def feedforward_inputs(a_ref: ArrayLike, v_ref: ArrayLike, p: VehicleParams = CRAZYFLIE) -> Vec:
+def feedforward_inputs(
+    a_ref: ArrayLike, v_ref: ArrayLike, p: VehicleParams = CRAZYFLIE, d: ArrayLike | None = None
+) -> Vec:
     """u_d for each row of ``a_ref``, ``v_ref`` (K x 3): the thrust and attitude references that produce a_ref at
     v_ref in Eq. 1 in steady attitude: the inverse of Eq. 1 (:func:`uavedge.model.tilt_for`) of
-    f = a_ref + A v_ref + [0, 0, g], divided by the attitude gains K_phi, K_theta, within the input bounds."""
+    f = a_ref + A v_ref + [0, 0, g] - d_{x,y,z} (the disturbance's acceleration, if given), divided by the
+    attitude gains K_phi, K_theta, less the disturbance's attitude reference offsets, within the input bounds."""
     f = np.atleast_2d(np.asarray(a_ref, float)) + np.array([p.a_x, p.a_y, p.a_z]) * np.atleast_2d(v_ref)
     f[:, 2] += p.g
+    if d is not None:
+        f -= np.asarray(d, float)[:3]
     tilt = np.atleast_2d(tilt_for(f))
     u = np.column_stack([tilt[:, 0], tilt[:, 1] / p.k_phi, tilt[:, 2] / p.k_theta])
+    if d is not None:
+        u[:, 1:] -= np.asarray(d, float)[3:5]
     out: Vec = np.clip(u, p.u_min, p.u_max)
     return out
 
@@ -108,13 +118,19 @@ def nearest_zones(pos: Vec, zones: tuple[KeepOut, ...]) -> Vec:
 
 
 def horizon_refs(
-    mission: Mission, t_m: float, horizon: int = MPC_HORIZON, dt: float = MPC_DT_S, p: VehicleParams = CRAZYFLIE
+    mission: Mission,
+    t_m: float,
+    horizon: int = MPC_HORIZON,
+    dt: float = MPC_DT_S,
+    p: VehicleParams = CRAZYFLIE,
+    d: ArrayLike | None = None,
 ) -> Refs:
     """Eq. 2 references for an estimated state at mission time ``t_m``: x_d,j and u_d,j at t_m + j dt.
 
     x_d = [p_ref, v_ref, phi_ff, theta_ff] with the feed-forward attitude (the steady attitude of u_d),
-    u_d = :func:`feedforward_inputs` of a_ref. With keep-out zones the positions are bent around them
-    (:func:`around_zones`) and the velocities and accelerations follow the bent path (finite differences).
+    u_d = :func:`feedforward_inputs` of a_ref (compensating the disturbance ``d``, which the references carry
+    on to the OCP). With keep-out zones the positions are bent around them (:func:`around_zones`) and the
+    velocities and accelerations follow the bent path (finite differences).
     """
     times = t_m + dt * np.arange(0, horizon + 2)  # one point on each side, for the differences
     pos, vel, acc = mission.references(times)
@@ -125,9 +141,11 @@ def horizon_refs(
             vel = np.gradient(pos, dt, axis=0)
             acc = np.gradient(vel, dt, axis=0)
     pos, vel, acc = pos[1:-1], vel[1:-1], acc[1:-1]
-    u_d = feedforward_inputs(acc, vel, p)
-    x_d = np.column_stack([pos, vel, p.k_phi * u_d[:, 1], p.k_theta * u_d[:, 2]])
-    return Refs(x_d, u_d, nearest_zones(pos, mission.zones) if mission.zones else None)
+    u_d = feedforward_inputs(acc, vel, p, d)
+    att = u_d[:, 1:] if d is None else u_d[:, 1:] + np.asarray(d, float)[3:5]  # the steady attitude u_d gives
+    x_d = np.column_stack([pos, vel, p.k_phi * att[:, 0], p.k_theta * att[:, 1]])
+    dd = None if d is None else np.array(d, dtype=float)
+    return Refs(x_d, u_d, nearest_zones(pos, mission.zones) if mission.zones else None, dd)
 
 
 def hover_solution(p: VehicleParams, horizon: int) -> Solution:

@@ -98,6 +98,7 @@ COUNTERS = (
     "send_errors",
     "datagrams_tx",
     "no_l_u",
+    "disturbance_resets",
 )
 EPS = 1e-9  # a tick due at t fires at now >= t - EPS (float sums of periods)
 SKIP_COUNTERS = {
@@ -120,6 +121,7 @@ class CoreConfig:
     lookahead_s: float = 0.0
     max_state_age_s: float = 1.0
     send_plan: bool = True
+    offset_free: bool = True  # estimate Eq. 1's disturbance (edge_service.observer) and carry it through the horizon
     max_sessions: int = 32  # admission (edge_service.session.Admission): sessions at most
     hello_rate_hz: float = 2.0  # hellos per second per source address, after a burst of
     hello_burst: int = 5
@@ -205,7 +207,9 @@ class EdgeCore:
         self.opener = Opener(key, UAV_TO_EDGE)
         self.sealer = Sealer(key, "edge", epoch if epoch is not None else epoch_at(now))
         self.stats = Stats("edge", COUNTERS)
-        self.table = SessionTable(self.cfg.rate_hz, params, self.cfg.estimator, self.cfg.lookahead_s)
+        self.table = SessionTable(
+            self.cfg.rate_hz, params, self.cfg.estimator, self.cfg.lookahead_s, self.cfg.offset_free
+        )
         self.solve_ms = SolveTimes()
         self.skipped: deque[TickSkipped] = deque(maxlen=1000)  # the newest skipped ticks, for inspection
         self.errors: deque[str] = deque(maxlen=100)  # the newest rejected hellos and failures, for the log
@@ -263,7 +267,10 @@ class EdgeCore:
         if s is None:
             self.stats.inc("states_no_session")
             return
+        resets = s.counters["disturbance_resets"]
         self.stats.inc("states_kept" if s.on_state(msg, addr, now) else "states_stale")
+        if s.counters["disturbance_resets"] > resets:  # an outage reset its disturbance observer
+            self.stats.inc("disturbance_resets")
 
     def _on_hello(self, msg: Message, addr: Addr, now: float) -> list[Send]:
         self.stats.inc("hello_rx")
@@ -419,6 +426,7 @@ class EdgeCore:
             "replay_tombstones": replay.tombstones,
             "replay_evicted": replay.evicted,
             "hello_sources": len(self.admission.rate),
+            "offset_free": self.cfg.offset_free,
         }
         if len(self.solve_ms):
             arr = self.solve_ms.values()

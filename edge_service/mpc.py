@@ -4,10 +4,12 @@ Both paths solve the same optimal control problem, by multiple shooting with one
 (dt = ``MPC_DT_S``, N = ``MPC_HORIZON`` by default)::
 
     min  sum_{j=1..N} |x_d,j - x_j|^2_Qx + |u_d,j - u_{j-1}|^2_Qu + |u_{j-1} - u_{j-2}|^2_Qdu     (Eq. 2)
-    s.t. x_{j} = RK4(x_{j-1}, u_{j-1}, dt)   (Eq. 1),   u_min <= u <= u_max,   x_0 = x_hat
+    s.t. x_{j} = RK4(x_{j-1}, u_{j-1}, d, dt)   (Eq. 1),   u_min <= u <= u_max,   x_0 = x_hat
 
-where u_{-1} is the last command sent. The input-rate term couples neighbouring stages; carrying the previous
-input in the state, x_aug = [x; u_prev], restores the pure stage structure that HPIPM exploits.
+where u_{-1} is the last command sent and d the disturbance estimate (offset-free tracking,
+:mod:`edge_service.observer`), a parameter held constant through the horizon. The input-rate term couples
+neighbouring stages; carrying the previous input in the state, x_aug = [x; u_prev], restores the pure stage
+structure that HPIPM exploits.
 
 Solver names (``SOLVERS``):
 
@@ -52,6 +54,7 @@ from uavedge.params import (
     KEEPOUT_RHO,
     MPC_DT_S,
     MPC_HORIZON,
+    ND,
     NU,
     NX,
     MpcWeights,
@@ -75,6 +78,11 @@ class _Ocp:
     with rho above the constraint's multipliers the solution is the hard-constrained one whenever that exists,
     and the problem stays feasible when it does not (the UAV starts inside a zone, a gust pushes it in). The
     zones' centres and radii are parameters, so one build serves every mission with zones.
+
+    The disturbance d (:data:`~uavedge.params.ND` numbers, the last parameters) enters Eq. 1 in every stage's
+    dynamics (:func:`uavedge.model.rk4_step`'s ``d``), held constant through the horizon. The warm-start guesses
+    (:meth:`initial_guess`, :meth:`shift`) extrapolate with the nominal model (``f_rk4``, d = 0): a guess only,
+    which the dynamics' gaps correct.
     """
 
     def __init__(self, horizon: int, dt: float, weights: MpcWeights, p: VehicleParams, zones: int = 0) -> None:
@@ -88,16 +96,20 @@ class _Ocp:
         self.ix = [k * stride for k in range(N + 1)]
         self.iu = [k * stride + NA for k in range(N)]
         w = ca.SX.sym("w", self.nw)
-        # [x_d (N x 8) row-major, u_d (N x 3) row-major, each stage's zone (N x 3: cx, cy, r) row-major]
-        self.npar = N * (NX + NU) + (3 * N if zones else 0)
+        # [x_d (N x 8) row-major, u_d (N x 3) row-major, each stage's zone (N x 3: cx, cy, r) row-major, d (ND)]
+        nzpar = 3 * N if zones else 0
+        self.npar = N * (NX + NU) + nzpar + ND
         par = ca.SX.sym("p", self.npar)
         x_d = ca.reshape(par[: N * NX], NX, N)
         u_d = ca.reshape(par[N * NX : N * (NX + NU)], NU, N)
-        zpar = ca.reshape(par[N * (NX + NU) :], 3, N) if zones else ca.SX(3, 0)
+        zpar = ca.reshape(par[N * (NX + NU) : N * (NX + NU) + nzpar], 3, N) if zones else ca.SX(3, 0)
+        dpar = par[self.npar - ND :]
         qx, qu, qdu = (ca.DM(weights.q_x), ca.DM(weights.q_u), ca.DM(weights.q_du))
         xs = ca.SX.sym("x", NX)
         us = ca.SX.sym("u", NU)
         self.f_rk4 = ca.Function("f_rk4", [xs, us], [rk4_step(xs, us, dt, p, CASADI_OPS)])
+        ds = ca.SX.sym("d", ND)
+        f_rk4_d = ca.Function("f_rk4_d", [xs, us, ds], [rk4_step(xs, us, dt, p, CASADI_OPS, d=ds)])
         cost = 0
         rows, is_gap = [], []  # per stage: the gap rows, then the keep-out rows on (x_k, u_k) (HPIPM's order)
         for k in range(N):
@@ -109,7 +121,7 @@ class _Ocp:
             ex = xa_next[:NX] - x_d[:, k]
             cost += ca.dot(qx * ex, ex) + ca.dot(qu * eu, eu) + ca.dot(qdu * du, du)
             # gap_k (HPIPM's [A_k B_k -I] row): f(x_k, u_k) - x_{k+1}
-            rows.append(ca.vertcat(self.f_rk4(x, u), u) - xa_next)
+            rows.append(ca.vertcat(f_rk4_d(x, u, dpar), u) - xa_next)
             is_gap += [True] * NA
             if zones:  # on x_k (x_0 is the estimate, fixed: its slack absorbs it), with the slack of u_k
                 slack = uk[NU]
@@ -146,6 +158,7 @@ class _Ocp:
         parts = [np.asarray(refs.x_d, float).ravel(), np.asarray(refs.u_d, float).ravel()]
         if refs.zones is not None:
             parts.append(np.asarray(refs.zones, float).reshape(self.N, 3).ravel())
+        parts.append(np.zeros(ND) if refs.d is None else np.asarray(refs.d, float).reshape(ND))
         return np.concatenate(parts)
 
     def bounds(self, xa0: Vec) -> tuple[Vec, Vec]:

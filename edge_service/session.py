@@ -27,7 +27,7 @@ from uavedge.arrays import Addr, Vec
 from uavedge.missions import Mission, from_spec
 from uavedge.model import hover_state
 from uavedge.params import CRAZYFLIE, MPC_DT_S, VehicleParams
-from uavedge.wire import Message, pack_plan
+from uavedge.wire import Message, pack_disturbance, pack_plan
 
 MIN_RATE_HZ, MAX_RATE_HZ = 1.0, 100.0
 
@@ -73,12 +73,12 @@ class SolveJob:
     t_start: float  # edge clock when the tick fired
 
     def run(self) -> Solution:
-        """Pure computation, safe in a worker thread: Eq. 2 references at the estimate's mission time, then
-        the session's controller. Time it from the caller."""
+        """Pure computation, safe in a worker thread: Eq. 2 references at the estimate's mission time (with the
+        estimate's disturbance), then the session's controller. Time it from the caller."""
         s = self.session
         assert s.controller is not None
         c = s.controller
-        refs = horizon_refs(s.mission, self.t_mission, c.horizon, MPC_DT_S, c.params)
+        refs = horizon_refs(s.mission, self.t_mission, c.horizon, MPC_DT_S, c.params, self.estimate.d)
         return c.solve(self.x0, self.u_prev, refs)
 
 
@@ -101,7 +101,9 @@ class Session:
     cmd_seq: int = 0
     closed: bool = False
     next_tick: float = 0.0
-    counters: dict[str, int] = field(default_factory=lambda: {"ticks": 0, **{r.value: 0 for r in SkipReason}})
+    counters: dict[str, int] = field(
+        default_factory=lambda: {"ticks": 0, "disturbance_resets": 0, **{r.value: 0 for r in SkipReason}}
+    )
 
     @property
     def period_s(self) -> float:
@@ -114,13 +116,17 @@ class Session:
 
     # ------------------------------------------------------------------------------------------
     def on_state(self, msg: Message, addr: Addr, now: float) -> bool:
-        """Keep ``msg`` if it is newer (higher seq) than the state held; returns whether it was kept."""
+        """Keep ``msg`` if it is newer (higher seq) than the state held (and feed it to the disturbance
+        observer); returns whether it was kept."""
         self.last_seen = now
         if msg.epoch != self.epoch:
             return False
         if self.state is not None and msg.seq <= self.state.seq:
             return False  # reordered or duplicated: an older state than the one held
         self.state, self.state_rx, self.state_addr = msg, now, addr
+        b = msg.body
+        if self.estimator.observe(b["x"], b["t_capture"], b.get("offset"), now, b.get("u")):
+            self.counters["disturbance_resets"] += 1
         return True
 
     def plan_tick(self, now: float, max_state_age_s: float = 1.0) -> SolveJob | TickSkipped:
@@ -166,6 +172,8 @@ class Session:
         }
         if send_plan:
             body["plan"] = pack_plan(solution.plan)
+        if job.estimate.d is not None:
+            body["d"] = pack_disturbance(job.estimate.d)
         return body
 
     def solve_aborted(self) -> None:
@@ -187,11 +195,13 @@ class SessionTable:
         params: VehicleParams = CRAZYFLIE,
         estimator_method: str = "model",
         lookahead_s: float = 0.0,
+        offset_free: bool = True,
     ) -> None:
         self.rate_hz = rate_hz
         self.params = params
         self.estimator_method = estimator_method
         self.lookahead_s = lookahead_s
+        self.offset_free = offset_free
         self.sessions: dict[str, Session] = {}
 
     def __len__(self) -> int:
@@ -224,7 +234,7 @@ class SessionTable:
             mission,
             addr,
             rate,
-            Estimator(self.params, self.estimator_method, self.lookahead_s),
+            Estimator(self.params, self.estimator_method, self.lookahead_s, offset_free=self.offset_free),
             created=now,
             last_seen=now,
         )

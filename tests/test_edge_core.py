@@ -12,7 +12,7 @@ from edge_service.session import SkipReason
 from uavedge.missions import by_name
 from uavedge.params import CRAZYFLIE, P_HOME
 from uavedge.stats import BASE_COUNTERS
-from uavedge.wire import EDGE_TO_UAV, REJECT_REASONS, Opener, Sealer, pack_state
+from uavedge.wire import EDGE_TO_UAV, REJECT_REASONS, Opener, Sealer, pack_input, pack_state
 
 KEY = bytes(range(32, 64))
 ADDR = ("10.0.0.7", 4242)
@@ -281,3 +281,48 @@ def test_a_flood_from_many_sources_fills_the_cap_and_a_real_uav_gets_in_at_its_n
     assert core.table.get("real") is None  # the flood's sessions are too young to give way yet ...
     core.on_datagram(real.seal("hello", HOVER, 1.3), addr, 1.3)  # ... its next hello, a second later
     assert core.table.get("real") is not None and len(core.table) == 32 and core.stats["sessions_preempted"] == 1
+
+
+def test_offset_free_the_command_carries_d_and_an_outage_resets_it():
+    """A level UAV that accelerates east at a constant 0.5 m/s^2 (a gale): its states feed the session's
+    disturbance observer, the solve is asked with the estimate (in the references) and the command carries it;
+    two seconds without a state reset it, counted; a new session of the UAV starts from d = 0."""
+    core, u = EdgeCore(KEY, CoreConfig(rate_hz=20.0), now=0.0), uav()
+    stub = welcomed(core, u)
+    hover = [*CRAZYFLIE.u_hover]
+    x = np.array([*P_HOME, 0, 0, 0, 0, 0], dtype=float)
+    t, sent = 0.1, 0
+    for k in range(100):  # 2 s of states at 50 Hz, each 5 ms on the way
+        t = 0.1 + 0.02 * k
+        x[0], x[3] = P_HOME[0] + 0.25 * (t - 0.1) ** 2, 0.5 * (t - 0.1)
+        body = {**state_body(t, x), "u": pack_input(hover)}
+        core.on_datagram(u.seal("state", body, t), ADDR, t + 0.005)
+        for job in core.due(t + 0.005):
+            [cmd] = opened(core.on_solution(job, job.run(), 1.0, t + 0.006))
+            sent += 1
+    assert sent > 30 and cmd.body["d"][0] == pytest.approx(0.5 + CRAZYFLIE.a_x * x[3], abs=0.02)  # + Eq. 1's drag
+    refs = stub.calls[-1][2]
+    assert refs.d is not None and refs.d[0] == pytest.approx(cmd.body["d"][0], abs=1e-6)
+    assert core.stats["disturbance_resets"] == 0
+    t += 2.0  # an outage: no state for 2 s
+    core.on_datagram(u.seal("state", {**state_body(t, x), "u": pack_input(hover)}, t), ADDR, t + 0.005)
+    [job] = core.due(t + 0.005)
+    [cmd] = opened(core.on_solution(job, job.run(), 1.0, t + 0.006))
+    assert cmd.body["d"] == [0.0] * 5 and core.stats["disturbance_resets"] == 1
+    # a new incarnation of the UAV: a new session, a fresh observer
+    old = core.table.get("uav-1")
+    assert old is not None and old.estimator.observer is not None and old.estimator.observer.updates > 0
+    u2 = uav(epoch=u.epoch + 1)
+    welcomed(core, u2, now=t + 0.1)
+    new = core.table.get("uav-1")
+    assert new is not old and new.estimator.observer is not None and new.estimator.observer.updates == 0
+    assert np.all(new.estimator.d == 0.0) and core.stats_extra()["offset_free"] is True
+
+
+def test_offset_free_off_sends_no_d():
+    core, u = EdgeCore(KEY, CoreConfig(rate_hz=20.0, offset_free=False), now=0.0), uav()
+    stub = welcomed(core, u)
+    core.on_datagram(u.seal("state", state_body(0.12), 0.12), ADDR, 0.12)
+    [job] = core.due(0.15)
+    [cmd] = opened(core.on_solution(job, job.run(), 1.2, 0.151))
+    assert "d" not in cmd.body and stub.calls[-1][2].d is None and core.stats_extra()["offset_free"] is False

@@ -9,8 +9,8 @@ from edge_service.control import Refs, feedforward_input, horizon_refs
 from edge_service.mpc import Controller
 from experiments.bench import closed_loop, tracking_rmse
 from uavedge.missions import Circle, Hover, KeepOut, by_name
-from uavedge.model import dynamics
-from uavedge.params import CRAZYFLIE, MPC_HORIZON, P_HOME
+from uavedge.model import dynamics, hover_state, integrate
+from uavedge.params import CRAZYFLIE, MPC_HORIZON, ND, P_HOME
 
 
 @pytest.fixture(scope="module")
@@ -143,3 +143,45 @@ def test_one_keepout_build_serves_any_zones():
         assert sol.ok
     with pytest.raises(ValueError, match="keep-out"):
         Controller("rti", horizon=20).solve(np.zeros(8), CRAZYFLIE.u_hover, horizon_refs(m, 0.0, 20))
+
+
+def _fly_with(controller, mission, seconds, plant_d, given_d, plant=CRAZYFLIE):
+    """A closed loop with no network over a plant with the disturbance ``plant_d`` (Eq. 1's), the controller
+    told ``given_d`` (None: nothing); returns times, positions and references."""
+    controller.reset()
+    x = hover_state(mission.reference(0.0).p)
+    u_prev = np.array(CRAZYFLIE.u_hover)
+    ts, ps, refs_p = [], [], []
+    for i in range(round(seconds / 0.05)):
+        t = i * 0.05
+        refs = horizon_refs(mission, t, controller.horizon, 0.05, CRAZYFLIE, given_d)
+        sol = controller.solve(x, u_prev, refs)
+        assert sol.ok
+        ts.append(t), ps.append(x[:3].copy()), refs_p.append(mission.reference(t).p)
+        x = integrate(x, sol.u, 0.05, 0.005, plant, plant_d)
+        u_prev = sol.u
+    return np.array(ts), np.array(ps), np.array(refs_p)
+
+
+def test_the_disturbance_is_a_parameter_carried_through_the_horizon(rti):
+    """Offset-free tracking: a hover pushed by a constant acceleration (a steady wind). Told the disturbance (the
+    OCP's last parameters, which the references' feed-forward also compensates), the MPC holds the point; not
+    told, it settles where the push balances its cost (measured: 0.12 m off)."""
+    d = np.array([0.3, -0.2, 0.1, 0.0, 0.0])
+    assert rti.ocp.npar == MPC_HORIZON * 11 + ND
+    _, told, _ = _fly_with(rti, Hover(), 8.0, d, d)
+    _, blind, _ = _fly_with(rti, Hover(), 8.0, d, None)
+    assert np.linalg.norm(told[-1] - P_HOME) < 1e-3
+    assert np.linalg.norm(blind[-1] - P_HOME) > 0.01
+
+
+def test_an_attitude_reference_offset_is_flown_through():
+    """An LLC that flies its attitude references offset (a trim error, 0.03 rad of roll, -0.02 rad of pitch):
+    told the offsets, the MPC holds the hover point; not told, the tilt it does not know of holds the UAV off it
+    (measured: 0.04 m)."""
+    c = Controller("rti")
+    d = np.array([0.0, 0.0, 0.0, 0.03, -0.02])
+    _, told, _ = _fly_with(c, Hover(), 8.0, d, d)
+    _, blind, _ = _fly_with(c, Hover(), 8.0, d, None)
+    assert np.linalg.norm(told[-1] - P_HOME) < 1e-3
+    assert np.linalg.norm(blind[-1] - P_HOME) > 0.02
