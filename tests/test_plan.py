@@ -153,3 +153,20 @@ def test_a_long_outage_goes_onboard_before_the_plan_runs_out():
     assert on["reason"] in (Reason.PLAN_DEVIATION, Reason.PLAN_EXHAUSTED)
     t, err = r.column("t"), r.column("error_m")
     assert err[t > 6].max() <= 0.10
+
+
+def test_the_plan_predicts_with_the_disturbance_the_edge_planned_with():
+    """A command's ``d`` (the edge's estimate): the plan's trajectory is Eq. 1 with it, so a plan made for a
+    steady push east expects the vehicle 0.5 * 0.4 * 1^2 = 0.2 m further east after a second of hover inputs."""
+    d = np.array([0.4, 0.0, 0.0, 0.0, 0.0])
+    x0 = hover_state((1.0, 2.0, 1.0))
+    plans = []
+    for dd in (None, d):
+        tr = PlanTracker()
+        tr.state_sent(7, 10.0, x0)
+        plans.append(tr.on_command(7, 10.0, np.array([HOVER] * 40), cmd_seq=1, d=dd))
+    nominal, pushed = plans
+    assert nominal.d is None and pushed.d is not None
+    np.testing.assert_allclose(nominal.position_at(11.0), x0[:3], atol=1e-12)
+    np.testing.assert_allclose(pushed.position_at(11.0), integrate(x0, HOVER, 1.0, 0.05, CRAZYFLIE, d)[:3])
+    assert pushed.position_at(11.0)[0] - x0[0] == pytest.approx(0.2, rel=0.05)  # less Eq. 1's drag

@@ -290,3 +290,34 @@ def test_a_new_edge_incarnation_starts_the_clock_offset_over():
     assert core.offset == pytest.approx(-3.0)
     core.on_datagram(sync(old, 0.3, 5.0), 0.3)  # a late reply from the old incarnation is ignored
     assert core.offset == pytest.approx(-3.0)
+
+
+def test_states_say_what_was_held_and_rows_log_the_edges_disturbance():
+    """Offset-free tracking: each state carries the input the vehicle held up to its capture (the edge's
+    observer predicts with it), and the newest plan's disturbance estimate (the command's ``d``) is logged."""
+    core = make(policy="edge-only")
+    edge = Edge(core)
+    opener = wire.Opener(KEY, wire.UAV_TO_EDGE)
+
+    def states(out):
+        return [m for m in (opener.open(d) for _, d in out) if m.type == wire.STATE]
+
+    core.on_datagram(edge.welcome(0.01), 0.01)
+    out, row = core.step(0.02)
+    [first] = states(out)
+    np.testing.assert_allclose(first.body["u"], core.cfg.vehicle.u_hover, rtol=1e-7)
+    assert row is not None and all(row[c] is None for c in ("d_x", "d_y", "d_z", "d_phi", "d_theta"))
+    d = [0.12, -0.05, 0.02, -0.17, -0.16]
+    tilt = (10.0, 0.05, -0.04)
+    cmd = edge.command(0.03, u=tilt, t_capture=0.02, plan=[tilt] * 40)
+    body = wire.Opener(KEY, wire.EDGE_TO_UAV).open(cmd).body
+    cmd = edge.s.seal(wire.COMMAND, {**body, "state_seq": first.seq, "plan": wire.pack_plan([tilt] * 40),
+                                     "d": wire.pack_disturbance(d)}, 0.03, uav_id=core.cfg.uav_id)  # fmt: skip
+    core.on_datagram(cmd, 0.035)
+    out, row = core.step(0.04)
+    np.testing.assert_allclose([row[c] for c in ("d_x", "d_y", "d_z", "d_phi", "d_theta")], d, rtol=1e-6)
+    np.testing.assert_allclose(core.plans.plan.d, d, rtol=1e-6)  # the plan predicts with it
+    held = core.u.copy()  # applied at this tick (slewing towards the command)
+    out, _ = core.step(0.06)
+    [later] = states(out)
+    np.testing.assert_allclose(later.body["u"], held, rtol=1e-6)

@@ -42,7 +42,7 @@ from uavedge import modem_feed, wire
 from uavedge.arrays import Vec
 from uavedge.missions import Circle, Mission, Reference
 from uavedge.model import hover_state
-from uavedge.params import CRAZYFLIE, MPC_DT_S, VehicleParams
+from uavedge.params import CRAZYFLIE, DISTURBANCE_NAMES, MPC_DT_S, ND, VehicleParams
 from uavedge.stats import Stats
 from uavedge.telemetry import Reason, Source
 
@@ -329,7 +329,7 @@ class AgentCore:
         t_plan = b.get("t_mission")
         if t_plan is None:  # an edge that does not stamp the plan: it starts where the command answers
             t_plan = b["t_capture"] - self.t0
-        plan = self.plans.on_command(b["state_seq"], float(t_plan), rows, b["cmd_seq"], link.kpi.t_exec)
+        plan = self.plans.on_command(b["state_seq"], float(t_plan), rows, b["cmd_seq"], link.kpi.t_exec, b.get("d"))
         if plan is not None:
             self._plan_t, self._plan_capture, self._plan_link = now, b["t_capture"], link.index
             self._plan_unapplied = True
@@ -367,9 +367,10 @@ class AgentCore:
         if x is not None:
             self.x_meas = x
             packed = wire.pack_state(self.x_meas)
+            held = wire.pack_input(self.u)  # the input the vehicle held up to this capture (the edge's observer)
         for link in self.links:
             if x is not None:  # to every edge, each with its own clock offset (edges may run on other hosts)
-                body: dict[str, Any] = {"x": packed, "t_capture": now, "t_mission": t}
+                body: dict[str, Any] = {"x": packed, "t_capture": now, "t_mission": t, "u": held}
                 if link.offset is not None:
                     body["offset"] = link.offset
                 datagram = self.sealer.seal(wire.STATE, body, now)
@@ -562,6 +563,8 @@ class AgentCore:
             "plan_remaining": view.plan_remaining if self.plans.plan is not None else None,
             "edge": driver,
         }
+        d = self.plans.plan.d if self.plans.plan is not None else None  # the newest plan's disturbance estimate
+        row.update(zip(DISTURBANCE_NAMES, (None,) * ND if d is None else (float(v) for v in d)))
         row.update(l_c=None, l_d=None, l_loop=None, k=None, e_c=None, e_d=None, e=None, cmd_seq=None)
         if s is not None:
             row.update(l_c=s.l_c, l_d=s.l_d, l_loop=s.l_loop, k=s.k, e_c=s.e_c, e_d=s.e_d, e=s.e, cmd_seq=s.cmd_seq)

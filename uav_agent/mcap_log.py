@@ -12,7 +12,7 @@ is on exactly one channel (``t``, the mission time, on every plain channel; ``un
 * ``/velocity`` (vx, vy, vz), ``/input`` (thrust, roll, pitch: the applied u), ``/mode`` (mode, reason, the
   input's source and the command's verdict), ``/kpi`` (Eq. 8-10: l_c, l_d, l_loop, k, e_c, e_d, e, e_window,
   and e_short, e_pending, cmd_seq, offset, since_fresh), ``/plan`` (plan_deviation, plan_remaining), ``/sinr``
-  (sinr_db), ``/tracking`` (error_m): plain
+  (sinr_db), ``/tracking`` (error_m), ``/disturbance`` (the edge's estimate d_x, d_y, d_z, d_phi, d_theta): plain
   JSON-schema channels; unknown values are ``null``.
 """
 
@@ -24,6 +24,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import IO, Any
 
+from uavedge.params import DISTURBANCE_NAMES
 from uavedge.telemetry import ALL_COLUMNS, TEXT_COLUMNS
 
 FRAME_ID = "world"
@@ -62,6 +63,11 @@ DESCRIPTIONS = {
     "plan_deviation": "distance between the position and the newest plan's prediction at now (m)",
     "plan_remaining": "seconds of the newest plan's horizon left",
     "error_m": "tracking error |p - p_ref| (m)",
+    "d_x": "the edge's disturbance estimate: acceleration bias east (m/s^2)",
+    "d_y": "the edge's disturbance estimate: acceleration bias north (m/s^2)",
+    "d_z": "the edge's disturbance estimate: acceleration bias up (m/s^2)",
+    "d_phi": "the edge's disturbance estimate: offset of the roll reference (rad)",
+    "d_theta": "the edge's disturbance estimate: offset of the pitch reference (rad)",
 }
 
 POSE_IN_FRAME_SCHEMA: dict[str, Any] = {
@@ -179,6 +185,7 @@ CHANNELS: tuple[ChannelSpec, ...] = (
     ChannelSpec("/plan", "uavedge.Plan", ("t", "plan_deviation", "plan_remaining")),
     ChannelSpec("/sinr", "uavedge.Sinr", ("t", "sinr_db")),
     ChannelSpec("/tracking", "uavedge.Tracking", ("t", "error_m")),
+    ChannelSpec("/disturbance", "uavedge.Disturbance", ("t", *DISTURBANCE_NAMES)),
 )
 TIME_COLUMN = "unix_t"  # carried as every message's log time
 

@@ -7,7 +7,8 @@ the plan's input j holds over mission time [t_mission + j dt, t_mission + (j + 1
 
 The prediction is the agent's own (the edge sends only the inputs, which keeps the command small): from the
 very state it sent (its own record, by ``state_seq``), Eq. 1 is integrated with the inputs it actually applied
-until the plan starts, then with the plan's inputs. That is what the plan expects the vehicle to do, so:
+until the plan starts, then with the plan's inputs, and with the disturbance the edge planned with (the
+command's ``d``, offset-free tracking). That is what the plan expects the vehicle to do, so:
 
 * **plan deviation** = |measured position - the prediction at now|: how far the flight has left the plan
   (model mismatch, wind, a stale plan played too long);
@@ -49,10 +50,12 @@ class Plan:
         t_capture: float | None = None,
         p_capture: ArrayLike | None = None,
         params: VehicleParams = CRAZYFLIE,
+        d: ArrayLike | None = None,
     ) -> None:
         self.t0, self.dt, self.cmd_seq = float(t0), float(dt), cmd_seq
         self.inputs: Vec = np.atleast_2d(np.asarray(inputs, dtype=float))
         self.params = params
+        self.d: Vec | None = None if d is None else np.array(d, dtype=float)
         x = np.zeros(8) if x_start is None else np.asarray(x_start, dtype=float)
         t_c = self.t0 if t_capture is None else min(float(t_capture), self.t0)
         p_c = x[:3] if p_capture is None else np.asarray(p_capture, dtype=float)[:3]
@@ -79,7 +82,7 @@ class Plan:
 
     def _predict_to(self, t: float) -> None:
         while self._times[-1] < t and self._next < len(self.inputs):
-            self._x = integrate(self._x, self.inputs[self._next], self.dt, PREDICT_STEP_S, self.params)
+            self._x = integrate(self._x, self.inputs[self._next], self.dt, PREDICT_STEP_S, self.params, self.d)
             self._next += 1
             self._times.append(self.t0 + self.dt * self._next)
             self._positions.append(self._x[:3].copy())
@@ -121,9 +124,10 @@ class PlanTracker:
         return None
 
     def on_command(self, state_seq: int, t_mission: float, inputs: ArrayLike, cmd_seq: int,
-                   dt: float = MPC_DT_S) -> Plan | None:  # fmt: skip
+                   dt: float = MPC_DT_S, d: ArrayLike | None = None) -> Plan | None:  # fmt: skip
         """A command whose plan starts at mission time ``t_mission``: the new plan (None if the state it
-        answers is not in the record, e.g. after a restart, or it has no inputs)."""
+        answers is not in the record, e.g. after a restart, or it has no inputs). ``d``: the disturbance the
+        edge planned with (its estimate, carried by the command); the prediction integrates Eq. 1 with it."""
         rows = np.atleast_2d(np.asarray(inputs, dtype=float))
         found = self._state(state_seq)
         if found is None or not rows.size:
@@ -131,6 +135,8 @@ class PlanTracker:
         t_c, x_c = found
         x = x_c
         if t_mission > t_c:  # from the capture to the plan's start: what the agent applied meanwhile
-            x = integrate_through(x, self.applied.segments(t_c, t_mission), PREDICT_STEP_S, self.p)
-        self.plan = Plan(float(t_mission), dt, rows, cmd_seq, x_start=x, t_capture=t_c, p_capture=x_c, params=self.p)
+            x = integrate_through(x, self.applied.segments(t_c, t_mission), PREDICT_STEP_S, self.p, d)
+        self.plan = Plan(
+            float(t_mission), dt, rows, cmd_seq, x_start=x, t_capture=t_c, p_capture=x_c, params=self.p, d=d
+        )
         return self.plan

@@ -11,6 +11,8 @@ import math
 from enum import StrEnum
 from typing import Any
 
+from uavedge.params import DISTURBANCE_NAMES
+
 
 class Mode(StrEnum):
     """Who drives the low-level controller (the paper's switching signal, Fig. 3)."""
@@ -95,6 +97,7 @@ EXTRA_COLUMNS = (
     "plan_deviation",  # |p - the newest plan's prediction at now| (m)
     "plan_remaining",  # seconds of the newest plan's horizon left
     "edge",  # which edge drove the tick (its index in uav fly's --edge list); empty when onboard control drove
+    *DISTURBANCE_NAMES,  # the newest plan's disturbance estimate (offset-free): d_x, d_y, d_z, d_phi, d_theta
 )
 ALL_COLUMNS = COLUMNS + EXTRA_COLUMNS
 TEXT_COLUMNS = ("mode", "reason", "u_source", "verdict")
