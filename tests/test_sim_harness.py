@@ -117,3 +117,28 @@ def test_busy_edge_skipping_ticks_is_bridged_not_a_switch():
     assert r.stats["ticks_pid_fill"] > 0
     dead = H.PhaseLink(phases=[H.Phase(a, b, up_loss=1.0, down_loss=1.0) for a, b in stalls])
     assert len(sim("resilient", dead, 16).switch_times("onboard")) == 3
+
+
+def test_offset_free_under_a_steady_wind():
+    """The realistic plant (attitude 20 % slower, drag 40 % larger, 0.3 m/s gusts) in a steady 1 m/s wind from
+    the west, edge-only on the circle: with the edge's disturbance estimate the mean error over the last 20 s is
+    at most 0.02 m (the issue's target); with the nominal model alone the wind pushes the UAV several
+    centimetres downwind, which the MPC never removes."""
+    from edge_service.core import CoreConfig
+    from uav_agent.sim import PLANTS, Wind, mismatched
+    from uavedge.params import CRAZYFLIE
+
+    def fly(offset_free):
+        cfg = AgentConfig(policy="edge-only", duration=40.0, physics_hz=200, seed=1,
+                          plant=mismatched(CRAZYFLIE, PLANTS["realistic"].mismatch),
+                          wind=Wind(mean=(1.0, 0.0, 0.0), gust_std=PLANTS["realistic"].gust_std))  # fmt: skip
+        r = H.simulate(cfg, H.nominal(), edge_cfg=CoreConfig(offset_free=offset_free))
+        t, err = r.column("t"), r.column("error_m")
+        return float(np.mean(err[t >= 20.0])), r
+
+    on, r = fly(True)
+    off, _ = fly(False)
+    assert on <= 0.02 and off > 2 * on, (on, off)
+    d_x = r.column("d_x")
+    assert np.nanmean(d_x[r.column("t") >= 20.0]) == pytest.approx(0.14, abs=0.05)  # A_plant * 1 m/s
+    assert r.edge_stats["disturbance_resets"] == 0
