@@ -7,6 +7,8 @@
 - Fig. 7 ``fig7_error.png``: raw e (Eq. 10), its sliding-window average and e_th.
 - ``sinr.png``: the SINR the UAV saw against s_th.
 - ``plan.png``: the plan's KPIs: plan deviation and plan remaining, against the plan policy's bounds.
+- ``disturbance.png``: the edge's disturbance estimate (offset-free tracking): the acceleration bias per axis
+  and the attitude reference offsets.
 """
 
 from __future__ import annotations
@@ -20,7 +22,16 @@ from experiments.summary import ONBOARD, Telemetry, read_telemetry
 from uavedge.missions import KeepOut, load_mission
 from uavedge.params import E_TH_M, S_TH_DB
 
-PLOTS = ("fig3_xyz.png", "fig4_top.png", "fig5_ec_lc.png", "fig6_ed_ld.png", "fig7_error.png", "sinr.png", "plan.png")
+PLOTS = (
+    "fig3_xyz.png",
+    "fig4_top.png",
+    "fig5_ec_lc.png",
+    "fig6_ed_ld.png",
+    "fig7_error.png",
+    "sinr.png",
+    "plan.png",
+    "disturbance.png",
+)
 
 
 def _plt():
@@ -229,6 +240,31 @@ def plan_plot(tel: Telemetry, path: Path, meta: dict[str, Any]) -> Path:
     return path
 
 
+def disturbance_plot(tel: Telemetry, path: Path, meta: dict[str, Any]) -> Path:
+    """The edge's disturbance estimate d over time (the newest plan's): the acceleration bias d_x, d_y, d_z
+    (m/s^2) above, the attitude reference offsets d_phi, d_theta (deg) below. Empty panels for a log without it
+    (an edge with offset-free tracking off)."""
+    plt = _plt()
+    t = tel["t"]
+    fig, (ax, ax2) = plt.subplots(2, 1, figsize=(9, 5), sharex=True)
+    for name, color in (("d_x", "tab:blue"), ("d_y", "tab:orange"), ("d_z", "tab:green")):
+        ax.plot(*_xy(tel, name), color=color, lw=1, label=name)
+    for name, color in (("d_phi", "tab:purple"), ("d_theta", "tab:brown")):
+        ax2.plot(*_xy(tel, name, 180 / np.pi), color=color, lw=1, label=name)
+    ax.set_ylabel("acceleration bias (m/s²)")
+    ax2.set_ylabel("attitude offset (deg)")
+    ax2.set_xlabel("t (s)")
+    for a in (ax, ax2):
+        _shade(a, _onboard_spans(t, tel["mode"]))
+        a.axhline(0.0, color="0.6", lw=0.6)
+        a.legend(fontsize=8, loc="upper right", ncol=4)
+    ax.set_title(_title(meta, "The edge's disturbance estimate"))
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
 def make_plots(tel: Telemetry, out_dir: str | Path, meta: dict[str, Any] | None = None) -> list[Path]:
     """Write every plot of :data:`PLOTS` into ``out_dir`` (created); returns the paths."""
     out = Path(out_dir)
@@ -243,6 +279,7 @@ def make_plots(tel: Telemetry, out_dir: str | Path, meta: dict[str, Any] | None 
         fig7_error(tel, out / PLOTS[4], meta),
         sinr_plot(tel, out / PLOTS[5], meta),
         plan_plot(tel, out / PLOTS[6], meta),
+        disturbance_plot(tel, out / PLOTS[7], meta),
     ]
 
 
