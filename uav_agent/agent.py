@@ -52,7 +52,7 @@ from uavedge import modem_feed, wire
 from uavedge.arrays import Vec
 from uavedge.missions import Reference
 from uavedge.model import hover_state
-from uavedge.params import MPC_DT_S
+from uavedge.params import DISTURBANCE_NAMES, MPC_DT_S, ND
 from uavedge.stats import Stats
 from uavedge.telemetry import Reason, Source
 
@@ -315,7 +315,7 @@ class AgentCore:
         if self._plan_capture is not None and b["t_capture"] < self._plan_capture and peer.index != self._plan_edge:
             return
         rows = b.get("plan") or [b["u"]]
-        plan = self.plans.on_command(b["state_seq"], self._t_plan(b), rows, b["cmd_seq"], MPC_DT_S)
+        plan = self.plans.on_command(b["state_seq"], self._t_plan(b), rows, b["cmd_seq"], MPC_DT_S, b.get("d"))
         if plan is not None:
             self._plan_t, self._plan_capture, self._plan_edge = now, b["t_capture"], peer.index
             self._plan_unapplied = True
@@ -359,9 +359,10 @@ class AgentCore:
         if x is not None:
             self.x_meas = x
             packed = wire.pack_state(self.x_meas)
+            held = wire.pack_input(self.u)  # the input the vehicle held up to this capture (the edge's observer)
         for peer in self.peers:
             if x is not None:  # to every edge, each with its own clock offset (edges may run on other hosts)
-                body: dict[str, Any] = {"x": packed, "t_capture": now, "t_mission": t}
+                body: dict[str, Any] = {"x": packed, "t_capture": now, "t_mission": t, "u": held}
                 if peer.offset is not None:
                     body["offset"] = peer.offset
                 datagram = self.sealer.seal(wire.STATE, body, now)
@@ -567,6 +568,8 @@ class AgentCore:
             "plan_remaining": view.plan_remaining if self.plans.plan is not None else None,
             "edge": driver,
         }
+        d = self.plans.plan.d if self.plans.plan is not None else None  # the newest plan's disturbance estimate
+        row.update(zip(DISTURBANCE_NAMES, (None,) * ND if d is None else (float(v) for v in d)))
         row.update(l_c=None, l_d=None, l_loop=None, k=None, e_c=None, e_d=None, e=None, cmd_seq=None)
         if s is not None:
             row.update(l_c=s.l_c, l_d=s.l_d, l_loop=s.l_loop, k=s.k, e_c=s.e_c, e_d=s.e_d, e=s.e, cmd_seq=s.cmd_seq)
