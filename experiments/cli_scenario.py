@@ -14,7 +14,7 @@ from experiments.solve_time import DEFAULT_SOLVE_S
 from experiments.solve_time import SOURCE as SOLVE_TIME_SOURCE
 from netem_profiles.profile import Profile
 from uav_agent.peers import MAX_EDGES
-from uavedge import flags
+from uavedge import atomic, flags
 from uavedge.configs import ConfigError
 
 if TYPE_CHECKING:
@@ -620,8 +620,8 @@ def crosscheck_command(
             typer.echo(f"table: {out_dir / 'crosscheck.md'}")
     else:
         table = TABLE_HEADER + "\n" + "\n".join(table_row(r) for r in results) + "\n"
-        (out_dir / "crosscheck.json").write_text(json.dumps({"crosschecks": results}, indent=1) + "\n")
-        (out_dir / "crosscheck.md").write_text(table + "\n" + "\n".join(to_markdown(r) for r in results))
+        atomic.write_json(out_dir / "crosscheck.json", {"crosschecks": results}, indent=1)
+        atomic.write_text(out_dir / "crosscheck.md", table + "\n" + "\n".join(to_markdown(r) for r in results))
         typer.echo(json.dumps({"crosschecks": results}) if as_json else table)
         if not as_json:
             typer.echo(f"tables: {out_dir / 'crosscheck.md'}")

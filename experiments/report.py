@@ -271,7 +271,7 @@ def disturbance_plot(tel: Telemetry, path: Path, meta: dict[str, Any]) -> Path:
         a.legend(fontsize=8, loc="upper right", ncol=4)
     ax.set_title(_title(meta, "The edge's disturbance estimate"))
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    _save(fig, path)
     plt.close(fig)
     return path
 

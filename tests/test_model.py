@@ -99,11 +99,12 @@ def test_the_disturbed_model_is_one_model_on_both_sides(x, u, d):
 @settings(max_examples=50, deadline=None)
 @given(states, inputs, disturbances)
 def test_what_the_disturbance_does(x, u, d):
-    """d_x..d_z add to the acceleration; d_phi, d_theta scale the attitude loops' rates; d = 0 is the model."""
+    """d_x..d_z add to the acceleration; d_phi, d_theta offset the attitude references; d = 0 is the model."""
     x, u = np.array(x), np.array(u)
     nominal = dynamics(x, u)
     np.testing.assert_array_equal(dynamics(x, u, d=np.zeros(ND)), nominal)
     out = dynamics(x, u, d=np.array(d))
     np.testing.assert_allclose(out[:3], nominal[:3])
     np.testing.assert_allclose(out[3:6], nominal[3:6] + np.array(d[:3]), atol=1e-12)
-    np.testing.assert_allclose(out[6:8], nominal[6:8] * (1 + np.array(d[3:])), atol=1e-12)
+    gain = np.array([CRAZYFLIE.k_phi / CRAZYFLIE.tau_phi, CRAZYFLIE.k_theta / CRAZYFLIE.tau_theta])
+    np.testing.assert_allclose(out[6:8], nominal[6:8] + gain * np.array(d[3:]), atol=1e-12)

@@ -127,14 +127,14 @@ def test_offset_free_under_a_steady_wind():
     at most 0.02 m (the issue's target); with the nominal model alone the wind pushes the UAV several
     centimetres downwind, which the MPC never removes."""
     from edge_service.core import CoreConfig
-    from uav_agent.sim import PLANTS, Wind, mismatched
+    from uav_agent.vehicles.sim import PLANTS, Wind, mismatched
     from uavedge.params import CRAZYFLIE
 
     def fly(offset_free):
         cfg = AgentConfig(policy="edge-only", duration=40.0, physics_hz=200, seed=1,
                           plant=mismatched(CRAZYFLIE, PLANTS["realistic"].mismatch),
                           wind=Wind(mean=(1.0, 0.0, 0.0), gust_std=PLANTS["realistic"].gust_std))  # fmt: skip
-        r = H.simulate(cfg, H.nominal(), edge_cfg=CoreConfig(offset_free=offset_free))
+        r = H.simulate(cfg, L.nominal(), edge_cfg=CoreConfig(offset_free=offset_free))
         t, err = r.column("t"), r.column("error_m")
         return float(np.mean(err[t >= 20.0])), r
 

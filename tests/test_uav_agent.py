@@ -308,7 +308,7 @@ def test_states_say_what_was_held_and_rows_log_the_edges_disturbance():
     [first] = states(out)
     np.testing.assert_allclose(first.body["u"], core.cfg.vehicle.u_hover, rtol=1e-7)
     assert row is not None and all(row[c] is None for c in ("d_x", "d_y", "d_z", "d_phi", "d_theta"))
-    d = [0.12, -0.05, 0.02, -0.17, -0.16]
+    d = [0.12, -0.05, 0.02, -0.07, -0.06]
     tilt = (10.0, 0.05, -0.04)
     cmd = edge.command(0.03, u=tilt, t_capture=0.02, plan=[tilt] * 40)
     body = wire.Opener(KEY, wire.EDGE_TO_UAV).open(cmd).body
