@@ -607,3 +607,79 @@ def crosscheck_command(
         typer.echo(f"table: {out_dir / 'crosscheck.md'}")
     ok = all(r["ok"] for r in result["real"] + result["virtual"])
     raise typer.Exit(0 if ok else 1)
+
+
+@app.command("tune")
+def tune_command(
+    policy: str = typer.Option(..., "--policy", help="The policy whose options are tuned (its switch's options)."),
+    profile: list[str] = typer.Option(..., "--profile", help="A profile to tune on (repeat for more)."),
+    mission: list[str] = typer.Option(["circle"], "--mission", help="A mission to tune on (repeat for more)."),
+    seeds: int = typer.Option(5, "--seeds", help="Seeds 1..K of each tuned cell (profile x mission)."),
+    trials: int = typer.Option(20, "--trials", help="TPE trials after the default (trial 0)."),
+    holdout: list[str] = typer.Option(
+        [], "--holdout", help="A profile never tuned on, flown with the result on fresh seeds (repeat for more)."
+    ),
+    holdout_seeds: int | None = typer.Option(
+        None, "--holdout-seeds", help="N fresh seeds 1001..1000+N for the check (default: --seeds)."
+    ),
+    against: list[str] = typer.Option(
+        [], "--against", help="A competitor policy or policy file (repeat; default: every other shipped policy)."
+    ),
+    space: Path | None = typer.Option(
+        None, "--space", help="A TOML search space ([space] NAME = {low, high, log} | {choices} | VALUE)."
+    ),
+    sampler_seed: int = typer.Option(0, "--sampler-seed", help="The TPE sampler's seed."),
+    jobs: int = typer.Option(0, "--jobs", help="Runs in parallel in one local process pool (0: one per CPU)."),
+    duration: float | None = typer.Option(None, "--duration", help="Mission seconds (default: each profile's)."),
+    plant: str = _PLANT,
+    fallback: str | None = typer.Option(None, "--fallback", help="The agent's fallback: continue, home, hold."),
+    solve_time: str = _SOLVE_TIME,
+    out: Path | None = typer.Option(None, "--out", help="Folder for the results (default runs/<time>-tune-<policy>/)."),
+    quiet: bool = typer.Option(False, "--quiet", help="No progress lines."),
+) -> None:
+    """Tune a switch policy's options in virtual time (optuna's TPE, seeded) to minimise its worst-cell regret
+    against the other policies over profiles x missions; then fly the best on fresh seeds, on the tuned and the
+    held-out profiles. Writes <policy>-tuned.toml (for --policy-file), tune.json and tune.md."""
+    from experiments.progress import Display
+    from experiments.tune import TuneError, TuneRunError, make_setup, run_tune, to_markdown, write_outputs
+
+    for p in (*profile, *holdout):
+        _profile_or_exit(p, "--holdout" if p in holdout else "--profile")
+    for m in mission:
+        _check_common(m, duration, None, fallback)
+    kw: dict[str, Any] = {"duration_s": duration, "plant": _check_plant(plant), "solve_time": _solve_time(solve_time)}
+    kw["fallback"] = fallback
+    try:
+        setup = make_setup(
+            policy, list(profile), list(mission), seeds=seeds, trials=trials, holdout=list(holdout),
+            holdout_seeds=holdout_seeds, against=list(against), space_file=space, sampler_seed=sampler_seed,
+            jobs=flags.positive(jobs, "--jobs", allow_zero=True) or os.cpu_count() or 1, **kw,
+        )  # fmt: skip
+    except TuneError as exc:
+        flags.fail(exc.flag, exc.message)
+    _run_config(profile[0], virtual=True, policy=policy, mission=mission[0], **kw)  # the run flags, checked first
+    display = Display(not quiet)
+    best_text = ["-"]
+
+    def on_run(what: str, done: int, total: int) -> None:
+        bar = "#" * int(20 * done / total) + "." * (20 - int(20 * done / total))
+        display.show(f"[{bar}] {what}: {done}/{total} runs; best so far {best_text[0]}", time.monotonic())
+
+    def on_trial(rec: dict[str, Any], best: dict[str, Any] | None) -> None:
+        if best is not None:
+            best_text[0] = f"{best['objective']:.3f} (trial {best['trial']})"
+        value = f"{rec['objective']:.3f}" if rec["state"] == "complete" else f"{rec['state']}: {rec.get('error')}"
+        n = f"{rec['flown']}/{setup.trials}" if rec["flown"] is not None else "(refused, not flown)"
+        display.note(f"trial {rec['trial']} {n}: {value}; best {best_text[0]}")
+
+    display.note(f"tune {policy}: {setup.trials} trials against {', '.join(setup.against)} on {setup.jobs} processes")
+    try:
+        result = run_tune(setup, on_run=on_run, on_trial=on_trial)
+    except TuneRunError as exc:
+        display.done()
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(1) from None
+    display.done()
+    paths = write_outputs(result, out or Path("runs") / f"{time.strftime('%Y%m%d-%H%M%S')}-tune-{policy}")
+    typer.echo(to_markdown(result))
+    typer.echo(f"policy file: {paths['policy']}; report: {paths['md']}, {paths['json']}")
