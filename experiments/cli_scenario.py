@@ -635,6 +635,9 @@ def tune_command(
     fallback: str | None = typer.Option(None, "--fallback", help="The agent's fallback: continue, home, hold."),
     solve_time: str = _SOLVE_TIME,
     out: Path | None = typer.Option(None, "--out", help="Folder for the results (default runs/<time>-tune-<policy>/)."),
+    allow_flaps: bool = typer.Option(
+        False, "--allow-flaps", help="Score a candidate that flaps (default: a flap in any run makes it infeasible)."
+    ),
     quiet: bool = typer.Option(False, "--quiet", help="No progress lines."),
 ) -> None:
     """Tune a switch policy's options in virtual time (optuna's TPE, seeded) to minimise its worst-cell regret
@@ -653,7 +656,8 @@ def tune_command(
         setup = make_setup(
             policy, list(profile), list(mission), seeds=seeds, trials=trials, holdout=list(holdout),
             holdout_seeds=holdout_seeds, against=list(against), space_file=space, sampler_seed=sampler_seed,
-            jobs=flags.positive(jobs, "--jobs", allow_zero=True) or os.cpu_count() or 1, **kw,
+            jobs=flags.positive(jobs, "--jobs", allow_zero=True) or os.cpu_count() or 1, allow_flaps=allow_flaps,
+            **kw,
         )  # fmt: skip
     except TuneError as exc:
         flags.fail(exc.flag, exc.message)
@@ -668,7 +672,8 @@ def tune_command(
     def on_trial(rec: dict[str, Any], best: dict[str, Any] | None) -> None:
         if best is not None:
             best_text[0] = f"{best['objective']:.3f} (trial {best['trial']})"
-        value = f"{rec['objective']:.3f}" if rec["state"] == "complete" else f"{rec['state']}: {rec.get('error')}"
+        value = f"{rec['objective']:.3f}" if "objective" in rec else f"{rec['state']}: {rec.get('error')}"
+        value += f" ({rec['state']}: infeasible)" if "objective" in rec and rec["state"] != "complete" else ""
         n = f"{rec['flown']}/{setup.trials}" if rec["flown"] is not None else "(refused, not flown)"
         display.note(f"trial {rec['trial']} {n}: {value}; best {best_text[0]}")
 

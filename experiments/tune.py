@@ -13,8 +13,9 @@ mean is at most ``allowed = max(0.10 x best, 5 mm)``. A cell's *bound use* is ``
 policy of the cell, 1 on the bound, 2 twice the allowed excess. The objective is the worst bound use over the tuned
 cells and both metrics, so ``objective <= 1`` means no regret in every tuned cell (and the sampler then keeps
 pushing the worst cell further inside the bound). A candidate whose options the switch refuses (``e_return > e_th``,
-say) or whose run fails is an infeasible trial (an optuna constraint, so TPE learns to avoid the region), never
-silently dropped.
+say) is not flown and not counted against the trials; it, a candidate whose run fails and one that flaps in any
+tuning run (the issue: no flap in any seed of any cell; ``allow_flaps`` to score it anyway) are infeasible trials
+(an optuna constraint, so TPE learns to avoid the region), recorded, never silently dropped.
 
 **The search space**, by default from the options' defaults: a float option with a positive default on a log scale
 from default / 4 to default x 4, an int option likewise (from at least 1), a bool both ways; an option whose default
@@ -271,6 +272,7 @@ class TuneSetup:
     sampler_seed: int = 0
     jobs: int = 1
     space_file: str | None = None
+    allow_flaps: bool = False
     run_kw: dict[str, Any] = field(default_factory=dict)
 
     @property
@@ -302,6 +304,8 @@ class TuneSetup:
             words += [w for a in self.against for w in ("--against", a)]
         if self.space_file:
             words += ["--space", self.space_file]
+        if self.allow_flaps:
+            words.append("--allow-flaps")
         flags = {"duration_s": "--duration", "plant": "--plant", "solve_time": "--solve-time", "fallback": "--fallback"}
         for key, flag in flags.items():
             if self.run_kw.get(key) is not None:
@@ -327,6 +331,7 @@ def make_setup(
     space_file: str | Path | None = None,
     sampler_seed: int = 0,
     jobs: int = 1,
+    allow_flaps: bool = False,
     **run_kw: Any,
 ) -> TuneSetup:
     """A checked :class:`TuneSetup` (a TuneError names the flag at fault). The profiles and missions are the
@@ -382,6 +387,7 @@ def make_setup(
         sampler_seed=sampler_seed,
         jobs=jobs,
         space_file=None if space_file is None else str(space_file),
+        allow_flaps=allow_flaps,
         run_kw={k: v for k, v in run_kw.items() if v is not None},
     )
 
@@ -556,7 +562,8 @@ def _evaluate(
     cells = [(p, m) for p in setup.profiles for m in setup.missions]
     s = score(_copies(competitors, runs), label, cells)
     flaps = sum(int(r.get("flaps") or 0) for r in runs)
-    return {"state": "complete", **s, "flaps": flaps}, runs
+    state = "flaps" if flaps and not setup.allow_flaps else "complete"  # the issue: no flap in any seed of any cell
+    return {"state": state, **s, "flaps": flaps}, runs
 
 
 def _trial(
@@ -580,9 +587,8 @@ def _trial(
         rec, runs = _evaluate(setup, flyer, competitors, spec, setup.label, f"trial {n}/{setup.trials}")
         rec["flown"] = n
     rec = {"params": dict(trial.params), **rec}
-    feasible = rec["state"] == "complete"
-    trial.set_constraint("feasible", 0.0 if feasible else 1.0)
-    study.tell(trial, float(rec["objective"]) if feasible else math.inf)
+    trial.set_constraint("feasible", 0.0 if rec["state"] == "complete" else 1.0)
+    study.tell(trial, float(rec.get("objective", math.inf)))
     return rec, runs
 
 
@@ -599,9 +605,13 @@ def search(
     default = PolicySpec(setup.policy)
     ref, ref_runs = _evaluate(setup, flyer, competitors, default, setup.label, "the default")
     ref = {"trial": 0, "flown": 0, "params": {n: default.options[n] for n in dists}, **ref}
-    ref["in_study"] = ref["state"] == "complete" and all(d.contains(default.options[n]) for n, d in setup.space.items())
+    ref["in_study"] = all(d.contains(default.options[n]) for n, d in setup.space.items())
     if ref["in_study"]:  # TPE starts from what the default showed
-        study.add_trial(optuna.trial.create_trial(params=ref["params"], distributions=dists, value=ref["objective"]))
+        feasible = {"feasible": 0.0 if ref["state"] == "complete" else 1.0}
+        value = float(ref.get("objective", math.inf))
+        study.add_trial(
+            optuna.trial.create_trial(params=ref["params"], distributions=dists, value=value, constraints=feasible)
+        )
     records, best, best_runs = [ref], ref if ref["state"] == "complete" else None, ref_runs
     if on_trial is not None:
         on_trial(ref, best)
@@ -619,7 +629,7 @@ def search(
         else:
             raise TuneRunError(f"{MAX_REFUSED} candidates in a row refused by {setup.policy}: narrow the --space")
     if best is None:
-        raise TuneRunError("no trial could be flown: every candidate was refused or failed (see the trials)")
+        raise TuneRunError("no feasible trial: every candidate was refused, failed or flapped (see the trials)")
     best_spec, _ = _candidate(setup, best["params"]) if best["trial"] else (default, None)
     assert best_spec is not None
     return {"trials": records, "best": best, "best_spec": best_spec, "best_runs": best_runs, "default_runs": ref_runs}
@@ -793,8 +803,9 @@ def _trials_table(result: dict[str, Any]) -> str:
     for t in result["trials"]:
         mark = " (default)" if t["trial"] == 0 else f" ({t['flown']})" if t["flown"] else ""
         mark += " **best**" if t["trial"] == result["best"]["trial"] else ""
-        if t["state"] == "complete":
-            row = [f"{t['trial']}{mark}", f"{t['objective']:.3f}", f"{t['within']}/{len(t['cells'])}"]
+        if "objective" in t:
+            value = f"{t['objective']:.3f}" + ("" if t["state"] == "complete" else f" ({t['state']}: infeasible)")
+            row = [f"{t['trial']}{mark}", value, f"{t['within']}/{len(t['cells'])}"]
             row += [str(t["flaps"]), _describe(t["worst"])]
         else:
             row = [f"{t['trial']}{mark}", t["state"], "-", "-", str(t.get("error", "")).replace("|", "/")]

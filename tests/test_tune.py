@@ -209,3 +209,66 @@ def test_scenario_tune_end_to_end_on_a_tiny_budget(tmp_path):
     assert run.exit_code == 0, run.output
     flew = json.loads((tmp_path / "fly" / "config.json").read_text())
     assert flew["policy"] == "plan-tuned" and flew["agent"]["policy"]["options"] == spec.options
+
+
+class _FakeFlyer:
+    """Runs made up from the configs flown (no lab): a competitor flies 0.1 m; the candidate's error grows with
+    |log(dwell / 0.5 s)| (best at 0.5 s) and it flaps below 0.2 s. What reaches the runs is what the configs hold."""
+
+    def __init__(self):
+        self.flown = []
+
+    def fly(self, specs, what):
+        self.flown += specs
+        out = []
+        for c in specs:
+            tuned = c.agent.policy.name == "plan"
+            dwell = c.agent.policy.options["dwell"] if tuned else 0.5
+            e = 0.1 * (1 + abs(math.log(dwell / 0.5))) + 0.001 * c.seed
+            out.append({"profile": c.profile, "policy": c.policy, "mission": c.mission, "seed": c.seed,
+                        "error": None, "rmse_m": e, "max_error_m": 3 * e, "flaps": int(dwell < 0.2)})  # fmt: skip
+        return out
+
+
+def _search(tmp_path, space_text, trials=12, seed=0, **kw):
+    pytest.importorskip("optuna")
+    from experiments.tune import search, specs
+
+    f = tmp_path / "space.toml"
+    f.write_text(space_text)
+    setup = make_setup("plan", ["blackout"], ["circle"], seeds=2, trials=trials, against=["edge-only"],
+                       space_file=f, sampler_seed=seed, duration_s=8.0, **kw)  # fmt: skip
+    flyer = _FakeFlyer()
+    competitors = flyer.fly(specs(setup, "edge-only", setup.profiles, setup.tuning_seeds), "edge-only")
+    return search(setup, flyer, competitors), flyer
+
+
+DWELL = 'search = "listed"\n[space]\ndwell = {low = 0.1, high = 3.0, log = true}\n'
+
+
+def test_the_search_flies_each_candidate_by_its_options_and_finds_the_better_one(tmp_path):
+    found, flyer = _search(tmp_path, DWELL)
+    trials = found["trials"]
+    assert [t["flown"] for t in trials] == list(range(13)) and trials[0]["params"] == {"dwell": 1.0}
+    flown = [c for c in flyer.flown if c.agent.policy.name == "plan"]
+    assert len(flown) == 13 * 2 and {c.policy for c in flown} == {"plan-tuned"}
+    dwells = sorted({c.agent.policy.options["dwell"] for c in flown})
+    assert dwells == sorted({t["params"]["dwell"] for t in trials})  # each trial flew its own options
+    best = found["best"]
+    assert best["objective"] < trials[0]["objective"] and 0.25 <= best["params"]["dwell"] <= 1.0
+    assert found["best_spec"] == PolicySpec("plan", {"dwell": best["params"]["dwell"]})
+    flapped = [t for t in trials if t["params"]["dwell"] < 0.2]
+    assert all(t["state"] == "flaps" for t in flapped) and best["state"] == "complete"
+    again, _ = _search(tmp_path, DWELL)
+    assert [t["params"] for t in again["trials"]] == [t["params"] for t in trials]  # seeded: reproducible
+    other, _ = _search(tmp_path, DWELL, seed=1)
+    assert [t["params"] for t in other["trials"]] != [t["params"] for t in trials]
+
+
+def test_a_refused_candidate_is_recorded_not_flown_and_not_counted(tmp_path):
+    space = DWELL + "e_return = {low = 0.05, high = 0.3}\n"  # above e_th (0.15): plan refuses it
+    found, flyer = _search(tmp_path, space, trials=6)
+    refused = [t for t in found["trials"] if t["state"] == "invalid"]
+    assert refused and all("e_return" in t["error"] and t["flown"] is None for t in refused)
+    assert [t["flown"] for t in found["trials"] if t["flown"] is not None] == list(range(7))
+    assert len([c for c in flyer.flown if c.agent.policy.name == "plan"]) == 7 * 2
