@@ -687,4 +687,7 @@ def tune_command(
     display.done()
     paths = write_outputs(result, out or Path("runs") / f"{time.strftime('%Y%m%d-%H%M%S')}-tune-{policy}")
     typer.echo(to_markdown(result))
-    typer.echo(f"policy file: {paths['policy']}; report: {paths['md']}, {paths['json']}")
+    typer.echo(f"policy file: {paths.get('policy', '- (no feasible trial)')}; report: {paths['md']}, {paths['json']}")
+    for e in result["errors"]:
+        typer.echo(f"error: {e}", err=True)
+    raise typer.Exit(130 if result["interrupted"] else 1 if result["errors"] else 0)

@@ -615,24 +615,33 @@ def search(
     records, best, best_runs = [ref], ref if ref["state"] == "complete" else None, ref_runs
     if on_trial is not None:
         on_trial(ref, best)
-    for n in range(1, setup.trials + 1):
-        for _ in range(MAX_REFUSED):
-            rec, runs = _trial(setup, flyer, competitors, study, dists, n)
-            rec = {"trial": len(records), **rec}
-            records.append(rec)
-            if rec["state"] == "complete" and (best is None or rec["objective"] < best["objective"]):
-                best, best_runs = rec, runs
-            if on_trial is not None:
-                on_trial(rec, best)
-            if rec["state"] != "invalid":
+    stopped = None
+    try:
+        for n in range(1, setup.trials + 1):
+            for _ in range(MAX_REFUSED):
+                rec, runs = _trial(setup, flyer, competitors, study, dists, n)
+                rec = {"trial": len(records), **rec}
+                records.append(rec)
+                if rec["state"] == "complete" and (best is None or rec["objective"] < best["objective"]):
+                    best, best_runs = rec, runs
+                if on_trial is not None:
+                    on_trial(rec, best)
+                if rec["state"] != "invalid":
+                    break
+            else:
+                stopped = f"{MAX_REFUSED} candidates in a row refused by {setup.policy}: narrow the --space"
                 break
-        else:
-            raise TuneRunError(f"{MAX_REFUSED} candidates in a row refused by {setup.policy}: narrow the --space")
-    if best is None:
-        raise TuneRunError("no feasible trial: every candidate was refused, failed or flapped (see the trials)")
-    best_spec, _ = _candidate(setup, best["params"]) if best["trial"] else (default, None)
-    assert best_spec is not None
-    return {"trials": records, "best": best, "best_spec": best_spec, "best_runs": best_runs, "default_runs": ref_runs}
+    except KeyboardInterrupt:
+        stopped = "interrupted"  # the trials so far are kept
+    best_spec = None if best is None else _candidate(setup, best["params"])[0] if best["trial"] else default
+    return {
+        "trials": records,
+        "best": best,
+        "best_spec": best_spec,
+        "best_runs": best_runs,
+        "default_runs": ref_runs,
+        "stopped": stopped,
+    }
 
 
 # ------------------------------------------------------------------------------------------------------------
@@ -663,7 +672,7 @@ def validate(setup: TuneSetup, flyer: Flyer, best: PolicySpec) -> dict[str, list
     """The competitors, the default and the tuned policy on the fresh seeds, on the tuned and held-out profiles."""
     where = (*setup.profiles, *setup.holdout)
     seeds = setup.fresh_seeds
-    comp = [r for a in setup.against for r in flyer.fly(specs(setup, a, where, seeds), f"fresh seeds: {a}")]
+    comp = flyer.fly([c for a in setup.against for c in specs(setup, a, where, seeds)], "fresh seeds: competitors")
     check_competitors(comp)
     default = flyer.fly(specs(setup, setup.policy, where, seeds), f"fresh seeds: {setup.policy}")
     if best == PolicySpec(setup.policy):  # the default won: the same runs, its label
@@ -678,25 +687,50 @@ def validate(setup: TuneSetup, flyer: Flyer, best: PolicySpec) -> dict[str, list
     return {"competitors": comp, "default": default, "tuned": tuned}
 
 
-def run_tune(setup: TuneSetup, on_run: OnRun | None = None, on_trial: OnTrial | None = None) -> dict[str, Any]:
-    """Tune ``setup.policy``: fly the competitors, search, fly the best where it was not tuned; the result (JSON)."""
+def run_tune(
+    setup: TuneSetup, on_run: OnRun | None = None, on_trial: OnTrial | None = None, flyer: Flyer | None = None
+) -> dict[str, Any]:
+    """Tune ``setup.policy``: fly the competitors, search, fly the best where it was not tuned; the result (JSON).
+    ``flyer``: what flies the runs (default: a :class:`Flyer` of ``setup.jobs`` processes). A search stopped
+    (Ctrl-C, a space the switch keeps refusing) or a check that fails is in ``errors``; what was done is kept."""
     try:
         import optuna  # noqa: F401
     except ImportError:
         raise TuneRunError("scenario tune needs optuna: pip install 'uavedge[tune]'") from None
     t0 = time.perf_counter()
-    with Flyer(setup.jobs, on_run) as flyer:
-        comp = [r for a in setup.against for r in flyer.fly(specs(setup, a, setup.profiles, setup.tuning_seeds), a)]
+    errors: list[str] = []
+    check: dict[str, list[dict[str, Any]]] | None = None
+    with flyer or Flyer(setup.jobs, on_run) as flyer:
+        comp = flyer.fly(
+            [c for a in setup.against for c in specs(setup, a, setup.profiles, setup.tuning_seeds)], "competitors"
+        )
         check_competitors(comp)
         found = search(setup, flyer, comp, on_trial)
-        check = validate(setup, flyer, found["best_spec"])
+        best: PolicySpec | None = found["best_spec"]
+        if found["stopped"]:
+            errors.append(f"search stopped: {found['stopped']} (the fresh seeds and held-out profiles not flown)")
+        if best is None:
+            errors.append("no feasible trial: every candidate was refused, failed or flapped (see the trials)")
+        elif found["stopped"] != "interrupted":
+            try:
+                check = validate(setup, flyer, best)
+            except TuneRunError as exc:
+                errors.append(f"the check on fresh seeds failed: {exc}")
+            except KeyboardInterrupt:
+                found["stopped"] = "interrupted"
+                errors.append("interrupted while flying the fresh seeds and held-out profiles (not reported)")
         flown = flyer.flown
     default_runs = [{**r, "policy": setup.policy} for r in found["default_runs"]]  # flown as the candidate
-    sets: dict[str, Any] = {"tuned": _set_tables(comp, default_runs, found["best_runs"], setup)}
+    sets: dict[str, Any] = {"tuned": None, "fresh": None, "holdout": None}
+    if best is not None:
+        sets["tuned"] = _set_tables(comp, default_runs, found["best_runs"], setup)
     for name, profiles in (("fresh", setup.profiles), ("holdout", setup.holdout)):
-        pick = [[r for r in check[k] if r["profile"] in profiles] for k in ("competitors", "default", "tuned")]
+        pick = [
+            [r for r in (check or {}).get(k, []) if r["profile"] in profiles]
+            for k in ("competitors", "default", "tuned")
+        ]
         sets[name] = _set_tables(pick[0], pick[1], pick[2], setup) if pick[2] else None
-    best: PolicySpec = found["best_spec"]
+    best_record = None if best is None else {**found["best"], "options": best.options, "changed": best.changed()}
     return {
         "command": setup.command(),
         "policy": setup.policy,
@@ -712,10 +746,12 @@ def run_tune(setup: TuneSetup, on_run: OnRun | None = None, on_trial: OnTrial | 
         "space": {n: d.to_json() for n, d in setup.space.items()},
         "run": dict(setup.run_kw),
         "trials": found["trials"],
-        "best": {**found["best"], "options": best.options, "changed": best.changed(), "is_default": not best.changed()},
+        "best": best_record,
         "sets": sets,
         "runs": {"tuning": {"competitors": comp, "default": default_runs, "best": found["best_runs"]}, "fresh": check},
         "runs_flown": flown,
+        "errors": errors,
+        "interrupted": found["stopped"] == "interrupted",
         "wall_s": round(time.perf_counter() - t0, 2),
         "jobs": setup.jobs,
         "cpus": os.cpu_count(),
@@ -737,6 +773,8 @@ def _worst_line(s: dict[str, Any] | None) -> str:
 def about(result: dict[str, Any]) -> str:
     """The policy file's comment: the command, seeds, trials and the regret found."""
     b, sets = result["best"], result["sets"]
+    if b is None:
+        return f"`{result['command']}`: no feasible trial"
     lines = [
         f"Tuned by `{result['command']}`",
         f"(TPE, {result['sampler']['trials']} trials, sampler seed {result['sampler']['seed']}; seeds "
@@ -745,12 +783,13 @@ def about(result: dict[str, Any]) -> str:
         "Regret in units of the no-regret bound (excess / max(10 % of the best, 5 mm); <= 1: no regret):",
         f"  tuned cells, tuning seeds: {_worst_line(sets['tuned']['tuned'])}",
         f"    (the default {result['policy']}: {_worst_line(sets['tuned']['default'])})",
+        *(f"Not done: {e}" for e in result["errors"]),
     ]
     for name, title in SETS[1:]:
         if sets.get(name):
             seeds = _seed_range(sets[name]["seeds"])
             lines.append(f"  {title} ({seeds}): {_worst_line(sets[name]['tuned'])}")
-    if b["is_default"]:
+    if b["trial"] == 0:
         lines.append("No trial beat the default: these are its options.")
     return "\n".join(lines)
 
@@ -802,7 +841,7 @@ def _trials_table(result: dict[str, Any]) -> str:
     lines = ["| " + " | ".join(head) + " |", "|" + "|".join("---" for _ in head) + "|"]
     for t in result["trials"]:
         mark = " (default)" if t["trial"] == 0 else f" ({t['flown']})" if t["flown"] else ""
-        mark += " **best**" if t["trial"] == result["best"]["trial"] else ""
+        mark += " **best**" if t["trial"] == (result["best"] or {}).get("trial") else ""
         if "objective" in t:
             value = f"{t['objective']:.3f}" + ("" if t["state"] == "complete" else f" ({t['state']}: infeasible)")
             row = [f"{t['trial']}{mark}", value, f"{t['within']}/{len(t['cells'])}"]
@@ -818,7 +857,8 @@ def to_markdown(result: dict[str, Any]) -> str:
     b = result["best"]
     refused = sum(1 for t in result["trials"] if t["state"] == "invalid")
     space = "\n".join(
-        f"| {n} | {d['why']} | {_space_text(d)} | {_fmt(b['options'].get(n))} |" for n, d in result["space"].items()
+        f"| {n} | {d['why']} | {_space_text(d)} | {_fmt(b['options'].get(n)) if b else '-'} |"
+        for n, d in result["space"].items()
     )
     parts = [
         f"# Tuning `{result['policy']}` for no regret (virtual time)\n",
@@ -827,6 +867,7 @@ def to_markdown(result: dict[str, Any]) -> str:
         f"(trial 0), {refused} candidates refused by the switch's own checks (not flown, told to TPE as infeasible); "
         f"{result['runs_flown']} runs in {result['wall_s']:.0f} s on {result['jobs']} processes.\n",
         "```\n" + about(result) + "\n```\n",
+        *(f"**Not done**: {e}\n" for e in result["errors"]),
         "## Search space and the best options\n",
         "| option | range from | range | best |\n|---|---|---|---|\n" + space + "\n",
         "## Regret, side by side\n",
@@ -852,15 +893,13 @@ def _space_text(d: dict[str, Any]) -> str:
 
 
 def write_outputs(result: dict[str, Any], out_dir: Path) -> dict[str, Path]:
-    """``<policy>-tuned.toml`` (the best policy), ``tune.json`` and ``tune.md``."""
+    """``<policy>-tuned.toml`` (the best policy, if a trial was feasible), ``tune.json`` and ``tune.md``."""
     out_dir.mkdir(parents=True, exist_ok=True)
-    paths = {
-        "policy": out_dir / f"{result['label']}.toml",
-        "json": out_dir / "tune.json",
-        "md": out_dir / "tune.md",
-    }
-    spec = PolicySpec(result["policy"], result["best"]["options"])
-    atomic.write_text(paths["policy"], policy_file_text(spec, about=about(result)))
+    paths = {"json": out_dir / "tune.json", "md": out_dir / "tune.md"}
+    if result["best"] is not None:
+        paths["policy"] = out_dir / f"{result['label']}.toml"
+        spec = PolicySpec(result["policy"], result["best"]["options"])
+        atomic.write_text(paths["policy"], policy_file_text(spec, about=about(result)))
     atomic.write_json(paths["json"], result, indent=1)
     atomic.write_text(paths["md"], to_markdown(result))
     return paths

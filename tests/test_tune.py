@@ -215,18 +215,29 @@ class _FakeFlyer:
     """Runs made up from the configs flown (no lab): a competitor flies 0.1 m; the candidate's error grows with
     |log(dwell / 0.5 s)| (best at 0.5 s) and it flaps below 0.2 s. What reaches the runs is what the configs hold."""
 
-    def __init__(self):
-        self.flown = []
+    def __init__(self, flap_below=0.2):
+        self.configs, self.flap_below = [], flap_below
+
+    @property
+    def flown(self):
+        return len(self.configs)
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        pass
 
     def fly(self, specs, what):
-        self.flown += specs
+        self.configs += specs
         out = []
         for c in specs:
             tuned = c.agent.policy.name == "plan"
             dwell = c.agent.policy.options["dwell"] if tuned else 0.5
             e = 0.1 * (1 + abs(math.log(dwell / 0.5))) + 0.001 * c.seed
             out.append({"profile": c.profile, "policy": c.policy, "mission": c.mission, "seed": c.seed,
-                        "error": None, "rmse_m": e, "max_error_m": 3 * e, "flaps": int(dwell < 0.2)})  # fmt: skip
+                        "error": None, "passed": True, "rmse_m": e, "max_error_m": 3 * e,
+                        "flaps": int(dwell < self.flap_below)})  # fmt: skip
         return out
 
 
@@ -250,7 +261,7 @@ def test_the_search_flies_each_candidate_by_its_options_and_finds_the_better_one
     found, flyer = _search(tmp_path, DWELL)
     trials = found["trials"]
     assert [t["flown"] for t in trials] == list(range(13)) and trials[0]["params"] == {"dwell": 1.0}
-    flown = [c for c in flyer.flown if c.agent.policy.name == "plan"]
+    flown = [c for c in flyer.configs if c.agent.policy.name == "plan"]
     assert len(flown) == 13 * 2 and {c.policy for c in flown} == {"plan-tuned"}
     dwells = sorted({c.agent.policy.options["dwell"] for c in flown})
     assert dwells == sorted({t["params"]["dwell"] for t in trials})  # each trial flew its own options
@@ -271,4 +282,51 @@ def test_a_refused_candidate_is_recorded_not_flown_and_not_counted(tmp_path):
     refused = [t for t in found["trials"] if t["state"] == "invalid"]
     assert refused and all("e_return" in t["error"] and t["flown"] is None for t in refused)
     assert [t["flown"] for t in found["trials"] if t["flown"] is not None] == list(range(7))
-    assert len([c for c in flyer.flown if c.agent.policy.name == "plan"]) == 7 * 2
+    assert len([c for c in flyer.configs if c.agent.policy.name == "plan"]) == 7 * 2
+
+
+def test_the_outputs_of_a_tuning_and_one_with_no_feasible_trial(tmp_path):
+    pytest.importorskip("optuna")
+    from experiments.tune import run_tune, write_outputs
+
+    f = tmp_path / "space.toml"
+    f.write_text(DWELL)
+    setup = make_setup("plan", ["blackout"], ["circle", "figure8"], seeds=2, trials=4, against=["edge-only"],
+                       holdout=["nominal"], holdout_seeds=3, space_file=f, duration_s=8.0)  # fmt: skip
+    result = run_tune(setup, flyer=_FakeFlyer())
+    assert not result["errors"] and result["runs_flown"] == 2 * 2 + 5 * 4 + 2 * 2 * 3 * 3
+    assert result["sets"]["holdout"]["cells"] == ["circle / nominal", "figure8 / nominal"]
+    assert result["sets"]["fresh"]["seeds"] == [1001, 1002, 1003]
+    paths = write_outputs(result, tmp_path / "out")
+    md = paths["md"].read_text()
+    assert md.count("| held-out profiles, fresh seeds 1001..1003 |") == 2 and "## Trials" in md
+    assert load_policy_file(paths["policy"]) == PolicySpec("plan", result["best"]["options"])
+    assert json.loads(paths["json"].read_text())["best"]["objective"] == result["best"]["objective"]
+    # every candidate flaps (the default too): nothing to write as a policy, the trials are kept
+    none = run_tune(setup, flyer=_FakeFlyer(flap_below=100.0))
+    assert none["best"] is None and "no feasible trial" in none["errors"][0] and len(none["trials"]) == 5
+    paths = write_outputs(none, tmp_path / "none")
+    assert "policy" not in paths and not (tmp_path / "none" / "plan-tuned.toml").exists()
+    assert "no feasible trial" in paths["md"].read_text()
+
+
+def test_an_interrupted_search_keeps_its_trials_and_flies_no_check(tmp_path):
+    pytest.importorskip("optuna")
+    from experiments.tune import run_tune
+
+    class Interrupted(_FakeFlyer):
+        def fly(self, specs, what):
+            if what.startswith("trial 3/"):
+                raise KeyboardInterrupt  # Ctrl-C while the third trial flies
+            return super().fly(specs, what)
+
+    f = tmp_path / "space.toml"
+    f.write_text(DWELL)
+    setup = make_setup("plan", ["blackout"], ["circle"], seeds=2, trials=5, against=["edge-only"], holdout=["nominal"],
+                       space_file=f, duration_s=8.0)  # fmt: skip
+    flyer = Interrupted()
+    result = run_tune(setup, flyer=flyer)
+    assert result["interrupted"] and "interrupted" in result["errors"][0]
+    assert [t["flown"] for t in result["trials"]] == [0, 1, 2] and result["best"] is not None
+    assert result["sets"]["fresh"] is None and result["sets"]["holdout"] is None
+    assert {c.seed for c in flyer.configs} == {1, 2}  # nothing flown on the fresh seeds
