@@ -675,7 +675,7 @@ def tune_command(
         value = f"{rec['objective']:.3f}" if "objective" in rec else f"{rec['state']}: {rec.get('error')}"
         value += f" ({rec['state']}: infeasible)" if "objective" in rec and rec["state"] != "complete" else ""
         n = f"{rec['flown']}/{setup.trials}" if rec["flown"] is not None else "(refused, not flown)"
-        display.note(f"trial {rec['trial']} {n}: {value}; best {best_text[0]}")
+        display.note(f"trial {rec['trial']} {n if rec['trial'] else '(the default)'}: {value}; best {best_text[0]}")
 
     display.note(f"tune {policy}: {setup.trials} trials against {', '.join(setup.against)} on {setup.jobs} processes")
     try:
