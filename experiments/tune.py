@@ -9,10 +9,13 @@ the same seeds (the same wind, noise and link draws), so the comparison is paire
 
 **The objective** is the no-regret bound made a number. The issue's bound holds in a cell when the policy is within
 10 % of the best *or* within 5 mm of it (:func:`experiments.regret.no_regret`), i.e. when its excess over the best
-mean is at most ``allowed = max(0.10 x best, 5 mm)``. A cell's *bound use* is ``excess / allowed``: 0 the best
-policy of the cell, 1 on the bound, 2 twice the allowed excess. The objective is the worst bound use over the tuned
-cells and both metrics, so ``objective <= 1`` means no regret in every tuned cell (and the sampler then keeps
-pushing the worst cell further inside the bound). A candidate whose options the switch refuses (``e_return > e_th``,
+mean is at most ``allowed = max(0.10 x best, 5 mm)``. A cell's *bound use* (:func:`bound_use`) is the candidate's
+mean minus the best mean of the others, over the allowed excess: 1 on the bound, 2 twice the allowed excess, 0 as
+good as the best other, negative better than all of them. The objective is the worst bound use over the tuned cells
+and both metrics: ``objective <= 1`` means no regret in every tuned cell, and below that the sampler keeps pushing
+the worst cell further inside the bound, past the others too (a plain worst ratio would stop at 1.00x, flat, once
+the candidate is the best everywhere; ``max(ratio - 1.10, excess - 0.005)`` would ask for both halves of an "or").
+A candidate whose options the switch refuses (``e_return > e_th``,
 say) is not flown and not counted against the trials; it, a candidate whose run fails and one that flaps in any
 tuning run (the issue: no flap in any seed of any cell; ``allow_flaps`` to score it anyway) are infeasible trials
 (an optuna constraint, so TPE learns to avoid the region), recorded, never silently dropped.
@@ -493,27 +496,34 @@ def check_competitors(runs: list[dict[str, Any]]) -> None:
 # ------------------------------------------------------------------------------------------------------------
 
 
-def bound_use(r: dict[str, Any]) -> float:
-    """A regret (:func:`experiments.regret.cell_regret`'s) in units of the no-regret bound: the excess over the best
-    mean divided by the excess the bound allows there, max((ratio bound - 1) x best, excess bound). 0: the best;
-    <= 1: within the bound (:func:`experiments.regret.no_regret`); 2: twice the allowed excess."""
-    allowed = max((regret.NO_REGRET_RATIO - 1.0) * float(r["best_mean"]), regret.NO_REGRET_EXCESS_M)
-    return round(max(0.0, float(r["excess"])) / allowed, 4)
+def bound_use(mean: float, rival: float) -> float:
+    """A policy's ``mean`` in a cell against ``rival``, the best mean of the other policies there, in units of the
+    no-regret bound: ``(mean - rival) / max((ratio bound - 1) x rival, excess bound)``. Above 0 it is the policy's
+    excess over the cell's best divided by the excess the bound allows, so ``<= 1`` is exactly
+    :func:`experiments.regret.no_regret` (2: twice the allowed excess); 0: as good as the best other; below 0 the
+    policy is the best of the cell by that share of the bound (so a search keeps a gradient once it is the best)."""
+    allowed = max((regret.NO_REGRET_RATIO - 1.0) * rival, regret.NO_REGRET_EXCESS_M)
+    return round((mean - rival) / allowed, 4)
 
 
 def score(runs: list[dict[str, Any]], label: str, cells: list[tuple[str, str]]) -> dict[str, Any]:
     """``label``'s regret in each of ``cells`` (profile, mission) on both metrics, against every other policy in
-    ``runs``: the cells, the worst (the objective is its bound use) and how many cells are within the bound."""
+    ``runs`` (:func:`experiments.regret.regret`), with its bound use against the best of them (``rival``): the
+    cells, the worst (the objective is its bound use) and how many cells are within the bound."""
     table = regret.regret(runs)
     out = []
     for profile, mission in cells:
+        others = {p: v for (pr, p, mi), v in table.items() if (pr, mi) == (profile, mission) and p != label}
         for metric in regret.REGRET_METRICS:
             r = table.get((profile, label, mission), {}).get(metric)
-            if r is None:
+            means = {p: v[metric]["mean"] for p, v in others.items() if metric in v}
+            if r is None or not means:
                 raise TuneRunError(f"{label} has no {metric} regret in {profile} / {mission}")
+            rival = min(means, key=lambda p: means[p])
             row = {"profile": profile, "mission": mission, "metric": metric, **r}
             row.pop("ci95", None)
-            out.append({**row, "bound_use": bound_use(r), "no_regret": regret.no_regret(r)})
+            row.update(rival=rival, rival_mean=means[rival], bound_use=bound_use(r["mean"], means[rival]))
+            out.append({**row, "no_regret": regret.no_regret(r)})
     worst = max(out, key=lambda c: c["bound_use"])
     return {
         "objective": worst["bound_use"],
@@ -525,8 +535,8 @@ def score(runs: list[dict[str, Any]], label: str, cells: list[tuple[str, str]]) 
 
 def _describe(worst: dict[str, Any]) -> str:
     return (
-        f"{worst['mission']} / {worst['profile']} {worst['metric']}: {worst['ratio']:.2f}x, "
-        f"{1000 * worst['excess']:+.1f} mm over `{worst['best']}`"
+        f"{worst['mission']} / {worst['profile']} {worst['metric']}: {worst['mean'] / worst['rival_mean']:.2f}x "
+        f"the best other, `{worst['rival']}` ({1000 * (worst['mean'] - worst['rival_mean']):+.1f} mm)"
     )
 
 
@@ -742,7 +752,8 @@ def run_tune(
         "holdout_seeds": setup.fresh_seeds,
         "against": list(setup.against),
         "sampler": {"name": "optuna TPESampler", "seed": setup.sampler_seed, "trials": setup.trials},
-        "objective": "worst over the tuned cells and both metrics of excess / max(0.10 x best, 5 mm) (<= 1: no regret)",
+        "objective": "worst over the tuned cells and both metrics of (mean - best other mean) / max(0.10 x best other, "
+        "5 mm): <= 1 no regret, < 0 better than every other policy",
         "space": {n: d.to_json() for n, d in setup.space.items()},
         "run": dict(setup.run_kw),
         "trials": found["trials"],
@@ -780,7 +791,7 @@ def about(result: dict[str, Any]) -> str:
         f"(TPE, {result['sampler']['trials']} trials, sampler seed {result['sampler']['seed']}; seeds "
         f"{_seed_range(result['seeds'])} on {', '.join(result['profiles'])} x {', '.join(result['missions'])};"
         f" against {', '.join(result['against'])}).",
-        "Regret in units of the no-regret bound (excess / max(10 % of the best, 5 mm); <= 1: no regret):",
+        "Worst bound use ((mean - best other) / max(10 % of it, 5 mm); <= 1: no regret; < 0: the best):",
         f"  tuned cells, tuning seeds: {_worst_line(sets['tuned']['tuned'])}",
         f"    (the default {result['policy']}: {_worst_line(sets['tuned']['default'])})",
         *(f"Not done: {e}" for e in result["errors"]),
@@ -825,7 +836,8 @@ def side_by_side(result: dict[str, Any]) -> str:
     note = (
         "Regret: mean / best mean of any policy in the cell, RMSE / max error (bold: outside the no-regret bound, "
         f"{regret.NO_REGRET_RATIO:.2f}x or {1000 * regret.NO_REGRET_EXCESS_M:g} mm); bound use: the worse of the two "
-        "as excess / allowed excess (<= 1: no regret); best: the best policy of the cell for each metric."
+        "as (mean - best other mean) / allowed excess (<= 1: no regret; < 0: better than every other); best: the "
+        "best policy of the cell for each metric."
     )
     return "\n".join([*lines, "", note]) + "\n"
 

@@ -91,10 +91,11 @@ def test_bound_use_is_the_no_regret_bound_as_a_number():
     for best in (0.01, 0.03, 0.05, 0.2, 1.0):
         for ratio in (1.0, 1.05, 1.1, 1.15, 1.3, 2.0, 3.0):
             r = {"ratio": ratio, "excess": round(best * (ratio - 1), 6), "best_mean": best}
-            u = bound_use(r)
+            u = bound_use(best * ratio, best)
             assert u >= 0 and (u <= 1.0 + 1e-3) == regret.no_regret(r), (best, ratio, u)
-    assert bound_use({"excess": 0.0, "best_mean": 0.1}) == 0.0
-    assert bound_use({"excess": 0.02, "best_mean": 0.1}) == pytest.approx(2.0)  # twice the 10 mm allowed
+    assert bound_use(0.1, 0.1) == 0.0
+    assert bound_use(0.12, 0.1) == pytest.approx(2.0)  # twice the 10 mm allowed
+    assert bound_use(0.09, 0.1) == pytest.approx(-1.0)  # the best, by the whole bound
 
 
 def _run(policy, seed, rmse, mx, profile="blackout", mission="circle"):
@@ -110,6 +111,11 @@ def test_the_objective_is_the_worst_cell_and_metric():
     s = score(runs, "cand", [("blackout", "circle"), ("nominal", "circle")])
     assert s["objective"] == pytest.approx(2.0) and s["worst"]["metric"] == "max_error_m"
     assert s["worst"]["profile"] == "blackout" and s["within"] == 3 and len(s["cells"]) == 4
+    assert s["worst"]["rival"] == "edge-only"
+    better = [dict(r, rmse_m=r["rmse_m"] * 0.9, max_error_m=r["max_error_m"] * 0.8) if r["policy"] == "cand" else r
+              for r in runs if r["profile"] == "nominal"]  # fmt: skip
+    s = score(better, "cand", [("nominal", "circle")])
+    assert s["objective"] < 0 and s["worst"]["ratio"] == 1.0 and s["within"] == 2  # the best: below 0
 
 
 @pytest.mark.parametrize(
