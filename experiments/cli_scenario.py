@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import signal
 import time
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -672,18 +673,22 @@ def tune_command(
     def on_trial(rec: dict[str, Any], best: dict[str, Any] | None) -> None:
         if best is not None:
             best_text[0] = f"{best['objective']:.3f} (trial {best['trial']})"
-        value = f"{rec['objective']:.3f}" if "objective" in rec else f"{rec['state']}: {rec.get('error')}"
+        value = f"{rec['objective']:.3f} (worst {rec['worst_bound_use']:.3f})" if "objective" in rec else ""
+        value = value or f"{rec['state']}: {rec.get('error')}"
         value += f" ({rec['state']}: infeasible)" if "objective" in rec and rec["state"] != "complete" else ""
         n = f"{rec['flown']}/{setup.trials}" if rec["flown"] is not None else "(refused, not flown)"
         display.note(f"trial {rec['trial']} {n if rec['trial'] else '(the default)'}: {value}; best {best_text[0]}")
 
     display.note(f"tune {policy}: {setup.trials} trials against {', '.join(setup.against)} on {setup.jobs} processes")
+    previous = signal.signal(signal.SIGTERM, _interrupt)  # SIGTERM stops the search as Ctrl-C does: nothing lost
     try:
         result = run_tune(setup, on_run=on_run, on_trial=on_trial)
     except TuneRunError as exc:
         display.done()
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(1) from None
+    finally:
+        signal.signal(signal.SIGTERM, previous)
     display.done()
     paths = write_outputs(result, out or Path("runs") / f"{time.strftime('%Y%m%d-%H%M%S')}-tune-{policy}")
     typer.echo(to_markdown(result))
@@ -691,3 +696,7 @@ def tune_command(
     for e in result["errors"]:
         typer.echo(f"error: {e}", err=True)
     raise typer.Exit(130 if result["interrupted"] else 1 if result["errors"] else 0)
+
+
+def _interrupt(signum: int, frame: object) -> None:
+    raise KeyboardInterrupt

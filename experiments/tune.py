@@ -12,9 +12,12 @@ the same seeds (the same wind, noise and link draws), so the comparison is paire
 mean is at most ``allowed = max(0.10 x best, 5 mm)``. A cell's *bound use* (:func:`bound_use`) is the candidate's
 mean minus the best mean of the others, over the allowed excess: 1 on the bound, 2 twice the allowed excess, 0 as
 good as the best other, negative better than all of them. The objective is the worst bound use over the tuned cells
-and both metrics: ``objective <= 1`` means no regret in every tuned cell, and below that the sampler keeps pushing
-the worst cell further inside the bound, past the others too (a plain worst ratio would stop at 1.00x, flat, once
-the candidate is the best everywhere; ``max(ratio - 1.10, excess - 0.005)`` would ask for both halves of an "or").
+and both metrics (``worst <= 1``: no regret in every tuned cell), plus ``TIE_BREAK`` x their mean: a cell where the
+candidate and another policy fly the same (the max error of a flight that never left the edge equals edge-only's)
+pins the worst at 0 whatever the options do elsewhere, and the mean then says which options are better in the other
+cells. Below 1 the sampler keeps pushing the worst cell further inside the bound, past the others too (a plain worst
+ratio would stop at 1.00x, flat, once the candidate is the best everywhere; ``max(ratio - 1.10, excess - 0.005)``
+would ask for both halves of an "or").
 A candidate whose options the switch refuses (``e_return > e_th``,
 say) is not flown and not counted against the trials; it, a candidate whose run fails and one that flaps in any
 tuning run (the issue: no flap in any seed of any cell; ``allow_flaps`` to score it anyway) are infeasible trials
@@ -67,6 +70,7 @@ if TYPE_CHECKING:
 SCALE = 4.0  # a default range: default / SCALE .. default x SCALE, on a log scale
 HOLDOUT_SEED0 = 1000  # fresh seeds: HOLDOUT_SEED0 + 1 .. (tuning seeds are 1..K, K <= MAX_SEEDS)
 MAX_SEEDS = 1000
+TIE_BREAK = 0.05  # the objective: the worst bound use + TIE_BREAK x the mean bound use over the cells
 MAX_REFUSED = 200  # candidates in a row the switch refuses before a tuning gives up (its --space is mostly invalid)
 SPACE_FIELDS = ("low", "high", "log", "choices")
 SPACE_TOP = ("policy", "search", "space")
@@ -525,8 +529,11 @@ def score(runs: list[dict[str, Any]], label: str, cells: list[tuple[str, str]]) 
             row.update(rival=rival, rival_mean=means[rival], bound_use=bound_use(r["mean"], means[rival]))
             out.append({**row, "no_regret": regret.no_regret(r)})
     worst = max(out, key=lambda c: c["bound_use"])
+    mean = sum(c["bound_use"] for c in out) / len(out)
     return {
-        "objective": worst["bound_use"],
+        "objective": round(worst["bound_use"] + TIE_BREAK * mean, 5),
+        "worst_bound_use": worst["bound_use"],
+        "mean_bound_use": round(mean, 4),
         "worst": worst,
         "within": sum(1 for c in out if c["no_regret"]),
         "cells": out,
@@ -752,8 +759,9 @@ def run_tune(
         "holdout_seeds": setup.fresh_seeds,
         "against": list(setup.against),
         "sampler": {"name": "optuna TPESampler", "seed": setup.sampler_seed, "trials": setup.trials},
-        "objective": "worst over the tuned cells and both metrics of (mean - best other mean) / max(0.10 x best other, "
-        "5 mm): <= 1 no regret, < 0 better than every other policy",
+        "objective": "the worst over the tuned cells and both metrics of the bound use, (mean - best other mean) / "
+        f"max(0.10 x best other, 5 mm) (<= 1: no regret; < 0: better than every other policy), + {TIE_BREAK:g} x "
+        "its mean over them",
         "space": {n: d.to_json() for n, d in setup.space.items()},
         "run": dict(setup.run_kw),
         "trials": found["trials"],
@@ -778,7 +786,10 @@ def _worst_line(s: dict[str, Any] | None) -> str:
     if s is None:
         return "-"
     n = len(s["cells"])
-    return f"{s['objective']:.2f} ({s['within']}/{n} within the bound; worst {_describe(s['worst'])})"
+    return (
+        f"{s['worst_bound_use']:.2f}, mean {s['mean_bound_use']:.2f} ({s['within']}/{n} within the bound; "
+        f"worst {_describe(s['worst'])})"
+    )
 
 
 def about(result: dict[str, Any]) -> str:
@@ -849,17 +860,17 @@ def _ratio(c: dict[str, Any]) -> str:
 
 def _trials_table(result: dict[str, Any]) -> str:
     names = list(next(iter(result["trials"]))["params"])
-    head = ["trial (flown)", "objective", "within", "flaps", "worst cell", *names]
+    head = ["trial (flown)", "objective", "worst", "mean", "within", "flaps", "worst cell", *names]
     lines = ["| " + " | ".join(head) + " |", "|" + "|".join("---" for _ in head) + "|"]
     for t in result["trials"]:
         mark = " (default)" if t["trial"] == 0 else f" ({t['flown']})" if t["flown"] else ""
         mark += " **best**" if t["trial"] == (result["best"] or {}).get("trial") else ""
         if "objective" in t:
             value = f"{t['objective']:.3f}" + ("" if t["state"] == "complete" else f" ({t['state']}: infeasible)")
-            row = [f"{t['trial']}{mark}", value, f"{t['within']}/{len(t['cells'])}"]
-            row += [str(t["flaps"]), _describe(t["worst"])]
+            row = [f"{t['trial']}{mark}", value, f"{t['worst_bound_use']:.3f}", f"{t['mean_bound_use']:.3f}"]
+            row += [f"{t['within']}/{len(t['cells'])}", str(t["flaps"]), _describe(t["worst"])]
         else:
-            row = [f"{t['trial']}{mark}", t["state"], "-", "-", str(t.get("error", "")).replace("|", "/")]
+            row = [f"{t['trial']}{mark}", t["state"], "-", "-", "-", "-", str(t.get("error", "")).replace("|", "/")]
         row += [_fmt(t["params"].get(n)) for n in names]
         lines.append("| " + " | ".join(row) + " |")
     return "\n".join(lines) + "\n"

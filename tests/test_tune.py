@@ -12,6 +12,7 @@ from experiments import regret
 from experiments.cli import app
 from experiments.tune import (
     HOLDOUT_SEED0,
+    TIE_BREAK,
     TuneError,
     bound_use,
     default_space,
@@ -109,13 +110,15 @@ def test_the_objective_is_the_worst_cell_and_metric():
         runs += [_run("edge-only", s, 0.10, 0.30), _run("cand", s, 0.10, 0.36)]  # max error 1.2x: 2x the bound
         runs += [_run("edge-only", s, 0.03, 0.05, "nominal"), _run("cand", s, 0.032, 0.05, "nominal")]  # +2 mm
     s = score(runs, "cand", [("blackout", "circle"), ("nominal", "circle")])
-    assert s["objective"] == pytest.approx(2.0) and s["worst"]["metric"] == "max_error_m"
+    assert s["worst_bound_use"] == pytest.approx(2.0) and s["worst"]["metric"] == "max_error_m"
+    assert s["mean_bound_use"] == pytest.approx((0 + 2.0 + 0.4 + 0) / 4)  # +2 mm of the 5 mm allowed: 0.4
+    assert s["objective"] == pytest.approx(2.0 + TIE_BREAK * 0.6)
     assert s["worst"]["profile"] == "blackout" and s["within"] == 3 and len(s["cells"]) == 4
     assert s["worst"]["rival"] == "edge-only"
     better = [dict(r, rmse_m=r["rmse_m"] * 0.9, max_error_m=r["max_error_m"] * 0.8) if r["policy"] == "cand" else r
               for r in runs if r["profile"] == "nominal"]  # fmt: skip
     s = score(better, "cand", [("nominal", "circle")])
-    assert s["objective"] < 0 and s["worst"]["ratio"] == 1.0 and s["within"] == 2  # the best: below 0
+    assert s["worst_bound_use"] < 0 and s["worst"]["ratio"] == 1.0 and s["within"] == 2  # the best: below 0
 
 
 @pytest.mark.parametrize(
@@ -336,3 +339,30 @@ def test_an_interrupted_search_keeps_its_trials_and_flies_no_check(tmp_path):
     assert [t["flown"] for t in result["trials"]] == [0, 1, 2] and result["best"] is not None
     assert result["sets"]["fresh"] is None and result["sets"]["holdout"] is None
     assert {c.seed for c in flyer.configs} == {1, 2}  # nothing flown on the fresh seeds
+
+
+async def test_sigterm_stops_a_tuning_and_keeps_its_trials(tmp_path):
+    """SIGTERM (as Ctrl-C) during the search: the trials so far are written, exit 130 (a real process and signal)."""
+    pytest.importorskip("casadi")
+    pytest.importorskip("optuna")
+    import asyncio
+    import signal
+    import sys
+    from pathlib import Path
+
+    out = tmp_path / "tune"
+    args = ["scenario", "tune", "--policy", "plan", "--profile", "blackout", "--seeds", "1", "--trials", "50"]
+    args += ["--duration", "8", "--against", "edge-only", "--jobs", "1", "--out", str(out)]
+    proc = await asyncio.create_subprocess_exec(
+        str(Path(sys.executable).with_name("uavedge")), *args, stderr=asyncio.subprocess.PIPE
+    )
+    try:
+        while b" 1/50: " not in (line := await asyncio.wait_for(proc.stderr.readline(), 120.0)):  # trial 1 flown
+            assert line, "the tuning ended before its first trial"
+    finally:
+        proc.send_signal(signal.SIGTERM)
+    rest = await asyncio.wait_for(proc.stderr.read(), 120.0)
+    assert await asyncio.wait_for(proc.wait(), 30.0) == 130, rest.decode()
+    result = json.loads((out / "tune.json").read_text())
+    assert result["interrupted"] and 2 <= len(result["trials"]) < 51
+    assert (out / "plan-tuned.toml").is_file() and "interrupted" in (out / "tune.md").read_text()
