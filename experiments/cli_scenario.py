@@ -679,7 +679,7 @@ def tune_command(
         n = f"{rec['flown']}/{setup.trials}" if rec["flown"] is not None else "(refused, not flown)"
         display.note(f"trial {rec['trial']} {n if rec['trial'] else '(the default)'}: {value}; best {best_text[0]}")
 
-    display.note(f"tune {policy}: {setup.trials} trials against {', '.join(setup.against)} on {setup.jobs} processes")
+    display.note(f"tune {policy}: {setup.trials} trials against {', '.join(setup.against)} with --jobs {setup.jobs}")
     previous = signal.signal(signal.SIGTERM, _interrupt)  # SIGTERM stops the search as Ctrl-C does: nothing lost
     try:
         result = run_tune(setup, on_run=on_run, on_trial=on_trial)

@@ -888,7 +888,7 @@ def to_markdown(result: dict[str, Any]) -> str:
         f"`{result['command']}`\n",
         f"Objective: {result['objective']}. {result['sampler']['trials']} TPE trials flown after the default "
         f"(trial 0), {refused} candidates refused by the switch's own checks (not flown, told to TPE as infeasible); "
-        f"{result['runs_flown']} runs in {result['wall_s']:.0f} s on {result['jobs']} processes.\n",
+        f"{result['runs_flown']} runs in {result['wall_s']:.0f} s with --jobs {result['jobs']}.\n",
         "```\n" + about(result) + "\n```\n",
         *(f"**Not done**: {e}\n" for e in result["errors"]),
         "## Search space and the best options\n",
