@@ -1,4 +1,5 @@
-"""``uavedge netem``: list, show, relay (userspace backend), apply (tc backend), import-trace (uccmisl, mahimahi)."""
+"""``uavedge netem``: list, show, relay (userspace backend), apply (tc backend: netem, or tbf where the kernel has no
+netem), import-trace (uccmisl, mahimahi)."""
 
 from __future__ import annotations
 
@@ -15,6 +16,7 @@ import typer
 
 from netem_profiles.profile import Profile, ProfileError, list_profiles, load_profile
 from netem_profiles.sources import MAX_SOURCES, SOURCE_IDLE_S
+from netem_profiles.tbf import ETH_HEADER_BYTES
 from uavedge import flags
 from uavedge.netaddr import hostport_flag
 
@@ -200,13 +202,32 @@ def apply_command(
     ),
     start_at: float | None = typer.Option(None, "--start-at", help="Unix time of the profile origin. Default: now."),
     tc: str = typer.Option("tc", "--tc", help="The tc binary."),
+    backend: str = typer.Option(
+        "netem",
+        "--backend",
+        help="netem: every parameter of each phase (needs sch_netem). tbf: only the rate and queue parts (rate, "
+        "limit in packets, packet overhead) as a token bucket with a packet FIFO, for kernels without netem; each "
+        "step says what it applied and what it could not (delay, loss, ... need netem or the relay). auto: netem if "
+        "the kernel accepts a netem qdisc on DEV, else tbf (the choice is printed).",
+    ),
+    netns: str | None = typer.Option(
+        None, "--netns", help="Run tc (`tc -n NETNS`) and make the bulk and KPI sockets in this network namespace."
+    ),
+    header_bytes: int = typer.Option(
+        ETH_HEADER_BYTES,
+        "--header-bytes",
+        help="tbf: bytes of each packet the qdisc sees that the profile's rate does not count (14: the Ethernet "
+        "header of an eth/veth device, so the rate is at IP level; 0 for a raw-IP device).",
+    ),
 ) -> None:
-    """Apply PROFILE with Linux tc netem: each phase as `tc qdisc replace dev IFACE root netem ...` (restating
-    every parameter) at its start, cleared at the end. Needs CAP_NET_ADMIN and the sch_netem module."""
-    from netem_profiles.tc import check_tc_link, dry_run_text, run_apply
+    """Apply PROFILE with Linux tc: by default netem, each phase as `tc qdisc replace dev IFACE root netem ...`
+    (restating every parameter) at its start, cleared at the end. Needs CAP_NET_ADMIN (and sch_netem for netem)."""
+    from netem_profiles.tc import BACKENDS, check_tc_link, dry_run_text, run_apply
 
     if link not in ("uplink", "downlink"):
         raise typer.BadParameter(f"expected uplink or downlink, got {link!r}", param_hint="--link")
+    flags.choice(backend, "--backend", BACKENDS)
+    flags.in_range(header_bytes, "--header-bytes", 0, 128, "bytes")
     prof = _profile(profile)
     try:
         check_tc_link(prof, link)
@@ -214,13 +235,16 @@ def apply_command(
         typer.echo(f"error: apply: {exc}", err=True)
         raise typer.Exit(2) from None
     if dry_run:
-        typer.echo(dry_run_text(prof, dev, link), nl=False)
+        typer.echo(dry_run_text(prof, dev, link, backend=backend, netns=netns, header_bytes=header_bytes), nl=False)
         return
     kpi_a = hostport_flag(kpi_to, "--kpi-to")
     bulk_a = hostport_flag(bulk_to, "--bulk-to")
     failures = _run_with_signals(
-        lambda stop: run_apply(prof, dev, link, tc=tc, start_at=start_at, kpi_to=kpi_a, bulk_to=bulk_a, stop_event=stop)
-    )
+        lambda stop: run_apply(
+            prof, dev, link, tc=tc, start_at=start_at, kpi_to=kpi_a, bulk_to=bulk_a, stop_event=stop,
+            backend=backend, netns=netns, header_bytes=header_bytes,
+        )
+    )  # fmt: skip
     raise typer.Exit(1 if failures else 0)
 
 
