@@ -1,5 +1,5 @@
 """``uavedge netem``: list, show, relay (userspace backend), apply (tc backend: netem, or tbf where the kernel has no
-netem), import-trace (uccmisl, mahimahi)."""
+netem), queuecheck (the kernel queue against the relay), import-trace (uccmisl, mahimahi)."""
 
 from __future__ import annotations
 
@@ -246,6 +246,58 @@ def apply_command(
         )
     )  # fmt: skip
     raise typer.Exit(1 if failures else 0)
+
+
+@app.command("queuecheck")
+def queuecheck_command(
+    profile: str = typer.Option("paper-latency", "--profile", help=PROFILE_HELP + " Its congestion phase is flown."),
+    congestion_s: float | None = typer.Option(
+        None, "--congestion-s", help="Fly the congestion phase this long (default: its own length, 20 s)."
+    ),
+    lead_s: float = typer.Option(2.0, "--lead-s", help="Idle link before the phase (the probes' base delay)."),
+    tail_s: float = typer.Option(3.0, "--tail-s", help="Idle link after the phase (the queue drains)."),
+    bulk_tick_ms: float = typer.Option(
+        10.0,
+        "--bulk-tick-ms",
+        help="The bulk sender's wake-up period: 10 (the tc sidecar's: a burst of 3-4 datagrams every 10 ms) or 1 "
+        "(one datagram about every 2.8 ms, as evenly as the relay's modelled bulk).",
+    ),
+    seed: int = typer.Option(1, "--seed", help="Seed of the relays' engines."),
+    out: Path | None = typer.Option(None, "--json", help="Write every figure, the tc events and the table here."),
+    prefix: str = typer.Option(
+        "uavedge-qc", "--prefix", help="The namespaces' names start with PREFIX- (removed at the end, on error too)."
+    ),
+) -> None:
+    """Fly PROFILE's congestion (its bulk into its uplink rate, with state-sized probes in the same queue) through a
+    real kernel queue (tbf, two network namespaces joined by a veth pair) and, with the same datagrams at the same
+    times, through the userspace relay; print the queueing delay (median, p95) and drops of each with the relative
+    differences. Exit 1 if a comparable path is outside the bounds (delay 15 %, drops 20 %) or a flight is invalid,
+    2 if namespaces cannot be made here (needs root). Removes its namespaces on exit."""
+    from netem_profiles.netns import netns_problem
+    from netem_profiles.queuecheck import CheckConfig, check_profile, run_check
+    from uavedge import atomic
+
+    try:
+        cfg = CheckConfig(
+            profile, congestion_s, lead_s, tail_s, bulk_tick_s=bulk_tick_ms / 1e3, seed=seed, prefix=prefix
+        )
+        check_profile(cfg)
+    except (ValueError, ProfileError) as exc:
+        typer.echo(f"error: queuecheck: {exc}", err=True)
+        raise typer.Exit(2) from None
+    problem = netns_problem()
+    if problem is not None:
+        typer.echo(f"error: queuecheck: {problem}", err=True)
+        raise typer.Exit(2)
+    result = asyncio.run(run_check(cfg))
+    if out is not None:
+        atomic.write_json(out, result)
+    typer.echo(result["markdown"], nl=False)
+    for v, s in result["summaries"].items():
+        for p in s["problems"]:
+            typer.echo(f"invalid {v} flight: {p}", err=True)
+    typer.echo(json.dumps({"event": "queuecheck", "within": result["within"], "gating": result["gating"]}))
+    raise typer.Exit(0 if result["ok"] else 1)
 
 
 FORMATS = ("uccmisl", "mahimahi")

@@ -78,10 +78,15 @@ def netns_problem() -> str | None:
     return None
 
 
-def _name(prefix: str) -> str:
+def check_prefix(prefix: str) -> str:
+    """``prefix`` if it can start a namespace name (a ``ValueError`` naming it otherwise)."""
     if not prefix or len(prefix) > PREFIX_LEN or not all(c.isalnum() or c in "-_" for c in prefix):
-        raise ValueError(f"netns prefix: expected up to {PREFIX_LEN} letters, digits, '-' or '_', got {prefix!r}")
-    return f"{prefix}-{uuid.uuid4().hex[:8]}"
+        raise ValueError(f"prefix: expected up to {PREFIX_LEN} letters, digits, '-' or '_', got {prefix!r}")
+    return prefix
+
+
+def _name(prefix: str) -> str:
+    return f"{check_prefix(prefix)}-{uuid.uuid4().hex[:8]}"
 
 
 def delete_netns(name: str) -> None:
