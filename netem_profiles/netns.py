@@ -28,6 +28,7 @@ from dataclasses import dataclass
 
 CLONE_NEWNET = 0x40000000
 NETNS_DIR = "/run/netns"
+THREAD_NETNS = "/proc/thread-self/ns/net"
 UAV_DEV, EDGE_DEV = "uav0", "edge0"
 UAV_ADDR, EDGE_ADDR = "10.77.0.1", "10.77.0.2"
 PREFIX_LEN = 30
@@ -175,7 +176,7 @@ def inside(name: str | None) -> Iterator[None]:
     path = os.path.join(NETNS_DIR, name)
     if not os.path.exists(path):
         raise NetnsError(f"no network namespace {name!r} ({path} does not exist)")
-    home = os.open("/proc/thread-self/ns/net", os.O_RDONLY)  # this thread's namespace, to come back to
+    home = os.open(THREAD_NETNS, os.O_RDONLY)  # this thread's namespace, to come back to
     target = os.open(path, os.O_RDONLY)
     try:
         _setns(target)
