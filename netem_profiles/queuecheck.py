@@ -1,17 +1,21 @@
 """The kernel queue as the relay's referee: ``paper-latency``'s congestion through tbf and through the relay.
 
 The congestion of the paper's latency experiment is the UAV's own bulk uplink traffic at twice the uplink's rate
-(``uplink_bulk_kbit = 4000`` into ``rate 2mbit limit 250``) with the UAV's state datagrams in the same queue. It is
-flown three times, with the same traffic generator each time:
+(``uplink_bulk_kbit = 4000`` into ``rate 2mbit limit 250``) with the UAV's state datagrams in the same queue. One
+flight (:func:`fly`) sends it into every path at once: each datagram, as it is sent, goes to each path's socket back
+to back, so every queue gets the same arrivals and the same machine load at the same moment:
 
-* ``kernel``: two network namespaces joined by a veth pair (:func:`netem_profiles.netns.veth_pair`), the profile's
-  uplink applied on the UAV end by the tbf backend's timeline runner (:func:`netem_profiles.tc.run_apply`, backend
-  ``tbf``: token bucket + ``pfifo limit 250``); the real bulk (:func:`netem_profiles.tc.send_bulk`, the tc sidecar's
-  :class:`~netem_profiles.tc.BulkPacer`) and a probe stream standing in for the states, both on one UDP socket.
-* ``relay``: the same sender, through the userspace relay (:func:`netem_profiles.relay.run_relay`, netem's
-  semantics in :class:`~netem_profiles.engine.ImpairmentEngine`) in a namespace of its own, the bulk really sent
-  through it (so the relay's profile has no modelled bulk): the same arrivals into a different queue.
-* ``relay-modelled``: the relay as the scenario runner and the lab use it: only the probes are sent, the bulk is
+* ``kernel``: two network namespaces joined by a veth pair (:func:`netem_profiles.netns.veth_pair`), the phase's queue
+  applied on the UAV end by the tbf backend's timeline runner (:func:`netem_profiles.tc.run_apply`, backend ``tbf``:
+  a token bucket over ``pfifo limit 250``); the real bulk (:func:`netem_profiles.tc.send_bulk`, the tc sidecar's
+  sender and its :class:`~netem_profiles.tc.BulkPacer`) and a probe stream standing in for the states (one probe the
+  size of a state datagram every control period), both from one UDP socket.
+* ``engine``: the relay's semantics (:class:`~netem_profiles.link.ProfileLink` over
+  :class:`~netem_profiles.engine.ImpairmentEngine`) fed, in virtual time, exactly the arrivals the kernel's queue
+  had (a UDP send on a veth is enqueued in the qdisc by the send call itself): the queue model alone.
+* ``relay``: the real userspace relay (:func:`netem_profiles.relay.run_relay`) on the loopback of a third namespace,
+  the bulk really sent through it (so its profile has no modelled bulk): the model and its real-time shell.
+* ``relay-modelled``: the relay as the scenario runner and the lab use it: only the probes go through it, the bulk is
   the engine's modelled constant-bit-rate source.
 
 What is compared (over the probes sent during the phase): the median and p95 *queueing delay* (one-way delay less
@@ -26,14 +30,17 @@ Making the comparison fair (what differs between tbf and netem's rate queue, and
 * **The same bytes are charged**: the relay sees UDP payloads and charges their length (its modelled bulk packets are
   1400 bytes); the kernel's qdisc sees Ethernet frames (payload + 42). The kernel queue is given ``stab overhead
   -42`` (:data:`RELAY_HEADER_BYTES`), and the bulk datagrams carry 1400-byte payloads, paced as 1400-byte packets:
-  every packet costs the same bytes of the 2 Mbit/s in all three flights.
+  every packet costs the same bytes of the 2 Mbit/s on every path.
 * **No bucket beyond two frames**: tbf's burst lets the first ~3 kB of the phase through at once; netem's queue
   serialises every packet. That is ~12 ms of the rate once, at the onset.
-* **The same arrivals** (``relay`` against ``kernel``): which states find a place in a full queue depends on how the
-  bulk arrives (a state finds one only if a departure happened since the last bulk arrival). The paced sender sends
-  every 10 ms a burst of 3-4 datagrams; the modelled source spaces them evenly (2.8 ms), which takes the freed place
-  sooner. So the bounds are asserted for ``relay``; ``relay-modelled`` is reported beside it (its delays are the same
-  queue; its probe drops differ by the arrival process, which is what the difference shows).
+* **The same arrivals**: which states find a place in a full queue depends on how the bulk arrives (a state finds
+  one only if a departure freed a place since the last bulk arrival). The tc sidecar's sender sends a burst of 3-4
+  datagrams every 10 ms; the modelled source spaces them evenly (one every 2.8 ms), which takes a freed place
+  sooner, so it drops about three times as many states. The bounds therefore hold the paths whose arrivals are the
+  kernel's (:func:`gating`): ``engine`` and ``relay`` always, ``relay-modelled`` when the bulk is sent as evenly as
+  it models (``bulk_tick_s`` at most the bulk's packet interval; ``--bulk-tick-ms 1``).
+* **Timing of the phase**: the runner applies the tbf a tc process after the phase starts (~20-40 ms), the engine at
+  the phase's exact time; the probes of the first ~40 ms of the ramp see the queue that much later.
 * **The end of the phase**: netem keeps its backlog at the old rate and lets later packets overtake it, tbf drains
   its backlog first (FIFO); only probes sent during the phase are compared, and their fate is the same in both.
 
@@ -60,7 +67,7 @@ from netem_profiles.netns import check_prefix, inside, namespace, veth_pair
 from netem_profiles.profile import PhaseState, Profile, Segment, load_profile
 from netem_profiles.spec import NetemSpec
 from netem_profiles.tbf import ETH_HEADER_BYTES, split_spec
-from netem_profiles.tc import BULK_PACKET_BYTES, BULK_TICK_S, BulkCounts, bulk_socket, run_apply, send_bulk
+from netem_profiles.tc import BULK_PACKET_BYTES, BULK_TICK_S, BulkCounts, bulk_socket, loop_origin, run_apply, send_bulk
 from uavedge.params import MPC_DT_S
 
 RELAY_HEADER_BYTES = ETH_HEADER_BYTES + 20 + 8  # Ethernet + IPv4 + UDP: what the relay does not see of a datagram
@@ -69,7 +76,7 @@ BULK_PAYLOAD = BULK_TAG + bytes(BULK_PACKET_BYTES - 1)  # charged 1400 bytes in 
 DELAY_BOUND = 0.15
 DROP_BOUND = 0.20
 PATHS = ("kernel", "engine", "relay", "relay-modelled")
-START_MARGIN_S = 0.5  # the profile's origin is this far after the flight's sockets are ready
+START_MARGIN_S = 1.0  # the profile's origin is this far after the kernel's sockets are ready (the relays start)
 RCVBUF_BYTES = 8 * 1024 * 1024
 SO_RCVBUFFORCE = getattr(socket, "SO_RCVBUFFORCE", 33)
 LOOPBACK = "127.0.0.1"
@@ -409,7 +416,6 @@ async def fly(cfg: CheckConfig) -> dict[str, Flight]:
     flights = {v: Flight(v, phase) for v in PATHS}
     for f in flights.values():
         f.sent = flights["kernel"].sent
-    loop = asyncio.get_running_loop()
     log: list[tuple[float, int, int]] = []
     refused = [0, 0, 0]
     events: list[dict[str, Any]] = []
@@ -420,8 +426,8 @@ async def fly(cfg: CheckConfig) -> dict[str, Flight]:
         paths.tx.append(bulk_socket(paths.rx[0].getsockname()[:2], pair.uav_ns))
         transports = []
         stop = asyncio.Event()
-        origin = time.time() + START_MARGIN_S + 0.5
-        origin_loop = loop.time() + (origin - time.time())
+        origin = time.time() + START_MARGIN_S
+        origin_loop = loop_origin(origin)
         try:
             async with asyncio.TaskGroup() as tg:
                 await _open_relays(cfg, paths, origin, stop, tg)

@@ -23,6 +23,10 @@ could not) and ``auto`` (netem if the kernel accepts a netem qdisc on the device
 kernel's answer are printed). With ``netns`` every tc command runs in that network namespace (``tc -n NAME``) and
 the runner's sockets (bulk, KPI feed) are made in it.
 
+Time: the profile's origin is ``--start-at`` (unix time, shared by the compose services) or the launch; the runner maps
+it once onto its event loop's monotonic clock (:func:`loop_origin`, as the relay does), so the steps, the bulk phases
+and the KPI feed keep their times however the wall clock is stepped or slewed during the run.
+
 The bulk sender's socket can hold a full kernel queue (:data:`BULK_SNDBUF_BYTES`; with the default 208 KiB send
 buffer a 1400-byte datagram queued in a qdisc is charged ~2.3 KiB, so the socket, not the qdisc, would stop the
 sender at ~90 queued packets, and a buffering sender would carry the congestion on after the phase). It never
@@ -239,9 +243,20 @@ async def _run_cmd(step: TcStep) -> dict[str, Any]:
     return res
 
 
+def loop_origin(origin: float) -> float:
+    """The event loop's clock at the profile's origin (``origin``: unix time), fixed once, as the relay does: every
+    wait and every phase decision is then on the loop's monotonic clock, so a step or a slew of the wall clock during
+    the run does not move the phases (this host's wall clock has been seen slewing 5 % against the monotonic one)."""
+    return asyncio.get_running_loop().time() - (time.time() - origin)
+
+
+def _now() -> float:
+    return asyncio.get_running_loop().time()
+
+
 async def _wait_until(origin: float, t: float, stop: asyncio.Event) -> bool:
-    """Wait for mission time ``t``; False if stopped first."""
-    delay = origin + t - time.time()
+    """Wait for loop time ``origin + t``; False if stopped first."""
+    delay = origin + t - _now()
     if delay <= 0:
         return not stop.is_set()
     try:
@@ -309,12 +324,13 @@ async def send_bulk(
 ) -> BulkCounts:
     """Send the profile's ``uplink_bulk_kbit`` on ``sock`` (non-blocking, connected) until ``stop``: ``payload``
     datagrams paced by :class:`BulkPacer` as ``packet_bytes`` each (by default 1400 on the wire: 1372 + IPv4 + UDP),
-    never buffered; the sender wakes every ``tick_s``."""
+    never buffered; the sender wakes every ``tick_s``. ``origin``: the profile's origin, unix time."""
     loop = asyncio.get_running_loop()
+    start = loop_origin(origin)
     pacer = BulkPacer(packet_bytes=packet_bytes)
     c = counts if counts is not None else BulkCounts()
     while not stop.is_set():
-        kbit = profile.at(time.time() - origin).uplink_bulk_kbit
+        kbit = profile.at(loop.time() - start).uplink_bulk_kbit
         for _ in range(pacer.due(kbit, loop.time())):
             try:
                 sock.send(payload)
@@ -323,7 +339,7 @@ async def send_bulk(
             except OSError:
                 c.errors += 1
         c.sent, c.skipped = pacer.sent, pacer.skipped
-        if not await _wait_until(time.time(), tick_s if kbit > 0 else 0.05, stop):
+        if not await _wait_until(loop.time(), tick_s if kbit > 0 else 0.05, stop):
             break
     return c
 
@@ -331,6 +347,7 @@ async def send_bulk(
 async def _kpi(
     profile: Profile, origin: float, addr: tuple[str, int], stop: asyncio.Event, netns: str | None = None
 ) -> None:
+    """The profile's SINR on the modem KPI feed every FEED_PERIOD_S (``origin``: profile time 0 on the loop)."""
     loop = asyncio.get_running_loop()
     sock = udp_socket(_family(addr), netns)
     sock.setblocking(False)
@@ -339,8 +356,8 @@ async def _kpi(
     try:
         while True:
             with contextlib.suppress(OSError):
-                tr.sendto(encode(profile.at(time.time() - origin).sinr_db, time.time(), "netem-apply"))
-            if not await _wait_until(time.time(), FEED_PERIOD_S, stop):
+                tr.sendto(encode(profile.at(loop.time() - origin).sinr_db, time.time(), "netem-apply"))
+            if not await _wait_until(loop.time(), FEED_PERIOD_S, stop):
                 return
     finally:
         tr.close()
@@ -349,7 +366,7 @@ async def _kpi(
 async def _bulk(
     profile: Profile, origin: float, sock: socket.socket, stop: asyncio.Event, emit: Callable[[Event], None]
 ) -> None:
-    """Really send the UAV's bulk uplink traffic (uplink_bulk_kbit) to a discard target."""
+    """Really send the UAV's bulk uplink traffic (uplink_bulk_kbit) to a discard target (``origin``: unix time)."""
     counts = BulkCounts()
     try:
         await send_bulk(profile, origin, sock, stop, counts=counts)
@@ -389,14 +406,14 @@ def _queue(stdout: str) -> dict[str, Any] | None:
 async def _drain(step: TcStep, stop: asyncio.Event) -> Event:
     """Wait (at most ``step.drain_s``) until the qdisc's queue is empty: the root's counters when the wait began
     (``queue_before``) and when it ended (``qdisc``)."""
-    deadline = time.time() + step.drain_s
+    deadline = _now() + step.drain_s
     first = last = None
     while True:
         last = _queue((await _run_argv(step.query))["stdout"])
         first = first or last
-        if last is None or not last.get("qlen") or time.time() >= deadline:
+        if last is None or not last.get("qlen") or _now() >= deadline:
             break
-        if not await _wait_until(time.time(), DRAIN_POLL_S, stop):
+        if not await _wait_until(_now(), DRAIN_POLL_S, stop):
             break
     return {"drained": last is None or not last.get("qlen"), "queue_before": first, "qdisc": last}
 
@@ -415,7 +432,7 @@ async def _timeline(steps: list[TcStep], origin: float, stop: asyncio.Event, emi
             res = await _run_cmd(step)
             failures += 0 if res["rc"] == 0 or step.may_fail else 1
             event.update(rc=res["rc"], stderr=res["stderr"])
-        event["t"] = round(time.time() - origin, 3)
+        event["t"] = round(_now() - origin, 3)
         emit(event)
     return failures
 
@@ -449,7 +466,8 @@ async def run_apply(
             on_event(event)
 
     stop = stop_event or asyncio.Event()
-    origin = float(start_at) if start_at is not None else time.time()
+    unix = float(start_at) if start_at is not None else time.time()
+    origin = loop_origin(unix)  # profile time 0 on the loop's clock
     if backend == "auto":
         backend, why = await choose_backend(dev, tc, netns)
         emit({"event": "backend", "backend": backend, "reason": why})
@@ -459,7 +477,7 @@ async def run_apply(
         if kpi_to is not None:
             tg.create_task(_kpi(profile, origin, kpi_to, stop, netns))
         if bulk_to is not None and link == "uplink":
-            tg.create_task(_bulk(profile, origin, bulk_socket(bulk_to, netns), stop, emit))
+            tg.create_task(_bulk(profile, unix, bulk_socket(bulk_to, netns), stop, emit))
         try:
             failures = await _timeline(steps, origin, stop, emit)
         finally:
