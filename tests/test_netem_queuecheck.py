@@ -191,10 +191,13 @@ def assert_within(result: dict, variant: str) -> None:
 
 @pytest.mark.root
 def test_paper_latency_congestion_queues_alike_in_the_kernel_and_the_relay(prefix, tmp_path):
-    result = queuecheck(prefix, tmp_path)  # the whole 20 s phase, the tc sidecar's bulk sender (10 ms bursts)
+    # the phase's queue and bulk, the tc sidecar's bulk sender (10 ms bursts), twice the phase's 20 s: a state's fate in
+    # the full queue depends on where tbf's and netem's departure schedules happen to lie (5-25 % of the states differ,
+    # as often one way as the other), so the state-drop counts differ by sampling noise, ~8 % at 20 s, ~6 % at 40 s
+    result = queuecheck(prefix, tmp_path, "--congestion-s", "40", "--lead-s", "1.5", "--tail-s", "2")
     k = result["summaries"]["kernel"]
     # the kernel queue really filled: 250 places, ~1.3 s of queueing, thousands of bulk drops, some states dropped
-    assert 1.0 < k["median_s"] < 1.5 and k["queue_drops"] > 2000 and k["probe_drops"] > 0
+    assert 1.0 < k["median_s"] < 1.5 and k["queue_drops"] > 5000 and k["probe_drops"] > 0
     assert_within(result, "engine")  # the relay's engine given the kernel's own arrivals
     assert_within(result, "relay")  # the real relay, the same datagrams sent into it at the same times
     assert result["ok"] and result["gating"] == ["engine", "relay"]
