@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from uav_agent.plan import Plan, PlanTracker
+from uav_agent.plan import PathFollower, Plan, PlanTracker
 from uav_agent.switch import EDGE, ONBOARD, KpiView, PlanSwitch
 from uavedge.model import hover_state, integrate
 from uavedge.params import CRAZYFLIE
@@ -149,3 +149,36 @@ def test_a_long_outage_goes_onboard_before_the_plan_runs_out():
     assert on["reason"] in (Reason.PLAN_DEVIATION, Reason.PLAN_EXHAUSTED)
     t, err = r.column("t"), r.column("error_m")
     assert err[t > 6].max() <= 0.10
+
+
+def _plan(t0=0.0, n=40, climb=1.0):
+    rows = np.array([HOVER + [climb, 0.0, 0.02]] * n)
+    return Plan(t0, 0.05, rows, 1, x_start=hover_state((0.0, 0.0, 1.0)))
+
+
+def test_a_plan_predicts_in_steps_the_very_positions_it_gives_when_asked():
+    stepped, asked = _plan(), _plan()
+    steps = 0
+    while not stepped.predict(7):
+        steps += 1
+        times, _ = stepped.predicted()
+        assert len(times) == 1 + 7 * steps  # t0, then at most 7 more inputs per step
+    times, positions = stepped.predicted()
+    assert len(times) == 41 and times[0] == 0.0 and times[-1] == pytest.approx(2.0)
+    for t, p in zip(times, positions):
+        np.testing.assert_array_equal(p, asked.position_at(t))  # the same prediction, whoever asks first
+    assert stepped.predict(7) and len(stepped.predicted()[0]) == 41  # done: nothing more to integrate
+
+
+def test_the_path_follower_completes_one_plan_at_a_time_and_each_once():
+    follower = PathFollower(inputs_per_step=10)
+    first, second, third = _plan(), _plan(0.05), _plan(0.10)
+    assert follower.step(None) is None
+    assert [follower.step(first) for _ in range(3)] == [None] * 3
+    assert follower.step(second) is first  # the fourth step completes the first plan (40 inputs), newer or not
+    assert len(first.predicted()[0]) == 41 and len(second.predicted()[0]) == 1  # the newer one untouched so far
+    assert [follower.step(third) for _ in range(3)] == [None] * 3  # then the newest
+    assert follower.step(third) is third
+    assert follower.step(third) is None  # each plan once
+    with pytest.raises(ValueError, match="inputs_per_step"):
+        PathFollower(0)

@@ -95,6 +95,46 @@ class Plan:
         """|position - the prediction at t| (m)."""
         return float(np.linalg.norm(np.asarray(position, dtype=float)[:3] - self.position_at(t)))
 
+    def predict(self, inputs: int) -> bool:
+        """Extend the prediction through at most ``inputs`` more of the plan's inputs (one RK4 step each); True
+        once it covers the whole horizon. The positions are those :meth:`position_at` gives, whoever asks first."""
+        self._predict_to(self.t0 + self.dt * min(self._next + max(inputs, 0), len(self.inputs)))
+        return self._next >= len(self.inputs)
+
+    def predicted(self) -> tuple[list[float], list[Vec]]:
+        """The mission times and positions predicted so far, from the plan's start ``t0`` on."""
+        return self._times[1:], self._positions[1:]
+
+
+PATH_INPUTS_PER_TICK = 5  # RK4 steps a viewer's or a log's path costs the control loop per tick (~0.3 ms)
+
+
+class PathFollower:
+    """The plans' whole predicted paths, for a viewer or a log (sans-IO). Predicting a horizon of 40 inputs is a
+    few ms of Python, too much for one control tick; so each :meth:`step` extends one plan's prediction by at most
+    ``inputs_per_step`` inputs and returns that plan once its whole horizon is predicted, then takes the newest
+    plan. A path is thus at most horizon / ``inputs_per_step`` ticks old, and the control loop never pays for more
+    than ``inputs_per_step`` RK4 steps at once. The steps extend the plan's own prediction (:meth:`Plan.predict`),
+    which the agent then finds done."""
+
+    def __init__(self, inputs_per_step: int = PATH_INPUTS_PER_TICK) -> None:
+        if inputs_per_step < 1:
+            raise ValueError(f"inputs_per_step must be >= 1, got {inputs_per_step}")
+        self.inputs_per_step = inputs_per_step
+        self._current: Plan | None = None
+        self._last: Plan | None = None
+
+    def step(self, newest: Plan | None) -> Plan | None:
+        """One tick's share of the prediction; the plan whose path it completed (once per plan), else None."""
+        if self._current is None:
+            if newest is None or newest is self._last:
+                return None
+            self._current = newest
+        if not self._current.predict(self.inputs_per_step):
+            return None
+        self._last, self._current = self._current, None
+        return self._last
+
 
 class PlanTracker:
     """Keeps what a plan is built from: the states the agent sent (by sequence number) and the inputs it
