@@ -175,6 +175,12 @@ def run_command(
     edges: int = _EDGES,
     kill_edge: list[str] = _KILL_EDGE,
     policy_file: Path | None = _POLICY_FILE,
+    live: str | None = typer.Option(
+        None,
+        "--live",
+        help="Serve the flight live over Foxglove's WebSocket protocol on [HOST:]PORT (uav fly --live; real time "
+        "only). In Foxglove: Open connection -> Foxglove WebSocket -> ws://HOST:PORT.",
+    ),
 ) -> None:
     """Fly one scenario: edge serve, netem relay and uav fly as separate processes over loopback UDP (or, with
     --virtual, the same parts in virtual time).
@@ -187,11 +193,13 @@ def run_command(
     _check_common(mission, duration, [policy], fallback)
     flags.positive(start_delay, "--start-delay", allow_zero=True)
     n_edges, kills = _edges_flags(edges, kill_edge, virtual)
+    _check_live(live, virtual)
     cfg = _run_config(
         profile,
         virtual=virtual,
         policy=policy,
         policy_file=policy_file,
+        live=live,
         mission=mission,
         duration_s=duration,
         seed=seed,
@@ -214,6 +222,18 @@ def run_command(
     if summary.get("interrupted"):
         raise typer.Exit(130)
     raise typer.Exit(0 if summary.get("ok") else 1)
+
+
+def _check_live(live: str | None, virtual: bool) -> None:
+    """``scenario run --live``: real time only (the reason is VIRTUAL_REFUSES'), and a live view that can run."""
+    if live is None:
+        return
+    from experiments.config import VIRTUAL_REFUSES
+    from uav_agent.cli import live_flag
+
+    if virtual:
+        flags.fail("--live", f"not in virtual time: {VIRTUAL_REFUSES['live']}")
+    live_flag(live)
 
 
 def _split(args: list[str]) -> tuple[str, ...]:

@@ -43,6 +43,8 @@ VIRTUAL_REFUSES = {
     "kpi_port": "the lab feeds the SINR itself",
     "key_file": "the lab keys its own datagrams",
     "log_files": "the run folder's telemetry.csv is the log",
+    "mcap_profile": "the run folder's telemetry.csv is the log",
+    "live": "the lab flies faster than real time: watch a real-time run (scenario run --live) or open its log",
     "start_at": "the lab starts the mission",
     "config": "give the flags themselves",
 }
@@ -72,6 +74,7 @@ class RunConfig:
     python: str = field(default_factory=lambda: sys.executable)
     cli: tuple[str, ...] | None = None  # the command prefix; default ``python -m experiments.cli`` (tests fake it)
     agent_args: tuple[str, ...] = ()  # the extra `uav fly` flags it was built with (for the log)
+    live: str | None = None  # real time: `uav fly --live [HOST:]PORT`, the agent's live view (a placement)
     edge_args: tuple[str, ...] = ()  # the extra `edge serve` flags (for the log)
     profile_obj: Profile | None = field(default=None, repr=False, compare=False)
 

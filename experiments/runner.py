@@ -100,7 +100,17 @@ def uav_argv(cfg: RunConfig, edge: str, kpi_port: int, t0: float, log: Path, key
         str(log),
         "--start-at",
         f"{t0:.6f}",
+        *(["--live", cfg.live] if cfg.live is not None else []),
     ]
+
+
+def _live_url(live: str) -> str:
+    from uav_agent.cli import live_flag
+    from uav_agent.live import url
+
+    address = live_flag(live)
+    assert address is not None
+    return url(*address)
 
 
 def free_udp_port() -> int:
@@ -222,6 +232,8 @@ async def _fly(
         )
         await uav.start()
         display.note(f"relay on {relay_addr}, agent flying from T0 = {t0:.3f} (in {t0 - time.time():.1f} s)")
+        if cfg.live is not None:
+            display.note(f"live view: in Foxglove, Open connection -> Foxglove WebSocket -> {_live_url(cfg.live)}")
         await _supervise(children, stop_event, tracker, tel_path, display, t0 + duration + 30.0, errors)
     except ChildFailed as exc:
         errors.append(str(exc))

@@ -8,7 +8,7 @@ import dataclasses
 import json
 import sys
 import time
-from collections.abc import Collection, Sequence
+from collections.abc import Callable, Collection, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -30,6 +30,7 @@ from uavedge.runtime import run
 from uavedge.stats import setup_logging
 
 if TYPE_CHECKING:
+    from uav_agent.agent import AgentCore
     from uav_agent.client import TelemetrySink
     from uav_agent.config import AgentConfig
     from uav_agent.switch import PolicySpec
@@ -38,6 +39,8 @@ if TYPE_CHECKING:
     from uavedge.params import VehicleParams
 
 LOG_FORMATS = {"": "csv", ".csv": "csv", ".mcap": "mcap"}  # by suffix; '-' is CSV on stdout
+MCAP_PROFILES = ("json", "ros2")  # --mcap-profile: JSON with JSON schemas (Foxglove's), or ROS 2 messages in CDR
+LIVE_HOST = "127.0.0.1"  # --live PORT serves this host only; --live 0.0.0.0:PORT for a viewer elsewhere
 
 app = typer.Typer(
     no_args_is_help=True,
@@ -62,6 +65,33 @@ def _log_format(path: Path) -> str:
         if importlib.util.find_spec("mcap") is None:
             flags.fail("--log", f"{str(path)!r}: MCAP telemetry needs the mcap package: pip install 'uavedge[mcap]'")
     return fmt
+
+
+def _mcap_profile(profile: str, logs: list[Path]) -> str:
+    """``--mcap-profile``, checked against the ``--log`` files it applies to (every .mcap one)."""
+    import importlib.util
+
+    flags.choice(profile, "--mcap-profile", MCAP_PROFILES)
+    if profile == "ros2":
+        if not any(str(lp) != "-" and _log_format(lp) == "mcap" for lp in logs):
+            flags.fail("--mcap-profile", "ros2 applies to an MCAP log: give --log FILE.mcap")
+        if importlib.util.find_spec("mcap_ros2") is None:
+            flags.fail("--mcap-profile", "ROS 2 messages need mcap-ros2-support: pip install 'uavedge[ros2]'")
+    return profile
+
+
+def live_flag(value: str | None, flag: str = "--live") -> tuple[str, int] | None:
+    """``--live [HOST:]PORT`` (PORT alone: on 127.0.0.1), checked; the foxglove-sdk it needs must be installed."""
+    if value is None:
+        return None
+    from uav_agent.live import missing
+
+    text = value.strip()
+    address = flags.hostport_flag(text if ":" in text else f"{LIVE_HOST}:{text}", flag)
+    why = missing()
+    if why is not None:
+        flags.fail(flag, why)
+    return address
 
 
 def _signing_key(path: Path | None, flag: str) -> bytes | None:
@@ -275,6 +305,8 @@ class Shell:
     logs: list[Path]
     vehicle: VehicleSpec
     rebind_after: float
+    mcap_profile: str = "json"
+    live: tuple[str, int] | None = None  # --live: where the live view listens
 
 
 def fly_shell(p: dict[str, Any], cfg: AgentConfig) -> Shell:
@@ -309,6 +341,8 @@ def fly_shell(p: dict[str, Any], cfg: AgentConfig) -> Shell:
         logs=logs,
         vehicle=_vehicle_spec(p["vehicle"], p["autopilot"], p["hover_thrust"], p["signing_key"]),
         rebind_after=flags.positive(p["rebind_after"], "--rebind-after", allow_zero=True),
+        mcap_profile=_mcap_profile(p["mcap_profile"], logs),
+        live=live_flag(p["live"]),
     )
 
 
@@ -382,6 +416,20 @@ def fly(
         "--log",
         help="Telemetry, one row per control tick: FILE.csv (CSV), FILE.mcap (MCAP, Foxglove-ready channels) or "
         "'-' (CSV on stdout). May be given more than once; the suffix picks the format.",
+    ),
+    mcap_profile: str = typer.Option(
+        "json",
+        "--mcap-profile",
+        help="The messages of every .mcap --log: json (JSON with JSON schemas, Foxglove's; default) or ros2 (ROS 2 "
+        "messages in CDR with their definitions: geometry_msgs PoseStamped and TwistStamped, nav_msgs Path for the "
+        "plan, uavedge_msgs for mode and KPIs; for ros2 bag and rosbags).",
+    ),
+    live: str | None = typer.Option(
+        None,
+        "--live",
+        help="Serve the flight live over Foxglove's WebSocket protocol on [HOST:]PORT (PORT alone: 127.0.0.1; "
+        "0.0.0.0:PORT for a viewer elsewhere): the log's channels and a 3D scene. In Foxglove: Open connection -> "
+        "Foxglove WebSocket -> ws://HOST:PORT. Needs pip install 'uavedge[live]'. Off by default.",
     ),
     vehicle: str = typer.Option(
         "sim",
@@ -514,8 +562,9 @@ def fly(
     raise typer.Exit(_run(cfg, fly_shell(ctx.params, cfg)))
 
 
-def _open_logs(stack: contextlib.ExitStack, paths: list[Path]) -> list[TelemetrySink]:
-    """One sink per ``--log`` (opened now, closed, and an MCAP file finished, when ``stack`` closes)."""
+def _open_logs(stack: contextlib.ExitStack, paths: list[Path], profile: str = "json") -> list[TelemetrySink]:
+    """One sink per ``--log`` (opened now, closed, and an MCAP file finished, when ``stack`` closes); an MCAP file
+    in ``profile`` (``--mcap-profile``)."""
     from uav_agent.telemetry import CsvLog
 
     sinks: list[TelemetrySink] = []
@@ -524,13 +573,39 @@ def _open_logs(stack: contextlib.ExitStack, paths: list[Path]) -> list[Telemetry
             sinks.append(CsvLog(sys.stdout))
         elif _log_format(path) == "mcap":
             from uav_agent.mcap_log import McapLog
+            from uav_agent.ros2_log import Ros2McapLog
 
-            mcap = McapLog(stack.enter_context(open(path, "wb")))  # noqa: SIM115 - closed by the stack
+            stream = stack.enter_context(open(path, "wb"))  # noqa: SIM115 - closed by the stack
+            mcap = Ros2McapLog(stream) if profile == "ros2" else McapLog(stream)
             stack.callback(mcap.close)
             sinks.append(mcap)
         else:
             sinks.append(CsvLog(stack.enter_context(open(path, "w", newline=""))))  # noqa: SIM115
     return sinks
+
+
+def _open_live(stack: contextlib.ExitStack, cfg: AgentConfig, address: tuple[str, int]) -> TelemetrySink:
+    """The live view on ``address`` (``--live``), serving now, stopped when ``stack`` closes; announced as a
+    ``{"event": "live", "url": "ws://HOST:PORT"}`` line (the port it got, for ``--live 0``)."""
+    from uav_agent.live import LiveView
+
+    view = LiveView(*address, zones=cfg.mission.zones, name=f"uavedge {cfg.uav_id}")
+    stack.callback(view.close)
+    sys.stderr.write(json.dumps({"event": "live", "service": "uav", "url": view.url, "port": view.port}) + "\n")
+    sys.stderr.flush()
+    return view
+
+
+def _watch_plans(sinks: Sequence[TelemetrySink]) -> Callable[[AgentCore], None]:
+    """Once the core exists: the sinks that draw the edge's plan (``watch``) see its newest one."""
+
+    def on_core(core: AgentCore) -> None:
+        for sink in sinks:
+            watch = getattr(sink, "watch", None)
+            if watch is not None:
+                watch(lambda: core.plans.plan)
+
+    return on_core
 
 
 def _run(cfg: AgentConfig, shell: Shell) -> int:
@@ -543,10 +618,16 @@ def _run(cfg: AgentConfig, shell: Shell) -> int:
 
     with contextlib.ExitStack() as stack:
         try:
-            sinks = _open_logs(stack, shell.logs)
+            sinks = _open_logs(stack, shell.logs, shell.mcap_profile)
         except OSError as exc:
             typer.echo(f"error: --log: cannot open: {exc}", err=True)
             return 1
+        if shell.live is not None:
+            try:
+                sinks.append(_open_live(stack, cfg, shell.live))
+            except RuntimeError as exc:  # the SDK's "cannot listen"
+                typer.echo(f"error: --live {shell.live[0]}:{shell.live[1]}: cannot serve: {exc}", err=True)
+                return 1
         try:
             result = run(
                 run_agent(
@@ -560,6 +641,7 @@ def _run(cfg: AgentConfig, shell: Shell) -> int:
                     vehicle=shell.vehicle,
                     rebind_after=shell.rebind_after,
                     on_event=ready,
+                    on_core=_watch_plans(sinks),
                 )
             )
         except VehicleError as exc:

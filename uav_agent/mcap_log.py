@@ -111,14 +111,20 @@ TEXT_FIELDS = TEXT_COLUMNS
 INTEGER_FIELDS = ("k", "cmd_seq")
 
 
+POSE_STAMPED = "geometry_msgs/msg/PoseStamped"
+TWIST_STAMPED = "geometry_msgs/msg/TwistStamped"
+
+
 @dataclass(frozen=True)
 class ChannelSpec:
-    """One MCAP channel: its topic, schema, and the telemetry columns it carries (a pose: x, y, z)."""
+    """One MCAP channel: its topic, schema, and the telemetry columns it carries (a pose: x, y, z). ``ros2``: the
+    standard ROS 2 message it is in the ``ros2`` profile (:mod:`uav_agent.ros2_log`; '': a message of its own)."""
 
     topic: str
     schema_name: str
     columns: tuple[str, ...]
     pose: bool = False
+    ros2: str = ""
 
     def schema(self) -> dict[str, Any]:
         if self.pose:
@@ -152,14 +158,14 @@ class ChannelSpec:
 
 
 def _pose(topic: str, prefix: tuple[str, str, str]) -> ChannelSpec:
-    return ChannelSpec(topic, "foxglove.PoseInFrame", prefix, pose=True)
+    return ChannelSpec(topic, "foxglove.PoseInFrame", prefix, pose=True, ros2=POSE_STAMPED)
 
 
 CHANNELS: tuple[ChannelSpec, ...] = (
     _pose("/pose", ("px", "py", "pz")),
     _pose("/reference", ("ref_x", "ref_y", "ref_z")),
     _pose("/target", ("target_x", "target_y", "target_z")),
-    ChannelSpec("/velocity", "uavedge.Velocity", ("t", "vx", "vy", "vz")),
+    ChannelSpec("/velocity", "uavedge.Velocity", ("t", "vx", "vy", "vz"), ros2=TWIST_STAMPED),
     ChannelSpec("/input", "uavedge.Input", ("t", "thrust", "roll", "pitch")),
     ChannelSpec("/mode", "uavedge.Mode", ("t", "mode", "reason", "u_source", "verdict", "edge")),
     ChannelSpec(
