@@ -1,4 +1,4 @@
-"""``uavedge bench mpc|edge|lab|wire``: benchmarks that print their figures (and JSON with --json)."""
+"""``uavedge bench mpc|edge|lab|wire|live``: benchmarks that print their figures (and JSON with --json)."""
 
 from __future__ import annotations
 
@@ -165,3 +165,31 @@ def bench_wire_command(
     flags.in_range(rounds, "--rounds", 1, 1000)
     result = bench_wire(datagrams, rounds)
     typer.echo(json.dumps(result) if as_json else format_wire(result))
+
+
+@app.command("live")
+def bench_live_command(
+    seconds: float = typer.Option(10.0, "--seconds", help="Mission seconds of each flight."),
+    rounds: int = typer.Option(3, "--rounds", help="Rounds of the three flights (none, reader, stalled)."),
+    rate: float = typer.Option(50.0, "--rate", help="The agent's control (and sensor) rate, Hz."),
+    mission: str = typer.Option("circle", "--mission", help="The mission flown (a named one or a file)."),
+    as_json: bool = typer.Option(False, "--json", help="Print one JSON object instead of a table."),
+) -> None:
+    """What the live view costs the control loop: real `uav fly` flights against one real edge with no live view,
+    with a Foxglove client that reads everything and with one that never reads, interleaved in rounds; the p99
+    control tick jitter of each side by side (from the agents' logs), their CPU and memory."""
+    from uav_agent.cli import live_flag
+    from uavedge.mission_file import load_mission
+
+    flags.positive(seconds, "--seconds")
+    flags.in_range(rounds, "--rounds", 1, 100)
+    flags.in_range(rate, "--rate", 1, 500, "Hz")
+    try:
+        load_mission(mission)
+    except ValueError as exc:
+        flags.fail("--mission", str(exc))
+    live_flag("0", "--live")  # the SDK the flights need (a usage error naming what to install)
+    from experiments.bench_live import bench_live, format_live
+
+    result = bench_live(seconds, rounds, rate, mission)
+    typer.echo(json.dumps(result) if as_json else format_live(result))

@@ -158,6 +158,48 @@ def test_nothing_is_encoded_for_a_channel_nobody_watches():
         view.close()
 
 
+async def test_a_client_that_never_reads_gets_a_bounded_share_and_holds_nothing_up():
+    """A stalled client (a small receive buffer; the client library stops reading at one waiting frame): the
+    messages the server keeps for it are bounded (the socket's buffers, then the SDK's per-client backlog drops the
+    oldest), and closing the view does not wait for it (the SDK's own stop would, ~50 s)."""
+    from experiments.bench_live import _client, _drain
+
+    view = LiveView("127.0.0.1", 0, backlog=64)
+    ws, topics = await _client(view.port, stalled=True)
+    pose = {spec.topic: ch for spec, ch in view.channels}["/pose"]
+    await asyncio.wait_for(_subscribed(view, "/pose"), 10)
+    sent, size = 20000, 1000
+    for i in range(sent):  # 20 MB: more than any socket buffer holds (tcp_wmem's max is 4 MB by default)
+        pose.log(json.dumps({"i": i, "pad": "x" * size}).encode(), log_time=i)
+        if i % 500 == 0:
+            await asyncio.sleep(0)  # let the client's library take its one frame
+    closed = asyncio.get_running_loop().run_in_executor(None, view.close)
+    await asyncio.wait_for(closed, 10)  # returns (after at most CLOSE_WAIT_S), stalled client or not
+    got = await asyncio.wait_for(_drain(ws, topics), 60)
+    wmem = int(Path("/proc/sys/net/ipv4/tcp_wmem").read_text().split()[2])
+    rmem = int(Path("/proc/sys/net/ipv4/tcp_rmem").read_text().split()[2])
+    assert 0 < got["messages"] < sent
+    assert got["bytes"] <= wmem + rmem + 64 * (size + 100)  # the kernel's buffers and the backlog, no more
+
+
+def test_a_port_in_use_is_an_error_naming_live(tmp_path):
+    import socket
+
+    from experiments.cli import app
+    from uavedge.keys import write_key
+
+    key = tmp_path / "key"
+    write_key(key)
+    with socket.socket() as busy:
+        busy.bind(("127.0.0.1", 0))
+        busy.listen()
+        port = busy.getsockname()[1]
+        r = CliRunner().invoke(
+            app, ["uav", "fly", "--edge", "127.0.0.1:9", "--key-file", str(key), "--live", str(port)]
+        )
+    assert r.exit_code == 1 and f"--live 127.0.0.1:{port}" in r.output and "in use" in r.output
+
+
 def test_the_live_flags_are_checked(tmp_path):
     from experiments.cli import app
     from uav_agent.cli import live_flag

@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import json
 import logging
+import threading
 from collections import deque
 from collections.abc import Callable, Mapping, Sequence
 from typing import TYPE_CHECKING, Any
@@ -51,6 +52,7 @@ REFERENCE_COLOR: RGBA = (0.20, 0.80, 0.30, 0.9)
 ZONE_COLOR: RGBA = (0.90, 0.15, 0.15, 0.30)
 VEHICLE_SIZE_M = 0.12
 ZONE_HEIGHT_M = 3.0
+CLOSE_WAIT_S = 1.0  # at most this long for the server to stop (see LiveView.close)
 
 
 def missing() -> str | None:
@@ -191,7 +193,7 @@ def _entity(name: str, ns: int, **primitives: Any) -> SceneEntity:
 class LiveView:
     """A telemetry sink (the shell writes it every row, as the CSV and MCAP logs) that serves the flight over
     Foxglove's WebSocket protocol on ``host:port`` (port 0: any free port, see :attr:`port`). Starts the server at
-    once (an ``OSError``-like ``RuntimeError`` if it cannot listen); :meth:`close` stops it. :meth:`watch` gives it
+    once (a ``RuntimeError`` naming the cause if it cannot listen); :meth:`close` stops it. :meth:`watch` gives it
     the agent's newest plan, for the scene's predicted path."""
 
     def __init__(
@@ -264,9 +266,14 @@ class LiveView:
         """Nothing to flush: every message is the SDK's as soon as it is written."""
 
     def close(self) -> None:
+        """Stop the server, waiting at most :data:`CLOSE_WAIT_S`: the SDK's stop waits for every client's writer,
+        and a client that stopped reading holds one for tens of seconds (measured: ~50 s once its socket's buffer
+        is full); the process's exit closes that connection instead."""
         if not self._closed:
             self._closed = True
-            self.server.stop()
+            stopper = threading.Thread(target=self.server.stop, name="live-view-stop", daemon=True)
+            stopper.start()
+            stopper.join(CLOSE_WAIT_S)
 
 
 __all__ = ["BACKLOG_MESSAGES", "MODE_COLORS", "SCENE_HZ", "SCENE_TOPIC", "LiveView", "Scene", "missing", "url"]
