@@ -57,6 +57,7 @@ def tick_jitter(t: ArrayLike, period: float) -> dict[str, Any]:
         "jitter_ms_p99": round(float(np.percentile(err, 99)), 3),
         "jitter_ms_max": round(float(err.max()), 3),
         "late_ticks": int(np.sum(dt > 1.5 * period)),
+        "worst_at_s": round(float(ts[int(np.argmax(err)) + 1]), 3),  # the mission time of the worst tick
         "jitter_ms": err.tolist(),
     }
 
@@ -144,7 +145,7 @@ async def _flight(mode: str, edge: str, key: Path, folder: Path, n: int, opts: d
     argv += [repr(opts["rate"]), "--log", str(csv_path), "--start-at", f"{t0:.6f}"]
     argv += ["--live", "127.0.0.1:0"] if mode != "none" else []
     uav = await Child(f"uav-{mode}", argv, folder / f"uav-{mode}-{n}.log").start()
-    ws, reader, port = None, None, 0
+    ws, reader, port, subscribed = None, None, 0, None
     client: dict[str, Any] = {}
     rss: list[float] = []
     cpu: list[float] = []  # the agent's CPU seconds at each sample from the mission's start on
@@ -153,6 +154,7 @@ async def _flight(mode: str, edge: str, key: Path, folder: Path, n: int, opts: d
         if mode != "none":
             port = int((await uav.wait_event("live", 60))["port"])
             ws, topics = await _client(port, stalled=mode == "stalled")
+            subscribed = round(time.time() - t0, 3)  # < 0: before the mission's first tick
             if mode == "reader":  # the stalled client does not read
                 reader = asyncio.ensure_future(_drain(ws, topics))
         assert uav.proc is not None
@@ -179,6 +181,7 @@ async def _flight(mode: str, edge: str, key: Path, folder: Path, n: int, opts: d
     out.update(mode=mode, round=n, cpu_s=cpu_s, rss_mb_max=round(max(rss), 1) if rss else None)
     out.update(rows=stats.get("rows"), ticks_edge=stats.get("ticks_edge"), client=client)
     out.update(rss_mb_first=round(rss[0], 1) if rss else None, send_queue_kb_max=round(max(queued) / 1024, 1))
+    out.update(subscribed_at_s=subscribed)
     return out
 
 
@@ -200,7 +203,7 @@ async def _bench(seconds: float, rounds: int, rate: float, mission: str, folder:
         await edge.stop(10)
 
 
-def _pooled(runs: list[dict[str, Any]], period: float) -> dict[str, Any]:
+def _pooled(runs: list[dict[str, Any]]) -> dict[str, Any]:
     err = np.concatenate([np.asarray(r["jitter_ms"], dtype=float) for r in runs]) if runs else np.zeros(0)
     late = sum(r["late_ticks"] for r in runs)
     return {
@@ -210,6 +213,8 @@ def _pooled(runs: list[dict[str, Any]], period: float) -> dict[str, Any]:
         "jitter_ms_max": round(float(err.max()), 3) if len(err) else None,
         "jitter_ms_p99_by_round": [r.get("jitter_ms_p99") for r in runs],
         "late_ticks": late,
+        "worst_at_s": [r.get("worst_at_s") for r in runs],
+        "subscribed_at_s": [r.get("subscribed_at_s") for r in runs],
         "cpu_s": [r["cpu_s"] for r in runs],
         "rss_mb_max": max((r["rss_mb_max"] or 0.0) for r in runs) if runs else None,
         "rss_mb_growth": max((r["rss_mb_max"] or 0.0) - (r["rss_mb_first"] or 0.0) for r in runs) if runs else None,
@@ -226,8 +231,7 @@ def bench_live(seconds: float = 10.0, rounds: int = 3, rate: float = 50.0, missi
     load0 = os.getloadavg()
     with tempfile.TemporaryDirectory() as tmp:
         runs = run_loop(_bench(seconds, rounds, rate, mission, Path(tmp)))
-    period = 1.0 / rate
-    modes = {m: _pooled([r for r in runs if r["mode"] == m], period) for m in MODES}
+    modes = {m: _pooled([r for r in runs if r["mode"] == m]) for m in MODES}
     base = modes["none"]["jitter_ms_p99"]
     for m in ("reader", "stalled"):
         p99 = modes[m]["jitter_ms_p99"]

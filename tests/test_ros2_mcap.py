@@ -113,6 +113,21 @@ def test_read_mcap_gives_the_columns_of_the_csv_from_a_ros2_file(tmp_path):
     assert from_mcap["offset"][7] == pytest.approx(0.125)
 
 
+def test_report_draws_a_run_whose_log_is_a_ros2_mcap(tmp_path):
+    pytest.importorskip("matplotlib")
+    from experiments.report import PLOTS, report_run
+
+    run = tmp_path / "run"
+    run.mkdir()
+    with open(run / "telemetry.mcap", "wb") as fm:
+        log = Ros2McapLog(fm)
+        for r in agent_rows():
+            log.write(r)
+        log.close()
+    paths = report_run(run)
+    assert sorted(p.name for p in paths) == sorted(PLOTS) and all(p.stat().st_size > 1000 for p in paths)
+
+
 def test_a_ros2_file_cut_short_is_read_as_far_as_it_was_flushed(tmp_path):
     rows = agent_rows()
     buf = io.BytesIO()
