@@ -104,15 +104,6 @@ def uav_argv(cfg: RunConfig, edge: str, kpi_port: int, t0: float, log: Path, key
     ]
 
 
-def _live_url(live: str) -> str:
-    from uav_agent.cli import live_flag
-    from uav_agent.live import url
-
-    address = live_flag(live)
-    assert address is not None
-    return url(*address)
-
-
 def free_udp_port() -> int:
     """A UDP port on 127.0.0.1 that was free a moment ago."""
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
@@ -233,7 +224,9 @@ async def _fly(
         await uav.start()
         display.note(f"relay on {relay_addr}, agent flying from T0 = {t0:.3f} (in {t0 - time.time():.1f} s)")
         if cfg.live is not None:
-            display.note(f"live view: in Foxglove, Open connection -> Foxglove WebSocket -> {_live_url(cfg.live)}")
+            with contextlib.suppress(RuntimeError):  # an agent that cannot serve it exits: supervised below
+                live = await uav.wait_event("live", cfg.ready_timeout_s)
+                display.note(f"live view: in Foxglove, Open connection -> Foxglove WebSocket -> {live.get('url')}")
         await _supervise(children, stop_event, tracker, tel_path, display, t0 + duration + 30.0, errors)
     except ChildFailed as exc:
         errors.append(str(exc))
