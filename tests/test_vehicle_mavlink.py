@@ -9,6 +9,7 @@ import asyncio
 import contextlib
 import json
 import math
+import os
 import signal
 import subprocess
 import sys
@@ -375,6 +376,189 @@ def test_a_signing_key_must_have_32_bytes():
 
 
 # ------------------------------------------------------------------------------------------------
+# Measurement time: the autopilot's stamps on the agent's clock through TIMESYNC
+# ------------------------------------------------------------------------------------------------
+
+SKEW = 5000.0  # the agent's clock - the autopilot's simulation clock (its boot clock is that minus its boot time)
+
+
+def fly_skewed(ap, veh, t0, seconds, *, dt=0.01, up=0.0, down=0.0, on_state=None, tick=None):
+    """The autopilot's clock is t, the agent's t + SKEW. A datagram from the autopilot arrives ``up`` later, one
+    to it ``down`` later; replies go out at once (:meth:`SimAutopilot.outgoing`), as an autopilot answers from
+    its receive thread. ``on_state(arrival, measured_at)`` sees each state the agent reads; or ``tick(now)``
+    reads them (an agent core stepping at the agent's time ``now``)."""
+    to_agent: list[tuple[float, bytes]] = []
+    to_ap: list[tuple[float, bytes]] = []
+    t = t0
+    while t < t0 + seconds - 1e-9:
+        to_agent += [(t + up, d) for d in ap.step(t)]
+        to_ap += [(t + down, d) for d in veh.outgoing(t + SKEW)]
+        while due := [q for q in to_agent + to_ap if q[0] <= t + 1e-9]:
+            for item in due:
+                if item in to_ap:
+                    to_ap.remove(item)
+                    ap.receive(item[1], t)
+                    to_agent += [(t + up, r) for r in ap.outgoing()]
+                else:
+                    to_agent.remove(item)
+                    veh.receive(item[1], t + SKEW)
+                    to_ap += [(t + down, d) for d in veh.outgoing(t + SKEW)]
+        if tick is not None:
+            tick(t + SKEW)
+        elif veh.odometry(t + SKEW) is not None and on_state is not None:
+            on_state(t + SKEW, veh.measured_at(t + SKEW))
+        t = round(t + dt, 9)
+
+
+def test_odometry_is_stamped_on_arrival_until_timesync_converges_then_with_the_autopilots_time():
+    cfg = AgentConfig(mission=Hover(), seed=1)
+    ap = build(1000.0, cfg=cfg, latency=0.04)
+    veh = MavlinkVehicle(1000.0 + SKEW, x0=hover_state(Hover().point))
+    seen: list[tuple[float, float]] = []
+    said: list[str] = []
+    fly_skewed(ap, veh, 1000.0, 3.0, on_state=lambda a, m: (seen.append((a, m)), said.append(veh.time_source)))
+    n_arrival = veh.stats["odometry_arrival_stamped"]
+    before, after = seen[:n_arrival], seen[n_arrival:]  # the first states, until TIMESYNC converged
+    assert before and all(m == a for a, m in before)  # arrival time: the latency is missing, and it says so
+    assert "the arrival time" in said[0] and "of 5 exchanges answered" in said[0]
+    assert len(after) > 100 and veh.stats["odometry_autopilot_stamped"] == len(after)
+    for a, m in after:
+        assert a - m == pytest.approx(0.04, abs=1.5e-6)  # the autopilot's 40 ms lag, to the microsecond stamp
+        phase = (m - SKEW - 1000.0) / ap.vehicle.sensor_period  # on the autopilot's sampling grid
+        assert phase == pytest.approx(round(phase), abs=1e-4)
+    assert "autopilot's stamp" in veh.time_source and veh.stats["timesync_unmatched"] == 0
+    assert veh.stats["timesync_rx"] >= 5 and ap.stats["timesync_replies_tx"] == veh.stats["timesync_rx"]
+    assert veh.stats["odometry_time_clamped"] == veh.stats["odometry_time_implausible"] == 0
+
+
+def _loop_ages(latency: float) -> list[float]:
+    """The agent core flying a MAVLink autopilot whose odometry lags ``latency`` (virtual time), against a
+    hand-driven edge that answers each state 10 ms later: the loop age of each command after TIMESYNC converged."""
+    from uav_agent.agent import AgentCore
+    from uavedge import wire
+
+    key = b"k" * 32
+    cfg = AgentConfig(mission=Hover(), seed=1, policy="resilient", pos_noise=0.0, vel_noise=0.0, att_noise=0.0)
+    ap = build(1000.0, cfg=cfg, latency=latency)
+    veh = MavlinkVehicle(1000.0 + SKEW, x0=hover_state(Hover().point))
+    core = AgentCore(cfg, key, 1000.0 + SKEW, vehicle=veh)
+    opener, sealer = wire.Opener(key, wire.UAV_TO_EDGE), wire.Sealer(key, "edge")
+    replies: list[tuple[float, bytes]] = []
+    ages: list[float] = []
+    seq = [0]
+
+    def tick(now: float) -> None:
+        for item in [r for r in replies if r[0] <= now + 1e-9]:
+            replies.remove(item)
+            core.on_datagram(item[1], now)
+        out, row = core.step(now)
+        if row is not None and row["l_loop"] is not None and veh.stats["odometry_autopilot_stamped"] > 10:
+            ages.append(row["l_loop"])
+        for _, d in out:
+            msg = opener.open(d)
+            echo = {"echo": msg.epoch}
+            if msg.type == wire.HELLO:
+                welcome = sealer.seal(wire.WELCOME, {**echo, "rate_hz": 20.0}, now, uav_id=cfg.uav_id)
+                replies.append((now + 0.01, welcome))
+            elif msg.type == wire.STATE:
+                seq[0] += 1
+                body = {"u": list(cfg.vehicle.u_hover), "cmd_seq": seq[0], "t_gen": now, "state_seq": msg.seq,
+                        "t_capture": msg.body["t_capture"], **echo, "solve_ms": 1.0, "status": "ok"}  # fmt: skip
+                replies.append((now + 0.01, sealer.seal(wire.COMMAND, body, now, uav_id=cfg.uav_id)))
+
+    fly_skewed(ap, veh, 1000.0, 3.0, tick=tick)
+    return ages
+
+
+def test_the_agents_loop_age_includes_the_autopilots_latency():
+    """The agent core stamps each state with its measurement time (the autopilot's, through TIMESYNC), so the
+    loop age of the commands that answer it rises by exactly the autopilot's latency (virtual time)."""
+    base, lagged = _loop_ages(0.0), _loop_ages(0.04)
+    assert len(base) > 50 and len(lagged) > 50
+    assert np.mean(base) == pytest.approx(0.01, abs=1e-5)  # the hand edge's 10 ms
+    assert np.mean(lagged) - np.mean(base) == pytest.approx(0.04, abs=1e-5)
+
+
+def test_timesync_error_is_within_half_the_best_round_trip():
+    """An asymmetric link (30 ms up from the autopilot, 10 ms down to it): the offset is off by half the
+    asymmetry at most, and the measurement time is never after the arrival."""
+    cfg = AgentConfig(mission=Hover(), seed=1)
+    ap = build(1000.0, cfg=cfg)
+    veh = MavlinkVehicle(1000.0 + SKEW, x0=hover_state(Hover().point))
+    ages: list[float] = []
+
+    def on_state(arrival: float, measured: float) -> None:
+        if veh.synced:
+            ages.append(arrival - measured)
+
+    fly_skewed(ap, veh, 1000.0, 3.0, up=0.03, down=0.01, on_state=on_state)
+    best = veh.sync.best()
+    assert best is not None and best.rtt == pytest.approx(0.04, abs=1e-6)
+    true_offset = -(SKEW + 1000.0)  # the autopilot's boot clock - the agent's clock
+    assert abs(best.offset - true_offset) <= best.rtt / 2 + 1e-6
+    assert ages and all(0.0 <= age <= 0.03 + 1e-6 for age in ages)  # the 30 ms uplink, less the sync's error
+    assert np.mean(ages) == pytest.approx(0.03 - 0.01, abs=1e-5)  # (30 - 10) / 2 ms of the asymmetry is unseen
+
+
+def test_timesync_replies_are_matched_and_the_autopilots_requests_answered():
+    ap, veh = pair()
+    exchange(ap, veh, 1000.0)  # the heartbeat: the autopilot is known, the first request goes out
+    assert veh.stats["timesync_tx"] == 1
+    # a reply to someone else's request (TIMESYNC is broadcast), and a repeat of ours: never used
+    veh.receive(_frame(mav2.MAVLink_timesync_message(10**9, 12345)), 1000.01)
+    assert veh.stats["timesync_unmatched"] == 1 and veh.sync.n_samples == 0
+    # the autopilot's own request: answered with the agent's clock, its ts1 echoed
+    veh.receive(_frame(mav2.MAVLink_timesync_message(0, 777)), 1000.02)
+    codec = MavlinkCodec(1, 1, Counter())
+    [reply] = [m for d in veh.outgoing(1000.02) for m in codec.decode(d) if m.get_type() == "TIMESYNC"]
+    assert reply.ts1 == 777 and reply.tc1 == pytest.approx(1000.02e9, abs=1e3)
+    assert veh.stats["timesync_requests_rx"] == 1
+
+
+def test_stamps_after_the_arrival_or_on_another_time_base_are_not_believed():
+    ap, veh = pair()
+    fly_skewed(ap, veh, 1000.0, 1.0, up=0.01, down=0.01)  # converged: the best round trip is 20 ms
+    assert veh.synced and veh.sync.best().rtt == pytest.approx(0.02, abs=1e-6)
+    cov = [math.nan] + [0.0] * 20
+    now = 1001.0 + SKEW
+
+    def odom(t_us):
+        return _frame(mav2.MAVLink_odometry_message(t_us, 1, 12, 0, 4, -1, (1, 0, 0, 0), 0, 0, 0, 0, 0, 0, cov, cov))
+
+    boot_us = round((1001.0 - ap.t0) * 1e6)
+    veh.receive(odom(boot_us + 5_000), now)  # 5 ms after the arrival: within the mapping's 10 ms error bound
+    assert veh.measured_at(now) == now and veh.stats["odometry_time_clamped"] == 1
+    veh.receive(odom(boot_us + 30_000), now + 0.01)  # 20 ms after it: beyond the bound
+    assert veh.measured_at(now + 0.01) == now + 0.01 and veh.stats["odometry_time_implausible"] == 1
+    veh.receive(odom(boot_us + 250_000), now + 0.3)  # 50 ms before its arrival: believed
+    assert veh.measured_at(now + 0.3) == pytest.approx(now + 0.25, abs=1e-5)
+    veh.receive(odom(boot_us + 260_000), now + 1.5)  # 1.24 s before: not a live estimate
+    assert veh.measured_at(now + 1.5) == now + 1.5 and veh.stats["odometry_time_implausible"] == 2
+    veh.receive(odom(int(1.7e15)), now + 1.52)  # a Unix-time stamp: not on the TIMESYNC clock
+    assert veh.measured_at(now + 1.52) == now + 1.52 and veh.stats["odometry_time_implausible"] == 3
+    assert veh.stats["odometry_autopilot_stamped"] > 0 and veh.stats["odometry_time_clamped"] == 1
+
+
+def test_the_sim_autopilot_lags_its_odometry_and_keeps_its_stamps():
+    cfg = AgentConfig(mission=Hover(), seed=1)
+    ap = build(1000.0, cfg=cfg, latency=0.05)
+    sent: list[tuple[float, int]] = []
+    codec = MavlinkCodec(255, 191, Counter())
+    t = 1000.0
+    while t < 1001.0:
+        for d in ap.step(t):
+            sent += [(t, m.time_usec) for m in codec.decode(d) if m.get_type() == "ODOMETRY"]
+        due = ap.next_due()
+        t = round(min(t + 0.013, due if due is not None and due > t else math.inf), 9)  # off the sensor's grid
+    assert len(sent) >= 45
+    for t_sent, us in sent:
+        assert t_sent - (1000.0 + us * 1e-6) == pytest.approx(0.05, abs=1e-6)
+    assert ap.stats["odometry_lag_us"] / ap.stats["odometry_tx"] == pytest.approx(50_000, abs=1)
+    with pytest.raises(ValueError, match="latency"):
+        build(1000.0, cfg=cfg, latency=-0.01)
+
+
+# ------------------------------------------------------------------------------------------------
 # Specs and flags
 # ------------------------------------------------------------------------------------------------
 
@@ -421,6 +605,8 @@ def test_cli_refuses_bad_vehicle_flags(tmp_path):
         (["--mavlink", "udpout:127.0.0.1:1", "--autopilot", "auto"], "--autopilot"),
         (["--mavlink", "udpout:127.0.0.1:1", "--odometry", "gps"], "--odometry"),
         (["--mavlink", "udpout:127.0.0.1:1", "--rate", "0"], "--rate"),
+        (["--mavlink", "udpout:127.0.0.1:1", "--latency-ms", "-1"], "--latency-ms"),
+        (["--mavlink", "udpout:127.0.0.1:1", "--latency-ms", "5000"], "--latency-ms"),
     ):
         r = runner.invoke(app, ["uav", "sim-autopilot", *args])
         assert r.exit_code == 2 and flag in r.output, (args, r.output)
@@ -625,3 +811,71 @@ async def test_a_nominal_flight_through_mavlink_meets_the_simulator_targets(tmp_
         f"\nMAVLink flight: RMSE {stats['rmse_m']:.4f} m, max {stats['max_error_m']:.4f} m, "
         f"{stats['setpoints_tx']} setpoints sent, {ap_stats['setpoints_rx']} received"
     )
+
+
+SETTLED_S = 2.0  # mission seconds before the loop age is read
+
+
+@pytest.mark.slow
+async def test_sim_autopilot_latency_shows_in_the_agents_loop_age(tmp_path):
+    """`uav sim-autopilot --latency-ms 40` against `--latency-ms 0`, flown side by side against one real edge
+    (same load for both): the agent's loop age (telemetry l_loop) rises by 40 ms +- 5 ms, because the agent
+    stamps each state with the autopilot's measurement time, mapped through TIMESYNC.
+
+    The autopilots send at 47 Hz, the agents tick at 50 Hz and the edge at 20 Hz: the rates are incommensurate
+    (as a real autopilot's crystal and the companion's clock are), so the phase of an odometry's arrival against
+    the agent's tick, and of a state against the edge's tick, sweeps over the flight and the mean loop age does
+    not depend on where the processes happened to start. The loop age is read from SETTLED_S on (TIMESYNC
+    converges within 0.5 s of the first heartbeat; the edge engages within a second)."""
+    if not _edge_can_serve():
+        pytest.skip("the edge needs CasADi: pip install 'uavedge[edge]'")
+    from uav_agent.telemetry import read_csv
+
+    kf = tmp_path / "key"
+    write_key(kf)
+    edge = await Proc.start(UAVEDGE, "edge", "serve", "--bind", "127.0.0.1:0", "--key-file", str(kf))
+    procs = [edge]
+    latencies = (0, 40)
+    try:
+        autopilots = []
+        for ms in latencies:  # listening; each answers the agent that speaks to it
+            argv = ["uav", "sim-autopilot", "--mavlink", "udpin:127.0.0.1:0", "--latency-ms", str(ms), "--rate", "47"]
+            autopilots.append(await Proc.start(UAVEDGE, *argv, "--mission", "hover", "--seed", "1"))
+            procs.append(autopilots[-1])
+        ready = await edge.wait_event("ready", 60)
+        binds = []
+        for ms, ap in zip(latencies, autopilots, strict=True):
+            ap_ready = await ap.wait_event("ready", 30)
+            assert ap_ready["latency_ms"] == ms
+            binds.append(ap_ready["bind"])
+        agents = []
+        for ms, bind in zip(latencies, binds, strict=True):
+            argv = ["uav", "fly", "--edge", ready["bind"], "--key-file", str(kf), "--uav-id", f"lat-{ms}"]
+            argv += ["--vehicle", f"mavlink:udpout:{bind}", "--mission", "hover", "--duration", "9", "--seed", "1"]
+            agents.append(await Proc.start(UAVEDGE, *argv, "--log", str(tmp_path / f"lat-{ms}.csv")))
+            procs.append(agents[-1])
+        stats = [await agent.wait_event("stats", 60) for agent in agents]
+        for agent in agents:
+            assert await asyncio.wait_for(agent.proc.wait(), 10) == 0
+    finally:
+        for p in procs:
+            await p.stop()
+    ap_stats = [await ap.wait_event("stats", 5) for ap in autopilots]
+    lags = [a["odometry_lag_us"] / a["odometry_tx"] / 1e3 for a in ap_stats]  # the simulators' mean delays, ms
+    means = {}
+    for ms, st in zip(latencies, stats, strict=True):
+        vs = st["vehicle_stats"]
+        assert vs["odometry_autopilot_stamped"] > 6 * 40 and vs["timesync_rx"] >= 5, vs
+        # the stamps' error is at most half the best round trip: within the tolerance below
+        assert vs["odometry_time_implausible"] == 0 and vs["timesync_rtt_us"] / 2 < 5000, vs
+        rows = read_csv(tmp_path / f"lat-{ms}.csv")
+        ages = [float(r["l_loop"]) for r in rows if r["l_loop"] and float(r["t"]) >= SETTLED_S]
+        assert len(ages) > 100, (ms, len(ages), st)
+        means[ms] = float(np.mean(ages))
+    rise = means[40] - means[0]
+    print(
+        f"\nloop age: {means[0] * 1e3:.1f} ms (--latency-ms 0), {means[40] * 1e3:.1f} ms (--latency-ms 40): "
+        f"rise {rise * 1e3:.1f} ms; the autopilots' mean odometry delay {lags[0]:.1f} and {lags[1]:.1f} ms; "
+        f"load {os.getloadavg()[0]:.2f}"
+    )
+    assert rise == pytest.approx(0.040, abs=0.005)

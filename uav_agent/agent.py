@@ -6,7 +6,9 @@ and the virtual-time lab (:mod:`experiments.lab`) drive the same :class:`AgentCo
 * ``on_sinr(datagram, now)``: a modem feed datagram;
 * ``step(now) -> ([(edge, datagram) to send], telemetry row or None)``: advances the vehicle to ``now``, sends
   what is due to each edge (hello until welcomed, state at the sensor rate, time-sync requests), and at each
-  control tick runs the switch and applies an input.
+  control tick runs the switch and applies an input. A state is stamped (``t_capture``, ``t_mission``) with its
+  measurement time, :meth:`~uav_agent.vehicles.interface.VehicleIO.measured_at` (a real autopilot's estimate
+  lags), so the loop age the KPI monitor computes from the echo includes the sensor-to-agent latency.
 
 Redundant edges (``AgentConfig.edges`` > 1, ``uav fly --edge A --edge B``): each edge is an
 :class:`~uav_agent.peers.EdgePeer` with its own session, epoch, anti-replay window, KPI monitor and clock
@@ -336,13 +338,15 @@ class AgentCore:
         if x is not None:
             self.x_meas = x
             packed = wire.pack_state(self.x_meas)
+            t_meas = min(self.vehicle.measured_at(now), now)  # the measurement's time: the loop age starts there
+            t_state = self.mission_time(t_meas)
         for peer in self.peers:
             if x is not None:  # to every edge, each with its own clock offset (edges may run on other hosts)
-                body: dict[str, Any] = {"x": packed, "t_capture": now, "t_mission": t}
+                body: dict[str, Any] = {"x": packed, "t_capture": t_meas, "t_mission": t_state}
                 if peer.offset is not None:
                     body["offset"] = peer.offset
                 datagram = self.sealer.seal(wire.STATE, body, now)
-                self.plans.state_sent(self.sealer.seq, t, self.x_meas)
+                self.plans.state_sent(self.sealer.seq, t_state, self.x_meas)
                 out.append((peer.index, datagram))
                 self.stats.inc("states_tx")
                 self.stats.inc("state_bytes_tx", len(datagram))

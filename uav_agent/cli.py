@@ -627,6 +627,12 @@ def sim_autopilot(
         "--offboard-timeout",
         help="Hold position after this long without a setpoint (s), as PX4's COM_OF_LOSS_T (default 1).",
     ),
+    latency_ms: float = typer.Option(
+        0.0,
+        "--latency-ms",
+        help="Send each odometry this long after it was measured, stamped with the measurement's time, as a real "
+        "autopilot's estimator output lags (ms, default 0). The agent's loop age includes it once TIMESYNC converges.",
+    ),
     wind: str | None = typer.Option(None, "--wind", help="Steady wind X,Y,Z in m/s (default: none)."),
     plant: str = typer.Option(
         "ideal",
@@ -646,7 +652,7 @@ def sim_autopilot(
     from uav_agent.config import AgentConfig
     from uav_agent.vehicles.drivers import missing_extra
     from uav_agent.vehicles.mavlink import parse_endpoint
-    from uav_agent.vehicles.sim_autopilot import ODOMETRY_FORMS, build, run_sim_autopilot
+    from uav_agent.vehicles.sim_autopilot import MAX_LATENCY_S, ODOMETRY_FORMS, build, run_sim_autopilot
 
     setup_logging(log_level)
     missing = missing_extra("mavlink")
@@ -667,6 +673,7 @@ def sim_autopilot(
     if odometry is not None:
         flags.choice(odometry, "--odometry", ODOMETRY_FORMS)
     flags.positive(offboard_timeout, "--offboard-timeout")
+    flags.in_range(latency_ms, "--latency-ms", 0.0, MAX_LATENCY_S * 1e3, "ms")
     if start_at is not None and start_at - time.time() > 3600:
         flags.fail("--start-at", "more than an hour in the future")
     wind_obj, plant_params = _plant_flags(plant, gust, plant_mismatch, wind)
@@ -690,6 +697,7 @@ def sim_autopilot(
         odometry=odometry,
         signing_key=key,
         offboard_timeout=offboard_timeout,
+        latency=latency_ms / 1e3,
     )
 
     def ready(info: dict[str, Any]) -> None:

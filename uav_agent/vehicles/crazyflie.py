@@ -182,6 +182,11 @@ class CrazyflieVehicle:
         x, self._fresh = self._fresh, None
         return x
 
+    def measured_at(self, now: float) -> float:
+        """The newest state's arrival time (cflib's log timestamp is the Crazyflie's own millisecond tick, which
+        nothing maps to the agent's clock: the radio latency is not in the loop age)."""
+        return self._state_t if self.have_state else now
+
     def setpoint(self, u: Vec, now: float) -> None:
         if not self.have_state or now - self._state_t > STATE_TIMEOUT_S:
             self.stats["setpoints_held"] += 1

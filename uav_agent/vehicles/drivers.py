@@ -24,6 +24,7 @@ import asyncio
 import contextlib
 import importlib.util
 import logging
+import math
 import socket
 from collections import Counter
 from collections.abc import Callable
@@ -231,6 +232,8 @@ class MavlinkDriver(Driver):
         )
         self.link = UdpTransport(parse_endpoint(spec.address), lambda d: self.vehicle.receive(d, self.now()))
         self._blocked: str | None = ""
+        self._synced = False
+        self._sync_warn_at: float | None = None  # when to warn that TIMESYNC has not converged (from the first state)
 
     async def start(self) -> None:
         await self.link.open()
@@ -248,9 +251,30 @@ class MavlinkDriver(Driver):
                 log.info("%s: setpoints flowing", self.spec)
             else:
                 (log.error if self.vehicle.misconfigured else log.info)("%s: setpoints held: %s", self.spec, blocked)
+        self._say_time_source(now)
+
+    SYNC_WARN_AFTER_S = 5.0  # states flowing this long without TIMESYNC converging: say so
+
+    def _say_time_source(self, now: float) -> None:
+        """Say once what a state's measurement time is: the autopilot's stamp once TIMESYNC converges (info), the
+        arrival time while it does not (a warning if states have flowed for SYNC_WARN_AFTER_S without it)."""
+        veh = self.vehicle
+        if veh.synced and not self._synced:
+            self._synced = True
+            log.info("%s: states stamped with %s", self.spec, veh.time_source)
+        elif not veh.synced and veh.have_state:
+            if self._sync_warn_at is None:
+                self._sync_warn_at = now + self.SYNC_WARN_AFTER_S
+            elif now >= self._sync_warn_at > -math.inf:
+                self._sync_warn_at = -math.inf  # said once
+                log.warning("%s: states stamped with %s", self.spec, veh.time_source)
 
     def stats(self) -> dict[str, int]:
-        return {**dict(self.vehicle.stats), **{f"link_{k}": v for k, v in self.link.stats.items()}}
+        out = {**dict(self.vehicle.stats), **{f"link_{k}": v for k, v in self.link.stats.items()}}
+        best = self.vehicle.sync.best()
+        if best is not None:
+            out["timesync_rtt_us"] = round(best.rtt * 1e6)  # the best round trip: the stamps' error is half of it
+        return out
 
     async def close(self) -> None:
         self.link.close()

@@ -22,6 +22,12 @@ class VehicleIO(Protocol):
         """A new state measurement x = [p, v, phi, theta] (our frame: x east, y north, z up) if one arrived or
         fell due since the last call, else None."""
 
+    def measured_at(self, now: float) -> float:
+        """When the newest measurement :meth:`odometry` returned was taken, on the agent's clock (<= ``now``):
+        the agent stamps the state it sends with it (``t_capture``), so the loop age includes the sensor's
+        latency. The simulator measures when it is read; a real vehicle's adapter maps the vehicle's own stamp
+        (a MAVLink autopilot's through TIMESYNC), or says it uses the arrival time."""
+
     def setpoint(self, u: Vec, now: float) -> None:
         """Hold u = [T (mass-normalised thrust, m/s^2), phi_ref, theta_ref (rad)] from ``now`` on."""
 

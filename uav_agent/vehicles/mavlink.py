@@ -15,7 +15,27 @@ moves the bytes and passes the time):
 * **MavlinkVehicle**: the agent's adapter. Buffers: the newest odometry (ODOMETRY, or LOCAL_POSITION_NED +
   ATTITUDE) and the SET_ATTITUDE_TARGET setpoints to send; heartbeats at 1 Hz; parameter reads for the hover
   thrust (MPC_THR_HOVER on PX4, MOT_THST_HOVER on ArduPilot) and, on ArduPilot, GUID_OPTIONS; MAVLink 2
-  signing. Malformed, unsigned and badly signed messages are counted, never raised.
+  signing; TIMESYNC with the autopilot (below). Malformed, unsigned and badly signed messages are counted,
+  never raised.
+
+Measurement time (what the agent stamps a state's ``t_capture`` with, so the loop age the switch judges includes
+the sensor-to-agent latency): the autopilot stamps its estimate (ODOMETRY ``time_usec``, LOCAL_POSITION_NED
+``time_boot_ms``) on its own clock, the time since it booted. The adapter asks for that clock with MAVLink's
+TIMESYNC (protocol v1: a request carries ``tc1 = 0`` and ``ts1`` = the sender's time in ns; the autopilot answers
+``tc1`` = its time in ns at receipt, ``ts1`` echoed; PX4's ``mavlink_timesync.cpp`` and ArduPilot's
+``GCS_MAVLINK::handle_timesync`` both answer with the time since boot, the base of their odometry stamps).
+One exchange is an NTP sample with t2 = t3 = tc1, and :class:`uavedge.clock.TimeSyncFilter` keeps the
+minimum-RTT sample, as the agent does with the edge (a 10 s window: a local link's round trips are steady,
+and a short window keeps crystal drift, tens of ppm, under a millisecond). A reply is matched to its
+request by ``ts1`` (TIMESYNC is broadcast: a reply to someone else's request is counted, never used).
+Until :data:`SYNC_MIN_SAMPLES` exchanges have been answered (requests go at 10 Hz until then, 1 Hz after),
+an odometry is stamped with its **arrival** time (``odometry_arrival_stamped``): the sensor-to-agent latency is
+then missing, as it was before, and :attr:`MavlinkVehicle.time_source` says so. Once synced, the autopilot's
+stamp mapped to the agent's clock (``odometry_autopilot_stamped``), never later than the arrival: one after
+it by at most half the best round trip (the mapping's error bound) is clamped to it (``odometry_time_clamped``);
+one further after, or more than :data:`MAX_SENSOR_AGE_S` before, is not believed and the arrival is used
+(``odometry_time_implausible``: a stamp on another time base, e.g. Unix time). The autopilot's own TIMESYNC
+requests are answered with the agent's clock (as MAVROS and MAVSDK answer PX4's).
 
 Setpoint conventions (``docs/vehicles.md`` has the sources): SET_ATTITUDE_TARGET with ``type_mask`` = 7
 (ignore the three body rates; attitude and thrust used), ``q`` = the attitude above, ``thrust`` =
@@ -37,6 +57,7 @@ import numpy as np
 
 from uav_agent.vehicles.conventions import thrust_command
 from uavedge.arrays import ArrayLike, Vec
+from uavedge.clock import TimeSyncFilter
 from uavedge.model import hover_state, tilt_for
 from uavedge.netaddr import parse_hostport
 from uavedge.params import CRAZYFLIE, NX, VehicleParams
@@ -304,7 +325,22 @@ VEHICLE_COUNTERS = (
     "command_acks_rx",
     "setpoints_tx",
     "setpoints_held",
+    "timesync_tx",
+    "timesync_rx",
+    "timesync_unmatched",
+    "timesync_requests_rx",
+    "odometry_arrival_stamped",
+    "odometry_autopilot_stamped",
+    "odometry_time_clamped",
+    "odometry_time_implausible",
 )
+SYNC_MIN_SAMPLES = 5  # answered TIMESYNC exchanges before the autopilot's stamps are used (the minimum-RTT one)
+SYNC_WINDOW_S = 10.0  # the time-sync filter's window on the autopilot link
+SYNC_FAST_PERIOD_S = 0.1  # TIMESYNC requests until synced (as MAVROS's 10 Hz)
+SYNC_PERIOD_S = 1.0  # and after
+SYNC_PENDING = 64  # unanswered requests remembered (their ts1)
+STAMP_RESOLUTION_S = 1e-6  # ODOMETRY's time_usec: a mapped stamp this far after the arrival is a rounding
+MAX_SENSOR_AGE_S = 1.0  # a mapped stamp older than this on arrival is not believed (another time base)
 
 
 def _param_name(raw: Any) -> str:
@@ -374,6 +410,10 @@ class MavlinkVehicle:
         self._next_heartbeat = now
         self._next_request = now
         self._intervals_sent = False
+        self.sync = TimeSyncFilter(max_age=SYNC_WINDOW_S)  # the autopilot's clock - the agent's (seconds)
+        self._sync_pending: dict[int, float] = {}  # ts1 (ns) of each unanswered TIMESYNC request -> its send time
+        self._next_sync = now
+        self._measured_at = now  # the agent-clock time of the newest state's measurement
 
     # -- VehicleIO ------------------------------------------------------------------------------------
     def advance(self, now: float) -> None:
@@ -382,6 +422,11 @@ class MavlinkVehicle:
     def odometry(self, now: float) -> Vec | None:
         x, self._fresh = self._fresh, None
         return x
+
+    def measured_at(self, now: float) -> float:
+        """When the newest state was measured, on the agent's clock: the autopilot's stamp through TIMESYNC once
+        synced, else its arrival (:attr:`time_source`)."""
+        return self._measured_at
 
     def setpoint(self, u: Vec, now: float) -> None:
         self._now = max(self._now, now)
@@ -429,6 +474,51 @@ class MavlinkVehicle:
     def _boot_ms(self, now: float) -> int:
         return int((now - self.t0) * 1000) & 0xFFFFFFFF
 
+    @property
+    def synced(self) -> bool:
+        """Whether the autopilot's stamps are used (:data:`SYNC_MIN_SAMPLES` TIMESYNC exchanges answered)."""
+        return self.sync.n_samples >= SYNC_MIN_SAMPLES
+
+    @property
+    def time_source(self) -> str:
+        """What a state's measurement time is, in words (the driver logs it when it changes)."""
+        best = self.sync.best(self._now)
+        if not self.synced or best is None:
+            n = self.sync.n_samples
+            return (
+                f"the arrival time (TIMESYNC with the autopilot: {n} of {SYNC_MIN_SAMPLES} exchanges answered; "
+                "the sensor-to-agent latency is not in the loop age yet)"
+            )
+        return (
+            f"the autopilot's stamp through TIMESYNC (offset {best.offset:+.6f} s, "
+            f"+-{best.rtt / 2 * 1e3:.2f} ms: half the best round trip)"
+        )
+
+    def _stamp(self, t_autopilot: float, now: float) -> None:
+        """The measurement time of a state the autopilot stamped ``t_autopilot`` (its clock, s), arrived at ``now``."""
+        best = self.sync.best(now) if self.synced else None
+        if best is None:
+            self.stats["odometry_arrival_stamped"] += 1
+            self._measured_at = now
+            return
+        t = t_autopilot - best.offset
+        if now - MAX_SENSOR_AGE_S <= t <= now + STAMP_RESOLUTION_S:
+            self.stats["odometry_autopilot_stamped"] += 1  # (a microsecond after the arrival: the stamps' rounding)
+        elif now < t <= now + best.rtt / 2 + STAMP_RESOLUTION_S:
+            self.stats["odometry_time_clamped"] += 1  # within the mapping's error: causality bounds it
+        else:
+            self.stats["odometry_time_implausible"] += 1  # far outside: another time base (e.g. Unix time)
+            t = now
+        self._measured_at = min(t, now)
+
+    def _timesync_request(self, now: float) -> bytes:
+        ts1 = int(now * 1e9)
+        self._sync_pending[ts1] = now
+        while len(self._sync_pending) > SYNC_PENDING:
+            del self._sync_pending[next(iter(self._sync_pending))]
+        self.stats["timesync_tx"] += 1
+        return self.codec.encode(self.m.MAVLink_timesync_message(0, ts1))
+
     # -- outbound --------------------------------------------------------------------------------------
     def outgoing(self, now: float) -> list[bytes]:
         """The datagrams to send as of ``now``: setpoints queued since the last call, a heartbeat when due,
@@ -444,6 +534,9 @@ class MavlinkVehicle:
             self._queue.append(self.codec.encode(hb))
             self.stats["heartbeats_tx"] += 1
         if self.target is not None and self.kind is not None:
+            if now >= self._next_sync:
+                self._next_sync = now + (SYNC_PERIOD_S if self.synced else SYNC_FAST_PERIOD_S)
+                self._queue.append(self._timesync_request(now))
             if not self._intervals_sent:
                 self._intervals_sent = True
                 wanted = [m.MAVLINK_MSG_ID_ODOMETRY] if self.kind == "px4" else []
@@ -496,7 +589,22 @@ class MavlinkVehicle:
             self._on_param(msg)
         elif kind == "COMMAND_ACK":
             self.stats["command_acks_rx"] += 1
+        elif kind == "TIMESYNC":
+            self._on_timesync(msg, now)
         return self.target is not None
+
+    def _on_timesync(self, msg: Any, now: float) -> None:
+        if msg.tc1 == 0:  # the autopilot's own request (PX4 sends them at 10 Hz to an onboard link): our clock
+            self.stats["timesync_requests_rx"] += 1
+            self._queue.append(self.codec.encode(self.m.MAVLink_timesync_message(int(now * 1e9), msg.ts1)))
+            return
+        t1 = self._sync_pending.pop(msg.ts1, None)
+        if t1 is None:
+            self.stats["timesync_unmatched"] += 1  # a reply to another system's request, or a repeat
+            return
+        self.stats["timesync_rx"] += 1
+        t_ap = msg.tc1 * 1e-9
+        self.sync.add(t1, t_ap, t_ap, now)
 
     def _on_heartbeat(self, msg: Any) -> bool:
         m = self.m
@@ -512,14 +620,15 @@ class MavlinkVehicle:
             self.kind = "ardupilot" if msg.autopilot == m.MAV_AUTOPILOT_ARDUPILOTMEGA else "px4"
         return True
 
-    def _accept(self, x: Vec) -> None:
+    def _accept(self, x: Vec) -> bool:
         if not np.all(np.isfinite(x)):
             self.stats["odometry_invalid"] += 1
-            return
+            return False
         self.x = x
         self._fresh = x
         self.have_state = True
         self._state_t = self._now
+        return True
 
     def _on_odometry(self, msg: Any) -> None:
         m = self.m
@@ -543,7 +652,8 @@ class MavlinkVehicle:
         if msg.child_frame_id == m.MAV_FRAME_BODY_FRD:  # velocity in the body frame (PX4 before v1.14)
             v = quat_to_matrix(q) @ v
         self._last_odom_us = msg.time_usec
-        self._accept(state_from_ned([msg.x, msg.y, msg.z], v, q))
+        if self._accept(state_from_ned([msg.x, msg.y, msg.z], v, q)):
+            self._stamp(msg.time_usec * 1e-6, self._now)
 
     def _on_attitude(self, msg: Any) -> None:
         self.stats["attitude_rx"] += 1
@@ -560,7 +670,8 @@ class MavlinkVehicle:
             self.stats["odometry_stale"] += 1
             return
         self._last_lpn_ms = msg.time_boot_ms
-        self._accept(state_from_ned([msg.x, msg.y, msg.z], [msg.vx, msg.vy, msg.vz], att[1]))
+        if self._accept(state_from_ned([msg.x, msg.y, msg.z], [msg.vx, msg.vy, msg.vz], att[1])):
+            self._stamp(msg.time_boot_ms * 1e-3, self._now)
 
     def _on_param(self, msg: Any) -> None:
         self.stats["params_rx"] += 1
@@ -580,6 +691,7 @@ class MavlinkVehicle:
 
 __all__ = [
     "HEADING_NED",
+    "SYNC_MIN_SAMPLES",
     "TYPE_MASK_ATTITUDE_THRUST",
     "Endpoint",
     "MavlinkCodec",

@@ -213,6 +213,7 @@ class SimVehicle:
         self.t0 = now if t0 is None else t0
         self.u = np.array(vehicle.p.u_hover, dtype=float)
         self._next_sample = now
+        self._measured_at = now
 
     @property
     def sensor_period(self) -> float:
@@ -228,7 +229,12 @@ class SimVehicle:
         if now < self._next_sample:
             return None
         self._next_sample = max(self._next_sample + self.odom.period, now - self.odom.period)
+        self._measured_at = now
         return self.odom.measure(self.vehicle.x, now - self.t0)
+
+    def measured_at(self, now: float) -> float:
+        """The simulator measures when it is read (no sensor latency)."""
+        return self._measured_at
 
     def setpoint(self, u: Vec, now: float) -> None:
         self.advance(now)

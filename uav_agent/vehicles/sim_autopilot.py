@@ -18,6 +18,13 @@ frames of :mod:`uav_agent.vehicles.mavlink` and a :class:`~uav_agent.vehicles.ma
   LOCAL_POSITION_NED + ATTITUDE, as ArduPilot streams them). Without a setpoint for ``offboard_timeout``
   (PX4's COM_OF_LOSS_T, 1 s by default), and before the first one, the vehicle holds its position with the
   onboard PID (:class:`uav_agent.pid.PositionPid`), as the autopilots' failsafe would.
+* ``latency``: the odometry leaves that long after it was measured, stamped with the measurement's time (as a
+  real autopilot's estimator output lags its sensors); :meth:`SimAutopilot.next_due` says when the next one
+  is due, so the shell sends it on time (a late wake-up of this process, on a loaded machine, adds to it:
+  ``odometry_lag_us`` sums the delays as sent, from the stamps; divided by ``odometry_tx`` it is the mean).
+* TIMESYNC is answered as PX4 answers it (``mavlink_timesync.cpp``): a request (``tc1 = 0``) gets ``tc1`` = the
+  time since boot in ns at receipt, ``ts1`` echoed; the odometry stamps (``time_usec``, ``time_boot_ms``) are on
+  that same clock.
 
 :func:`run_sim_autopilot` is the asyncio shell: one :class:`uav_agent.vehicles.drivers.UdpTransport`, a ticker at the
 sensor rate, clean stop on SIGTERM/SIGINT with a ``{"event": "stats", "service": "sim-autopilot", ...}`` line.
@@ -30,7 +37,7 @@ import contextlib
 import logging
 import math
 import time
-from collections import Counter
+from collections import Counter, deque
 from collections.abc import Callable
 from typing import Any
 
@@ -76,7 +83,10 @@ COUNTERS = (
     "params_unknown",
     "commands_rx",
     "failsafe_holds",
+    "timesync_replies_tx",
+    "odometry_lag_us",
 )
+MAX_LATENCY_S = 1.0
 
 
 class SimAutopilot:
@@ -96,10 +106,13 @@ class SimAutopilot:
         signing_key: bytes | None = None,
         guided_options: int = GUIDED_THRUST_AS_THRUST,
         offboard_timeout: float = 1.0,
+        latency: float = 0.0,
         system: int = 1,
         component: int = 1,
     ) -> None:
         m = require_pymavlink()
+        if not 0 <= latency <= MAX_LATENCY_S:
+            raise ValueError(f"latency: between 0 and {MAX_LATENCY_S:g} s, got {latency}")
         if kind not in HOVER_PARAMS:
             raise ValueError(f"autopilot: expected px4 or ardupilot, got {kind!r}")
         self.m = m
@@ -125,6 +138,8 @@ class SimAutopilot:
         self._hold_target: np.ndarray | None = None
         self._last_hold_t = now
         self._queue: list[bytes] = []
+        self.latency = latency
+        self._delayed: deque[tuple[float, float, np.ndarray]] = deque()  # (measured, due, state) not sent yet
         self._engage_hold(now, lost=False)  # hold where it starts until the first setpoint
 
     # -- state -------------------------------------------------------------------------------------
@@ -157,6 +172,10 @@ class SimAutopilot:
                 self._on_param_request(msg)
             elif kind == "COMMAND_LONG":
                 self._on_command(msg)
+            elif kind == "TIMESYNC" and msg.tc1 == 0:  # a request: our boot time in ns at receipt (never 0)
+                reply = self.m.MAVLink_timesync_message(max(int((now - self.t0) * 1e9), 1), msg.ts1)
+                self._queue.append(self.codec.encode(reply))
+                self.stats["timesync_replies_tx"] += 1
         return bool(msgs)
 
     def _for_us(self, msg: Any) -> bool:
@@ -241,10 +260,24 @@ class SimAutopilot:
             self.stats["heartbeats_tx"] += 1
         x = self.vehicle.odometry(now)
         if x is not None:
-            self._queue.extend(self._odometry(x, now))
+            self._delayed.append((now, now + self.latency, x))
+        while self._delayed and self._delayed[0][1] <= now:
+            t_meas, _, x = self._delayed.popleft()
+            self._queue.extend(self._odometry(x, t_meas))
             self.stats["odometry_tx"] += 1
+            self.stats["odometry_lag_us"] += round((now - t_meas) * 1e6)
         out, self._queue = self._queue, []
         return out
+
+    def outgoing(self) -> list[bytes]:
+        """The replies queued by what was received (parameters, acks, TIMESYNC), sent at once by the shell, as
+        an autopilot answers from its receive thread; :meth:`step` sends them too."""
+        out, self._queue = self._queue, []
+        return out
+
+    def next_due(self) -> float | None:
+        """When the oldest delayed odometry is due (None: none is waiting)."""
+        return self._delayed[0][1] if self._delayed else None
 
     def _hold(self, now: float) -> None:
         assert self._hold_target is not None
@@ -257,13 +290,14 @@ class SimAutopilot:
         self.vehicle.setpoint(u, now)
 
     def _odometry(self, x: np.ndarray, now: float) -> list[bytes]:
+        """The messages of the state ``x`` measured at ``now`` (its stamps)."""
         m = self.m
         p, v, q = ned_from_state(x)
         if self.odometry_form == "odometry":
             v_body = quat_to_matrix(q).T @ v  # child_frame_id BODY_FRD: the velocity in the body frame
             cov = [math.nan] + [0.0] * 20  # NaN first: covariance unknown (MAVLink ODOMETRY)
             msg = m.MAVLink_odometry_message(
-                int((now - self.t0) * 1e6),
+                round((now - self.t0) * 1e6),
                 m.MAV_FRAME_LOCAL_NED,
                 m.MAV_FRAME_BODY_FRD,
                 *(float(c) for c in p),
@@ -306,7 +340,16 @@ async def run_sim_autopilot(
         by_signal = True
         stop.set()
 
-    link = UdpTransport(endpoint, lambda d: core.receive(d, clock()))
+    def reply() -> None:
+        for d in core.outgoing():
+            link.send(d)
+
+    def on_datagram(data: bytes) -> bool:
+        accepted = core.receive(data, clock())
+        asyncio.get_running_loop().call_soon(reply)  # once the transport knows the peer (udpin)
+        return accepted
+
+    link = UdpTransport(endpoint, on_datagram)
     with contextlib.ExitStack() as stack:
         if install_signals:
             stack.enter_context(on_stop_signals(on_signal))
@@ -322,6 +365,7 @@ async def run_sim_autopilot(
                         "autopilot": core.kind,
                         "odometry": core.odometry_form,
                         "signing": core.codec.signing,
+                        "latency_ms": core.latency * 1e3,
                     }
                 )
             loop = asyncio.get_running_loop()
@@ -330,10 +374,14 @@ async def run_sim_autopilot(
             while not stop.is_set():
                 for d in core.step(clock()):
                     link.send(d)
-                next_t += period
+                if loop.time() >= next_t:
+                    next_t += period
+                if next_t - loop.time() < -0.5:  # fell far behind (suspended?): do not burst to catch up
+                    next_t = loop.time()
                 delay = next_t - loop.time()
-                if delay < -0.5:  # fell far behind (suspended?): do not burst to catch up
-                    next_t, delay = loop.time(), 0.0
+                due = core.next_due()
+                if due is not None:  # a delayed odometry falls due before the next tick: wake for it
+                    delay = min(delay, due - clock())
                 if delay > 0:
                     with contextlib.suppress(TimeoutError):
                         await asyncio.wait_for(stop.wait(), delay)
@@ -360,6 +408,7 @@ def build(
     odometry: str | None = None,
     signing_key: bytes | None = None,
     offboard_timeout: float = 1.0,
+    latency: float = 0.0,
 ) -> SimAutopilot:
     """A :class:`SimAutopilot` around the simulated vehicle ``cfg`` describes (mission start, plant, wind,
     sensor rate and noise, seed), exactly as ``uav fly`` would simulate it."""
@@ -371,6 +420,7 @@ def build(
         odometry=odometry,
         signing_key=signing_key,
         offboard_timeout=offboard_timeout,
+        latency=latency,
     )
 
 
