@@ -194,7 +194,11 @@ class Session:
         self.busy = False
 
     def welcome_body(self, solver: str) -> dict[str, object]:
-        return {"echo": self.epoch, "rate_hz": self.rate_hz, "solver": solver}
+        """The welcome: the session's epoch echoed, its rate, the solver and the horizon its plans cover (s)."""
+        body: dict[str, object] = {"echo": self.epoch, "rate_hz": self.rate_hz, "solver": solver}
+        if self.controller is not None:
+            body["horizon_s"] = self.controller.horizon * MPC_DT_S
+        return body
 
     def expired(self, now: float, idle_timeout_s: float) -> bool:
         return now - self.last_seen > idle_timeout_s

@@ -241,6 +241,11 @@ def _missed_slots(times: list[float], t0: float, t1: float, period: float) -> tu
     return min(missed, expected), expected
 
 
+# the bench's agents fly a switch that does not depend on the edge's horizon: the plan policy refuses an edge whose
+# horizon is below its margin + reserve (1.5 s), and `bench edge --horizon` measures short ones too
+BENCH_POLICY = "resilient"
+
+
 async def _drive(
     port: int, key: bytes, uavs: int, seconds: float, warmup: float, pids: list[int] | None = None
 ) -> dict[str, Any]:
@@ -265,6 +270,7 @@ async def _drive(
             pos_noise=0.0,
             vel_noise=0.0,
             att_noise=0.0,
+            policy=BENCH_POLICY,
         )
         for i in range(uavs)
     ]

@@ -28,6 +28,7 @@ from uav_agent.config import AgentConfig
 from uav_agent.switch import DEFAULT_POLICY
 from uav_agent.vehicles.sim import DEFAULT_PLANT
 from uavedge import configs
+from uavedge.params import MPC_DT_S
 
 SolveTime = float | str  # seconds, or "measured" (the solve's CPU time)
 
@@ -152,6 +153,9 @@ def run_config(
     if virtual:
         _refuse(agent_args, "fly", VIRTUAL_REFUSES, "--agent-arg")
         _refuse(edge_args, "serve", EDGE_VIRTUAL_REFUSES, "--edge-arg")
+    problem = agent.policy.build().horizon_problem(edge.horizon * MPC_DT_S)  # what the agent checks at the welcome
+    if problem is not None:
+        raise configs.ConfigError("plan_margin", f"{problem} (edge --horizon {edge.horizon})")
     return RunConfig(
         profile=profile,
         agent=agent,

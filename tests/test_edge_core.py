@@ -57,6 +57,7 @@ def welcomed(core, u, now=0.0, stub=None):
     sends = core.on_setup(jobs[0], controller, now + 0.1)
     [w] = opened(sends)
     assert w.type == "welcome" and w.body["echo"] == u.epoch and sends[0].addr == ADDR
+    assert w.body["horizon_s"] == pytest.approx(controller.horizon * 0.05)  # the seconds of plan it will send
     return controller
 
 
@@ -119,7 +120,7 @@ def test_repeat_replace_ignore_and_bye():
     old, new = uav(epoch=100), uav(epoch=200)
     welcomed(core, old)
     [w] = opened(core.on_datagram(old.seal("hello", {"mission": {"kind": "hover"}}, 1.0), ADDR, 1.0))
-    assert w.type == "welcome"  # a repeated hello is answered again
+    assert w.type == "welcome" and w.body["horizon_s"] == pytest.approx(2.0)  # a repeated hello is answered again
     assert core.on_datagram(new.seal("hello", {"mission": {"kind": "hover"}}, 2.0), ADDR, 2.0) == []
     [setup] = core.due(2.0)
     assert core.table.get("uav-1").epoch == 200 and setup.session.epoch == 200

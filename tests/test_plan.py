@@ -123,6 +123,19 @@ def test_plan_flags_are_checked_by_name(tmp_path):
         assert r.exit_code == 2 and flag in r.output, r.output
 
 
+def test_the_plan_policy_names_a_margin_the_horizon_cannot_cover():
+    p = PlanSwitch(plan_margin=0.5, return_reserve=1.0)
+    assert p.horizon_problem(2.0) is None  # the default N = 40 x 50 ms
+    problem = p.horizon_problem(20 * 0.05)
+    assert problem is not None and "plan_margin 0.5 s + return_reserve 1 s = 1.5 s" in problem and "1 s" in problem
+    assert p.horizon_problem(30 * 0.05) is not None  # exactly the horizon: a plan never arrives with all of it left
+    assert PlanSwitch(plan_margin=0.2, return_reserve=0.5).horizon_problem(1.0) is None
+    from uav_agent.switch import make_policy
+
+    for name in ("resilient", "paper", "timeout", "rtt", "edge-only", "onboard-only"):
+        assert make_policy(name).horizon_problem(0.1) is None  # they do not fly the plan's horizon
+
+
 pytest.importorskip("casadi")
 
 
@@ -149,3 +162,49 @@ def test_a_long_outage_goes_onboard_before_the_plan_runs_out():
     assert on["reason"] in (Reason.PLAN_DEVIATION, Reason.PLAN_EXHAUSTED)
     t, err = r.column("t"), r.column("error_m")
     assert err[t > 6].max() <= 0.10
+
+
+# ------------------------------------------------------------------------------------------------
+# The edge's horizon against the plan margin, in virtual time (the welcome says the horizon)
+# ------------------------------------------------------------------------------------------------
+
+
+class _Hover:
+    """A stub controller: a level hover over ``horizon`` steps (no NMPC: the check is the protocol's)."""
+
+    def __init__(self, horizon):
+        self.params, self.horizon = CRAZYFLIE, horizon
+
+    def solve(self, x0, u_prev, refs):
+        from edge_service.control import Solution
+
+        return Solution(HOVER.copy(), np.tile(HOVER, (self.horizon, 1)), ok=True)
+
+
+def _fly_against_horizon(horizon, **policy_opts):
+    from edge_service.core import CoreConfig
+    from experiments import lab
+    from uav_agent.config import AgentConfig
+    from uav_agent.switch import PolicySpec
+
+    cfg = AgentConfig(policy=PolicySpec("plan", policy_opts), duration=3.0, physics_hz=200, seed=1)
+    edge = CoreConfig(horizon=horizon)
+    return lab.simulate(cfg, L.nominal(), controller=lambda dt, zones: _Hover(horizon), edge_cfg=edge)
+
+
+def test_a_plan_margin_the_edges_horizon_cannot_cover_stops_the_agent_before_it_flies():
+    r = _fly_against_horizon(20, plan_margin=0.5)  # 1 s of horizon, 1.5 s asked
+    assert r.rows == []  # stopped before mission t = 0 (the lab's warm-up): no row, nothing flown
+    assert r.agent.refused is not None and r.agent.done(math.inf)
+    assert "plan_margin 0.5 s + return_reserve 1 s = 1.5 s" in r.agent.refused
+    assert "the edge's horizon 1 s" in r.agent.refused and "--plan-margin" in r.agent.refused
+    assert r.stats["sessions_refused"] == 1 and r.stats["commands_applied"] == 0 and r.stats["ticks_edge"] == 0
+    assert r.edge_stats["bye_rx"] == 1  # the agent said bye: the edge's session ends with it
+
+
+def test_a_margin_the_horizon_covers_flies():
+    ok = _fly_against_horizon(40, plan_margin=0.5)  # 2 s of horizon, 1.5 s asked
+    assert ok.agent.refused is None and ok.stats["sessions_refused"] == 0
+    assert ok.rows and ok.rows[-1]["t"] >= 2.9 and ok.stats["ticks_edge"] > 100
+    narrow = _fly_against_horizon(20, plan_margin=0.2, return_reserve=0.5)  # 1 s of horizon, 0.7 s asked
+    assert narrow.agent.refused is None and narrow.stats["ticks_edge"] > 100

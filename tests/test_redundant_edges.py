@@ -26,20 +26,24 @@ class FakeEdge:
         self.s = wire.Sealer(KEY, "edge", epoch)
         self.seq = 0
 
-    def welcome(self, now):
-        return self.s.seal(wire.WELCOME, {"echo": self.core.sealer.epoch, "rate_hz": 20.0}, now, uav_id="uav1")
+    def welcome(self, now, horizon_s=None):
+        body = {"echo": self.core.sealer.epoch, "rate_hz": 20.0}
+        if horizon_s is not None:
+            body["horizon_s"] = horizon_s
+        return self.s.seal(wire.WELCOME, body, now, uav_id="uav1")
 
-    def command(self, now, t_capture, u=(9.81, 0.0, 0.0)):
+    def command(self, now, t_capture, u=(9.81, 0.0, 0.0), state_seq=1, **extra):
         self.seq += 1
         body = {
             "u": list(u),
             "cmd_seq": self.seq,
             "t_gen": now,
-            "state_seq": 1,
+            "state_seq": state_seq,
             "t_capture": t_capture,
             "echo": self.core.sealer.epoch,
             "solve_ms": 2.0,
             "status": "ok",
+            **extra,
         }
         return self.s.seal(wire.COMMAND, body, now, uav_id="uav1")
 
@@ -117,6 +121,65 @@ def test_one_silent_edge_is_no_reason_to_go_onboard():
     assert {m for m, _ in modes} == {"edge"}
     assert {e for _, e in modes[-50:] if e is not None} == {1}  # (None: the PID filled a gap between commands)
     assert core.silent_for(0, 3.0) == pytest.approx(2.1, abs=0.03) and core.silent_for(1, 3.0) < 0.11
+
+
+def test_each_edges_welcome_is_checked_against_the_plan_margin_before_the_flight():
+    core = make()  # the plan policy: plan_margin 0.5 s + return_reserve 1 s
+    a, b = FakeEdge(core, 10), FakeEdge(core, 20)
+    core.on_datagram(a.welcome(0.01, horizon_s=2.0), 0.01, edge=0)
+    assert core.refused is None and core.peers[0].session_open
+    core.on_datagram(b.welcome(0.01, horizon_s=1.0), 0.01, edge=1)  # the second edge serves a 1 s horizon
+    assert core.refused is not None and core.refused.startswith("edge 1: plan_margin 0.5 s + return_reserve 1 s")
+    assert "the edge's horizon 1 s" in core.refused and core.done(0.02)
+    assert core.stats["sessions_refused"] == 1 and core.peers[1].counters["sessions_refused"] == 1
+    assert not core.peers[1].session_open
+    old = FakeEdge(make(), 5)  # an edge that does not say its horizon is not checked
+    core2 = old.core
+    core2.on_datagram(old.welcome(0.01), 0.01, edge=0)
+    assert core2.refused is None and core2.peers[0].session_open
+
+
+def test_an_edge_restarted_mid_flight_with_a_short_horizon_is_refused_alone():
+    core = make()  # the plan policy
+    a, b = FakeEdge(core, 10), FakeEdge(core, 20)
+    core.on_datagram(a.welcome(0.0, horizon_s=2.0), 0.0, edge=0)
+    core.on_datagram(b.welcome(0.0, horizon_s=2.0), 0.0, edge=1)
+    opener = wire.Opener(KEY, wire.UAV_TO_EDGE)
+    hover = [list(core.cfg.vehicle.u_hover)] * 40
+    sent: dict[int, list[str]] = {0: [], 1: []}
+    t = 0.0
+
+    def fly(until, answer_b=False):
+        nonlocal t
+        while t < until - 1e-9:
+            t = round(t + 0.02, 6)
+            out, row = core.step(t)
+            for i, d in out:
+                m = opener.open(d)
+                sent[i].append(m.type)
+                if m.type == wire.STATE and (i == 0 or answer_b):  # each state answered with a 2 s hover plan
+                    edge = a if i == 0 else b
+                    body = {"state_seq": m.seq, "plan": wire.pack_plan(hover), "t_mission": m.body["t_mission"]}
+                    core.on_datagram(edge.command(t, m.body["t_capture"], **body), t, edge=i)
+        return row
+
+    assert fly(1.0)["mode"] == "edge" and core.policy.engaged
+    b = FakeEdge(core, 30)  # edge 1 restarts, now with a 1 s horizon
+    core.on_datagram(b.welcome(t, horizon_s=1.0), t, edge=1)
+    assert core.refused is None and core.peers[1].refused is not None  # the flight goes on with edge 0
+    assert core.stats["sessions_refused"] == 1 and not core.done(t)
+    sent[1].clear()
+    row = fly(2.0, answer_b=True)
+    assert row["mode"] == "edge" and row["edge"] == 0
+    assert wire.STATE not in sent[1] and wire.HELLO not in sent[1]  # nothing but time sync goes to it
+    late = b.command(t, t - 0.01)
+    core.on_datagram(late, t, edge=1)
+    assert core.stats["commands_refused"] == 1
+    b = FakeEdge(core, 40)  # restarted again, with the default horizon: its next datagram lifts the refusal
+    core.on_datagram(b.sync_reply(t - 0.01, t, t), t, edge=1)
+    assert core.peers[1].refused is None
+    fly(t + 0.04)
+    assert wire.HELLO in sent[1] and wire.STATE in sent[1]
 
 
 def test_scenario_flags_for_edges_are_checked():

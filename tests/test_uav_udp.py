@@ -170,6 +170,54 @@ async def test_cli_fly_sinr_feed_and_sigterm(tmp_path):
     assert abs(float(rows[-1]["unix_t"]) - time.time()) < 60
 
 
+class _ShortHover:
+    """A stub controller with a 1 s horizon (20 x 50 ms): a level hover."""
+
+    def __init__(self, horizon=20):
+        from uavedge.params import CRAZYFLIE
+
+        self.params, self.horizon = CRAZYFLIE, horizon
+
+    def solve(self, x0, u_prev, refs):
+        import numpy as np
+
+        from edge_service.control import Solution
+
+        u = np.array(self.params.u_hover)
+        return Solution(u, np.tile(u, (self.horizon, 1)), ok=True)
+
+
+async def test_cli_fly_refuses_a_plan_margin_the_edges_horizon_cannot_cover(tmp_path):
+    """`uav fly --plan-margin 0.9` (+ the plan policy's 1 s return reserve) against an edge with a 1 s horizon: the
+    agent stops when the welcome arrives, before mission t = 0, exit code 1, the message naming both values."""
+    from uavedge.keys import load_key
+
+    kf = _key_file(tmp_path)
+    server = EdgeServer(load_key(kf), EdgeConfig(port=0, horizon=20), controller_factory=lambda dt, z: _ShortHover())
+    port = (await server.start())[1]
+    stop = asyncio.Event()
+    task = asyncio.create_task(server.run(stop))
+    log = tmp_path / "fly.csv"
+    try:
+        proc = await asyncio.create_subprocess_exec(
+            UAVEDGE, "uav", "fly", "--edge", f"127.0.0.1:{port}", "--key-file", str(kf), "--mission", "hover",
+            "--plan-margin", "0.9", "--duration", "10", "--start-at", f"{time.time() + 30:.3f}", "--log", str(log),
+            stderr=subprocess.PIPE,
+        )  # fmt: skip
+        _, err = await asyncio.wait_for(proc.communicate(), 30)
+    finally:
+        stop.set()
+        await asyncio.wait_for(task, 10)
+    text = err.decode()
+    assert proc.returncode == 1, text
+    assert "error: refused to fly: edge 127.0.0.1:" in text
+    assert "plan_margin 0.9 s + return_reserve 1 s = 1.9 s is not less than the edge's horizon 1 s" in text
+    stats = json.loads(next(line for line in text.splitlines() if '"event": "stats"' in line))
+    assert stats["sessions_refused"] == 1 and stats["ticks_edge"] == 0 and "horizon 1 s" in stats["refused"]
+    assert read_csv(log) == []  # nothing flown: mission t = 0 was 30 s away
+    assert server.stats["bye_rx"] == 1  # it said bye: the edge's session ends with it
+
+
 def test_cli_rejects_bad_flags(tmp_path, monkeypatch):
     from typer.testing import CliRunner
 

@@ -82,6 +82,8 @@ COUNTERS = (
     "state_bytes_tx",
     "command_bytes_rx",
     "rebinds",
+    "sessions_refused",
+    "commands_refused",
 )
 
 HOLD_PERIODS = 1.5  # a command covers its own period plus half a period of arrival jitter
@@ -174,6 +176,7 @@ class AgentCore:
         self._fresh_rx = False
         self.last_row: dict[str, Any] | None = None
         self.rows = 0
+        self.refused: str | None = None  # why the flight was refused before it flew (the shell stops and says it)
 
     # -- the active edge (the one whose command was adopted last) -----------------------------------------
     @property
@@ -196,7 +199,9 @@ class AgentCore:
         return now - self.t0
 
     def done(self, now: float) -> bool:
-        return self.mission_time(now) >= self.cfg.duration
+        """The flight is over: the mission's duration has elapsed, or it was refused before it flew
+        (:attr:`refused` says why; the shell then stops with that message)."""
+        return self.refused is not None or self.mission_time(now) >= self.cfg.duration
 
     # -- inbound -----------------------------------------------------------------------------------
     def on_datagram(self, data: bytes, now: float, edge: int = 0) -> None:
@@ -233,6 +238,8 @@ class AgentCore:
                 return
             self.stats.inc("welcomes_rx")
             self._adopt_edge(peer, msg.epoch)
+            if self._refuse(peer, msg.body):
+                return
             peer.session_open = True
             rate = msg.body.get("rate_hz")
             if rate and rate > 0:
@@ -242,6 +249,29 @@ class AgentCore:
             if msg.epoch == peer.epoch:
                 peer.session_open = False
                 peer.next_hello = now
+
+    def _refuse(self, peer: EdgePeer, body: dict[str, Any]) -> bool:
+        """Whether the session this welcome opens is refused: the policy cannot work with the edge's horizon
+        (``horizon_s``: the plan policy's ``plan_margin + return_reserve`` must be below it). Each edge's welcome is
+        judged. Before the edge has ever flown the vehicle the whole flight is refused (:attr:`refused`; the
+        agent stops before it flies, as a misconfiguration must); later (an edge restarted with another horizon)
+        only that edge is: no state or hello goes to it and its commands are dropped (``commands_refused``) until
+        a new incarnation of it speaks."""
+        if peer.refused is not None:
+            return True
+        horizon = body.get("horizon_s")
+        problem = None if horizon is None else self.policy.horizon_problem(float(horizon))
+        if problem is None:
+            return False
+        peer.refused, peer.session_open = problem, False
+        peer.counters["sessions_refused"] += 1
+        self.stats.inc("sessions_refused")
+        if not self.policy.engaged and self.refused is None:
+            self.refused = (
+                f"edge {peer.name or peer.index}: {problem}; lower --plan-margin (or the policy's return_reserve), "
+                "or serve the edge with a longer --horizon"
+            )
+        return True
 
     def _adopt_edge(self, peer: EdgePeer, epoch: int) -> bool:
         """Track the edge's incarnation; a newer epoch is a new session (k starts over). False if older."""
@@ -262,6 +292,9 @@ class AgentCore:
             return
         if not self._adopt_edge(peer, msg.epoch):
             self.stats.inc("commands_old_epoch")
+            return
+        if peer.refused is not None:
+            self.stats.inc("commands_refused")
             return
         peer.session_open = True
         speed = self._kpi_speed(now)
@@ -341,7 +374,7 @@ class AgentCore:
             t_meas = min(self.vehicle.measured_at(now), now)  # the measurement's time: the loop age starts there
             t_state = self.mission_time(t_meas)
         for peer in self.peers:
-            if x is not None:  # to every edge, each with its own clock offset (edges may run on other hosts)
+            if x is not None and peer.refused is None:  # to every edge, each with its own clock offset
                 body: dict[str, Any] = {"x": packed, "t_capture": t_meas, "t_mission": t_state}
                 if peer.offset is not None:
                     body["offset"] = peer.offset
@@ -352,7 +385,7 @@ class AgentCore:
                 self.stats.inc("state_bytes_tx", len(datagram))
             if peer.kpi.since_valid(now) > self.cfg.reopen_after and peer.session_open:
                 peer.session_open = False  # presumed lost: keep trying to reopen it
-            if not peer.session_open and now >= peer.next_hello:
+            if not peer.session_open and peer.refused is None and now >= peer.next_hello:
                 peer.next_hello = now + self.cfg.hello_period
                 hello: dict[str, Any] = {"mission": self.cfg.mission.spec()}
                 if self.cfg.rate_hz:

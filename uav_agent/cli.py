@@ -572,6 +572,8 @@ def _run(cfg: AgentConfig, shell: Shell) -> int:
     extra: dict[str, Any] = {"vehicle": result.vehicle, "setpoints_tx": result.setpoints_tx}
     if result.vehicle_stats:
         extra["vehicle_stats"] = result.vehicle_stats
+    if core.refused is not None:
+        extra["refused"] = core.refused
     core.stats.emit(
         policy=cfg.policy.name,
         uav_id=cfg.uav_id,
@@ -584,6 +586,9 @@ def _run(cfg: AgentConfig, shell: Shell) -> int:
         edges=core.summary()["edges"],
         **extra,
     )
+    if core.refused is not None:  # stopped before it flew: a configuration the edge cannot serve
+        typer.echo(f"error: refused to fly: {core.refused}", err=True)
+        return 1
     return 0
 
 

@@ -16,7 +16,15 @@ from uavedge.clock import TimeSyncFilter
 
 MAX_EDGES = 8  # uav fly --edge, at most this many
 REBIND_AFTER_S = 2.0  # an edge silent this long gets a fresh source port (uav fly --rebind-after)
-PEER_COUNTERS = ("commands_rx", "commands_fresh", "commands_adopted", "ticks_driven", "sessions", "rebinds")
+PEER_COUNTERS = (
+    "commands_rx",
+    "commands_fresh",
+    "commands_adopted",
+    "ticks_driven",
+    "sessions",
+    "rebinds",
+    "sessions_refused",
+)
 
 
 @dataclass
@@ -37,6 +45,7 @@ class EdgePeer:
     next_sync: float = 0.0
     tick_sample: KpiSample | None = None  # the newest KPI sample since the previous control tick
     tick_verdict: str | None = None
+    refused: str | None = None  # why this incarnation's session was refused (its welcome), if it was
     counters: Counter[str] = field(default_factory=lambda: Counter(dict.fromkeys(PEER_COUNTERS, 0)))
 
     def adopt(self, epoch: int) -> bool | None:
@@ -50,6 +59,7 @@ class EdgePeer:
         self.kpi.reset_session()
         self.sync = TimeSyncFilter()
         self.offset = None
+        self.refused = None
         self.counters["sessions"] += 1
         return None
 

@@ -111,6 +111,10 @@ class Policy:
     def update(self, now: float, k: KpiView) -> Decision:
         raise NotImplementedError
 
+    def horizon_problem(self, horizon_s: float) -> str | None:
+        """Why this switch cannot work with an edge whose plans cover ``horizon_s`` seconds (None: it can)."""
+        return None
+
     def _go(self, mode: Mode, reason: Reason) -> Decision:
         if mode == EDGE and not self.engaged:
             self.engaged = True
@@ -295,6 +299,18 @@ class PlanSwitch(HysteresisPolicy):
         self.bound, self.margin, self.reserve = plan_deviation, plan_margin, return_reserve
         self.base_dwell, self.max_dwell, self.flap_window, self.deadline = dwell, max_dwell, flap_window, deadline
         self.dwell = dwell
+
+    def horizon_problem(self, horizon_s: float) -> str | None:
+        """A plan arrives with less than the edge's horizon left, so unless ``plan_margin + return_reserve`` is
+        below it the way to the edge never opens (and a plan shorter than ``plan_margin`` trips at once)."""
+        need = self.margin + self.reserve
+        if need < horizon_s - 1e-9:  # (N x 50 ms in floating point)
+            return None
+        return (
+            f"plan_margin {self.margin:g} s + return_reserve {self.reserve:g} s = {need:g} s is not less than the "
+            f"edge's horizon {horizon_s:g} s: no plan would ever have that much left, so the {self.name} policy "
+            "would never fly on the edge"
+        )
 
     def _trip(self, k: KpiView) -> Reason | None:
         bad = _sinr_bad(k, self.s_th)

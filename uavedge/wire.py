@@ -185,7 +185,9 @@ def _str(v: Any) -> str:
 # (required, optional) field checkers per type
 SCHEMAS: dict[str, tuple[dict[str, Any], dict[str, Any]]] = {
     HELLO: ({"mission": _mission}, {"rate_hz": _num}),
-    WELCOME: ({"echo": _int}, {"rate_hz": _num, "solver": _str}),
+    # horizon_s: the seconds of plan a command carries (the MPC's horizon N x its step), so the UAV can refuse a
+    # plan margin the plans cannot cover before it flies; an edge that does not say it is not checked.
+    WELCOME: ({"echo": _int}, {"rate_hz": _num, "solver": _str, "horizon_s": _num}),
     # offset: the UAV's time-sync estimate (edge clock - UAV clock), so the edge can map t_capture into its
     # own clock for the uplink delay l_u (Eq. 3); absent until the first time-sync sample.
     STATE: ({"x": _state_vec, "t_capture": _num, "t_mission": _num}, {"offset": _num}),
