@@ -28,6 +28,7 @@ from uav_agent.config import AgentConfig
 from uav_agent.switch import DEFAULT_POLICY
 from uav_agent.vehicles.sim import DEFAULT_PLANT
 from uavedge import configs
+from uavedge.params import MPC_DT_S
 
 SolveTime = float | str  # seconds, "measured" (the solve's CPU time) or "wall" (its wall time)
 SOLVE_TIME_MODES = ("measured", "wall")
@@ -44,6 +45,8 @@ VIRTUAL_REFUSES = {
     "kpi_port": "the lab feeds the SINR itself",
     "key_file": "the lab keys its own datagrams",
     "log_files": "the run folder's telemetry.csv is the log",
+    "mcap_profile": "the run folder's telemetry.csv is the log",
+    "live": "the lab flies faster than real time: watch a real-time run (scenario run --live) or open its log",
     "start_at": "the lab starts the mission",
     "config": "give the flags themselves",
 }
@@ -73,6 +76,7 @@ class RunConfig:
     python: str = field(default_factory=lambda: sys.executable)
     cli: tuple[str, ...] | None = None  # the command prefix; default ``python -m experiments.cli`` (tests fake it)
     agent_args: tuple[str, ...] = ()  # the extra `uav fly` flags it was built with (for the log)
+    live: str | None = None  # real time: `uav fly --live [HOST:]PORT`, the agent's live view (a placement)
     edge_args: tuple[str, ...] = ()  # the extra `edge serve` flags (for the log)
     profile_obj: Profile | None = field(default=None, repr=False, compare=False)
 
@@ -160,6 +164,9 @@ def run_config(
     if virtual:
         _refuse(agent_args, "fly", VIRTUAL_REFUSES, "--agent-arg")
         _refuse(edge_args, "serve", EDGE_VIRTUAL_REFUSES, "--edge-arg")
+    problem = agent.policy.build().horizon_problem(edge.horizon * MPC_DT_S)  # what the agent checks at the welcome
+    if problem is not None:
+        raise configs.ConfigError("plan_margin", f"{problem} (edge --horizon {edge.horizon})")
     return RunConfig(
         profile=profile,
         agent=agent,

@@ -100,6 +100,7 @@ def uav_argv(cfg: RunConfig, edge: str, kpi_port: int, t0: float, log: Path, key
         str(log),
         "--start-at",
         f"{t0:.6f}",
+        *(["--live", cfg.live] if cfg.live is not None else []),
     ]
 
 
@@ -222,6 +223,10 @@ async def _fly(
         )
         await uav.start()
         display.note(f"relay on {relay_addr}, agent flying from T0 = {t0:.3f} (in {t0 - time.time():.1f} s)")
+        if cfg.live is not None:
+            with contextlib.suppress(RuntimeError):  # an agent that cannot serve it exits: supervised below
+                live = await uav.wait_event("live", cfg.ready_timeout_s)
+                display.note(f"live view: in Foxglove, Open connection -> Foxglove WebSocket -> {live.get('url')}")
         await _supervise(children, stop_event, tracker, tel_path, display, t0 + duration + 30.0, errors)
     except ChildFailed as exc:
         errors.append(str(exc))

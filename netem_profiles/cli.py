@@ -1,4 +1,5 @@
-"""``uavedge netem``: list, show, relay (userspace backend), apply (tc backend), import-trace (uccmisl, mahimahi)."""
+"""``uavedge netem``: list, show, relay (userspace backend), apply (tc backend: netem, or tbf where the kernel has no
+netem), queuecheck (the kernel queue against the relay), import-trace (uccmisl, mahimahi)."""
 
 from __future__ import annotations
 
@@ -16,6 +17,7 @@ import typer
 from netem_profiles.constants import DIRECTIONS
 from netem_profiles.profile import Profile, ProfileError, list_profiles, load_profile
 from netem_profiles.sources import MAX_SOURCES, SOURCE_IDLE_S
+from netem_profiles.tbf import ETH_HEADER_BYTES
 from uavedge import flags
 from uavedge.netaddr import hostport_flag
 
@@ -201,13 +203,32 @@ def apply_command(
     ),
     start_at: float | None = typer.Option(None, "--start-at", help="Unix time of the profile origin. Default: now."),
     tc: str = typer.Option("tc", "--tc", help="The tc binary."),
+    backend: str = typer.Option(
+        "netem",
+        "--backend",
+        help="netem: every parameter of each phase (needs sch_netem). tbf: only the rate and queue parts (rate, "
+        "limit in packets, packet overhead) as a token bucket with a packet FIFO, for kernels without netem; each "
+        "step says what it applied and what it could not (delay, loss, ... need netem or the relay). auto: netem if "
+        "the kernel accepts a netem qdisc on DEV, else tbf (the choice is printed).",
+    ),
+    netns: str | None = typer.Option(
+        None, "--netns", help="Run tc (`tc -n NETNS`) and make the bulk and KPI sockets in this network namespace."
+    ),
+    header_bytes: int = typer.Option(
+        ETH_HEADER_BYTES,
+        "--header-bytes",
+        help="tbf: bytes of each packet the qdisc sees that the profile's rate does not count (14: the Ethernet "
+        "header of an eth/veth device, so the rate is at IP level; 0 for a raw-IP device).",
+    ),
 ) -> None:
-    """Apply PROFILE with Linux tc netem: each phase as `tc qdisc replace dev IFACE root netem ...` (restating
-    every parameter) at its start, cleared at the end. Needs CAP_NET_ADMIN and the sch_netem module."""
-    from netem_profiles.tc import check_tc_link, dry_run_text, run_apply
+    """Apply PROFILE with Linux tc: by default netem, each phase as `tc qdisc replace dev IFACE root netem ...`
+    (restating every parameter) at its start, cleared at the end. Needs CAP_NET_ADMIN (and sch_netem for netem)."""
+    from netem_profiles.tc import BACKENDS, check_tc_link, dry_run_text, run_apply
 
     if link not in DIRECTIONS:
         raise typer.BadParameter(f"expected uplink or downlink, got {link!r}", param_hint="--link")
+    flags.choice(backend, "--backend", BACKENDS)
+    flags.in_range(header_bytes, "--header-bytes", 0, 128, "bytes")
     prof = _profile(profile)
     try:
         check_tc_link(prof, link)
@@ -215,14 +236,69 @@ def apply_command(
         typer.echo(f"error: apply: {exc}", err=True)
         raise typer.Exit(2) from None
     if dry_run:
-        typer.echo(dry_run_text(prof, dev, link), nl=False)
+        typer.echo(dry_run_text(prof, dev, link, backend=backend, netns=netns, header_bytes=header_bytes), nl=False)
         return
     kpi_a = hostport_flag(kpi_to, "--kpi-to")
     bulk_a = hostport_flag(bulk_to, "--bulk-to")
     failures = _run_with_signals(
-        lambda stop: run_apply(prof, dev, link, tc=tc, start_at=start_at, kpi_to=kpi_a, bulk_to=bulk_a, stop_event=stop)
-    )
+        lambda stop: run_apply(
+            prof, dev, link, tc=tc, start_at=start_at, kpi_to=kpi_a, bulk_to=bulk_a, stop_event=stop,
+            backend=backend, netns=netns, header_bytes=header_bytes,
+        )
+    )  # fmt: skip
     raise typer.Exit(1 if failures else 0)
+
+
+@app.command("queuecheck")
+def queuecheck_command(
+    profile: str = typer.Option("paper-latency", "--profile", help=PROFILE_HELP + " Its congestion phase is flown."),
+    congestion_s: float | None = typer.Option(
+        None, "--congestion-s", help="Fly the congestion phase this long (default: its own length, 20 s)."
+    ),
+    lead_s: float = typer.Option(2.0, "--lead-s", help="Idle link before the phase (the probes' base delay)."),
+    tail_s: float = typer.Option(3.0, "--tail-s", help="Idle link after the phase (the queue drains)."),
+    bulk_tick_ms: float = typer.Option(
+        10.0,
+        "--bulk-tick-ms",
+        help="The bulk sender's wake-up period: 10 (the tc sidecar's: a burst of 3-4 datagrams every 10 ms) or 1 "
+        "(one datagram about every 2.8 ms, as evenly as the relay's modelled bulk).",
+    ),
+    seed: int = typer.Option(1, "--seed", help="Seed of the relays' engines."),
+    out: Path | None = typer.Option(None, "--json", help="Write every figure, the tc events and the table here."),
+    prefix: str = typer.Option(
+        "uavedge-qc", "--prefix", help="The namespaces' names start with PREFIX- (removed at the end, on error too)."
+    ),
+) -> None:
+    """Fly PROFILE's congestion (its bulk into its uplink rate, with state-sized probes in the same queue) through a
+    real kernel queue (tbf, two network namespaces joined by a veth pair) and, with the same datagrams at the same
+    times, through the userspace relay; print the queueing delay (median, p95) and drops of each with the relative
+    differences. Exit 1 if a comparable path is outside the bounds (delay 15 %, drops 20 %) or a flight is invalid,
+    2 if namespaces cannot be made here (needs root). Removes its namespaces on exit."""
+    from netem_profiles.netns import netns_problem
+    from netem_profiles.queuecheck import CheckConfig, check_profile, run_check
+    from uavedge import atomic
+
+    try:
+        cfg = CheckConfig(
+            profile, congestion_s, lead_s, tail_s, bulk_tick_s=bulk_tick_ms / 1e3, seed=seed, prefix=prefix
+        )
+        check_profile(cfg)
+    except (ValueError, ProfileError) as exc:
+        typer.echo(f"error: queuecheck: {exc}", err=True)
+        raise typer.Exit(2) from None
+    problem = netns_problem()
+    if problem is not None:
+        typer.echo(f"error: queuecheck: {problem}", err=True)
+        raise typer.Exit(2)
+    result = asyncio.run(run_check(cfg))
+    if out is not None:
+        atomic.write_json(out, result)
+    typer.echo(result["markdown"], nl=False)
+    for v, s in result["summaries"].items():
+        for p in s["problems"]:
+            typer.echo(f"invalid {v} flight: {p}", err=True)
+    typer.echo(json.dumps({"event": "queuecheck", "within": result["within"], "gating": result["gating"]}))
+    raise typer.Exit(0 if result["ok"] else 1)
 
 
 FORMATS = ("uccmisl", "mahimahi")

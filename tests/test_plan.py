@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from uav_agent.plan import Plan, PlanTracker
+from uav_agent.plan import PathFollower, Plan, PlanTracker
 from uav_agent.switch import EDGE, ONBOARD, KpiView, PlanSwitch
 from uavedge.model import hover_state, integrate
 from uavedge.params import CRAZYFLIE
@@ -123,6 +123,19 @@ def test_plan_flags_are_checked_by_name(tmp_path):
         assert r.exit_code == 2 and flag in r.output, r.output
 
 
+def test_the_plan_policy_names_a_margin_the_horizon_cannot_cover():
+    p = PlanSwitch(plan_margin=0.5, return_reserve=1.0)
+    assert p.horizon_problem(2.0) is None  # the default N = 40 x 50 ms
+    problem = p.horizon_problem(20 * 0.05)
+    assert problem is not None and "plan_margin 0.5 s + return_reserve 1 s = 1.5 s" in problem and "1 s" in problem
+    assert p.horizon_problem(30 * 0.05) is not None  # exactly the horizon: a plan never arrives with all of it left
+    assert PlanSwitch(plan_margin=0.2, return_reserve=0.5).horizon_problem(1.0) is None
+    from uav_agent.switch import make_policy
+
+    for name in ("resilient", "paper", "timeout", "rtt", "edge-only", "onboard-only"):
+        assert make_policy(name).horizon_problem(0.1) is None  # they do not fly the plan's horizon
+
+
 pytest.importorskip("casadi")
 
 
@@ -166,3 +179,82 @@ def test_the_plan_predicts_with_the_disturbance_the_edge_planned_with():
     np.testing.assert_allclose(nominal.position_at(11.0), x0[:3], atol=1e-12)
     np.testing.assert_allclose(pushed.position_at(11.0), integrate(x0, HOVER, 1.0, 0.05, CRAZYFLIE, d)[:3])
     assert pushed.position_at(11.0)[0] - x0[0] == pytest.approx(0.2, rel=0.05)  # less Eq. 1's drag
+
+
+def _plan(t0=0.0, n=40, climb=1.0):
+    rows = np.array([HOVER + [climb, 0.0, 0.02]] * n)
+    return Plan(t0, 0.05, rows, 1, x_start=hover_state((0.0, 0.0, 1.0)))
+
+
+def test_a_plan_predicts_in_steps_the_very_positions_it_gives_when_asked():
+    stepped, asked = _plan(), _plan()
+    steps = 0
+    while not stepped.predict(7):
+        steps += 1
+        times, _ = stepped.predicted()
+        assert len(times) == 1 + 7 * steps  # t0, then at most 7 more inputs per step
+    times, positions = stepped.predicted()
+    assert len(times) == 41 and times[0] == 0.0 and times[-1] == pytest.approx(2.0)
+    for t, p in zip(times, positions):
+        np.testing.assert_array_equal(p, asked.position_at(t))  # the same prediction, whoever asks first
+    assert stepped.predict(7) and len(stepped.predicted()[0]) == 41  # done: nothing more to integrate
+
+
+def test_the_path_follower_completes_one_plan_at_a_time_and_each_once():
+    follower = PathFollower(inputs_per_step=10)
+    first, second, third = _plan(), _plan(0.05), _plan(0.10)
+    assert follower.step(None) is None
+    assert [follower.step(first) for _ in range(3)] == [None] * 3
+    assert follower.step(second) is first  # the fourth step completes the first plan (40 inputs), newer or not
+    assert len(first.predicted()[0]) == 41 and len(second.predicted()[0]) == 1  # the newer one untouched so far
+    assert [follower.step(third) for _ in range(3)] == [None] * 3  # then the newest
+    assert follower.step(third) is third
+    assert follower.step(third) is None  # each plan once
+    with pytest.raises(ValueError, match="inputs_per_step"):
+        PathFollower(0)
+
+
+# ------------------------------------------------------------------------------------------------
+# The edge's horizon against the plan margin, in virtual time (the welcome says the horizon)
+# ------------------------------------------------------------------------------------------------
+
+
+class _Hover:
+    """A stub controller: a level hover over ``horizon`` steps (no NMPC: the check is the protocol's)."""
+
+    def __init__(self, horizon):
+        self.params, self.horizon = CRAZYFLIE, horizon
+
+    def solve(self, x0, u_prev, refs):
+        from edge_service.control import Solution
+
+        return Solution(HOVER.copy(), np.tile(HOVER, (self.horizon, 1)), ok=True)
+
+
+def _fly_against_horizon(horizon, **policy_opts):
+    from edge_service.core import CoreConfig
+    from experiments import lab
+    from uav_agent.config import AgentConfig
+    from uav_agent.switch import PolicySpec
+
+    cfg = AgentConfig(policy=PolicySpec("plan", policy_opts), duration=3.0, physics_hz=200, seed=1)
+    edge = CoreConfig(horizon=horizon)
+    return lab.simulate(cfg, L.nominal(), controller=lambda dt, zones: _Hover(horizon), edge_cfg=edge)
+
+
+def test_a_plan_margin_the_edges_horizon_cannot_cover_stops_the_agent_before_it_flies():
+    r = _fly_against_horizon(20, plan_margin=0.5)  # 1 s of horizon, 1.5 s asked
+    assert r.rows == []  # stopped before mission t = 0 (the lab's warm-up): no row, nothing flown
+    assert r.agent.refused is not None and r.agent.done(math.inf)
+    assert "plan_margin 0.5 s + return_reserve 1 s = 1.5 s" in r.agent.refused
+    assert "the edge's horizon 1 s" in r.agent.refused and "--plan-margin" in r.agent.refused
+    assert r.stats["sessions_refused"] == 1 and r.stats["commands_applied"] == 0 and r.stats["ticks_edge"] == 0
+    assert r.edge_stats["bye_rx"] == 1  # the agent said bye: the edge's session ends with it
+
+
+def test_a_margin_the_horizon_covers_flies():
+    ok = _fly_against_horizon(40, plan_margin=0.5)  # 2 s of horizon, 1.5 s asked
+    assert ok.agent.refused is None and ok.stats["sessions_refused"] == 0
+    assert ok.rows and ok.rows[-1]["t"] >= 2.9 and ok.stats["ticks_edge"] > 100
+    narrow = _fly_against_horizon(20, plan_margin=0.2, return_reserve=0.5)  # 1 s of horizon, 0.7 s asked
+    assert narrow.agent.refused is None and narrow.stats["ticks_edge"] > 100
