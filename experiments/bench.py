@@ -253,6 +253,7 @@ async def _drive(
     the CPU those processes spend in the measurement window too."""
     from uav_agent.client import run_agent
     from uav_agent.config import AgentConfig
+    from uav_agent.switch import PolicySpec
     from uavedge.missions import by_name
 
     rate = 1.0 / MPC_DT_S
@@ -270,7 +271,7 @@ async def _drive(
             pos_noise=0.0,
             vel_noise=0.0,
             att_noise=0.0,
-            policy=BENCH_POLICY,
+            policy=PolicySpec(BENCH_POLICY),
         )
         for i in range(uavs)
     ]

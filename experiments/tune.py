@@ -63,6 +63,7 @@ from experiments.sweep import group_runs, run_one
 from uav_agent.config import load_policy_file, policy_file_text
 from uav_agent.switch import POLICIES, SWITCHES, OptionValue, PolicyError, PolicySpec, option_defaults, option_types
 from uavedge import atomic
+from uavedge.configs import ConfigError
 
 if TYPE_CHECKING:
     import optuna
@@ -555,13 +556,16 @@ OnTrial = Callable[[dict[str, Any], dict[str, Any] | None], None]
 
 
 def _candidate(setup: TuneSetup, params: dict[str, Any]) -> tuple[PolicySpec | None, str | None]:
-    """The policy of a trial's parameters (with the fixed options), or the switch's own complaint about them."""
+    """The policy of a trial's parameters (with the fixed options), or the complaint about them: the switch's own
+    checks, or the run's (a plan margin the edge's horizon cannot cover), as a run of it would be refused."""
     options = {n: d.value for n, d in setup.space.items() if d.fixed and d.value is not None}
     options.update(params)
     try:
-        return PolicySpec(setup.policy, options), None
-    except PolicyError as exc:
+        spec = PolicySpec(setup.policy, options)
+        specs(setup, setup.policy, setup.profiles[:1], setup.tuning_seeds[:1], options=spec.options)
+    except (PolicyError, ConfigError) as exc:
         return None, str(exc)
+    return spec, None
 
 
 def _evaluate(

@@ -44,6 +44,7 @@ TYPES = {
     "/plan": "uavedge_msgs/msg/Plan",
     "/sinr": "uavedge_msgs/msg/Sinr",
     "/tracking": "uavedge_msgs/msg/Tracking",
+    "/disturbance": "uavedge_msgs/msg/Disturbance",
 }
 
 
