@@ -108,6 +108,12 @@ def serve_command(
         "paper's Eq. 3-6.",
     ),
     no_plan: bool = typer.Option(False, "--no-plan", help="Do not send the planned input sequence."),
+    offset_free: bool = typer.Option(
+        True,
+        "--offset-free/--no-offset-free",
+        help="Estimate Eq. 1's disturbance (an acceleration bias per axis, attitude reference offsets) per session "
+        "from the states received, and carry it through the horizon and in each command (offset-free tracking).",
+    ),
     config: Path | None = typer.Option(
         None,
         "--config",
@@ -149,12 +155,14 @@ def serve_command(
 CONFIG_PARAMS = frozenset(
     ("solver", "horizon", "rate", "idle_timeout", "threads", "max_sessions", "hello_rate", "hello_burst", "allow")
     + ("estimator", "lookahead", "no_plan", "worker_timeout", "hello_budget", "max_sessions_per_address")
+    + ("offset_free",)
 )
 FLAGS = {  # a config field -> its flag
     "rate_hz": "--rate",
     "idle_timeout_s": "--idle-timeout",
     "lookahead_s": "--lookahead",
     "send_plan": "--no-plan",
+    "offset_free": "--no-offset-free",
     "hello_rate_hz": "--hello-rate",
     "hello_budget_hz": "--hello-budget",
     "worker_timeout_s": "--worker-timeout",
@@ -200,6 +208,7 @@ def edge_config(p: dict[str, Any], given: Collection[str] = ()) -> EdgeConfig:
             estimator=p["estimator"],
             lookahead_s=p["lookahead"],
             send_plan=not p["no_plan"],
+            offset_free=p["offset_free"],
             max_sessions=p["max_sessions"],
             hello_rate_hz=p["hello_rate"],
             hello_burst=p["hello_burst"],

@@ -196,12 +196,14 @@ def test_virtual_time_refuses_the_flags_it_has_no_meaning_for(agent_arg, refused
 
 
 def test_edge_serve_config_round_trips(tmp_path):
-    r = _invoke("edge", "serve", "--print-config", "--rate", "25", "--estimator", "taylor")
+    r = _invoke("edge", "serve", "--print-config", "--rate", "25", "--estimator", "taylor", "--no-offset-free")
     assert r.exit_code == 0, r.output
+    assert json.loads(_invoke("edge", "serve", "--print-config").output)["offset_free"] is True  # the default
     (tmp_path / "e.json").write_text(r.output)
     again = _invoke("edge", "serve", "--config", str(tmp_path / "e.json"), "--print-config", "--bind", "127.0.0.1:7")
     data = json.loads(again.output)
     assert data["rate_hz"] == 25.0 and data["estimator"] == "taylor" and data["port"] == 7
+    assert data["offset_free"] is False
     bad = _invoke("edge", "serve", "--config", str(tmp_path / "e.json"), "--rate", "10")
     assert bad.exit_code == 2 and "--rate" in bad.output
     bad = _invoke("edge", "serve", "--print-config", "--rate", "300")
