@@ -36,6 +36,7 @@ EDGES_DOWN_SWITCH_S = {
     "adaptive": BLACKOUT_SWITCH_S,
     "plan": PLAN_HORIZON_S,
     "timeout": PX4_TIMEOUT_S + 0.1,
+    "bridge": PX4_TIMEOUT_S + 0.1,
 }
 FIGURE8_RMSE_M = 0.08  # figure8, nominal: the edge's tracking RMSE after the lead-in (the PID's is ~0.5 m)
 NO_REGRET_RATIO = 1.10  # issue 18: the default within 10 % of the best policy of each cell ...
@@ -194,6 +195,22 @@ def _blackout(s: Summary) -> list[Check]:
     ]
 
 
+def _blackout_bridge(s: Summary) -> list[Check]:
+    """bridge: onboard at its timeout (PX4's COM_OF_LOSS_T, one tick of margin), the plan bridging until then."""
+    ds = _delays(s)
+    mx = s.get("tracking", {}).get("max_error_m")
+    first = ds[0] if ds else None
+    bound = PX4_TIMEOUT_S + 0.1
+    return [
+        Check(f"onboard within {bound:g} s of the loss", first is not None and first <= bound, f"delay {first} s"),
+        Check(
+            f"max error <= {PLAN_BLACKOUT_MAX_ERROR_M:g} m",
+            mx is not None and mx <= PLAN_BLACKOUT_MAX_ERROR_M,
+            f"max error {mx} m",
+        ),
+    ]
+
+
 def _holes(s: Summary) -> list[Check]:
     holes = [w for w in s.get("impairments", []) if w["t_end"] - w["t_start"] >= 1.0]
     ds = [w["delay_s"] for w in holes]
@@ -247,9 +264,17 @@ TARGETS: tuple[Target, ...] = (
         _blackout_plan,
     ),
     Target(
+        "blackout",
+        ("bridge",),
+        f"bridge: onboard at its timeout ({PX4_TIMEOUT_S:g} s + a tick), the plan bridging until then, max error <= "
+        f"{PLAN_BLACKOUT_MAX_ERROR_M:g} m",
+        _blackout_bridge,
+        missions=("circle",),
+    ),
+    Target(
         "bursty-loss",
-        ("plan",),
-        f"plan: no flaps, at most {BURST_ONBOARD_S:g} s onboard (the plan bridges the bursts)",
+        ("plan", "bridge"),
+        f"plan, bridge: no flaps, at most {BURST_ONBOARD_S:g} s onboard (the plan bridges the bursts)",
         _bursts_plan,
     ),
     Target(
@@ -269,7 +294,7 @@ TARGETS: tuple[Target, ...] = (
     Target(
         "nominal", None, f"figure8: tracking RMSE <= {FIGURE8_RMSE_M:g} m", _figure8, ("onboard-only",), ("figure8",)
     ),
-    Target(ANY, ("adaptive",), "no flap in any run", _no_flaps, missions=("circle", "figure8", "obstacles")),
+    Target(ANY, ("adaptive", "bridge"), "no flap in any run", _no_flaps, missions=("circle", "figure8", "obstacles")),
 )
 
 

@@ -258,3 +258,58 @@ def test_a_margin_the_horizon_covers_flies():
     assert ok.rows and ok.rows[-1]["t"] >= 2.9 and ok.stats["ticks_edge"] > 100
     narrow = _fly_against_horizon(20, plan_margin=0.2, return_reserve=0.5)  # 1 s of horizon, 0.7 s asked
     assert narrow.agent.refused is None and narrow.stats["ticks_edge"] > 100
+
+
+# ------------------------------------------------------------------------------------------------
+# bridge (the default): a gap is flown on the plan while the flight keeps to it; onboard at the timeout
+# ------------------------------------------------------------------------------------------------
+
+
+def _sim_on(policy, link, mission, duration, plant=None):
+    from experiments import lab
+    from uav_agent.config import AgentConfig
+    from uavedge.missions import by_name
+
+    cfg = AgentConfig(policy=policy, duration=duration, sinr_enabled=True, physics_hz=200, seed=1,
+                      mission=by_name(mission))  # fmt: skip
+    return lab.simulate(cfg, link)
+
+
+def test_bridge_flies_short_gaps_on_the_plan_where_timeout_hands_them_to_the_pid():
+    """figure8 (the PID is 10x worse there): 0.6 s outages every 1.2 s. bridge plays each gap on the newest plan,
+    as edge-only does; timeout stays in edge mode too, but hands every gap to the PID after the stale bound."""
+    bridge = _sim_on("bridge", L.flapping(8.0, 20.0), "figure8", 22.0)
+    timeout = _sim_on("timeout", L.flapping(8.0, 20.0), "figure8", 22.0)
+    assert bridge.switch_times("onboard") == [] and timeout.switch_times("onboard") == []
+    assert bridge.stats["ticks_pid_fill"] <= 5 < timeout.stats["ticks_pid_fill"]
+    t = bridge.column("t")
+    late = t > 8.0
+    assert bridge.column("error_m")[late].max() < 0.5 * timeout.column("error_m")[late].max()
+
+
+def test_bridge_goes_onboard_at_its_timeout_and_back_on_the_first_fresh_command():
+    r = _sim_on("bridge", L.blackout(10.0, 13.0), "circle", 18.0)
+    (t_on,) = r.switch_times("onboard")
+    (t_back,) = r.switch_times("edge")[-1:]
+    assert 10.9 < t_on < 11.2  # PX4's COM_OF_LOSS_T, 1 s
+    assert 13.0 < t_back < 13.3
+    t, err = r.column("t"), r.column("error_m")
+    assert err[t > 6].max() <= 0.10
+
+
+def test_bridge_flies_no_plan_through_a_congested_uplink():
+    """Under the paper's congestion the commands keep coming, stale: after a run of them no plan bridges (it
+    answers an ever older state), so the hot-standby PID fills in, in edge mode, as with timeout."""
+    r = _sim_on("bridge", L.congestion(6.0, 16.0), "circle", 18.0)
+    assert r.stats["commands_stale"] > 20 and r.stats["ticks_pid_fill"] > 100
+    t, err = r.column("t"), r.column("error_m")
+    assert err[t > 6].max() <= 0.10
+
+
+def test_bridge_refuses_bad_options_by_name():
+    from uav_agent.switch import PolicyError, PolicySpec
+
+    for opt in ("timeout", "bridge_deviation"):
+        with pytest.raises(PolicyError) as e:
+            PolicySpec("bridge", {opt: 0.0})
+        assert e.value.option == opt

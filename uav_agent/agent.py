@@ -96,6 +96,7 @@ COUNTERS = (
 )
 
 HOLD_PERIODS = 1.5  # a command covers its own period plus half a period of arrival jitter
+BRIDGE_STALE_RUN = 5  # stale commands in a row that say the uplink is congested, not gapped (no plan bridges then)
 SLEW = (40.0, 3.0, 3.0)  # bumpless-transfer rate limits: thrust m/s^2 per s, roll and pitch rad/s
 
 
@@ -325,6 +326,7 @@ class AgentCore:
         else:
             peer.counters["commands_fresh"] += 1
         peer.tick_verdict = verdict
+        peer.stale_run = 0 if verdict == FRESH else peer.stale_run + (verdict == STALE)
         if sample is not None:
             peer.tick_sample = sample
         if verdict in (FRESH, STALE):
@@ -528,6 +530,20 @@ class AgentCore:
             return u, Source.MPC
         return u, Source.PLAN
 
+    def _bridges(self, c: _Cmd, t: float) -> bool:
+        """Whether ``c``'s plan may bridge the gap after it (a ``bridges_gaps`` policy): ``c`` was fresh when it
+        arrived; its edge has not sent a run of stale commands since (:data:`BRIDGE_STALE_RUN`: a congested
+        uplink, whose plans answer ever older states; one or two stale ones are a burst's queue draining); and the
+        flight still keeps to the newest plan's prediction: within the policy's ``bridge_deviation``, or within
+        what the onboard PID would be off on this part of the mission (the stake), if that is more: where the PID
+        is worse, a plan a little off is still the better controller."""
+        if c.t_arrival - c.t_capture > self.cfg.stale_bound or self.peers[c.edge].stale_run >= BRIDGE_STALE_RUN:
+            return False
+        plan = self.plans.plan
+        deviation = None if plan is None else plan.deviation(t, self.x_meas)
+        bound = max(getattr(self.policy, "bridge_deviation", math.inf), self._stake(t))
+        return deviation is None or deviation <= bound
+
     @property
     def has_onboard(self) -> bool:
         """False for the ``edge-only`` baseline: no onboard controller, not even to fill gaps."""
@@ -546,6 +562,8 @@ class AgentCore:
         c = self.cmd
         if self.has_onboard:
             fill, fill_source, plan_age_limit = u_pid, Source.PID_FILL, self.cfg.stale_bound
+            if c is not None and self.cfg.policy.kind.bridges_gaps and self._bridges(c, t):
+                plan_age_limit = math.inf  # a command fresh on arrival, the flight on its plan: the plan bridges
         else:
             fill, fill_source, plan_age_limit = np.array(self.cfg.vehicle.u_hover, dtype=float), Source.HOVER, math.inf
         if c is None:

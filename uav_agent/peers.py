@@ -45,6 +45,7 @@ class EdgePeer:
     next_sync: float = 0.0
     tick_sample: KpiSample | None = None  # the newest KPI sample since the previous control tick
     tick_verdict: str | None = None
+    stale_run: int = 0  # stale commands from this edge since its last fresh one (a congested uplink: several)
     refused: str | None = None  # why this incarnation's session was refused (its welcome), if it was
     counters: Counter[str] = field(default_factory=lambda: Counter(dict.fromkeys(PEER_COUNTERS, 0)))
 

@@ -12,7 +12,9 @@ out the return dwell), ``recovered`` (back to the edge), ``policy`` (fixed-mode 
   `paper` stays on the edge (the agent then fills the silence with the hot-standby PID, as it never re-applies
   a command), and the single late sample when the link returns (l_c ~ blackout length) adds only 1/50 of
   its e to the mean, so a 3 s blackout at 0.5 m/s does not trip it at all (~0.06 m < 0.15 m).
-* :class:`ResilientSwitch` (default): the paper's switch made safe: immediate SINR trip; a hard deadline on
+* :class:`BridgeSwitch` (``bridge``, the default): PX4's offboard-loss timeout with every gap bridged by the edge's
+  plan while the flight keeps to it; no SINR or error trip (the least regret over every mission and profile).
+* :class:`ResilientSwitch`: the paper's switch made safe: immediate SINR trip; a hard deadline on
   fresh commands (3 command periods; 8 while a fast time-sync round trip after the newest command proves
   the link alive, so a busy edge skipping ticks is bridged by its plan / the PID instead of tripping); the
   dead-link error v (now - t'_last) fed at every tick; a fast trip on the mean of the last 10 samples
@@ -38,7 +40,7 @@ from uavedge.params import E_TH_M, FLAP_WINDOW_S, MPC_DT_S, S_TH_DB
 from uavedge.telemetry import Mode, Reason
 
 EDGE, ONBOARD = Mode.EDGE, Mode.ONBOARD
-DEFAULT_POLICY = "plan"  # it bridges what its plan bridges and trips on what the gap does to the flight
+DEFAULT_POLICY = "bridge"  # the least regret over 27 cells (3 missions x 9 profiles) in the lab: README, issue 18
 
 
 @dataclass(frozen=True)
@@ -98,10 +100,14 @@ class Policy:
     annotations, defaults as given): :class:`PolicySpec` reads them from the signature, so an option is declared
     once, here. What the agent must know of a policy is declared by its class: ``flies_plan`` (it flies the
     edge's plan through gaps), ``has_onboard`` (an onboard controller exists to fill gaps or take over) and
-    ``fallback`` (its default onboard target; a mission with keep-out zones holds instead)."""
+    ``fallback`` (its default onboard target; a mission with keep-out zones holds instead); ``bridges_gaps`` (in
+    edge mode, a command that was fresh when it arrived has its whole plan flown through a gap, however long the
+    gap lasts, rather than the hot-standby PID filling it once the command's state is older than the stale
+    bound; a stale command's plan is never flown)."""
 
     name = "policy"
     flies_plan = False
+    bridges_gaps = False
     needs_stake = False  # it reads KpiView.stake (the agent then forecasts the onboard controller's error)
     has_onboard = True
     fallback = "continue"
@@ -347,8 +353,8 @@ class PlanSwitch(HysteresisPolicy):
 
 
 class AdaptiveSwitch(HysteresisPolicy):
-    """The default: it weighs what going onboard would cost on this part of the mission against what the link
-    shows. The stake (:attr:`KpiView.stake`) is the onboard controller's forecast error over the next seconds
+    """It weighs what going onboard would cost on this part of the mission against what the link shows. The stake
+    (:attr:`KpiView.stake`) is the onboard controller's forecast error over the next seconds
     (:mod:`uav_agent.forecast`: the PID flying the route on the model).
 
     * Low stake (the onboard PID would fly these seconds about as well as the edge: the paper's circle): the
@@ -488,6 +494,30 @@ class TimeoutSwitch(Policy):
         return self._go(ONBOARD, Reason.TIMEOUT)
 
 
+class BridgeSwitch(TimeoutSwitch):
+    """PX4's offboard loss (onboard after ``timeout`` s without a valid command, COM_OF_LOSS_T = 1.0 s; back on the
+    first fresh command), with every gap in edge mode bridged by the edge's plan: the inputs of the newest
+    command that was fresh when it arrived are flown on their own clock for as long as its plan lasts (2 s), so a
+    burst of losses costs what it costs ``edge-only``, while a blackout still goes onboard after ``timeout``.
+    A plan is flown while the flight keeps within ``bridge_deviation`` of its prediction (beyond, the PID fills
+    in: an open-loop plan in gusts is worth less than the closed-loop PID). Stale commands (a congested uplink:
+    the state they answer is older than the stale bound when they arrive) are never flown, and after a run of
+    them no plan bridges: the PID fills in, in edge mode, as with ``timeout``. No SINR trip: a SINR dip that leaves the
+    link working costs nothing on the edge, and one that breaks it is seen as a gap and then as the timeout."""
+
+    name = "bridge"
+    bridges_gaps = True
+    needs_stake = True
+
+    def __init__(self, timeout: float = 1.0, bridge_deviation: float = 0.01) -> None:
+        super().__init__(timeout)
+        if not timeout > 0:
+            raise PolicyError("bridge: timeout must be > 0", "timeout")
+        if not bridge_deviation > 0:
+            raise PolicyError("bridge: bridge_deviation must be > 0", "bridge_deviation")
+        self.bridge_deviation = bridge_deviation  # m: a plan is flown through a gap while the flight keeps to it
+
+
 class RttSwitch(Policy):
     """Threshold on the measured loop latency (the classic RTT-based switch): onboard while the age of the
     newest information exceeds ``threshold``, back once it is below."""
@@ -543,6 +573,7 @@ SWITCHES: dict[str, type[Policy]] = {
         ResilientSwitch,
         PaperSwitch,
         TimeoutSwitch,
+        BridgeSwitch,
         RttSwitch,
         EdgeOnly,
         OnboardOnly,
