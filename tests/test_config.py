@@ -61,7 +61,9 @@ def test_a_bad_agent_config_is_refused_naming_the_field(data, field):
 
 
 def test_print_config_and_config_round_trip_through_uav_fly(tmp_path):
-    r = _invoke("uav", "fly", "--edge", "127.0.0.1:9", "--print-config", "--wind", "1,0,0", "--dwell", "2")
+    r = _invoke(
+        "uav", "fly", "--edge", "127.0.0.1:9", "--print-config", "--wind", "1,0,0", "--policy", "plan", "--dwell", "2"
+    )
     assert r.exit_code == 0, r.output
     (tmp_path / "a.json").write_text(r.output)
     again = _invoke("uav", "fly", "--edge", "127.0.0.1:9", "--config", str(tmp_path / "a.json"), "--print-config")
@@ -163,14 +165,27 @@ def test_every_uav_fly_flag_is_config_or_placement_and_placement_is_refused_in_v
 
 def test_the_same_flags_give_the_same_config_in_real_time_and_in_the_lab(tmp_path):
     pytest.importorskip("casadi")
-    flags = ("--duration", "2", "--wind", "1,0,0", "--gust", "0.5", "--agent-arg", "--dwell 2 --sensor-rate 40")
+    flags = (
+        "--duration",
+        "2",
+        "--wind",
+        "1,0,0",
+        "--gust",
+        "0.5",
+        "--agent-arg",
+        "--policy plan --dwell 2 --sensor-rate 40",
+    )
     r = _invoke(
         "scenario", "run", "nominal", "--virtual", "--quiet", "--no-plots", "--out", str(tmp_path / "v"), *flags
     )
     assert r.exit_code == 0, r.output
     virtual = json.loads((tmp_path / "v" / "config.json").read_text())
     real = run_config(
-        "nominal", duration_s=2.0, wind="1,0,0", gust=0.5, agent_args=("--dwell", "2", "--sensor-rate", "40")
+        "nominal",
+        duration_s=2.0,
+        wind="1,0,0",
+        gust=0.5,
+        agent_args=("--policy", "plan", "--dwell", "2", "--sensor-rate", "40"),
     )
     (tmp_path / "r").mkdir()
     agent_json, _ = write_configs(real, tmp_path / "r")

@@ -13,6 +13,7 @@ from waiting import json_event
 
 from uav_agent.agent import AgentCore
 from uav_agent.config import AgentConfig
+from uav_agent.switch import PolicySpec
 from uavedge import wire
 
 KEY = b"k" * 32
@@ -124,7 +125,7 @@ def test_one_silent_edge_is_no_reason_to_go_onboard():
 
 
 def test_each_edges_welcome_is_checked_against_the_plan_margin_before_the_flight():
-    core = make()  # the plan policy: plan_margin 0.5 s + return_reserve 1 s
+    core = make(policy=PolicySpec("plan"))  # plan_margin 0.5 s + return_reserve 1 s
     a, b = FakeEdge(core, 10), FakeEdge(core, 20)
     core.on_datagram(a.welcome(0.01, horizon_s=2.0), 0.01, edge=0)
     assert core.refused is None and core.peers[0].session_open
@@ -133,14 +134,14 @@ def test_each_edges_welcome_is_checked_against_the_plan_margin_before_the_flight
     assert "the edge's horizon 1 s" in core.refused and core.done(0.02)
     assert core.stats["sessions_refused"] == 1 and core.peers[1].counters["sessions_refused"] == 1
     assert not core.peers[1].session_open
-    old = FakeEdge(make(), 5)  # an edge that does not say its horizon is not checked
+    old = FakeEdge(make(policy=PolicySpec("plan")), 5)  # an edge that does not say its horizon is not checked
     core2 = old.core
     core2.on_datagram(old.welcome(0.01), 0.01, edge=0)
     assert core2.refused is None and core2.peers[0].session_open
 
 
 def test_an_edge_restarted_mid_flight_with_a_short_horizon_is_refused_alone():
-    core = make()  # the plan policy
+    core = make(policy=PolicySpec("plan"))
     a, b = FakeEdge(core, 10), FakeEdge(core, 20)
     core.on_datagram(a.welcome(0.0, horizon_s=2.0), 0.0, edge=0)
     core.on_datagram(b.welcome(0.0, horizon_s=2.0), 0.0, edge=1)

@@ -124,6 +124,8 @@ async def test_cli_fly_sinr_feed_and_sigterm(tmp_path):
         "0",
         "--mission",
         "hover",
+        "--policy",
+        "plan",
         "--duration",
         "30",
         "--log",
@@ -202,7 +204,8 @@ async def test_cli_fly_refuses_a_plan_margin_the_edges_horizon_cannot_cover(tmp_
     try:
         proc = await asyncio.create_subprocess_exec(
             UAVEDGE, "uav", "fly", "--edge", f"127.0.0.1:{port}", "--key-file", str(kf), "--mission", "hover",
-            "--plan-margin", "0.9", "--duration", "10", "--start-at", f"{time.time() + 30:.3f}", "--log", str(log),
+            "--policy", "plan", "--plan-margin", "0.9", "--duration", "10", "--start-at", f"{time.time() + 30:.3f}",
+            "--log", str(log),
             stderr=subprocess.PIPE,
         )  # fmt: skip
         _, err = await asyncio.wait_for(proc.communicate(), 30)
