@@ -8,7 +8,7 @@
 # The run's outputs land in ./runs/$RUN/ (default RUN=compose-$PROFILE): telemetry.csv, summary.json and
 # each service's log with its stats line. Every service stops by itself when the flight is over.
 # Settings (environment or a .env file): PROFILE (nominal), RUN, DURATION (default: the whole profile),
-# POLICY (plan), PLANT (realistic | ideal, as `scenario run --plant`), FALLBACK (the agent's default for the policy), MISSION (circle), SEED (1), START_DELAY (5 s before mission t=0),
+# POLICY (bridge), PLANT (realistic | ideal, as `scenario run --plant`), FALLBACK (the agent's default for the policy), MISSION (circle), SEED (1), START_DELAY (5 s before mission t=0),
 # EDGE_ARGS (extra `uavedge edge serve` flags), UAVEDGE_RUNS (./runs), UAVEDGE_IMAGE_PREFIX (uavedge),
 # UAVEDGE_TAG (latest), UAVEDGE_BASE (base image for `docker compose build`), UAVEDGE_EDGE_PORT (7000), UAVEDGE_RELAY_PORT (7001), UAVEDGE_KPI_PORT (7100).
 
@@ -84,7 +84,7 @@ services:
       <<: *run-env
       EDGE_ADDR: edge:${UAVEDGE_EDGE_PORT:-7000}
       DURATION: ${DURATION:-}
-      POLICY: ${POLICY:-plan}
+      POLICY: ${POLICY:-bridge}
       PLANT: ${PLANT:-realistic}
       FALLBACK: ${FALLBACK:-}
       MISSION: ${MISSION:-circle}

@@ -15,6 +15,7 @@ from experiments.solve_time import DEFAULT_SOLVE_S
 from experiments.solve_time import SOURCE as SOLVE_TIME_SOURCE
 from netem_profiles.profile import Profile
 from uav_agent.peers import MAX_EDGES
+from uav_agent.switch import DEFAULT_POLICY, POLICIES
 from uavedge import atomic, flags
 from uavedge.configs import ConfigError
 
@@ -68,7 +69,14 @@ MISSION_HELP = (
     "A mission: hover, circle (the paper's), waypoints, figure8 (fast, needs most of the tilt authority) or "
     "obstacles (a route through keep-out zones), or the path of a .json/.toml mission spec file."
 )
-COMPARE_POLICIES = ("edge-only", "onboard-only", "paper", "resilient", "plan")  # both pure strategies, three switches
+COMPARE_POLICIES = (
+    "edge-only",
+    "onboard-only",
+    "paper",
+    "resilient",
+    "plan",
+    "bridge",
+)  # both pure strategies, the switches
 
 _VIRTUAL = typer.Option(
     False,
@@ -150,9 +158,11 @@ def _edges_flags(edges: int, kill_edge: list[str], virtual: bool = True) -> tupl
 def run_command(
     profile: str = typer.Argument(..., help="A shipped netem profile (see `uavedge netem list`) or a TOML path."),
     policy: str = typer.Option(
-        "plan",
+        DEFAULT_POLICY,
         "--policy",
-        help="The agent's switch policy (plan, the default; resilient, paper, edge-only, timeout, ...).",
+        help=f"The agent's switch policy ({DEFAULT_POLICY}, the default; "
+        + ", ".join(p for p in POLICIES if p != DEFAULT_POLICY)
+        + ").",
     ),
     mission: str = typer.Option("circle", "--mission", help=MISSION_HELP),
     duration: float | None = typer.Option(None, "--duration", help="Mission seconds (default: the profile's)."),
@@ -592,7 +602,7 @@ def sweep_command(
 @app.command("crosscheck")
 def crosscheck_command(
     profile: str = typer.Argument(..., help="A profile (see `uavedge netem list`)."),
-    policy: str = typer.Option("plan", "--policy", help="The agent's switch policy."),
+    policy: str = typer.Option(DEFAULT_POLICY, "--policy", help="The agent's switch policy (default: the default's)."),
     seeds: int = typer.Option(3, "--seeds", help="Seeds 1..K, each flown for real and in virtual time."),
     mission: list[str] = typer.Option(
         [], "--mission", help="The mission (default circle); repeat for more: one crosscheck each, one table."

@@ -349,7 +349,7 @@ def test_compare_combinations_and_flags():
     # --profile alone: both pure strategies against the three switches
     from experiments.cli_scenario import COMPARE_POLICIES
 
-    assert set(COMPARE_POLICIES) == {"edge-only", "onboard-only", "paper", "resilient", "plan"}
+    assert set(COMPARE_POLICIES) == {"edge-only", "onboard-only", "paper", "resilient", "plan", "bridge"}
     res = CliRunner().invoke(app, ["scenario", "compare"])
     assert res.exit_code == 2 and "nothing to run" in res.output
 
