@@ -194,7 +194,9 @@ def test_scenario_list_and_bad_flags():
     assert res.exit_code == 2 and "--policy" in res.output
     # the plan policy's margin + reserve (1.5 s) against a 1 s horizon: refused before a run starts, as the agent
     # refuses it at the welcome
-    res = CliRunner().invoke(app, ["scenario", "run", "nominal", "--virtual", "--edge-arg=--horizon=20"])
+    res = CliRunner().invoke(
+        app, ["scenario", "run", "nominal", "--virtual", "--policy", "plan", "--edge-arg=--horizon=20"]
+    )
     assert res.exit_code == 2 and "--plan-margin" in res.output and "horizon 1 s" in res.output, res.output
 
 

@@ -40,7 +40,7 @@ import numpy as np
 
 from uav_agent.config import AgentConfig
 from uav_agent.fallback import Fallback
-from uav_agent.forecast import forecast
+from uav_agent.forecast import OnboardForecast, forecast
 from uav_agent.kpi import FRESH, STALE, KpiMonitor
 from uav_agent.peers import EdgePeer
 from uav_agent.pid import PositionPid
@@ -136,6 +136,15 @@ def sim_vehicle(cfg: AgentConfig, now: float) -> SimVehicle:
     return SimVehicle(vehicle, odom, now, t0)
 
 
+def onboard_forecast(cfg: AgentConfig) -> OnboardForecast | None:
+    """What going onboard would cost on ``cfg``'s mission, for a policy that weighs it (None: it does not, or its
+    fallback leaves the route: home and hold cost the whole error of leaving it, a high stake). Memoised: a shell
+    calls it before it reads the clock that starts the mission (it takes ~0.5 s for a minute's flight)."""
+    if cfg.policy.kind.needs_stake and cfg.fallback_target == "continue":
+        return forecast(cfg.mission, cfg.duration, cfg.vehicle, cfg.safety_filter)
+    return None
+
+
 class AgentCore:
     def __init__(
         self,
@@ -168,9 +177,7 @@ class AgentCore:
         self.fallback = Fallback(cfg.mission, cfg.fallback_target)
         # what going onboard would cost on this mission (uav_agent.forecast), for a policy that weighs it; a
         # fallback that leaves the route (home, hold) costs the whole error of leaving it: a high stake
-        self.forecast = None
-        if cfg.policy.kind.needs_stake and cfg.fallback_target == "continue":
-            self.forecast = forecast(cfg.mission, cfg.duration, cfg.vehicle, cfg.safety_filter)
+        self.forecast = onboard_forecast(cfg)
         zones = cfg.mission.zones if cfg.safety_filter else ()
         self.pid = PositionPid(p=cfg.vehicle, safety=KeepOutFilter(zones, p=cfg.vehicle) if zones else None)
         self.t0 = now if cfg.start_at is None else cfg.start_at

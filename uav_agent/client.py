@@ -21,7 +21,7 @@ from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Protocol, TextIO
 
-from uav_agent.agent import AgentCore
+from uav_agent.agent import AgentCore, onboard_forecast
 from uav_agent.config import AgentConfig
 from uav_agent.peers import REBIND_AFTER_S
 from uav_agent.telemetry import FLUSH_PERIOD_S, CsvLog
@@ -295,6 +295,7 @@ async def _fly_with(
     resolved: list[tuple[Any, int]],
     driver: Driver | None,
 ) -> RunResult:
+    onboard_forecast(cfg)  # memoised: computed before the clock that starts the mission is read
     core = AgentCore(
         cfg, key, clock.now(), vehicle=driver.vehicle if driver is not None else None, record_commands=record_commands
     )
