@@ -5,7 +5,7 @@
 set -euo pipefail
 SERVICE=uav
 source "$(dirname "$(readlink -f "$0")")/lib.sh"
-: "${EDGE_ADDR:=edge:7000}" "${KPI_PORT:=7100}" "${MISSION:=circle}" "${POLICY:=plan}"
+: "${EDGE_ADDR:=edge:7000}" "${KPI_PORT:=7100}" "${MISSION:=circle}" "${POLICY:=bridge}"
 : "${SEED:=1}" "${START_DELAY:=5}"
 extra=()   # FALLBACK unset: the agent's default for the policy (home for paper, continue otherwise)
 if [ -n "${FALLBACK:-}" ]; then extra+=(--fallback "$FALLBACK"); fi
