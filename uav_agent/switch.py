@@ -95,6 +95,29 @@ def _sinr_bad(k: KpiView, threshold: float) -> Reason | None:
     return None
 
 
+def _fresh_deadline(k: KpiView, deadline: float, compute_deadline: float) -> float:
+    """The hard deadline on fresh commands: ``deadline`` while nothing shows that the link is up. If a fast
+    time-sync round trip completed *after* the newest fresh command (and recently), the link and the edge process
+    are alive and only a solve is late (a loaded edge skips ticks): the MPC's plan and the hot-standby PID bridge
+    the gap, and the longer ``compute_deadline`` applies. A dead link shows no such sign, nor does a congested one
+    (its round trips are slow)."""
+    alive = k.since_link_ok < k.since_fresh and k.since_link_ok <= deadline
+    return compute_deadline if alive else deadline
+
+
+def _link_trip(k: KpiView, e_th: float, deadline: float) -> Reason | None:
+    """The safe paper switch's link trips: no fresh command within ``deadline``, or the dead-link error, the short
+    window or the paper's 50-sample window above ``e_th``."""
+    if k.since_fresh > deadline:
+        return Reason.DEADLINE
+    if k.e_pending > e_th:
+        return Reason.ERROR
+    for e in (k.e_short, k.e_window):
+        if e is not None and e > e_th:
+            return Reason.ERROR
+    return None
+
+
 class Policy:
     """A switch: ``update(now, kpis) -> Decision``. Its keyword arguments are its options (typed by their
     annotations, defaults as given): :class:`PolicySpec` reads them from the signature, so an option is declared
@@ -231,27 +254,11 @@ class ResilientSwitch(HysteresisPolicy):
         self.compute_deadline = max(compute_deadline, deadline)
         self.dwell = dwell
 
-    def _deadline(self, k: KpiView) -> float:
-        """The hard deadline on fresh commands: 3 command periods while nothing shows that the link is up.
-        If a fast time-sync round trip completed *after* the newest fresh command (and recently), the link
-        and the edge process are alive and only a solve is late (a loaded edge skips ticks): the MPC's plan
-        and the hot-standby PID bridge the gap, and the longer ``compute_deadline`` applies. A dead link
-        shows no such sign, nor does a congested one (its round trips are slow)."""
-        alive = k.since_link_ok < k.since_fresh and k.since_link_ok <= self.deadline
-        return self.compute_deadline if alive else self.deadline
-
     def _trip(self, k: KpiView) -> Reason | None:
         bad = _sinr_bad(k, self.s_th)
         if bad:
             return bad
-        if k.since_fresh > self._deadline(k):
-            return Reason.DEADLINE
-        if k.e_pending > self.e_th:
-            return Reason.ERROR
-        for e in (k.e_short, k.e_window):
-            if e is not None and e > self.e_th:
-                return Reason.ERROR
-        return None
+        return _link_trip(k, self.e_th, _fresh_deadline(k, self.deadline, self.compute_deadline))
 
     def _good(self, k: KpiView) -> Reason | None:
         """None if every KPI is below its return threshold, else the reason it is not."""
@@ -425,10 +432,6 @@ class AdaptiveSwitch(HysteresisPolicy):
         """The SINR switch against ``low`` at low stake, against ``s_outage`` at high stake."""
         return _sinr_bad(k, min(low, self.s_outage) if self._high(k) else low)
 
-    def _deadline(self, k: KpiView) -> float:
-        alive = k.since_link_ok < k.since_fresh and k.since_link_ok <= self.deadline  # as resilient's
-        return self.compute_deadline if alive else self.deadline
-
     def _trip(self, k: KpiView) -> Reason | None:
         bad = self._sinr(k, self.s_th)
         if bad:
@@ -441,14 +444,7 @@ class AdaptiveSwitch(HysteresisPolicy):
             if k.e_window is not None and k.e_window > self.e_th:
                 return Reason.ERROR
             return None
-        if k.since_fresh > self._deadline(k):
-            return Reason.DEADLINE
-        if k.e_pending > self.e_th:
-            return Reason.ERROR
-        for e in (k.e_short, k.e_window):
-            if e is not None and e > self.e_th:
-                return Reason.ERROR
-        return None
+        return _link_trip(k, self.e_th, _fresh_deadline(k, self.deadline, self.compute_deadline))
 
     def _good(self, k: KpiView) -> Reason | None:
         bad = self._sinr(k, self.s_return)
