@@ -490,7 +490,7 @@ class AgentCore:
         u_target, source = u_pid, Source.PID
         driver: int | None = None
         if self.mode == EDGE:
-            u_target, source = self._plan_input(t, u_pid) if self.flies_plan else self._edge_input(now, t, u_pid)
+            u_target, source = self._plan_input(t, u_pid) if self.flies_plan else self._edge_input(now, t, view, u_pid)
             if source in (Source.MPC, Source.PLAN):
                 driver = self._plan_edge if self.flies_plan else (self.cmd.edge if self.cmd is not None else None)
                 if driver is not None:
@@ -537,7 +537,7 @@ class AgentCore:
             return u, Source.MPC
         return u, Source.PLAN
 
-    def _bridges(self, c: _Cmd, t: float) -> bool:
+    def _bridges(self, c: _Cmd, view: KpiView) -> bool:
         """Whether ``c``'s plan may bridge the gap after it (a ``bridges_gaps`` policy): ``c`` was fresh when it
         arrived; its edge has not sent a run of stale commands since (:data:`BRIDGE_STALE_RUN`: a congested
         uplink, whose plans answer ever older states; one or two stale ones are a burst's queue draining); and the
@@ -546,17 +546,15 @@ class AgentCore:
         is worse, a plan a little off is still the better controller."""
         if c.t_arrival - c.t_capture > self.cfg.stale_bound or self.peers[c.edge].stale_run >= BRIDGE_STALE_RUN:
             return False
-        plan = self.plans.plan
-        deviation = None if plan is None else plan.deviation(t, self.x_meas)
-        bound = max(getattr(self.policy, "bridge_deviation", math.inf), self._stake(t))
-        return deviation is None or deviation <= bound
+        bound = max(getattr(self.policy, "bridge_deviation", math.inf), view.stake)  # the tick's view: no second
+        return view.plan_deviation is None or view.plan_deviation <= bound  # prediction or forecast lookup
 
     @property
     def has_onboard(self) -> bool:
         """False for the ``edge-only`` baseline: no onboard controller, not even to fill gaps."""
         return self.cfg.policy.has_onboard
 
-    def _edge_input(self, now: float, t: float, u_pid: Vec) -> tuple[Vec, Source]:
+    def _edge_input(self, now: float, t: float, view: KpiView, u_pid: Vec) -> tuple[Vec, Source]:
         """The newest command's plan at mission time ``t``, time-indexed by its stamp; then a gap filler; never a
         re-applied command.
 
@@ -569,7 +567,7 @@ class AgentCore:
         c = self.cmd
         if self.has_onboard:
             fill, fill_source, plan_age_limit = u_pid, Source.PID_FILL, self.cfg.stale_bound
-            if c is not None and self.cfg.policy.kind.bridges_gaps and self._bridges(c, t):
+            if c is not None and self.cfg.policy.kind.bridges_gaps and self._bridges(c, view):
                 plan_age_limit = math.inf  # a command fresh on arrival, the flight on its plan: the plan bridges
         else:
             fill, fill_source, plan_age_limit = np.array(self.cfg.vehicle.u_hover, dtype=float), Source.HOVER, math.inf
