@@ -87,8 +87,8 @@ _VIRTUAL = typer.Option(
 _SOLVE_TIME = typer.Option(
     str(DEFAULT_SOLVE_S),
     "--solve-time",
-    help="With --virtual: the virtual seconds a solve takes (default: the rti solver's median in the committed "
-    f"docs/lab/bench/mpc-circle.json; now {SOLVE_TIME_SOURCE}), 'measured' to charge each solve's measured CPU "
+    help=f"With --virtual: the virtual seconds a solve takes (default: {SOLVE_TIME_SOURCE}, committed in "
+    "docs/lab/bench/), 'measured' to charge each solve's measured CPU "
     "time (a slower machine), or 'wall' its wall time (a loaded machine too: the lab is preempted as the real edge "
     "is); neither is reproducible to the bit.",
 )
@@ -602,7 +602,12 @@ def sweep_command(
 @app.command("crosscheck")
 def crosscheck_command(
     profile: str = typer.Argument(..., help="A profile (see `uavedge netem list`)."),
-    policy: str = typer.Option(DEFAULT_POLICY, "--policy", help="The agent's switch policy (default: the default's)."),
+    policy: list[str] = typer.Option(
+        [],
+        "--policy",
+        help=f"The agent's switch policy (default {DEFAULT_POLICY}); repeat for more: one crosscheck each, and the "
+        "regret of each policy among them in real time beside the lab's (regret.md).",
+    ),
     seeds: int = typer.Option(3, "--seeds", help="Seeds 1..K, each flown for real and in virtual time."),
     mission: list[str] = typer.Option(
         [], "--mission", help="The mission (default circle); repeat for more: one crosscheck each, one table."
@@ -620,23 +625,38 @@ def crosscheck_command(
     per metric, and whether the lab stays within its fidelity bounds (onset to switch 60 ms, RMSE and max error
     15 %, lag growth 10 ms), and whether the lag behind the reference grows by more than 10 ms in any real run.
     The real runs take the profile's duration each. With several missions, each has its crosscheck in
-    <out>/<mission>/ and the table has a row per mission."""
-    from experiments.crosscheck import TABLE_HEADER, run_crosscheck, table_row, to_markdown
+    <out>/<mission>/ and the table has a row per mission; with several policies, in <out>/[<mission>/]<policy>/,
+    and <out>/regret.md has each policy's regret among them, in real time and in virtual time (the same seeds)."""
+    from experiments.crosscheck import (
+        TABLE_HEADER,
+        regret_groups,
+        regret_markdown,
+        run_crosscheck,
+        table_row,
+        to_markdown,
+    )
 
     _profile_or_exit(profile)
     missions = list(mission) or ["circle"]
+    policies = list(policy) or [DEFAULT_POLICY]
     for m in missions:
-        _check_common(m, duration, [policy])
-    if len(set(missions)) != len(missions):
-        flags.fail("--mission", "each mission once")
+        _check_common(m, duration, policies)
+    for name, values in (("--mission", missions), ("--policy", policies)):
+        if len(set(values)) != len(values):
+            flags.fail(name, "each once")
     flags.in_range(seeds, "--seeds", 1, 1000)
     out_dir = out or Path("runs") / f"{time.strftime('%Y%m%d-%H%M%S')}-crosscheck"
+
+    def folder(m: str, p: str) -> Path:
+        where = out_dir if len(missions) == 1 else out_dir / Path(m).stem
+        return where if len(policies) == 1 else where / p
+
     results = [
         run_crosscheck(
             profile,
-            policy,
+            p,
             seeds,
-            out_dir if len(missions) == 1 else out_dir / Path(m).stem,
+            folder(m, p),
             mission=m,
             duration_s=duration,
             plant=_check_plant(plant),
@@ -644,7 +664,12 @@ def crosscheck_command(
             progress=not quiet,
         )
         for m in missions
+        for p in policies
     ]
+    if len(policies) > 1:
+        regrets = {side: regret_groups(results, side) for side in ("real", "virtual")}
+        atomic.write_json(out_dir / "regret.json", regrets, indent=1)
+        atomic.write_text(out_dir / "regret.md", regret_markdown(results))
     if len(results) == 1:
         typer.echo(json.dumps(results[0]) if as_json else to_markdown(results[0]))
         if not as_json:
@@ -656,6 +681,8 @@ def crosscheck_command(
         typer.echo(json.dumps({"crosschecks": results}) if as_json else table)
         if not as_json:
             typer.echo(f"tables: {out_dir / 'crosscheck.md'}")
+            if len(policies) > 1:
+                typer.echo(f"regret: {out_dir / 'regret.md'}")
     ok = all(r["ok"] for res in results for r in res["real"] + res["virtual"])
     raise typer.Exit(0 if ok else 1)
 

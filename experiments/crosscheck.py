@@ -197,3 +197,30 @@ TABLE_HEADER = (
     "| profile | mission | policy | seeds | RMSE (m), real / virtual | max err (m) | lag growth (ms) | "
     "lag growth, real - virtual, worst seed (ms) |\n|---|---|---|---|---|---|---|---|"
 )
+
+
+def regret_groups(results: list[dict[str, Any]], side: str) -> list[dict[str, Any]]:
+    """The regret of each policy in its cell (:mod:`experiments.regret`) among the crosschecks' ``side`` runs
+    (``"real"`` or ``"virtual"``): one group per (profile, policy, mission) with its ``"regret"``, as the sweep's."""
+    from experiments import regret
+
+    runs = [
+        {"profile": r["profile"], "policy": r["policy"], "mission": r["mission"], **run}
+        for r in results
+        for run in r[side]
+    ]
+    return [
+        {"profile": profile, "policy": policy, "mission": mission, "regret": reg}
+        for (profile, policy, mission), reg in sorted(regret.regret(runs).items())
+    ]
+
+
+def regret_markdown(results: list[dict[str, Any]]) -> str:
+    """The real-time regret table of several policies' crosschecks beside the same seeds' in virtual time."""
+    from experiments import regret
+
+    seeds = min(r["seeds"] for r in results)
+    parts = [f"# Regret in real time and in the lab, the same seeds (1-{seeds})", ""]
+    for side, title in (("real", "Real time (three processes over loopback UDP)"), ("virtual", "Virtual time")):
+        parts += [f"## {title}", "", regret.to_markdown(regret_groups(results, side))]
+    return "\n".join(parts)

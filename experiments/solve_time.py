@@ -26,7 +26,7 @@ def bench_solve_time(path: Path = BENCH_FILE) -> tuple[float | str, str]:
         return MEASURED, f"{path} is not there: each solve's measured CPU time"
     except (OSError, ValueError, KeyError, TypeError) as exc:
         return MEASURED, f"{path} holds no median_ms of the default solver ({exc!r}): each solve's measured CPU time"
-    return median_ms / 1e3, f"the {result['fast']} solver's median in {path.name} (uavedge bench mpc --json)"
+    return round(median_ms / 1e3, 9), f"the {result['fast']} solver's median in {path.name} (uavedge bench mpc --json)"
 
 
 DEFAULT_SOLVE_S, SOURCE = bench_solve_time()

@@ -5,7 +5,15 @@ import pytest
 from typer.testing import CliRunner
 
 from experiments.cli import app
-from experiments.crosscheck import TABLE_HEADER, compare, run_metrics, table_row, to_markdown
+from experiments.crosscheck import (
+    TABLE_HEADER,
+    compare,
+    regret_groups,
+    regret_markdown,
+    run_metrics,
+    table_row,
+    to_markdown,
+)
 
 
 def _run(seed, rmse, growth, start=20.0):
@@ -26,8 +34,8 @@ def _run(seed, rmse, growth, start=20.0):
     }
 
 
-def _result(real, virtual, mission="figure8"):
-    return {"profile": "nominal", "policy": "edge-only", "mission": mission, "seeds": len(real), "real": real,
+def _result(real, virtual, mission="figure8", policy="edge-only"):
+    return {"profile": "nominal", "policy": policy, "mission": mission, "seeds": len(real), "real": real,
             "virtual": virtual, "metrics": compare(real, virtual)}  # fmt: skip
 
 
@@ -77,8 +85,28 @@ def test_run_metrics_reads_the_summarys_lag():
     [
         (["--mission", "figure8", "--mission", "figure8"], "--mission"),
         (["--mission", "no-such-mission"], "--mission"),
+        (["--policy", "timeout", "--policy", "timeout"], "--policy"),
+        (["--policy", "no-such-policy"], "--policy"),
     ],
 )
 def test_crosscheck_refuses_bad_missions_by_name(args, flag):
     r = CliRunner().invoke(app, ["scenario", "crosscheck", "nominal", *args])
     assert r.exit_code == 2 and flag in r.output
+
+
+def test_several_policies_get_their_regret_in_real_time_beside_the_lab():
+    """Two policies' crosschecks: each policy's regret among them, per side, from that side's runs alone (here the
+    lab ranks them the other way round, so the tables must differ)."""
+    fast = [_run(s, 0.010 + 0.001 * s, 0.0) for s in (1, 2, 3)]
+    slow = [_run(s, 0.020 + 0.001 * s, 0.0) for s in (1, 2, 3)]
+    results = [_result(fast, slow, policy="bridge"), _result(slow, fast, policy="timeout")]
+    real = {g["policy"]: g["regret"] for g in regret_groups(results, "real")}
+    virtual = {g["policy"]: g["regret"] for g in regret_groups(results, "virtual")}
+    assert real["bridge"]["rmse_m"]["ratio"] == pytest.approx(1.0)
+    assert real["timeout"]["rmse_m"]["ratio"] == pytest.approx(0.022 / 0.012, abs=1e-4)
+    assert virtual["bridge"]["rmse_m"]["ratio"] == pytest.approx(0.022 / 0.012, abs=1e-4)
+    assert virtual["timeout"]["rmse_m"]["ratio"] == pytest.approx(1.0)
+    text = regret_markdown(results)
+    real_part, virtual_part = text.split("## Virtual time")
+    assert "| figure8 | nominal | 1.00x / 1.00x | **1.83x** / **1.83x** |" in real_part
+    assert "| figure8 | nominal | **1.83x** / **1.83x** | 1.00x / 1.00x |" in virtual_part
