@@ -1,6 +1,6 @@
 """Session-wide settings: the compiled NMPC's cache (edge_service.codegen) in a temporary folder for the whole
-session, so each NMPC configuration is compiled once per test session (subprocesses inherit it) and the user's
-cache is never touched."""
+session, so each NMPC configuration is compiled once per test session (subprocesses and pytest-xdist's workers
+share it) and the user's cache is never touched."""
 
 import os
 
@@ -9,7 +9,11 @@ import pytest
 
 @pytest.fixture(scope="session", autouse=True)
 def mpc_cache(tmp_path_factory):
-    path = tmp_path_factory.mktemp("mpc-cache")
+    if os.environ.get("PYTEST_XDIST_WORKER"):  # one cache for all the workers (its writes are locked and atomic)
+        path = tmp_path_factory.getbasetemp().parent / "mpc-cache"
+        path.mkdir(exist_ok=True)
+    else:
+        path = tmp_path_factory.mktemp("mpc-cache")
     old = os.environ.get("UAVEDGE_CACHE_DIR")
     os.environ["UAVEDGE_CACHE_DIR"] = str(path)
     yield path
@@ -17,3 +21,16 @@ def mpc_cache(tmp_path_factory):
         os.environ.pop("UAVEDGE_CACHE_DIR", None)
     else:
         os.environ["UAVEDGE_CACHE_DIR"] = old
+
+
+@pytest.fixture(scope="session", autouse=True)
+def wide_error_boxes():
+    """The CLIs' error boxes (rich, 80 columns when not on a terminal) wrap a long message at a place that depends
+    on the temporary path's length (longer under pytest-xdist's workers); the tests read the messages whole."""
+    old = os.environ.get("COLUMNS")
+    os.environ["COLUMNS"] = "240"
+    yield
+    if old is None:
+        os.environ.pop("COLUMNS", None)
+    else:
+        os.environ["COLUMNS"] = old
