@@ -21,6 +21,7 @@ LATENCY_SWITCH_S = {
     "resilient": 1.0,
     "plan": 3.0,
     "adaptive": 1.0,
+    "bridge": 1.0,  # a run of 5 stale commands: 0.15 s of queue, then 5 command periods
 }  # paper-latency: onboard within this of the congestion
 BLACKOUT_SWITCH_S = 0.2  # blackout: resilient onboard within this of the loss
 BLACKOUT_MAX_ERROR_M = 0.5
@@ -245,7 +246,7 @@ TARGETS: tuple[Target, ...] = (
     ),
     Target(
         "paper-latency",
-        ("paper", "resilient", "plan", "adaptive"),
+        ("paper", "resilient", "plan", "adaptive", "bridge"),
         "Fig. 5-7: onboard after the 18.5 s congestion (within "
         + ", ".join(f"{v:g} s for {k}" for k, v in LATENCY_SWITCH_S.items())
         + f"), back after it clears, no other switch, windowed e crosses {E_TH_M:g} m",

@@ -297,19 +297,40 @@ def test_bridge_goes_onboard_at_its_timeout_and_back_on_the_first_fresh_command(
     assert err[t > 6].max() <= 0.10
 
 
-def test_bridge_flies_no_plan_through_a_congested_uplink():
-    """Under the paper's congestion the commands keep coming, stale: after a run of them no plan bridges (it
-    answers an ever older state), so the hot-standby PID fills in, in edge mode, as with timeout."""
+def test_bridge_goes_onboard_on_a_congested_uplink_and_back_when_it_clears():
+    """Under the paper's congestion the commands keep coming, stale (they answer an ever older state): after a
+    run of them the switch goes onboard ("congestion"), once, and returns on the first fresh command after the
+    congestion clears: the paper's one switch each way, with no plan flown from a stale command."""
     r = _sim_on("bridge", L.congestion(6.0, 16.0), "circle", 18.0)
-    assert r.stats["commands_stale"] > 20 and r.stats["ticks_pid_fill"] > 100
+    assert r.stats["commands_stale"] > 20
+    (t_on,) = r.switch_times("onboard")
+    (t_back,) = r.switch_times("edge")
+    assert 6.0 < t_on < 7.0 and t_back > 16.0
+    reasons = {row["reason"] for row in r.rows if t_on + 0.1 < row["t"] < t_back - 0.1}
+    assert reasons == {"congestion"}
     t, err = r.column("t"), r.column("error_m")
     assert err[t > 6].max() <= 0.10
+
+
+def test_one_or_two_stale_commands_do_not_take_bridge_onboard():
+    from uav_agent.switch import KpiView, make_policy
+
+    p = make_policy("bridge")
+    assert p.update(0.0, KpiView(now=0.0, since_fresh=0.0, since_valid=0.0, fresh_rx=True)).mode == "edge"
+    for n in (1, 2, 4):
+        assert p.update(0.1, KpiView(now=0.1, since_fresh=0.1, since_valid=0.0, stale_run=n)).mode == "edge"
+    d = p.update(0.2, KpiView(now=0.2, since_fresh=0.2, since_valid=0.0, stale_run=5))
+    assert (d.mode, d.reason) == ("onboard", "congestion")
+    d = p.update(0.3, KpiView(now=0.3, since_fresh=0.3, since_valid=0.0, stale_run=6))
+    assert (d.mode, d.reason) == ("onboard", "congestion")
+    d = p.update(0.4, KpiView(now=0.4, since_fresh=0.0, since_valid=0.0, fresh_rx=True))
+    assert d.mode == "edge"
 
 
 def test_bridge_refuses_bad_options_by_name():
     from uav_agent.switch import PolicyError, PolicySpec
 
-    for opt in ("timeout", "bridge_deviation"):
+    for opt in ("timeout", "bridge_deviation", "congested_after"):
         with pytest.raises(PolicyError) as e:
-            PolicySpec("bridge", {opt: 0.0})
+            PolicySpec("bridge", {opt: 0})
         assert e.value.option == opt

@@ -96,7 +96,6 @@ COUNTERS = (
 )
 
 HOLD_PERIODS = 1.5  # a command covers its own period plus half a period of arrival jitter
-BRIDGE_STALE_RUN = 5  # stale commands in a row that say the uplink is congested, not gapped (no plan bridges then)
 SLEW = (40.0, 3.0, 3.0)  # bumpless-transfer rate limits: thrust m/s^2 per s, roll and pitch rad/s
 
 
@@ -463,6 +462,7 @@ class AgentCore:
             plan_deviation=None if plan is None else plan.deviation(t, self.x_meas),
             plan_remaining=0.0 if plan is None else plan.remaining(t),
             stake=self._stake(t),
+            stale_run=min(peer.stale_run for peer in self.peers),
         )
 
     def _stake(self, t: float) -> float:
@@ -539,12 +539,12 @@ class AgentCore:
 
     def _bridges(self, c: _Cmd, view: KpiView) -> bool:
         """Whether ``c``'s plan may bridge the gap after it (a ``bridges_gaps`` policy): ``c`` was fresh when it
-        arrived; its edge has not sent a run of stale commands since (:data:`BRIDGE_STALE_RUN`: a congested
-        uplink, whose plans answer ever older states; one or two stale ones are a burst's queue draining); and the
+        arrived (a run of stale commands, a congested uplink, takes the switch onboard:
+        :class:`uav_agent.switch.BridgeSwitch`); and the
         flight still keeps to the newest plan's prediction: within the policy's ``bridge_deviation``, or within
         what the onboard PID would be off on this part of the mission (the stake), if that is more: where the PID
         is worse, a plan a little off is still the better controller."""
-        if c.t_arrival - c.t_capture > self.cfg.stale_bound or self.peers[c.edge].stale_run >= BRIDGE_STALE_RUN:
+        if c.t_arrival - c.t_capture > self.cfg.stale_bound:
             return False
         bound = max(getattr(self.policy, "bridge_deviation", math.inf), view.stake)  # the tick's view: no second
         return view.plan_deviation is None or view.plan_deviation <= bound  # prediction or forecast lookup

@@ -62,6 +62,7 @@ class KpiView:
     plan_deviation: float | None = None  # |p - the newest plan's prediction at now| (m); None: no plan
     plan_remaining: float = 0.0  # seconds of the newest plan's horizon left at now
     stake: float = 0.0  # what the next seconds onboard would cost: the onboard forecast's error (m, uav_agent.forecast)
+    stale_run: int = 0  # stale commands since the newest fresh one (the least over the edges): a congested uplink
 
 
 @dataclass(frozen=True)
@@ -496,22 +497,43 @@ class BridgeSwitch(TimeoutSwitch):
     command that was fresh when it arrived are flown on their own clock for as long as its plan lasts (2 s), so a
     burst of losses costs what it costs ``edge-only``, while a blackout still goes onboard after ``timeout``.
     A plan is flown while the flight keeps within ``bridge_deviation`` of its prediction (beyond, the PID fills
-    in: an open-loop plan in gusts is worth less than the closed-loop PID). Stale commands (a congested uplink:
-    the state they answer is older than the stale bound when they arrive) are never flown, and after a run of
-    them no plan bridges: the PID fills in, in edge mode, as with ``timeout``. No SINR trip: a SINR dip that leaves the
-    link working costs nothing on the edge, and one that breaks it is seen as a gap and then as the timeout."""
+    in: an open-loop plan in gusts is worth less than the closed-loop PID). Stale commands (the state they answer
+    is older than the stale bound when they arrive) are never flown; a run of ``congested_after`` of them says
+    the uplink is congested (one or two are a burst's queue draining): onboard (``congestion``), back on the
+    first fresh command. No SINR trip: a SINR dip that leaves the link working costs nothing on the edge, and
+    one that breaks it is seen as a gap and then as the timeout."""
 
     name = "bridge"
     bridges_gaps = True
     needs_stake = True
 
-    def __init__(self, timeout: float = 1.0, bridge_deviation: float = 0.01) -> None:
+    def __init__(
+        self,
+        timeout: float = 1.0,
+        bridge_deviation: float = 0.01,
+        congested_after: int = 5,
+    ) -> None:
         super().__init__(timeout)
-        if not timeout > 0:
-            raise PolicyError("bridge: timeout must be > 0", "timeout")
-        if not bridge_deviation > 0:
-            raise PolicyError("bridge: bridge_deviation must be > 0", "bridge_deviation")
+        _require(
+            "bridge",
+            timeout=(timeout > 0, "> 0"),
+            bridge_deviation=(bridge_deviation > 0, "> 0"),
+            congested_after=(congested_after >= 1, ">= 1"),
+        )
         self.bridge_deviation = bridge_deviation  # m: a plan is flown through a gap while the flight keeps to it
+        self.congested_after = congested_after
+        self.congested = False  # onboard for congestion (until the first fresh command)
+
+    def update(self, now: float, k: KpiView) -> Decision:
+        if self.mode == EDGE and self.engaged and k.stale_run >= self.congested_after:
+            self.congested = True
+            return self._go(ONBOARD, Reason.CONGESTION)
+        d = super().update(now, k)
+        if d.mode == EDGE:
+            self.congested = False
+        elif self.congested:
+            return self._go(ONBOARD, Reason.CONGESTION)
+        return d
 
 
 class RttSwitch(Policy):

@@ -38,6 +38,7 @@ class Reason(StrEnum):
     POLICY = "policy"  # a fixed-mode baseline (edge-only, onboard-only)
     PLAN_DEVIATION = "plan_deviation"  # the flight has left the edge's plan by more than the bound
     PLAN_EXHAUSTED = "plan_exhausted"  # less of the plan's horizon is left than the margin
+    CONGESTION = "congestion"  # a run of stale commands: the uplink is congested (its commands answer old states)
 
 
 class Source(StrEnum):
