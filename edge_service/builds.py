@@ -46,6 +46,15 @@ def mpc_backend(solver: str, horizon: int) -> str | None:
     return "+".join(sorted(str(b) for b in found)) or None
 
 
+def mpc_hpipm(solver: str, horizon: int) -> str | None:
+    """The HPIPM/BLASFEO this process's compiled builds for (solver, horizon) link: "casadi" or the imported
+    BLASFEO's target (:mod:`edge_service.hpipm`), joined by "+" if they differ; None without a compiled build."""
+    with _BUILD_LOCK:
+        found = {getattr(b, "hpipm", None) for (s, h, _), (b, _) in _BUILDS.items() if (s, h) == (solver, horizon)}
+    found.discard(None)
+    return "+".join(sorted(str(b) for b in found)) or None
+
+
 def controller_factory(solver: str = FAST, horizon: int = MPC_HORIZON) -> ControllerFactory:
     """Controllers on this process's shared builds: each session its own warm start, one lock per build."""
 

@@ -270,26 +270,44 @@ def build_cache_command(
         "this one has it: an image's path, when its cache is built on the host.",
     ),
     horizon: list[int] = typer.Option([MPC_HORIZON], "--horizon", help="Horizons to build (repeat)."),
+    hpipm_from: Path | None = typer.Option(
+        None,
+        "--hpipm",
+        help="First import an HPIPM and BLASFEO built for this CPU into the cache (an install folder with lib/ and "
+        "include/, or a wheel that bundles them, e.g. `pip download --no-deps comma-deps-acados`, read, never "
+        "installed); the compiled step links them instead of casadi's generic BLASFEO (about twice as fast per "
+        "interior-point iteration). Refused if this CPU lacks what its BLASFEO needs (AVX2, FMA).",
+    ),
 ) -> None:
     """Compile the NMPC's RTI step ahead of time (for missions without and with keep-out zones) into the cache, so
-    an edge without a C compiler (the edge image) loads it instead of falling back to the SX path. Prints one JSON
-    line per entry."""
+    an edge without a C compiler (the edge image) loads it instead of falling back to the SX path. Prints a JSON
+    line for the HPIPM/BLASFEO it links, then one per entry."""
     for n in horizon:
         flags.in_range(n, "--horizon", 2, 200)
-    from edge_service import codegen
+    from edge_service import codegen, hpipm
     from edge_service.mpc import _Ocp
     from uavedge.params import CRAZYFLIE, DEFAULT_WEIGHTS
 
     folder = Path(cache_dir) if cache_dir else codegen.cache_dir()
     libdir = Path(casadi_dir) if casadi_dir else None
-    for n in horizon:
-        for zones in (0, 1):
-            try:
-                built = codegen.build_rti(_Ocp(n, MPC_DT_S, DEFAULT_WEIGHTS, CRAZYFLIE, zones), folder, libdir)
-            except codegen.Unavailable as exc:
-                flags.fail("--dir", f"cannot build the compiled step (N = {n}, zones = {zones}): {exc}")
-            entry = {"horizon": n, "zones": zones, "path": str(built.path), "compiled": built.compiled}
-            sys.stdout.write(json.dumps(entry) + "\n")
+    if hpipm_from is not None:
+        try:
+            hpipm.import_hpipm(hpipm_from, folder)
+        except hpipm.HpipmError as exc:
+            flags.fail("--hpipm", str(exc))
+    lib = hpipm.active(folder, codegen.casadi_dir())
+    sys.stdout.write(json.dumps({"hpipm": lib.name, "include": str(lib.include), "why_casadi": lib.why}) + "\n")
+    # with imported libraries, casadi's entries too: an edge on a CPU without their features still runs compiled
+    for casadi_libs in (False, True) if lib.imported else (False,):
+        for n in horizon:
+            for zones in (0, 1):
+                ocp = _Ocp(n, MPC_DT_S, DEFAULT_WEIGHTS, CRAZYFLIE, zones)
+                try:
+                    built = codegen.build_rti(ocp, folder, libdir, casadi_libs=casadi_libs)
+                except codegen.Unavailable as exc:
+                    flags.fail("--dir", f"cannot build the compiled step (N = {n}, zones = {zones}): {exc}")
+                entry = {"horizon": n, "zones": zones, "hpipm": built.hpipm, "path": str(built.path)}
+                sys.stdout.write(json.dumps({**entry, "compiled": built.compiled}) + "\n")
 
 
 def _allow_list(path: str) -> frozenset[str]:

@@ -9,7 +9,8 @@ constant Hessian blocks and which entries of ``par`` each stage reads; ``rti_hpi
 calls HPIPM. The shared object is cached under :func:`cache_dir` (``$UAVEDGE_CACHE_DIR``, else
 ``$XDG_CACHE_HOME/uavedge``, else ``~/.cache/uavedge``) in a file named by a hash of everything that changes the
 code: the generated C (so the model, weights, horizon, zone count and parameter layout), ``rti_hpipm.c``, the
-compiler flags, the CasADi version and the folder of the HPIPM libraries it links. A second build of the same OCP
+compiler flags, the CasADi version and the HPIPM libraries it links (casadi's folder, or the content hash of a
+BLASFEO built for this CPU and imported into the cache: :mod:`edge_service.hpipm`). A second build of the same OCP
 generates the C again (milliseconds), finds the file and compiles nothing (:data:`compiles` counts the compiler
 runs). Looking an entry up needs no compiler, so an image can ship a cache built elsewhere
 (``uavedge edge build-cache``).
@@ -38,6 +39,8 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
+from edge_service import hpipm
+
 GLUE = Path(__file__).with_name("rti_hpipm.c")
 CFLAGS = ("-O2", "-fPIC", "-shared", "-std=c99", "-D_POSIX_C_SOURCE=199309L")
 ENTRY = "uavedge_rti"  # the external function rti_hpipm.c exports
@@ -55,6 +58,8 @@ class Built:
     path: Path  # the shared object
     key: str
     compiled: bool  # True if this call ran the compiler (False: the cache had it)
+    hpipm: str = "casadi"  # the HPIPM and BLASFEO it links: casadi's, or the imported BLASFEO's target
+    hpipm_why: str | None = None  # why casadi's although libraries were imported (edge_service.hpipm.active)
 
 
 def cache_dir() -> Path:
@@ -307,14 +312,19 @@ def _check_structure(o: Any, H: Any, J: Any, nx: int, nu: int) -> None:
 
 
 # ------------------------------------------------------------------------------------------------------------------
-def build_rti(ocp: Any, cache: Path | None = None, libdir: Path | None = None) -> Built:
-    """The compiled RTI step of ``ocp``: from the cache, or generated, compiled and cached now. ``libdir``: the
-    folder the shared object finds HPIPM in at run time (default: this casadi's; an image build gives the image's).
+def build_rti(ocp: Any, cache: Path | None = None, libdir: Path | None = None, casadi_libs: bool = False) -> Built:
+    """The compiled RTI step of ``ocp``: from the cache, or generated, compiled and cached now, linked with the
+    HPIPM and BLASFEO that :func:`edge_service.hpipm.active` picks (imported into the cache for this CPU, else
+    casadi's). ``libdir``: the casadi folder where the shared object finds casadi's HPIPM at run time (default:
+    this casadi's; an image build gives the image's; imported libraries travel with the cache instead).
+    ``casadi_libs``: casadi's libraries even where the cache has imported ones (an image's fallback entry).
     Raises :class:`Unavailable` if it is not cached and cannot be compiled, or the OCP does not fit."""
     global compiles
     cache = cache or cache_dir()
     here = casadi_dir()
-    run_libdir = libdir or here
+    lib = hpipm.casadi_hpipm(here) if casadi_libs else hpipm.active(cache, here)
+    if not lib.imported and libdir is not None:
+        lib = hpipm.casadi_hpipm(here, lib.why, rpath=libdir)
     gen = generate(ocp)
     with tempfile.TemporaryDirectory(prefix="uavedge-cg-") as tmp:
         src = Path(tmp) / "stage.c"
@@ -326,7 +336,7 @@ def build_rti(ocp: Any, cache: Path | None = None, libdir: Path | None = None) -
         layout.write_text(gen.layout)
         h = hashlib.sha256()
         version = ca.CasadiMeta.version()
-        for part in (src.read_text(), gen.layout, GLUE.read_text(), " ".join(CFLAGS), version, str(run_libdir)):
+        for part in (src.read_text(), gen.layout, GLUE.read_text(), " ".join(CFLAGS), version, lib.identity):
             h.update(part.encode())
             h.update(b"\0")
         key = h.hexdigest()[:24]
@@ -342,12 +352,13 @@ def build_rti(ocp: Any, cache: Path | None = None, libdir: Path | None = None) -
                 raise Unavailable(f"cache folder {cache}: {exc.strerror or exc}") from exc
             with _locked(cache / ".lock"):
                 if not path.exists():  # another process may have built it while this one waited
-                    _compile(cc, [src, GLUE], layout, here, run_libdir, path)
+                    _compile(cc, [src, GLUE], layout, lib, path)
                     compiles += 1
                     compiled = True
     # an object built for another machine's casadi (an image's) is not loaded here: its HPIPM is not where it looks
-    function = ca.external(ENTRY, str(path)) if Path(run_libdir).resolve() == here else None
-    return Built(function, path, key, compiled)
+    loadable = lib.imported or Path(lib.rpath).resolve() == here
+    function = ca.external(ENTRY, str(path)) if loadable else None
+    return Built(function, path, key, compiled, lib.name, lib.why)
 
 
 @contextlib.contextmanager
@@ -360,7 +371,7 @@ def _locked(lock: Path) -> Any:
             fcntl.flock(fh, fcntl.LOCK_UN)
 
 
-def _compile(cc: list[str], sources: list[Path], layout: Path, here: Path, run_libdir: Path, path: Path) -> None:
+def _compile(cc: list[str], sources: list[Path], layout: Path, lib: hpipm.Hpipm, path: Path) -> None:
     tmp_out = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     argv = [
         *cc,
@@ -368,11 +379,10 @@ def _compile(cc: list[str], sources: list[Path], layout: Path, here: Path, run_l
         "-include",
         str(layout),
         *(str(s) for s in sources),
-        f"-I{here / 'include'}",
-        f"-L{here}",
-        f"-Wl,-rpath,{run_libdir}",
-        "-lhpipm",
-        "-lblasfeo",
+        f"-I{lib.include}",
+        f"-L{lib.libdir}",
+        f"-Wl,-rpath,{lib.rpath}",
+        *(f"-l{name}" for name in lib.link),
         "-lm",
         "-lpthread",
         "-o",

@@ -258,12 +258,18 @@ class CompiledNmpc:
         self.backend = SX
         self.fallback_reason: str | None = None  # why a compiled solver runs on the SX path
         self.step: Any = None  # the compiled step (casadi.external), for backend == COMPILED
+        self.hpipm: str | None = None  # the compiled step's HPIPM/BLASFEO: "casadi" or a CPU target (hpipm.py)
         self.dual_warm = solver == FAST  # the compiled step also warm-starts HPIPM's duals
         if solver in (FAST, PRIMAL):
             try:
                 self.built: codegen.Built | None = codegen.build_rti(self.ocp, cache)
                 self.step = self.built.function
                 self.backend = COMPILED
+                self.hpipm = self.built.hpipm
+                why = self.built.hpipm_why
+                if why is not None and why not in _FALLBACK_LOGGED:  # one line per process and reason
+                    _FALLBACK_LOGGED.add(why)
+                    log.warning("mpc: the compiled step links casadi's HPIPM/BLASFEO, not the imported ones: %s", why)
             except codegen.Unavailable as exc:
                 self.built = None
                 self.fallback_reason = str(exc)

@@ -92,7 +92,7 @@ static void bound_set(int k, const double* v, int upper, rti_mem* m);
 
 static rti_mem* mem_new(void) {
   rti_mem* m = (rti_mem*)xcalloc(sizeof(rti_mem));
-  int nx[N_ + 1], nu[N_ + 1], nbx[N_ + 1], nbu[N_ + 1], ng[N_ + 1], ns[N_ + 1], k, i;
+  int nx[N_ + 1], nu[N_ + 1], nbx[N_ + 1], nbu[N_ + 1], ng[N_ + 1], k, i;
   casadi_int sz_arg = 0, sz_res = 0, sz_iw = 0, sz_w = 0;
   if (!m) return 0;
   for (k = 0; k <= N_; ++k) {
@@ -101,11 +101,16 @@ static rti_mem* mem_new(void) {
     nbx[k] = k == 0 ? NX_ : 0; /* x_0 is the estimate: lb = ub */
     nbu[k] = k < N_ ? NU_ : 0;
     ng[k] = k < N_ ? NG_ : 0;
-    ns[k] = 0;
   }
   m->m_dim = xcalloc(d_ocp_qp_dim_memsize(N_));
   d_ocp_qp_dim_create(N_, &m->dim, m->m_dim);
-  d_ocp_qp_dim_set_all(nx, nu, nbx, nbu, ng, ns, &m->dim);
+  for (k = 0; k <= N_; ++k) { /* field by field: the same calls in HPIPM's releases before and after ns was split */
+    d_ocp_qp_dim_set_nx(k, nx[k], &m->dim); /* (casadi's, and one imported for the CPU: edge_service/hpipm.py) */
+    d_ocp_qp_dim_set_nu(k, nu[k], &m->dim);
+    d_ocp_qp_dim_set_nbx(k, nbx[k], &m->dim);
+    d_ocp_qp_dim_set_nbu(k, nbu[k], &m->dim);
+    d_ocp_qp_dim_set_ng(k, ng[k], &m->dim);
+  }
   d_ocp_qp_dim_set_nbxe(0, NX_, &m->dim); /* x_0 = the estimate: an equality, not two inequalities */
   m->m_qp = xcalloc(d_ocp_qp_memsize(&m->dim));
   d_ocp_qp_create(&m->dim, &m->qp, m->m_qp);

@@ -31,7 +31,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from edge_service.builds import controller_factory as controller_factory_for
-from edge_service.builds import mpc_backend, shared_build
+from edge_service.builds import mpc_backend, mpc_hpipm, shared_build
 from edge_service.control import Controller, ControllerFactory, Solution
 from edge_service.core import CoreConfig, EdgeCore, Job, Send, SetupJob, SolveJob
 from uavedge.arrays import Addr
@@ -163,6 +163,9 @@ class EdgeServer(asyncio.DatagramProtocol):
         backend = mpc_backend(self.cfg.solver, self.cfg.horizon) if self._shared else None
         if backend is not None:
             out["mpc_backend"] = backend
+        lib = mpc_hpipm(self.cfg.solver, self.cfg.horizon) if self._shared else None
+        if lib is not None:
+            out["mpc_hpipm"] = lib  # "casadi" or the imported BLASFEO's target (edge_service/hpipm.py)
         if self._cpu_first is not None and self.stats["commands_tx"] > self._cpu_first[1]:
             # process CPU time (all threads: decoding, estimator, references, solves) per command sent, since the
             # newest session was welcomed (so cold starts are left out); the window's CPU and commands too, so a

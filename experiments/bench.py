@@ -150,6 +150,7 @@ def bench_mpc(solvers: list[str], horizon: int, seconds: float | None, mission_n
         depth = keepout_depth(mission.zones, run["x"][:, :3])
         entry: dict[str, Any] = {
             "backend": getattr(c, "backend", None),
+            "hpipm": getattr(getattr(c, "compiled", None), "hpipm", None),  # the compiled step's HPIPM/BLASFEO
             "keepout_max_depth_m": round(max(0.0, float(depth.max())), 4) if mission.zones else None,
             "median_ms": round(float(np.median(t)), 3),
             "p99_ms": round(float(np.percentile(t, 99)), 3),
@@ -200,6 +201,9 @@ def format_mpc(r: dict[str, Any]) -> str:
             f"{s.get('cpu_median_ms', 0):>8.3f} {s.get('cpu_p99_ms', 0):>8.3f} "
             f"{s['cold_ms']:>8.2f} {s['rmse_m']:>10.6f} {s['overrun']:>8d} {s['failed']:>7d}"
         )
+    libs = {n: s["hpipm"] for n, s in r["solvers"].items() if s.get("hpipm")}
+    if libs:  # the compiled step's HPIPM/BLASFEO (edge_service/hpipm.py; `edge build-cache --hpipm` imports one)
+        lines.append("HPIPM/BLASFEO of the compiled step: " + ", ".join(f"{n} {lib}" for n, lib in libs.items()))
     split = {n: s["split_ms"] for n, s in r["solvers"].items() if s.get("split_ms")}
     if split:
         lines.append("where a solve's time goes (median / p99 ms): QP data, QP solve, the rest (Python around them)")

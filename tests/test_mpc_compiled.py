@@ -211,14 +211,43 @@ async def test_a_cache_built_elsewhere_serves_without_a_compiler(tmp_path):
         timeout=300,
     )
     assert r.returncode == 0, r.stderr
-    entries = [json.loads(line) for line in r.stdout.splitlines()]
-    assert [(e["horizon"], e["zones"]) for e in entries] == [(10, 0), (10, 1)]
+    lib, *entries = [json.loads(line) for line in r.stdout.splitlines()]
+    assert lib["hpipm"] == "casadi" and lib["why_casadi"] is None
+    assert [(e["horizon"], e["zones"], e["hpipm"]) for e in entries] == [(10, 0, "casadi"), (10, 1, "casadi")]
     env = _hidden_compiler_env(tmp_path)
     env["UAVEDGE_CACHE_DIR"] = str(cache)
     key = write_key(tmp_path / "k.key")
     argv = [UAVEDGE, "edge", "serve", "--bind", "127.0.0.1:0", "--key-file", str(key), "--workers", "1"]
     stats, log = await _serve_stats([*argv, "--horizon", "10"], env)
-    assert stats["mpc_backend"] == "compiled" and "mpc backend sx" not in log
+    assert stats["mpc_backend"] == "compiled" and stats["mpc_hpipm"] == "casadi" and "mpc backend sx" not in log
+
+
+@needs_cc
+@pytest.mark.skipif(shutil.which("patchelf") is None, reason="needs patchelf (pip install patchelf) on PATH")
+async def test_a_cache_with_imported_libraries_serves_them_and_keeps_casadis_as_its_fallback(tmp_path):
+    """`edge build-cache --hpipm SRC` imports the libraries and builds entries for them and for casadi's; an edge
+    without a compiler serves on the imported ones, and on casadi's (still compiled) where they may not be used."""
+    from tests.test_hpipm import _install
+
+    cache = tmp_path / "shipped"
+    src = _install(tmp_path / "inst")  # casadi's own pair, laid out as an install: BLASFEO's GENERIC target
+    argv = [UAVEDGE, "edge", "build-cache", "--dir", str(cache), "--horizon", "10", "--hpipm", str(src)]
+    r = subprocess.run(argv, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    lib, *entries = [json.loads(line) for line in r.stdout.splitlines()]
+    assert lib["hpipm"] == "GENERIC"
+    assert [(e["zones"], e["hpipm"]) for e in entries] == [(0, "GENERIC"), (1, "GENERIC"), (0, "casadi"), (1, "casadi")]
+    env = _hidden_compiler_env(tmp_path)
+    env["UAVEDGE_CACHE_DIR"] = str(cache)
+    key = write_key(tmp_path / "k.key")
+    serve = [UAVEDGE, "edge", "serve", "--bind", "127.0.0.1:0", "--key-file", str(key), "--workers", "1"]
+    stats, log = await _serve_stats([*serve, "--horizon", "10"], env)
+    assert stats["mpc_backend"] == "compiled" and stats["mpc_hpipm"] == "GENERIC", log
+    stats, log = await _serve_stats([*serve, "--horizon", "10"], {**env, "UAVEDGE_HPIPM": "casadi"})
+    assert stats["mpc_backend"] == "compiled" and stats["mpc_hpipm"] == "casadi", log
+    assert "links casadi's HPIPM/BLASFEO, not the imported ones: UAVEDGE_HPIPM=casadi" in log
+    bad = subprocess.run([*argv[:-1], str(tmp_path / "nowhere")], capture_output=True, text=True, timeout=60)
+    assert bad.returncode == 2 and "--hpipm" in bad.stderr and "no such file" in bad.stderr
 
 
 @needs_cc
