@@ -113,6 +113,19 @@ def test_a_policy_knows_what_it_is():
         PolicySpec("plan", {"dwell": -1.0})
 
 
+def test_the_stale_bound_is_the_policys_unless_given():
+    """bridge is tuned for a cellular link's round trip (0.25 s), the others keep the paper-era 0.15 s; the flag
+    wins, and the config carries the resolved number (the same JSON in real time and in the lab)."""
+    from uav_agent.kpi import STALE_BOUND_S
+
+    assert AgentConfig(policy="bridge").stale_bound == 0.25
+    assert AgentConfig(policy="resilient").stale_bound == STALE_BOUND_S
+    assert AgentConfig(policy="bridge", stale_bound=0.1).stale_bound == 0.1
+    assert AgentConfig(policy="bridge").to_json()["stale_bound"] == 0.25
+    with pytest.raises(ConfigError, match="stale_bound"):
+        AgentConfig(policy="bridge", stale_bound=0.0)
+
+
 def test_a_policy_file_round_trips_and_bad_ones_are_refused_by_name(tmp_path):
     spec = PolicySpec("plan", {"dwell": 0.5, "plan_deviation": 0.08})
     path = tmp_path / "tuned.toml"

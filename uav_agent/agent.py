@@ -155,6 +155,8 @@ class AgentCore:
         record_commands: bool = False,
     ) -> None:
         self.cfg = cfg
+        assert cfg.stale_bound is not None  # AgentConfig resolves it (the policy's default)
+        self.stale_bound: float = cfg.stale_bound
         if cfg.edges < 1:
             raise ValueError(f"edges: at least one edge, got {cfg.edges}")
         self.sealer = wire.Sealer(key, cfg.uav_id, epoch if epoch is not None else wire.epoch_at(now))
@@ -163,7 +165,7 @@ class AgentCore:
             EdgePeer(
                 i,
                 wire.Opener(key, wire.EDGE_TO_UAV),
-                KpiMonitor(cfg.t_exec, latency=cfg.latency, stale_bound=cfg.stale_bound),
+                KpiMonitor(cfg.t_exec, latency=cfg.latency, stale_bound=self.stale_bound),
                 next_hello=now,
                 next_sync=now,
             )
@@ -256,7 +258,7 @@ class AgentCore:
                     if self.commands is not None and edge == 0:
                         self.sync_rtts.append((now, sample.rtt))
                     peer.offset = peer.sync.offset(now)
-                    if now - b["t1"] <= self.cfg.stale_bound:
+                    if now - b["t1"] <= self.stale_bound:
                         peer.last_link_ok = now  # a fast round trip: link and edge alive
         elif msg.type == wire.WELCOME:
             if msg.body["echo"] != self.sealer.epoch:
@@ -544,7 +546,7 @@ class AgentCore:
         flight still keeps to the newest plan's prediction: within the policy's ``bridge_deviation``, or within
         what the onboard PID would be off on this part of the mission (the stake), if that is more: where the PID
         is worse, a plan a little off is still the better controller."""
-        if c.t_arrival - c.t_capture > self.cfg.stale_bound:
+        if c.t_arrival - c.t_capture > self.stale_bound:
             return False
         bound = max(getattr(self.policy, "bridge_deviation", math.inf), view.stake)  # the tick's view: no second
         return view.plan_deviation is None or view.plan_deviation <= bound  # prediction or forecast lookup
@@ -566,7 +568,7 @@ class AgentCore:
         jitter) from its arrival."""
         c = self.cmd
         if self.has_onboard:
-            fill, fill_source, plan_age_limit = u_pid, Source.PID_FILL, self.cfg.stale_bound
+            fill, fill_source, plan_age_limit = u_pid, Source.PID_FILL, self.stale_bound
             if c is not None and self.cfg.policy.kind.bridges_gaps and self._bridges(c, view):
                 plan_age_limit = math.inf  # a command fresh on arrival, the flight on its plan: the plan bridges
         else:

@@ -478,8 +478,11 @@ def fly(
     kpi_speed: str = typer.Option(
         "max", "--kpi-speed", help="v in Eq. 8-9: measured, reference (mission speed) or max (default)."
     ),
-    stale_bound: float = typer.Option(
-        STALE_BOUND_S, "--stale-bound", help="Commands whose state is older than this (s) are never applied."
+    stale_bound: float | None = typer.Option(
+        None,
+        "--stale-bound",
+        help="Commands whose state is older than this (s) are never applied (default: the policy's, "
+        f"{STALE_BOUND_S:g} s; bridge's 0.25 s, for a cellular link's round trip).",
     ),
     deadline: float | None = typer.Option(
         None,

@@ -17,7 +17,7 @@ from pathlib import Path
 from typing import Any
 
 from uav_agent.fallback import FALLBACKS
-from uav_agent.kpi import LATENCIES, STALE_BOUND_S
+from uav_agent.kpi import LATENCIES
 from uav_agent.peers import MAX_EDGES
 from uav_agent.sinr import SILENT_TIMEOUT_S
 from uav_agent.switch import PolicyError, PolicySpec
@@ -57,7 +57,7 @@ class AgentConfig:
     control_rate: float = 50.0
     latency: str = "loop"
     kpi_speed: str = "max"  # v of Eq. 8-9: measured | reference | max (see AgentCore._kpi_speed)
-    stale_bound: float = STALE_BOUND_S
+    stale_bound: float | None = None  # s; None: the policy's (Policy.stale_bound: STALE_BOUND_S, bridge 0.25)
     t_exec: float = MPC_DT_S
     sinr_enabled: bool = False
     sinr_timeout: float = SILENT_TIMEOUT_S
@@ -79,6 +79,8 @@ class AgentConfig:
     def __post_init__(self) -> None:
         if isinstance(self.policy, str):  # a name: the policy with its default options
             self.policy = resolve_policy(self.policy)
+        if self.stale_bound is None:
+            self.stale_bound = self.policy.kind.stale_bound
         problem = uav_id_problem(self.uav_id)
         if problem is not None:
             raise ConfigError("uav_id", problem)

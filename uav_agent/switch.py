@@ -35,6 +35,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from uav_agent import sinr as sinr_mod
+from uav_agent.kpi import STALE_BOUND_S
 from uavedge.missions import Mission
 from uavedge.params import E_TH_M, FLAP_WINDOW_S, MPC_DT_S, S_TH_DB
 from uavedge.telemetry import Mode, Reason
@@ -135,6 +136,7 @@ class Policy:
     needs_stake = False  # it reads KpiView.stake (the agent then forecasts the onboard controller's error)
     has_onboard = True
     fallback = "continue"
+    stale_bound = STALE_BOUND_S  # the agent's stale bound unless --stale-bound says otherwise (AgentConfig)
 
     def __init__(self) -> None:
         self.mode = ONBOARD
@@ -506,6 +508,9 @@ class BridgeSwitch(TimeoutSwitch):
     name = "bridge"
     bridges_gaps = True
     needs_stake = True
+    # a real cellular link's loop (RTT ~150 ms on the uccmisl driving trace) must not make every command stale:
+    # the edge compensates the delay it measures; congestion (ages growing by a second a second) stays stale
+    stale_bound = 0.25
 
     def __init__(
         self,
