@@ -137,9 +137,11 @@ def import_hpipm(source: Path, cache: Path, flags: frozenset[str] | None = None)
                     z.extractall(root)
             except (zipfile.BadZipFile, OSError) as exc:
                 raise HpipmError(f"{source}: neither a folder nor a wheel/zip ({exc})") from exc
-        libs = {k: _find(root, f"lib{k}.so") for k in LIBS}
-        headers = {k: _find(root, h) for k, h in (("hpipm", "hpipm_d_ocp_qp.h"), ("blasfeo", "blasfeo_d_aux.h"))}
-        target_h = _find(root, "blasfeo_target.h")
+        target_h = _find(root, "blasfeo_target.h")  # the install the rest is taken from (a wheel may hold more)
+        libs = {k: _find(root, f"lib{k}.so", near=target_h) for k in LIBS}
+        headers = {
+            k: _find(root, h, near=target_h) for k, h in (("hpipm", "hpipm_d_ocp_qp.h"), ("blasfeo", "blasfeo_d_aux.h"))
+        }
         target, needs = target_needs(target_h.read_text())
         lacking = missing(needs, flags)
         if lacking:
@@ -189,9 +191,21 @@ def _made(folder: Path) -> Path:
     return folder
 
 
-def _find(root: Path, name: str) -> Path:
-    """The file ``name`` under ``root`` with the shortest path (an install's lib/ before a build tree's copies)."""
-    found = sorted(root.rglob(name), key=lambda p: (len(p.parts), str(p)))
+def _find(root: Path, name: str, near: Path | None = None) -> Path:
+    """The file ``name`` under ``root``: the one sharing the longest folder prefix with ``near`` (the same install
+    as BLASFEO's target header), then the shortest path (an install's lib/ before a build tree's copies)."""
+
+    def shared(p: Path) -> int:
+        if near is None:
+            return 0
+        n = 0
+        for a, b in zip(p.parts, near.parts):
+            if a != b:
+                break
+            n += 1
+        return n
+
+    found = sorted(root.rglob(name), key=lambda p: (-shared(p), len(p.parts), str(p)))
     if not found:
         raise HpipmError(f"{root}: no {name} in it (an HPIPM and BLASFEO install: lib/ and include/)")
     return found[0]

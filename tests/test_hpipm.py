@@ -109,6 +109,19 @@ def test_a_source_without_the_libraries_or_headers_is_refused_by_name(tmp_path, 
         hpipm.import_hpipm(tmp_path / "bad.whl", tmp_path / "cache")
 
 
+@needs_tools
+def test_the_libraries_come_from_the_install_with_the_target_header(tmp_path):
+    """A wheel may hold more than one copy (comma's bundles casadi beside acados): the libraries and headers are
+    taken from the install that holds blasfeo_target.h, not from a shorter path elsewhere."""
+    src = _install(tmp_path / "w" / "pkg" / "data" / "install")
+    decoy = tmp_path / "w" / "other"
+    decoy.mkdir()
+    for name in ("libhpipm.so", "libblasfeo.so"):
+        (decoy / name).write_text("not an ELF file")  # picked, patchelf would fail on it
+    manifest = hpipm.import_hpipm(tmp_path / "w", tmp_path / "cache")
+    assert manifest["target"] == "GENERIC" and src.exists()
+
+
 def _readelf(path: Path, what: str) -> list[str]:
     out = subprocess.run(["patchelf", what, str(path)], capture_output=True, text=True, check=True).stdout
     return out.split()
