@@ -40,19 +40,21 @@ def mpc_backend(solver: str, horizon: int) -> str | None:
     """How this process's NMPC builds for (solver, horizon) solve: "compiled" (the compiled C step), "sx" (CasADi's
     SX virtual machine: the rti-sx or ipopt path, or the fallback where no compiler was found), both joined by "+"
     if the builds differ; None before any build."""
-    with _BUILD_LOCK:
-        found = {getattr(b, "backend", None) for (s, h, _), (b, _) in _BUILDS.items() if (s, h) == (solver, horizon)}
-    found.discard(None)
-    return "+".join(sorted(str(b) for b in found)) or None
+    return _joined(solver, horizon, "backend")
 
 
 def mpc_hpipm(solver: str, horizon: int) -> str | None:
     """The HPIPM/BLASFEO this process's compiled builds for (solver, horizon) link: "casadi" or the imported
     BLASFEO's target (:mod:`edge_service.hpipm`), joined by "+" if they differ; None without a compiled build."""
+    return _joined(solver, horizon, "hpipm")
+
+
+def _joined(solver: str, horizon: int, attr: str) -> str | None:
+    """The distinct values of ``attr`` over this process's builds for (solver, horizon), sorted, joined by "+"."""
     with _BUILD_LOCK:
-        found = {getattr(b, "hpipm", None) for (s, h, _), (b, _) in _BUILDS.items() if (s, h) == (solver, horizon)}
+        found = {getattr(b, attr, None) for (s, h, _), (b, _) in _BUILDS.items() if (s, h) == (solver, horizon)}
     found.discard(None)
-    return "+".join(sorted(str(b) for b in found)) or None
+    return "+".join(sorted(str(v) for v in found)) or None
 
 
 def controller_factory(solver: str = FAST, horizon: int = MPC_HORIZON) -> ControllerFactory:

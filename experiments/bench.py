@@ -378,6 +378,7 @@ def _edge_argv(
 
 EDGE_FIELDS = (
     "mpc_backend",
+    "mpc_hpipm",
     "ticks",
     "ticks_skipped_busy",
     "commands_tx",
@@ -463,6 +464,7 @@ def bench_edge(
         if stats:
             result["edge"] = {k: stats.get(k) for k in EDGE_FIELDS}
             result["mpc_backend"] = stats.get("mpc_backend")
+            result["mpc_hpipm"] = stats.get("mpc_hpipm")  # which HPIPM/BLASFEO the figures were measured on
         return result
 
 
@@ -507,7 +509,8 @@ def _summarise(runs: list[dict[str, Any]]) -> dict[str, Any]:
     row.update({k: v["median"] for k, v in summary.items()})
     row["meets_target"] = bool(row["missed_deadline_share"] < DEADLINE_TARGET)
     row["repeat"] = len(runs)
-    row["mpc_backend"] = (runs[-1].get("edge") or {}).get("mpc_backend")
+    for k in ("mpc_backend", "mpc_hpipm"):
+        row[k] = (runs[-1].get("edge") or {}).get(k)
     return {**row, "runs": runs, "over_repeats": summary}
 
 

@@ -14,23 +14,15 @@ def mpc_cache(tmp_path_factory):
         path.mkdir(exist_ok=True)
     else:
         path = tmp_path_factory.mktemp("mpc-cache")
-    old = os.environ.get("UAVEDGE_CACHE_DIR")
-    os.environ["UAVEDGE_CACHE_DIR"] = str(path)
-    yield path
-    if old is None:
-        os.environ.pop("UAVEDGE_CACHE_DIR", None)
-    else:
-        os.environ["UAVEDGE_CACHE_DIR"] = old
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("UAVEDGE_CACHE_DIR", str(path))
+        yield path
 
 
 @pytest.fixture(scope="session", autouse=True)
 def wide_error_boxes():
     """The CLIs' error boxes (rich, 80 columns when not on a terminal) wrap a long message at a place that depends
     on the temporary path's length (longer under pytest-xdist's workers); the tests read the messages whole."""
-    old = os.environ.get("COLUMNS")
-    os.environ["COLUMNS"] = "240"
-    yield
-    if old is None:
-        os.environ.pop("COLUMNS", None)
-    else:
-        os.environ["COLUMNS"] = old
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("COLUMNS", "240")
+        yield

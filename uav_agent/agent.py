@@ -540,14 +540,12 @@ class AgentCore:
         return u, Source.PLAN
 
     def _bridges(self, c: _Cmd, view: KpiView) -> bool:
-        """Whether ``c``'s plan may bridge the gap after it (a ``bridges_gaps`` policy): ``c`` was fresh when it
-        arrived (a run of stale commands, a congested uplink, takes the switch onboard:
-        :class:`uav_agent.switch.BridgeSwitch`); and the
-        flight still keeps to the newest plan's prediction: within the policy's ``bridge_deviation``, or within
-        what the onboard PID would be off on this part of the mission (the stake), if that is more: where the PID
-        is worse, a plan a little off is still the better controller."""
-        if c.t_arrival - c.t_capture > self.stale_bound:
-            return False
+        """Whether ``c``'s plan may bridge the gap after it (a ``bridges_gaps`` policy): the flight still keeps to
+        the newest plan's prediction: within the policy's ``bridge_deviation``, or within what the onboard PID
+        would be off on this part of the mission (the stake), if that is more: where the PID is worse, a plan a
+        little off is still the better controller. ``c`` was fresh when it arrived (with an onboard controller
+        only fresh commands are adopted: :meth:`_on_command`), and a run of stale commands, a congested uplink,
+        takes the switch onboard (:class:`uav_agent.switch.BridgeSwitch`)."""
         bound = max(getattr(self.policy, "bridge_deviation", math.inf), view.stake)  # the tick's view: no second
         return view.plan_deviation is None or view.plan_deviation <= bound  # prediction or forecast lookup
 
