@@ -817,6 +817,7 @@ SETTLED_S = 2.0  # mission seconds before the loop age is read
 
 
 @pytest.mark.slow
+@pytest.mark.timing  # the difference of two real-time flights' loop ages, to 5 ms: not beside another worker
 async def test_sim_autopilot_latency_shows_in_the_agents_loop_age(tmp_path):
     """`uav sim-autopilot --latency-ms 40` against `--latency-ms 0`, flown side by side against one real edge
     (same load for both): the agent's loop age (telemetry l_loop) rises by 40 ms +- 5 ms, because the agent
