@@ -3,37 +3,56 @@
 Each service owns its sub-command group in its own ``cli.py``; this module mounts them with the orchestration's
 own groups (scenario, bench, report, keygen). The edge group imports CasADi lazily inside its commands, so
 ``uavedge uav ...`` and ``uavedge netem ...`` run on a UAV image that has no CasADi.
+
+``main`` mounts only the group its command line names (``uavedge uav fly ...`` never imports the edge's, the
+scenarios' or the benches' command modules: a third of a second of every service's start); ``app`` (and
+``uavedge --help``, or a command that is not a group) has them all.
 """
 
 from __future__ import annotations
 
+import importlib
+import sys
+from collections.abc import Sequence
 from pathlib import Path
 
 import typer
 
-from edge_service.cli import app as edge_app
-from experiments.cli_bench import app as bench_app
-from experiments.cli_scenario import app as scenario_app
-from experiments.cli_scenario import report_command
-from netem_profiles.cli import app as netem_app
-from uav_agent.cli import app as uav_app
-
-app = typer.Typer(
-    name="uavedge",
-    help="Resilient edge control for 5G-connected drones: edge NMPC, onboard PID, KPI-driven switching.",
-    no_args_is_help=True,
-    add_completion=False,
-    pretty_exceptions_enable=False,
-)
-app.add_typer(edge_app, name="edge", help="The edge service: NMPC + delay-compensating estimator over UDP.")
-app.add_typer(uav_app, name="uav", help="The UAV agent: simulated vehicle, onboard PID, KPI monitor, switch.")
-app.add_typer(netem_app, name="netem", help="Network impairment profiles: list, show, relay (userspace), apply (tc).")
-app.add_typer(scenario_app, name="scenario", help="Run, list and compare end-to-end scenarios.")
-app.add_typer(bench_app, name="bench", help="Benchmarks that print their figures (and JSON with --json).")
-app.command("report")(report_command)
+# name -> (the module whose ``app`` is the group, its help line)
+GROUPS = {
+    "edge": ("edge_service.cli", "The edge service: NMPC + delay-compensating estimator over UDP."),
+    "uav": ("uav_agent.cli", "The UAV agent: simulated vehicle, onboard PID, KPI monitor, switch."),
+    "netem": ("netem_profiles.cli", "Network impairment profiles: list, show, relay (userspace), apply (tc)."),
+    "scenario": ("experiments.cli_scenario", "Run, list and compare end-to-end scenarios."),
+    "bench": ("experiments.cli_bench", "Benchmarks that print their figures (and JSON with --json)."),
+}
 
 
-@app.command("keygen")
+def root(groups: Sequence[str] = tuple(GROUPS), report: bool = True) -> typer.Typer:
+    """The ``uavedge`` command with these groups mounted (and ``report``), ``keygen`` always."""
+    cli = typer.Typer(
+        name="uavedge",
+        help="Resilient edge control for 5G-connected drones: edge NMPC, onboard PID, KPI-driven switching.",
+        no_args_is_help=True,
+        add_completion=False,
+        pretty_exceptions_enable=False,
+    )
+    cli.callback()(_group)  # a group even with one command mounted (``uavedge keygen PATH``, not ``uavedge PATH``)
+    for name in groups:
+        module, help_ = GROUPS[name]
+        cli.add_typer(importlib.import_module(module).app, name=name, help=help_)
+    if report:
+        from experiments.cli_scenario import report_command
+
+        cli.command("report")(report_command)
+    cli.command("keygen")(keygen_command)
+    return cli
+
+
+def _group() -> None:
+    pass
+
+
 def keygen_command(
     path: Path = typer.Argument(..., help="Where to write the key (created with mode 0600)."),
     force: bool = typer.Option(False, "--force", help="Replace an existing file."),
@@ -73,8 +92,27 @@ def keygen_command(
     typer.echo(f"wrote {p}: {what} (mode 0600)")
 
 
+_whole: typer.Typer | None = None
+
+
+def __getattr__(name: str) -> typer.Typer:
+    """``app``: the whole command (built on first use, so that ``main`` imports only the group it runs)."""
+    global _whole
+    if name != "app":
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    if _whole is None:
+        _whole = root()
+    return _whole
+
+
 def main() -> None:
-    app()
+    first = sys.argv[1] if len(sys.argv) > 1 else None
+    if first in GROUPS:
+        root([first], report=False)()
+    elif first == "keygen":
+        root([], report=False)()
+    else:
+        root()()
 
 
 if __name__ == "__main__":

@@ -59,6 +59,35 @@ def test_the_root_cli_loads_no_casadi():
     assert not bad, bad
 
 
+GROUP_MODULES = {"edge_service.cli", "uav_agent.cli", "netem_profiles.cli", "experiments.cli_scenario",
+                 "experiments.cli_bench"}  # fmt: skip
+
+
+@pytest.mark.parametrize(
+    ("argv", "mounted"),
+    [
+        (["uav", "fly", "--help"], {"uav_agent.cli"}),
+        (["edge", "serve", "--help"], {"edge_service.cli"}),
+        (["keygen", "--help"], set()),
+        (["--help"], GROUP_MODULES),
+        (["nope"], GROUP_MODULES),  # not a group: the whole command, which says so
+    ],
+)
+def test_the_root_cli_imports_only_the_group_it_runs(argv, mounted):
+    code = (
+        "import sys, json\nfrom experiments.cli import main\n"
+        f"sys.argv = ['uavedge', *{argv!r}]\n"
+        "try:\n    main()\nexcept SystemExit as e:\n    code = e.code\n"
+        "print(json.dumps([code, sorted(sys.modules)]), file=sys.stderr)"
+    )
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, cwd=ROOT)
+    code, modules = json.loads(r.stderr.strip().splitlines()[-1])
+    assert code == (2 if argv == ["nope"] else 0), r.stderr
+    assert GROUP_MODULES & set(modules) == mounted
+    if argv[0] in ("uav", "edge", "keygen"):
+        assert argv[0] in r.stdout.split("Usage:")[1].split("\n")[0]  # its own usage line: uavedge uav fly ...
+
+
 @pytest.mark.parametrize("path", SANS_IO_CORES)
 def test_a_sans_io_core_imports_no_io_and_reads_no_clock(path):
     tree = ast.parse((ROOT / path).read_text(), path)
