@@ -484,8 +484,8 @@ class AgentCore:
                 self.fallback.release()
                 self.stats.inc("edge_engagements" if decision.reason == Reason.ENGAGED else "switches_to_edge")
         self.mode, self.reason = decision.mode, decision.reason
-        ref = self.cfg.mission.reference(t)  # computed once per tick: the log's
-        target = self.fallback.reference(t) if self.mode == ONBOARD else self.fallback.route(t)
+        ref = self.cfg.mission.reference(t)  # computed once per tick: the log's, and the PID's without zones
+        target = self.fallback.reference(t, ref) if self.mode == ONBOARD else self.fallback.route(t, ref)
         u_pid = self.pid.update(period, self.x_meas, target)  # hot standby: runs every tick
         if self.pid.filtered:
             self.stats.inc("ticks_safety_filter")

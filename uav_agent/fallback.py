@@ -51,17 +51,20 @@ class Fallback:
     def release(self) -> None:
         self._plan = None
 
-    def reference(self, t: float) -> Reference:
-        """The onboard target at mission time ``t`` (the mission's route while not engaged)."""
+    def reference(self, t: float, mission_ref: Reference | None = None) -> Reference:
+        """The onboard target at mission time ``t`` (the mission's route while not engaged). ``mission_ref``:
+        the mission's reference at ``t`` if the caller has it already (see :meth:`route`)."""
         if self._plan is None:
-            return self.route(t)
+            return self.route(t, mission_ref)
         return self._plan.reference(t - self._t0)
 
-    def route(self, t: float) -> Reference:
+    def route(self, t: float, mission_ref: Reference | None = None) -> Reference:
         """The mission's reference at ``t``, around its keep-out zones as the edge's MPC is given it
-        (:func:`uavedge.missions.routed_references`): what ``continue`` flies, and the hot-standby PID's target."""
+        (:func:`uavedge.missions.routed_references`): what ``continue`` flies, and the hot-standby PID's target.
+        Without zones that is the mission's reference itself: ``mission_ref`` if given (the agent computes it
+        once per tick for its log), else computed."""
         if not self.mission.zones:
-            return self.mission.reference(t)
+            return self.mission.reference(t) if mission_ref is None else mission_ref
         times = t + ROUTE_DT_S * np.arange(-2.0, 3.0)  # central differences at the middle point
         pos, vel, acc = routed_references(self.mission, times, ROUTE_DT_S)
         return Reference(pos[2], vel[2], acc[2])
