@@ -172,8 +172,11 @@ async def test_a_killed_worker_is_restarted_and_its_uav_flies_on_the_edge_again(
 
 
 # Issue 20, finding 8: a worker whose event loop stops beating is killed and restarted. (On main at b8ae20a a
-# SIGSTOPped worker kept its UAVs forever: the supervisor only restarted workers that exited.)
+# SIGSTOPped worker kept its UAVs forever: the supervisor only restarted workers that exited.) A timing test:
+# the 5 s back on the edge includes a fresh worker's start (CasADi, the NMPC), which a busy machine slows (6.4 s
+# beside three other test workers on two cores), so it runs alone after the parallel part (scripts/test).
 @pytest.mark.slow
+@pytest.mark.timing
 async def test_a_stopped_worker_is_killed_and_restarted_and_its_uav_returns_to_the_edge(tmp_path):
     pytest.importorskip("casadi")
     from edge_service.steering import worker_for

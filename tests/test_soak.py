@@ -1,4 +1,4 @@
-"""scripts/soak: the 2-minute version of the documented 30-minute soak (5 UAVs through bursty-loss against one
+"""scripts/soak: the 1-minute version of the documented 30-minute soak (5 UAVs through bursty-loss against one
 edge with its default workers); it must find no growth, no death and no uncounted datagram. Also its pieces."""
 
 import json
@@ -24,21 +24,24 @@ def _soak(*args, timeout=600):
 
 
 @pytest.mark.slow
-def test_a_two_minute_soak_finds_no_leak_no_death_and_no_uncounted_datagram(tmp_path):
+def test_a_one_minute_soak_finds_no_leak_no_death_and_no_uncounted_datagram(tmp_path):
     pytest.importorskip("casadi")
     # rebinding on, and often: after 0.3 s without a datagram from the edge (bursty-loss's longer bursts), each UAV
-    # moves to a fresh source port, a new source to the relay, which forgets the old one after 5 s of idleness
-    args = ("--minutes", "2", "--uavs", "5", "--sample", "2", "--rebind-after", "0.3", "--out", str(tmp_path))
+    # moves to a fresh source port, a new source to the relay, which forgets the old one after 5 s of idleness.
+    # One minute (the whole suite's longest test; the 30-minute soak is documented, not in CI): samples every
+    # second, the growth judged on the 40 s after a 20 s warm-up
+    args = ("--minutes", "1", "--uavs", "5", "--sample", "1", "--warmup", "20", "--rebind-after", "0.3")
+    args = (*args, "--out", str(tmp_path))
     r = _soak(*args, "--json")
     report = json.loads(r.stdout.strip().splitlines()[-1])
     assert r.returncode == 0 and report["ok"], (report.get("failures"), r.stderr[-3000:])
     src, relay = report["sources"], report["relay"]
     assert report["fleet"]["rebinds"] >= 5 and relay["uavs"] == 5 + report["fleet"]["rebinds"]  # rebinds happened
     assert relay["sources_forgotten"] > 0 and relay["rejected_sources"] == 0  # old ports forgotten, none refused
-    assert src["samples"] >= 60 and src["table_max"] <= src["allowed_at_max"]
+    assert src["samples"] >= 35 and src["table_max"] <= src["allowed_at_max"]
     assert {"edge", "relay", "fleet"} <= set(report["processes"])
     d = report["datagrams"]
-    assert d["edge_datagrams_rx"] > 5 * 50 * 60  # five UAVs' states for two minutes, less the bursts
+    assert d["edge_datagrams_rx"] > 5 * 50 * 30  # five UAVs' states for a minute, less the bursts
     assert d["relay_uplink_forwarded"] == d["edge_datagrams_rx"] == d["edge_accepted_plus_rejected"]
     assert d["edge_datagrams_tx"] == d["relay_downlink_submitted"]
     saved = json.loads((tmp_path / "soak.json").read_text())
