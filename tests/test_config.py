@@ -236,3 +236,15 @@ def test_edge_serve_config_round_trips(tmp_path):
     assert bad.exit_code == 2 and "--rate" in bad.output
     bad = _invoke("edge", "serve", "--print-config", "--rate", "300")
     assert bad.exit_code == 2 and "--rate" in bad.output
+
+
+def test_bridges_stale_cap_is_checked_by_name():
+    from uav_agent.switch import PolicyError, PolicySpec
+
+    assert PolicySpec("bridge").options["stale_cap"] == 0.45
+    assert PolicySpec("bridge", {"stale_cap": 0}).build().stale_cap == 0  # 0: a fixed bound
+    with pytest.raises(PolicyError, match="stale_cap"):
+        PolicySpec("bridge", {"stale_cap": 0.2})  # below bridge's bound, 0.25 s
+    with pytest.raises(ConfigError, match=r"stale_bound: 0\.5 s is above the policy.s stale_cap 0\.45 s"):
+        AgentConfig(policy="bridge", stale_bound=0.5)
+    assert AgentConfig(policy=PolicySpec("bridge", {"stale_cap": 0}), stale_bound=0.5).stale_bound == 0.5

@@ -4,7 +4,7 @@ import math
 
 import pytest
 
-from uav_agent.kpi import DUPLICATE, FAILED, FRESH, OUT_OF_ORDER, STALE, KpiMonitor
+from uav_agent.kpi import DUPLICATE, FAILED, FOLLOW_WINDOW_S, FRESH, OUT_OF_ORDER, STALE, KpiMonitor
 
 
 def cmd(seq, t_gen, t_capture, status="ok"):
@@ -130,3 +130,54 @@ def test_pending_error_grows_while_silent():
 def test_bad_config_rejected():
     with pytest.raises(ValueError, match="--latency"):
         KpiMonitor(latency="rtt")
+
+
+# ---------------------------------------------------------------------- a stale bound that follows the link
+def _fly(m, t0, t1, age, seq0, rate=20.0):
+    """Commands every 1/rate s from t0 to t1, each answering a state ``age(t)`` old; their verdicts."""
+    out, seq, t = [], seq0, t0
+    while t < t1 - 1e-9:
+        seq += 1
+        out.append(m.on_command(t, cmd(seq, 0, t - age(t)), 1.0)[0])
+        t += 1.0 / rate
+    return out, seq
+
+
+def test_a_following_bound_keeps_a_steady_long_round_trip_fresh():
+    fixed = KpiMonitor(stale_bound=0.25)
+    following = KpiMonitor(stale_bound=0.25, stale_cap=0.45)
+    for m, want in ((fixed, STALE), (following, FRESH)):
+        verdicts, _ = _fly(m, 0.0, 20.0, lambda t: 0.30, 0)  # a 300 ms loop (the drive-1150 trace's 285 ms RTT)
+        assert set(verdicts) == {want}
+    assert following.bound(20.0) == pytest.approx(0.45)  # 1.5 x 0.30, at the cap
+    assert KpiMonitor(stale_bound=0.25, stale_cap=0.6).bound(0.0) == 0.25  # nothing seen yet: the floor
+
+
+def test_congestion_stays_stale_under_a_following_bound():
+    m = KpiMonitor(stale_bound=0.25, stale_cap=0.45)
+    before, seq = _fly(m, 0.0, 10.0, lambda t: 0.06, 0)  # a healthy 60 ms loop
+    assert set(before) == {FRESH} and m.bound(10.0) == 0.25  # 1.5 x 0.06 is below the floor
+    # the uplink congests: the queue adds age by 0.5 s per second (paper-latency grows to about a second), or,
+    # slower, by 0.1 s per second: stale once past the floor, and it stays so (faster than the bound follows, then
+    # past the cap)
+    for rate, within in ((0.5, 0.4), (0.1, 2.0)):
+        m = KpiMonitor(stale_bound=0.25, stale_cap=0.45)
+        _, seq = _fly(m, 0.0, 10.0, lambda t: 0.06, 0)
+        during, _ = _fly(m, 10.0, 30.0, lambda t, r=rate: 0.06 + r * (t - 10.0), seq)
+        first_stale = during.index(STALE)
+        assert first_stale <= within * 20 and set(during[first_stale:]) == {STALE}, rate
+
+
+def test_a_following_bound_forgets_a_short_age_after_its_window():
+    m = KpiMonitor(stale_bound=0.25, stale_cap=0.45)
+    _, seq = _fly(m, 0.0, 5.0, lambda t: 0.05, 0)
+    verdicts, _ = _fly(m, 5.0, 20.0, lambda t: 0.30, seq)  # the loop lengthens for good at t = 5 s
+    times = [5.0 + i / 20.0 for i in range(len(verdicts))]
+    moved_on = 5.0 + FOLLOW_WINDOW_S  # the last short age leaves the window
+    assert all(v == STALE for v, t in zip(verdicts, times, strict=True) if t < moved_on - 0.1)  # short ages held
+    assert all(v == FRESH for v, t in zip(verdicts, times, strict=True) if t > moved_on + 0.1)
+
+
+def test_a_cap_below_the_bound_is_refused():
+    with pytest.raises(ValueError, match=r"stale_cap 0\.2 s is below the stale bound 0\.25 s"):
+        KpiMonitor(stale_bound=0.25, stale_cap=0.2)

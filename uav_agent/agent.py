@@ -161,11 +161,17 @@ class AgentCore:
             raise ValueError(f"edges: at least one edge, got {cfg.edges}")
         self.sealer = wire.Sealer(key, cfg.uav_id, epoch if epoch is not None else wire.epoch_at(now))
         self.stats = Stats("uav", COUNTERS)
+        self.policy = cfg.policy.build()
         self.peers = [
             EdgePeer(
                 i,
                 wire.Opener(key, wire.EDGE_TO_UAV),
-                KpiMonitor(cfg.t_exec, latency=cfg.latency, stale_bound=self.stale_bound),
+                KpiMonitor(
+                    cfg.t_exec,
+                    latency=cfg.latency,
+                    stale_bound=self.stale_bound,
+                    stale_cap=self.policy.stale_cap or None,
+                ),
                 next_hello=now,
                 next_sync=now,
             )
@@ -174,7 +180,6 @@ class AgentCore:
         self.active = 0  # the edge whose command was adopted last
         self.t_start = now
         self.sinr = SinrMonitor(cfg.sinr_enabled, cfg.sinr_timeout, start=now)
-        self.policy = cfg.policy.build()
         self.fallback = Fallback(cfg.mission, cfg.fallback_target)
         # what going onboard would cost on this mission (uav_agent.forecast), for a policy that weighs it; a
         # fallback that leaves the route (home, hold) costs the whole error of leaving it: a high stake
@@ -258,7 +263,7 @@ class AgentCore:
                     if self.commands is not None and edge == 0:
                         self.sync_rtts.append((now, sample.rtt))
                     peer.offset = peer.sync.offset(now)
-                    if now - b["t1"] <= self.stale_bound:
+                    if now - b["t1"] <= peer.kpi.bound(now):
                         peer.last_link_ok = now  # a fast round trip: link and edge alive
         elif msg.type == wire.WELCOME:
             if msg.body["echo"] != self.sealer.epoch:
@@ -566,7 +571,7 @@ class AgentCore:
         jitter) from its arrival."""
         c = self.cmd
         if self.has_onboard:
-            fill, fill_source, plan_age_limit = u_pid, Source.PID_FILL, self.stale_bound
+            fill, fill_source, plan_age_limit = u_pid, Source.PID_FILL, self.peers[self.active].kpi.bound(now)
             if c is not None and self.cfg.policy.kind.bridges_gaps and self._bridges(c, view):
                 plan_age_limit = math.inf  # a command fresh on arrival, the flight on its plan: the plan bridges
         else:

@@ -93,6 +93,11 @@ class AgentConfig:
         check_choice(self.kpi_speed, "kpi_speed", KPI_SPEEDS)
         for name in ("stale_bound", "t_exec", "sinr_timeout", "hello_period", "time_sync_period", "reopen_after"):
             check_positive(getattr(self, name), name)
+        cap = float(self.policy.options.get("stale_cap", 0.0))
+        if cap and self.stale_bound > cap:
+            raise ConfigError(
+                "stale_bound", f"{self.stale_bound:g} s is above the policy's stale_cap {cap:g} s (its ceiling)"
+            )
         if self.rate_hz is not None:
             check_range(self.rate_hz, "rate_hz", 1.0, 100.0, "Hz")
         for name in ("pos_noise", "vel_noise", "att_noise"):

@@ -23,6 +23,11 @@ not fail; a valid command whose loop age exceeds ``stale_bound`` is **stale**: n
 yields a KPI sample and becomes the reference i-(k+1) of the next one (dropping late commands from the KPIs
 would freeze the window exactly when latency is high). Only fresh and stale commands yield samples; the
 window holds the last ``window`` (50, Sec. III) values of e.
+
+With ``stale_cap`` the bound **follows the link**: it is ``FOLLOW_FACTOR`` times the least loop age of the last
+``FOLLOW_WINDOW_S`` of commands, never below ``stale_bound`` and never above ``stale_cap``. A steady long round trip
+(a cellular link stepping to 285 ms) then keeps its commands fresh after 2 s, while congestion still makes them
+stale: its ages grow faster than the bound follows (1.5x in 2 s) until they pass the cap, which holds.
 """
 
 from __future__ import annotations
@@ -39,6 +44,8 @@ VERDICTS = (FRESH, STALE, OUT_OF_ORDER, DUPLICATE, FAILED)
 LATENCIES = ("loop", "downlink")
 STALE_BOUND_S = 0.15  # hard bound on a command's loop age (3 command periods; nominal loop p99 ~60 ms)
 SHORT_WINDOW = 10  # the resilient switch's fast trip window (0.5 s of commands)
+FOLLOW_WINDOW_S = 2.0  # a following stale bound looks at the least loop age of this long a window
+FOLLOW_FACTOR = 1.5  # ... and allows this much above it (the jitter of a steady cellular link)
 
 
 @dataclass(frozen=True)
@@ -67,14 +74,19 @@ class KpiMonitor:
         latency: str = "loop",
         stale_bound: float = STALE_BOUND_S,
         short_window: int = SHORT_WINDOW,
+        stale_cap: float | None = None,
     ) -> None:
         if latency not in LATENCIES:
             raise ValueError(f"--latency: choose one of {', '.join(LATENCIES)}")
         if t_exec <= 0 or window < 1 or stale_bound <= 0:
             raise ValueError("t_exec, window and stale_bound must be positive")
+        if stale_cap is not None and stale_cap < stale_bound:
+            raise ValueError(f"stale_cap {stale_cap:g} s is below the stale bound {stale_bound:g} s")
         self.t_exec = t_exec
         self.latency = latency
-        self.stale_bound = stale_bound
+        self.stale_bound = stale_bound  # the bound, or with stale_cap its floor
+        self.stale_cap = stale_cap
+        self._ages: deque[tuple[float, float]] = deque()  # (arrival, loop age), ages rising: the least first
         self._e: deque[float] = deque(maxlen=window)
         self._e_short: deque[float] = deque(maxlen=short_window)
         self.last: KpiSample | None = None
@@ -92,6 +104,24 @@ class KpiMonitor:
         self._valid_speed: float | None = None
         self.last_valid_t = None
 
+    def bound(self, now: float) -> float:
+        """The stale bound at ``now``: ``stale_bound``, or, following the link, FOLLOW_FACTOR x the least loop
+        age of the commands of the last FOLLOW_WINDOW_S, clipped to [stale_bound, stale_cap]."""
+        if self.stale_cap is None:
+            return self.stale_bound
+        while self._ages and self._ages[0][0] < now - FOLLOW_WINDOW_S:
+            self._ages.popleft()
+        if not self._ages:
+            return self.stale_bound
+        return min(self.stale_cap, max(self.stale_bound, FOLLOW_FACTOR * self._ages[0][1]))
+
+    def _note_age(self, now: float, age: float) -> None:
+        if self.stale_cap is None:
+            return
+        while self._ages and self._ages[-1][1] >= age:  # a younger command outlives every older, larger age
+            self._ages.pop()
+        self._ages.append((now, age))
+
     # -- per command -------------------------------------------------------------------------------
     def judge(self, now: float, body: dict[str, Any]) -> str:
         seq = body["cmd_seq"]
@@ -99,7 +129,9 @@ class KpiMonitor:
             return DUPLICATE if seq == self._top_seq else OUT_OF_ORDER
         if body["status"] == "failed":
             return FAILED
-        return STALE if now - body["t_capture"] > self.stale_bound else FRESH
+        age = now - body["t_capture"]
+        self._note_age(now, age)
+        return STALE if age > self.bound(now) else FRESH
 
     def on_command(
         self, now: float, body: dict[str, Any], speed: float, offset: float | None = None

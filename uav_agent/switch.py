@@ -137,6 +137,7 @@ class Policy:
     has_onboard = True
     fallback = "continue"
     stale_bound = STALE_BOUND_S  # the agent's stale bound unless --stale-bound says otherwise (AgentConfig)
+    stale_cap = 0.0  # > 0: the stale bound follows the link's loop age up to this (uav_agent.kpi); 0: fixed
 
     def __init__(self) -> None:
         self.mode = ONBOARD
@@ -503,7 +504,9 @@ class BridgeSwitch(TimeoutSwitch):
     is older than the stale bound when they arrive) are never flown; a run of ``congested_after`` of them says
     the uplink is congested (one or two are a burst's queue draining): onboard (``congestion``), back on the
     first fresh command. No SINR trip: a SINR dip that leaves the link working costs nothing on the edge, and
-    one that breaks it is seen as a gap and then as the timeout."""
+    one that breaks it is seen as a gap and then as the timeout. The stale bound follows the link
+    (:class:`uav_agent.kpi.KpiMonitor`: 1.5x the least loop age of the last 2 s) between the stale bound and
+    ``stale_cap`` (0: a fixed bound), so a steady long round trip flies on the edge, as ``edge-only`` does."""
 
     name = "bridge"
     bridges_gaps = True
@@ -517,6 +520,7 @@ class BridgeSwitch(TimeoutSwitch):
         timeout: float = 1.0,
         bridge_deviation: float = 0.01,
         congested_after: int = 5,
+        stale_cap: float = 0.45,
     ) -> None:
         super().__init__(timeout)
         _require(
@@ -524,7 +528,9 @@ class BridgeSwitch(TimeoutSwitch):
             timeout=(timeout > 0, "> 0"),
             bridge_deviation=(bridge_deviation > 0, "> 0"),
             congested_after=(congested_after >= 1, ">= 1"),
+            stale_cap=(stale_cap == 0 or self.stale_bound <= stale_cap <= 2.0, f"0 or in [{self.stale_bound}, 2] s"),
         )
+        self.stale_cap = stale_cap
         self.bridge_deviation = bridge_deviation  # m: a plan is flown through a gap while the flight keeps to it
         self.congested_after = congested_after
         self.congested = False  # onboard for congestion (until the first fresh command)
