@@ -823,10 +823,13 @@ async def test_sim_autopilot_latency_shows_in_the_agents_loop_age(tmp_path):
     (same load for both): the agent's loop age (telemetry l_loop) rises by 40 ms +- 5 ms, because the agent
     stamps each state with the autopilot's measurement time, mapped through TIMESYNC.
 
-    The autopilots send at 47 Hz, the agents tick at 50 Hz and the edge at 20 Hz: the rates are incommensurate
-    (as a real autopilot's crystal and the companion's clock are), so the phase of an odometry's arrival against
-    the agent's tick, and of a state against the edge's tick, sweeps over the flight and the mean loop age does
-    not depend on where the processes happened to start. The loop age is read from SETTLED_S on (TIMESYNC
+    The autopilots send at 53 Hz, the agents tick (and send their states) at 47 Hz and the edge at 20 Hz: the
+    rates are incommensurate (as a real autopilot's crystal and the companion's clock are), so the phase of an
+    odometry's arrival against the agent's tick, and of a state against the edge's tick, sweeps over the flight
+    and the mean loop age does not depend on where the processes happened to start. (With the agents at 50 Hz,
+    a multiple of the edge's 20 Hz, each agent's states met the edge's ticks at a phase fixed by its start, up to
+    a state period apart: the rise then came out at 41 to 48 ms, run to run; at 47 Hz, 39.1 to 40.9 ms in five.)
+    The loop age is read from SETTLED_S on (TIMESYNC
     converges within 0.5 s of the first heartbeat; the edge engages within a second)."""
     if not _edge_can_serve():
         pytest.skip("the edge needs CasADi: pip install 'uavedge[edge]'")
@@ -840,7 +843,7 @@ async def test_sim_autopilot_latency_shows_in_the_agents_loop_age(tmp_path):
     try:
         autopilots = []
         for ms in latencies:  # listening; each answers the agent that speaks to it
-            argv = ["uav", "sim-autopilot", "--mavlink", "udpin:127.0.0.1:0", "--latency-ms", str(ms), "--rate", "47"]
+            argv = ["uav", "sim-autopilot", "--mavlink", "udpin:127.0.0.1:0", "--latency-ms", str(ms), "--rate", "53"]
             autopilots.append(await Proc.start(UAVEDGE, *argv, "--mission", "hover", "--seed", "1"))
             procs.append(autopilots[-1])
         ready = await edge.wait_event("ready", 60)
@@ -853,6 +856,7 @@ async def test_sim_autopilot_latency_shows_in_the_agents_loop_age(tmp_path):
         for ms, bind in zip(latencies, binds, strict=True):
             argv = ["uav", "fly", "--edge", ready["bind"], "--key-file", str(kf), "--uav-id", f"lat-{ms}"]
             argv += ["--vehicle", f"mavlink:udpout:{bind}", "--mission", "hover", "--duration", "9", "--seed", "1"]
+            argv += ["--sensor-rate", "47", "--control-rate", "47"]
             agents.append(await Proc.start(UAVEDGE, *argv, "--log", str(tmp_path / f"lat-{ms}.csv")))
             procs.append(agents[-1])
         stats = [await agent.wait_event("stats", 60) for agent in agents]
