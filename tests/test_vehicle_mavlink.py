@@ -829,8 +829,8 @@ async def test_sim_autopilot_latency_shows_in_the_agents_loop_age(tmp_path):
     and the mean loop age does not depend on where the processes happened to start. (With the agents at 50 Hz,
     a multiple of the edge's 20 Hz, each agent's states met the edge's ticks at a phase fixed by its start, up to
     a state period apart: the rise then came out at 41 to 48 ms, run to run; at 47 Hz, 39.1 to 40.9 ms in five.)
-    The loop age is read from SETTLED_S on (TIMESYNC
-    converges within 0.5 s of the first heartbeat; the edge engages within a second)."""
+    The loop age is read from SETTLED_S on (TIMESYNC converges within 0.5 s of the first heartbeat; the edge
+    engages within a second)."""
     if not _edge_can_serve():
         pytest.skip("the edge needs CasADi: pip install 'uavedge[edge]'")
     from uav_agent.telemetry import read_csv
