@@ -312,6 +312,28 @@ def test_bridge_goes_onboard_on_a_congested_uplink_and_back_when_it_clears():
     assert err[t > 6].max() <= 0.10
 
 
+def test_bridges_stale_bound_follows_a_round_trip_that_steps_up_and_stays():
+    """The loop steps from about 30 ms to about 300 ms (140 ms each way) at 8 s and stays there until 16 s (a
+    driving trace's handover). The first commands after the step are stale (their ages jumped), so bridge goes
+    onboard (congestion); once the window holds only the long ages, the bound follows them (to 1.5x, at most
+    0.45 s) and bridge is back on the edge for the rest of the step. With a fixed bound (stale_cap = 0) every
+    command of the step is stale: onboard until the step ends."""
+    from uav_agent.kpi import FOLLOW_WINDOW_S
+    from uav_agent.switch import PolicySpec
+
+    def step():
+        return L.link([(8.0, 16.0, {"uplink": "delay 140ms 1ms", "downlink": "delay 140ms 1ms"})])
+
+    following = _sim_on("bridge", step(), "circle", 18.0)
+    (t_on,) = following.switch_times("onboard")
+    (t_back,) = following.switch_times("edge")[-1:]
+    assert 8.0 < t_on < 8.8 and t_back < 8.0 + FOLLOW_WINDOW_S + 0.8
+    fixed = _sim_on(PolicySpec("bridge", {"stale_cap": 0}), step(), "circle", 18.0)
+    (f_on,) = fixed.switch_times("onboard")
+    (f_back,) = fixed.switch_times("edge")[-1:]
+    assert 8.0 < f_on < 8.8 and f_back > 16.0
+
+
 def test_one_or_two_stale_commands_do_not_take_bridge_onboard():
     from uav_agent.switch import KpiView, make_policy
 
