@@ -196,14 +196,7 @@ def _find(root: Path, name: str, near: Path | None = None) -> Path:
     as BLASFEO's target header), then the shortest path (an install's lib/ before a build tree's copies)."""
 
     def shared(p: Path) -> int:
-        if near is None:
-            return 0
-        n = 0
-        for a, b in zip(p.parts, near.parts):
-            if a != b:
-                break
-            n += 1
-        return n
+        return 0 if near is None else len(Path(os.path.commonpath([p, near])).parts)
 
     found = sorted(root.rglob(name), key=lambda p: (-shared(p), len(p.parts), str(p)))
     if not found:

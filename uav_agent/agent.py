@@ -156,7 +156,6 @@ class AgentCore:
     ) -> None:
         self.cfg = cfg
         assert cfg.stale_bound is not None  # AgentConfig resolves it (the policy's default)
-        self.stale_bound: float = cfg.stale_bound
         if cfg.edges < 1:
             raise ValueError(f"edges: at least one edge, got {cfg.edges}")
         self.sealer = wire.Sealer(key, cfg.uav_id, epoch if epoch is not None else wire.epoch_at(now))
@@ -169,8 +168,8 @@ class AgentCore:
                 KpiMonitor(
                     cfg.t_exec,
                     latency=cfg.latency,
-                    stale_bound=self.stale_bound,
-                    stale_cap=self.policy.stale_cap or None,
+                    stale_bound=cfg.stale_bound,
+                    stale_cap=self.policy.stale_cap,
                 ),
                 next_hello=now,
                 next_sync=now,

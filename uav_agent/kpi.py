@@ -74,18 +74,18 @@ class KpiMonitor:
         latency: str = "loop",
         stale_bound: float = STALE_BOUND_S,
         short_window: int = SHORT_WINDOW,
-        stale_cap: float | None = None,
+        stale_cap: float = 0.0,
     ) -> None:
         if latency not in LATENCIES:
             raise ValueError(f"--latency: choose one of {', '.join(LATENCIES)}")
         if t_exec <= 0 or window < 1 or stale_bound <= 0:
             raise ValueError("t_exec, window and stale_bound must be positive")
-        if stale_cap is not None and stale_cap < stale_bound:
+        if stale_cap and stale_cap < stale_bound:
             raise ValueError(f"stale_cap {stale_cap:g} s is below the stale bound {stale_bound:g} s")
         self.t_exec = t_exec
         self.latency = latency
         self.stale_bound = stale_bound  # the bound, or with stale_cap its floor
-        self.stale_cap = stale_cap
+        self.stale_cap = stale_cap  # > 0: the bound follows the link up to this; 0: fixed
         self._ages: deque[tuple[float, float]] = deque()  # (arrival, loop age), ages rising: the least first
         self._e: deque[float] = deque(maxlen=window)
         self._e_short: deque[float] = deque(maxlen=short_window)
@@ -107,7 +107,7 @@ class KpiMonitor:
     def bound(self, now: float) -> float:
         """The stale bound at ``now``: ``stale_bound``, or, following the link, FOLLOW_FACTOR x the least loop
         age of the commands of the last FOLLOW_WINDOW_S, clipped to [stale_bound, stale_cap]."""
-        if self.stale_cap is None:
+        if not self.stale_cap:
             return self.stale_bound
         while self._ages and self._ages[0][0] < now - FOLLOW_WINDOW_S:
             self._ages.popleft()
@@ -116,7 +116,7 @@ class KpiMonitor:
         return min(self.stale_cap, max(self.stale_bound, FOLLOW_FACTOR * self._ages[0][1]))
 
     def _note_age(self, now: float, age: float) -> None:
-        if self.stale_cap is None:
+        if not self.stale_cap:
             return
         while self._ages and self._ages[-1][1] >= age:  # a younger command outlives every older, larger age
             self._ages.pop()
