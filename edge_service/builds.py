@@ -20,19 +20,32 @@ from uavedge.params import MPC_DT_S, MPC_HORIZON
 if TYPE_CHECKING:
     from edge_service.mpc import CompiledNmpc
 
-_BUILD_LOCK = threading.Lock()
+_BUILD_LOCK = threading.Lock()  # serialises builds: held for a whole build (seconds for a long ipopt horizon)
+_TABLE_LOCK = threading.Lock()  # guards _BUILDS only, never held across a build
 _BUILDS: dict[tuple[str, int, int], tuple[CompiledNmpc, threading.Lock]] = {}
 
 
 def shared_build(solver: str, horizon: int, zones: int) -> tuple[CompiledNmpc, threading.Lock]:
-    """This process's compiled NMPC for (solver, horizon, zones) and the lock its callers share: built once."""
+    """This process's compiled NMPC for (solver, horizon, zones) and the lock its callers share: built once.
+
+    Only builds wait for a build: the table has its own lock, so the readers of what was built (the edge's stats,
+    every second on its event loop) never wait for one. (They once took the build lock: a zone mission's build
+    stopped the worker's event loop, its datagrams, its other sessions and its heartbeat for as long as it ran, and
+    on a loaded machine its supervisor killed it as hung.)"""
     key = (solver, horizon, 1 if zones else 0)
-    with _BUILD_LOCK:
+    with _TABLE_LOCK:
         found = _BUILDS.get(key)
+    if found is not None:
+        return found
+    with _BUILD_LOCK:
+        with _TABLE_LOCK:
+            found = _BUILDS.get(key)
         if found is None:
             from edge_service.mpc import CompiledNmpc  # lazy: CasADi
 
-            found = _BUILDS[key] = (CompiledNmpc(solver, horizon, MPC_DT_S, zones=key[2]), threading.Lock())
+            found = (CompiledNmpc(solver, horizon, MPC_DT_S, zones=key[2]), threading.Lock())
+            with _TABLE_LOCK:
+                _BUILDS[key] = found
         return found
 
 
@@ -51,7 +64,7 @@ def mpc_hpipm(solver: str, horizon: int) -> str | None:
 
 def _joined(solver: str, horizon: int, attr: str) -> str | None:
     """The distinct values of ``attr`` over this process's builds for (solver, horizon), sorted, joined by "+"."""
-    with _BUILD_LOCK:
+    with _TABLE_LOCK:
         found = {getattr(b, attr, None) for (s, h, _), (b, _) in _BUILDS.items() if (s, h) == (solver, horizon)}
     found.discard(None)
     return "+".join(sorted(str(v) for v in found)) or None
