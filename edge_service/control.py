@@ -73,11 +73,12 @@ def feedforward_inputs(
     f[:, 2] += p.g
     if d is not None:
         f -= np.asarray(d, float)[:3]
-    tilt = np.atleast_2d(tilt_for(f))
-    u = np.column_stack([tilt[:, 0], tilt[:, 1] / p.k_phi, tilt[:, 2] / p.k_theta])
+    u = np.atleast_2d(tilt_for(f))  # [T, phi, theta], made [T, phi_ref, theta_ref] in place
+    u[:, 1] /= p.k_phi
+    u[:, 2] /= p.k_theta
     if d is not None:
         u[:, 1:] -= np.asarray(d, float)[3:5]
-    out: Vec = np.clip(u, p.u_min, p.u_max)
+    out: Vec = np.minimum(np.maximum(u, p.u_min), p.u_max)  # np.clip's values, without its wrapper's cost
     return out
 
 
@@ -116,7 +117,8 @@ def horizon_refs(
     pos, vel, acc = pos[1:-1], vel[1:-1], acc[1:-1]
     u_d = feedforward_inputs(acc, vel, p, d)
     att = u_d[:, 1:] if d is None else u_d[:, 1:] + np.asarray(d, float)[3:5]  # the steady attitude u_d gives
-    x_d = np.column_stack([pos, vel, p.k_phi * att[:, 0], p.k_theta * att[:, 1]])
+    x_d = np.empty((len(pos), 8))
+    x_d[:, 0:3], x_d[:, 3:6], x_d[:, 6], x_d[:, 7] = pos, vel, p.k_phi * att[:, 0], p.k_theta * att[:, 1]
     dd = None if d is None else np.array(d, dtype=float)
     return Refs(x_d, u_d, nearest_zones(pos, mission.zones) if mission.zones else None, dd)
 

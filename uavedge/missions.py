@@ -172,10 +172,11 @@ class Circle(Mission):
         return Reference(p, v, a)
 
     def references(self, times: ArrayLike) -> tuple[Vec, Vec, Vec]:
-        """The same formulas as :meth:`reference`, over an array of times (one numpy pass)."""
+        """The same formulas as :meth:`reference`, over an array of times (one numpy pass, column by column: the
+        edge computes one horizon per command, so each numpy call counts)."""
         t = np.asarray(times, dtype=float)
         T, R, omega = self.lead_in_s, self.radius, self.speed / self.radius
-        s_ = np.clip(t / T, 0.0, 1.0)
+        s_ = np.minimum(np.maximum(t / T, 0.0), 1.0)  # np.clip's values, without its wrapper
         inside = (t > 0) & (t < T)
         sv = s_**3 * (10 - 15 * s_ + 6 * s_ * s_)
         ds = np.where(inside, 30 * s_ * s_ * (1 - s_) ** 2, 0.0)
@@ -184,11 +185,16 @@ class Circle(Mission):
         th = np.where(t >= T, omega * (T / 2 + (t - T)), omega * T * (s_**6 - 3 * s_**5 + 2.5 * s_**4))
         th_d, th_dd = omega * sv, omega * ds / T
         c, sn = np.cos(th), np.sin(th)
-        zeros = np.zeros_like(t)
-        e_r, e_t = np.column_stack([c, sn, zeros]), np.column_stack([-sn, c, zeros])
-        p = np.array(self.center, float) + r[:, None] * e_r
-        v = r_d[:, None] * e_r + (r * th_d)[:, None] * e_t
-        a = (r_dd - r * th_d * th_d)[:, None] * e_r + (r * th_dd + 2 * r_d * th_d)[:, None] * e_t
+        n = len(t)
+        p, v, a = np.empty((n, 3)), np.zeros((n, 3)), np.zeros((n, 3))
+        cx, cy, cz = (float(x) for x in self.center)
+        # p = center + r e_r, v = r_d e_r + r th_d e_t, a = (r_dd - r th_d^2) e_r + (r th_dd + 2 r_d th_d) e_t with
+        # e_r = (c, s, 0), e_t = (-s, c, 0)
+        p[:, 0], p[:, 1], p[:, 2] = cx + r * c, cy + r * sn, cz
+        rw = r * th_d
+        v[:, 0], v[:, 1] = r_d * c + rw * -sn, r_d * sn + rw * c
+        ar, at = r_dd - r * th_d * th_d, r * th_dd + 2 * r_d * th_d
+        a[:, 0], a[:, 1] = ar * c + at * -sn, ar * sn + at * c
         return p, v, a
 
     def spec(self) -> dict[str, Any]:
@@ -306,7 +312,7 @@ class Figure8(Mission):
     def _angle(self, t: Vec) -> tuple[Vec, Vec, Vec]:
         """th, th_dot, th_ddot with th_dot = omega s(t/T) (the circle's lead-in)."""
         omega, T = 2 * math.pi / self.period_s, self.lead_in_s
-        s_ = np.clip(t / T, 0.0, 1.0)
+        s_ = np.minimum(np.maximum(t / T, 0.0), 1.0)
         inside = (t > 0) & (t < T)
         sv = s_**3 * (10 - 15 * s_ + 6 * s_ * s_)
         ds = np.where(inside, 30 * s_ * s_ * (1 - s_) ** 2, 0.0)
@@ -318,10 +324,12 @@ class Figure8(Mission):
         th, thd, thdd = self._angle(t)
         L, W = self.half_length, self.half_width
         s1, c1, s2, c2 = np.sin(th), np.cos(th), np.sin(2 * th), np.cos(2 * th)
-        zeros = np.zeros_like(t)
-        p = np.array(self.center, float) + np.column_stack([L * s1, W * s2, zeros])
-        v = np.column_stack([L * c1 * thd, 2 * W * c2 * thd, zeros])
-        a = np.column_stack([-L * s1 * thd**2 + L * c1 * thdd, -4 * W * s2 * thd**2 + 2 * W * c2 * thdd, zeros])
+        n = len(t)
+        p, v, a = np.empty((n, 3)), np.zeros((n, 3)), np.zeros((n, 3))
+        cx, cy, cz = (float(x) for x in self.center)
+        p[:, 0], p[:, 1], p[:, 2] = cx + L * s1, cy + W * s2, cz
+        v[:, 0], v[:, 1] = L * c1 * thd, 2 * W * c2 * thd
+        a[:, 0], a[:, 1] = -L * s1 * thd**2 + L * c1 * thdd, -4 * W * s2 * thd**2 + 2 * W * c2 * thdd
         return p, v, a
 
     def reference(self, t: float) -> Reference:
@@ -348,6 +356,14 @@ MISSIONS = ("hover", "circle", "waypoints", "figure8", "obstacles")
 LIMIT_MARGIN = 0.9  # a reference may use at most 90 % of the tilt and thrust limits
 
 
+@functools.lru_cache(maxsize=64)
+def _inflated(zones: tuple[KeepOut, ...], margin: float) -> Vec:
+    """The zones as rows (centre x, y and radius + ``margin``), as :func:`around_zones` tests them."""
+    out = np.array([(z.x, z.y, z.radius + margin) for z in zones], dtype=float).reshape(-1, 3)
+    out.setflags(write=False)  # shared by every caller
+    return out
+
+
 def around_zones(pos: Vec, vel: Vec, zones: tuple[KeepOut, ...], margin: float = KEEPOUT_MARGIN_M) -> Vec:
     """The path around keep-out zones (the edge's plan and the onboard fallback's): each reference point inside a
     zone (inflated by ``margin``) moves across its direction of travel onto the zone's boundary, so a straight leg
@@ -355,6 +371,9 @@ def around_zones(pos: Vec, vel: Vec, zones: tuple[KeepOut, ...], margin: float =
     round on its left). The MPC's soft constraints then hold the UAV on that arc, and its linearisation starts
     where the optimum is; the onboard PID tracks the same arc behind its safety filter."""
     out = np.array(pos, dtype=float)
+    table = _inflated(zones, margin)  # first, one test of every point against every zone: mostly none is inside
+    if not (np.hypot(out[:, 0:1] - table[:, 0], out[:, 1:2] - table[:, 1]) < table[:, 2]).any():
+        return out
     speed = np.hypot(vel[:, 0], vel[:, 1])
     moving = speed > 1e-6
     d = np.zeros((len(pos), 2))

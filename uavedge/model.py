@@ -143,10 +143,10 @@ def tilt_for(f: ArrayLike) -> Vec:
     theta = atan2(f_x, f_z). The angles are the attitude itself (divide by K_phi, K_theta for references).
     """
     ff = np.atleast_2d(np.asarray(f, dtype=float))
-    thrust = np.maximum(np.linalg.norm(ff, axis=1), 1e-9)
-    phi = np.arctan2(-ff[:, 1], np.hypot(ff[:, 0], ff[:, 2]))
-    theta = np.arctan2(ff[:, 0], ff[:, 2])
-    out: Vec = np.column_stack([thrust, phi, theta])
+    out: Vec = np.empty((len(ff), 3))  # columns written in place (the edge calls this once per command)
+    out[:, 0] = np.maximum(np.sqrt(np.add.reduce(ff * ff, axis=1)), 1e-9)  # |f|, as np.linalg.norm computes it
+    out[:, 1] = np.arctan2(-ff[:, 1], np.hypot(ff[:, 0], ff[:, 2]))
+    out[:, 2] = np.arctan2(ff[:, 0], ff[:, 2])
     return out if np.ndim(f) > 1 else out[0]
 
 

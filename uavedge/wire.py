@@ -35,6 +35,7 @@ import hashlib
 import hmac
 import math
 import os
+import struct
 import time
 from collections import OrderedDict
 from collections.abc import Callable
@@ -178,13 +179,14 @@ def _plan(v: Any) -> list[list[float]]:
 
 
 def _floats(n: int, name: str) -> Callable[[Any], list[float]]:
+    unpack = struct.Struct(f"<{n}f").unpack  # float32 to Python floats, exactly as numpy's astype(float)
+
     def check(v: Any) -> list[float]:
         if not isinstance(v, bytes) or len(v) != 4 * n:
             raise ValueError(f"{name} must be a bin of {n} float32")
-        x = np.frombuffer(v, dtype="<f4").astype(float)
-        if not np.all(np.isfinite(x)):
+        out = list(unpack(v))
+        if not all(map(math.isfinite, out)):
             raise ValueError("not finite")
-        out: list[float] = x.tolist()
         return out
 
     return check
@@ -335,7 +337,7 @@ class Sealer:
         self.seq += 1
         payload = msgpack.packb([mtype, self.epoch, self.seq, float(ts), body], use_bin_type=True)
         head = prefix + bytes(payload)
-        data = head + hmac.new(self._keys.key_for(who), head, hashlib.sha256).digest()[:TAG_BYTES]
+        data = head + hmac.digest(self._keys.key_for(who), head, "sha256")[:TAG_BYTES]
         if len(data) > MAX_DATAGRAM:
             raise ValueError(f"{mtype} datagram of {len(data)} bytes exceeds {MAX_DATAGRAM}")
         return data
@@ -495,7 +497,7 @@ class Opener:
         uav_id, start = found
         view = memoryview(data)
         key = self._keys.key_for(uav_id)  # with a fleet secret: derived, and kept only once the tag is good
-        tag = hmac.new(key, view[:-TAG_BYTES], hashlib.sha256).digest()[:TAG_BYTES]
+        tag = hmac.digest(key, view[:-TAG_BYTES], "sha256")[:TAG_BYTES]
         if not hmac.compare_digest(tag, view[-TAG_BYTES:]):
             raise Rejected("auth", "bad tag")
         self._keys.authenticated(uav_id, key)
