@@ -63,7 +63,7 @@ MAX_STEP_S = 0.02  # the prediction's RK4 step: one per 50 Hz state (Eq. 1's fas
 
 def _floats(x: ArrayLike, n: int) -> tuple[float, ...]:
     """``x`` (n numbers) as a tuple of floats; a list of floats (as the wire decodes a state) is taken as it is."""
-    if type(x) is list and len(x) == n and all(type(v) is float for v in x):
+    if isinstance(x, list) and len(x) == n and all(type(v) is float for v in x):
         return tuple(x)
     return tuple(float(v) for v in np.asarray(x, dtype=float).reshape(n))
 
