@@ -60,6 +60,14 @@ def serve_command(
     threads: int = typer.Option(
         0, "--threads", help="Solver threads per process (0: 2, one per shared NMPC build: without and with zones)."
     ),
+    solves: str = typer.Option(
+        "auto",
+        "--solves",
+        help="Where a session's steady solves run: 'loop' (on the event loop, one per iteration: no thread "
+        "hand-off, less CPU per command), 'pool' (in the solver threads: the loop keeps answering during a solve) "
+        "or 'auto': the loop for the compiled RTI step (short, bounded), the pool for the SX path and ipopt. "
+        "Setups always run in the pool.",
+    ),
     worker_timeout: float = typer.Option(
         2.0,
         "--worker-timeout",
@@ -153,7 +161,8 @@ def serve_command(
 
 # ``edge serve``'s flags that describe the edge (its config); --bind, --key-file, --workers and --log-level place it
 CONFIG_PARAMS = frozenset(
-    ("solver", "horizon", "rate", "idle_timeout", "threads", "max_sessions", "hello_rate", "hello_burst", "allow")
+    ("solver", "horizon", "rate", "idle_timeout", "threads", "solves", "max_sessions", "hello_rate", "hello_burst")
+    + ("allow",)
     + ("estimator", "lookahead", "no_plan", "worker_timeout", "hello_budget", "max_sessions_per_address")
     + ("offset_free",)
 )
@@ -205,6 +214,7 @@ def edge_config(p: dict[str, Any], given: Collection[str] = ()) -> EdgeConfig:
             rate_hz=p["rate"],
             idle_timeout_s=p["idle_timeout"],
             threads=p["threads"],
+            solves=p["solves"],
             estimator=p["estimator"],
             lookahead_s=p["lookahead"],
             send_plan=not p["no_plan"],

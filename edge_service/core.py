@@ -100,6 +100,7 @@ COUNTERS = (
     "solves_ok",
     "solves_overrun",
     "solves_failed",
+    "solves_on_loop",  # the shell's: solves run on its event loop, not in a solver thread (edge serve --solves)
     "solver_errors",
     "send_errors",
     "datagrams_tx",

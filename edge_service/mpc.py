@@ -386,6 +386,12 @@ class Nmpc:
     def warm(self) -> bool:
         return self._w is not None
 
+    @property
+    def short_solves(self) -> bool:
+        """Whether a steady solve is short and bounded: the compiled RTI step (one SQP iteration, a capped QP, a
+        few tenths of a millisecond), which the edge's shell runs on its event loop (``edge serve --solves``)."""
+        return self.backend == COMPILED and self.solver in RTI_SOLVERS
+
     def solve(self, x0: ArrayLike, u_prev: ArrayLike, refs: Refs) -> Solution:
         """Solve Eq. 2 from the estimated state ``x0`` with the last command sent ``u_prev``.
 

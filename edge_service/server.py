@@ -1,18 +1,28 @@
 """The edge service's asyncio shell around :class:`~edge_service.core.EdgeCore`: one UDP socket, one timer,
-solves in a thread pool. Every decision is the core's; this module only moves datagrams, fires the timer at
-the core's :meth:`~edge_service.core.EdgeCore.next_wakeup`, runs its jobs and times them.
+solves on the event loop or in a thread pool. Every decision is the core's; this module only moves datagrams,
+fires the timer at the core's :meth:`~edge_service.core.EdgeCore.next_wakeup`, runs its jobs and times them.
 
-Concurrency: solves run in a ``ThreadPoolExecutor`` (``--threads``), so the event loop keeps serving datagrams
-and time-sync requests while one runs (CasADi releases the GIL inside its functions: measured, a busy loop in the
-main thread kept 65 % of its speed while RTI solves ran in a worker thread; the rest of a solve is numpy and
-Python, holding it). Every session of this process shares one compiled NMPC per keep-out setting (0 or 1 zone
-constraints per stage: at most two builds, made once, the first before the ready line), so a session's setup is
-its cold start and nothing else; each session keeps only its own warm start. Calls into one build are serialised
-by its lock, since concurrent calls of one HPIPM conic or ipopt nlpsol crash the process (measured, see
+Where a solve runs (``--solves``): ``auto`` (the default) runs the compiled RTI step on the event loop, one solve
+per loop iteration (datagrams and time-sync requests are read between two solves), because it is short and
+bounded (one SQP iteration, a capped QP: a few tenths of a millisecond) and handing it to a thread cost more CPU
+than the solve (measured at 50 UAVs on 2 workers, interleaved: 0.90 ms of edge CPU per command on the loop
+against 1.07 ms in the pool; the thread hand-off, the GIL's back-and-forth between the solver thread's Python and
+the loop, and the wake-ups of each). Solves that take milliseconds (the SX path: ``rti-sx``, or the fallback
+where no compiler was found; ``ipopt``) and any other controller run in a ``ThreadPoolExecutor``
+(``--threads``), so the event loop keeps serving datagrams and time-sync requests while one runs (CasADi
+releases the GIL inside its functions: measured, a busy loop in the main thread kept 65 % of its speed while RTI
+solves ran in a worker thread; the rest of a solve is numpy and Python, holding it); on the loop, ``rti-sx`` at
+50 UAVs left time-sync requests unanswered for seconds. ``loop`` and ``pool`` force one or the other. A
+session's setup (a build, seconds for a long ipopt horizon, and its cold start) always runs in the pool.
+
+Every session of this process shares one compiled NMPC per keep-out setting (0 or 1 zone constraints per stage: at
+most two builds, made once, the first before the ready line), so a session's setup is its cold start and nothing
+else; each session keeps only its own warm start. Calls into one build are serialised by its lock, since
+concurrent calls of one HPIPM conic or ipopt nlpsol crash the process (measured, see
 :class:`edge_service.mpc.CompiledNmpc`); builds are serialised too (two concurrent builds crashed). Threads do not
 add solver throughput (measured: two threads, each with its own build, took as long for twice the solves as one
 thread for the solves alone): more cores are used by more processes (``edge serve --workers``,
-:mod:`edge_service.supervisor`). A session whose previous solve still runs skips its tick
+:mod:`edge_service.supervisor`). A session whose previous solve still runs (or waits on the loop) skips its tick
 (``ticks_skipped_busy``), so a slow session never queues work.
 """
 
@@ -25,6 +35,7 @@ import logging
 import socket
 import sys
 import time
+from collections import deque
 from collections.abc import Callable
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
@@ -35,7 +46,7 @@ from edge_service.builds import mpc_backend, mpc_hpipm, shared_build
 from edge_service.control import Controller, ControllerFactory, Solution
 from edge_service.core import CoreConfig, EdgeCore, Job, Send, SetupJob, SolveJob
 from uavedge.arrays import Addr
-from uavedge.configs import check_range
+from uavedge.configs import check_choice, check_range
 from uavedge.keys import Keyring
 from uavedge.runtime import on_stop_signals
 from uavedge.stats import RateLimitedLog
@@ -43,6 +54,7 @@ from uavedge.stats import RateLimitedLog
 log = logging.getLogger("uavedge.edge")
 
 
+AUTO, LOOP, POOL = SOLVES_ON = ("auto", "loop", "pool")  # --solves: where a session's steady solves run
 AUTO_THREADS = 2  # --threads 0: one solver thread per shared build (missions without and with keep-out zones)
 WORKER_TIMEOUT_S = 2.0  # edge_service.supervisor: the liveness bound of a worker's event loop
 
@@ -54,6 +66,7 @@ class EdgeConfig(CoreConfig):
     host: str = "127.0.0.1"
     port: int = 0
     threads: int = 0  # solver threads, 0: AUTO_THREADS
+    solves: str = AUTO  # where steady solves run: SOLVES_ON (see the module docstring)
     worker_timeout_s: float = WORKER_TIMEOUT_S  # `--workers W`: a worker silent this long is killed and restarted
 
     @property
@@ -65,6 +78,7 @@ class EdgeConfig(CoreConfig):
         super().__post_init__()
         check_range(self.port, "port", 0, 65535)
         check_range(self.threads, "threads", 0, 64)
+        check_choice(self.solves, "solves", SOLVES_ON)
         check_range(self.worker_timeout_s, "worker_timeout_s", 0.5, 600.0, "s")
 
 
@@ -106,6 +120,8 @@ class EdgeServer(asyncio.DatagramProtocol):
         self._cpu_first: tuple[float, int] | None = None  # (CPU time, commands) at the newest session's welcome
         self._wake = asyncio.Event()
         self._loop: asyncio.AbstractEventLoop | None = None
+        self._on_loop: deque[SolveJob] = deque()  # solves waiting for their turn on the event loop
+        self._on_loop_scheduled = False
 
     # -- lifecycle ------------------------------------------------------------------------------
     async def start(self, sock: socket.socket | None = None) -> tuple[str, int]:
@@ -160,6 +176,7 @@ class EdgeServer(asyncio.DatagramProtocol):
         out = self.core.stats_extra()
         out["cpu_s"] = round(time.process_time() - self._cpu0, 3)
         out["threads"] = self._pool._max_workers
+        out["solves"] = self.cfg.solves
         backend = mpc_backend(self.cfg.solver, self.cfg.horizon) if self._shared else None
         if backend is not None:
             out["mpc_backend"] = backend
@@ -210,9 +227,40 @@ class EdgeServer(asyncio.DatagramProtocol):
             fut: Future[Any]
             if isinstance(job, SetupJob):
                 fut = self._pool.submit(_run_setup, job, self._build)
+            elif self.solves_on_loop(job.session.controller):
+                self._on_loop.append(job)
+                continue
             else:
                 fut = self._pool.submit(_run_solve, job)
             fut.add_done_callback(functools.partial(self._done, loop, job))
+        if self._on_loop and not self._on_loop_scheduled:
+            self._on_loop_scheduled = True
+            loop.call_soon(self._solve_on_loop)
+
+    def solves_on_loop(self, controller: Controller | None) -> bool:
+        """Whether this controller's steady solves run on the event loop (``--solves``; ``auto``: a controller
+        that says its solves are short and bounded, the compiled RTI step's)."""
+        if self.cfg.solves != AUTO:
+            return self.cfg.solves == LOOP
+        return bool(getattr(controller, "short_solves", False))
+
+    def _solve_on_loop(self) -> None:
+        """One waiting solve, on the event loop; the next in the next loop iteration, so that the datagrams that
+        came meanwhile are read between two solves."""
+        self._on_loop_scheduled = False
+        if not self._on_loop:
+            return
+        job = self._on_loop.popleft()
+        fut: Future[Any] = Future()
+        try:
+            fut.set_result(_run_solve(job))
+        except Exception as exc:  # as a solver thread's future would carry it
+            fut.set_exception(exc)
+        self.stats.inc("solves_on_loop")
+        self._finish(job, fut)
+        if self._on_loop and self._loop is not None:
+            self._on_loop_scheduled = True
+            self._loop.call_soon(self._solve_on_loop)
 
     def _done(self, loop: asyncio.AbstractEventLoop, job: Job, fut: Future[Any]) -> None:
         """Worker thread: hand the finished job back to the event loop."""

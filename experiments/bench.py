@@ -366,13 +366,20 @@ def _proc_cpu_s(pids: list[int]) -> float:
 
 
 def _edge_argv(
-    solver: str, horizon: int, workers: int, threads: int | None, max_sessions: int, key_file: Path
+    solver: str,
+    horizon: int,
+    workers: int,
+    threads: int | None,
+    max_sessions: int,
+    key_file: Path,
+    solves: str | None = None,
 ) -> list[str]:
     exe = str(Path(sys.executable).with_name("uavedge"))
     argv = [exe, "edge", "serve", "--bind", "127.0.0.1:0", "--key-file", str(key_file), "--solver", solver]
     argv += ["--horizon", str(horizon), "--workers", str(workers), "--max-sessions", str(max_sessions)]
     # the bench's fleet shares one loopback address, as a fleet behind one carrier NAT does: its per-address limits
     argv += ["--hello-burst", str(max_sessions), "--max-sessions-per-address", str(max_sessions)]
+    argv += ["--solves", solves] if solves is not None else []
     return argv + (["--threads", str(threads)] if threads is not None else [])
 
 
@@ -394,6 +401,8 @@ EDGE_FIELDS = (
     "workers",
     "worker_restarts",
     "threads",
+    "solves",
+    "solves_on_loop",
 )
 
 
@@ -405,6 +414,7 @@ def bench_edge(
     warmup: float = 2.0,
     workers: int = 1,
     threads: int | None = None,
+    solves: str | None = None,
 ) -> dict[str, Any]:
     """One run: a fresh `uavedge edge serve --workers W` subprocess, M clients, ``seconds`` measured after
     ``warmup``. The edge's CPU per command is measured from /proc over the measurement window (every edge
@@ -415,7 +425,7 @@ def bench_edge(
     with tempfile.TemporaryDirectory() as tmp:
         key_file = write_key(Path(tmp) / "bench.key")
         key = load_key(key_file)
-        cmd = _edge_argv(solver, horizon, workers, threads, uavs + 8, key_file)
+        cmd = _edge_argv(solver, horizon, workers, threads, uavs + 8, key_file, solves)
         proc = subprocess.Popen(cmd, stderr=subprocess.PIPE, text=True)
         try:
             port, pids = None, [proc.pid]
@@ -465,6 +475,8 @@ def bench_edge(
             result["edge"] = {k: stats.get(k) for k in EDGE_FIELDS}
             result["mpc_backend"] = stats.get("mpc_backend")
             result["mpc_hpipm"] = stats.get("mpc_hpipm")  # which HPIPM/BLASFEO the figures were measured on
+            result["solves"] = stats.get("solves")  # where its solves ran: edge serve --solves
+            result["solves_on_loop"] = stats.get("solves_on_loop")
         return result
 
 
@@ -509,7 +521,7 @@ def _summarise(runs: list[dict[str, Any]]) -> dict[str, Any]:
     row.update({k: v["median"] for k, v in summary.items()})
     row["meets_target"] = bool(row["missed_deadline_share"] < DEADLINE_TARGET)
     row["repeat"] = len(runs)
-    for k in ("mpc_backend", "mpc_hpipm"):
+    for k in ("mpc_backend", "mpc_hpipm", "solves"):
         row[k] = (runs[-1].get("edge") or {}).get(k)
     return {**row, "runs": runs, "over_repeats": summary}
 
@@ -528,14 +540,16 @@ def compare_solvers(
     solver's median edge CPU per command against the last solver's (the baseline, e.g. rti-sx), from this one run."""
     per: dict[str, list[dict[str, Any]]] = {s: [] for s in solvers}
     for _ in range(repeat):
-        for s in solvers:
-            per[s].append(bench_edge(uavs, seconds, s, horizon, workers=workers, threads=threads))
+        for label in solvers:
+            solver, _, solves = label.partition(":")  # "rti:pool": the solver with edge serve --solves pool
+            run = bench_edge(uavs, seconds, solver, horizon, workers=workers, threads=threads, solves=solves or None)
+            per[label].append({**run, "label": label})
     rows = [_summarise(per[s]) for s in solvers]
     out: dict[str, Any] = {"uavs": uavs, "compare_solvers": solvers, "repeat": repeat, "runs": rows}
     base = rows[-1].get("edge_cpu_ms_per_command")
     if base:
         out["edge_cpu_ratio_vs_" + solvers[-1]] = {
-            r["solver"]: round(r["edge_cpu_ms_per_command"] / base, 3) for r in rows if r.get("edge_cpu_ms_per_command")
+            r["label"]: round(r["edge_cpu_ms_per_command"] / base, 3) for r in rows if r.get("edge_cpu_ms_per_command")
         }
     return out
 
@@ -600,6 +614,17 @@ def find_max_uavs(
     }
 
 
+def _solver_label(x: dict[str, Any]) -> str:
+    """The row's solver, with where its solves ran (edge serve --solves) when the edge said."""
+    name = str(x.get("label") or x["solver"]).partition(":")[0]
+    where = x.get("solves") or (x.get("edge") or {}).get("solves")
+    on_loop = x.get("solves_on_loop") or (x.get("edge") or {}).get("solves_on_loop")
+    if where is None:
+        return name
+    ran = "loop" if on_loop else "pool"
+    return f"{name} ({ran})" if where == "auto" else f"{name} ({where})"
+
+
 def format_edge(r: dict[str, Any]) -> str:
     if "over_repeats" in r:  # repeat_edge: every run, then the medians over them
         lines = [f"{r['repeat']} runs of the same configuration (a fresh edge each):", format_edge({"runs": r["runs"]})]
@@ -610,14 +635,14 @@ def format_edge(r: dict[str, Any]) -> str:
         return "\n".join(lines)
     runs = r.get("runs", [r])
     lines = [
-        f"{'solver':<11} {'W':>3} {'UAVs':>5} {'cmd/s':>8} {'missed':>8} {'solve p50':>10} {'solve p99':>10} "
+        f"{'solver':<16} {'W':>3} {'UAVs':>5} {'cmd/s':>8} {'missed':>8} {'solve p50':>10} {'solve p99':>10} "
         f"{'lat p50':>8} {'lat p99':>8} {'sync RTT p99':>13} {'CPU ms/cmd':>11} {'UAVs/core':>10} {'ok':>4}"
     ]
     for x in runs:
         cpu = x.get("edge_cpu_ms_per_command")
         per_core = x.get("uavs_per_core")
         lines.append(
-            f"{x['solver']:<11} {x.get('workers', 1):>3d} {x['uavs']:>5d} {x['commands_per_s']:>8.1f} "
+            f"{_solver_label(x):<16} {x.get('workers', 1):>3d} {x['uavs']:>5d} {x['commands_per_s']:>8.1f} "
             f"{100 * x['missed_deadline_share']:>7.2f}% "
             f"{x['solve_ms_p50'] or 0:>10.3f} {x['solve_ms_p99'] or 0:>10.3f} "
             f"{x['latency_ms_p50'] or 0:>8.2f} {x['latency_ms_p99'] or 0:>8.2f} "

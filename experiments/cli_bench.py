@@ -73,7 +73,7 @@ def bench_edge_command(
         None,
         "--compare-solvers",
         help="Comma-separated solvers (rti,rti-sx): the same fleet against each, runs interleaved; the last is "
-        "the baseline of the CPU ratios.",
+        "the baseline of the CPU ratios. SOLVER:WHERE runs it with `edge serve --solves WHERE` (rti:pool).",
     ),
     repeat: int = typer.Option(
         1, "--repeat", help="Run the configuration R times (a fresh edge each): the median and spread over them."
@@ -109,8 +109,15 @@ def bench_edge_command(
         solvers = [x.strip() for x in compare_solvers.split(",") if x.strip()]
         if len(solvers) < 2:
             flags.fail("--compare-solvers", "give at least two solvers")
+        from edge_service.server import SOLVES_ON
+
         for x in solvers:
-            flags.choice(x, "--compare-solvers", SOLVERS)
+            name, colon, where = x.partition(":")
+            flags.choice(name, "--compare-solvers", SOLVERS)
+            if colon:
+                flags.choice(where, "--compare-solvers", SOLVES_ON)
+        if len(set(solvers)) < len(solvers):
+            flags.fail("--compare-solvers", "a solver is given twice")
         if find_max or compare:
             flags.fail("--compare-solvers", "not with --find-max or --compare-workers")
     if find_max and repeat > 1:

@@ -119,8 +119,35 @@ def test_bench_edge_compares_worker_counts_side_by_side():
         assert 0.0 <= x["missed_deadline_share"] <= 1.0
 
 
+@pytest.mark.slow
+def test_bench_edge_compares_where_the_solves_run_side_by_side():
+    """`--compare-solvers rti,rti:pool`: the same solver with its solves on the edge's event loop (auto, for the
+    compiled step) and in its solver threads, interleaved; each row says where its solves ran."""
+    pytest.importorskip("casadi")
+    from edge_service import codegen
+
+    r = subprocess.run(
+        [UAVEDGE, "bench", "edge", "--uavs", "3", "--seconds", "2", "--horizon", "10", "--compare-solvers",
+         "rti,rti:pool", "--json"],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    out = json.loads(r.stdout)
+    auto, pool = out["runs"]
+    assert [auto["label"], pool["label"]] == ["rti", "rti:pool"] and auto["solver"] == pool["solver"] == "rti"
+    assert auto["solves"] == "auto" and pool["solves"] == "pool"
+    assert pool["runs"][0]["solves_on_loop"] == 0 and set(out["edge_cpu_ratio_vs_rti:pool"]) == {"rti", "rti:pool"}
+    if codegen.find_compiler() is not None:  # the compiled step: on the loop
+        assert auto["runs"][0]["solves_on_loop"] > 0
+    assert "rti (loop)" in format_edge(out) or "rti (pool)" in format_edge(out)
+
+
 def test_bench_edge_worker_flags_are_validated():
     for args, flag in (
+        (["--compare-solvers", "rti:threads,rti-sx"], "--compare-solvers"),
+        (["--compare-solvers", "rti,rti"], "--compare-solvers"),
         (["--compare-workers", "one,two"], "--compare-workers"),
         (["--compare-workers", "1,2", "--find-max"], "--compare-workers"),
         (["--workers", "0"], "--workers"),

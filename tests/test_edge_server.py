@@ -12,6 +12,7 @@ import pytest
 
 from edge_service.control import Solution
 from edge_service.server import EdgeConfig, EdgeServer
+from uavedge.configs import ConfigError
 from uavedge.missions import by_name
 from uavedge.params import CRAZYFLIE, P_HOME
 from uavedge.wire import EDGE_TO_UAV, VERSION, Opener, Rejected, Sealer, pack_state
@@ -132,6 +133,78 @@ async def test_time_sync_and_other_sessions_served_while_a_solve_blocks_its_thre
         assert (await slow.expect("command")).body["cmd_seq"] == 1
 
 
+class ShortHover(Hover):
+    """A hover controller that says its solves are short (as the compiled RTI step does): the shell runs them on
+    its event loop; it records on which thread each ran, and fails its solves once ``fail`` is set."""
+
+    short_solves = True
+
+    def __init__(self):
+        super().__init__()
+        self.threads, self.fail = [], False
+
+    def solve(self, x0, u_prev, refs):
+        self.threads.append(threading.current_thread() is threading.main_thread())
+        if self.fail and self.calls:
+            raise RuntimeError("a solver crash")
+        return super().solve(x0, u_prev, refs)
+
+
+@pytest.mark.parametrize("solves", ["auto", "loop", "pool"])
+async def test_short_solves_run_on_the_event_loop_and_time_sync_is_answered_between_them(solves):
+    """--solves auto runs a short-solving controller's steady solves on the event loop (its cold start in the pool),
+    as --solves loop does; --solves pool keeps them in the solver threads. Either way: commands, time-sync replies
+    among them, and a solve that raises on the loop is counted (solver_errors), never a stopped service."""
+    made = []
+
+    def factory(period_s, zones):
+        made.append(ShortHover())
+        return made[-1]
+
+    async with Running(EdgeConfig(port=0, idle_timeout_s=30.0, solves=solves), factory=factory) as r:
+        c = await probe(r.port)
+        c.send("hello", hello())
+        await c.expect("welcome")
+        for i in range(5):
+            c.send("state", state())
+            c.send("time_sync", {"t1": float(i)})
+            got = {}
+            while len(got) < 2:  # in either order
+                m = await asyncio.wait_for(c.inbox.get(), TIMEOUT)
+                got.setdefault(m.type, m)
+            assert got["command"].body["status"] == "ok" and got["time_sync"].body["t1"] == float(i)
+        made[0].fail = True
+        c.send("state", state())
+        await until(lambda: r.server.stats["solver_errors"] >= 1)  # no command from a solve that raised
+        made[0].fail = False
+        c.send("state", state())
+        assert (await c.expect("command")).body["status"] == "ok"  # the session and the service go on
+        stats = dict(r.server.stats.counters)
+    on_loop = made[0].threads[1:]  # the first call is the cold start, always in the pool
+    assert made[0].threads[0] is False and len(on_loop) >= 6
+    assert all(on_loop) if solves != "pool" else not any(on_loop)
+    assert stats["solves_on_loop"] == (len(on_loop) if solves != "pool" else 0)
+    assert stats["solver_errors"] >= 1 and r.server.stats_extra()["solves"] == solves
+
+
+def test_the_compiled_rti_step_says_its_solves_are_short_and_the_sx_path_does_not():
+    pytest.importorskip("casadi")
+    from edge_service import codegen
+    from edge_service.builds import controller_factory
+
+    rti = controller_factory("rti", 10)(0.05, 0)
+    assert rti.short_solves is (rti.backend == "compiled")  # the fallback without a compiler runs in the pool
+    if codegen.find_compiler() is not None:
+        assert rti.backend == "compiled" and rti.short_solves
+    assert controller_factory("rti-sx", 10)(0.05, 0).short_solves is False
+    assert controller_factory("ipopt", 10)(0.05, 0).short_solves is False
+
+
+def test_solves_is_checked_by_name():
+    with pytest.raises(ConfigError, match="solves"):
+        EdgeConfig(solves="threads")
+
+
 async def test_the_timer_expires_an_idle_session():
     async with Running(EdgeConfig(port=0, horizon=10, idle_timeout_s=0.3), factory=lambda p, z: Hover()) as r:
         c = await probe(r.port)
@@ -183,7 +256,7 @@ async def test_sessions_share_one_nmpc_build_and_its_lock_keeps_concurrent_solve
     pytest.importorskip("casadi")
     from edge_service import builds as srv
 
-    async with Running(EdgeConfig(port=0, horizon=20, threads=4)) as r:
+    async with Running(EdgeConfig(port=0, horizon=20, threads=4, solves="pool")) as r:
         await r.server.warm_up()
         builds = dict(srv._BUILDS)
         probes = [await probe(r.port, f"uav-{i}", f"127.0.0.{10 + i}") for i in range(6)]

@@ -322,6 +322,7 @@ def _serve(*args, tmp_path):
         (["--workers", "-1"], "--workers"),
         (["--workers", "1000"], "--workers"),
         (["--threads", "65"], "--threads"),
+        (["--solves", "threads"], "--solves"),
         (["--max-sessions", "0"], "--max-sessions"),
         (["--hello-rate", "0"], "--hello-rate"),
         (["--hello-burst", "0"], "--hello-burst"),
