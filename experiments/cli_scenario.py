@@ -264,7 +264,9 @@ def _run_config(profile: str, *, virtual: bool, **kw: Any) -> RunConfig:
         flags.fail("PROFILE", str(exc))
     except typer.TyperException as exc:
         hint = getattr(exc, "param_hint", None)
-        flags.fail(hint if isinstance(hint, str) else "--agent-arg/--edge-arg", exc.format_message())
+        # its own message, not format_message(): that already says "Invalid value for HINT", which fail says again
+        message = exc.message if isinstance(hint, str) else exc.format_message()
+        flags.fail(hint if isinstance(hint, str) else "--agent-arg/--edge-arg", message)
     except ConfigError as exc:
         flags.fail("--" + exc.field.replace("_", "-"), exc.message)
 

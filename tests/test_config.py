@@ -113,6 +113,32 @@ def test_a_policy_knows_what_it_is():
         PolicySpec("plan", {"dwell": -1.0})
 
 
+@pytest.mark.parametrize(
+    "name, option, value",
+    [
+        ("timeout", "timeout", -1.0),  # was accepted: it flapped 119 times in 3 s
+        ("timeout", "timeout", 0.0),
+        ("bridge", "timeout", 0.0),
+        ("rtt", "threshold", -1.0),
+        ("paper", "e_th", -5.0),
+        ("paper", "s_th", 1000.0),
+        ("resilient", "max_dwell", 0.5),  # below its dwell (1 s)
+        ("resilient", "flap_window", -1.0),
+        ("resilient", "compute_deadline", 0.0),
+        ("plan", "max_dwell", 0.5),
+        ("plan", "return_reserve", -1.0),
+        ("plan", "deadline", 0.0),
+        ("adaptive", "flap_window", -3.0),
+        ("adaptive", "return_reserve", -1.0),
+    ],
+)
+def test_every_policys_numbers_are_checked_by_name(name, option, value):
+    """A policy file or --policy-opt value that makes no sense is refused naming the option, whichever policy."""
+    with pytest.raises(PolicyError, match=option) as err:
+        PolicySpec(name, {option: value})
+    assert err.value.option == option
+
+
 def test_the_stale_bound_is_the_policys_unless_given():
     """bridge is tuned for a cellular link's round trip (0.25 s), the others keep the paper-era 0.15 s; the flag
     wins, and the config carries the resolved number (the same JSON in real time and in the lab)."""
@@ -146,6 +172,16 @@ def test_a_policy_file_round_trips_and_bad_ones_are_refused_by_name(tmp_path):
         assert needle in str(err.value) and str(path) in str(err.value), (text, str(err.value))
     r = _invoke("uav", "fly", "--edge", "127.0.0.1:9", "--print-config", "--policy-file", str(path))
     assert r.exit_code == 2 and "--policy-file" in r.output
+
+
+def test_scenario_run_names_a_bad_policy_files_field_once(tmp_path):
+    """`scenario run --policy-file` with a value the switch refuses: a usage error that names the flag once and
+    the option (it once said "Invalid value for --policy-file:" twice)."""
+    path = tmp_path / "bad.toml"
+    path.write_text('name = "timeout"\n[parameters]\ntimeout = -1.0\n')
+    r = _invoke("scenario", "run", "nominal", "--virtual", "--policy-file", str(path), "--no-plots")
+    text = " ".join(r.output.split())
+    assert r.exit_code == 2 and text.count("Invalid value for --policy-file") == 1 and "timeout must be > 0" in text
 
 
 def test_uav_fly_flies_a_policy_file(tmp_path):

@@ -166,6 +166,7 @@ class PaperSwitch(Policy):
 
     def __init__(self, e_th: float = E_TH_M, s_th: float = S_TH_DB) -> None:
         super().__init__()
+        _require(self.name, e_th=(e_th > 0, "> 0 m"), s_th=(-30 <= s_th <= 60, "between -30 and 60 dB"))
         self.e_th, self.s_th = e_th, s_th
 
     def update(self, now: float, k: KpiView) -> Decision:
@@ -252,6 +253,9 @@ class ResilientSwitch(HysteresisPolicy):
             s_return=(s_return >= s_th, ">= s_th"),
             deadline=(deadline > 0, "> 0 s"),
             dwell=(dwell >= 0, ">= 0 s"),
+            max_dwell=(max_dwell >= dwell, ">= dwell"),
+            flap_window=(flap_window >= 0, ">= 0 s"),
+            compute_deadline=(compute_deadline > 0, "> 0 s"),
         )
         self.e_th, self.e_return, self.s_th, self.s_return = e_th, e_return, s_th, s_return
         self.deadline, self.base_dwell, self.max_dwell, self.flap_window = deadline, dwell, max_dwell, flap_window
@@ -317,6 +321,10 @@ class PlanSwitch(HysteresisPolicy):
             plan_deviation=(plan_deviation > 0, "> 0 m"),
             plan_margin=(0 <= plan_margin <= 10, "between 0 and 10 s"),
             dwell=(dwell >= 0, ">= 0 s"),
+            max_dwell=(max_dwell >= dwell, ">= dwell"),
+            flap_window=(flap_window >= 0, ">= 0 s"),
+            return_reserve=(return_reserve >= 0, ">= 0 s"),
+            deadline=(deadline > 0, "> 0 s"),
         )
         self.e_th, self.e_return, self.s_th, self.s_return = e_th, e_return, s_th, s_return
         self.bound, self.margin, self.reserve = plan_deviation, plan_margin, return_reserve
@@ -417,6 +425,10 @@ class AdaptiveSwitch(HysteresisPolicy):
             plan_margin=(0 <= plan_margin <= 10, "between 0 and 10 s"),
             dwell=(dwell >= 0, ">= 0 s"),
             fast_dwell=(0 <= fast_dwell <= dwell, "in [0, dwell]"),
+            max_dwell=(max_dwell >= dwell, ">= dwell"),
+            flap_window=(flap_window >= 0, ">= 0 s"),
+            return_reserve=(return_reserve >= 0, ">= 0 s"),
+            compute_deadline=(compute_deadline > 0, "> 0 s"),
         )
         self.e_th, self.e_return, self.s_th, self.s_return, self.s_outage = e_th, e_return, s_th, s_return, s_outage
         self.stake_m, self.deadline = stake_m, deadline
@@ -480,6 +492,7 @@ class TimeoutSwitch(Policy):
 
     def __init__(self, timeout: float = 1.0) -> None:
         super().__init__()
+        _require(self.name, timeout=(timeout > 0, "> 0 s"))
         self.timeout = timeout
 
     def update(self, now: float, k: KpiView) -> Decision:
@@ -525,7 +538,6 @@ class BridgeSwitch(TimeoutSwitch):
         super().__init__(timeout)
         _require(
             "bridge",
-            timeout=(timeout > 0, "> 0"),
             bridge_deviation=(bridge_deviation > 0, "> 0"),
             congested_after=(congested_after >= 1, ">= 1"),
             stale_cap=(stale_cap == 0 or self.stale_bound <= stale_cap <= 2.0, f"0 or in [{self.stale_bound}, 2] s"),
@@ -555,6 +567,7 @@ class RttSwitch(Policy):
 
     def __init__(self, threshold: float = 0.25) -> None:
         super().__init__()
+        _require(self.name, threshold=(threshold > 0, "> 0 s"))
         self.threshold = threshold
 
     def update(self, now: float, k: KpiView) -> Decision:
