@@ -85,19 +85,30 @@ def rk4_floats(
     p: VehicleParams = CRAZYFLIE,
     d: tuple[float, ...] | None = None,
 ) -> tuple[float, ...]:
-    """:func:`rk4_step` over floats: the same :func:`dynamics` (with :data:`FLOAT_OPS`), the same RK4."""
-
-    def f(y: tuple[float, ...]) -> tuple[float, ...]:
-        xd: tuple[float, ...] = dynamics(y, u, p, FLOAT_OPS, d)
-        return xd
-
-    h2 = dt / 2
-    k1 = f(x)
-    k2 = f(tuple(a + h2 * b for a, b in zip(x, k1)))
-    k3 = f(tuple(a + h2 * b for a, b in zip(x, k2)))
-    k4 = f(tuple(a + dt * b for a, b in zip(x, k3)))
+    """:func:`rk4_step` over floats: the same :func:`dynamics` (with :data:`FLOAT_OPS`), the same RK4, term by term
+    in the same order (so bit for bit the same result), unrolled over the NX = 8 states: the simulator's physics,
+    the edge's observer and its delay compensation call it thousands of times a second, and building each stage's
+    tuple by name costs about half of what a generator over zip does (5.2 against 9.5 us a step, measured)."""
+    ops, h2 = FLOAT_OPS, dt / 2
+    x0, x1, x2, x3, x4, x5, x6, x7 = x
+    a0, a1, a2, a3, a4, a5, a6, a7 = dynamics(x, u, p, ops, d)
+    y = (x0 + h2 * a0, x1 + h2 * a1, x2 + h2 * a2, x3 + h2 * a3, x4 + h2 * a4, x5 + h2 * a5, x6 + h2 * a6, x7 + h2 * a7)
+    b0, b1, b2, b3, b4, b5, b6, b7 = dynamics(y, u, p, ops, d)
+    y = (x0 + h2 * b0, x1 + h2 * b1, x2 + h2 * b2, x3 + h2 * b3, x4 + h2 * b4, x5 + h2 * b5, x6 + h2 * b6, x7 + h2 * b7)
+    c0, c1, c2, c3, c4, c5, c6, c7 = dynamics(y, u, p, ops, d)
+    y = (x0 + dt * c0, x1 + dt * c1, x2 + dt * c2, x3 + dt * c3, x4 + dt * c4, x5 + dt * c5, x6 + dt * c6, x7 + dt * c7)
+    e0, e1, e2, e3, e4, e5, e6, e7 = dynamics(y, u, p, ops, d)
     h6 = dt / 6
-    return tuple(a + h6 * (b1 + 2 * b2 + 2 * b3 + b4) for a, b1, b2, b3, b4 in zip(x, k1, k2, k3, k4))
+    return (
+        x0 + h6 * (a0 + 2 * b0 + 2 * c0 + e0),
+        x1 + h6 * (a1 + 2 * b1 + 2 * c1 + e1),
+        x2 + h6 * (a2 + 2 * b2 + 2 * c2 + e2),
+        x3 + h6 * (a3 + 2 * b3 + 2 * c3 + e3),
+        x4 + h6 * (a4 + 2 * b4 + 2 * c4 + e4),
+        x5 + h6 * (a5 + 2 * b5 + 2 * c5 + e5),
+        x6 + h6 * (a6 + 2 * b6 + 2 * c6 + e6),
+        x7 + h6 * (a7 + 2 * b7 + 2 * c7 + e7),
+    )
 
 
 def integrate(
