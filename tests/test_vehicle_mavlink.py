@@ -829,6 +829,8 @@ async def test_sim_autopilot_latency_shows_in_the_agents_loop_age(tmp_path):
     and the mean loop age does not depend on where the processes happened to start. (With the agents at 50 Hz,
     a multiple of the edge's 20 Hz, each agent's states met the edge's ticks at a phase fixed by its start, up to
     a state period apart: the rise then came out at 41 to 48 ms, run to run; at 47 Hz, 39.1 to 40.9 ms in five.)
+    The rise is held against the delay the simulators measured they gave (40.5 ms quiet, up to 41.9 ms with four
+    CPU hogs beside), over 12 s flights (per-second means of the loop age scatter by +-3 ms under load).
     The loop age is read from SETTLED_S on (TIMESYNC converges within 0.5 s of the first heartbeat; the edge
     engages within a second)."""
     if not _edge_can_serve():
@@ -855,7 +857,7 @@ async def test_sim_autopilot_latency_shows_in_the_agents_loop_age(tmp_path):
         agents = []
         for ms, bind in zip(latencies, binds, strict=True):
             argv = ["uav", "fly", "--edge", ready["bind"], "--key-file", str(kf), "--uav-id", f"lat-{ms}"]
-            argv += ["--vehicle", f"mavlink:udpout:{bind}", "--mission", "hover", "--duration", "9", "--seed", "1"]
+            argv += ["--vehicle", f"mavlink:udpout:{bind}", "--mission", "hover", "--duration", "12", "--seed", "1"]
             argv += ["--sensor-rate", "47", "--control-rate", "47"]
             agents.append(await Proc.start(UAVEDGE, *argv, "--log", str(tmp_path / f"lat-{ms}.csv")))
             procs.append(agents[-1])
@@ -883,4 +885,6 @@ async def test_sim_autopilot_latency_shows_in_the_agents_loop_age(tmp_path):
         f"rise {rise * 1e3:.1f} ms; the autopilots' mean odometry delay {lags[0]:.1f} and {lags[1]:.1f} ms; "
         f"load {os.getloadavg()[0]:.2f}"
     )
-    assert rise == pytest.approx(0.040, abs=0.005)
+    # against the delay the simulators measured they gave (on a loaded machine their delay queue adds 1-2 ms)
+    assert lags[1] == pytest.approx(40.0, abs=2.5)
+    assert rise == pytest.approx((lags[1] - lags[0]) / 1e3, abs=0.005)
