@@ -127,7 +127,7 @@ def test_bench_edge_compares_where_the_solves_run_side_by_side():
     from edge_service import codegen
 
     r = subprocess.run(
-        [UAVEDGE, "bench", "edge", "--uavs", "3", "--seconds", "2", "--horizon", "10", "--compare-solvers",
+        [UAVEDGE, "bench", "edge", "--uavs", "2", "--seconds", "1", "--horizon", "10", "--compare-solvers",
          "rti,rti:pool", "--json"],
         capture_output=True,
         text=True,

@@ -121,12 +121,12 @@ def integrate(
 ) -> Vec:
     """x after ``duration`` seconds with ``u`` (and the disturbance ``d``) held, in RK4 steps of at most
     ``max_step``."""
-    xs = tuple(float(v) for v in np.asarray(x, dtype=float))
+    xs = tuple(np.asarray(x, dtype=float).tolist())  # Python floats, as float(v) of each would give
     if duration > 0:
         n = max(1, math.ceil(duration / max_step))
         h = duration / n
-        uu = tuple(float(v) for v in np.asarray(u, dtype=float))
-        dd = None if d is None else tuple(float(v) for v in np.asarray(d, dtype=float))
+        uu = tuple(np.asarray(u, dtype=float).tolist())
+        dd = None if d is None else tuple(np.asarray(d, dtype=float).tolist())
         for _ in range(n):
             xs = rk4_floats(xs, uu, h, p, dd)
     return np.array(xs, dtype=float)

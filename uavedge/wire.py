@@ -160,13 +160,16 @@ def pack_disturbance(d: ArrayLike) -> bytes:
     return np.asarray(d, dtype="<f4").reshape(ND).tobytes()
 
 
+_D_LIMITS = tuple((D_BOUNDS * (1 + 1e-6)).tolist())
+_unpack_d = struct.Struct(f"<{ND}f").unpack
+
+
 def _disturbance(v: Any) -> list[float]:
     if not isinstance(v, bytes) or len(v) != 4 * ND:
         raise ValueError(f"d must be a bin of {ND} float32")
-    d = np.frombuffer(v, dtype="<f4").astype(float)
-    if not np.all(np.abs(d) <= D_BOUNDS * (1 + 1e-6)):  # NaN fails too
+    out = list(_unpack_d(v))
+    if not all(abs(x) <= lim for x, lim in zip(out, _D_LIMITS, strict=True)):  # NaN fails too
         raise ValueError("beyond its bounds")
-    out: list[float] = d.tolist()
     return out
 
 
