@@ -16,20 +16,59 @@ import os
 import socket
 import sys
 import threading
-from typing import Any, TextIO
+from typing import Any
 
 
-def _reporter(fd: int) -> tuple[TextIO, Any]:
-    out = os.fdopen(fd, "w", buffering=1)
+class Reporter:
+    """JSON lines to the supervisor's report pipe that never block the event loop: a supervisor that stops reading
+    (stopped, swapped out, stuck) must not freeze the workers that fly its UAVs. The pipe is non-blocking; a line
+    that finds it full is dropped (``dropped``, carried on every later line as ``reports_dropped``: the supervisor
+    keeps only the newest snapshot, and it reads the backlog of beats when it wakes); a line longer than the pipe
+    takes atomically (PIPE_BUF) that it cuts is finished before any other is written. The ``final`` line (the
+    worker's last stats) waits for room: by then no UAV is served. (With a blocking pipe a supervisor stopped for
+    about half a minute, 64 KiB of snapshots, stopped every worker's event loop and so every UAV's commands.)"""
 
-    def send(event: dict[str, Any]) -> None:
-        try:
-            out.write(json.dumps(event) + "\n")
-            out.flush()
-        except (BrokenPipeError, OSError, ValueError):
-            pass  # the supervisor is gone; stdin's EOF stops this worker
+    def __init__(self, fd: int) -> None:
+        self.fd = fd
+        os.set_blocking(fd, False)
+        self.pending = b""  # the rest of a line the full pipe cut
+        self.dropped = 0
+        self.closed = False  # the supervisor is gone (its stdin's EOF stops this worker)
 
-    return out, send
+    def send(self, event: dict[str, Any], final: bool = False) -> None:
+        if self.closed:
+            return
+        if self.dropped:
+            event = {**event, "reports_dropped": self.dropped}
+        line = (json.dumps(event) + "\n").encode()
+        if final:
+            os.set_blocking(self.fd, True)
+            self._write(self.pending + line)
+            self.pending = b""
+            return
+        if self.pending:
+            self.pending = self._write(self.pending)
+            if self.pending:
+                self.dropped += 1
+                return
+        rest = self._write(line)
+        if rest == line:
+            self.dropped += 1
+        else:
+            self.pending = rest
+
+    def _write(self, data: bytes) -> bytes:
+        """Write what the pipe takes now; returns the rest."""
+        while data and not self.closed:
+            try:
+                n = os.write(self.fd, data)
+            except BlockingIOError:
+                break
+            except OSError:  # BrokenPipeError: the supervisor is gone
+                self.closed = True
+                return b""
+            data = data[n:]
+        return data
 
 
 async def _main(spec: dict[str, Any]) -> int:
@@ -40,7 +79,8 @@ async def _main(spec: dict[str, Any]) -> int:
     cfg = config_from_json(spec["config"])
     sock = socket.socket(fileno=spec["fd"])
     ring = load_keyring(spec["key_file"])
-    _, send = _reporter(spec["control_fd"])
+    reporter = Reporter(spec["control_fd"])
+    send = reporter.send
     loop = asyncio.get_running_loop()
     stop = asyncio.Event()
 
@@ -62,7 +102,7 @@ async def _main(spec: dict[str, Any]) -> int:
         send({"event": "beat"})
 
     server = await serve(ring, cfg, ready, stop, sock=sock, snapshot=snapshot, heartbeat=beat)
-    send({**server.stats.as_dict(**server.stats_extra()), "pid": os.getpid()})
+    send({**server.stats.as_dict(**server.stats_extra()), "pid": os.getpid()}, final=True)
     return 0
 
 
