@@ -3,7 +3,8 @@
 It reads one JSON line of configuration on stdin (its socket's and its report pipe's file descriptors, the key
 file, the edge's settings), serves on the inherited socket (:func:`edge_service.server.serve`), and writes JSON
 lines to the report pipe: ``ready``, a ``beat`` eight times per ``--worker-timeout`` (from a timer of its event
-loop), a ``snapshot`` of its stats every second, and its final ``stats``. Its stderr is the supervisor's (logs
+loop), a ``snapshot`` of its stats every second, and its final ``stats``, never blocking its event loop on a
+supervisor that stops reading (:class:`Reporter`). Its stderr is the supervisor's (logs
 go straight through). It stops on SIGTERM/SIGINT, and when its stdin reaches EOF
 (the supervisor is gone), so a worker never outlives its supervisor.
 """
