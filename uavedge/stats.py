@@ -2,9 +2,15 @@
 
 from __future__ import annotations
 
+import atexit
+import contextlib
 import json
 import logging
+import logging.handlers
+import os
+import queue
 import sys
+import threading
 import time
 from collections import Counter
 from typing import Any, TextIO
@@ -66,10 +72,68 @@ class RateLimitedLog:
         self.logger.warning(msg + suffix, *args, exc_info=exc_info)
 
 
+LOG_QUEUE = 10_000  # log records waiting for stderr at most; beyond, new ones are dropped and counted
+LOG_EXIT_WAIT_S = 2.0  # at exit, how long the records still queued may take to reach stderr
+
+
+class _Dropped:
+    n = 0
+
+
+def log_records_dropped() -> int:
+    """Log records dropped because stderr did not take them (see :func:`setup_logging`)."""
+    return _Dropped.n
+
+
+class _QueueHandler(logging.handlers.QueueHandler):
+    """Hands each record to the writer thread; drops it (counted) if LOG_QUEUE records already wait."""
+
+    def enqueue(self, record: logging.LogRecord) -> None:
+        try:
+            self.queue.put_nowait(record)
+        except queue.Full:
+            _Dropped.n += 1
+
+
+LOG_FORMAT = "%(asctime)s %(name)s %(levelname)s %(message)s"
+
+
 def setup_logging(level: str = "INFO") -> None:
-    """Twelve-factor: logs go to stderr, one line each."""
-    logging.basicConfig(
-        stream=sys.stderr,
-        level=getattr(logging, level.upper(), logging.INFO),
-        format="%(asctime)s %(name)s %(levelname)s %(message)s",
-    )
+    """Twelve-factor: logs go to stderr, one line each, written by a thread of their own: a stderr that blocks (a
+    terminal paused with Ctrl-S, a pipe nobody reads) must never stop a service's event loop, an agent's control
+    loop least of all. With a blocked stderr at most :data:`LOG_QUEUE` records wait; later ones are dropped and
+    counted (:func:`log_records_dropped`); at exit the waiting ones get :data:`LOG_EXIT_WAIT_S`, so a blocked
+    stderr never holds a process from exiting. The thread writes each line to stderr's file descriptor itself
+    (one ``os.write``: no lock of Python's stderr or of a handler is held while it blocks, which would stall the
+    interpreter's exit). As ``logging.basicConfig``, it does nothing if the root logger already has handlers (a
+    test's log capture, say), and a stderr without a file descriptor gets basicConfig's plain handler."""
+    root = logging.getLogger()
+    if root.handlers:
+        return
+    lvl = getattr(logging, level.upper(), logging.INFO)
+    try:
+        fd = sys.stderr.fileno()
+    except (AttributeError, OSError, ValueError):
+        logging.basicConfig(stream=sys.stderr, level=lvl, format=LOG_FORMAT)
+        return
+    fmt = logging.Formatter(LOG_FORMAT)
+    records: queue.Queue[logging.LogRecord | None] = queue.Queue(LOG_QUEUE)
+
+    def write() -> None:
+        while (record := records.get()) is not None:
+            data = (fmt.format(record) + "\n").encode("utf-8", "backslashreplace")
+            with contextlib.suppress(OSError):  # stderr closed: the line is lost, as it would be
+                while data:
+                    data = data[os.write(fd, data) :]
+
+    thread = threading.Thread(target=write, name="log-writer", daemon=True)
+    thread.start()
+
+    def flush_at_exit() -> None:
+        with contextlib.suppress(queue.Full):
+            records.put_nowait(None)
+        thread.join(LOG_EXIT_WAIT_S)
+
+    atexit.register(flush_at_exit)
+    root.addHandler(_QueueHandler(records))
+    root.setLevel(lvl)
