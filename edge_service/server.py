@@ -5,9 +5,10 @@ fires the timer at the core's :meth:`~edge_service.core.EdgeCore.next_wakeup`, r
 Where a solve runs (``--solves``): ``auto`` (the default) runs the compiled RTI step on the event loop, one solve
 per loop iteration (datagrams and time-sync requests are read between two solves), because it is short and
 bounded (one SQP iteration, a capped QP: a few tenths of a millisecond) and handing it to a thread cost more CPU
-than the solve (measured at 50 UAVs on 2 workers, interleaved: 0.90 ms of edge CPU per command on the loop
-against 1.07 ms in the pool; the thread hand-off, the GIL's back-and-forth between the solver thread's Python and
-the loop, and the wake-ups of each). Solves that take milliseconds (the SX path: ``rti-sx``, or the fallback
+than the solve (measured at 50 UAVs on 2 workers, `bench edge --compare-solvers rti,rti:pool,rti-sx`, medians
+of 3 interleaved runs: 1.06 ms of edge CPU per command on the loop against 1.12 ms in the pool with the CPU's
+BLASFEO, 1.33 against 1.50 ms with casadi's; the thread hand-off, the GIL's back-and-forth between the solver
+thread's Python and the loop, and the wake-ups of each). Solves that take milliseconds (the SX path: ``rti-sx``, or the fallback
 where no compiler was found; ``ipopt``) and any other controller run in a ``ThreadPoolExecutor``
 (``--threads``), so the event loop keeps serving datagrams and time-sync requests while one runs (CasADi
 releases the GIL inside its functions: measured, a busy loop in the main thread kept 65 % of its speed while RTI
