@@ -3,18 +3,18 @@ solves on the event loop or in a thread pool. Every decision is the core's; this
 fires the timer at the core's :meth:`~edge_service.core.EdgeCore.next_wakeup`, runs its jobs and times them.
 
 Where a solve runs (``--solves``): ``auto`` (the default) runs the compiled RTI step on the event loop, one solve
-per loop iteration (datagrams and time-sync requests are read between two solves), because it is short and
-bounded (one SQP iteration, a capped QP: a few tenths of a millisecond) and handing it to a thread cost more CPU
-than the solve (measured at 50 UAVs on 2 workers, `bench edge --compare-solvers rti,rti:pool,rti-sx`, medians
-of 3 interleaved runs: 1.06 ms of edge CPU per command on the loop against 1.12 ms in the pool with the CPU's
-BLASFEO, 1.33 against 1.50 ms with casadi's; the thread hand-off, the GIL's back-and-forth between the solver
-thread's Python and the loop, and the wake-ups of each). Solves that take milliseconds (the SX path: ``rti-sx``, or the fallback
-where no compiler was found; ``ipopt``) and any other controller run in a ``ThreadPoolExecutor``
-(``--threads``), so the event loop keeps serving datagrams and time-sync requests while one runs (CasADi
-releases the GIL inside its functions: measured, a busy loop in the main thread kept 65 % of its speed while RTI
-solves ran in a worker thread; the rest of a solve is numpy and Python, holding it); on the loop, ``rti-sx`` at
-50 UAVs left time-sync requests unanswered for seconds. ``loop`` and ``pool`` force one or the other. A
-session's setup (a build, seconds for a long ipopt horizon, and its cold start) always runs in the pool.
+per loop iteration (datagrams and time-sync requests are read between two solves), because it is short and bounded
+(one SQP iteration, a capped QP: a few tenths of a millisecond) and handing it to a thread cost more CPU than the
+solve (measured at 50 UAVs on 2 workers, `bench edge --compare-solvers rti,rti:pool,rti-sx`, medians of 3
+interleaved runs: 1.06 ms of edge CPU per command on the loop against 1.12 ms in the pool with the CPU's BLASFEO,
+1.33 against 1.50 ms with casadi's; the thread hand-off, the GIL's back-and-forth between the solver thread's Python
+and the loop, and the wake-ups of each). Solves that take milliseconds (the SX path: ``rti-sx``, or the fallback
+where no compiler was found; ``ipopt``) and any other controller run in a ``ThreadPoolExecutor`` (``--threads``), so
+the event loop keeps serving datagrams and time-sync requests while one runs (CasADi releases the GIL inside its
+functions: measured, a busy loop in the main thread kept 65 % of its speed while RTI solves ran in a worker thread;
+the rest of a solve is numpy and Python, holding it); on the loop, ``rti-sx`` at 50 UAVs left time-sync requests
+unanswered for seconds. ``loop`` and ``pool`` force one or the other. A session's setup (a build, seconds for a long
+ipopt horizon, and its cold start) always runs in the pool.
 
 Every session of this process shares one compiled NMPC per keep-out setting (0 or 1 zone constraints per stage: at
 most two builds, made once, the first before the ready line), so a session's setup is its cold start and nothing
