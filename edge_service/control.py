@@ -15,7 +15,7 @@ import numpy as np
 
 from uavedge.arrays import ArrayLike, Vec
 from uavedge.missions import KeepOut, Mission, routed_references
-from uavedge.model import tilt_for
+from uavedge.model import saturate, tilt_for
 from uavedge.params import CRAZYFLIE, MPC_DT_S, MPC_HORIZON, VehicleParams
 
 # The NMPC's solver paths (edge_service.mpc): the real-time one (compiled), the reference (ipopt), the real-time
@@ -78,8 +78,7 @@ def feedforward_inputs(
     u[:, 2] /= p.k_theta
     if d is not None:
         u[:, 1:] -= np.asarray(d, float)[3:5]
-    out: Vec = np.minimum(np.maximum(u, p.u_min), p.u_max)  # np.clip's values, without its wrapper's cost
-    return out
+    return saturate(u, p)
 
 
 def feedforward_input(a_ref: ArrayLike, v_ref: ArrayLike, p: VehicleParams = CRAZYFLIE) -> Vec:

@@ -59,7 +59,7 @@ from edge_service.control import (
     hover_solution,
 )
 from uavedge.arrays import ArrayLike, Vec
-from uavedge.model import rk4_step
+from uavedge.model import rk4_step, saturate
 from uavedge.params import (
     CRAZYFLIE,
     DEFAULT_WEIGHTS,
@@ -424,7 +424,7 @@ class Nmpc:
             self.reset()
             return hover_solution(self.params, self.horizon)
         self._w = w_out
-        plan = np.clip(self.ocp.plan(w_out), self.params.u_min, self.params.u_max)
+        plan = saturate(self.ocp.plan(w_out), self.params)
         return Solution(plan[0].copy(), plan, ok=True, iterations=iters)
 
     def _rti(self, w: Vec, par: Vec, lbw: Vec, ubw: Vec, iterations: int) -> tuple[Vec, bool, int]:

@@ -42,7 +42,7 @@ import numpy as np
 
 from uavedge.arrays import ArrayLike, Vec
 from uavedge.history import InputHistory
-from uavedge.model import rk4_floats
+from uavedge.model import as_floats, rk4_floats
 from uavedge.params import (
     CRAZYFLIE,
     D_ACCEL_MAX,
@@ -59,13 +59,6 @@ from uavedge.params import (
 )
 
 MAX_STEP_S = 0.02  # the prediction's RK4 step: one per 50 Hz state (Eq. 1's fastest time constant is 0.5 s)
-
-
-def _floats(x: ArrayLike, n: int) -> tuple[float, ...]:
-    """``x`` (n numbers) as a tuple of floats; a list of floats (as the wire decodes a state) is taken as it is."""
-    if isinstance(x, list) and len(x) == n and all(type(v) is float for v in x):
-        return tuple(x)
-    return tuple(float(v) for v in np.asarray(x, dtype=float).reshape(n))
 
 
 class DisturbanceObserver:
@@ -124,7 +117,7 @@ class DisturbanceObserver:
         """A state ``x`` captured at ``t_uav`` (the UAV's clock), that is ``t_edge`` on the edge's clock; ``u``: the
         input the vehicle held up to the capture, if the state says (else the commands sent are assumed).
         Returns whether it reset the filter (the state came after an outage)."""
-        z = _floats(x, NX)
+        z = as_floats(x, NX)
         if self._x is None:
             self._start(z, t_uav, t_edge)
             return False
@@ -144,7 +137,7 @@ class DisturbanceObserver:
         xp = self._x
         for duration, uu in segments:  # Eq. 1 + d, RK4 steps of at most MAX_STEP_S
             n = max(1, math.ceil(duration / MAX_STEP_S - 1e-9))
-            step, ut = duration / n, _floats(uu, NU)
+            step, ut = duration / n, as_floats(uu, NU)
             for _ in range(n):
                 xp = rk4_floats(xp, ut, step, self.p, d)
         out = list(xp)

@@ -111,6 +111,15 @@ def rk4_floats(
     )
 
 
+def as_floats(x: ArrayLike, n: int | None = None) -> tuple[float, ...]:
+    """``x`` as the tuple of Python floats :func:`rk4_floats` takes (``n``: reshaped to n numbers): the same
+    floats ``float(v)`` of each would give; a list of floats (as the wire decodes a state) is taken as it is."""
+    if isinstance(x, list) and (n is None or len(x) == n) and all(type(v) is float for v in x):
+        return tuple(x)
+    a = np.asarray(x, dtype=float)
+    return tuple((a if n is None else a.reshape(n)).tolist())
+
+
 def integrate(
     x: ArrayLike,
     u: ArrayLike,
@@ -121,12 +130,12 @@ def integrate(
 ) -> Vec:
     """x after ``duration`` seconds with ``u`` (and the disturbance ``d``) held, in RK4 steps of at most
     ``max_step``."""
-    xs = tuple(np.asarray(x, dtype=float).tolist())  # Python floats, as float(v) of each would give
+    xs = as_floats(x)
     if duration > 0:
         n = max(1, math.ceil(duration / max_step))
         h = duration / n
-        uu = tuple(np.asarray(u, dtype=float).tolist())
-        dd = None if d is None else tuple(np.asarray(d, dtype=float).tolist())
+        uu = as_floats(u)
+        dd = None if d is None else as_floats(d)
         for _ in range(n):
             xs = rk4_floats(xs, uu, h, p, dd)
     return np.array(xs, dtype=float)
@@ -134,7 +143,9 @@ def integrate(
 
 def saturate(u: ArrayLike, p: VehicleParams = CRAZYFLIE) -> Vec:
     """Clip an input to the vehicle's bounds (the LLC never receives extreme commands, Eq. 7)."""
-    out: Vec = np.clip(np.asarray(u, dtype=float), p.u_min, p.u_max)
+    # np.clip's values (NaN included) without its wrapper: the edge saturates a horizon per command, the simulator
+    # an input per step
+    out: Vec = np.minimum(np.maximum(np.asarray(u, dtype=float), p.u_min), p.u_max)
     return out
 
 
@@ -165,6 +176,7 @@ __all__ = [
     "NU",
     "NUMPY_OPS",
     "NX",
+    "as_floats",
     "dynamics",
     "hover_state",
     "integrate",

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from uavedge.arrays import ArrayLike, Vec
-from uavedge.model import hover_state, rk4_floats, saturate
+from uavedge.model import as_floats, hover_state, rk4_floats, saturate
 from uavedge.params import CRAZYFLIE, NX, VICON_ATT_STD, VICON_POS_STD, VICON_VEL_STD, VehicleParams
 
 PHYSICS_HZ = 400.0  # physics substeps per second (>= 200 Hz)
@@ -157,8 +157,7 @@ class Vehicle:
             return self.x
         n = max(1, math.ceil(dt / self.max_step - 1e-9))
         h = dt / n
-        x = tuple(float(v) for v in self.x)
-        u_t = tuple(float(v) for v in self.u)
+        x, u_t = as_floats(self.x), as_floats(self.u)
         for _ in range(n):
             d = self._wind_accel()
             # the wind's drag term, Eq. 1's acceleration disturbance (d_x, d_y, d_z), constant over the substep
