@@ -401,8 +401,6 @@ EDGE_FIELDS = (
     "workers",
     "worker_restarts",
     "threads",
-    "solves",
-    "solves_on_loop",
 )
 
 
@@ -521,7 +519,7 @@ def _summarise(runs: list[dict[str, Any]]) -> dict[str, Any]:
     row.update({k: v["median"] for k, v in summary.items()})
     row["meets_target"] = bool(row["missed_deadline_share"] < DEADLINE_TARGET)
     row["repeat"] = len(runs)
-    for k in ("mpc_backend", "mpc_hpipm", "solves"):
+    for k in ("mpc_backend", "mpc_hpipm"):
         row[k] = (runs[-1].get("edge") or {}).get(k)
     return {**row, "runs": runs, "over_repeats": summary}
 
@@ -616,12 +614,10 @@ def find_max_uavs(
 
 def _solver_label(x: dict[str, Any]) -> str:
     """The row's solver, with where its solves ran (edge serve --solves) when the edge said."""
-    name = str(x.get("label") or x["solver"]).partition(":")[0]
-    where = x.get("solves") or (x.get("edge") or {}).get("solves")
-    on_loop = x.get("solves_on_loop") or (x.get("edge") or {}).get("solves_on_loop")
+    name, where = str(x["solver"]), x.get("solves")
     if where is None:
         return name
-    ran = "loop" if on_loop else "pool"
+    ran = "loop" if x.get("solves_on_loop") else "pool"
     return f"{name} ({ran})" if where == "auto" else f"{name} ({where})"
 
 

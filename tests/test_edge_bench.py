@@ -100,18 +100,17 @@ def test_format_edge_shows_workers_cpu_per_command_and_uavs_per_core():
     assert "UAVs/core" in text and "19.2 UAVs at 20 Hz per core" in text and "W = 2, M = 4" in text
 
 
+def _bench_edge_json(*args):
+    """`uavedge bench edge ARGS --json`, which must succeed: its JSON."""
+    r = subprocess.run([UAVEDGE, "bench", "edge", *args, "--json"], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    return json.loads(r.stdout)
+
+
 @pytest.mark.slow
 def test_bench_edge_compares_worker_counts_side_by_side():
     pytest.importorskip("casadi")
-    r = subprocess.run(
-        [UAVEDGE, "bench", "edge", "--uavs", "3", "--seconds", "2", "--horizon", "10", "--compare-workers", "1,2",
-         "--json"],
-        capture_output=True,
-        text=True,
-        timeout=300,
-    )  # fmt: skip
-    assert r.returncode == 0, r.stderr
-    out = json.loads(r.stdout)
+    out = _bench_edge_json("--uavs", "3", "--seconds", "2", "--horizon", "10", "--compare-workers", "1,2")
     assert out["compare_workers"] == [1, 2] and [x["workers"] for x in out["runs"]] == [1, 2]
     for x in out["runs"]:
         assert x["edge"]["workers"] == x["workers"] and x["commands_per_s"] > 0
@@ -126,22 +125,15 @@ def test_bench_edge_compares_where_the_solves_run_side_by_side():
     pytest.importorskip("casadi")
     from edge_service import codegen
 
-    r = subprocess.run(
-        [UAVEDGE, "bench", "edge", "--uavs", "2", "--seconds", "1", "--horizon", "10", "--compare-solvers",
-         "rti,rti:pool", "--json"],
-        capture_output=True,
-        text=True,
-        timeout=300,
-    )  # fmt: skip
-    assert r.returncode == 0, r.stderr
-    out = json.loads(r.stdout)
+    out = _bench_edge_json("--uavs", "2", "--seconds", "1", "--horizon", "10", "--compare-solvers", "rti,rti:pool")
     auto, pool = out["runs"]
     assert [auto["label"], pool["label"]] == ["rti", "rti:pool"] and auto["solver"] == pool["solver"] == "rti"
     assert auto["solves"] == "auto" and pool["solves"] == "pool"
     assert pool["runs"][0]["solves_on_loop"] == 0 and set(out["edge_cpu_ratio_vs_rti:pool"]) == {"rti", "rti:pool"}
-    if codegen.find_compiler() is not None:  # the compiled step: on the loop
-        assert auto["runs"][0]["solves_on_loop"] > 0
-    assert "rti (loop)" in format_edge(out) or "rti (pool)" in format_edge(out)
+    text = format_edge(out)
+    assert "rti (pool)" in text  # the forced row
+    if codegen.find_compiler() is not None:  # the compiled step: on the loop, and the auto row says so
+        assert auto["runs"][0]["solves_on_loop"] > 0 and "rti (loop)" in text
 
 
 def test_bench_edge_worker_flags_are_validated():

@@ -88,6 +88,15 @@ def _require(policy: str, **rules: tuple[bool, str]) -> None:
             raise PolicyError(f"{policy}: {option} must be {what}", option)
 
 
+def _dwell_rules(dwell: float, max_dwell: float, flap_window: float) -> dict[str, tuple[bool, str]]:
+    """The rules of a hysteresis policy's return dwell (for :func:`_require`)."""
+    return {
+        "dwell": (dwell >= 0, ">= 0 s"),
+        "max_dwell": (max_dwell >= dwell, ">= dwell"),
+        "flap_window": (flap_window >= 0, ">= 0 s"),
+    }
+
+
 def _sinr_bad(k: KpiView, threshold: float) -> Reason | None:
     """``sinr``/``sinr_silent`` if the SINR switch must open against ``threshold``, else None."""
     if k.sinr_status == sinr_mod.SILENT:
@@ -252,10 +261,8 @@ class ResilientSwitch(HysteresisPolicy):
             e_return=(0 < e_return <= e_th, "in (0, e_th]"),
             s_return=(s_return >= s_th, ">= s_th"),
             deadline=(deadline > 0, "> 0 s"),
-            dwell=(dwell >= 0, ">= 0 s"),
-            max_dwell=(max_dwell >= dwell, ">= dwell"),
-            flap_window=(flap_window >= 0, ">= 0 s"),
             compute_deadline=(compute_deadline > 0, "> 0 s"),
+            **_dwell_rules(dwell, max_dwell, flap_window),
         )
         self.e_th, self.e_return, self.s_th, self.s_return = e_th, e_return, s_th, s_return
         self.deadline, self.base_dwell, self.max_dwell, self.flap_window = deadline, dwell, max_dwell, flap_window
@@ -320,11 +327,9 @@ class PlanSwitch(HysteresisPolicy):
             s_return=(s_return >= s_th, ">= s_th"),
             plan_deviation=(plan_deviation > 0, "> 0 m"),
             plan_margin=(0 <= plan_margin <= 10, "between 0 and 10 s"),
-            dwell=(dwell >= 0, ">= 0 s"),
-            max_dwell=(max_dwell >= dwell, ">= dwell"),
-            flap_window=(flap_window >= 0, ">= 0 s"),
             return_reserve=(return_reserve >= 0, ">= 0 s"),
             deadline=(deadline > 0, "> 0 s"),
+            **_dwell_rules(dwell, max_dwell, flap_window),
         )
         self.e_th, self.e_return, self.s_th, self.s_return = e_th, e_return, s_th, s_return
         self.bound, self.margin, self.reserve = plan_deviation, plan_margin, return_reserve
@@ -423,12 +428,10 @@ class AdaptiveSwitch(HysteresisPolicy):
             deadline=(deadline > 0, "> 0 s"),
             plan_deviation=(plan_deviation > 0, "> 0 m"),
             plan_margin=(0 <= plan_margin <= 10, "between 0 and 10 s"),
-            dwell=(dwell >= 0, ">= 0 s"),
-            fast_dwell=(0 <= fast_dwell <= dwell, "in [0, dwell]"),
-            max_dwell=(max_dwell >= dwell, ">= dwell"),
-            flap_window=(flap_window >= 0, ">= 0 s"),
             return_reserve=(return_reserve >= 0, ">= 0 s"),
             compute_deadline=(compute_deadline > 0, "> 0 s"),
+            **_dwell_rules(dwell, max_dwell, flap_window),
+            fast_dwell=(0 <= fast_dwell <= dwell, "in [0, dwell]"),
         )
         self.e_th, self.e_return, self.s_th, self.s_return, self.s_outage = e_th, e_return, s_th, s_return, s_outage
         self.stake_m, self.deadline = stake_m, deadline

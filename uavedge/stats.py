@@ -72,30 +72,26 @@ class RateLimitedLog:
         self.logger.warning(msg + suffix, *args, exc_info=exc_info)
 
 
+LOG_FORMAT = "%(asctime)s %(name)s %(levelname)s %(message)s"
 LOG_QUEUE = 10_000  # log records waiting for stderr at most; beyond, new ones are dropped and counted
 LOG_EXIT_WAIT_S = 2.0  # at exit, how long the records still queued may take to reach stderr
-
-
-class _Dropped:
-    n = 0
-
-
-def log_records_dropped() -> int:
-    """Log records dropped because stderr did not take them (see :func:`setup_logging`)."""
-    return _Dropped.n
 
 
 class _QueueHandler(logging.handlers.QueueHandler):
     """Hands each record to the writer thread; drops it (counted) if LOG_QUEUE records already wait."""
 
+    dropped = 0  # over the process (one handler is installed)
+
     def enqueue(self, record: logging.LogRecord) -> None:
         try:
             self.queue.put_nowait(record)
         except queue.Full:
-            _Dropped.n += 1
+            _QueueHandler.dropped += 1
 
 
-LOG_FORMAT = "%(asctime)s %(name)s %(levelname)s %(message)s"
+def log_records_dropped() -> int:
+    """Log records dropped because stderr did not take them (see :func:`setup_logging`)."""
+    return _QueueHandler.dropped
 
 
 def setup_logging(level: str = "INFO") -> None:
