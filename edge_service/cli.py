@@ -246,14 +246,14 @@ def _serve(cfg: EdgeConfig, keyring: Keyring, n_workers: int, key_file: str | No
     from edge_service.server import serve
     from edge_service.supervisor import supervise
     from uavedge.runtime import run
+    from uavedge.stats import write_event
 
     def ready(bound: tuple[str, int], pids: list[int]) -> None:
         h, p = bound
         shown = f"[{h}]:{p}" if ":" in h else f"{h}:{p}"
         event = {"event": "ready", "service": "edge", "bind": shown, "solver": cfg.solver, "horizon": cfg.horizon}
         event.update(rate_hz=cfg.rate_hz, workers=n_workers, pids=pids, fleet_keys=keyring.fleet)
-        sys.stderr.write(json.dumps(event) + "\n")
-        sys.stderr.flush()
+        write_event(event)
 
     try:
         if n_workers == 1:
@@ -263,8 +263,7 @@ def _serve(cfg: EdgeConfig, keyring: Keyring, n_workers: int, key_file: str | No
         stats = run(supervise(cfg, n_workers, key_file, ready, log_level=log_level))
     except OSError as exc:
         flags.fail("--bind", f"cannot listen on {bind}: {exc.strerror or exc}")
-    sys.stderr.write(json.dumps(stats) + "\n")
-    sys.stderr.flush()
+    write_event(stats)
     return 1 if "error" in stats else 0
 
 

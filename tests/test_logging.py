@@ -51,3 +51,17 @@ def test_records_reach_stderr_in_order():
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     lines = [x for x in r.stderr.splitlines() if " t INFO line " in x]
     assert [int(x.rsplit(" ", 1)[1]) for x in lines] == list(range(2000))
+
+
+def test_an_event_line_comes_after_the_log_records_before_it():
+    """A service's JSON event lines (ready, stats) go straight to stderr, its log records through the writer
+    thread: `write_event` waits for the records logged before it, so a reader never sees `ready` before the
+    warnings that preceded it (it did: the edge's log line about its HPIPM came after its ready line)."""
+    code = (
+        "import logging; from uavedge.stats import setup_logging, write_event; setup_logging('INFO'); "
+        "log = logging.getLogger('t'); [log.warning('before %d', i) for i in range(2000)]; "
+        "write_event({'event': 'ready'})"
+    )
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    lines = r.stderr.splitlines()
+    assert r.returncode == 0 and len(lines) == 2001 and lines[-1] == '{"event": "ready"}', lines[-3:]

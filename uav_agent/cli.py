@@ -27,7 +27,7 @@ from uavedge.mission_file import load_mission
 from uavedge.missions import MISSIONS
 from uavedge.params import MPC_DT_S
 from uavedge.runtime import run
-from uavedge.stats import setup_logging
+from uavedge.stats import setup_logging, write_event
 
 if TYPE_CHECKING:
     from uav_agent.agent import AgentCore
@@ -595,8 +595,7 @@ def _open_live(stack: contextlib.ExitStack, cfg: AgentConfig, address: tuple[str
 
     view = LiveView(*address, zones=cfg.mission.zones, name=f"uavedge {cfg.uav_id}")
     stack.callback(view.close)
-    sys.stderr.write(json.dumps({"event": "live", "service": "uav", "url": view.url, "port": view.port}) + "\n")
-    sys.stderr.flush()
+    write_event({"event": "live", "service": "uav", "url": view.url, "port": view.port})
     return view
 
 
@@ -617,8 +616,7 @@ def _run(cfg: AgentConfig, shell: Shell) -> int:
     from uav_agent.vehicles.drivers import VehicleError
 
     def ready(info: dict[str, Any]) -> None:
-        sys.stderr.write(json.dumps(info) + "\n")
-        sys.stderr.flush()
+        write_event(info)
 
     with contextlib.ExitStack() as stack:
         try:
@@ -792,13 +790,11 @@ def sim_autopilot(
     )
 
     def ready(info: dict[str, Any]) -> None:
-        sys.stderr.write(json.dumps(info) + "\n")
-        sys.stderr.flush()
+        write_event(info)
 
     try:
         stats = run(run_sim_autopilot(core, endpoint, ready=ready))
     except OSError as exc:
         typer.echo(f"error: --mavlink {endpoint}: cannot open socket: {exc}", err=True)
         raise typer.Exit(1) from None
-    sys.stderr.write(json.dumps(stats) + "\n")
-    sys.stderr.flush()
+    write_event(stats)

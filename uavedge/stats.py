@@ -44,7 +44,9 @@ class Stats:
         return {"event": "stats", "service": self.service, **dict(self.counters), **extra}
 
     def emit(self, stream: TextIO | None = None, **extra: Any) -> None:
-        stream = stream or sys.stderr
+        if stream is None:
+            write_event(self.as_dict(**extra))
+            return
         stream.write(json.dumps(self.as_dict(**extra)) + "\n")
         stream.flush()
 
@@ -89,6 +91,29 @@ class _QueueHandler(logging.handlers.QueueHandler):
             _QueueHandler.dropped += 1
 
 
+_WRITER: list[queue.Queue[Any]] = []  # the log writer thread's queue, once setup_logging started it
+
+
+def flush_logs(timeout: float = LOG_EXIT_WAIT_S) -> None:
+    """Wait (at most ``timeout``) until every record logged so far has reached stderr."""
+    if not _WRITER:
+        return
+    reached = threading.Event()
+    try:
+        _WRITER[0].put(reached, timeout=timeout)
+    except queue.Full:
+        return
+    reached.wait(timeout)
+
+
+def write_event(event: dict[str, Any]) -> None:
+    """One JSON event line on stderr, after the log records logged before it (they go through the log writer
+    thread: written straight away, a ``ready`` line could overtake the warning that came before it)."""
+    flush_logs()
+    sys.stderr.write(json.dumps(event) + "\n")
+    sys.stderr.flush()
+
+
 def log_records_dropped() -> int:
     """Log records dropped because stderr did not take them (see :func:`setup_logging`)."""
     return _QueueHandler.dropped
@@ -113,10 +138,13 @@ def setup_logging(level: str = "INFO") -> None:
         logging.basicConfig(stream=sys.stderr, level=lvl, format=LOG_FORMAT)
         return
     fmt = logging.Formatter(LOG_FORMAT)
-    records: queue.Queue[logging.LogRecord | None] = queue.Queue(LOG_QUEUE)
+    records: queue.Queue[Any] = queue.Queue(LOG_QUEUE)  # records; an Event: flush_logs waits; None: stop
 
     def write() -> None:
         while (record := records.get()) is not None:
+            if isinstance(record, threading.Event):
+                record.set()
+                continue
             data = (fmt.format(record) + "\n").encode("utf-8", "backslashreplace")
             with contextlib.suppress(OSError):  # stderr closed: the line is lost, as it would be
                 while data:
@@ -131,5 +159,6 @@ def setup_logging(level: str = "INFO") -> None:
         thread.join(LOG_EXIT_WAIT_S)
 
     atexit.register(flush_at_exit)
+    _WRITER[:] = [records]
     root.addHandler(_QueueHandler(records))
     root.setLevel(lvl)
