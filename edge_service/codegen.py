@@ -127,21 +127,9 @@ def generate(ocp: Any) -> Generated:
     w, par = o.w, o.par
     N, nu = o.N, o.nu
     nx = o.ix[1] - o.ix[0] - nu
-    is_gap = np.asarray(o.is_gap, bool)
-    rows_per_stage = len(is_gap) // N
+    rows_per_stage = _rows_per_stage(o, nx)
     ng = rows_per_stage - nx
-    if len(is_gap) != N * rows_per_stage or not all(
-        is_gap[k * rows_per_stage : k * rows_per_stage + nx].all() for k in range(N)
-    ):
-        raise Unavailable("the OCP's constraint rows are not [gap_k (NX rows), h_k] per stage")
-    if ng and not np.all(np.isinf(o.ubg[~is_gap])):
-        raise Unavailable("rti_hpipm.c takes one-sided inequalities h(w) >= lbg")
-    H, grad = ca.hessian(o.cost, w)
-    if ca.depends_on(H, w) or ca.depends_on(H, par):
-        raise Unavailable("the cost is not quadratic in w with a constant Hessian")
-    g_lin = ca.substitute(grad - ca.mtimes(H, w), w, ca.DM.zeros(o.nw))
-    if ca.depends_on(g_lin, w):
-        raise Unavailable("the cost's linear term depends on w")
+    H, g_lin = _quadratic_cost(o)
     J = ca.jacobian(o.g, w)
     _check_structure(o, H.sparsity(), J.sparsity(), nx, nu)
     Hn = np.array(ca.evalf(H))
@@ -192,6 +180,30 @@ def generate(ocp: Any) -> Generated:
     gradf = ca.Function("uavedge_grad", [par], [ca.densify(q), ca.densify(r)], ["par"], list(GRAD_OUT))
     layout, defines = _layout(o, Hn, pk, nx, nu, ng)
     return Generated(stage, gradf, layout, defines)
+
+
+def _rows_per_stage(o: Any, nx: int) -> int:
+    """The constraint rows of one stage: [gap_k (NX rows), h_k], the inequalities one-sided."""
+    is_gap = np.asarray(o.is_gap, bool)
+    rows_per_stage = int(len(is_gap) // o.N)
+    if len(is_gap) != o.N * rows_per_stage or not all(
+        is_gap[k * rows_per_stage : k * rows_per_stage + nx].all() for k in range(o.N)
+    ):
+        raise Unavailable("the OCP's constraint rows are not [gap_k (NX rows), h_k] per stage")
+    if rows_per_stage > nx and not np.all(np.isinf(o.ubg[~is_gap])):
+        raise Unavailable("rti_hpipm.c takes one-sided inequalities h(w) >= lbg")
+    return rows_per_stage
+
+
+def _quadratic_cost(o: Any) -> tuple[Any, Any]:
+    """The cost's Hessian (constant, checked) and its linear term (a function of ``par`` alone, checked)."""
+    H, grad = ca.hessian(o.cost, o.w)
+    if ca.depends_on(H, o.w) or ca.depends_on(H, o.par):
+        raise Unavailable("the cost is not quadratic in w with a constant Hessian")
+    g_lin = ca.substitute(grad - ca.mtimes(H, o.w), o.w, ca.DM.zeros(o.nw))
+    if ca.depends_on(g_lin, o.w):
+        raise Unavailable("the cost's linear term depends on w")
+    return H, g_lin
 
 
 def _carr(name: str, blocks: list[np.ndarray]) -> str:
