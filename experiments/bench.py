@@ -10,7 +10,9 @@ timed here around the call.
 generator light) from this process over loopback UDP, at 20 Hz control and state rates. After a warm-up, it
 counts for each UAV the 50 ms command slots: a deadline is missed when a gap between consecutive usable
 commands (status ok, not overrun or failed) spans more than one period (a gap of g periods misses
-round(g) - 1 slots; the window's edges count too). It reports commands/s, the share of missed deadlines, the
+round(g) - 1 slots; the window's edges count too), on arrival and again on the edge's send times (``t_gen``
+on the agent's clock: a slot missed only on arrival was lost to the downlink or to this load generator, one
+process running every agent on the edge's cores). It reports commands/s, the shares of missed deadlines, the
 edge's solve p99 (from the commands' solve_ms), the state-to-command latency and the time-sync RTT, and the CPU
 every edge process spent per command in the window (from /proc) with the UAVs per core that implies
 (``--compare-workers 1,2`` runs the same fleet against each W in one invocation).
@@ -302,7 +304,8 @@ def _fleet_figures(results: list[Any], t0: float, t1: float, seconds: float) -> 
     """The fleet's figures over the window [t0, t1]: commands and missed deadlines, solve times, latencies, time
     sync, bytes per datagram and per UAV."""
     rate, period = 1.0 / MPC_DT_S, MPC_DT_S
-    missed = expected = 0
+    missed = expected = missed_edge = expected_edge = 0
+    late: list[float] = []
     solve: list[float] = []
     lat: list[float] = []
     rtt: list[float] = []
@@ -317,6 +320,11 @@ def _fleet_figures(results: list[Any], t0: float, t1: float, seconds: float) -> 
         good = [c.t_arrival for c in window if c.status == "ok"]
         m, e = _missed_slots(good, t0, t1, period)
         missed, expected = missed + m, expected + e
+        # the same slots as the edge sent them: a gap here is the edge's; one only on arrival is the downlink's or
+        # this load generator's, whose one process runs every agent and shares the cores with the edge
+        m, e = _missed_slots(sorted(c.t_gen for c in cmds if c.status == "ok"), t0, t1, period)
+        missed_edge, expected_edge = missed_edge + m, expected_edge + e
+        late += [c.t_arrival - c.t_gen for c in window]
         n_cmds += len(window)
         n_bad += sum(1 for c in window if c.status != "ok")
         solve += [c.solve_ms for c in window]
@@ -338,6 +346,9 @@ def _fleet_figures(results: list[Any], t0: float, t1: float, seconds: float) -> 
         "missed_deadline_share": round(missed / max(expected, 1), 5),
         "missed": missed,
         "expected": expected,
+        "missed_at_edge_share": round(missed_edge / max(expected_edge, 1), 5),
+        "arrival_after_send_ms_p50": pct(late, 50, 1e3, 2),
+        "arrival_after_send_ms_p99": pct(late, 99, 1e3, 2),
         "overrun_or_failed": n_bad,
         "solve_ms_p50": pct(solve, 50),
         "solve_ms_p99": pct(solve, 99),
@@ -481,6 +492,8 @@ def bench_edge(
 REPEATED = (
     "commands_per_s",
     "missed_deadline_share",
+    "missed_at_edge_share",
+    "arrival_after_send_ms_p99",
     "solve_ms_p50",
     "solve_ms_p99",
     "latency_ms_p50",
@@ -631,7 +644,8 @@ def format_edge(r: dict[str, Any]) -> str:
         return "\n".join(lines)
     runs = r.get("runs", [r])
     lines = [
-        f"{'solver':<16} {'W':>3} {'UAVs':>5} {'cmd/s':>8} {'missed':>8} {'solve p50':>10} {'solve p99':>10} "
+        f"{'solver':<16} {'W':>3} {'UAVs':>5} {'cmd/s':>8} {'missed':>8} {'at edge':>8} {'solve p50':>10} "
+        f"{'solve p99':>10} "
         f"{'lat p50':>8} {'lat p99':>8} {'sync RTT p99':>13} {'CPU ms/cmd':>11} {'UAVs/core':>10} {'ok':>4}"
     ]
     for x in runs:
@@ -639,7 +653,7 @@ def format_edge(r: dict[str, Any]) -> str:
         per_core = x.get("uavs_per_core")
         lines.append(
             f"{_solver_label(x):<16} {x.get('workers', 1):>3d} {x['uavs']:>5d} {x['commands_per_s']:>8.1f} "
-            f"{100 * x['missed_deadline_share']:>7.2f}% "
+            f"{100 * x['missed_deadline_share']:>7.2f}% {100 * x.get('missed_at_edge_share', 0):>7.2f}% "
             f"{x['solve_ms_p50'] or 0:>10.3f} {x['solve_ms_p99'] or 0:>10.3f} "
             f"{x['latency_ms_p50'] or 0:>8.2f} {x['latency_ms_p99'] or 0:>8.2f} "
             f"{x.get('time_sync_rtt_ms_p99') or 0:>13.3f} {cpu if cpu is not None else '-':>11} "
@@ -671,7 +685,7 @@ def format_edge(r: dict[str, Any]) -> str:
     lines.append(
         f"(N = {runs[0]['horizon']}, load avg {runs[-1]['load_avg'][0]:.2f} "
         f"on {runs[-1]['cpus']} CPUs, the clients sharing them; W = edge worker processes; deadline = a 50 ms "
-        f"slot without a usable command; times in ms)"
+        f"slot without a usable command on arrival, 'at edge' as the edge sent them; times in ms)"
     )
     return "\n".join(lines)
 

@@ -4,10 +4,12 @@ import json
 import subprocess
 import sys
 from pathlib import Path
+from types import SimpleNamespace
 
 import pytest
 
-from experiments.bench import _missed_slots, format_edge, format_mpc
+from experiments.bench import _fleet_figures, _missed_slots, format_edge, format_mpc
+from uav_agent.agent import CommandRecord
 
 UAVEDGE = str(Path(sys.executable).with_name("uavedge"))
 
@@ -20,6 +22,25 @@ def test_missed_slots_counts_gaps():
     assert _missed_slots(holes, 0.0, 1.0, p) == (3, 20)
     jitter = [t + (0.01 if i % 2 else -0.01) for i, t in enumerate(times)]
     assert _missed_slots(jitter, 0.0, 1.0, p)[0] == 0  # +-10 ms jitter is not a miss (gaps < 1.5 periods)
+
+
+def test_a_slot_late_only_on_arrival_is_missed_on_arrival_not_at_the_edge():
+    # the edge sent every 50 ms; the load generator took three of them 120 ms late (its loop was busy)
+    sent = [0.05 * k for k in range(1, 41)]
+    late = {10: 0.12, 11: 0.08, 25: 0.12}
+    cmds = [CommandRecord(t + 0.001 + late.get(i, 0.0), "fresh", "ok", 1.0, 0.03, t) for i, t in enumerate(sent)]
+    cmds.sort(key=lambda c: c.t_arrival)
+    stats = {"state_bytes_tx": 0, "states_tx": 0, "command_bytes_rx": 0, "commands_rx": 0}
+    res = SimpleNamespace(core=SimpleNamespace(stats=stats, commands=cmds, sync_rtts=[]))
+    f = _fleet_figures([res], 0.0, 2.0, 2.0)
+    assert f["missed"] > 0 and f["missed_at_edge_share"] == 0.0
+    assert f["arrival_after_send_ms_p50"] == 1.0 and f["arrival_after_send_ms_p99"] > 100
+    # a slot the edge itself skipped is missed on both
+    skipped = [c for c in cmds if c.t_gen not in (sent[30], sent[31])]
+    f = _fleet_figures(
+        [SimpleNamespace(core=SimpleNamespace(stats=stats, commands=skipped, sync_rtts=[]))], 0.0, 2.0, 2.0
+    )
+    assert f["missed_at_edge_share"] == 2 / 40 and f["missed"] >= 2
 
 
 def test_no_commands_misses_every_slot():

@@ -124,6 +124,7 @@ class CommandRecord:
     status: str
     solve_ms: float
     l_loop: float
+    t_gen: float  # when the edge sent it, on this agent's clock (the time-sync offset; the edge's own before one)
 
 
 def sim_vehicle(cfg: AgentConfig, now: float) -> SimVehicle:
@@ -332,7 +333,8 @@ class AgentCore:
         speed = self._kpi_speed(now)
         verdict, sample = peer.kpi.on_command(now, b, speed, peer.offset)
         if self.commands is not None:
-            self.commands.append(CommandRecord(now, verdict, b["status"], b["solve_ms"], now - b["t_capture"]))
+            t_gen = b["t_gen"] - (peer.offset or 0.0)
+            self.commands.append(CommandRecord(now, verdict, b["status"], b["solve_ms"], now - b["t_capture"], t_gen))
         if verdict != FRESH:
             self.stats.inc(f"commands_{verdict}")
         else:
