@@ -65,6 +65,19 @@ def test_spec_round_trip():
         assert missions.from_spec(m.spec()) == m
 
 
+@pytest.mark.parametrize("name", ["circle", "figure8"])
+def test_a_horizon_past_the_lead_in_is_bit_for_bit_the_general_formulas(name):
+    # all times past the lead-in take a shorter path (s = 1): the same values to the bit as the general formulas,
+    # which a horizon that starts a little before the end of the lead-in takes
+    m = missions.by_name(name)
+    for t0 in (m.lead_in_s, m.lead_in_s + 0.013, 31.7):
+        ts = t0 + 0.05 * np.arange(42)
+        short = m.references(ts)
+        general = m.references(np.concatenate([[m.lead_in_s - 0.5], ts]))
+        for x, y in zip(short, general, strict=True):
+            assert np.array_equal(x, y[1:]) and np.array_equal(np.signbit(x), np.signbit(y[1:])), (name, t0)
+
+
 @pytest.mark.parametrize(
     "spec, field",
     [

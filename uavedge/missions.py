@@ -176,14 +176,23 @@ class Circle(Mission):
         edge computes one horizon per command, so each numpy call counts)."""
         t = np.asarray(times, dtype=float)
         T, R, omega = self.lead_in_s, self.radius, self.speed / self.radius
-        s_ = np.minimum(np.maximum(t / T, 0.0), 1.0)  # np.clip's values, without its wrapper
-        inside = (t > 0) & (t < T)
-        sv = s_**3 * (10 - 15 * s_ + 6 * s_ * s_)
-        ds = np.where(inside, 30 * s_ * s_ * (1 - s_) ** 2, 0.0)
-        dds = np.where(inside, 60 * s_ * (1 - s_) * (1 - 2 * s_), 0.0)
-        r, r_d, r_dd = R * sv, R * ds / T, R * dds / (T * T)
-        th = np.where(t >= T, omega * (T / 2 + (t - T)), omega * T * (s_**6 - 3 * s_**5 + 2.5 * s_**4))
-        th_d, th_dd = omega * sv, omega * ds / T
+        r: Vec | float
+        r_d: Vec | float
+        r_dd: Vec | float
+        th_d: Vec | float
+        th_dd: Vec | float
+        if t.size and t.min() >= T:  # past the lead-in (almost every horizon): s = 1, its derivatives 0
+            r, r_d, r_dd, th_d, th_dd = R * 1.0, R * 0.0 / T, R * 0.0 / (T * T), omega * 1.0, omega * 0.0 / T
+            th = omega * (T / 2 + (t - T))
+        else:
+            s_ = np.minimum(np.maximum(t / T, 0.0), 1.0)  # np.clip's values, without its wrapper
+            inside = (t > 0) & (t < T)
+            sv = s_**3 * (10 - 15 * s_ + 6 * s_ * s_)
+            ds = np.where(inside, 30 * s_ * s_ * (1 - s_) ** 2, 0.0)
+            dds = np.where(inside, 60 * s_ * (1 - s_) * (1 - 2 * s_), 0.0)
+            r, r_d, r_dd = R * sv, R * ds / T, R * dds / (T * T)
+            th = np.where(t >= T, omega * (T / 2 + (t - T)), omega * T * (s_**6 - 3 * s_**5 + 2.5 * s_**4))
+            th_d, th_dd = omega * sv, omega * ds / T
         c, sn = np.cos(th), np.sin(th)
         n = len(t)
         p, v, a = np.empty((n, 3)), np.zeros((n, 3)), np.zeros((n, 3))
@@ -312,6 +321,8 @@ class Figure8(Mission):
     def _angle(self, t: Vec) -> tuple[Vec, Vec, Vec]:
         """th, th_dot, th_ddot with th_dot = omega s(t/T) (the circle's lead-in)."""
         omega, T = 2 * math.pi / self.period_s, self.lead_in_s
+        if t.size and t.min() >= T:  # past the lead-in (almost every horizon): the same values, fewer numpy calls
+            return omega * (T / 2 + (t - T)), np.full(t.shape, omega * 1.0), np.full(t.shape, omega * 0.0 / T)
         s_ = np.minimum(np.maximum(t / T, 0.0), 1.0)
         inside = (t > 0) & (t < T)
         sv = s_**3 * (10 - 15 * s_ + 6 * s_ * s_)
