@@ -14,6 +14,7 @@ from collections.abc import Callable, Iterable
 from pathlib import Path
 from typing import Any
 
+from experiments.summary import LOOP_STALL_S
 from uavedge import atomic
 
 COLUMNS = (
@@ -59,6 +60,7 @@ def row_from_summary(s: dict[str, Any]) -> dict[str, Any]:
         "targets": ("all met" if not missed else "missed: " + "; ".join(missed)) if checks else "",
         "run_dir": s.get("run_dir", ""),
         "checks": checks,
+        "loop": s.get("loop") or {},
     }
 
 
@@ -137,6 +139,20 @@ def to_markdown(rows: list[dict[str, Any]]) -> str:
     ]
     if missed:
         lines += ["", "Targets missed:", "", *missed]
+    stalled = [
+        f"- {r['profile']} / {r['policy']} / seed {r['seed']}: {r['loop']['stalls']} gaps over "
+        f"{LOOP_STALL_S:g} s between control ticks, the longest {r['loop']['tick_gap_max_s']:g} s"
+        for r in rows
+        if (r.get("loop") or {}).get("stalls")
+    ]
+    if stalled:
+        lines += [
+            "",
+            "The agent's control loop stalled (its process was stopped: a loaded or paused host, not the link; "
+            "these runs measured the machine, rerun them on a quiet one):",
+            "",
+            *stalled,
+        ]
     return "\n".join(lines) + "\n"
 
 

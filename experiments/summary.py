@@ -335,6 +335,22 @@ def keepout_metrics(tel: Telemetry, m: missions.Mission) -> dict[str, Any]:
     return out
 
 
+LOOP_STALL_S = 0.1  # a gap between two control ticks this long (5 periods at 50 Hz): the agent's process was stopped
+
+
+def loop_metrics(t: np.ndarray) -> dict[str, Any]:
+    """The control loop's own regularity: its longest gap between two ticks and the gaps over
+    :data:`LOOP_STALL_S`. A real-time run whose loop stalled measured its host (a machine that paused the
+    processes, as a loaded or swapping virtual machine does), not its link; the lab's ticks never stall."""
+    gaps = np.diff(t) if len(t) > 1 else np.zeros(0)
+    stalled = gaps[gaps > LOOP_STALL_S]
+    return {
+        "tick_gap_max_s": round(float(gaps.max()), 4) if len(gaps) else None,
+        "stalls": len(stalled),
+        "stalled_s": round(float(stalled.sum()), 3),
+    }
+
+
 def _ticks_by_edge(tel: Telemetry) -> dict[str, int]:
     """Control ticks each edge drove (its index in uav fly's --edge list); {} for a log without the column."""
     ed = _finite(tel["edge"])
@@ -408,6 +424,7 @@ def summarize(
         "initial_mode": str(mode[0]) if len(mode) else None,
         "time_onboard_s": time_in_mode(t, mode, ONBOARD, _t_end(t, duration_s)),
         "ticks_by_edge": _ticks_by_edge(tel),
+        "loop": loop_metrics(t),
         "impairments": onset_delays(impairments, switches, t, mode),
         "mpc": {
             "solve_ms_p50": edge_stats.get("solve_ms_p50"),

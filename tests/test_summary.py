@@ -8,10 +8,13 @@ import math
 import numpy as np
 import pytest
 
+from experiments.compare import row_from_summary, to_markdown
 from experiments.summary import (
+    LOOP_STALL_S,
     extract_switches,
     format_telemetry,
     last_stats,
+    loop_metrics,
     onset_delays,
     parse_telemetry,
     summarize,
@@ -184,6 +187,18 @@ def test_summarize_synthetic_run():
     assert s["latency"]["l_d_p50_ms"] == pytest.approx(10.0)
     assert s["error_estimate"]["first_cross_t"] == pytest.approx(10.2) and E_TH_M == 0.15
     assert s["ok"] is True and s["profile"] == "paper-sinr" and s["seed"] == 1
+    assert s["loop"]["stalls"] == 0 and s["loop"]["tick_gap_max_s"] < LOOP_STALL_S  # a regular loop
+
+
+def test_a_stalled_control_loop_is_recorded_and_named_in_the_compare_table():
+    rows = synth_rows(duration=20.0, dips=())
+    kept = [r for r in rows if not (8.0 < r["t"] < 8.4) and not (15.0 < r["t"] < 15.15)]  # two gaps in the ticks
+    s = summarize(parse_telemetry(format_telemetry(kept)), profile="nominal", policy="plan", seed=2, duration_s=20.0)
+    assert s["loop"]["stalls"] == 2 and s["loop"]["tick_gap_max_s"] == pytest.approx(0.4, abs=0.01)
+    assert s["loop"]["stalled_s"] == pytest.approx(0.4 + 0.15, abs=0.01)
+    text = to_markdown([row_from_summary(s)])
+    assert "nominal / plan / seed 2: 2 gaps over 0.1 s between control ticks" in text and "stalled" in text
+    assert "stalled" not in to_markdown([row_from_summary({**s, "loop": loop_metrics(np.arange(0, 20, 0.02))})])
 
 
 def test_summarize_uses_mission_reference_not_logged_ref():
