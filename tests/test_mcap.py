@@ -101,7 +101,10 @@ def _assert_same(a, b):
             assert list(x) == list(y), name
         else:
             assert np.array_equal(np.isnan(x), np.isnan(y)), name
-            atol = 5e-4 if name == "unix_t" else 5e-7  # the CSV's cells: 6 decimals, 3 beyond 1e6
+            # the CSV's cells: 6 decimals, 3 beyond 1e6; a value exactly halfway (a latency is a difference of unix
+            # times, a multiple of their 2**-22 s spacing, and one in 2**15 is a multiple of 1/128 s, 0.0234375 s
+            # say) is rounded by half a unit, which a float difference puts a hair over it
+            atol = (5e-4 if name == "unix_t" else 5e-7) * (1 + 1e-9)
             assert np.allclose(x[~np.isnan(x)], y[~np.isnan(y)], atol=atol, rtol=0), name
 
 
