@@ -141,7 +141,8 @@ def to_markdown(rows: list[dict[str, Any]]) -> str:
         lines += ["", "Targets missed:", "", *missed]
     stalled = [
         f"- {r['profile']} / {r['policy']} / seed {r['seed']}: {r['loop']['stalls']} gaps over "
-        f"{LOOP_STALL_S:g} s between control ticks, the longest {r['loop']['tick_gap_max_s']:g} s"
+        f"{r['loop'].get('stall_over_s', LOOP_STALL_S):g} s between control ticks, the longest "
+        f"{r['loop']['tick_gap_max_s']:g} s"
         for r in rows
         if (r.get("loop") or {}).get("stalls")
     ]

@@ -339,13 +339,17 @@ LOOP_STALL_S = 0.1  # a gap between two control ticks this long (5 periods at 50
 
 
 def loop_metrics(t: np.ndarray) -> dict[str, Any]:
-    """The control loop's own regularity: its longest gap between two ticks and the gaps over
-    :data:`LOOP_STALL_S`. A real-time run whose loop stalled measured its host (a machine that paused the
-    processes, as a loaded or swapping virtual machine does), not its link; the lab's ticks never stall."""
+    """The control loop's own regularity: its longest gap between two ticks and the gaps over ``stall_over_s``:
+    :data:`LOOP_STALL_S`, or two of the run's own tick periods (the median gap) where it flies slower than 20 Hz
+    (``--control-rate 8``: 125 ms between ticks is its loop, not a stall). A real-time run whose loop stalled
+    measured its host (a machine that paused the processes, as a loaded or swapping virtual machine does), not its
+    link; the lab's ticks never stall."""
     gaps = np.diff(t) if len(t) > 1 else np.zeros(0)
-    stalled = gaps[gaps > LOOP_STALL_S]
+    over = max(LOOP_STALL_S, 2 * float(np.median(gaps))) if len(gaps) else LOOP_STALL_S
+    stalled = gaps[gaps > over]
     return {
         "tick_gap_max_s": round(float(gaps.max()), 4) if len(gaps) else None,
+        "stall_over_s": round(over, 4),
         "stalls": len(stalled),
         "stalled_s": round(float(stalled.sum()), 3),
     }

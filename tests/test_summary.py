@@ -199,6 +199,8 @@ def test_a_stalled_control_loop_is_recorded_and_named_in_the_compare_table():
     text = to_markdown([row_from_summary(s)])
     assert "nominal / plan / seed 2: 2 gaps over 0.1 s between control ticks" in text and "stalled" in text
     assert "stalled" not in to_markdown([row_from_summary({**s, "loop": loop_metrics(np.arange(0, 20, 0.02))})])
+    # a loop flown at 8 Hz ticks every 125 ms: that is its period, not a stall
+    assert loop_metrics(np.arange(0, 20, 0.125))["stalls"] == 0
 
 
 def test_summarize_uses_mission_reference_not_logged_ref():
