@@ -304,7 +304,7 @@ def _fleet_figures(results: list[Any], t0: float, t1: float, seconds: float) -> 
     """The fleet's figures over the window [t0, t1]: commands and missed deadlines, solve times, latencies, time
     sync, bytes per datagram and per UAV."""
     rate, period = 1.0 / MPC_DT_S, MPC_DT_S
-    missed = expected = missed_edge = expected_edge = 0
+    missed = expected = missed_edge = 0
     late: list[float] = []
     solve: list[float] = []
     lat: list[float] = []
@@ -322,8 +322,7 @@ def _fleet_figures(results: list[Any], t0: float, t1: float, seconds: float) -> 
         missed, expected = missed + m, expected + e
         # the same slots as the edge sent them: a gap here is the edge's; one only on arrival is the downlink's or
         # this load generator's, whose one process runs every agent and shares the cores with the edge
-        m, e = _missed_slots(sorted(c.t_gen for c in cmds if c.status == "ok"), t0, t1, period)
-        missed_edge, expected_edge = missed_edge + m, expected_edge + e
+        missed_edge += _missed_slots(sorted(c.t_gen for c in cmds if c.status == "ok"), t0, t1, period)[0]
         late += [c.t_arrival - c.t_gen for c in window]
         n_cmds += len(window)
         n_bad += sum(1 for c in window if c.status != "ok")
@@ -346,7 +345,7 @@ def _fleet_figures(results: list[Any], t0: float, t1: float, seconds: float) -> 
         "missed_deadline_share": round(missed / max(expected, 1), 5),
         "missed": missed,
         "expected": expected,
-        "missed_at_edge_share": round(missed_edge / max(expected_edge, 1), 5),
+        "missed_at_edge_share": round(missed_edge / max(expected, 1), 5),  # the same slots, counted on send
         "arrival_after_send_ms_p50": pct(late, 50, 1e3, 2),
         "arrival_after_send_ms_p99": pct(late, 99, 1e3, 2),
         "overrun_or_failed": n_bad,
