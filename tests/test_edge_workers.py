@@ -240,11 +240,14 @@ async def test_a_long_solve_a_loaded_machine_and_a_stalled_supervisor_kill_no_wo
     pytest.importorskip("casadi")
     key_file = write_key(tmp_path / "k.key")
     key = load_key(key_file)
-    hogs = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(2)]
+    hogs: list[subprocess.Popen] = []
     args = ("--workers", "2", "--solver", "ipopt", "--horizon", "200", "--idle-timeout", "60")
     try:
         async with Edge("--key-file", str(key_file), *args) as edge:
             p = await _probe(key, "uav-zones", edge.port)
+            # the hogs load the machine from the hello to the supervisor's checks after its stall (not for the
+            # edge's start and stop: they would only slow the other tests beside this one)
+            hogs += [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(2)]
             t_hello = time.monotonic()
             p.send("hello", {"mission": by_name("obstacles").spec()})
             await asyncio.sleep(0.5)  # let the setup start: the supervisor stops while it runs
@@ -256,6 +259,8 @@ async def test_a_long_solve_a_loaded_machine_and_a_stalled_supervisor_kill_no_wo
             await p.expect("welcome")
             setup_s = time.monotonic() - t_hello
             await asyncio.sleep(1.0)  # the supervisor's checks after it woke
+            for h in hogs:
+                h.kill()
             assert await edge.stop() == 0
     finally:
         for h in hogs:

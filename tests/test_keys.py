@@ -10,7 +10,9 @@ from pathlib import Path
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from typer.testing import CliRunner
 
+from experiments.cli import app
 from uavedge import keys
 from uavedge.keys import FleetKeys, KeyError_, SharedKey, derive_uav_key, hkdf_sha256, load_key, load_keyring
 
@@ -110,6 +112,8 @@ def test_keygen_cli_fleet_and_uav(tmp_path):
         (["--uav", "u", "--from", "plain.key", "x.key"], "--from"),
         (["--uav", "u", "--from", "missing.key", "x.key"], "--from"),
     ):
-        r = _keygen(*args, cwd=tmp_path)
-        assert r.returncode == 2 and flag in r.stderr, (args, r.stderr)
+        with pytest.MonkeyPatch.context() as mp:  # in this process: the refusals need no installed entry point
+            mp.chdir(tmp_path)
+            r = CliRunner().invoke(app, ["keygen", *args])
+        assert r.exit_code == 2 and flag in r.stderr, (args, r.stderr)
     assert _keygen("--fleet", "fleet.key", cwd=tmp_path).returncode == 1  # exists: --force to replace

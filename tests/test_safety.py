@@ -58,9 +58,9 @@ def test_the_onboard_pid_flies_the_obstacles_route_and_never_enters_a_zone(profi
     assert tr["keepout_violation_s"] == 0.0 and tr["keepout_max_depth_m"] == 0.0, tr
     assert tr["route_progress"] >= (1.0 if profile == "nominal" else 0.5), tr
     assert s["counters"]["uav"]["ticks_safety_filter"] > 0
-    bare = run_virtual(
+    bare = run_virtual(  # the route's first 20 s hold its first zones (1.7 s inside there; 2.6-4.0 s in 60 s)
         run_config(profile, policy="onboard-only", mission="obstacles", seed=1, plots=False,
-                   fallback="continue", agent_args=("--no-safety-filter",)),
+                   fallback="continue", agent_args=("--no-safety-filter",), duration_s=20.0),
         write=False,
     )  # fmt: skip
     assert bare["tracking"]["keepout_violation_s"] > 1.0  # without it the PID flies through
