@@ -282,12 +282,14 @@ async def _drive(
         for i in range(uavs)
     ]
     t0, t1 = start + warmup, start + total
-    cpu: list[float] = []
+    cpu: list[float] = []  # the edge's processes' CPU seconds at t0 and t1
+    own: list[float] = []  # this process's (the clients': every agent runs here)
 
     async def sample_cpu() -> None:
         for t in (t0, t1):
             await asyncio.sleep(max(0.0, t - time.time()))
             cpu.append(_proc_cpu_s(pids or []))
+            own.append(time.process_time())
 
     sampler = asyncio.ensure_future(sample_cpu())
     results = await asyncio.gather(
@@ -297,6 +299,10 @@ async def _drive(
     out = _fleet_figures(results, t0, t1, seconds)
     n_cmds = out.pop("_commands")
     out["edge_cpu_ms_per_command"] = round(1e3 * (cpu[1] - cpu[0]) / n_cmds, 3) if pids and n_cmds else None
+    # how much of the machine each side took over the window (cores busy on average): the clients share the
+    # edge's cores, so an edge is judged at a load of edge + clients against the cores there are
+    out["edge_cpu_cores"] = round((cpu[1] - cpu[0]) / seconds, 3) if pids else None
+    out["clients_cpu_cores"] = round((own[1] - own[0]) / seconds, 3)
     return {"uavs": uavs, "seconds": seconds, **out}
 
 
@@ -500,6 +506,8 @@ REPEATED = (
     "time_sync_rtt_ms_p99",
     "edge_cpu_ms_per_command",
     "uavs_per_core",
+    "edge_cpu_cores",
+    "clients_cpu_cores",
 )
 
 
@@ -672,6 +680,11 @@ def format_edge(r: dict[str, Any]) -> str:
                 f"W = {x.get('workers', 1)}, M = {x['uavs']}: the edge spent {x['edge_cpu_ms_per_command']:.2f} ms "
                 f"of CPU per command (all its processes, /proc) -> {per_core:g} UAVs at 20 Hz per core, about "
                 f"{int(per_core * x['cpus'])} on {x['cpus']} cores if the edge had them to itself"
+            )
+        if x.get("edge_cpu_cores") is not None and x.get("clients_cpu_cores") is not None:
+            lines.append(
+                f"W = {x.get('workers', 1)}, M = {x['uavs']}: busy cores, edge {x['edge_cpu_cores']:.2f} + clients "
+                f"{x['clients_cpu_cores']:.2f} of {x['cpus']}"
             )
     if "max_uavs" in r:
         lines.append(f"largest M with {r['target']} (W = {r.get('workers', 1)}): {r['max_uavs']}")

@@ -119,6 +119,9 @@ def test_format_edge_shows_workers_cpu_per_command_and_uavs_per_core():
     ]
     text = format_edge({"uavs": 4, "compare_workers": [1, 2], "runs": runs})
     assert "UAVs/core" in text and "19.2 UAVs at 20 Hz per core" in text and "W = 2, M = 4" in text
+    assert "busy cores" not in text  # not measured in these rows
+    runs[1].update(edge_cpu_cores=0.21, clients_cpu_cores=0.35)
+    assert "W = 2, M = 4: busy cores, edge 0.21 + clients 0.35 of 2" in format_edge({"runs": runs})
 
 
 def _bench_edge_json(*args):
@@ -137,6 +140,10 @@ def test_bench_edge_compares_worker_counts_side_by_side():
         assert x["edge"]["workers"] == x["workers"] and x["commands_per_s"] > 0
         assert x["edge_cpu_ms_per_command"] > 0 and x["uavs_per_core"] > 0
         assert 0.0 <= x["missed_deadline_share"] <= 1.0
+        # the load each side put on the machine: busy cores, at most the machine's (the clients' is this bench's)
+        assert 0 < x["edge_cpu_cores"] <= x["cpus"] and 0 < x["clients_cpu_cores"] <= x["cpus"]
+        # the CPU per command and the edge's busy cores are one measurement: cores = ms/cmd x commands/s
+        assert x["edge_cpu_cores"] == pytest.approx(x["edge_cpu_ms_per_command"] * x["commands_per_s"] / 1e3, rel=0.05)
 
 
 @pytest.mark.slow
