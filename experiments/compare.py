@@ -37,6 +37,16 @@ COLUMNS = (
 )
 
 
+def _targets_cell(checks: list[dict[str, Any]], missed: list[str]) -> str:
+    """The targets cell: "all met" only where a target applies. A run whose one check is its processes' clean
+    exit (``ok``, as a baseline's is) has no target, "-", unless that exit failed."""
+    if missed:
+        return "missed: " + "; ".join(missed)
+    if any(c["name"] != "ok" for c in checks):
+        return "all met"
+    return "-" if checks else ""
+
+
 def row_from_summary(s: dict[str, Any]) -> dict[str, Any]:
     tr = s.get("tracking", {})
     delays = [d.get("delay_s") for d in s.get("impairments", [])]
@@ -57,7 +67,7 @@ def row_from_summary(s: dict[str, Any]) -> dict[str, Any]:
         "onset_delay_s": delays[0] if delays else None,
         "onset_delays_s": ";".join("never" if d is None else f"{d:.2f}" for d in delays),
         "l_d_p99_ms": s.get("latency", {}).get("l_d_p99_ms"),
-        "targets": ("all met" if not missed else "missed: " + "; ".join(missed)) if checks else "",
+        "targets": _targets_cell(checks, missed),
         "run_dir": s.get("run_dir", ""),
         "checks": checks,
         "loop": s.get("loop") or {},

@@ -157,6 +157,11 @@ def test_compare_tables(tmp_path):
         )
         s["checks"] = [c.as_dict() for c in check_targets(s)]
         rows.append(row_from_summary(s))
+    # resilient under paper-latency has its targets; edge-only has none, only its clean exit: "-", not "all met"
+    assert rows[0]["targets"].startswith("missed: ") and rows[1]["targets"] == "-"  # (this summary is synthetic)
+    met = [{"name": "ok", "passed": True}, {"name": "max error <= 0.5 m", "passed": True}]
+    assert row_from_summary({**s, "checks": met})["targets"] == "all met"
+    assert row_from_summary({**s, "checks": [{"name": "ok", "passed": False}]})["targets"] == "missed: ok"
     md, cs = write_tables(rows, tmp_path)
     text = md.read_text()
     assert "| paper-latency | resilient | 1 | yes | 0.200 |" in text
