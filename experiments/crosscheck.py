@@ -105,7 +105,7 @@ def run_crosscheck(
             profile, policy=policy, mission=mission, duration_s=duration_s, seed=seed, plant=plant, plots=False
         )
         s = run_sync(cfg.replace(out_dir=out_dir / f"real-s{seed}"), progress=progress)
-        real.append({"seed": seed, "ok": s["ok"], **run_metrics(s)})
+        real.append({"seed": seed, "ok": s["ok"], **run_metrics(s), "loop": s.get("loop") or {}})
         if on_run is not None:
             on_run("real", seed, s)
         v = run_virtual(cfg.replace(out_dir=out_dir / f"virtual-s{seed}", solve_time=solve_time))
@@ -161,6 +161,19 @@ def to_markdown(result: dict[str, Any]) -> str:
     for r, v in zip(result["real"], result["virtual"], strict=False):
         cells = [f"{_f(r.get(n), n)} / {_f(v.get(n), n)}" for n in ("rmse_m", *LAG_METRICS)]
         lines.append(f"| {r['seed']} | " + " | ".join(cells) + " |")
+    stalled = [r for r in result["real"] if (r.get("loop") or {}).get("stalls")]
+    if stalled:  # the real run's figures are the host's there (experiments.summary.loop_metrics), not the link's
+        lines += [
+            "",
+            "The real runs' control loop stalled (the agent's process was stopped: a loaded or paused host; their "
+            "figures measure the machine, not the lab's fidelity: rerun them on a quiet one):",
+            "",
+        ]
+        lines += [
+            f"- seed {r['seed']}: {r['loop']['stalls']} gaps over {r['loop']['stall_over_s']:g} s between control "
+            f"ticks, {r['loop']['stalled_s']:g} s in all, the longest {r['loop']['tick_gap_max_s']:g} s"
+            for r in stalled
+        ]
     lag = next((r for r in result["metrics"] if r["metric"] == "lag_growth_ms"), None)
     if lag is not None and lag.get("real_max_abs") is not None:
         verdict = "yes" if lag["real_within"] else "NO"

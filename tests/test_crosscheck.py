@@ -68,6 +68,11 @@ def test_the_report_names_the_mission_in_every_row_and_the_table_row():
     assert "| 2 | 0.051 / 0.049 | +20.0 / +20.0 | +17.0 / +21.0 | -3.0 / +1.0 |" in md
     assert "Lag growth in real time: median -1.1 ms (real median within 10 ms: yes); largest of one run 3.0 ms; " in md
     assert "largest real - virtual of one seed 4.0 ms." in md
+    assert "stalled" not in md  # no loop record said so
+    res["real"][1]["loop"] = {"tick_gap_max_s": 0.66, "stall_over_s": 0.1, "stalls": 3, "stalled_s": 1.2}
+    md = to_markdown(res)
+    assert "control loop stalled" in md and "- seed 2: 3 gaps over 0.1 s between control ticks, 1.2 s in all" in md
+    assert "- seed 1:" not in md
     row = table_row(res)
     assert row.startswith("| nominal | obstacles | edge-only | 2 | 0.051 / 0.050 (-3.9 %) | 0.113 / 0.109 |")
     assert row.endswith("| -1.1 / +0.7 | 4.0 |")
