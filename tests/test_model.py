@@ -108,3 +108,19 @@ def test_what_the_disturbance_does(x, u, d):
     np.testing.assert_allclose(out[3:6], nominal[3:6] + np.array(d[:3]), atol=1e-12)
     gain = np.array([CRAZYFLIE.k_phi / CRAZYFLIE.tau_phi, CRAZYFLIE.k_theta / CRAZYFLIE.tau_theta])
     np.testing.assert_allclose(out[6:8], nominal[6:8] + gain * np.array(d[3:]), atol=1e-12)
+
+
+def test_integrate_through_chains_integrate_bit_for_bit():
+    """The segments are integrated over floats from the first to the last, without numpy between them: the same
+    floats as integrate() segment by segment, with and without a disturbance."""
+    from uavedge.history import integrate_through
+
+    rng = np.random.default_rng(3)
+    for _ in range(50):
+        x = rng.normal(size=8) * 0.3
+        segments = [(float(rng.uniform(0.001, 0.12)), rng.normal(size=3) * 0.2 + [9.81, 0, 0]) for _ in range(6)]
+        for d in (None, rng.normal(size=5) * 0.1):
+            chained = np.array(x, dtype=float)
+            for duration, u in segments:
+                chained = integrate(chained, u, duration, 0.05, d=d)
+            assert integrate_through(x, segments, 0.05, d=d).tobytes() == chained.tobytes()

@@ -12,7 +12,7 @@ import bisect
 import numpy as np
 
 from uavedge.arrays import ArrayLike, Vec
-from uavedge.model import integrate
+from uavedge.model import as_floats, integrate_floats
 from uavedge.params import CRAZYFLIE, VehicleParams
 
 
@@ -70,7 +70,8 @@ def integrate_through(x: ArrayLike, segments: list[tuple[float, Vec]], max_step:
                       p: VehicleParams = CRAZYFLIE, d: ArrayLike | None = None) -> Vec:  # fmt: skip
     """Eq. 1 integrated from ``x`` through ``segments`` ([(duration, u)], each input held for its duration), with
     the disturbance ``d`` (None: 0) held throughout."""
-    xs: Vec = np.array(x, dtype=float)
-    for duration, u in segments:
-        xs = integrate(xs, u, duration, max_step, p, d)
-    return xs
+    xs = as_floats(x)
+    dd = None if d is None else as_floats(d)
+    for duration, u in segments:  # over floats from the first segment to the last (model.integrate_floats)
+        xs = integrate_floats(xs, as_floats(u), duration, max_step, p, dd)
+    return np.array(xs, dtype=float)

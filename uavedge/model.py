@@ -132,13 +132,26 @@ def integrate(
     ``max_step``."""
     xs = as_floats(x)
     if duration > 0:
+        xs = integrate_floats(xs, as_floats(u), duration, max_step, p, None if d is None else as_floats(d))
+    return np.array(xs, dtype=float)
+
+
+def integrate_floats(
+    xs: tuple[float, ...],
+    uu: tuple[float, ...],
+    duration: float,
+    max_step: float,
+    p: VehicleParams = CRAZYFLIE,
+    dd: tuple[float, ...] | None = None,
+) -> tuple[float, ...]:
+    """:func:`integrate` over floats (:func:`as_floats`), for a caller that chains several held inputs (a
+    history's segments) without a round trip through numpy between them: the same steps, the same floats."""
+    if duration > 0:
         n = max(1, math.ceil(duration / max_step))
         h = duration / n
-        uu = as_floats(u)
-        dd = None if d is None else as_floats(d)
         for _ in range(n):
             xs = rk4_floats(xs, uu, h, p, dd)
-    return np.array(xs, dtype=float)
+    return xs
 
 
 def saturate(u: ArrayLike, p: VehicleParams = CRAZYFLIE) -> Vec:
