@@ -356,3 +356,20 @@ def test_bridge_refuses_bad_options_by_name():
         with pytest.raises(PolicyError) as e:
             PolicySpec("bridge", {opt: 0})
         assert e.value.option == opt
+
+
+def test_position_at_is_np_interp_of_the_prediction_bit_for_bit():
+    """position_at interpolates from the two points around t alone; it must give np.interp's floats over the whole
+    prediction, axis by axis: inside, at each predicted time, before the capture and after the horizon."""
+    rng = np.random.default_rng(5)
+    for _ in range(300):
+        inputs = rng.normal(size=(int(rng.integers(1, 45)), 3)) * 0.2 + [9.81, 0, 0]
+        t0 = float(rng.uniform(0, 50))
+        tc = t0 - float(rng.choice([0.0, rng.uniform(0, 0.5)]))  # a capture at the plan's start, or before it
+        plan = Plan(t0, 0.05, inputs, 1, x_start=rng.normal(size=8) * 0.5, t_capture=tc, p_capture=rng.normal(size=3))
+        end = t0 + 0.05 * len(inputs)
+        for t in [*rng.uniform(tc - 0.2, end + 0.3, size=10), tc, t0, t0 + 0.05, end]:
+            got = plan.position_at(float(t))
+            pos = np.array(plan._positions)
+            want = np.array([np.interp(t, plan._times, pos[:, i]) for i in range(3)])
+            assert got.tobytes() == want.tobytes(), (t, got, want)

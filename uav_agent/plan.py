@@ -19,6 +19,7 @@ Together they judge a gap by its effect on the flight, not by counting command p
 
 from __future__ import annotations
 
+import bisect
 from collections import deque
 
 import numpy as np
@@ -88,10 +89,21 @@ class Plan:
             self._positions.append(self._x[:3].copy())
 
     def position_at(self, t: float) -> Vec:
-        """The predicted position at mission time ``t`` (held at the ends)."""
+        """The predicted position at mission time ``t`` (held at the ends): ``np.interp`` of each axis over the
+        predicted times, computed as it computes it (the interval by the rightmost time at or before ``t``, a time
+        met exactly gives its own point, else slope * (t - t_j) + p_j), from the two points around ``t`` alone:
+        the same floats, without building an array of the whole prediction at every control tick."""
         self._predict_to(t)
-        pos = np.array(self._positions)
-        out: Vec = np.array([np.interp(t, self._times, pos[:, i]) for i in range(3)])
+        ts, ps = self._times, self._positions
+        if not t < ts[-1]:  # at or after the last point (or NaN, which np.interp passes through)
+            return np.full(3, t) if t != t else ps[-1].copy()
+        if t < ts[0]:
+            return ps[0].copy()
+        j = bisect.bisect_right(ts, t) - 1
+        if ts[j] == t:
+            return ps[j].copy()
+        slope = (ps[j + 1] - ps[j]) / (ts[j + 1] - ts[j])
+        out: Vec = slope * (t - ts[j]) + ps[j]
         return out
 
     def deviation(self, t: float, position: ArrayLike) -> float:
