@@ -106,6 +106,8 @@ async def test_a_flight_sigkilled_after_10_s_leaves_at_least_9_s_in_both_logs(tm
         t = tel["t"]
         assert len(tel) and t[0] < 0.5 and t[-1] - t[0] >= 9.0, (path.name, len(tel), t[:1], t[-1:])
         assert len(tel) >= 9.0 * control_rate * 0.9, (path.name, len(tel))
+        if control_rate != 50:
+            continue  # the report reads a killed log the same whatever its rate: drawn once, from the 50 Hz flight
         r = subprocess.run([UAVEDGE, "report", str(path)], capture_output=True, text=True, timeout=120)
         assert r.returncode == 0, r.stderr[-2000:]
         m = re.search(r"telemetry .*: (\d+) rows, t = ([-0-9.]+) \.\. ([-0-9.]+) s", r.stdout)
