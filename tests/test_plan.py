@@ -334,6 +334,29 @@ def test_bridges_stale_bound_follows_a_round_trip_that_steps_up_and_stays():
     assert 8.0 < f_on < 8.8 and f_back > 16.0
 
 
+def test_bridge_fills_a_congestions_onset_with_the_pid_not_with_an_old_plan():
+    """At a congestion's onset the time-sync round trips slow down (the uplink queue delays the requests too):
+    once one has come back queue_rtt (0.1 s) slower than the link's best, bridge lets the hot-standby PID fill
+    the gap, not the last fresh plan, which answers an ever older state while the congestion outlasts it. The
+    trip itself is unchanged. An outage loses round trips rather than slowing them: bridged as before, to the bit."""
+    from uav_agent.switch import PolicySpec
+    from uavedge.telemetry import Source
+
+    off = PolicySpec("bridge", {"queue_rtt": 0.0})
+
+    def onset(r):
+        (t_on,) = r.switch_times("onboard")
+        return [row["u_source"] for row in r.rows if 6.0 <= row["t"] <= t_on]
+
+    queued, blind = (_sim_on(p, L.congestion(6.0, 16.0), "circle", 18.0) for p in ("bridge", off))
+    assert Source.PID_FILL in onset(queued) and Source.PID_FILL not in onset(blind)
+    assert Source.PLAN in onset(queued)  # the onset's first ticks, before a slow round trip came back
+    assert queued.switch_times("onboard") == blind.switch_times("onboard")
+    out, out_blind = (_sim_on(p, L.blackout(10.0, 13.0), "circle", 18.0) for p in ("bridge", off))
+    assert out.stats["ticks_pid_fill"] == out_blind.stats["ticks_pid_fill"]
+    assert out.column("error_m").tobytes() == out_blind.column("error_m").tobytes()
+
+
 def test_one_or_two_stale_commands_do_not_take_bridge_onboard():
     from uav_agent.switch import KpiView, make_policy
 
@@ -352,9 +375,9 @@ def test_one_or_two_stale_commands_do_not_take_bridge_onboard():
 def test_bridge_refuses_bad_options_by_name():
     from uav_agent.switch import PolicyError, PolicySpec
 
-    for opt in ("timeout", "bridge_deviation", "congested_after"):
+    for opt, bad in (("timeout", 0), ("bridge_deviation", 0), ("congested_after", 0), ("queue_rtt", -0.1)):
         with pytest.raises(PolicyError) as e:
-            PolicySpec("bridge", {opt: 0})
+            PolicySpec("bridge", {opt: bad})
         assert e.value.option == opt
 
 

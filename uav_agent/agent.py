@@ -47,7 +47,7 @@ from uav_agent.pid import PositionPid
 from uav_agent.plan import PlanTracker
 from uav_agent.safety import KeepOutFilter
 from uav_agent.sinr import SinrMonitor
-from uav_agent.switch import EDGE, ONBOARD, KpiView
+from uav_agent.switch import EDGE, ONBOARD, QUEUE_MEMORY_S, KpiView
 from uav_agent.vehicles.interface import VehicleIO
 from uav_agent.vehicles.sim import Odometry, SimVehicle, Vehicle
 from uavedge import modem_feed, wire
@@ -265,6 +265,10 @@ class AgentCore:
                     peer.offset = peer.sync.offset(now)
                     if now - b["t1"] <= peer.kpi.bound(now):
                         peer.last_link_ok = now  # a fast round trip: link and edge alive
+                    queue = getattr(self.policy, "queue_rtt", 0.0)
+                    best = peer.sync.best(now)
+                    if queue and best is not None and sample.rtt > best.rtt + queue:
+                        peer.last_queued = now  # a queue is growing on the path (BridgeSwitch.queue_rtt)
         elif msg.type == wire.WELCOME:
             if msg.body["echo"] != self.sealer.epoch:
                 self.stats.inc("commands_wrong_echo")
@@ -551,7 +555,11 @@ class AgentCore:
         would be off on this part of the mission (the stake), if that is more: where the PID is worse, a plan a
         little off is still the better controller. ``c`` was fresh when it arrived (with an onboard controller
         only fresh commands are adopted: :meth:`_on_command`), and a run of stale commands, a congested uplink,
-        takes the switch onboard (:class:`uav_agent.switch.BridgeSwitch`)."""
+        takes the switch onboard (:class:`uav_agent.switch.BridgeSwitch`). Never while a queue grows on the path
+        of ``c``'s edge (a time-sync round trip ``queue_rtt`` slower than that link's best within the last
+        QUEUE_MEMORY_S): the plan then answers an ever older state, and a congestion outlasts it."""
+        if getattr(self.policy, "queue_rtt", 0.0) and self.peers[c.edge].since_queued(view.now) <= QUEUE_MEMORY_S:
+            return False
         bound = max(getattr(self.policy, "bridge_deviation", math.inf), view.stake)  # the tick's view: no second
         return view.plan_deviation is None or view.plan_deviation <= bound  # prediction or forecast lookup
 

@@ -40,6 +40,7 @@ class EdgePeer:
     epoch: int | None = None  # the edge incarnation of the open session
     session_open: bool = False
     last_link_ok: float | None = None  # a fast time-sync round trip: link and edge alive
+    last_queued: float | None = None  # a time-sync round trip far slower than the link's best: a queue on the path
     last_rx: float | None = None  # the newest authenticated datagram from this edge
     next_hello: float = 0.0
     next_sync: float = 0.0
@@ -70,6 +71,9 @@ class EdgePeer:
 
     def since_link_ok(self, now: float) -> float:
         return math.inf if self.last_link_ok is None else now - self.last_link_ok
+
+    def since_queued(self, now: float) -> float:
+        return math.inf if self.last_queued is None else now - self.last_queued
 
     def summary(self) -> dict[str, object]:
         return {"edge": self.name or str(self.index), "epoch": self.epoch, **dict(self.counters)}
