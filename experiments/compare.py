@@ -14,7 +14,7 @@ from collections.abc import Callable, Iterable
 from pathlib import Path
 from typing import Any
 
-from experiments.summary import LOOP_STALL_S
+from experiments.summary import stalls_text
 from uavedge import atomic
 
 COLUMNS = (
@@ -150,9 +150,7 @@ def to_markdown(rows: list[dict[str, Any]]) -> str:
     if missed:
         lines += ["", "Targets missed:", "", *missed]
     stalled = [
-        f"- {r['profile']} / {r['policy']} / seed {r['seed']}: {r['loop']['stalls']} gaps over "
-        f"{r['loop'].get('stall_over_s', LOOP_STALL_S):g} s between control ticks, the longest "
-        f"{r['loop']['tick_gap_max_s']:g} s"
+        f"- {r['profile']} / {r['policy']} / seed {r['seed']}: {stalls_text(r['loop'])}"
         for r in rows
         if (r.get("loop") or {}).get("stalls")
     ]

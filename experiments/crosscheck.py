@@ -21,6 +21,7 @@ from typing import Any
 import numpy as np
 
 from experiments.solve_time import DEFAULT_SOLVE_S
+from experiments.summary import stalls_text
 from experiments.sweep import LABELS, METRICS, metrics_of
 from uavedge import atomic
 
@@ -169,11 +170,7 @@ def to_markdown(result: dict[str, Any]) -> str:
             "figures measure the machine, not the lab's fidelity: rerun them on a quiet one):",
             "",
         ]
-        lines += [
-            f"- seed {r['seed']}: {r['loop']['stalls']} gaps over {r['loop']['stall_over_s']:g} s between control "
-            f"ticks, {r['loop']['stalled_s']:g} s in all, the longest {r['loop']['tick_gap_max_s']:g} s"
-            for r in stalled
-        ]
+        lines += [f"- seed {r['seed']}: {stalls_text(r['loop'])}" for r in stalled]
     lag = next((r for r in result["metrics"] if r["metric"] == "lag_growth_ms"), None)
     if lag is not None and lag.get("real_max_abs") is not None:
         verdict = "yes" if lag["real_within"] else "NO"

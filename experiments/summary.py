@@ -338,6 +338,15 @@ def keepout_metrics(tel: Telemetry, m: missions.Mission) -> dict[str, Any]:
 LOOP_STALL_S = 0.1  # a gap between two control ticks this long (5 periods at 50 Hz): the agent's process was stopped
 
 
+def stalls_text(loop: dict[str, Any]) -> str:
+    """How a run's control loop stalled (its :func:`loop_metrics` record), as the tables that name such runs say
+    it (``compare.md``, ``crosscheck.md``); a record from before ``stall_over_s`` was kept judged the fixed bound."""
+    return (
+        f"{loop['stalls']} gaps over {loop.get('stall_over_s', LOOP_STALL_S):g} s between control ticks, "
+        f"{loop.get('stalled_s', 0.0):g} s in all, the longest {loop['tick_gap_max_s']:g} s"
+    )
+
+
 def loop_metrics(t: np.ndarray) -> dict[str, Any]:
     """The control loop's own regularity: its longest gap between two ticks and the gaps over ``stall_over_s``:
     :data:`LOOP_STALL_S`, or two of the run's own tick periods (the median gap) where it flies slower than 20 Hz
