@@ -162,6 +162,9 @@ class AgentCore:
         self.sealer = wire.Sealer(key, cfg.uav_id, epoch if epoch is not None else wire.epoch_at(now))
         self.stats = Stats("uav", COUNTERS)
         self.policy = cfg.policy.build()
+        # s: a time-sync round trip this much slower than its link's best says a queue grows (BridgeSwitch); 0: the
+        # policy never judges queues, and no round trip is looked at for it
+        self.queue_rtt: float = getattr(self.policy, "queue_rtt", 0.0)
         self.peers = [
             EdgePeer(
                 i,
@@ -265,9 +268,8 @@ class AgentCore:
                     peer.offset = peer.sync.offset(now)
                     if now - b["t1"] <= peer.kpi.bound(now):
                         peer.last_link_ok = now  # a fast round trip: link and edge alive
-                    queue = getattr(self.policy, "queue_rtt", 0.0)
-                    best = peer.sync.best(now)
-                    if queue and best is not None and sample.rtt > best.rtt + queue:
+                    best = peer.sync.best(now) if self.queue_rtt else None
+                    if best is not None and sample.rtt > best.rtt + self.queue_rtt:
                         peer.last_queued = now  # a queue is growing on the path (BridgeSwitch.queue_rtt)
         elif msg.type == wire.WELCOME:
             if msg.body["echo"] != self.sealer.epoch:
@@ -558,7 +560,7 @@ class AgentCore:
         takes the switch onboard (:class:`uav_agent.switch.BridgeSwitch`). Never while a queue grows on the path
         of ``c``'s edge (a time-sync round trip ``queue_rtt`` slower than that link's best within the last
         QUEUE_MEMORY_S): the plan then answers an ever older state, and a congestion outlasts it."""
-        if getattr(self.policy, "queue_rtt", 0.0) and self.peers[c.edge].since_queued(view.now) <= QUEUE_MEMORY_S:
+        if self.queue_rtt and self.peers[c.edge].since_queued(view.now) <= QUEUE_MEMORY_S:
             return False
         bound = max(getattr(self.policy, "bridge_deviation", math.inf), view.stake)  # the tick's view: no second
         return view.plan_deviation is None or view.plan_deviation <= bound  # prediction or forecast lookup

@@ -193,6 +193,7 @@ __all__ = [
     "dynamics",
     "hover_state",
     "integrate",
+    "integrate_floats",
     "rk4_floats",
     "rk4_step",
     "saturate",
