@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import asyncio
 import copy
-import functools
 import json
 import os
 import re
@@ -313,16 +312,22 @@ def _subcommand_and_flags(tokens: list[str]) -> tuple[list[str], list[str]]:
     return sub, flags
 
 
-@functools.cache
-def _help(sub: tuple[str, ...]) -> tuple[int, str]:
-    res = subprocess.run(
-        [sys.executable, "-m", "experiments.cli", *sub, "--help"],
-        capture_output=True,
-        text=True,
-        timeout=120,
-        env={**os.environ, "COLUMNS": "300", "NO_COLOR": "1", "TERM": "dumb"},
-    )
-    return res.returncode, res.stdout + res.stderr
+def _options(sub: tuple[str, ...]) -> set[str] | None:
+    """The options (long and short, with their --no- halves) of ``uavedge SUB...``, read from the CLI's own
+    command tree (the click group typer builds, with typer's own click; no help is rendered, no process started),
+    or None if there is no such command."""
+    import typer.main
+
+    from experiments.cli import app
+
+    cmd = typer.main.get_command(app)
+    for name in sub:
+        group = cmd if isinstance(cmd, typer.core.TyperGroup) else None
+        found = group.get_command(typer.Context(group), name) if group is not None else None
+        if found is None:
+            return None
+        cmd = found
+    return {o for p in cmd.params for o in (*p.opts, *p.secondary_opts)}
 
 
 def test_the_wrappers_run_the_expected_commands():
@@ -340,12 +345,10 @@ def test_the_wrappers_run_the_expected_commands():
 @pytest.mark.parametrize("tokens", _compose_invocations(), ids=lambda t: " ".join(t[:3]))
 def test_every_command_exists_with_its_flags(tokens):
     sub, flags = _subcommand_and_flags(tokens)
-    rc, text = _help(tuple(sub))
-    if rc != 0 and re.search(r"No such command", text):
-        pytest.fail(f"`uavedge {' '.join(sub)}` does not exist in the CLI (yet?): {text.strip()[-300:]}")
-    assert rc == 0, text
+    opts = _options(tuple(sub))
+    assert opts is not None, f"`uavedge {' '.join(sub)}` does not exist in the CLI"
     for flag in flags:
-        assert re.search(re.escape(flag) + r"\b", text), f"`uavedge {' '.join(sub)}` has no {flag} option"
+        assert flag in opts, f"`uavedge {' '.join(sub)}` has no {flag} option"
 
 
 # ------------------------------------------------------------------------------------------------

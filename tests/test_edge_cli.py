@@ -10,7 +10,9 @@ import time
 from pathlib import Path
 
 import pytest
+from typer.testing import CliRunner
 
+from experiments.cli import app
 from uavedge.keys import load_key, write_key
 from uavedge.missions import by_name
 from uavedge.wire import EDGE_TO_UAV, Opener, Sealer
@@ -103,16 +105,18 @@ def test_serve_refuses_to_start_without_a_key():
         (["--rate", "0"], "--rate"),
     ],
 )
-def test_bad_flags_are_named(tmp_path, args, flag):
+def test_bad_flags_are_named(tmp_path, monkeypatch, args, flag):
+    """In-process (typer's CliRunner): refused by the flags, before anything serves (serving fails the test);
+    the real entry point refuses likewise (test_serve_refuses_to_start_without_a_key, test_edge_workers.py)."""
+    import edge_service.cli
+
+    def must_not_serve(*_args, **_kwargs):
+        raise AssertionError("a refused flag reached serving")
+
+    monkeypatch.setattr(edge_service.cli, "_serve", must_not_serve)
     key_file = write_key(tmp_path / "k.key")
-    r = subprocess.run(
-        [UAVEDGE, "edge", "serve", "--key-file", str(key_file), *args],
-        capture_output=True,
-        text=True,
-        env=_env(),
-        timeout=TIMEOUT,
-    )
-    assert r.returncode != 0 and flag in r.stderr
+    r = CliRunner().invoke(app, ["edge", "serve", "--key-file", str(key_file), *args])
+    assert r.exit_code == 2 and flag in r.stderr, r.stderr
 
 
 def test_cli_module_does_not_import_casadi():

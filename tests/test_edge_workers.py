@@ -14,10 +14,12 @@ import time
 from pathlib import Path
 
 import pytest
+from typer.testing import CliRunner
 from waiting import until
 
 from edge_service.server import EdgeConfig
 from edge_service.supervisor import Liveness, Supervisor, aggregate, available_cpus, bind_group
+from experiments.cli import app
 from uavedge.keys import load_key, load_keyring, write_fleet_secret, write_key, write_uav_key
 from uavedge.missions import by_name
 from uavedge.params import P_HOME
@@ -339,9 +341,20 @@ def _serve(*args, tmp_path):
         (["--worker-timeout", "nan"], "--worker-timeout"),
     ],
 )
-def test_new_flags_are_checked_by_name(tmp_path, args, flag):
-    r = _serve(*args, tmp_path=tmp_path)
-    assert r.returncode == 2 and flag in r.stderr, r.stderr
+def test_new_flags_are_checked_by_name(tmp_path, monkeypatch, args, flag):
+    """In-process (typer's CliRunner, 0.03 s against 1 s of CPU for a process each): the refusal comes from the
+    flags, before anything serves (serving is made to fail the test). The real entry point's refusals are the
+    subprocess tests below and in test_edge_cli.py."""
+    import edge_service.cli
+
+    monkeypatch.setattr(edge_service.cli, "_serve", _must_not_serve)
+    key_file = write_key(tmp_path / "k.key", overwrite=True)
+    r = CliRunner().invoke(app, ["edge", "serve", "--key-file", str(key_file), *args])
+    assert r.exit_code == 2 and flag in r.stderr, r.stderr
+
+
+def _must_not_serve(*_args, **_kwargs):
+    raise AssertionError("a refused flag reached serving")
 
 
 def test_a_bad_allow_list_and_a_taken_port_are_refused_by_name(tmp_path):
