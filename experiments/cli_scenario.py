@@ -521,15 +521,21 @@ def sweep_command(
     gust: float | None = _GUST,
     agent_arg: list[str] = _AGENT_ARG,
     edge_arg: list[str] = _EDGE_ARG,
+    resume: bool = typer.Option(
+        False,
+        "--resume",
+        help="Go on with the sweep in --out: the runs its runs.jsonl already holds are not flown again (a log "
+        "written by other code is refused; failed runs are flown again). More --seeds extends a sweep.",
+    ),
 ) -> None:
     """Every profile x policy x mission for N seeds in virtual time, in parallel: the mean and 95 % bootstrap
     confidence interval of each metric per combination, and the share of runs that met the targets.
 
-    Writes sweep.json, sweep.csv, sweep.md and plots/ (a metric's distribution per combination). Exits 1 if a run
+    Writes sweep.json, sweep.csv, sweep.md and plots/ (a metric's distribution per combination), and each run
+    to runs.jsonl as it ends (a stopped sweep loses only the runs in flight: --resume goes on). Exits 1 if a run
     failed (each failed run is listed with its seed).
     """
-    from experiments.progress import Display
-    from experiments.sweep import run_sweep, specs_for, to_markdown, write_outputs
+    from experiments.sweep import specs_for, to_markdown, write_outputs
 
     for p in profile:
         _profile_or_exit(p, "--profile")
@@ -559,27 +565,10 @@ def sweep_command(
         specs = specs_for(list(profile), policies, list(mission), seeds, **kw)
     except ConfigError as exc:
         flags.fail("--policy-file", str(exc))
-    n_jobs = jobs or os.cpu_count() or 1
-    display = Display(not quiet)
-    t0 = time.monotonic()
-    failed: list[str] = []
-
-    def on_run(r: dict[str, Any], done: int, total: int) -> None:
-        if r["error"]:
-            failed.append(f"{r['profile']} / {r['policy']} / {r['mission']} seed {r['seed']}: {r['error']}")
-        elapsed = time.monotonic() - t0
-        rate = done / elapsed if elapsed > 0 else 0.0
-        eta = (total - done) / rate if rate > 0 else float("nan")
-        bar = "#" * int(20 * done / total) + "." * (20 - int(20 * done / total))
-        display.show(
-            f"[{bar}] {done}/{total} runs, {rate:.2f} runs/s, ETA {eta:.0f} s, {len(failed)} failed",
-            time.monotonic() if done < total else float("inf"),
-        )
-
-    display.note(f"sweep: {len(specs)} virtual runs on {scheduler or f'{n_jobs} local processes'}")
-    result = run_sweep(specs, jobs=n_jobs, scheduler=scheduler, on_run=on_run)
-    display.done()
+    if resume and out is None:
+        flags.fail("--resume", "needs --out, the folder of the sweep to go on with")
     out_dir = out or Path("runs") / f"{time.strftime('%Y%m%d-%H%M%S')}-sweep"
+    result, failed = _fly_sweep(specs, out_dir, resume, jobs or os.cpu_count() or 1, scheduler, quiet)
     paths = write_outputs(result, out_dir, plots=not no_plots)
     if as_json:
         typer.echo(
@@ -599,6 +588,51 @@ def sweep_command(
     for f in failed:
         typer.echo(f"failed: {f}", err=True)
     raise typer.Exit(1 if failed else 0)
+
+
+def _fly_sweep(
+    specs: list[Any], out_dir: Path, resume: bool, n_jobs: int, scheduler: str | None, quiet: bool
+) -> tuple[dict[str, Any], list[str]]:
+    """Fly a sweep's runs with a progress bar, each run logged to ``out_dir``/runs.jsonl as it ends (resumed from
+    it with ``resume``); the result and the failed runs. Ctrl-C or SIGTERM stops it, keeping the runs flown."""
+    from experiments.progress import Display
+    from experiments.runlog import RunLog, RunLogError
+    from experiments.sweep import run_sweep
+
+    try:
+        log = RunLog.open(out_dir, resume)
+    except RunLogError as exc:
+        flags.fail("--resume", str(exc))
+    display = Display(not quiet)
+    t0 = time.monotonic()
+    failed: list[str] = []
+
+    def on_run(r: dict[str, Any], done: int, total: int) -> None:
+        if r["error"]:
+            failed.append(f"{r['profile']} / {r['policy']} / {r['mission']} seed {r['seed']}: {r['error']}")
+        elapsed = time.monotonic() - t0
+        rate = done / elapsed if elapsed > 0 else 0.0
+        eta = (total - done) / rate if rate > 0 else float("nan")
+        bar = "#" * int(20 * done / total) + "." * (20 - int(20 * done / total))
+        display.show(
+            f"[{bar}] {done}/{total} runs, {rate:.2f} runs/s, ETA {eta:.0f} s, {len(failed)} failed",
+            time.monotonic() if done < total else float("inf"),
+        )
+
+    held = f" ({len(log.done)} already in {log.path})" if resume else ""
+    display.note(f"sweep: {len(specs)} virtual runs{held} on {scheduler or f'{n_jobs} local processes'}")
+    previous = signal.signal(signal.SIGTERM, _interrupt)  # SIGTERM stops the sweep as Ctrl-C does
+    try:
+        result = run_sweep(specs, jobs=n_jobs, scheduler=scheduler, on_run=on_run, log=log)
+    except KeyboardInterrupt:
+        display.done()
+        typer.echo(f"stopped: {len(log.done)} runs kept in {log.path} (the same command with --resume goes on)")
+        raise typer.Exit(130) from None
+    finally:
+        log.close()
+        signal.signal(signal.SIGTERM, previous)
+    display.done()
+    return result, failed
 
 
 @app.command("crosscheck")

@@ -7,7 +7,9 @@ resamples, a fixed seed, so a sweep's tables are reproducible) and the median; a
 every target of :mod:`experiments.catalog`. A failed run is kept with its seed and its error, never dropped.
 
 Outputs: ``sweep.json`` (``{"runs": [...], "groups": [...], "runs_per_s": F}``), ``sweep.csv`` (one row per
-run), ``sweep.md`` (one row per group) and ``plots/`` (the distribution of each metric per group).
+run), ``sweep.md`` (one row per group) and ``plots/`` (the distribution of each metric per group); and, as each
+run ends, ``runs.jsonl`` (:mod:`experiments.runlog`): a stopped sweep is resumed, or extended to more seeds,
+flying only the runs it lacks.
 """
 
 from __future__ import annotations
@@ -26,6 +28,7 @@ import numpy as np
 
 from experiments import regret
 from experiments.config import RunConfig, run_config
+from experiments.runlog import RunLog, run_key
 from experiments.summary import FLAP_WINDOW_S, flaps
 from uavedge import atomic
 
@@ -101,7 +104,7 @@ def run_one(cfg: RunConfig) -> dict[str, Any]:
     targets = [c["name"] for c in s.get("checks", []) if c["name"] != "ok"]  # what the catalogue asks of this run
     out.update(ok=bool(s.get("ok")), passed=not missed, checks_missed=missed, wall_s=round(time.perf_counter() - t0, 3))
     out["targets"] = len(targets)
-    out["switch_times"] = [(sw["t"], str(sw["to"]), str(sw["reason"])) for sw in s.get("switches", [])]
+    out["switch_times"] = [[sw["t"], str(sw["to"]), str(sw["reason"])] for sw in s.get("switches", [])]  # as JSON
     return out
 
 
@@ -194,18 +197,24 @@ def specs_for(profiles: list[str], policies: list[str], missions: list[str], see
     return out
 
 
-def _local(specs: list[RunConfig], jobs: int) -> Iterator[dict[str, Any]]:
+def _local(specs: list[RunConfig], jobs: int) -> Iterator[tuple[int, dict[str, Any]]]:
+    """(index in ``specs``, result) of each run as it ends."""
     if jobs <= 1:
-        for spec in specs:
-            yield run_one(spec)
+        for i, spec in enumerate(specs):
+            yield i, run_one(spec)
         return
-    with ProcessPoolExecutor(max_workers=jobs) as pool:
-        futures = [pool.submit(run_one, s) for s in specs]
+    pool = ProcessPoolExecutor(max_workers=jobs)
+    try:
+        futures = {pool.submit(run_one, s): i for i, s in enumerate(specs)}
         for f in as_completed(futures):
-            yield f.result()
+            yield futures[f], f.result()
+    except BaseException:  # stopped (Ctrl-C, SIGTERM): the queued runs are dropped, not flown before stopping
+        pool.shutdown(wait=False, cancel_futures=True)
+        raise
+    pool.shutdown()
 
 
-def _dask(specs: list[RunConfig], scheduler: str) -> Iterator[dict[str, Any]]:
+def _dask(specs: list[RunConfig], scheduler: str) -> Iterator[tuple[int, dict[str, Any]]]:
     try:
         from distributed import Client
         from distributed import as_completed as dask_completed
@@ -213,8 +222,9 @@ def _dask(specs: list[RunConfig], scheduler: str) -> Iterator[dict[str, Any]]:
         raise RuntimeError("--scheduler needs Dask: pip install 'uavedge[dask]'") from None
     with Client(scheduler) as client:
         futures = client.map(run_one, specs, pure=False)
+        index = {f.key: i for i, f in enumerate(futures)}
         for f in dask_completed(futures):
-            yield f.result()
+            yield index[f.key], f.result()
 
 
 def run_sweep(
@@ -223,26 +233,36 @@ def run_sweep(
     jobs: int = 1,
     scheduler: str | None = None,
     on_run: Callable[[dict[str, Any], int, int], None] | None = None,
+    log: RunLog | None = None,
 ) -> dict[str, Any]:
     """Run every spec (a process pool of ``jobs``, or the Dask cluster at ``scheduler``); returns
-    ``{"runs", "groups", "runs_per_s", "wall_s", "jobs"}``. ``on_run(result, done, total)`` after each run."""
+    ``{"runs", "groups", "runs_per_s", "wall_s", "jobs", "resumed"}``. ``on_run(result, done, total)`` after each
+    run flown. With ``log`` (:class:`experiments.runlog.RunLog`) each finished run is appended to it as it ends,
+    and the runs it already holds are taken from it, not flown again (``resumed`` of them)."""
     t0 = time.perf_counter()
-    runs: list[dict[str, Any]] = []
-    source = _dask(specs, scheduler) if scheduler else _local(specs, jobs)
-    for r in source:
+    keys = [run_key(s) for s in specs] if log is not None else []
+    held = log.done if log is not None else {}
+    runs: list[dict[str, Any]] = [held[k] for k in keys if k in held]
+    todo = [i for i in range(len(specs)) if not keys or keys[i] not in held]
+    resumed = len(runs)
+    source = _dask([specs[i] for i in todo], scheduler) if scheduler else _local([specs[i] for i in todo], jobs)
+    for j, r in source:
+        if log is not None:
+            log.add(keys[todo[j]], r)
         runs.append(r)
         if on_run is not None:
-            on_run(r, len(runs), len(specs))
+            on_run(r, len(runs) - resumed, len(todo))
     wall = time.perf_counter() - t0
     runs.sort(key=lambda r: (r["profile"], r["policy"], r["mission"], r["seed"]))
     return {
         "runs": runs,
         "groups": group_runs(runs),
-        "runs_per_s": round(len(runs) / wall, 3) if wall > 0 else None,
+        "runs_per_s": round((len(runs) - resumed) / wall, 3) if wall > 0 else None,
         "wall_s": round(wall, 2),
         "jobs": jobs if not scheduler else None,
         "scheduler": scheduler,
         "cpus": os.cpu_count(),
+        "resumed": resumed,
     }
 
 
@@ -302,11 +322,16 @@ def to_markdown(result: dict[str, Any]) -> str:
         "",
         f"Mean [95 % bootstrap CI] over the seeds; onset -> switch: the first impairment's onset to the switch "
         f"onboard (runs that never switched are not in its mean); flaps: a return to the edge undone within "
-        f"{FLAP_WINDOW_S:g} s. {len(result['runs'])} runs, {result['runs_per_s']} runs/s.",
+        f"{FLAP_WINDOW_S:g} s. {len(result['runs'])} runs{_resumed(result)}, {result['runs_per_s']} runs/s.",
     ]
     if failed:
         notes += ["", "Failed runs:", "", *failed]
     return "\n".join(lines + notes) + "\n"
+
+
+def _resumed(result: dict[str, Any]) -> str:
+    n = result.get("resumed") or 0
+    return f" ({n} of them from an earlier run of this sweep: its runs.jsonl)" if n else ""
 
 
 def to_csv(result: dict[str, Any]) -> str:
