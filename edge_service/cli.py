@@ -6,6 +6,7 @@ Importing this module must not import CasADi (the UAV image has none): the comma
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import os
 import sys
@@ -231,12 +232,17 @@ def edge_config(p: dict[str, Any], given: Collection[str] = ()) -> EdgeConfig:
         flags.fail(FLAGS.get(exc.field, "--" + exc.field.replace("_", "-")), exc.message)
 
 
+@functools.cache
+def serve_command_object() -> Any:
+    """``serve``'s click command, built once (typer builds the whole group's tree on each call: ~9 ms)."""
+    command = typer.main.get_command(app)
+    return getattr(command, "commands", {}).get("serve", command)  # a one-command app is that command
+
+
 def config_from_argv(argv: Sequence[str]) -> tuple[EdgeConfig, set[str]]:
     """``edge serve`` ARGV as the edge's config, exactly as ``edge serve`` builds it (a scenario's edge flags), and
     the flags given; a typer.TyperException (a usage error naming the flag) if they cannot be used."""
-    command = typer.main.get_command(app)
-    command = getattr(command, "commands", {}).get("serve", command)  # a one-command app is that command
-    with command.make_context("serve", list(argv)) as ctx:
+    with serve_command_object().make_context("serve", list(argv)) as ctx:
         given = given_flags(ctx)
         return edge_config(ctx.params, given), given
 

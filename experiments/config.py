@@ -14,6 +14,7 @@ runner takes it from there:
 from __future__ import annotations
 
 import dataclasses
+import functools
 import sys
 import time
 from dataclasses import dataclass, field
@@ -187,16 +188,23 @@ def _refuse(args: tuple[str, ...], command: str, refused: dict[str, str], flag: 
     """A usage error naming ``flag`` if ``args`` (flags of ``uav fly`` or ``edge serve``) hold one of ``refused``."""
     import typer
 
-    from edge_service.cli import app as edge_app
-    from uav_agent.cli import app as uav_app
-
-    cmd = typer.main.get_command(uav_app if command == "fly" else edge_app)
-    cmd = getattr(cmd, "commands", {}).get(command, cmd)
-    names = {opt: p.name for p in cmd.params for opt in (*p.opts, *p.secondary_opts)}
+    if not args:
+        return
+    names = _option_names(command)
     for token in args:
         name = names.get(token.split("=", 1)[0])
         if name in refused:
             raise typer.BadParameter(f"{token.split('=', 1)[0]}: not in virtual time: {refused[name]}", param_hint=flag)
+
+
+@functools.cache
+def _option_names(command: str) -> dict[str, str]:
+    """Each option of ``uav fly`` or ``edge serve`` (long, short, --no- halves) -> its parameter's name."""
+    from edge_service.cli import serve_command_object
+    from uav_agent.cli import fly_command_object
+
+    cmd = fly_command_object() if command == "fly" else serve_command_object()
+    return {opt: p.name for p in cmd.params for opt in (*p.opts, *p.secondary_opts) if p.name}
 
 
 def default_out_dir(profile: str, policy: str, root: str | Path = "runs") -> Path:

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import functools
 import json
 import sys
 import time
@@ -352,12 +353,17 @@ def given_flags(ctx: typer.Context) -> set[str]:
     return {name for name in ctx.params if getattr(ctx.get_parameter_source(name), "name", None) in given}
 
 
+@functools.cache
+def fly_command_object() -> Any:
+    """``fly``'s click command, built once (typer builds the whole group's tree on each call: ~9 ms)."""
+    command = typer.main.get_command(app)
+    return getattr(command, "commands", {}).get("fly", command)  # a one-command app is that command
+
+
 def config_from_argv(argv: Sequence[str]) -> tuple[AgentConfig, set[str]]:
     """``uav fly`` ARGV as the agent's config, exactly as ``uav fly`` builds it (a scenario's agent flags), and the
     flags given; a typer.TyperException (a usage error naming the flag) if they cannot be used."""
-    command = typer.main.get_command(app)
-    command = getattr(command, "commands", {}).get("fly", command)  # a one-command app is that command
-    with command.make_context("fly", list(argv)) as ctx:
+    with fly_command_object().make_context("fly", list(argv)) as ctx:
         given = given_flags(ctx)
         return agent_config(ctx.params, given), given
 
