@@ -12,6 +12,7 @@ a run that failed is flown again (its failure may have been the machine's).
 
 from __future__ import annotations
 
+import fcntl
 import functools
 import hashlib
 import json
@@ -72,18 +73,29 @@ class RunLog:
     @classmethod
     def open(cls, folder: Path, resume: bool, code: str | None = None) -> RunLog:
         """The log in ``folder`` (created), resumed (its runs kept; refused if another code wrote it) or started
-        afresh (an old log there is replaced)."""
+        afresh (an old log there is replaced). Held with an exclusive lock until :meth:`close`: a second sweep
+        on the same folder is refused, not interleaved."""
         code = code or code_fingerprint()
         folder.mkdir(parents=True, exist_ok=True)
         log = cls(folder / LOG_NAME, code)
-        if resume and log.path.exists():
-            log._read()
-            log._fh = open(log.path, "a", encoding="utf-8")  # noqa: SIM115 (kept for the sweep: close())
-            if log.path.read_bytes()[-1:] not in (b"", b"\n"):
-                log._fh.write("\n")  # end a torn last line: the next run starts a line of its own
-        else:
-            log._fh = open(log.path, "w", encoding="utf-8")  # noqa: SIM115 (as above)
-            log._write({"runlog": VERSION, "code": code})
+        fh = open(log.path, "a+", encoding="utf-8")  # noqa: SIM115 (kept for the sweep: close())
+        try:
+            fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            fh.close()
+            raise RunLogError(f"{log.path} is being written by another sweep (it holds the log's lock)") from None
+        log._fh = fh
+        try:
+            if resume and fh.tell() > 0:
+                log._read()
+                if log.path.read_bytes()[-1:] != b"\n":
+                    fh.write("\n")  # end a torn last line: the next run starts a line of its own
+            else:
+                fh.truncate(0)
+                log._write({"runlog": VERSION, "code": code})
+        except BaseException:
+            log.close()
+            raise
         return log
 
     def _read(self) -> None:

@@ -103,7 +103,7 @@ def test_a_summary_killed_mid_write_or_read_while_written_is_whole(tmp_path):
 STREAMS = {
     ("experiments/lab.py", '"telemetry.csv"'),  # the telemetry log
     ("experiments/children.py", "self.log_path"),  # a child process's stdout and stderr log
-    ("experiments/runlog.py", "log.path"),  # a sweep's run log: appended a synced line a run, a torn last one skipped
+    ("experiments/runlog.py", "open(log.path"),  # a sweep's run log: a synced line a run, appended
 }
 
 

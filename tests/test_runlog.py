@@ -48,6 +48,17 @@ def test_a_log_of_other_code_or_not_a_log_is_refused(tmp_path):
     assert json.loads((tmp_path / LOG_NAME).read_text())["code"] == "fedcba9876543210"
 
 
+def test_a_second_sweep_on_the_same_folder_is_refused_while_the_first_writes(tmp_path):
+    first = RunLog.open(tmp_path, resume=False, code="c0de")
+    with pytest.raises(RunLogError, match="another sweep"):
+        RunLog.open(tmp_path, resume=True, code="c0de")
+    with pytest.raises(RunLogError, match="another sweep"):
+        RunLog.open(tmp_path, resume=False, code="c0de")  # nor is the log it writes emptied
+    first.add("k", {"seed": 1, "error": None})
+    first.close()
+    assert set(RunLog.open(tmp_path, resume=True, code="c0de").done) == {"k"}
+
+
 def test_a_torn_last_line_is_skipped_and_a_failed_run_flown_again(tmp_path):
     a, b, c = (run_key(s) for s in _specs(3))
     log = RunLog.open(tmp_path, resume=False, code="c0de")
