@@ -2,6 +2,7 @@
 flying only what is missing, and the same tables as a sweep flown whole; other code's log refused."""
 
 import json
+import re
 
 import pytest
 from typer.testing import CliRunner
@@ -117,9 +118,11 @@ def test_a_sweep_stopped_by_sigterm_keeps_its_runs_and_resume_flies_the_rest(tmp
         time.sleep(0.1)  # two runs logged
     os.kill(proc.pid, signal.SIGTERM)
     out, err = proc.communicate(timeout=60)
-    kept = len(log.read_text().splitlines()) - 1
-    assert proc.returncode == 130 and f"stopped: {kept} runs kept" in out, (out, err[-2000:])
-    assert 2 <= kept < 12 and not (tmp_path / "sweep.json").exists()
+    kept = sum(1 for line in log.read_text().splitlines()[1:] if line.endswith("}"))  # whole lines
+    said = re.search(r"stopped: (\d+) runs kept", out)
+    assert proc.returncode == 130 and said, (out, err[-2000:])
+    # (a SIGTERM between a run's synced line and its count leaves the line one more than the message says)
+    assert int(said[1]) in (kept, kept - 1) and 2 <= kept < 12 and not (tmp_path / "sweep.json").exists()
     r = subprocess.run([*args, "--resume"], capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr[-2000:]
     result = json.loads((tmp_path / "sweep.json").read_text())
