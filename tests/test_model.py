@@ -124,3 +124,38 @@ def test_integrate_through_chains_integrate_bit_for_bit():
             for duration, u in segments:
                 chained = integrate(chained, u, duration, 0.05, d=d)
             assert integrate_through(x, segments, 0.05, d=d).tobytes() == chained.tobytes()
+
+
+def _rk4_over_dynamics(x, u, dt, p, d):
+    """RK4 over :func:`dynamics` with FLOAT_OPS, stage by stage: rk4_floats' definition, as it was written."""
+    from uavedge.model import FLOAT_OPS
+
+    def f(y):
+        return dynamics(y, u, p, FLOAT_OPS, d)
+
+    k1 = f(x)
+    k2 = f(tuple(a + dt / 2 * k for a, k in zip(x, k1, strict=True)))
+    k3 = f(tuple(a + dt / 2 * k for a, k in zip(x, k2, strict=True)))
+    k4 = f(tuple(a + dt * k for a, k in zip(x, k3, strict=True)))
+    return tuple(a + dt / 6 * (q1 + 2 * q2 + 2 * q3 + q4) for a, q1, q2, q3, q4 in zip(x, k1, k2, k3, k4, strict=True))
+
+
+def test_rk4_floats_is_rk4_over_dynamics_to_the_bit():
+    """The hot loop's written-out Eq. 1 (the stages share what they read) gives the very floats of RK4 over
+    :func:`dynamics`: the lab's telemetry does not move when it is made faster. 20 steps from each of 1,000 seeded
+    random states (a last-bit difference in one stage mostly vanishes in a step's sum: over 20 steps it shows),
+    with and without a disturbance, on the model and on the realistic plant."""
+    import random
+
+    from uav_agent.vehicles.sim import PLANTS, mismatched
+
+    rnd = random.Random(20261218)
+    for p in (CRAZYFLIE, mismatched(CRAZYFLIE, PLANTS["realistic"].mismatch)):
+        for i in range(500):
+            x = a = tuple(rnd.uniform(-3, 3) for _ in range(6)) + tuple(rnd.uniform(-0.5, 0.5) for _ in range(2))
+            u = (rnd.uniform(2, 19), rnd.uniform(-0.4, 0.4), rnd.uniform(-0.4, 0.4))
+            d = None if i % 2 else tuple(rnd.uniform(-1, 1) for _ in range(3)) + (rnd.uniform(-0.1, 0.1),) * 2
+            dt = rnd.choice((0.0025, 0.005, 0.02, 0.05))
+            for _ in range(20):
+                x, a = rk4_floats(x, u, dt, p, d), _rk4_over_dynamics(a, u, dt, p, d)
+            assert x == a, (p, u, d, dt)

@@ -85,19 +85,48 @@ def rk4_floats(
     p: VehicleParams = CRAZYFLIE,
     d: tuple[float, ...] | None = None,
 ) -> tuple[float, ...]:
-    """:func:`rk4_step` over floats: the same :func:`dynamics` (with :data:`FLOAT_OPS`), the same RK4, term by term
-    in the same order (so bit for bit the same result), unrolled over the NX = 8 states: the simulator's physics,
-    the edge's observer and its delay compensation call it thousands of times a second, and building each stage's
-    tuple by name costs about half of what a generator over zip does (5.2 against 9.5 us a step, measured)."""
-    ops, h2 = FLOAT_OPS, dt / 2
+    """:func:`rk4_step` over floats: :func:`dynamics` written out over floats, term by term in its order, and the
+    same RK4 unrolled over the NX = 8 states, so bit for bit RK4 over :func:`dynamics` with :data:`FLOAT_OPS`
+    (``tests/test_model.py`` holds it so over 20,000 steps). The simulator's physics, the edge's observer and its
+    delay compensation call it thousands of times a second; what the four stages share (the input, the
+    disturbance, the parameters) is read once a step: 0.66x the time of calling :func:`dynamics` four times
+    (6.9 against 10.4 us a step, measured side by side in a slow spell of this machine)."""
+    cos, sin, h2 = math.cos, math.sin, dt / 2
+    thrust, phi_ref, theta_ref = u[0], u[1], u[2]
+    dx = dy = dz = 0.0
+    if d is not None:
+        dx, dy, dz = d[0], d[1], d[2]
+        phi_ref, theta_ref = phi_ref + d[3], theta_ref + d[4]
+    has_d = d is not None
+    pax, pay, paz, g = p.a_x, p.a_y, p.a_z, p.g
+    kp, kt, tp, tt = p.k_phi * phi_ref, p.k_theta * theta_ref, p.tau_phi, p.tau_theta
+
+    # the four stages of Eq. 1 (dynamics' terms in its order); a stage's position rates are the velocities
     x0, x1, x2, x3, x4, x5, x6, x7 = x
-    a0, a1, a2, a3, a4, a5, a6, a7 = dynamics(x, u, p, ops, d)
-    y = (x0 + h2 * a0, x1 + h2 * a1, x2 + h2 * a2, x3 + h2 * a3, x4 + h2 * a4, x5 + h2 * a5, x6 + h2 * a6, x7 + h2 * a7)
-    b0, b1, b2, b3, b4, b5, b6, b7 = dynamics(y, u, p, ops, d)
-    y = (x0 + h2 * b0, x1 + h2 * b1, x2 + h2 * b2, x3 + h2 * b3, x4 + h2 * b4, x5 + h2 * b5, x6 + h2 * b6, x7 + h2 * b7)
-    c0, c1, c2, c3, c4, c5, c6, c7 = dynamics(y, u, p, ops, d)
-    y = (x0 + dt * c0, x1 + dt * c1, x2 + dt * c2, x3 + dt * c3, x4 + dt * c4, x5 + dt * c5, x6 + dt * c6, x7 + dt * c7)
-    e0, e1, e2, e3, e4, e5, e6, e7 = dynamics(y, u, p, ops, d)
+    a0, a1, a2 = x3, x4, x5
+    cphi, sphi, sth, cth = cos(x6), sin(x6), sin(x7), cos(x7)
+    a3, a4, a5 = thrust * cphi * sth - pax * x3, -thrust * sphi - pay * x4, thrust * cphi * cth - g - paz * x5
+    if has_d:
+        a3, a4, a5 = a3 + dx, a4 + dy, a5 + dz
+    a6, a7 = (kp - x6) / tp, (kt - x7) / tt
+    b0, b1, b2, y6, y7 = x3 + h2 * a3, x4 + h2 * a4, x5 + h2 * a5, x6 + h2 * a6, x7 + h2 * a7
+    cphi, sphi, sth, cth = cos(y6), sin(y6), sin(y7), cos(y7)
+    b3, b4, b5 = thrust * cphi * sth - pax * b0, -thrust * sphi - pay * b1, thrust * cphi * cth - g - paz * b2
+    if has_d:
+        b3, b4, b5 = b3 + dx, b4 + dy, b5 + dz
+    b6, b7 = (kp - y6) / tp, (kt - y7) / tt
+    c0, c1, c2, y6, y7 = x3 + h2 * b3, x4 + h2 * b4, x5 + h2 * b5, x6 + h2 * b6, x7 + h2 * b7
+    cphi, sphi, sth, cth = cos(y6), sin(y6), sin(y7), cos(y7)
+    c3, c4, c5 = thrust * cphi * sth - pax * c0, -thrust * sphi - pay * c1, thrust * cphi * cth - g - paz * c2
+    if has_d:
+        c3, c4, c5 = c3 + dx, c4 + dy, c5 + dz
+    c6, c7 = (kp - y6) / tp, (kt - y7) / tt
+    e0, e1, e2, y6, y7 = x3 + dt * c3, x4 + dt * c4, x5 + dt * c5, x6 + dt * c6, x7 + dt * c7
+    cphi, sphi, sth, cth = cos(y6), sin(y6), sin(y7), cos(y7)
+    e3, e4, e5 = thrust * cphi * sth - pax * e0, -thrust * sphi - pay * e1, thrust * cphi * cth - g - paz * e2
+    if has_d:
+        e3, e4, e5 = e3 + dx, e4 + dy, e5 + dz
+    e6, e7 = (kp - y6) / tp, (kt - y7) / tt
     h6 = dt / 6
     return (
         x0 + h6 * (a0 + 2 * b0 + 2 * c0 + e0),
