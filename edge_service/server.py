@@ -141,7 +141,8 @@ class EdgeServer(asyncio.DatagramProtocol):
         s = transport.get_extra_info("socket")
         with contextlib.suppress(OSError):
             s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
-        self.bound = s.getsockname()[:2]
+        host, port = s.getsockname()[:2]
+        self.bound = (str(host), int(port))
         return self.bound
 
     async def warm_up(self) -> None:

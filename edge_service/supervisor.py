@@ -214,7 +214,8 @@ class Supervisor:
     # -- lifecycle ------------------------------------------------------------------------------
     def bind(self) -> tuple[str, int]:
         self.socks = bind_group(self.cfg.host, self.cfg.port, self.n)
-        self.bound = self.socks[0].getsockname()[:2]
+        host, port = self.socks[0].getsockname()[:2]
+        self.bound = (str(host), int(port))
         # each UAV to one worker by its uav_id, whatever its source port (edge_service.steering)
         self.steering = "uav_id" if self.n > 1 and steering.attach(self.socks[0], self.n) else "4-tuple"
         if self.n > 1 and self.steering != "uav_id":
