@@ -242,6 +242,9 @@ class Supervisor:
             if not all_ready.done() and not self._stop.is_set():
                 self.failed = f"the workers were not ready within {READY_TIMEOUT_S:g} s"
             all_ready.cancel()
+            # a cancelled gather ends with CancelledError as its exception: read it, or asyncio logs
+            # "_GatheringFuture exception was never retrieved" when the future is collected
+            all_ready.add_done_callback(lambda f: f.cancelled() or f.exception())
             if self.failed is None and not self._stop.is_set() and ready is not None:
                 ready(self.bound, self.pids)
             if self.failed is None:

@@ -4,6 +4,7 @@ worker restarted and its UAV back on the edge; per-UAV keys end to end; the new 
 
 import asyncio
 import contextlib
+import gc
 import json
 import os
 import signal
@@ -368,11 +369,35 @@ def test_a_bad_allow_list_and_a_taken_port_are_refused_by_name(tmp_path):
     assert r.returncode == 2 and "--bind" in r.stderr
 
 
+def _loop_errors() -> list[str]:
+    """What the running loop's exception handler is given from now on (a future whose exception nobody read,
+    among others), with the garbage collector run so that such a future is seen now, not at exit."""
+    errors: list[str] = []
+    asyncio.get_running_loop().set_exception_handler(lambda _loop, ctx: errors.append(str(ctx.get("message"))))
+    return errors
+
+
 async def test_a_worker_that_never_gets_ready_stops_the_edge_with_an_error(tmp_path):
+    errors = _loop_errors()
     cfg = EdgeConfig(host="127.0.0.1", port=0)
     sup = Supervisor(cfg, 2, str(write_key(tmp_path / "k")), python="/bin/false")
     stats = await asyncio.wait_for(sup.run(), TIMEOUT)
     assert "before it was ready" in stats["error"] and stats["worker_restarts"] == 0
+    gc.collect()
+    await asyncio.sleep(0)
+    assert errors == []  # the wait for every worker's readiness, cancelled, is read (it was logged as never read)
+
+
+async def test_an_edge_stopped_before_its_workers_are_ready_stops_cleanly(tmp_path):
+    errors = _loop_errors()
+    cfg = EdgeConfig(host="127.0.0.1", port=0)
+    sup = Supervisor(cfg, 2, str(write_key(tmp_path / "k")), python=sys.executable)
+    asyncio.get_running_loop().call_later(0.05, sup.stop)  # SIGTERM's handler calls stop()
+    stats = await asyncio.wait_for(sup.run(), TIMEOUT)
+    assert stats.get("error") is None and stats["worker_restarts"] == 0
+    gc.collect()
+    await asyncio.sleep(0)
+    assert errors == []
 
 
 def test_liveness_counts_silence_on_the_supervisors_clock():
