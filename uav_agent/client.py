@@ -393,10 +393,8 @@ class _Flight:
                 next_t = loop.time()
                 delay = 0.0
             if delay > 0:
-                # a plain sleep, not a wait for the stop event with a timeout: 5.5 against 25 us of CPU a tick
-                # (uvloop, measured side by side), so 50 agents in one process spend about 5 % of a core less; a
-                # stop (SIGTERM) is seen at the next tick, at most one period later
-                await asyncio.sleep(delay)
+                with contextlib.suppress(TimeoutError):
+                    await asyncio.wait_for(self.shell.stop.wait(), delay)
             else:
                 await asyncio.sleep(0)
         for i in range(len(self.sockets.addrs)):
