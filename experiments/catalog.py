@@ -21,7 +21,7 @@ LATENCY_SWITCH_S = {
     "resilient": 1.0,
     "plan": 3.0,
     "adaptive": 1.0,
-    "bridge": 1.0,  # a run of 5 stale commands: its 0.25 s stale bound of queue, then 5 command periods
+    "bridge": 1.0,  # a run of 5 stale commands: its 0.2 s stale bound of queue, then 5 command periods
 }  # paper-latency: onboard within this of the congestion
 BLACKOUT_SWITCH_S = 0.2  # blackout: resilient onboard within this of the loss
 BLACKOUT_MAX_ERROR_M = 0.5

@@ -140,14 +140,14 @@ def test_every_policys_numbers_are_checked_by_name(name, option, value):
 
 
 def test_the_stale_bound_is_the_policys_unless_given():
-    """bridge is tuned for a cellular link's round trip (0.25 s), the others keep the paper-era 0.15 s; the flag
+    """bridge is tuned for a cellular link's round trip (0.2 s), the others keep the paper-era 0.15 s; the flag
     wins, and the config carries the resolved number (the same JSON in real time and in the lab)."""
     from uav_agent.kpi import STALE_BOUND_S
 
-    assert AgentConfig(policy="bridge").stale_bound == 0.25
+    assert AgentConfig(policy="bridge").stale_bound == 0.2
     assert AgentConfig(policy="resilient").stale_bound == STALE_BOUND_S
     assert AgentConfig(policy="bridge", stale_bound=0.1).stale_bound == 0.1
-    assert AgentConfig(policy="bridge").to_json()["stale_bound"] == 0.25
+    assert AgentConfig(policy="bridge").to_json()["stale_bound"] == 0.2
     with pytest.raises(ConfigError, match="stale_bound"):
         AgentConfig(policy="bridge", stale_bound=0.0)
 
@@ -280,7 +280,7 @@ def test_bridges_stale_cap_is_checked_by_name():
     assert PolicySpec("bridge").options["stale_cap"] == 0.45
     assert PolicySpec("bridge", {"stale_cap": 0}).build().stale_cap == 0  # 0: a fixed bound
     with pytest.raises(PolicyError, match="stale_cap"):
-        PolicySpec("bridge", {"stale_cap": 0.2})  # below bridge's bound, 0.25 s
+        PolicySpec("bridge", {"stale_cap": 0.15})  # below bridge's bound, 0.2 s
     with pytest.raises(ConfigError, match=r"stale_bound: 0\.5 s is above the policy.s stale_cap 0\.45 s"):
         AgentConfig(policy="bridge", stale_bound=0.5)
     assert AgentConfig(policy=PolicySpec("bridge", {"stale_cap": 0}), stale_bound=0.5).stale_bound == 0.5

@@ -488,7 +488,7 @@ def fly(
         None,
         "--stale-bound",
         help="Commands whose state is older than this (s) are never applied (default: the policy's, "
-        f"{STALE_BOUND_S:g} s; bridge's 0.25 s, for a cellular link's round trip, which then follows the "
+        f"{STALE_BOUND_S:g} s; bridge's 0.2 s, for a cellular link's round trip, which then follows the "
         "link's loop age up to its stale_cap option, 0.45 s).",
     ),
     deadline: float | None = typer.Option(

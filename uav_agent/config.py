@@ -57,7 +57,7 @@ class AgentConfig:
     control_rate: float = 50.0
     latency: str = "loop"
     kpi_speed: str = "max"  # v of Eq. 8-9: measured | reference | max (see AgentCore._kpi_speed)
-    stale_bound: float | None = None  # s; None: the policy's (Policy.stale_bound: STALE_BOUND_S, bridge 0.25)
+    stale_bound: float | None = None  # s; None: the policy's (Policy.stale_bound: STALE_BOUND_S, bridge 0.2)
     t_exec: float = MPC_DT_S
     sinr_enabled: bool = False
     sinr_timeout: float = SILENT_TIMEOUT_S

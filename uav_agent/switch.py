@@ -536,8 +536,10 @@ class BridgeSwitch(TimeoutSwitch):
     bridges_gaps = True
     needs_stake = True
     # a real cellular link's loop (RTT ~150 ms on the uccmisl driving trace) must not make every command stale:
-    # the edge compensates the delay it measures; congestion (ages growing by a second a second) stays stale
-    stale_bound = 0.25
+    # the edge compensates the delay it measures; congestion (ages growing by a second a second) stays stale.
+    # 0.2 s, not 0.25: at a congestion's onset a command 0.2-0.25 s old is worth less than the PID (obstacles /
+    # paper-latency, 6 seeds: RMSE 0.088 -> 0.082 m); 0.15 s makes a held-out driving segment's commands stale
+    stale_bound = 0.2
 
     def __init__(
         self,
