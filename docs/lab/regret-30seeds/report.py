@@ -1,10 +1,13 @@
 """The regret page of a sweep's run log (``runs.jsonl``, or ``runs.jsonl.gz``), whole or still being flown.
 
-Usage: report.py LOG [OUT_DIR] [SEEDS]. Only complete cells are reported: a cell (profile x mission) counts when
-each of the nine policies has all SEEDS seeds (default 30) in the log, so a sweep stopped half way (SIGTERM keeps
-its runs) is reported on the cells it finished and says which are missing. Writes regret.md and regret.png into
-OUT_DIR (default: the log's folder). Uses the sweep's own grouping and regret (experiments.sweep.group_runs), so
-the figures are those `uavedge scenario sweep` writes for the same runs.
+Usage: report.py LOG [OUT_DIR] [SEEDS] [--from LOG2 ...]. Only complete cells are reported: a cell (profile x
+mission) counts when each of the nine policies has all SEEDS seeds (default 30) in the log, so a sweep stopped
+half way (SIGTERM keeps its runs) is reported on the cells it finished and says which are missing. Writes
+regret.md and regret.png into OUT_DIR (default: the log's folder). Uses the sweep's own grouping and regret
+(experiments.sweep.group_runs), so the figures are those `uavedge scenario sweep` writes for the same runs.
+``--from LOG2``: every policy that LOG2 holds takes its runs from LOG2, none from LOG (a policy changed after
+LOG's code, flown again by the new code; the other policies' code is the same), and the page names both
+fingerprints.
 """
 
 from __future__ import annotations
@@ -49,10 +52,20 @@ def complete(runs: list[dict[str, Any]], seeds: int) -> tuple[list[dict[str, Any
 
 
 def main(argv: list[str]) -> None:
-    log = Path(argv[1])
-    out = Path(argv[2]) if len(argv) > 2 else log.parent
-    seeds = int(argv[3]) if len(argv) > 3 else 30
+    args, replacements = list(argv[1:]), []
+    while "--from" in args:
+        i = args.index("--from")
+        replacements.append(Path(args[i + 1]))
+        del args[i : i + 2]
+    log = Path(args[0])
+    out = Path(args[1]) if len(args) > 1 else log.parent
+    seeds = int(args[2]) if len(args) > 2 else 30
     code, runs = read_log(log)
+    for extra in replacements:
+        extra_code, extra_runs = read_log(extra)
+        theirs = {r["policy"] for r in extra_runs}
+        runs = [r for r in runs if r["policy"] not in theirs] + extra_runs
+        code += f"; {', '.join(sorted(theirs))} from {extra.name}, code {extra_code}"
     kept, partial = complete(runs, seeds)
     groups = group_runs(kept)
     policies = sorted({g["policy"] for g in groups})
