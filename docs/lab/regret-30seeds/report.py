@@ -24,6 +24,19 @@ from experiments.sweep import group_runs
 DEFAULT = "bridge"
 # the sweep's policies (all nine): a cell is complete when each of them has every seed
 POLICIES = ("adaptive", "bridge", "edge-only", "onboard-only", "paper", "plan", "resilient", "rtt", "timeout")
+# ... and its cells: the three missions x the nine shipped profiles (a cell with no run yet is named as not flown)
+MISSIONS = ("circle", "figure8", "obstacles")
+PROFILES = (
+    "blackout",
+    "bursty-loss",
+    "jitter-reorder",
+    "mahimahi-outage",
+    "nominal",
+    "paper-latency",
+    "paper-sinr",
+    "sinr-fade",
+    "trace-drive",
+)
 
 
 def read_log(path: Path) -> tuple[str, list[dict[str, Any]]]:
@@ -67,6 +80,8 @@ def main(argv: list[str]) -> None:
         runs = [r for r in runs if r["policy"] not in theirs] + extra_runs
         code += f"; {', '.join(sorted(theirs))} from {extra.name}, code {extra_code}"
     kept, partial = complete(runs, seeds)
+    flown = {(r["mission"], r["profile"]) for r in runs}
+    unflown = [(m, p) for p in PROFILES for m in MISSIONS if (m, p) not in flown]
     groups = group_runs(kept)
     policies = sorted({g["policy"] for g in groups})
     cells = sorted({(g["mission"], g["profile"]) for g in groups})
@@ -75,6 +90,7 @@ def main(argv: list[str]) -> None:
         "",
         f"{len(runs)} runs in the log; {len(kept)} in the {len(cells)} complete cells reported here"
         + (f"; cells still being flown (left out): {', '.join(f'{m}/{p}' for p, m in partial)}" if partial else "")
+        + (f"; cells not flown yet: {', '.join(f'{m}/{p}' for m, p in unflown)}" if unflown else "")
         + ". Produced by `report.py` here from the sweep's run log.",
         "",
         f"## The default, {DEFAULT}, per cell (95 % bootstrap CI over the seeds, resampled jointly)",
