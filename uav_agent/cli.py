@@ -19,7 +19,7 @@ import typer
 from uav_agent.kpi import STALE_BOUND_S
 from uav_agent.peers import MAX_EDGES, REBIND_AFTER_S
 from uav_agent.sinr import SILENT_TIMEOUT_S
-from uav_agent.switch import DEFAULT_POLICY, POLICIES
+from uav_agent.switch import DEFAULT_POLICY, POLICIES, BridgeSwitch, PolicySpec
 from uav_agent.vehicles.sim import PLANTS, VICON_ATT_STD, VICON_POS_STD, VICON_VEL_STD
 from uavedge import flags
 from uavedge.configs import ConfigError
@@ -30,11 +30,12 @@ from uavedge.params import MPC_DT_S
 from uavedge.runtime import run
 from uavedge.stats import setup_logging, write_event
 
+_BRIDGE_STALE_CAP = float(PolicySpec("bridge").options["stale_cap"])  # for --stale-bound's help
+
 if TYPE_CHECKING:
     from uav_agent.agent import AgentCore
     from uav_agent.client import TelemetrySink
     from uav_agent.config import AgentConfig
-    from uav_agent.switch import PolicySpec
     from uav_agent.vehicles.drivers import VehicleSpec
     from uav_agent.vehicles.sim import Wind
     from uavedge.params import VehicleParams
@@ -488,8 +489,8 @@ def fly(
         None,
         "--stale-bound",
         help="Commands whose state is older than this (s) are never applied (default: the policy's, "
-        f"{STALE_BOUND_S:g} s; bridge's 0.2 s, for a cellular link's round trip, which then follows the "
-        "link's loop age up to its stale_cap option, 0.45 s).",
+        f"{STALE_BOUND_S:g} s; bridge's {BridgeSwitch.stale_bound:g} s, for a cellular link's round trip, which "
+        f"then follows the link's loop age up to its stale_cap option, {_BRIDGE_STALE_CAP:g} s).",
     ),
     deadline: float | None = typer.Option(
         None,
