@@ -20,23 +20,14 @@ from typing import Any
 
 from experiments import regret
 from experiments.sweep import group_runs
+from netem_profiles.profile import list_profiles
+from uav_agent.switch import POLICIES
 
 DEFAULT = "bridge"
-# the sweep's policies (all nine): a cell is complete when each of them has every seed
-POLICIES = ("adaptive", "bridge", "edge-only", "onboard-only", "paper", "plan", "resilient", "rtt", "timeout")
-# ... and its cells: the three missions x the nine shipped profiles (a cell with no run yet is named as not flown)
+# the sweep's cells: the three missions x every shipped profile; a cell is complete when each of the project's
+# policies has every seed in it (a cell with no run yet is named as not flown)
 MISSIONS = ("circle", "figure8", "obstacles")
-PROFILES = (
-    "blackout",
-    "bursty-loss",
-    "jitter-reorder",
-    "mahimahi-outage",
-    "nominal",
-    "paper-latency",
-    "paper-sinr",
-    "sinr-fade",
-    "trace-drive",
-)
+PROFILES = tuple(name for name, _ in list_profiles())
 
 
 def read_log(path: Path) -> tuple[str, list[dict[str, Any]]]:
@@ -88,7 +79,8 @@ def main(argv: list[str]) -> None:
     lines = [
         f"# Regret per cell, {seeds} seeds, every policy (virtual time; code fingerprint {code})",
         "",
-        f"{len(runs)} runs in the log; {len(kept)} in the {len(cells)} complete cells reported here"
+        f"{len(runs)} runs in the log{'s' if replacements else ''}; {len(kept)} in the {len(cells)} complete cells "
+        "reported here"
         + (f"; cells still being flown (left out): {', '.join(f'{m}/{p}' for p, m in partial)}" if partial else "")
         + (f"; cells not flown yet: {', '.join(f'{m}/{p}' for m, p in unflown)}" if unflown else "")
         + ". Produced by `report.py` here from the sweep's run log.",
