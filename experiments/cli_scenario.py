@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import os
-import signal
 import time
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -621,16 +620,17 @@ def _fly_sweep(
 
     held = f" ({len(log.done)} already in {log.path})" if resume else ""
     display.note(f"sweep: {len(specs)} virtual runs{held} on {scheduler or f'{n_jobs} local processes'}")
-    previous = signal.signal(signal.SIGTERM, _interrupt)  # SIGTERM stops the sweep as Ctrl-C does
+    from experiments.pool import stop_signals
+
     try:
-        result = run_sweep(specs, jobs=n_jobs, scheduler=scheduler, on_run=on_run, log=log)
+        with stop_signals("sweep"):  # SIGTERM stops the sweep as Ctrl-C does
+            result = run_sweep(specs, jobs=n_jobs, scheduler=scheduler, on_run=on_run, log=log)
     except KeyboardInterrupt:
         display.done()
         typer.echo(f"stopped: {len(log.done)} runs kept in {log.path} (the same command with --resume goes on)")
         raise typer.Exit(130) from None
     finally:
         log.close()
-        signal.signal(signal.SIGTERM, previous)
     display.done()
     return result, failed
 
@@ -793,15 +793,15 @@ def tune_command(
         display.note(f"trial {rec['trial']} {n if rec['trial'] else '(the default)'}: {value}; best {best_text[0]}")
 
     display.note(f"tune {policy}: {setup.trials} trials against {', '.join(setup.against)} with --jobs {setup.jobs}")
-    previous = signal.signal(signal.SIGTERM, _interrupt)  # SIGTERM stops the search as Ctrl-C does: nothing lost
+    from experiments.pool import stop_signals
+
     try:
-        result = run_tune(setup, on_run=on_run, on_trial=on_trial)
+        with stop_signals("tune"):  # SIGTERM stops the search as Ctrl-C does: nothing lost
+            result = run_tune(setup, on_run=on_run, on_trial=on_trial)
     except TuneRunError as exc:
         display.done()
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(1) from None
-    finally:
-        signal.signal(signal.SIGTERM, previous)
     display.done()
     paths = write_outputs(result, out or Path("runs") / f"{time.strftime('%Y%m%d-%H%M%S')}-tune-{policy}")
     typer.echo(to_markdown(result))
@@ -809,7 +809,3 @@ def tune_command(
     for e in result["errors"]:
         typer.echo(f"error: {e}", err=True)
     raise typer.Exit(130 if result["interrupted"] else 1 if result["errors"] else 0)
-
-
-def _interrupt(signum: int, frame: object) -> None:
-    raise KeyboardInterrupt

@@ -20,7 +20,7 @@ import math
 import os
 import time
 from collections.abc import Callable, Iterable, Iterator
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures import as_completed
 from pathlib import Path
 from typing import Any
 
@@ -28,6 +28,7 @@ import numpy as np
 
 from experiments import regret
 from experiments.config import RunConfig, run_config
+from experiments.pool import process_pool
 from experiments.runlog import RunLog, run_key
 from experiments.summary import FLAP_WINDOW_S, flaps
 from uavedge import atomic
@@ -203,7 +204,7 @@ def _local(specs: list[RunConfig], jobs: int) -> Iterator[tuple[int, dict[str, A
         for i, spec in enumerate(specs):
             yield i, run_one(spec)
         return
-    pool = ProcessPoolExecutor(max_workers=jobs)
+    pool = process_pool(jobs)
     try:
         futures = {pool.submit(run_one, s): i for i, s in enumerate(specs)}
         for f in as_completed(futures):

@@ -59,6 +59,7 @@ from typing import TYPE_CHECKING, Any
 
 from experiments import regret
 from experiments.config import RunConfig, run_config
+from experiments.pool import process_pool
 from experiments.sweep import group_runs, run_one
 from uav_agent.config import load_policy_file, policy_file_text
 from uav_agent.switch import POLICIES, SWITCHES, OptionValue, PolicyError, PolicySpec, option_defaults, option_types
@@ -426,7 +427,7 @@ class Flyer:
 
     def __enter__(self) -> Flyer:
         if self.jobs > 1:
-            self.pool = ProcessPoolExecutor(max_workers=self.jobs)
+            self.pool = process_pool(self.jobs)
         return self
 
     def __exit__(self, *exc: object) -> None:

@@ -127,3 +127,32 @@ def test_a_sweep_stopped_by_sigterm_keeps_its_runs_and_resume_flies_the_rest(tmp
     assert r.returncode == 0, r.stderr[-2000:]
     result = json.loads((tmp_path / "sweep.json").read_text())
     assert result["resumed"] == kept and sorted(x["seed"] for x in result["runs"]) == list(range(1, 13))
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("sig", ["SIGTERM", "SIGINT"])
+def test_a_signal_to_the_whole_process_group_stops_a_pooled_sweep_without_worker_tracebacks(tmp_path, sig):
+    """Ctrl-C in a terminal (SIGINT) and a service manager's stop (SIGTERM) reach the pool's workers too: the sweep
+    stops as with a signal to it alone, and no worker prints a KeyboardInterrupt traceback of its own."""
+    pytest.importorskip("casadi")
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+    from pathlib import Path
+
+    uavedge = str(Path(sys.executable).with_name("uavedge"))
+    args = [uavedge, "scenario", "sweep", "--profile", "nominal", "--policy", "onboard-only", "--mission", "hover"]
+    args += ["--seeds", "40", "--duration", "3", "--jobs", "2", "--out", str(tmp_path), "--quiet", "--no-plots"]
+    proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    log = tmp_path / LOG_NAME
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and (not log.exists() or len(log.read_text().splitlines()) < 3):
+        time.sleep(0.1)  # two runs logged: both workers are up
+    os.killpg(proc.pid, getattr(signal, sig))
+    time.sleep(0.3)
+    os.kill(proc.pid, getattr(signal, sig))  # impatient: a second signal while it stops
+    out, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130 and "runs kept" in out, (out, err[-2000:])
+    assert "Traceback" not in err and "KeyboardInterrupt" not in err, err[-3000:]
