@@ -623,8 +623,8 @@ def _fly_sweep(
     from experiments.pool import stop_signals
 
     try:
-        with stop_signals("sweep"):  # SIGTERM stops the sweep as Ctrl-C does
-            result = run_sweep(specs, jobs=n_jobs, scheduler=scheduler, on_run=on_run, log=log)
+        with stop_signals("sweep") as stop:  # SIGTERM stops the sweep as Ctrl-C does
+            result = run_sweep(specs, jobs=n_jobs, scheduler=scheduler, on_run=stop.after(on_run), log=log)
     except KeyboardInterrupt:
         display.done()
         typer.echo(f"stopped: {len(log.done)} runs kept in {log.path} (the same command with --resume goes on)")
@@ -796,12 +796,16 @@ def tune_command(
     from experiments.pool import stop_signals
 
     try:
-        with stop_signals("tune"):  # SIGTERM stops the search as Ctrl-C does: nothing lost
-            result = run_tune(setup, on_run=on_run, on_trial=on_trial)
+        with stop_signals("tune") as stop:  # SIGTERM stops the search as Ctrl-C does: nothing lost
+            result = run_tune(setup, on_run=stop.after(on_run), on_trial=on_trial)
     except TuneRunError as exc:
         display.done()
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(1) from None
+    except KeyboardInterrupt:  # while the competitors flew, before the first trial: nothing to keep yet
+        display.done()
+        typer.echo("stopped before the first trial (while the competitors flew): nothing written", err=True)
+        raise typer.Exit(130) from None
     display.done()
     paths = write_outputs(result, out or Path("runs") / f"{time.strftime('%Y%m%d-%H%M%S')}-tune-{policy}")
     typer.echo(to_markdown(result))

@@ -11,6 +11,12 @@ parent's log already holds every finished run) and, on Linux, is sent SIGTERM wh
 The parent (:func:`stop_signals`) takes SIGTERM as Ctrl-C (KeyboardInterrupt: the runs flown are kept), and a
 second SIGINT or SIGTERM while it stops ends it at once (exit 130): an impatient second signal cut the pool's
 shutdown short inside the interpreter's exit, whose join of the workers then never returned.
+
+The KeyboardInterrupt alone is not a stop one can count on: raised by the handler while the main thread is inside
+a CasADi function call (a one-process sweep flies its runs in the parent), it is dropped by the call, and the run
+goes on as if nothing had been heard (measured: 63 of 100 interrupts raised during CasADi calls never surfaced; a
+sweep told to stop by SIGTERM flew all its runs and exited 0 in about one try in thirty). So the signal is also
+recorded, and the loops that fly runs call :meth:`Stop.check` after each run: a stop heard is a stop kept.
 """
 
 from __future__ import annotations
@@ -20,11 +26,13 @@ import ctypes
 import os
 import signal
 import sys
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from concurrent.futures import ProcessPoolExecutor
 from contextlib import contextmanager
+from typing import ParamSpec
 
 PR_SET_PDEATHSIG = 1  # <linux/prctl.h>
+P = ParamSpec("P")
 
 
 def worker_init(parent: int) -> None:
@@ -44,11 +52,34 @@ def process_pool(jobs: int) -> ProcessPoolExecutor:
     return ProcessPoolExecutor(max_workers=jobs, initializer=worker_init, initargs=(os.getpid(),))
 
 
+class Stop:
+    """The stop signals heard so far (by :func:`stop_signals`)."""
+
+    def __init__(self) -> None:
+        self.heard: list[int] = []
+
+    def check(self) -> None:
+        """Raise KeyboardInterrupt if a stop signal was heard (its own KeyboardInterrupt may have been dropped)."""
+        if self.heard:
+            raise KeyboardInterrupt
+
+    def after(self, on_run: Callable[P, None]) -> Callable[P, None]:
+        """``on_run`` (a loop's after-each-run callback), then :meth:`check`."""
+
+        def checked(*args: P.args, **kwargs: P.kwargs) -> None:
+            on_run(*args, **kwargs)
+            self.check()
+
+        return checked
+
+
 @contextmanager
-def stop_signals(what: str) -> Iterator[None]:
-    """Within: SIGINT and SIGTERM raise KeyboardInterrupt (stop ``what``, keeping what is done); once one has,
-    another ends the process at once, and the handler stays until the process ends (a stopping process exits)."""
-    heard: list[int] = []
+def stop_signals(what: str) -> Iterator[Stop]:
+    """Within: SIGINT and SIGTERM raise KeyboardInterrupt (stop ``what``, keeping what is done) and are recorded in
+    the :class:`Stop` yielded (call its ``check`` after each run); once one has been heard, another ends the
+    process at once, and the handler stays until the process ends (a stopping process exits)."""
+    stop = Stop()
+    heard = stop.heard
 
     def handler(signum: int, frame: object) -> None:
         heard.append(signum)
@@ -59,7 +90,7 @@ def stop_signals(what: str) -> Iterator[None]:
 
     previous = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
-        yield
+        yield stop
     finally:
         if not heard:  # a stop keeps the handler through the interpreter's exit (the pool's join is in it)
             for s, h in previous.items():
