@@ -42,6 +42,7 @@ EDGES_DOWN_SWITCH_S = {
 FIGURE8_RMSE_M = 0.08  # figure8, nominal: the edge's tracking RMSE after the lead-in (the PID's is ~0.5 m)
 NO_REGRET_RATIO = 1.10  # issue 18: the default within 10 % of the best policy of each cell ...
 NO_REGRET_EXCESS_M = 0.005  # ... or within 5 mm of it (RMSE and max error; experiments.regret)
+NO_REGRET_MISSIONS = ("circle", "figure8", "obstacles")  # ... in every cell of these x the shipped profiles
 ANY = "*"  # a target of every profile
 
 
@@ -295,7 +296,7 @@ TARGETS: tuple[Target, ...] = (
     Target(
         "nominal", None, f"figure8: tracking RMSE <= {FIGURE8_RMSE_M:g} m", _figure8, ("onboard-only",), ("figure8",)
     ),
-    Target(ANY, ("adaptive", "bridge"), "no flap in any run", _no_flaps, missions=("circle", "figure8", "obstacles")),
+    Target(ANY, ("adaptive", "bridge"), "no flap in any run", _no_flaps, missions=NO_REGRET_MISSIONS),
 )
 
 

@@ -151,6 +151,8 @@ def test_a_signal_to_the_whole_process_group_stops_a_pooled_sweep_without_worker
     while time.monotonic() < deadline and (not log.exists() or len(log.read_text().splitlines()) < 3):
         time.sleep(0.1)  # two runs logged: both workers are up
     os.killpg(proc.pid, getattr(signal, sig))
+    # No event marks the window from outside: it is the pool's shutdown, before the sweep prints "stopped" (a
+    # second signal sent after that line passed on the old code, which hung when it came 0.3 s after the first)
     time.sleep(0.3)
     os.kill(proc.pid, getattr(signal, sig))  # impatient: a second signal while it stops
     out, err = proc.communicate(timeout=60)

@@ -19,7 +19,7 @@ import typer
 from uav_agent.kpi import STALE_BOUND_S
 from uav_agent.peers import MAX_EDGES, REBIND_AFTER_S
 from uav_agent.sinr import SILENT_TIMEOUT_S
-from uav_agent.switch import DEFAULT_POLICY, POLICIES, BridgeSwitch, PolicySpec
+from uav_agent.switch import DEFAULT_POLICY, POLICIES, BridgeSwitch, option_defaults
 from uav_agent.vehicles.sim import PLANTS, VICON_ATT_STD, VICON_POS_STD, VICON_VEL_STD
 from uavedge import flags
 from uavedge.configs import ConfigError
@@ -30,12 +30,13 @@ from uavedge.params import MPC_DT_S
 from uavedge.runtime import run
 from uavedge.stats import setup_logging, write_event
 
-_BRIDGE_STALE_CAP = float(PolicySpec("bridge").options["stale_cap"])  # for --stale-bound's help
+_BRIDGE_STALE_CAP = option_defaults(BridgeSwitch)["stale_cap"]  # for --stale-bound's help
 
 if TYPE_CHECKING:
     from uav_agent.agent import AgentCore
     from uav_agent.client import TelemetrySink
     from uav_agent.config import AgentConfig
+    from uav_agent.switch import PolicySpec
     from uav_agent.vehicles.drivers import VehicleSpec
     from uav_agent.vehicles.sim import Wind
     from uavedge.params import VehicleParams

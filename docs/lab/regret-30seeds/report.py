@@ -19,6 +19,7 @@ from pathlib import Path
 from typing import Any
 
 from experiments import regret
+from experiments.catalog import NO_REGRET_MISSIONS as MISSIONS
 from experiments.sweep import group_runs
 from netem_profiles.profile import list_profiles
 from uav_agent.switch import POLICIES
@@ -26,7 +27,6 @@ from uav_agent.switch import POLICIES
 DEFAULT = "bridge"
 # the sweep's cells: the three missions x every shipped profile; a cell is complete when each of the project's
 # policies has every seed in it (a cell with no run yet is named as not flown)
-MISSIONS = ("circle", "figure8", "obstacles")
 PROFILES = tuple(name for name, _ in list_profiles())
 
 
